@@ -1,0 +1,71 @@
+"""The teeth-source interface: what every source of tooth meshes yields, and how sources are named."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import trimesh
+
+__all__ = ["Tooth", "TeethSource"]
+
+
+@dataclass
+class Tooth:
+    """One individual tooth crown.
+
+    Attributes
+    ----------
+    mesh : trimesh.Trimesh
+        The crown surface in the tooth's local frame (origin at its centroid, +Z occlusal; see
+        `synth.fdi`), mm. Watertight where the source allows (`watertight` says).
+    fdi : int
+        FDI number.
+    seed : int or None
+        The seed that produced this individual; None for a tooth read from a file.
+    source : str
+        The source spec that produced it ('procedural', 'ssm:PATH', 'ios:PATH').
+    params : dict
+        Every parameter that was sampled or read, JSON-serialisable.
+    neighbours : dict[int, trimesh.Trimesh]
+        Neighbouring teeth in the same local frame, when the source has them (jaw scans).
+    gingiva : trimesh.Trimesh or None
+        The gingiva in the same local frame, when the source has it.
+    """
+
+    mesh: trimesh.Trimesh
+    fdi: int
+    seed: int | None
+    source: str
+    params: dict[str, Any] = field(default_factory=dict)
+    neighbours: dict[int, trimesh.Trimesh] = field(default_factory=dict)
+    gingiva: trimesh.Trimesh | None = None
+
+    @property
+    def watertight(self) -> bool:
+        return bool(self.mesh.is_watertight)
+
+    @property
+    def extents_mm(self) -> np.ndarray:
+        """(3,) float64 AABB side lengths in the local frame, mm."""
+        return np.asarray(self.mesh.extents, dtype=np.float64)
+
+
+@runtime_checkable
+class TeethSource(Protocol):
+    """Anything that yields one `Tooth` per (FDI number, seed); the same seed gives the same mesh."""
+
+    spec: str
+
+    def available(self) -> tuple[int, ...]:
+        """FDI numbers this source can produce."""
+
+    def sample(self, fdi: int, seed: int) -> Tooth:
+        """The individual `seed` of tooth `fdi`.
+
+        Raises
+        ------
+        InputError
+            If `fdi` is not a tooth this source has.
+        """
