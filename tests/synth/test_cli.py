@@ -1,0 +1,98 @@
+import hashlib
+import json
+
+import pytest
+import trimesh
+
+from synth.cli import main
+
+
+def test_help_lists_the_teeth_commands(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["--help"])
+    assert stop.value.code == 0
+    out = capsys.readouterr().out
+    assert "teeth" in out and "info" in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["teeth", "sample", "--tooth", "99", "--out", "x"], "not a permanent tooth"),
+    (["teeth", "sample", "--tooth", "26", "--n", "0", "--out", "x"], "at least 1"),
+])
+def test_bad_arguments_are_usage_errors(argv, message, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_unknown_source_is_an_error_that_lists_the_sources(tmp_path, capsys):
+    assert main(["teeth", "sample", "--tooth", "26", "--source", "cad", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "'cad' not understood" in err and "procedural" in err and "ssm:PATH" in err
+
+
+def test_missing_source_path_is_named(tmp_path, capsys):
+    assert main(["teeth", "sample", "--tooth", "26", "--source", f"ssm:{tmp_path}/none",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_sample_writes_meshes_with_records_and_is_deterministic(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for out in (a, b):
+        assert main(["teeth", "sample", "--tooth", "45", "--n", "2", "--seed", "7", "--out", str(out)]) == 0
+    plys = sorted(p.name for p in a.glob("*.ply"))
+    assert plys == ["45_0007.ply", "45_0008.ply"]
+    for name in plys:
+        data = (a / name).read_bytes()
+        assert data == (b / name).read_bytes()
+        record = json.loads((a / name).with_suffix(".json").read_text())
+        assert record["sha256"] == hashlib.sha256(data).hexdigest()
+        assert record["fdi"] == 45 and record["source"] == "procedural" and record["units"] == "mm"
+        mesh = trimesh.load(a / name, process=False)
+        assert len(mesh.faces) == record["n_faces"] and record["watertight"] is True
+    assert (a / "45_0007.ply").read_bytes() != (a / "45_0008.ply").read_bytes()
+
+
+def test_sample_refuses_a_full_folder_unless_resumed(tmp_path, capsys):
+    out = tmp_path / "t"
+    assert main(["teeth", "sample", "--tooth", "45", "--n", "1", "--out", str(out)]) == 0
+    assert main(["teeth", "sample", "--tooth", "45", "--n", "2", "--out", str(out)]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main(["teeth", "sample", "--tooth", "45", "--n", "2", "--out", str(out), "--resume"]) == 0
+    assert "1 already there" in capsys.readouterr().out
+    assert len(list(out.glob("*.ply"))) == 2
+
+
+def test_sheet_renders_a_sampled_folder(tmp_path, capsys):
+    out = tmp_path / "t"
+    assert main(["teeth", "sample", "--tooth", "45", "--n", "2", "--out", str(out)]) == 0
+    png = tmp_path / "sheet.png"
+    assert main(["teeth", "sheet", str(out), "--out", str(png), "--tile", "64"]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_sheet_of_an_empty_folder_says_how_to_fill_it(tmp_path, capsys):
+    assert main(["teeth", "sheet", str(tmp_path), "--out", str(tmp_path / "s.png")]) == 2
+    assert "teeth sample" in capsys.readouterr().err
+
+
+def test_extract_from_the_real_scan_writes_tooth_and_context(vtp_scan, tmp_path, capsys):
+    out = tmp_path / "t26.ply"
+    assert main(["teeth", "extract", str(vtp_scan), "--fdi", "26", "--out", str(out), "--context"]) == 0
+    record = json.loads(out.with_suffix(".json").read_text())
+    assert record["fdi"] == 26
+    assert (tmp_path / "t26_gingiva.ply").exists()
+    assert list(tmp_path.glob("t26_neighbour_*.ply"))
+
+
+def test_extract_of_an_absent_tooth_lists_the_present_ones(vtp_scan, tmp_path, capsys):
+    assert main(["teeth", "extract", str(vtp_scan), "--fdi", "36", "--out", str(tmp_path / "x.ply")]) == 2
+    assert "36" in capsys.readouterr().err
+
+
+def test_info_reports_versions(capsys):
+    assert main(["info"]) == 0
+    out = capsys.readouterr().out
+    assert "mitsuba" in out and "libLLVM" in out
