@@ -1,0 +1,230 @@
+"""Similarity alignment of a prediction to the ground truth: multi-start initialisation, then ICP
+with scale to convergence ("automatic scaling, similarity transformation and ICP" in the seed
+paper's "Geometric error evaluation").
+
+The initialisation tries the identity (the usual case: both already in the tooth frame) and the
+four proper rotations that map the prediction's principal axes onto the ground truth's, with the
+scale from the ratio of RMS radii; each start runs a short ICP and the best (lowest trimmed RMS)
+continues to convergence. Correspondences are closest points on the ground-truth SURFACE (not its
+vertices), so the converged transform does not depend on either tessellation. The worst
+`trim_fraction` of correspondences are left out of each update, which keeps a partial prediction
+(an occlusal surface only) from being pulled onto the whole crown.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from trimesh.registration import procrustes
+
+from synth.errors import InputError
+
+__all__ = ["Similarity", "Alignment", "align_similarity"]
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """x -> scale * rotation @ x + translation.
+
+    Attributes
+    ----------
+    scale : float
+    rotation : (3, 3) float64
+        Proper rotation.
+    translation : (3,) float64
+        mm.
+    """
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+
+    @classmethod
+    def identity(cls) -> Similarity:
+        return cls(1.0, np.eye(3), np.zeros(3))
+
+    @classmethod
+    def from_matrix(cls, matrix: np.ndarray) -> Similarity:
+        """From a 4x4 similarity matrix (uniform scale times a rotation, plus translation)."""
+        m = np.asarray(matrix, dtype=np.float64)
+        linear = m[:3, :3]
+        scale = float(np.cbrt(np.linalg.det(linear)))
+        return cls(scale, linear / scale, m[:3, 3].copy())
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """(4, 4) float64 homogeneous matrix."""
+        m = np.eye(4)
+        m[:3, :3] = self.scale * self.rotation
+        m[:3, 3] = self.translation
+        return m
+
+    @property
+    def rotation_deg(self) -> float:
+        """Angle of the rotation about its axis, degrees."""
+        c = (np.trace(self.rotation) - 1.0) / 2.0
+        return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """(n, 3) -> (n, 3)."""
+        return self.scale * np.asarray(points) @ self.rotation.T + self.translation
+
+    def compose(self, inner: Similarity) -> Similarity:
+        """self after inner."""
+        return Similarity(self.scale * inner.scale, self.rotation @ inner.rotation,
+                          self.scale * self.rotation @ inner.translation + self.translation)
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """The similarity found and how well it fits.
+
+    Attributes
+    ----------
+    transform : Similarity
+        Takes the source (prediction) onto the target (ground truth).
+    rmse_mm : float
+        RMS of the kept (untrimmed) closest-point distances at convergence, mm.
+    iterations : int
+        ICP iterations of the winning start.
+    start : str
+        Which initialisation won ('identity', 'pca+++', ...).
+    converged : bool
+        False if the iteration limit was reached first.
+    """
+
+    transform: Similarity
+    rmse_mm: float
+    iterations: int
+    start: str
+    converged: bool
+
+
+class _ClosestPoints:
+    """Closest points on a triangle mesh (Open3D BVH, float32 about a local origin)."""
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.origin = mesh.bounds.mean(axis=0)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor((mesh.vertices - self.origin).astype(np.float32)),
+                                 o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        query = self._o3d.core.Tensor((points - self.origin).astype(np.float32))
+        result = self.scene.compute_closest_points(query)
+        return result["points"].numpy().astype(np.float64) + self.origin
+
+
+def _principal_axes(points: np.ndarray) -> np.ndarray:
+    centred = points - points.mean(axis=0)
+    _, vectors = np.linalg.eigh(centred.T @ centred)
+    return vectors[:, ::-1]  # columns: major to minor
+
+
+def _icp(source: np.ndarray, closest: _ClosestPoints, start: Similarity, *, iterations: int,
+         trim_fraction: float, tolerance_mm: float, scale: bool) -> tuple[Similarity, float, int, bool]:
+    transform = start
+    previous = np.inf
+    keep = max(3, int(round(len(source) * (1.0 - trim_fraction))))
+    for iteration in range(1, iterations + 1):
+        moved = transform.apply(source)
+        targets = closest(moved)
+        distances = np.linalg.norm(moved - targets, axis=1)
+        kept = np.argpartition(distances, keep - 1)[:keep] if keep < len(source) else slice(None)
+        rmse = float(np.sqrt(np.mean(distances[kept] ** 2)))
+        matrix, _, _ = procrustes(source[kept], targets[kept], reflection=False, scale=scale,
+                                  return_cost=True)
+        transform = Similarity.from_matrix(matrix)
+        if abs(previous - rmse) < tolerance_mm:
+            return transform, rmse, iteration, True
+        previous = rmse
+    return transform, previous, iterations, False
+
+
+def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,
+                     n_samples: int = 5000, seed: int = 0, scale: bool = True,
+                     trim_fraction: float = 0.05, max_iterations: int = 200,
+                     tolerance_mm: float = 1e-6) -> Alignment:
+    """Find the similarity that takes `source` onto the surface of `target`.
+
+    Parameters
+    ----------
+    source : trimesh.Trimesh or (n, 3) float
+        The prediction: a mesh (sampled area-uniformly) or a point cloud.
+    target : trimesh.Trimesh
+        The ground-truth surface.
+    n_samples : int
+        Source samples used by ICP.
+    seed : int
+        Seed of the source sampling.
+    scale : bool
+        Estimate the scale (similarity); False gives a rigid alignment.
+    trim_fraction : float
+        Fraction of the worst correspondences left out of each update, in [0, 0.5).
+    max_iterations : int
+        Iteration limit of the final ICP.
+    tolerance_mm : float
+        Convergence: change of the trimmed RMS between iterations.
+
+    Returns
+    -------
+    Alignment
+
+    Raises
+    ------
+    InputError
+        If either input is empty or non-finite, or an option is out of range.
+    """
+    if not 0 <= trim_fraction < 0.5:
+        raise InputError(f"trim_fraction {trim_fraction} should be in [0, 0.5)")
+    if n_samples < 10:
+        raise InputError(f"n_samples {n_samples} should be at least 10")
+    if len(target.faces) == 0:
+        raise InputError("the ground-truth mesh has no faces: nothing to align to")
+    if isinstance(source, trimesh.Trimesh):
+        if len(source.faces) == 0:
+            raise InputError("the predicted mesh has no faces: nothing to align")
+        points = np.asarray(trimesh.sample.sample_surface(source, n_samples, seed=seed)[0])
+    else:
+        points = np.asarray(source, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
+            raise InputError(f"the predicted point cloud has shape {points.shape}, expected (n>=3, 3)")
+        if len(points) > n_samples:
+            points = points[np.random.default_rng(seed).choice(len(points), n_samples, replace=False)]
+    if not np.isfinite(points).all() or not np.isfinite(target.vertices).all():
+        raise InputError("non-finite coordinates (NaN or inf) in the prediction or ground truth")
+
+    closest = _ClosestPoints(target)
+    target_points = np.asarray(trimesh.sample.sample_surface(target, n_samples, seed=seed + 1)[0])
+    src_c, tgt_c = points.mean(axis=0), target_points.mean(axis=0)
+    ratio = 1.0
+    if scale:
+        ratio = float(np.sqrt(np.mean(np.sum((target_points - tgt_c) ** 2, 1)) /
+                              np.mean(np.sum((points - src_c) ** 2, 1))))
+
+    starts: dict[str, Similarity] = {"identity": Similarity.identity()}
+    axes_s, axes_t = _principal_axes(points), _principal_axes(target_points)
+    if np.linalg.det(axes_s) * np.linalg.det(axes_t) < 0:
+        axes_s = axes_s * np.array([1.0, 1.0, -1.0])
+    for signs in ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1)):  # the proper sign flips
+        rotation = axes_t @ (axes_s * np.array(signs, dtype=float)).T
+        key = "pca" + "".join("+" if s > 0 else "-" for s in signs)
+        starts[key] = Similarity(ratio, rotation, tgt_c - ratio * rotation @ src_c)
+    starts["centroids"] = Similarity(ratio, np.eye(3), tgt_c - ratio * src_c)
+
+    trials = []
+    for name, start in starts.items():
+        transform, rmse, _, _ = _icp(points, closest, start, iterations=15, trim_fraction=trim_fraction,
+                                     tolerance_mm=tolerance_mm, scale=scale)
+        trials.append((rmse, name, transform))
+    _, name, transform = min(trials, key=lambda t: t[0])
+    transform, rmse, iterations, converged = _icp(points, closest, transform,
+                                                  iterations=max_iterations,
+                                                  trim_fraction=trim_fraction,
+                                                  tolerance_mm=tolerance_mm, scale=scale)
+    return Alignment(transform, rmse, iterations, name, converged)

@@ -1,0 +1,93 @@
+"""eval's subcommands: `toothbench evaluate PRED GT`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from synth.errors import InputError
+
+__all__ = ["register", "load_prediction"]
+
+_UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "um": 1e-3}
+
+
+def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -> None:
+    """Add eval's commands to the top-level parser."""
+    p = subparsers.add_parser(
+        "evaluate", help="score a reconstruction against its ground-truth mesh",
+        formatter_class=formatter_class,
+        description="Align PRED onto GT (similarity + ICP, unless --no-align), cut the occlusal ROI "
+                    "(z >= the ROI percentile of GT's heights, in GT's tooth frame, +Z occlusal) and "
+                    "compute the seed paper's metrics from symmetric point-to-surface distances of "
+                    "area-uniform samples.",
+        epilog="example:\n  toothbench evaluate pred.ply DATASET/samples/0000/tooth.ply --json")
+    p.add_argument("pred", type=Path, help="prediction: mesh (PLY/OBJ/STL) or point cloud (PLY)")
+    p.add_argument("gt", type=Path, help="ground-truth mesh in its tooth frame (e.g. tooth.ply)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--no-align", action="store_true",
+                   help="score in the given frames (a calibrated camera: scale errors count)")
+    p.add_argument("--n-samples", type=int, default=20000, help="samples per whole surface")
+    p.add_argument("--seed", type=int, default=0, help="seed of the surface sampling")
+    p.add_argument("--roi-percentile", type=float, default=70.0,
+                   help="occlusal ROI: keep z >= this percentile of GT heights")
+    p.add_argument("--tau", type=float, default=0.5, help="DSC tolerance, mm")
+    p.add_argument("--pred-units", default="mm", choices=sorted(_UNITS_MM),
+                   help="units of PRED (converted to mm)")
+    p.set_defaults(func=_cmd_evaluate)
+
+
+def load_prediction(path: Path, *, units: str = "mm") -> trimesh.Trimesh | np.ndarray:
+    """A predicted surface as a mesh, or as (n, 3) points when the file has no faces; mm.
+
+    Raises
+    ------
+    InputError
+        If the file is missing or unreadable, or holds no points.
+    """
+    from synth.teeth.files import load_mesh
+
+    if not path.exists():
+        raise InputError(f"prediction {path} does not exist")
+    try:
+        loaded = trimesh.load(path, process=False)
+    except Exception as error:  # trimesh raises many types for bad files
+        raise InputError(f"prediction {path} could not be read as a mesh or point cloud: {error}") from None
+    if isinstance(loaded, trimesh.PointCloud):
+        points = np.asarray(loaded.vertices, dtype=np.float64) * _UNITS_MM[units]
+        if len(points) == 0:
+            raise InputError(f"prediction {path} holds no points")
+        return points
+    return load_mesh(path, units=units)
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from eval.evaluate import evaluate
+    from synth.teeth.files import load_mesh
+
+    pred = load_prediction(args.pred, units=args.pred_units)
+    gt = load_mesh(args.gt, units="mm")
+    result = evaluate(pred, gt, align=not args.no_align, n_samples=args.n_samples, seed=args.seed,
+                      roi_percentile=args.roi_percentile, tau_mm=args.tau)
+    out = result.as_json()
+    out["pred"], out["gt"] = str(args.pred), str(args.gt)
+    if args.json:
+        print(json.dumps(out, allow_nan=False))
+        return 0
+    m = result.metrics
+    print(f"{args.pred} vs {args.gt}")
+    if result.pred_is_point_cloud:
+        print("  note: the prediction is a point cloud; distances to it are to its nearest points")
+    print(f"  alignment: scale {out['scale']:.4f}, rotation {out['rotation_deg']:.2f} deg, translation "
+          f"{math.hypot(*out['translation_mm']):.3f} mm" + ("" if out["aligned"] else " (not aligned)"))
+    print(f"  ROI: z >= {result.z_th_mm:.3f} mm ({args.roi_percentile:g}th percentile), "
+          f"{m.n_pred} predicted and {m.n_gt} ground-truth samples")
+    print(f"  RMSD {m.rmsd_mm:.3f} mm   ASSD {m.assd_mm:.3f} mm   HD {m.hd_mm:.3f} mm   "
+          f"CD {m.cd_mm2:.3f} mm2   DSC@{m.dsc_tau_mm:g} {m.dsc:.3f}")
+    print("  DSC at " + ", ".join(f"{k} mm: {v:.3f}" for k, v in m.dsc_at.items()))
+    return 0

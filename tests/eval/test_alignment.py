@@ -1,0 +1,80 @@
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from eval.alignment import Similarity, align_similarity
+from synth.errors import InputError
+
+
+def _asymmetric_shape():
+    """An ellipsoid (6 x 4 x 2 mm) with two bumps of different size: no symmetry left."""
+    body = trimesh.creation.icosphere(subdivisions=4)
+    body.apply_scale((3.0, 2.0, 1.0))
+    bump1 = trimesh.creation.icosphere(subdivisions=3, radius=0.8)
+    bump1.apply_translation((2.0, 0.5, 0.8))
+    bump2 = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    bump2.apply_translation((-1.5, -1.0, 0.6))
+    return trimesh.util.concatenate([body, bump1, bump2])
+
+
+def _real_crown(sjtu_crowns_dir):
+    mesh = trimesh.load(sjtu_crowns_dir / "Ref_Mesh_Tag=0_FDI=26.obj", process=False)
+    mesh.vertices -= mesh.centroid
+    return mesh
+
+
+@pytest.mark.parametrize("euler_deg", [(25, -10, 40), (0, 0, 170), (160, 20, -30)])
+def test_icp_recovers_a_known_similarity_of_an_analytic_shape(euler_deg):
+    target = _asymmetric_shape()
+    true = Similarity(1.2, Rotation.from_euler("xyz", euler_deg, degrees=True).as_matrix(),
+                      np.array([3.0, -2.0, 5.0]))
+    source = target.copy()
+    source.vertices = true.apply(target.vertices)
+    found = align_similarity(source, target, n_samples=3000)
+    error = np.linalg.norm(found.transform.apply(source.vertices) - target.vertices, axis=1)
+    assert error.max() < 0.01
+    assert found.transform.scale == pytest.approx(1 / 1.2, rel=1e-4)
+    assert found.converged
+
+
+def test_icp_recovers_known_similarity_of_real_crown_to_0_01_mm(sjtu_crowns_dir):
+    target = _real_crown(sjtu_crowns_dir)
+    true = Similarity(0.9, Rotation.from_euler("zyx", (120, 15, -20), degrees=True).as_matrix(),
+                      np.array([-4.0, 1.0, 2.5]))
+    source = target.copy()
+    source.vertices = true.apply(target.vertices)
+    found = align_similarity(source, target)
+    error = np.linalg.norm(found.transform.apply(source.vertices) - target.vertices, axis=1)
+    assert error.max() < 0.01
+
+
+def test_rigid_alignment_keeps_scale_one():
+    target = _asymmetric_shape()
+    source = target.copy()
+    source.apply_scale(1.1)
+    found = align_similarity(source, target, scale=False, n_samples=2000)
+    assert found.transform.scale == pytest.approx(1.0, abs=1e-9)
+
+
+def test_similarity_matrix_round_trip_and_composition():
+    a = Similarity(2.0, Rotation.from_euler("z", 30, degrees=True).as_matrix(), np.array([1.0, 2, 3]))
+    b = Similarity.from_matrix(a.matrix)
+    assert b.scale == pytest.approx(2.0) and np.allclose(b.rotation, a.rotation)
+    assert a.rotation_deg == pytest.approx(30.0)
+    p = np.random.default_rng(0).normal(size=(5, 3))
+    assert np.allclose(a.compose(b).apply(p), a.apply(b.apply(p)))
+
+
+def test_alignment_input_errors():
+    box = trimesh.creation.box()
+    with pytest.raises(InputError, match="trim_fraction"):
+        align_similarity(box, box, trim_fraction=0.6)
+    with pytest.raises(InputError, match="ground-truth mesh has no faces"):
+        align_similarity(box, trimesh.Trimesh())
+    with pytest.raises(InputError, match="predicted mesh has no faces"):
+        align_similarity(trimesh.Trimesh(), box)
+    with pytest.raises(InputError, match="expected \\(n>=3, 3\\)"):
+        align_similarity(np.zeros((2, 3)), box)
+    with pytest.raises(InputError, match="non-finite"):
+        align_similarity(np.full((5, 3), np.nan), box)
