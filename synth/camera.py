@@ -1,0 +1,422 @@
+"""The calibrated endoscope camera: OpenCV model, `camera.json`, the paper's views, and the recipe that
+makes a Mitsuba render match OpenCV's projection (undistorted canvas + distortion remap).
+
+Frames: world = the target tooth's local frame (+Z occlusal), mm. Camera frame = OpenCV (x right, y
+down, z forward); `T_cam_world` maps world points into it. Pixel centres are at integer coordinates.
+
+References
+----------
+Seed paper, Table 1 (intrinsics and distortion of the OV9734) and "Generalization validation"
+(view 1 at [0, 20, 35] mm; view 2 after rotating the stage clockwise by 5 degrees about X, Z and Y).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from synth.errors import InputError
+
+__all__ = [
+    "OV9734_SIZE", "OV9734_K", "OV9734_DIST", "Camera", "look_at", "paper_view", "view2_rotation",
+    "random_view", "Canvas", "undistorted_canvas", "distortion_maps", "remap", "mitsuba_sensor",
+]
+
+OV9734_SIZE = (1280, 720)
+OV9734_K = np.array([[719.35, 0.0, 621.85], [0.0, 718.53, 355.05], [0.0, 0.0, 1.0]])
+OV9734_DIST = np.array([-0.1965, -0.0352, 0.0023, -0.0039, 0.0324])  # k1, k2, p1, p2, k3
+PAPER_VIEW1_EYE_MM = (0.0, 20.0, 35.0)
+
+# cv2.undistortPoints' default 5 iterations leave 1.5 px in the corners with these coefficients.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+
+
+def _matrix(value: Any, shape: tuple[int, ...], field: str, source: str) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{source}: '{field}' is not numeric; expected a {shape} array") from None
+    if array.shape != shape:
+        raise InputError(f"{source}: '{field}' has shape {array.shape}, expected {shape}")
+    if not np.isfinite(array).all():
+        raise InputError(f"{source}: '{field}' holds NaN or inf")
+    return array
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera with OpenCV's 5-coefficient distortion and a world-to-camera pose.
+
+    Attributes
+    ----------
+    width, height : int
+        Image size, px.
+    K : (3, 3) float64
+        Intrinsics (fx, fy, cx, cy in px; zero skew).
+    dist : (5,) float64
+        k1, k2, p1, p2, k3.
+    T_cam_world : (4, 4) float64
+        World-to-camera rigid transform, mm.
+    """
+
+    width: int
+    height: int
+    K: np.ndarray
+    dist: np.ndarray
+    T_cam_world: np.ndarray
+
+    @classmethod
+    def ov9734(cls, T_cam_world: np.ndarray) -> Camera:
+        """The paper's calibrated OV9734 (1280x720) at pose `T_cam_world`."""
+        return cls(*OV9734_SIZE, OV9734_K.copy(), OV9734_DIST.copy(), np.asarray(T_cam_world, float))
+
+    # -- camera.json ------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """The `camera.json` object of DESIGN.md."""
+        return {"width": self.width, "height": self.height, "K": self.K.tolist(),
+                "dist": self.dist.tolist(), "T_cam_world": self.T_cam_world.tolist(),
+                "units": "mm", "model": "opencv"}
+
+    @classmethod
+    def from_dict(cls, data: Any, *, source: str = "camera.json") -> Camera:
+        """Parse and check a `camera.json` object.
+
+        Raises
+        ------
+        InputError
+            Naming the field that is missing or wrong and what was expected.
+        """
+        if not isinstance(data, dict):
+            raise InputError(f"{source}: expected a JSON object, got {type(data).__name__}")
+        missing = [k for k in ("width", "height", "K", "dist", "T_cam_world") if k not in data]
+        if missing:
+            raise InputError(f"{source}: missing field(s) {missing}")
+        if data.get("model", "opencv") != "opencv":
+            raise InputError(f"{source}: model {data['model']!r} not supported; expected 'opencv'")
+        if data.get("units", "mm") != "mm":
+            raise InputError(f"{source}: units {data['units']!r}; expected 'mm'")
+        for key in ("width", "height"):
+            if not isinstance(data[key], int) or isinstance(data[key], bool) or data[key] < 1:
+                raise InputError(f"{source}: '{key}' is {data[key]!r}, expected a positive integer")
+        K = _matrix(data["K"], (3, 3), "K", source)
+        if K[0, 0] <= 0 or K[1, 1] <= 0 or K[0, 1] != 0 or not np.allclose(K[2], [0, 0, 1]):
+            raise InputError(f"{source}: 'K' must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with "
+                             f"fx, fy > 0; got {K.tolist()}")
+        dist = _matrix(data["dist"], (5,), "dist", source)
+        T = _matrix(data["T_cam_world"], (4, 4), "T_cam_world", source)
+        R = T[:3, :3]
+        if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) \
+                or np.linalg.det(R) < 0:
+            raise InputError(f"{source}: 'T_cam_world' must be a rigid transform (rotation with "
+                             "det +1, last row [0, 0, 0, 1])")
+        return cls(int(data["width"]), int(data["height"]), K, dist, T)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write `camera.json` atomically."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=1))
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Camera:
+        """Read and check a `camera.json`.
+
+        Raises
+        ------
+        InputError
+            If the file is missing, not JSON, or a field is wrong.
+        """
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputError(f"{path} does not exist") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise InputError(f"{path} is not valid JSON: {error}") from None
+        return cls.from_dict(data, source=str(path))
+
+    # -- geometry ---------------------------------------------------------------------------------
+    @property
+    def position(self) -> np.ndarray:
+        """(3,) camera centre in the world frame, mm."""
+        R, t = self.T_cam_world[:3, :3], self.T_cam_world[:3, 3]
+        return -R.T @ t
+
+    def world_to_camera(self, points: np.ndarray) -> np.ndarray:
+        """(n, 3) world points -> (n, 3) camera-frame points, mm."""
+        points = np.asarray(points, dtype=np.float64)
+        return points @ self.T_cam_world[:3, :3].T + self.T_cam_world[:3, 3]
+
+    def project(self, points: np.ndarray, *, distort: bool = True) -> np.ndarray:
+        """Pixel coordinates of world points through `cv2.projectPoints`.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+            World points, mm (in front of the camera).
+        distort : bool
+            Apply the lens distortion (the geometry of `image.png`); False gives the ideal pinhole.
+
+        Returns
+        -------
+        (n, 2) float64
+        """
+        rvec, _ = cv2.Rodrigues(self.T_cam_world[:3, :3])
+        pts, _ = cv2.projectPoints(np.asarray(points, np.float64).reshape(-1, 1, 3), rvec,
+                                   self.T_cam_world[:3, 3], self.K, self.dist if distort else None)
+        return pts.reshape(-1, 2)
+
+    def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:
+        """Normalised undistorted image coordinates (x/z, y/z) of distorted pixel positions.
+
+        Parameters
+        ----------
+        pixels : (n, 2) float
+
+        Returns
+        -------
+        (n, 2) float64
+        """
+        pts = np.asarray(pixels, np.float64).reshape(-1, 1, 2)
+        out = cv2.undistortPointsIter(pts, self.K, self.dist, None, None, _UNDISTORT_CRITERIA)
+        return out.reshape(-1, 2)
+
+
+def look_at(eye: Any, target: Any = (0.0, 0.0, 0.0), *, up: Any = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """World-to-camera transform of a camera at `eye` looking at `target` (OpenCV axes).
+
+    The image's up direction is the projection of `up` (image y points away from it).
+
+    Returns
+    -------
+    (4, 4) float64
+
+    Raises
+    ------
+    InputError
+        If `eye` equals `target` or the view direction is parallel to `up`.
+    """
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    forward = target - eye
+    if np.linalg.norm(forward) == 0:
+        raise InputError("camera eye and target coincide; they must differ")
+    z = forward / np.linalg.norm(forward)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        raise InputError(f"camera view direction {z.round(3).tolist()} is parallel to up "
+                         f"{up.tolist()}; choose another up vector")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z])
+    T[:3, 3] = -T[:3, :3] @ eye
+    return T
+
+
+def view2_rotation() -> np.ndarray:
+    """The paper's view-2 stage rotation: clockwise 5 degrees about X, then Z, then Y (fixed axes).
+
+    Clockwise is read as seen from the positive axis, i.e. -5 degrees in the right-handed sense:
+    R = Ry(-5) Rz(-5) Rx(-5). Applied to the view-1 camera centre [0, 20, 35] it gives
+    [-0.892, 22.887, 33.172], and its entries have the magnitudes of the paper's printed matrix to
+    1e-6 (the printed matrix lost its minus signs in extraction).
+
+    Returns
+    -------
+    (3, 3) float64
+    """
+    a = math.radians(-5.0)
+    c, s = math.cos(a), math.sin(a)
+    rx = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    ry = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    return ry @ rz @ rx
+
+
+def paper_view(view: int) -> np.ndarray:
+    """World-to-camera transform of the paper's view 1 or 2.
+
+    View 1: the camera at [0, 20, 35] mm looking at the tooth's centroid (the world origin), image
+    up towards +Z. View 2: the view-1 camera pose rotated by `view2_rotation` about the origin.
+
+    Raises
+    ------
+    InputError
+        If `view` is not 1 or 2.
+    """
+    T1 = look_at(PAPER_VIEW1_EYE_MM)
+    if view == 1:
+        return T1
+    if view == 2:
+        M = np.eye(4)
+        M[:3, :3] = view2_rotation()
+        return T1 @ np.linalg.inv(M)  # camera-to-world becomes M @ (camera-to-world of view 1)
+    raise InputError(f"paper view {view!r} does not exist; expected 1 or 2")
+
+
+def random_view(nominal: np.ndarray, *, rng: np.random.Generator, cone_deg: float,
+                roll_deg: float = 0.0, distance_jitter: float = 0.0,
+                target: Any = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """A camera pose drawn around a nominal one: its centre rotated about `target` by an angle
+    uniform on the spherical cap of half-angle `cone_deg`, its distance scaled by
+    1 + U(-distance_jitter, distance_jitter), looking at `target`, rolled by U(-roll_deg, roll_deg).
+
+    Returns
+    -------
+    (4, 4) float64 world-to-camera
+
+    Raises
+    ------
+    InputError
+        If an angle is negative or over 90 degrees, or distance_jitter is not in [0, 1).
+    """
+    if not 0 <= cone_deg <= 90 or not 0 <= roll_deg <= 90:
+        raise InputError(f"cone_deg {cone_deg} and roll_deg {roll_deg} should be in [0, 90]")
+    if not 0 <= distance_jitter < 1:
+        raise InputError(f"distance_jitter {distance_jitter} should be in [0, 1)")
+    target = np.asarray(target, dtype=np.float64)
+    R, t = nominal[:3, :3], nominal[:3, 3]
+    eye = -R.T @ t
+    offset = eye - target
+    axis = offset / np.linalg.norm(offset)
+    # uniform on the cap: cos(theta) uniform in [cos(cone), 1]
+    cos_t = rng.uniform(math.cos(math.radians(cone_deg)), 1.0)
+    phi = rng.uniform(0, 2 * math.pi)
+    helper = np.array([1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.array([0, 1.0, 0])
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    sin_t = math.sqrt(max(0.0, 1 - cos_t * cos_t))
+    direction = cos_t * axis + sin_t * (math.cos(phi) * u + math.sin(phi) * v)
+    scale = 1.0 + rng.uniform(-distance_jitter, distance_jitter)
+    up_world = R.T @ np.array([0.0, -1.0, 0.0])  # keep the nominal view's image-up
+    T = look_at(target + direction * np.linalg.norm(offset) * scale, target, up=up_world)
+    roll = math.radians(rng.uniform(-roll_deg, roll_deg))
+    cr, sr = math.cos(roll), math.sin(roll)
+    Rz = np.eye(4)
+    Rz[:2, :2] = [[cr, -sr], [sr, cr]]
+    return Rz @ T
+
+
+@dataclass(frozen=True)
+class Canvas:
+    """An undistorted pinhole image with square pixels that covers every pixel of a distorted camera.
+
+    Attributes
+    ----------
+    width, height : int
+    focal_px : float
+        One focal length (Mitsuba's perspective sensor has square pixels).
+    cx, cy : float
+        Principal point, px (pixel centres at integer coordinates).
+    """
+
+    width: int
+    height: int
+    focal_px: float
+    cx: float
+    cy: float
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.focal_px, 0, self.cx], [0, self.focal_px, self.cy], [0, 0, 1.0]])
+
+
+def _border_pixels(camera: Camera, step: int = 4) -> np.ndarray:
+    w, h = camera.width, camera.height
+    xs = np.r_[np.arange(0, w, step), w - 1].astype(np.float64)
+    ys = np.r_[np.arange(0, h, step), h - 1].astype(np.float64)
+    return np.concatenate([np.c_[xs, np.zeros_like(xs)], np.c_[xs, np.full_like(xs, h - 1)],
+                           np.c_[np.zeros_like(ys), ys], np.c_[np.full_like(ys, w - 1), ys]])
+
+
+def undistorted_canvas(camera: Camera, *, margin_px: int = 3, supersample: float = 1.0) -> Canvas:
+    """The smallest undistorted canvas (focal fx * supersample) holding every distorted pixel's ray.
+
+    Raises
+    ------
+    InputError
+        If `supersample` is not positive.
+    """
+    if not supersample > 0:
+        raise InputError(f"supersample {supersample} should be positive")
+    f = float(camera.K[0, 0]) * supersample
+    normalised = camera.undistort_pixels(_border_pixels(camera))
+    lo, hi = normalised.min(axis=0) * f, normalised.max(axis=0) * f
+    left, top = math.ceil(-lo[0]) + margin_px, math.ceil(-lo[1]) + margin_px
+    right, bottom = math.ceil(hi[0]) + margin_px, math.ceil(hi[1]) + margin_px
+    return Canvas(width=left + right + 1, height=top + bottom + 1, focal_px=f, cx=float(left),
+                  cy=float(top))
+
+
+def distortion_maps(camera: Camera, canvas: Canvas) -> tuple[np.ndarray, np.ndarray]:
+    """`cv2.remap` maps from the canvas to the camera's distorted image.
+
+    For every output pixel (u, v) of the camera, the canvas position of the ray it sees:
+    ``canvas = f * undistort(u, v) + c``. This applies distortion, fx != fy and the exact principal
+    point in one resampling.
+
+    Returns
+    -------
+    map_x, map_y : (height, width) float32
+    """
+    u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64),
+                       np.arange(camera.height, dtype=np.float64))
+    normalised = camera.undistort_pixels(np.c_[u.ravel(), v.ravel()])
+    map_x = (normalised[:, 0] * canvas.focal_px + canvas.cx).reshape(u.shape).astype(np.float32)
+    map_y = (normalised[:, 1] * canvas.focal_px + canvas.cy).reshape(u.shape).astype(np.float32)
+    return map_x, map_y
+
+
+def remap(image: np.ndarray, maps: tuple[np.ndarray, np.ndarray], *, nearest: bool = False) -> np.ndarray:
+    """Resample a canvas image into the distorted camera image.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, C) array
+        Rendered on the canvas.
+    maps : from `distortion_maps`
+    nearest : bool
+        Nearest-neighbour (for integer maps: labels, masks) instead of bilinear.
+
+    Returns
+    -------
+    (height, width[, C]) array of the input dtype
+    """
+    interpolation = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    return cv2.remap(image, maps[0], maps[1], interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def mitsuba_sensor(canvas: Canvas, T_cam_world: np.ndarray) -> dict[str, Any]:
+    """The Mitsuba `perspective` sensor parameters that render `canvas` from pose `T_cam_world`.
+
+    Mitsuba's camera axes are x left, y up, z forward (OpenCV's turned 180 degrees about z), its pixel
+    centres are at half-integers, and its principal point offsets are fractions of the film size.
+
+    Returns
+    -------
+    dict
+        fov (degrees), fov_axis 'x', principal_point_offset_x/y, and to_world (4x4 camera-to-world,
+        Mitsuba axes) as a nested list; the caller wraps it in `mi.ScalarTransform4f`.
+    """
+    W, H = canvas.width, canvas.height
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+    to_world = np.linalg.inv(np.asarray(T_cam_world, dtype=np.float64)) @ flip
+    return {
+        "type": "perspective",
+        "fov": math.degrees(2 * math.atan(W / (2 * canvas.focal_px))),
+        "fov_axis": "x",
+        "principal_point_offset_x": (W / 2 - canvas.cx - 0.5) / W,
+        "principal_point_offset_y": (H / 2 - canvas.cy - 0.5) / H,
+        "to_world": to_world.tolist(),
+        "width": W,
+        "height": H,
+    }
