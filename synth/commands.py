@@ -66,9 +66,12 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     extract.add_argument("--out", required=True, type=Path, help="output .ply")
     extract.add_argument("--labels", type=Path, default=None,
                          help="Teeth3DS label JSON (default: beside the OBJ, same stem)")
-    extract.add_argument("--label-map", default="mesh-labeler",
-                         help="label-to-FDI mapping of a .vtp scan ('mesh-labeler' for an upper "
-                              "jaw, 'mesh-labeler-lower')")
+    extract.add_argument("--label-map", default=None,
+                         help="label-to-FDI mapping: 'mesh-labeler' (the default for .vtp: labels "
+                              "1-16 = FDI 18..11, 21..28), 'mesh-labeler-lower' (48..41, 31..38) "
+                              "or 'fdi' (the default for Teeth3DS: labels are FDI numbers)")
+    extract.add_argument("--label-array", default=None,
+                         help="name of the per-cell label array of a .vtp scan (default: found)")
     extract.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m", "um"],
                          help="units of the scan ('auto' refuses files that look like metres)")
     extract.add_argument("--no-cap", action="store_true", help="leave the cervical opening open")
@@ -207,13 +210,14 @@ def _cmd_sample(args: argparse.Namespace) -> int:
 
 
 def _cmd_extract(args: argparse.Namespace) -> int:
-    from synth.teeth.files import extract_tooth, load_jaw_scan
+    from synth.teeth.jaw import extract_tooth, load_jaw_scan
 
     if args.out.suffix.lower() != ".ply":
         raise InputError(f"--out {args.out} should end in .ply")
     if not args.out.parent.exists():
         raise InputError(f"folder {args.out.parent} does not exist; create it first")
-    scan = load_jaw_scan(args.scan, labels=args.labels, label_map=args.label_map, units=args.units)
+    scan = load_jaw_scan(args.scan, labels=args.labels, label_map=args.label_map,
+                         label_array=args.label_array, units=args.units)
     tooth = extract_tooth(scan, args.fdi, cap=not args.no_cap)
     record = write_tooth(tooth, args.out)
     if args.context:
