@@ -17,7 +17,8 @@ import numpy as np
 import trimesh
 
 from eval.alignment import Alignment, Similarity, align_similarity
-from eval.metrics import DEFAULT_TAUS_MM, SurfaceMetrics, cloud_distances, metrics_from_distances, surface_distances
+from eval.metrics import (DEFAULT_TAUS_MM, SurfaceMetrics, cloud_distances, metrics_from_distances,
+                          surface_distances)
 from synth.errors import InputError
 
 __all__ = ["Evaluation", "occlusal_threshold", "evaluate"]

@@ -23,8 +23,8 @@ def test_views_show_a_box_with_its_true_proportions():
 
 def test_all_meshes_share_one_scale():
     small, large = trimesh.creation.icosphere(radius=1.0), trimesh.creation.icosphere(radius=3.0)
-    (s,), (l,) = render_views([small, large], views=("occlusal",), tile_px=128)
-    ratio = _object_bbox(l)[1] / _object_bbox(s)[1]
+    (s,), (big,) = render_views([small, large], views=("occlusal",), tile_px=128)
+    ratio = _object_bbox(big)[1] / _object_bbox(s)[1]
     assert 2.6 < ratio < 3.4
 
 
