@@ -41,6 +41,22 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                    help="units of PRED (converted to mm)")
     p.set_defaults(func=_cmd_evaluate)
 
+    c = subparsers.add_parser(
+        "compare", help="the regression check: compare a run against a baseline run",
+        formatter_class=formatter_class,
+        description="Pair the cases of RUN and BASELINE_RUN by their parameter columns and flag each "
+                    "metric whose mean paired change is worse than its absolute AND relative "
+                    "tolerance AND noise_k standard errors of the paired change. Exits 1 on a "
+                    "regression (or a case that newly fails), 0 otherwise; cases in only one run "
+                    "are listed.",
+        epilog="tolerances file (TOML):\n  noise_k = 2.0\n  [metrics.rmsd_mm]\n  abs = 0.01\n"
+               "  rel = 0.03\n\nexample:\n  toothbench compare baselines/nightly runs/2026-12-13")
+    c.add_argument("baseline", type=Path, metavar="BASELINE_RUN", help="run folder (or results file)")
+    c.add_argument("run", type=Path, metavar="RUN", help="run folder (or results file)")
+    c.add_argument("--tolerances", type=Path, default=None, help="TOML file of tolerances")
+    c.add_argument("--json", action="store_true", help="print the comparison as JSON")
+    c.set_defaults(func=_cmd_compare)
+
 
 def load_prediction(path: Path, *, units: str = "mm") -> trimesh.Trimesh | np.ndarray:
     """A predicted surface as a mesh, or as (n, 3) points when the file has no faces; mm.
@@ -91,3 +107,38 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
           f"CD {m.cd_mm2:.3f} mm2   DSC@{m.dsc_tau_mm:g} {m.dsc:.3f}")
     print("  DSC at " + ", ".join(f"{k} mm: {v:.3f}" for k, v in m.dsc_at.items()))
     return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from eval.compare import compare_runs, load_tolerances, read_results
+
+    tolerances, noise_k = (load_tolerances(args.tolerances) if args.tolerances else (None, 2.0))
+    result = compare_runs(read_results(args.baseline), read_results(args.run), tolerances=tolerances,
+                          noise_k=noise_k)
+    if args.json:
+        out = asdict(result)
+        for m in out["metrics"]:
+            m["tolerance"] = dict(m["tolerance"])
+        out["regressed"] = result.regressed
+        print(json.dumps(out, default=str))
+        return 1 if result.regressed else 0
+    print(f"cases paired by {', '.join(result.key_columns)}")
+    print(f"{'metric':12s} {'n':>4s} {'baseline':>10s} {'new':>10s} {'worse by':>10s} {'+-SE':>8s} "
+          f"{'abs tol':>8s} {'rel tol':>8s}  verdict")
+    for m in result.metrics:
+        print(f"{m.metric:12s} {m.n_pairs:4d} {m.baseline_mean:10.4f} {m.new_mean:10.4f} {m.worse:10.4f} "
+              f"{m.se:8.4f} {m.tolerance.abs:8.3g} {m.tolerance.rel:8.3g}  "
+              f"{'REGRESSED' if m.regressed else 'ok'}")
+        if m.regressed:
+            for case in result.worst_cases[m.metric]:
+                print(f"    worst: {case}")
+    for label, cases in (("newly failing", result.newly_failing), ("new (not in baseline)", result.new_cases),
+                         ("missing (only in baseline)", result.missing_cases)):
+        if cases:
+            print(f"{len(cases)} case(s) {label}:")
+            for case in cases[:20]:
+                print(f"    {case}")
+    print("REGRESSION" if result.regressed else "no regression")
+    return 1 if result.regressed else 0

@@ -1,0 +1,232 @@
+"""The nightly regression check: pair the cases of two runs and flag metrics that got worse.
+
+A run is a folder with `results.csv` (or `results.parquet`), one row per case. A case is identified
+by its parameter columns (`key_columns`; by default every column that is neither a metric, nor a
+timing `*_s`, nor one of the per-run bookkeeping columns in `NON_KEY_COLUMNS`). Cases present in both
+runs are paired; for each metric the per-case change is signed so that positive means worse
+(higher RMSD, lower DSC, ...). A metric has REGRESSED when its mean paired change d is
+
+    d > abs_tol  and  d > rel_tol * |baseline mean|  and  d > noise_k * SE(d),
+
+SE(d) = std(d) / sqrt(n) over the n paired cases: all three, so a change must be large in absolute
+terms, large relative to the metric's scale, and larger than the case-to-case noise of the pairing.
+A case that succeeded in the baseline and failed in the new run ('status' column) is a regression
+too. Cases only in one run are reported, not failed.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from synth.errors import InputError
+
+__all__ = ["METRIC_DIRECTIONS", "NON_KEY_COLUMNS", "Tolerance", "DEFAULT_TOLERANCES", "load_tolerances",
+           "read_results", "MetricChange", "Comparison", "compare_runs"]
+
+#: +1: higher is better; -1: lower is better.
+METRIC_DIRECTIONS: dict[str, int] = {
+    "rmsd_mm": -1, "assd_mm": -1, "hd_mm": -1, "cd_mm2": -1, "dsc": +1,
+    "dsc_at_0.3": +1, "dsc_at_0.5": +1, "dsc_at_0.7": +1,
+}
+NON_KEY_COLUMNS = frozenset({"status", "error", "pred", "gt", "sample_dir", "run", "host", "started",
+                             "finished", "toothbench"})
+
+
+class Tolerance(BaseModel):
+    """How much worse a metric may get before it counts: both bounds must be exceeded."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    abs: float = Field(ge=0, description="absolute tolerance, in the metric's units")
+    rel: float = Field(ge=0, description="relative tolerance, a fraction of the baseline mean")
+
+
+DEFAULT_TOLERANCES: dict[str, Tolerance] = {
+    "rmsd_mm": Tolerance(abs=0.01, rel=0.03), "assd_mm": Tolerance(abs=0.01, rel=0.03),
+    "hd_mm": Tolerance(abs=0.05, rel=0.05), "cd_mm2": Tolerance(abs=0.01, rel=0.05),
+    "dsc": Tolerance(abs=0.01, rel=0.03), "dsc_at_0.3": Tolerance(abs=0.01, rel=0.03),
+    "dsc_at_0.5": Tolerance(abs=0.01, rel=0.03), "dsc_at_0.7": Tolerance(abs=0.01, rel=0.03),
+}
+
+
+class _TolerancesFile(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    noise_k: float = Field(default=2.0, ge=0)
+    metrics: dict[str, Tolerance] = Field(default_factory=dict)
+
+
+def load_tolerances(path: str | os.PathLike) -> tuple[dict[str, Tolerance], float]:
+    """Tolerances from a TOML file: ``noise_k = 2.0`` and ``[metrics.rmsd_mm] abs = .., rel = ..``.
+
+    Metrics the file does not name keep `DEFAULT_TOLERANCES`.
+
+    Raises
+    ------
+    InputError
+        If the file is missing, not TOML, or has an unknown key, metric or negative tolerance.
+    """
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"tolerances file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"{path} is not valid TOML: {error}") from None
+    try:
+        parsed = _TolerancesFile.model_validate(raw)
+    except ValidationError as error:
+        first = error.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise InputError(f"{path}: {where}: {first['msg']} (got {first.get('input')!r})") from None
+    unknown = sorted(set(parsed.metrics) - set(METRIC_DIRECTIONS))
+    if unknown:
+        raise InputError(f"{path}: unknown metric(s) {unknown}; known: {sorted(METRIC_DIRECTIONS)}")
+    return {**DEFAULT_TOLERANCES, **parsed.metrics}, parsed.noise_k
+
+
+def read_results(run: str | os.PathLike) -> pd.DataFrame:
+    """The results table of a run folder (results.parquet if present, else results.csv), or a file.
+
+    Raises
+    ------
+    InputError
+        If there is no results table or it has no metric column.
+    """
+    run = Path(run)
+    candidates = [run] if run.is_file() else [run / "results.parquet", run / "results.csv"]
+    for path in candidates:
+        if path.exists():
+            try:
+                table = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+            except Exception as error:  # pandas/pyarrow raise many types for damaged files
+                raise InputError(f"{path} could not be read as a results table: {error}") from None
+            if not set(table.columns) & set(METRIC_DIRECTIONS):
+                raise InputError(f"{path} has no metric column; expected some of "
+                                 f"{sorted(METRIC_DIRECTIONS)}")
+            return table
+    raise InputError(f"{run} holds no results.parquet or results.csv; run 'toothbench suite' first")
+
+
+@dataclass(frozen=True)
+class MetricChange:
+    """One metric's paired change between the runs (positive `worse` = got worse)."""
+
+    metric: str
+    n_pairs: int
+    baseline_mean: float
+    new_mean: float
+    worse: float
+    se: float
+    tolerance: Tolerance
+    regressed: bool
+
+
+@dataclass
+class Comparison:
+    """Everything `compare_runs` found."""
+
+    key_columns: list[str]
+    metrics: list[MetricChange]
+    new_cases: list[dict] = field(default_factory=list)
+    missing_cases: list[dict] = field(default_factory=list)
+    newly_failing: list[dict] = field(default_factory=list)
+    worst_cases: dict[str, list[dict]] = field(default_factory=dict)
+
+    @property
+    def regressed(self) -> bool:
+        return bool(self.newly_failing) or any(m.regressed for m in self.metrics)
+
+
+def _infer_keys(table: pd.DataFrame) -> list[str]:
+    return [c for c in table.columns if c not in METRIC_DIRECTIONS and not c.endswith("_s")
+            and c not in NON_KEY_COLUMNS and c not in ("scale", "rotation_deg")
+            and not c.startswith(("translation", "alignment"))]
+
+
+def _ok(table: pd.DataFrame) -> pd.Series:
+    if "status" not in table.columns:
+        return pd.Series(True, index=table.index)
+    return table["status"].fillna("ok").astype(str).eq("ok")
+
+
+def compare_runs(baseline: pd.DataFrame, run: pd.DataFrame, *,
+                 tolerances: dict[str, Tolerance] | None = None, noise_k: float = 2.0,
+                 key_columns: list[str] | None = None, n_worst: int = 3) -> Comparison:
+    """Pair the cases of two results tables and decide, per metric, whether the new run regressed.
+
+    Parameters
+    ----------
+    baseline, run : pandas.DataFrame
+        Results tables, one row per case.
+    tolerances : dict, optional
+        Per metric; default `DEFAULT_TOLERANCES`.
+    noise_k : float
+        How many standard errors of the paired change a regression must exceed.
+    key_columns : list of str, optional
+        Columns that identify a case; inferred when omitted (see the module docstring).
+    n_worst : int
+        Worst cases listed per metric.
+
+    Returns
+    -------
+    Comparison
+
+    Raises
+    ------
+    InputError
+        If a key column is missing from either table, or a key is not unique.
+    """
+    tolerances = {**DEFAULT_TOLERANCES, **(tolerances or {})}
+    keys = key_columns or sorted(set(_infer_keys(baseline)) & set(_infer_keys(run)))
+    if not keys:
+        raise InputError("the results tables share no parameter column to pair cases by")
+    for name, table in (("baseline", baseline), ("run", run)):
+        missing = [k for k in keys if k not in table.columns]
+        if missing:
+            raise InputError(f"the {name} table lacks key column(s) {missing}")
+        duplicated = table.duplicated(subset=keys)
+        if duplicated.any():
+            example = table.loc[duplicated, keys].iloc[0].to_dict()
+            raise InputError(f"the {name} table has several rows for one case, e.g. {example}; "
+                             f"the key columns {keys} do not identify a case")
+    b = baseline.assign(_ok=_ok(baseline)).astype({k: str for k in keys})
+    r = run.assign(_ok=_ok(run)).astype({k: str for k in keys})
+    merged = b.merge(r, on=keys, how="outer", suffixes=("_base", "_new"), indicator=True)
+    comparison = Comparison(key_columns=keys, metrics=[])
+    comparison.new_cases = merged.loc[merged["_merge"] == "right_only", keys].to_dict("records")
+    comparison.missing_cases = merged.loc[merged["_merge"] == "left_only", keys].to_dict("records")
+    both = merged[merged["_merge"] == "both"]
+    failing = both[both["_ok_base"].astype(bool) & ~both["_ok_new"].astype(bool)]
+    comparison.newly_failing = failing[keys].to_dict("records")
+    paired = both[both["_ok_base"].astype(bool) & both["_ok_new"].astype(bool)]
+
+    for metric, direction in METRIC_DIRECTIONS.items():
+        if f"{metric}_base" not in paired.columns or f"{metric}_new" not in paired.columns:
+            continue
+        base = pd.to_numeric(paired[f"{metric}_base"], errors="coerce").to_numpy(float)
+        new = pd.to_numeric(paired[f"{metric}_new"], errors="coerce").to_numpy(float)
+        valid = np.isfinite(base) & np.isfinite(new)
+        if not valid.any():
+            continue
+        worse = -direction * (new[valid] - base[valid])
+        n = int(valid.sum())
+        mean = float(worse.mean())
+        se = float(worse.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+        tol = tolerances[metric]
+        base_mean = float(base[valid].mean())
+        regressed = mean > tol.abs and mean > tol.rel * abs(base_mean) and mean > noise_k * se
+        comparison.metrics.append(MetricChange(metric, n, base_mean, float(new[valid].mean()), mean,
+                                               se, tol, regressed))
+        order = np.argsort(-worse)[:n_worst]
+        rows = paired[valid].iloc[order]
+        comparison.worst_cases[metric] = [
+            {**{k: row[k] for k in keys}, "baseline": float(row[f"{metric}_base"]),
+             "new": float(row[f"{metric}_new"])} for _, row in rows.iterrows()]
+    return comparison

@@ -1,0 +1,108 @@
+import numpy as np
+import pandas as pd
+import pytest
+
+from eval.compare import Tolerance, compare_runs, load_tolerances, read_results
+from synth.cli import main
+from synth.errors import InputError
+
+
+def _table(n=20, seed=0, rmsd_shift=0.0, rmsd_noise=0.0, dsc_shift=0.0):
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(0.3, 0.6, n)
+    return pd.DataFrame({
+        "tooth": 26, "individual": np.arange(n), "view": np.where(np.arange(n) % 2, "view1", "view2"),
+        "method": "proposed",
+        "rmsd_mm": base + rmsd_shift + rmsd_noise * np.random.default_rng(seed + 1).normal(size=n),
+        "dsc": 0.4 + dsc_shift + 0.0 * base, "hd_mm": 2.5 + 0 * base, "reconstruct_s": rng.uniform(1, 2, n),
+    })
+
+
+def _verdicts(result):
+    return {m.metric: m.regressed for m in result.metrics}
+
+
+def test_identical_runs_do_not_regress_and_timings_do_not_pair():
+    result = compare_runs(_table(), _table())
+    assert result.key_columns == ["individual", "method", "tooth", "view"]
+    assert not result.regressed and set(_verdicts(result)) == {"rmsd_mm", "dsc", "hd_mm"}
+
+
+def test_a_consistent_worsening_beyond_tolerance_regresses():
+    result = compare_runs(_table(), _table(rmsd_shift=0.05))
+    assert _verdicts(result)["rmsd_mm"] is True and result.regressed
+    change = next(m for m in result.metrics if m.metric == "rmsd_mm")
+    assert change.worse == pytest.approx(0.05) and change.n_pairs == 20
+
+
+def test_lower_dsc_is_worse_and_higher_is_not():
+    assert _verdicts(compare_runs(_table(), _table(dsc_shift=-0.05)))["dsc"] is True
+    assert not compare_runs(_table(), _table(dsc_shift=+0.05)).regressed
+
+
+def test_a_change_inside_the_paired_noise_is_not_a_regression():
+    # mean change 0.02 (over both tolerances) but per-case noise 0.2: SE ~ 0.045
+    noisy = _table(rmsd_shift=0.02, rmsd_noise=0.2, seed=0)
+    result = compare_runs(_table(), noisy)
+    change = next(m for m in result.metrics if m.metric == "rmsd_mm")
+    assert change.se > change.worse / 2
+    assert change.regressed is False
+
+
+def test_a_change_below_the_absolute_tolerance_is_not_a_regression():
+    assert not compare_runs(_table(), _table(rmsd_shift=0.005)).regressed
+    assert compare_runs(_table(), _table(rmsd_shift=0.005),
+                        tolerances={"rmsd_mm": Tolerance(abs=0.001, rel=0.001)}).regressed
+
+
+def test_new_and_missing_cases_are_reported_and_new_failures_regress():
+    base, new = _table(), _table()
+    new = pd.concat([new.iloc[1:], new.iloc[[0]].assign(individual=99)])
+    result = compare_runs(base, new)
+    assert result.missing_cases == [{"individual": "0", "method": "proposed", "tooth": "26", "view": "view2"}]
+    assert [c["individual"] for c in result.new_cases] == ["99"]
+    assert not result.regressed
+    failing = _table().assign(status="ok")
+    failing.loc[3, "status"] = "error"
+    result = compare_runs(_table().assign(status="ok"), failing)
+    assert result.regressed and [c["individual"] for c in result.newly_failing] == ["3"]
+
+
+def test_duplicate_cases_are_an_error():
+    doubled = pd.concat([_table(), _table().iloc[[0]]])
+    with pytest.raises(InputError, match="several rows for one case"):
+        compare_runs(_table(), doubled)
+
+
+def test_tolerance_files_are_validated(tmp_path):
+    good = tmp_path / "tol.toml"
+    good.write_text("noise_k = 3.0\n[metrics.rmsd_mm]\nabs = 0.02\nrel = 0.1\n")
+    tolerances, k = load_tolerances(good)
+    assert k == 3.0 and tolerances["rmsd_mm"] == Tolerance(abs=0.02, rel=0.1)
+    assert tolerances["dsc"].abs == 0.01  # the default stays
+    for text, message in [("[metrics.rmsd]\nabs = 1\nrel = 1\n", "unknown metric"),
+                          ("[metrics.rmsd_mm]\nabs = -1\nrel = 0\n", "metrics.rmsd_mm.abs"),
+                          ("noise = 1\n", "noise"), ("[[", "not valid TOML")]:
+        good.write_text(text)
+        with pytest.raises(InputError, match=message):
+            load_tolerances(good)
+
+
+def test_cli_exit_codes_and_parquet_runs(tmp_path, capsys):
+    (tmp_path / "base").mkdir()
+    (tmp_path / "new").mkdir()
+    _table().to_parquet(tmp_path / "base" / "results.parquet")
+    _table().to_csv(tmp_path / "new" / "results.csv", index=False)
+    assert main(["compare", str(tmp_path / "base"), str(tmp_path / "new")]) == 0
+    assert "no regression" in capsys.readouterr().out
+    _table(rmsd_shift=0.1).to_csv(tmp_path / "new" / "results.csv", index=False)
+    assert main(["compare", str(tmp_path / "base"), str(tmp_path / "new")]) == 1
+    assert "REGRESSED" in capsys.readouterr().out
+    assert main(["compare", str(tmp_path / "base"), str(tmp_path / "nothing")]) == 2
+    assert "holds no results" in capsys.readouterr().err
+
+
+def test_read_results_refuses_tables_without_metrics(tmp_path):
+    pd.DataFrame({"a": [1]}).to_csv(tmp_path / "results.csv", index=False)
+    with pytest.raises(InputError, match="no metric column"):
+        read_results(tmp_path)
