@@ -13,7 +13,7 @@ import os
 import warnings
 from pathlib import Path
 
-__all__ = ["LLVM_CANDIDATES", "find_llvm", "choose_variant"]
+__all__ = ["LLVM_CANDIDATES", "find_llvm", "cuda_usable", "choose_variant"]
 
 LLVM_CANDIDATES: tuple[str, ...] = tuple(
     f"/usr/lib/{arch}-linux-gnu/libLLVM-{v}.so" for v in (19, 18, 17, 16) for arch in ("x86_64", "aarch64")
@@ -31,14 +31,38 @@ def find_llvm() -> Path | None:
     return None
 
 
+def cuda_usable() -> bool:
+    """True when an NVIDIA driver is loadable (libcuda) and reports at least one device.
+
+    Checked with ctypes (cuInit, cuDeviceGetCount), so a machine without a GPU never imports
+    Mitsuba's CUDA variant (which would fail only at first use).
+    """
+    import ctypes
+
+    try:
+        cuda = ctypes.CDLL("libcuda.so.1")
+    except OSError:
+        return False
+    count = ctypes.c_int(0)
+    try:
+        if cuda.cuInit(0) != 0 or cuda.cuDeviceGetCount(ctypes.byref(count)) != 0:
+            return False
+    except AttributeError:
+        return False
+    return count.value > 0
+
+
 @functools.cache
 def choose_variant(preferred: str = "llvm_ad_rgb") -> str:
     """Set the Mitsuba variant and return its name.
 
     `preferred` is used when its backend is usable (for `llvm_*`: a libLLVM >= 16 was found, and
     `DRJIT_LIBLLVM_PATH` is pointed at it); otherwise `scalar_rgb`, with a warning that says how to
-    get the fast backend.
+    get the fast backend. `preferred="auto"`: `cuda_ad_rgb` where `cuda_usable()`, else as
+    `llvm_ad_rgb`.
     """
+    if preferred == "auto":
+        preferred = "cuda_ad_rgb" if cuda_usable() else "llvm_ad_rgb"
     variant = preferred
     if preferred.startswith("llvm_"):
         llvm = find_llvm()

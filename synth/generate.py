@@ -1,0 +1,188 @@
+"""The dataset generation job: sample, render and write N samples of a scene, resumably.
+
+Sample `i` of a run with seed `S` is fully determined by (scene file, S, i) (see `synth.scene`), so
+samples may be rendered in any order, by any number of workers, and an interrupted run resumed with
+`--resume` writes exactly the samples it lacks: the result equals an uninterrupted run (same files,
+byte for byte, on the same machine and variant). Workers are separate processes (`spawn`), each with
+its own `RenderWorker` and Dr.Jit thread count cores / workers; the parent alone writes the dataset.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import platform
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from synth import __version__
+from synth.dataset import DatasetWriter
+from synth.errors import InputError
+from synth.scene import SceneConfig, sample_scene
+
+__all__ = ["dataset_info", "render_sample", "GenerateResult", "generate"]
+
+
+def dataset_info(config: SceneConfig, *, seed: int, spp: int | None, scene_file: str,
+                 variant: str) -> dict[str, Any]:
+    """The `dataset.json` object: resolved config, seed, spp and tool versions."""
+    import drjit
+    import mitsuba
+
+    from synth.mitsuba_env import find_llvm
+
+    llvm = find_llvm() if variant.startswith("llvm") else None
+    import cv2
+    import trimesh
+
+    return {
+        "toothbench": __version__,
+        "scene_file": scene_file,
+        "scene": config.model_dump(mode="json"),
+        "seed": int(seed),
+        "spp": int(spp or config.render.spp),
+        "versions": {"mitsuba": mitsuba.__version__, "drjit": drjit.__version__,
+                     "numpy": np.__version__, "opencv": cv2.__version__, "trimesh": trimesh.__version__,
+                     "python": platform.python_version()},
+        "variant": variant,
+        "llvm": str(llvm) if llvm else None,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
+def render_sample(worker, config: SceneConfig, index: int) -> tuple[str, dict, dict, dict]:
+    """Sample, render and package sample `index`: (id, files, manifest record, timings)."""
+    t0 = time.perf_counter()
+    sample = sample_scene(config, index)
+    t1 = time.perf_counter()
+    passes = worker.render(sample)
+    params = dict(sample.params)
+    params["exposure"] = passes.exposure
+    params["index"] = index
+    files = {
+        "image.png": passes.image, "diffuse.png": passes.diffuse, "highlight.png": passes.highlight,
+        "mask.png": passes.mask, "labels.png": passes.labels, "depth.exr": passes.depth,
+        "normals.exr": passes.normals, "camera.json": sample.camera.to_dict(), "tooth.ply": sample.tooth,
+        "scene.json": params,
+    }
+    record = {"seed": sample.seed, "index": index, "tooth": sample.fdi,
+              "view": params["camera"]["view"]}
+    timings = dict(passes.timings, sample=t1 - t0)
+    return f"{index:06d}", files, record, timings
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(config_json: str, spp: int | None, threads: int) -> None:
+    from synth.render import RenderWorker
+
+    config = SceneConfig.model_validate_json(config_json)
+    _WORKER["config"] = config
+    _WORKER["worker"] = RenderWorker(config, spp=spp, threads=threads)
+
+
+def _work(index: int):
+    return render_sample(_WORKER["worker"], _WORKER["config"], index)
+
+
+@dataclass
+class GenerateResult:
+    """What a `generate` run did.
+
+    Attributes
+    ----------
+    root : Path
+    written, skipped : int
+        Samples written now; samples already complete (resume).
+    timings : list[dict]
+        Per written sample, seconds (see `Passes.timings`, plus 'sample' and 'write').
+    variant : str
+    """
+
+    root: Path
+    written: int
+    skipped: int
+    timings: list[dict]
+    variant: str
+
+
+def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int | None = None,
+             spp: int | None = None, workers: int = 1, resume: bool = False, scene_file: str = "",
+             progress: Callable[[int, int], None] | None = None,
+             stop_after: int | None = None) -> GenerateResult:
+    """Write samples 0..n-1 of `config` into the dataset folder `out`.
+
+    Parameters
+    ----------
+    config : SceneConfig
+    out : path
+    n : int
+        Number of samples.
+    seed : int, optional
+        Overrides the scene's seed.
+    spp : int, optional
+        Overrides render.spp.
+    workers : int
+        Render processes (1: render in this process).
+    resume : bool
+        Complete a dataset already in `out`.
+    progress : callable(done, total), optional
+        Called after each sample.
+    stop_after : int, optional
+        Stop after writing this many samples (tests of resume).
+
+    Raises
+    ------
+    InputError
+        If `n` or `workers` is below 1, or `out` holds another dataset (see `DatasetWriter`).
+    """
+    if n < 1:
+        raise InputError(f"--n {n}: expected at least 1 sample")
+    if workers < 1:
+        raise InputError(f"--workers {workers}: expected at least 1")
+    if seed is not None:
+        config = config.model_copy(update={"seed": int(seed)})
+    from synth.mitsuba_env import choose_variant
+
+    variant = choose_variant()
+    info = dataset_info(config, seed=config.seed, spp=spp, scene_file=scene_file, variant=variant)
+    writer = DatasetWriter(out, info, resume=resume)
+    todo = [i for i in range(n) if f"{i:06d}" not in writer.done]
+    skipped = n - len(todo)
+    if stop_after is not None:
+        todo = todo[:stop_after]
+    timings: list[dict] = []
+    done = skipped
+    if progress:
+        progress(done, n)
+
+    def results() -> Iterator:
+        if workers == 1 or len(todo) <= 1:
+            from synth.render import RenderWorker
+
+            worker = RenderWorker(config, spp=spp)
+            for i in todo:
+                yield render_sample(worker, config, i)
+        else:
+            threads = max(1, (os.cpu_count() or 1) // workers)
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_init_worker,
+                          initargs=(config.model_dump_json(), spp, threads)) as pool:
+                yield from pool.imap(_work, todo)
+
+    for sample_id, files, record, t in results():
+        t0 = time.perf_counter()
+        writer.write_sample(sample_id, files, record)
+        t["write"] = time.perf_counter() - t0
+        timings.append(t)
+        done += 1
+        if progress:
+            progress(done, n)
+    return GenerateResult(Path(out), len(timings), skipped, timings, variant)
+

@@ -1,0 +1,330 @@
+"""Mitsuba passes of one sample: image and diffuse (path tracer), geometry (ray casts), and the
+distortion resampling, with one Mitsuba scene kept loaded per worker and updated in place.
+
+Passes
+------
+- image: `path` integrator on the undistorted canvas (`synth.camera.undistorted_canvas`), then
+  resampled bilinearly into the distorted OV9734 image (`distortion_maps`).
+- diffuse: the same scene, sampler seed and spp (unless render.diffuse_spp differs) with every
+  principled `specular` and `clearcoat` weight set to 0 (see `synth.materials`): every path of
+  the diffuse pass has the throughput it has in the image pass, so diffuse <= image in expectation.
+  The shared seed correlates the noise of the two passes only partly (lobe choices differ), so per
+  pixel they differ by Monte Carlo noise; diffuse.png's noise is that of diffuse_spp samples.
+- geometry (depth, normals, labels, mask): instead of an `aov` render on the canvas (box filter,
+  1 spp, jittered inside each pixel) followed by a nearest-neighbour remap (up to half a canvas pixel
+  off), one ray is cast per *distorted output pixel centre*, along the exact direction
+  `Camera.undistort_pixels` gives (the same directions `distortion_maps` uses), with
+  `Scene.ray_intersect`. Depth = t * (ray direction's camera z) (camera z, not ray length);
+  normals = shading normals rotated into the camera frame; labels from the hit shape, looked up by
+  its internal id (`dr.reinterpret_array(UInt32, ShapePtr)`). These maps need no resampling.
+- highlight: on the distorted linear images, with Rec. 709 luminance Y:
+  ``highlight = (Y_img - Y_dif) / Y_img > render.highlight_threshold`` and
+  ``Y_img > render.highlight_min_luminance * p95(Y_dif over the tooth mask)``.
+
+Parameter updates
+-----------------
+The scene (integrator, two emitters, one sensor, and mesh slots 'tooth', 'nb0', 'nb1', 'gingiva') is
+built once per worker. Each sample writes its meshes into the slots through `mi.traverse`
+(vertex_positions, vertex_normals, faces and the 'vertex_color' attribute; Mitsuba resizes a mesh
+whose buffers change size), its BSDF weights, sensor and LED poses and light intensities, then calls
+`params.update()`: no scene reload, and the kernels traced for the first sample are reused. An absent
+neighbour is a single degenerate triangle far behind the camera.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from synth.camera import Camera, distortion_maps, mitsuba_sensor, remap, undistorted_canvas
+from synth.materials import SPECULAR_KEYS, principled_dict, principled_params
+from synth.mitsuba_env import choose_variant
+from synth.scene import SampledScene, SceneConfig
+from synth.sensor import apply_sensor, luminance
+
+__all__ = ["Passes", "RenderWorker"]
+
+_SLOTS = ("tooth", "nb0", "nb1", "gingiva")
+
+
+@dataclass
+class Passes:
+    """Every map of one sample, in the distorted image geometry.
+
+    Attributes
+    ----------
+    image, diffuse : (H, W, 3) uint8
+        sRGB after the sensor model (noise on image only).
+    highlight, mask : (H, W) uint8, 0/255
+    labels : (H, W) uint16
+        0 background, FDI number per tooth, 1 gingiva.
+    depth : (H, W) float32
+        Camera-frame z, mm; 0 where no surface.
+    normals : (H, W, 3) float32
+        Camera-frame unit normals; 0 where no surface.
+    image_linear, diffuse_linear : (H, W, 3) float32
+        Linear radiance of the two passes before the sensor model.
+    exposure : float
+    timings : dict[str, float]
+        Seconds: 'mitsuba' (render and ray-cast calls), 'update' (parameter writes), 'total'.
+    """
+
+    image: np.ndarray
+    diffuse: np.ndarray
+    highlight: np.ndarray
+    mask: np.ndarray
+    labels: np.ndarray
+    depth: np.ndarray
+    normals: np.ndarray
+    image_linear: np.ndarray
+    diffuse_linear: np.ndarray
+    exposure: float
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def _placeholder() -> trimesh.Trimesh:
+    return trimesh.Trimesh(np.array([[0, 0, -1e4], [1e-3, 0, -1e4], [0, 1e-3, -1e4]]),
+                           np.array([[0, 1, 2]]), process=False)
+
+
+class RenderWorker:
+    """Renders samples of one scene, keeping one Mitsuba scene loaded.
+
+    Parameters
+    ----------
+    config : SceneConfig
+    spp : int, optional
+        Overrides render.spp (and diffuse_spp when that is unset).
+    variant : str
+        Preferred Mitsuba variant (`synth.mitsuba_env.choose_variant`).
+    threads : int or None
+        Dr.Jit worker threads (None: all cores).
+    """
+
+    def __init__(self, config: SceneConfig, *, spp: int | None = None, variant: str = "llvm_ad_rgb",
+                 threads: int | None = None):
+        self.variant = choose_variant(variant)
+        import drjit as dr
+        import mitsuba as mi
+
+        self._mi, self._dr = mi, dr
+        if threads:
+            dr.set_thread_count(int(threads))
+        self.config = config
+        self.spp = int(spp or config.render.spp)
+        self.diffuse_spp = int(config.render.diffuse_spp or self.spp) if spp is None else int(spp)
+        self._scene = None
+        self._camera_key = None
+
+    # -- scene construction ----------------------------------------------------------------------
+    def _mesh(self, name: str, mesh: trimesh.Trimesh, colors: np.ndarray, material: dict):
+        mi = self._mi
+        props = mi.Properties()
+        props["bsdf"] = mi.load_dict(principled_dict(material))
+        m = mi.Mesh(name, len(mesh.vertices), len(mesh.faces), props, has_vertex_normals=True)
+        m.add_attribute("vertex_color", 3, np.zeros(3 * len(mesh.vertices), np.float32))
+        p = mi.traverse(m)
+        self._write_mesh(p, "", mesh, colors)
+        p.update()
+        return m
+
+    def _write_mesh(self, p, prefix: str, mesh: trimesh.Trimesh, colors: np.ndarray) -> None:
+        mi = self._mi
+        p[prefix + "vertex_positions"] = mi.Float(np.asarray(mesh.vertices, np.float32).ravel())
+        p[prefix + "vertex_normals"] = mi.Float(np.asarray(mesh.vertex_normals, np.float32).ravel())
+        p[prefix + "faces"] = mi.UInt32(np.asarray(mesh.faces, np.uint32).ravel())
+        p[prefix + "vertex_color"] = mi.Float(np.asarray(colors, np.float32).ravel())
+
+    def _slot_content(self, sample: SampledScene) -> dict[str, tuple[trimesh.Trimesh, np.ndarray, dict, int]]:
+        """slot -> (mesh, colours, material, label)."""
+        mats = sample.params["materials"]
+        content = {"tooth": (sample.tooth, sample.tooth_colors, mats[sample.params["tooth"]["material"]],
+                             sample.fdi)}
+        nb_items = list(sample.neighbours.items())
+        for k, slot in enumerate(("nb0", "nb1")):
+            if k < len(nb_items):
+                fdi, mesh = nb_items[k]
+                content[slot] = (mesh, sample.neighbour_colors[fdi],
+                                 mats[sample.params["neighbours"]["material"]], fdi)
+            else:
+                content[slot] = (_placeholder(), np.ones((3, 3), np.float32),
+                                 mats[sample.params["neighbours"]["material"]], 0)
+        g = sample.gingiva
+        gmat = mats[sample.params["gingiva"]["material"]]
+        if g is None:
+            content["gingiva"] = (_placeholder(), np.ones((3, 3), np.float32), gmat, 0)
+        else:
+            col = np.tile(np.float32(gmat["color"]), (len(g.vertices), 1))
+            content["gingiva"] = (g, col, gmat, 1)
+        return content
+
+    def _build(self, sample: SampledScene) -> None:
+        mi = self._mi
+        cam = sample.camera
+        self._canvas = undistorted_canvas(cam)
+        self._maps = distortion_maps(cam, self._canvas)
+        v, u = np.mgrid[0:cam.height, 0:cam.width]
+        xy = cam.undistort_pixels(np.c_[u.ravel(), v.ravel()].astype(np.float64))
+        d = np.c_[xy, np.ones(len(xy))]
+        self._dirs_cam = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float64)
+        self._camera_key = (cam.width, cam.height, cam.K.tobytes(), cam.dist.tobytes())
+        sensor = mitsuba_sensor(self._canvas, cam.T_cam_world)
+        light = sample.params["light"]
+        content = self._slot_content(sample)
+        desc: dict[str, Any] = {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": self.config.render.max_depth,
+                           "hide_emitters": True},
+            "sensor": {"type": "perspective", "fov": sensor["fov"], "fov_axis": "x",
+                       "principal_point_offset_x": sensor["principal_point_offset_x"],
+                       "principal_point_offset_y": sensor["principal_point_offset_y"],
+                       "to_world": mi.ScalarTransform4f(sensor["to_world"]),
+                       "near_clip": 0.5, "far_clip": 1000.0,
+                       "film": {"type": "hdrfilm", "width": self._canvas.width,
+                                "height": self._canvas.height, "rfilter": {"type": "box"},
+                                "pixel_format": "rgb"},
+                       "sampler": {"type": "independent", "sample_count": self.spp}},
+            "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
+        }
+        if light["kind"] == "spot":
+            desc["led"] = {"type": "spot", "to_world": mi.ScalarTransform4f(self._led_to_world(sample)),
+                           "intensity": {"type": "rgb", "value": 1.0},
+                           "cutoff_angle": float(light["cutoff_deg"]),
+                           "beam_width": float(light["beam_width_deg"])}
+        else:
+            desc["led"] = {"type": "disk", "to_world": mi.ScalarTransform4f(self._led_to_world(sample)),
+                           "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}}
+        self._light_kind = light["kind"]
+        for slot in _SLOTS:
+            mesh, colors, material, _ = content[slot]
+            desc[slot] = self._mesh(slot, mesh, colors, material)
+        self._scene = mi.load_dict(desc)
+        self._params = mi.traverse(self._scene)
+        self._shape_ids = {}
+        dr = self._dr
+        for shape in self._scene.shapes():
+            sid = int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0])
+            self._shape_ids[shape.id()] = sid
+
+    def _led_to_world(self, sample: SampledScene) -> np.ndarray:
+        light = sample.params["light"]
+        T = np.eye(4)
+        T[:3, 3] = light["offset_mm"]
+        M = np.linalg.inv(sample.camera.T_cam_world) @ T  # OpenCV camera axes: +z forward
+        if light["kind"] == "area":
+            M = M @ np.diag([light["radius_mm"], light["radius_mm"], 1.0, 1.0])
+        return M
+
+    # -- per-sample updates ----------------------------------------------------------------------
+    def _update(self, sample: SampledScene) -> None:
+        mi, p = self._mi, self._params
+        light = sample.params["light"]
+        if light["kind"] != self._light_kind:
+            raise ValueError("light.kind changed between samples; it must be a constant")
+        content = self._slot_content(sample)
+        for slot in _SLOTS:
+            mesh, colors, material, _ = content[slot]
+            self._write_mesh(p, f"{slot}.", mesh, colors)
+            for key, value in principled_params(material).items():
+                name = f"{slot}.bsdf.{key}" if key == "specular" else f"{slot}.bsdf.{key}.value"
+                p[name] = value
+        sensor = mitsuba_sensor(self._canvas, sample.camera.T_cam_world)
+        p["sensor.to_world"] = mi.ScalarTransform4f(sensor["to_world"])
+        p["led.to_world"] = mi.ScalarTransform4f(self._led_to_world(sample))
+        p["ambient.radiance.value"] = mi.Color3f(float(light["ambient"]))
+        if self._light_kind == "spot":
+            p["led.intensity.value"] = mi.Color3f(float(light["intensity"]))
+        else:
+            # same radiant intensity on axis as a spot of `intensity`: I = L * pi r^2
+            r = float(light["radius_mm"])
+            p["led.emitter.radiance.value"] = mi.Color3f(float(light["intensity"]) / (np.pi * r * r))
+        p.update()
+        self._labels_of = {self._shape_ids[slot]: content[slot][3] for slot in _SLOTS}
+
+    def _render(self, spp: int, seed: int) -> np.ndarray:
+        img = self._mi.render(self._scene, spp=spp, seed=seed)
+        return np.array(img, dtype=np.float32)[..., :3]
+
+    def _geometry(self, cam: Camera) -> tuple[np.ndarray, ...]:
+        mi, dr = self._mi, self._dr
+        R = cam.T_cam_world[:3, :3]
+        dirs_world = self._dirs_cam @ R  # R^T d, row-wise
+        o = cam.position
+        n = len(dirs_world)
+        ray = mi.Ray3f(mi.Point3f(np.full(n, o[0], np.float32), np.full(n, o[1], np.float32),
+                                  np.full(n, o[2], np.float32)),
+                       mi.Vector3f(*(dirs_world[:, i].astype(np.float32) for i in range(3))))
+        si = self._scene.ray_intersect(ray)
+        valid = np.array(si.is_valid(), dtype=bool)
+        t = np.array(si.t, dtype=np.float64)
+        ids = np.array(dr.reinterpret_array(mi.UInt32, si.shape), dtype=np.int64)
+        normal = np.stack([np.array(c, dtype=np.float64) for c in si.sh_frame.n], axis=1)
+        H, W = cam.height, cam.width
+        depth = np.where(valid, t * self._dirs_cam[:, 2], 0.0).astype(np.float32).reshape(H, W)
+        n_cam = normal @ R.T
+        n_cam /= np.maximum(np.linalg.norm(n_cam, axis=1, keepdims=True), 1e-12)
+        normals = np.where(valid[:, None], n_cam, 0.0).astype(np.float32).reshape(H, W, 3)
+        labels = np.zeros(n, np.uint16)
+        for sid, label in self._labels_of.items():
+            labels[valid & (ids == sid)] = label
+        return depth, normals, labels.reshape(H, W), valid.reshape(H, W)
+
+    def render(self, sample: SampledScene) -> Passes:
+        """All passes of one sample.
+
+        Parameters
+        ----------
+        sample : SampledScene
+            From `synth.scene.sample_scene` with geometry.
+
+        Returns
+        -------
+        Passes
+        """
+        t0 = time.perf_counter()
+        cam = sample.camera
+        key = (cam.width, cam.height, cam.K.tobytes(), cam.dist.tobytes())
+        if self._scene is None or key != self._camera_key:
+            self._build(sample)
+        self._update(sample)
+        t1 = time.perf_counter()
+        seed = int(sample.params["seeds"]["render"]) % (2 ** 32)
+        image_c = self._render(self.spp, seed)
+        p = self._params
+        saved = {}
+        for slot in _SLOTS:
+            for key_ in SPECULAR_KEYS:
+                name = f"{slot}.bsdf.{key_}"
+                saved[name] = float(p[name][0]) if hasattr(p[name], "__getitem__") else float(p[name])
+                p[name] = 0.0
+        p.update()
+        diffuse_c = self._render(self.diffuse_spp, seed)
+        for name, value in saved.items():
+            p[name] = value
+        p.update()
+        depth, normals, labels, valid = self._geometry(cam)
+        t2 = time.perf_counter()
+        image = remap(image_c, self._maps)
+        diffuse = remap(diffuse_c, self._maps)
+        tooth = labels == sample.fdi
+        Yi, Yd = luminance(image), luminance(diffuse)
+        ref = float(np.percentile(Yd[tooth], 95)) if tooth.any() else float(Yd.max())
+        share = (Yi - Yd) / np.maximum(Yi, 1e-12)
+        highlight = (share > self.config.render.highlight_threshold) & \
+            (Yi > self.config.render.highlight_min_luminance * ref)
+        out = apply_sensor(image, diffuse, ray_cos=self._dirs_cam[:, 2].reshape(labels.shape),
+                           mask=tooth, surface=valid, params=sample.params["sensor"],
+                           rng=np.random.default_rng(sample.params["seeds"]["sensor"]))
+        # Dr.Jit keeps freed buffers in a per-size cache; meshes change size every sample, so the
+        # cache would grow without bound (measured: ~40 MiB per 1280x720 sample). Release it.
+        self._dr.flush_malloc_cache()
+        t3 = time.perf_counter()
+        return Passes(image=out.image, diffuse=out.diffuse,
+                      highlight=(highlight * 255).astype(np.uint8), mask=(tooth * 255).astype(np.uint8),
+                      labels=labels, depth=depth, normals=normals, image_linear=image,
+                      diffuse_linear=diffuse, exposure=out.exposure,
+                      timings={"update": t1 - t0, "mitsuba": t2 - t1, "post": t3 - t2, "total": t3 - t0})

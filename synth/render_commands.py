@@ -1,0 +1,105 @@
+"""synth's rendering commands: `toothbench generate`, `toothbench verify`, `toothbench scenes`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from synth.errors import InputError
+
+__all__ = ["register"]
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text} should be at least 1")
+    return value
+
+
+def _nonnegative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text} should be 0 or more")
+    return value
+
+
+def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -> None:
+    """Add `generate`, `verify` and `scenes` to the top-level parser."""
+    gen = subparsers.add_parser(
+        "generate", help="render a ground-truth dataset of a scene", formatter_class=formatter_class,
+        description="Render N samples of SCENE (a TOML file or a built-in scene name) into DIR in the "
+                    "DESIGN.md dataset layout. Sample i depends only on the scene, --seed and i.",
+        epilog="example:\n  toothbench generate default --out data26 --n 100 --seed 0\n"
+               "  toothbench generate default --out data26 --n 100 --seed 0 --resume")
+    gen.add_argument("scene", metavar="SCENE", help="scene file or built-in name (toothbench scenes)")
+    gen.add_argument("--out", required=True, type=Path, help="dataset folder")
+    gen.add_argument("--n", required=True, type=_positive_int, help="number of samples")
+    gen.add_argument("--seed", type=_nonnegative_int, default=None, help="seed (default: the scene's)")
+    gen.add_argument("--spp", type=_positive_int, default=None, help="samples per pixel (default: "
+                     "the scene's render.spp)")
+    gen.add_argument("--workers", type=_positive_int, default=1, help="render processes")
+    gen.add_argument("--resume", action="store_true", help="complete an interrupted run in --out")
+    gen.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                     help="dask.distributed scheduler (not implemented yet)")
+    gen.set_defaults(func=_cmd_generate)
+
+    ver = subparsers.add_parser(
+        "verify", help="check every file of a dataset against its manifest",
+        formatter_class=formatter_class,
+        description="Recompute the sha256 of every file of every sample in DIR/manifest.jsonl; exit "
+                    "1 naming each bad sample.")
+    ver.add_argument("dataset", type=Path, metavar="DIR")
+    ver.set_defaults(func=_cmd_verify)
+
+    sc = subparsers.add_parser("scenes", help="list the built-in scenes", formatter_class=formatter_class)
+    sc.set_defaults(func=_cmd_scenes)
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from synth.generate import generate
+    from synth.scene import load_scene
+
+    if args.scheduler:
+        raise InputError(f"--scheduler {args.scheduler}: dask.distributed scheduling is not "
+                         "implemented yet; run without --scheduler (use --workers for local processes)")
+    config = load_scene(args.scene)
+    bar = tqdm(total=args.n, unit="sample", file=sys.stderr, dynamic_ncols=True, desc="generate")
+
+    def progress(done: int, total: int) -> None:
+        bar.n = done
+        bar.refresh()
+
+    try:
+        result = generate(config, args.out, n=args.n, seed=args.seed, spp=args.spp,
+                          workers=args.workers, resume=args.resume, scene_file=str(args.scene),
+                          progress=progress)
+    finally:
+        bar.close()
+    print(f"{result.written} samples written, {result.skipped} already complete, in {result.root} "
+          f"({result.variant})", file=sys.stderr)
+    return 0
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from synth.dataset import verify
+
+    report = verify(args.dataset)
+    for sid, problems in report.problems.items():
+        print(f"{sid}: {'; '.join(problems)}")
+    if report.ok:
+        print(f"{args.dataset}: {report.n_samples} samples, all files match the manifest")
+        return 0
+    print(f"{args.dataset}: {len(report.problems)} bad of {report.n_samples} samples", file=sys.stderr)
+    return 1
+
+
+def _cmd_scenes(args: argparse.Namespace) -> int:
+    from synth.scene import SCENES_DIR, builtin_scenes
+
+    for name in builtin_scenes():
+        print(f"{name}\t{SCENES_DIR / (name + '.toml')}")
+    return 0

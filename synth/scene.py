@@ -1,0 +1,710 @@
+"""Scene description: the TOML schema (pydantic), parameter distributions, and sampling one resolved
+scene per sample (parameters and geometry). This module does not know Mitsuba; `synth.render` does.
+
+A scene file holds every tunable number. A number may be a constant or a distribution::
+
+    roughness = 0.3                               # constant
+    roughness = {uniform = [0.2, 0.4]}            # U(a, b)
+    roughness = {normal = [0.3, 0.05], clip = [0.1, 0.5]}   # N(mu, sigma), clipped
+    view = {choice = [1, 2]}                      # one of the listed values, equally likely
+
+Sample `i` of a scene with seed `S` draws from ``np.random.default_rng([S, i])`` (NumPy's SeedSequence
+of the pair), walking the schema in its field order, and every drawn value is written to scene.json.
+So a sample depends only on the scene file, `S` and `i`: never on the worker or the order of samples.
+
+Schema (top level; see scenes/default.toml for every key with a comment):
+``name, seed, preset, [render], [camera], [tooth], [neighbours], [gingiva], [light], [materials.NAME],
+[sensor]``.
+
+Raises `synth.errors.InputError` naming the field path, the bad value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import numpy as np
+import trimesh
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator,
+                      model_validator)
+
+from synth.camera import Camera, OV9734_DIST, OV9734_K, OV9734_SIZE, paper_view, random_view
+from synth.errors import InputError
+from synth.fdi import neighbours as fdi_neighbours
+from synth.fdi import validate_fdi
+
+__all__ = [
+    "Uniform", "Normal", "Choice", "draw", "SceneConfig", "RenderConfig", "CameraConfig", "ToothConfig",
+    "NeighboursConfig", "GingivaConfig", "LightConfig", "WetEnamel", "Gingiva", "SensorConfig",
+    "SCENES_DIR", "builtin_scenes", "load_scene", "scene_from_dict", "SampledScene", "sample_scene",
+    "procedural_gingiva", "shade_tooth",
+]
+
+SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+# -- distributions --------------------------------------------------------------------------------
+
+class Uniform(_Model):
+    """``{uniform = [a, b]}``: U(a, b), a <= b."""
+
+    uniform: tuple[float, float]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Uniform:
+        if self.uniform[0] > self.uniform[1]:
+            raise ValueError(f"uniform bounds {list(self.uniform)} are reversed; write [low, high]")
+        return self
+
+
+class Normal(_Model):
+    """``{normal = [mu, sigma], clip = [lo, hi]}``: N(mu, sigma^2), optionally clipped."""
+
+    normal: tuple[float, Annotated[float, Field(ge=0)]]
+    clip: tuple[float, float] | None = None
+
+
+class Choice(_Model):
+    """``{choice = [v1, v2, ...]}``: one of the values, equally likely."""
+
+    choice: list[Union[int, float, str]] = Field(min_length=1)
+
+
+Distribution = Union[Uniform, Normal, Choice]
+
+
+def draw(value: Any, rng: np.random.Generator) -> Any:
+    """One value of a parameter: a constant is returned as is, a distribution is sampled."""
+    if isinstance(value, Uniform):
+        return float(rng.uniform(*value.uniform))
+    if isinstance(value, Normal):
+        x = float(rng.normal(*value.normal))
+        return float(np.clip(x, *value.clip)) if value.clip else x
+    if isinstance(value, Choice):
+        item = value.choice[int(rng.integers(len(value.choice)))]
+        return item
+    return value
+
+
+def _support(value: Any) -> list[float] | None:
+    """The values a parameter can take at its extremes (None: unbounded)."""
+    if isinstance(value, Uniform):
+        return list(value.uniform)
+    if isinstance(value, Normal):
+        return list(value.clip) if value.clip else None
+    if isinstance(value, Choice):
+        return [v for v in value.choice if isinstance(v, (int, float))]
+    return [value]
+
+
+def _ranged(lo: float | None, hi: float | None):
+    def check(value: Any) -> Any:
+        support = _support(value)
+        allowed = f"[{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+        if support is None:
+            if lo is not None or hi is not None:
+                raise ValueError(f"a normal distribution can leave the allowed range {allowed}; "
+                                 "add clip = [low, high] inside it")
+            return value
+        for v in support:
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                raise ValueError(f"value {v} is outside the allowed range {allowed}")
+        return value
+    return AfterValidator(check)
+
+
+def P(lo: float | None = None, hi: float | None = None):
+    """A number parameter (constant or distribution) whose values must lie in [lo, hi]."""
+    return Annotated[Union[float, Distribution], _ranged(lo, hi)]
+
+
+RGB = tuple[P(0, 1), P(0, 1), P(0, 1)]
+Vec3 = tuple[P(), P(), P()]
+
+
+# -- sections -------------------------------------------------------------------------------------
+
+class RenderConfig(_Model):
+    """How the passes are rendered."""
+
+    spp: int = Field(32, ge=1, le=65536, description="samples per pixel of image.png's pass")
+    diffuse_spp: int | None = Field(None, ge=1, description="spp of diffuse.png (default: spp); "
+                                    "rendered with the same sampler seed as the image")
+    max_depth: int = Field(4, ge=2, le=64, description="path length (path tracer)")
+    highlight_threshold: float = Field(0.2, gt=0, lt=1, description="specular share of the "
+                                       "linear luminance above which highlight.png is 255")
+    highlight_min_luminance: float = Field(0.02, ge=0, description="pixels darker than this "
+                                           "fraction of the tooth's 95th-percentile diffuse "
+                                           "luminance are never highlights")
+    scale: float = Field(1.0, gt=0, le=1, description="image size factor (tests): width, height, "
+                         "fx, fy, cx, cy scaled")
+
+
+class CameraConfig(_Model):
+    """The OV9734 endoscope and its views (seed paper, Table 1 and "Generalization validation")."""
+
+    view: Union[Literal[1, 2], Choice] = 1
+    cone_deg: P(0, 90) = 0.0
+    roll_deg: P(0, 90) = 0.0
+    distance_jitter: P(0, 0.99) = 0.0
+
+    @field_validator("view")
+    @classmethod
+    def _views(cls, v: Any) -> Any:
+        if isinstance(v, Choice) and any(x not in (1, 2) for x in v.choice):
+            raise ValueError(f"view choices {v.choice} must each be 1 or 2 (the paper's views)")
+        return v
+
+
+class ToothConfig(_Model):
+    """The target tooth: from a teeth source, or one mesh file (tooth local frame, mm)."""
+
+    fdi: Union[int, Choice] = 26
+    source: str | None = Field("procedural", description="'procedural', 'ssm:PATH' or 'ios:PATH'")
+    mesh: Path | None = Field(None, description="a mesh file instead of a source")
+    resolution_mm: float = Field(0.08, ge=0.02, le=0.5, description="procedural marching-cubes step")
+    material: str = "enamel"
+
+    @field_validator("fdi")
+    @classmethod
+    def _fdi(cls, v: Any) -> Any:
+        for x in (v.choice if isinstance(v, Choice) else [v]):
+            try:
+                validate_fdi(x)
+            except InputError as error:
+                raise ValueError(str(error)) from None
+        return v
+
+    @field_validator("mesh")
+    @classmethod
+    def _mesh_exists(cls, v: Path | None) -> Path | None:
+        if v is not None and not v.is_file():
+            raise ValueError(f"mesh file {str(v)!r} does not exist; give a path to a PLY/STL/OBJ "
+                             "(relative paths are relative to the scene file)")
+        return v
+
+
+class NeighboursConfig(_Model):
+    """The mesial and distal neighbours (`synth.fdi.neighbours`)."""
+
+    enabled: bool = True
+    kind: Literal["procedural", "jaw"] = Field("procedural", description="'procedural': sampled "
+                                               "and placed; 'jaw': the jaw scan's own")
+    gap_mm: P(0, 2) = 0.1
+    occlusal_offset_mm: P(-3, 3) = 0.0
+    buccal_offset_mm: P(-3, 3) = 0.0
+    resolution_mm: float = Field(0.15, ge=0.02, le=0.5, description="procedural marching-cubes "
+                                 "step of the neighbours (coarser than the target: cheaper)")
+    material: str = "enamel"
+
+
+class GingivaConfig(_Model):
+    """The gingiva: a procedural scalloped ridge below the cervical lines, or the jaw scan's own."""
+
+    enabled: bool = True
+    kind: Literal["procedural", "jaw"] = "procedural"
+    cover_mm: P(-2, 4) = 0.8
+    papilla_mm: P(0, 5) = 1.5
+    width_mm: P(4, 30) = 12.0
+    drop_per_mm2: P(0, 2) = 0.08
+    bumps_mm: P(0, 1) = 0.15
+    grid_mm: float = Field(0.2, ge=0.05, le=1.0)
+    material: str = "gingiva"
+
+
+class LightConfig(_Model):
+    """The endoscope LED (in the camera frame, pointing along the optical axis) and weak ambient."""
+
+    kind: Literal["spot", "area"] = "spot"
+    offset_mm: Vec3 = (3.0, 0.0, 0.0)
+    intensity: P(0) = 1000.0
+    cutoff_deg: P(1, 89) = 60.0
+    beam_width_deg: P(1, 89) = 40.0
+    radius_mm: P(0.01, 5) = 0.5
+    ambient: P(0) = 0.01
+
+
+class WetEnamel(_Model):
+    """Enamel tone over dentin tone, under a saliva film (the `fast` layered surface model)."""
+
+    type: Literal["wet_enamel"]
+    enamel_color: RGB = (0.86, 0.82, 0.72)
+    dentin_color: RGB = (0.78, 0.66, 0.48)
+    dentin_show: P(0, 1) = 0.35
+    enamel_ior: P(1, 3) = 1.63
+    enamel_roughness: P(0, 1) = 0.35
+    saliva_ior: P(1, 2) = 1.333
+    saliva_coverage: P(0, 1) = 0.8
+    saliva_roughness: P(0.001, 0.1) = 0.01
+    fissure_stain: P(0, 1) = 0.0
+    fissure_color: RGB = (0.45, 0.32, 0.18)
+    fissure_width: P(0.01, 2) = 0.25
+    scattering_per_mm: P(0) = 6.6
+    anisotropy: P(-1, 1) = 0.68
+
+
+class Gingiva(_Model):
+    """Pink gingiva: a rough dielectric-like coat over a pink diffuse tone."""
+
+    type: Literal["gingiva"]
+    color: RGB = (0.72, 0.36, 0.36)
+    roughness: P(0, 1) = 0.45
+    ior: P(1, 3) = 1.4
+    saliva_coverage: P(0, 1) = 0.6
+    saliva_ior: P(1, 2) = 1.333
+    saliva_roughness: P(0.001, 0.1) = 0.02
+
+
+Material = Annotated[Union[WetEnamel, Gingiva], Field(discriminator="type")]
+
+
+class SensorConfig(_Model):
+    """The sensor model of `synth.sensor` (applied to image.png; exposure also to diffuse.png)."""
+
+    exposure_target: P(0.01, 1) = 0.6
+    exposure_ev: P(-10, 10) = 0.0
+    vignetting: P(0, 2) = 1.0
+    full_well_e: P(10) = 8000.0
+    read_noise_e: P(0) = 4.0
+    jpeg_quality: int = Field(0, ge=0, le=100, description="0: no JPEG round trip")
+
+
+class SceneConfig(_Model):
+    """A whole scene file."""
+
+    name: str = "scene"
+    seed: int = Field(0, ge=0)
+    preset: Literal["fast"] = Field("fast", description="'fast': layered surface model, no "
+                                    "volumetric transport ('sss' is not implemented yet)")
+    render: RenderConfig = RenderConfig()
+    camera: CameraConfig = CameraConfig()
+    tooth: ToothConfig = ToothConfig()
+    neighbours: NeighboursConfig = NeighboursConfig()
+    gingiva: GingivaConfig = GingivaConfig()
+    light: LightConfig = LightConfig()
+    materials: dict[str, Material] = Field(default_factory=lambda: {
+        "enamel": WetEnamel(type="wet_enamel"), "gingiva": Gingiva(type="gingiva")})
+    sensor: SensorConfig = SensorConfig()
+
+    @model_validator(mode="after")
+    def _materials_exist(self) -> SceneConfig:
+        for where, name in (("tooth.material", self.tooth.material),
+                            ("neighbours.material", self.neighbours.material),
+                            ("gingiva.material", self.gingiva.material)):
+            if name not in self.materials:
+                raise ValueError(f"{where}: unknown material {name!r}; defined materials: "
+                                 f"{sorted(self.materials)} (add a [materials.{name}] table)")
+        if self.tooth.mesh is None and not self.tooth.source:
+            raise ValueError("tooth: give a teeth 'source' or a 'mesh' file")
+        kinds = {"tooth.material": WetEnamel, "gingiva.material": Gingiva}
+        for where, cls in kinds.items():
+            name = self.tooth.material if where.startswith("tooth") else self.gingiva.material
+            if not isinstance(self.materials[name], cls):
+                expected = "wet_enamel" if cls is WetEnamel else "gingiva"
+                raise ValueError(f"{where}: material {name!r} has type "
+                                 f"{self.materials[name].type!r}, expected {expected!r}")
+        return self
+
+    def camera_model(self, T_cam_world: np.ndarray) -> Camera:
+        """The OV9734 at pose `T_cam_world`, scaled by `render.scale`."""
+        s = self.render.scale
+        K = OV9734_K.copy()
+        K[:2] *= s
+        # pixel centres at integers: a pixel of the scaled image covers 1/s original pixels
+        K[0, 2] = (OV9734_K[0, 2] + 0.5) * s - 0.5
+        K[1, 2] = (OV9734_K[1, 2] + 0.5) * s - 0.5
+        w, h = (round(v * s) for v in OV9734_SIZE)
+        return Camera(w, h, K, OV9734_DIST.copy(), np.asarray(T_cam_world, float))
+
+
+# -- loading --------------------------------------------------------------------------------------
+
+def builtin_scenes() -> list[str]:
+    """Names of the scenes shipped in scenes/ (SCENE may be one of them)."""
+    return sorted(p.stem for p in SCENES_DIR.glob("*.toml"))
+
+
+def _field_names(model: type[BaseModel], loc: tuple) -> list[str] | None:
+    """Allowed keys of the table at `loc` (for 'unknown key' errors)."""
+    current: Any = model
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        if isinstance(current, type) and issubclass(current, BaseModel):
+            info = current.model_fields.get(part)
+            if info is None:
+                return None
+            annotation = info.annotation
+        else:
+            return None
+        candidates = [annotation, *getattr(annotation, "__args__", ())]
+        current = next((c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)),
+                       None)
+        if current is None and part == "materials":
+            return None
+    return sorted(current.model_fields) if isinstance(current, type) else None
+
+
+def _format_errors(error: ValidationError, source: str) -> str:
+    lines = []
+    for item in error.errors():
+        loc = tuple(p for p in item["loc"] if not (isinstance(p, str) and p in (
+            "float", "int", "str", "Uniform", "Normal", "Choice", "function-after[check(), "
+            "union[float,Uniform,Normal,Choice]]")))
+        path = ".".join(str(p) for p in loc) or "(top level)"
+        if item["type"] == "extra_forbidden":
+            allowed = _field_names(SceneConfig, loc[:-1])
+            hint = f"; allowed keys: {', '.join(allowed)}" if allowed else ""
+            lines.append(f"{path}: unknown key {loc[-1]!r}{hint}")
+            continue
+        msg = item["msg"].removeprefix("Value error, ")
+        lines.append(f"{path}: {msg} (got {item.get('input')!r})")
+    unique = list(dict.fromkeys(lines))
+    return f"{source}: " + "; ".join(unique[:6]) + (f"; and {len(unique) - 6} more" if len(unique) > 6 else "")
+
+
+def _absolutise(data: dict, base: Path) -> dict:
+    tooth = data.get("tooth")
+    if isinstance(tooth, dict):
+        tooth = dict(tooth)
+        if isinstance(tooth.get("mesh"), str) and not Path(tooth["mesh"]).is_absolute():
+            tooth["mesh"] = str((base / tooth["mesh"]).resolve())
+        src = tooth.get("source")
+        if isinstance(src, str) and ":" in src:
+            kind, _, rest = src.partition(":")
+            if rest and not Path(rest).expanduser().is_absolute():
+                tooth["source"] = f"{kind}:{(base / rest).resolve()}"
+        data = {**data, "tooth": tooth}
+    return data
+
+
+def scene_from_dict(data: dict, *, source: str = "scene", base: Path | None = None) -> SceneConfig:
+    """Validate a scene given as a dict (a parsed TOML file).
+
+    Raises
+    ------
+    InputError
+        Naming each bad field path, its value and what is allowed.
+    """
+    if base is not None:
+        data = _absolutise(data, base)
+    try:
+        return SceneConfig.model_validate(data)
+    except ValidationError as error:
+        raise InputError(_format_errors(error, source)) from None
+
+
+def load_scene(scene: str | Path) -> SceneConfig:
+    """Read a scene: a TOML file, or the name of a built-in scene (`builtin_scenes`).
+
+    Raises
+    ------
+    InputError
+        If the file does not exist, is not TOML, or fails validation.
+    """
+    path = Path(scene)
+    if not path.is_file():
+        builtin = SCENES_DIR / f"{scene}.toml"
+        if builtin.is_file() and "/" not in str(scene):
+            path = builtin
+        else:
+            raise InputError(f"scene {str(scene)!r} is neither a file nor a built-in scene; "
+                             f"built-in scenes: {', '.join(builtin_scenes())}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"{path} is not valid TOML: {error}") from None
+    return scene_from_dict(data, source=str(path), base=path.parent)
+
+
+# -- sampling -------------------------------------------------------------------------------------
+
+def _resolve(value: Any, rng: np.random.Generator) -> Any:
+    if isinstance(value, (Uniform, Normal, Choice)):
+        return draw(value, rng)
+    if isinstance(value, BaseModel):
+        return {name: _resolve(getattr(value, name), rng) for name in type(value).model_fields}
+    if isinstance(value, dict):
+        return {k: _resolve(v, rng) for k, v in value.items()}
+    if isinstance(value, (tuple, list)):
+        return [_resolve(v, rng) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+@dataclass
+class SampledScene:
+    """One resolved sample of a scene: every drawn parameter and the geometry they make.
+
+    Attributes
+    ----------
+    index : int
+        Sample index within the dataset.
+    seed : list[int]
+        The entropy ``[scene seed, index]`` of the sample's generator.
+    params : dict
+        Every parameter of the scene with distributions replaced by their draws (scene.json).
+    camera : Camera
+        The camera of this sample (scaled by render.scale).
+    tooth : trimesh.Trimesh
+        The target tooth, world frame (its local frame), mm.
+    fdi : int
+    tooth_colors : (n, 3) float32
+        Linear vertex albedo of the tooth (enamel over dentin, fissure staining).
+    neighbours : dict[int, trimesh.Trimesh]
+    neighbour_colors : dict[int, (m, 3) float32]
+    gingiva : trimesh.Trimesh or None
+    """
+
+    index: int
+    seed: list[int]
+    params: dict[str, Any]
+    camera: Camera
+    tooth: trimesh.Trimesh
+    fdi: int
+    tooth_colors: np.ndarray
+    neighbours: dict[int, trimesh.Trimesh] = field(default_factory=dict)
+    neighbour_colors: dict[int, np.ndarray] = field(default_factory=dict)
+    gingiva: trimesh.Trimesh | None = None
+
+
+def _vertex_concavity(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Per-vertex concavity, mm: the umbrella Laplacian along the vertex normal (> 0 in valleys)."""
+    import scipy.sparse as sp
+
+    edges = mesh.edges_unique
+    n = len(mesh.vertices)
+    A = sp.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]],
+                                                  np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)).tocsr()
+    degree = np.asarray(A.sum(axis=1)).ravel()
+    V = np.asarray(mesh.vertices)
+    lap = (A @ V) / np.maximum(degree, 1)[:, None] - V
+    # two smoothing rounds: the marching-cubes facets otherwise speckle the stain
+    value = np.einsum("ij,ij->i", lap, mesh.vertex_normals)
+    for _ in range(2):
+        value = (A @ value + value) / (degree + 1)
+    return value
+
+
+def shade_tooth(mesh: trimesh.Trimesh, material: dict[str, Any]) -> np.ndarray:
+    """Linear vertex albedo of a tooth: enamel tone over dentin tone, plus fissure staining.
+
+    The dentin tone shows where enamel is thin, towards the cervical line: weight
+    ``dentin_show * (1 - h)^2`` with h the vertex height from the crown's lowest to highest point.
+    Fissure staining darkens concave vertices (umbrella-Laplacian concavity c, mm) with weight
+    ``fissure_stain * smoothstep(0, fissure_width * 0.05, c)`` in the upper half of the crown.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    material : dict
+        Resolved `WetEnamel` parameters.
+
+    Returns
+    -------
+    (n, 3) float32 in [0, 1]
+    """
+    z = np.asarray(mesh.vertices)[:, 2]
+    h = (z - z.min()) / max(np.ptp(z), 1e-9)
+    enamel, dentin = np.asarray(material["enamel_color"]), np.asarray(material["dentin_color"])
+    w = material["dentin_show"] * (1 - h) ** 2
+    color = enamel * (1 - w[:, None]) + dentin * w[:, None]
+    if material["fissure_stain"] > 0:
+        c = _vertex_concavity(mesh)
+        edge = max(material["fissure_width"] * 0.05, 1e-6)
+        t = np.clip(c / edge, 0, 1)
+        s = material["fissure_stain"] * t * t * (3 - 2 * t) * (h > 0.5)
+        color = color * (1 - s[:, None]) + np.asarray(material["fissure_color"]) * s[:, None]
+    return np.clip(color, 0, 1).astype(np.float32)
+
+
+def procedural_gingiva(teeth: list[trimesh.Trimesh], *, cover_mm: float, papilla_mm: float,
+                       width_mm: float, drop_per_mm2: float, bumps_mm: float, grid_mm: float,
+                       rng: np.random.Generator) -> trimesh.Trimesh:
+    """A smooth gingival ridge (height field) around the cervical region of a row of teeth along Y.
+
+    Its surface lies `cover_mm` above the lowest cervical point of the teeth at each tooth's middle
+    and rises by `papilla_mm` between neighbouring teeth (the scalloped margin: interdental papillae),
+    falls off buccally and lingually beyond `width_mm`/2 from the arch line as ``drop * d^2``, and
+    carries a few random low-frequency bumps of amplitude `bumps_mm`.
+
+    Parameters
+    ----------
+    teeth : list of trimesh.Trimesh
+        The crowns in the world frame, ordered along Y.
+
+    Returns
+    -------
+    trimesh.Trimesh
+        Open height-field surface, normals up (+Z), mm.
+    """
+    bounds = np.array([t.bounds for t in teeth])
+    y0, y1 = bounds[:, 0, 1].min() - 3.0, bounds[:, 1, 1].max() + 3.0
+    x0, x1 = bounds[:, 0, 0].min() - 6.0, bounds[:, 1, 0].max() + 6.0
+    z_cerv = bounds[:, 0, 2].min()
+    nx, ny = int(math.ceil((x1 - x0) / grid_mm)) + 1, int(math.ceil((y1 - y0) / grid_mm)) + 1
+    X, Y = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, ny), indexing="xy")
+    centres_y = np.sort((bounds[:, 0, 1] + bounds[:, 1, 1]) / 2)
+    half = (bounds[:, 1, 1] - bounds[:, 0, 1]) / 2
+    order = np.argsort((bounds[:, 0, 1] + bounds[:, 1, 1]) / 2)
+    # interdental points: the contacts between consecutive teeth, plus the row's two ends
+    contacts = [centres_y[0] - half[order[0]]] + [
+        (bounds[order[i], 1, 1] + bounds[order[i + 1], 0, 1]) / 2 for i in range(len(teeth) - 1)
+    ] + [centres_y[-1] + half[order[-1]]]
+    Z = np.full_like(X, z_cerv + cover_mm)
+    sigma = 1.2
+    for c in contacts:
+        Z += papilla_mm * np.exp(-((Y - c) ** 2) / (2 * sigma ** 2))
+    x_mid = (bounds[:, 0, 0].min() + bounds[:, 1, 0].max()) / 2
+    d = np.maximum(np.abs(X - x_mid) - width_mm / 2, 0)
+    Z -= drop_per_mm2 * d ** 2
+    for _ in range(4):
+        kx, ky = rng.uniform(0.1, 0.5, size=2)
+        phase = rng.uniform(0, 2 * math.pi)
+        Z += bumps_mm / 2 * np.sin(kx * X + ky * Y + phase)
+    vertices = np.c_[X.ravel(), Y.ravel(), Z.ravel()]
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    a, b, c_, d_ = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.r_[np.c_[a, b, d_], np.c_[a, d_, c_]]
+    return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def _load_mesh(path: Path) -> trimesh.Trimesh:
+    mesh = trimesh.load(path, force="mesh", process=False)
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(f"tooth.mesh {str(path)!r} holds no triangles; give a triangle mesh")
+    return mesh
+
+
+_SOURCES: dict[tuple[str, float], Any] = {}
+
+
+def _source(spec: str, resolution_mm: float):
+    from synth.teeth.sources import source_from_spec
+
+    key = (spec, resolution_mm)
+    if key not in _SOURCES:
+        source = source_from_spec(spec)
+        if hasattr(source, "resolution_mm"):
+            source.resolution_mm = resolution_mm
+        _SOURCES[key] = source
+    return _SOURCES[key]
+
+
+def sample_scene(config: SceneConfig, index: int, *, with_geometry: bool = True) -> SampledScene:
+    """Draw sample `index` of a scene: parameters from ``default_rng([config.seed, index])``, then
+    the tooth, its neighbours, the gingiva and the camera pose.
+
+    Raises
+    ------
+    InputError
+        If the teeth source cannot make the tooth, or a 'jaw' neighbour/gingiva is asked of a source
+        that has none.
+    """
+    if index < 0:
+        raise InputError(f"sample index {index} should be 0 or more")
+    rng = np.random.default_rng([config.seed, index])
+    params = _resolve(config, rng)
+    # integer seeds of the stochastic builders, drawn after the parameters (fixed order)
+    seeds = {"tooth": int(rng.integers(2 ** 31)), "neighbours": int(rng.integers(2 ** 31)),
+             "gingiva": int(rng.integers(2 ** 31)), "view": int(rng.integers(2 ** 31)),
+             "sensor": int(rng.integers(2 ** 31)), "render": int(rng.integers(2 ** 31))}
+    params["seeds"] = seeds
+    fdi = validate_fdi(params["tooth"]["fdi"], what="tooth.fdi")
+    params["tooth"]["fdi"] = fdi
+
+    cam = params["camera"]
+    nominal = paper_view(int(cam["view"]))
+    if cam["cone_deg"] > 0 or cam["roll_deg"] > 0 or cam["distance_jitter"] > 0:
+        T = random_view(nominal, rng=np.random.default_rng(seeds["view"]), cone_deg=cam["cone_deg"],
+                        roll_deg=cam["roll_deg"], distance_jitter=cam["distance_jitter"])
+    else:
+        T = nominal
+    camera = config.camera_model(T)
+    params["camera"]["T_cam_world"] = T.tolist()
+
+    materials = params["materials"]
+    if not with_geometry:
+        empty = trimesh.Trimesh()
+        return SampledScene(index, [config.seed, index], params, camera, empty, fdi,
+                            np.zeros((0, 3), np.float32))
+
+    tooth_cfg = params["tooth"]
+    jaw_tooth = None
+    if tooth_cfg["mesh"]:
+        mesh = _load_mesh(Path(tooth_cfg["mesh"]))
+        tooth_record: dict[str, Any] = {"mesh": tooth_cfg["mesh"]}
+    else:
+        source = _source(tooth_cfg["source"], tooth_cfg["resolution_mm"])
+        jaw_tooth = source.sample(fdi, seeds["tooth"])
+        mesh = jaw_tooth.mesh
+        tooth_record = {"source": tooth_cfg["source"], "seed": seeds["tooth"],
+                        "params": jaw_tooth.params}
+    params["tooth"]["generated"] = tooth_record
+    tooth_colors = shade_tooth(mesh, materials[tooth_cfg["material"]])
+
+    out = SampledScene(index, [config.seed, index], params, camera, mesh, fdi, tooth_colors)
+    nb = params["neighbours"]
+    if nb["enabled"]:
+        if nb["kind"] == "jaw":
+            if jaw_tooth is None or not jaw_tooth.neighbours:
+                raise InputError("neighbours.kind = 'jaw' needs a tooth from a jaw scan "
+                                 "(tooth.source = 'ios:SCAN'); this tooth has no neighbours. Use "
+                                 "kind = 'procedural'")
+            out.neighbours = dict(jaw_tooth.neighbours)
+        else:
+            out.neighbours = _procedural_neighbours(mesh, fdi, nb, tooth_cfg, seeds["neighbours"])
+        nb_material = materials[nb["material"]]
+        if isinstance(config.materials[nb["material"]], WetEnamel):
+            out.neighbour_colors = {k: shade_tooth(m, nb_material) for k, m in out.neighbours.items()}
+        else:
+            out.neighbour_colors = {k: np.tile(np.float32(nb_material["color"]), (len(m.vertices), 1))
+                                    for k, m in out.neighbours.items()}
+        params["neighbours"]["placed"] = {str(k): np.round(m.bounds, 4).tolist()
+                                          for k, m in out.neighbours.items()}
+    g = params["gingiva"]
+    if g["enabled"]:
+        if g["kind"] == "jaw":
+            if jaw_tooth is None or jaw_tooth.gingiva is None:
+                raise InputError("gingiva.kind = 'jaw' needs a tooth from a jaw scan with gingiva "
+                                 "(tooth.source = 'ios:SCAN'); use kind = 'procedural'")
+            out.gingiva = jaw_tooth.gingiva
+        else:
+            out.gingiva = procedural_gingiva(
+                [mesh, *out.neighbours.values()], cover_mm=g["cover_mm"], papilla_mm=g["papilla_mm"],
+                width_mm=g["width_mm"], drop_per_mm2=g["drop_per_mm2"], bumps_mm=g["bumps_mm"],
+                grid_mm=g["grid_mm"], rng=np.random.default_rng(seeds["gingiva"]))
+    return out
+
+
+def _procedural_neighbours(target: trimesh.Trimesh, fdi: int, nb: dict, tooth_cfg: dict,
+                           seed: int) -> dict[int, trimesh.Trimesh]:
+    """The `neighbours(fdi)` teeth, mesial at +Y and distal at -Y, `gap_mm` from the target, their
+    highest point `occlusal_offset_mm` from the target's and centred buccolingually (+ offset)."""
+    spec = tooth_cfg["source"] if tooth_cfg["source"] and not tooth_cfg["source"].startswith("ios:") \
+        else "procedural"
+    source = _source(spec, nb["resolution_mm"])
+    available = set(source.available())
+    placed = {}
+    lo, hi = target.bounds
+    for k, other in enumerate(fdi_neighbours(fdi)):
+        if other not in available:
+            continue
+        m = source.sample(other, seed + k).mesh.copy()
+        mlo, mhi = m.bounds
+        mesial = k == 0
+        dy = (hi[1] + nb["gap_mm"] - mlo[1]) if mesial else (lo[1] - nb["gap_mm"] - mhi[1])
+        dz = hi[2] + nb["occlusal_offset_mm"] - mhi[2]
+        dx = (lo[0] + hi[0]) / 2 - (mlo[0] + mhi[0]) / 2 + nb["buccal_offset_mm"]
+        m.apply_translation([dx, dy, dz])
+        placed[other] = m
+    return placed

@@ -1,0 +1,77 @@
+"""The generation job and its CLI on the test_small scene (320x180, 8 spp)."""
+
+import json
+import shutil
+
+import pytest
+
+from synth.cli import main
+from synth.dataset import SAMPLE_FILES, read_manifest
+from synth.scene import load_scene
+
+
+def _hashes(root):
+    return {r["id"]: r["files"] for r in read_manifest(root)}
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds") / "full"
+    assert main(["generate", "test_small", "--out", str(root), "--n", "2", "--seed", "5"]) == 0
+    return root
+
+
+def test_generate_writes_the_dataset_layout(full_run):
+    info = json.loads((full_run / "dataset.json").read_text())
+    assert info["seed"] == 5 and info["variant"] and info["versions"]["mitsuba"]
+    assert info["scene"]["name"] == "test_small"
+    records = read_manifest(full_run)
+    assert [r["id"] for r in records] == ["000000", "000001"]
+    for r in records:
+        assert set(r["files"]) == set(SAMPLE_FILES) and r["tooth"] == 26
+    scene = json.loads((full_run / "samples" / "000001" / "scene.json").read_text())
+    assert scene["seeds"]["render"] > 0 and "T_cam_world" in scene["camera"]
+
+
+def test_a_killed_run_resumed_equals_an_uninterrupted_one_byte_for_byte(full_run, tmp_path):
+    from synth.generate import generate
+
+    config = load_scene("test_small")
+    root = tmp_path / "resumed"
+    generate(config, root, n=2, seed=5, stop_after=1, scene_file="test_small")
+    # what a kill mid-sample leaves: a partial folder and a torn manifest line
+    (root / "samples" / ".000001.partial").mkdir()
+    (root / "samples" / ".000001.partial" / "image.png").write_bytes(b"half")
+    with open(root / "manifest.jsonl", "a") as f:
+        f.write('{"id": "000001", "fil')
+    result = generate(config, root, n=2, seed=5, resume=True, scene_file="test_small")
+    assert (result.written, result.skipped) == (1, 1)
+    # same scene and seed -> identical files (image.png included) on this machine and variant
+    assert _hashes(root) == _hashes(full_run)
+    assert main(["verify", str(root)]) == 0
+
+
+def test_verify_names_the_sample_with_a_changed_byte(full_run, tmp_path, capsys):
+    root = tmp_path / "copy"
+    shutil.copytree(full_run, root)
+    image = root / "samples" / "000001" / "depth.exr"
+    data = bytearray(image.read_bytes())
+    data[len(data) // 2] ^= 1
+    image.write_bytes(bytes(data))
+    assert main(["verify", str(root)]) == 1
+    out = capsys.readouterr().out
+    assert "000001: depth.exr changed" in out and "000000" not in out
+
+
+def test_generate_refuses_bad_input_with_status_2(tmp_path, capsys):
+    assert main(["generate", "nonesuch", "--out", str(tmp_path / "x"), "--n", "1"]) == 2
+    assert "built-in scenes" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[tooth]\nmaterial = "chalk"\n')
+    assert main(["generate", str(bad), "--out", str(tmp_path / "y"), "--n", "1"]) == 2
+    assert "unknown material 'chalk'" in capsys.readouterr().err
+
+
+def test_scenes_lists_the_builtin_scenes(capsys):
+    assert main(["scenes"]) == 0
+    assert "default" in capsys.readouterr().out

@@ -1,0 +1,146 @@
+"""Render tests at 320x180 / 640x360 on the test_small scene (one render per fixture)."""
+
+import tomllib
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from synth.scene import SCENES_DIR, sample_scene, scene_from_dict
+
+
+def _config(**changes):
+    data = tomllib.loads((SCENES_DIR / "test_small.toml").read_text())
+    for section, values in changes.items():
+        data[section].update(values)
+    return scene_from_dict(data)
+
+
+@pytest.fixture(scope="module")
+def lone_tooth():
+    """The target tooth alone (no occluders), 640x360: geometry checks."""
+    from synth.render import RenderWorker
+
+    config = _config(neighbours={"enabled": False}, gingiva={"enabled": False},
+                     render={"scale": 0.5, "spp": 2, "diffuse_spp": 2})
+    sample = sample_scene(config, 0)
+    return sample, RenderWorker(config).render(sample)
+
+
+@pytest.fixture(scope="module")
+def full_scene():
+    from synth.render import RenderWorker
+
+    config = _config()
+    sample = sample_scene(config, 1)
+    return sample, RenderWorker(config).render(sample)
+
+
+def test_every_mask_pixel_back_projects_onto_the_tooth_mesh(lone_tooth, tmp_path):
+    sample, passes = lone_tooth
+    cam = sample.camera
+    v, u = np.nonzero(passes.mask)
+    assert len(u) > 1000
+    xy = cv2.undistortPointsIter(np.c_[u, v].astype(np.float64).reshape(-1, 1, 2), cam.K, cam.dist,
+                                 None, None, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12))
+    z = passes.depth[v, u].astype(np.float64)
+    p_cam = np.c_[xy.reshape(-1, 2) * z[:, None], z]
+    T_world_cam = np.linalg.inv(cam.T_cam_world)
+    p_world = p_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    _, distance, _ = trimesh.proximity.closest_point(sample.tooth, p_world)
+    assert distance.max() < 0.05, f"max {distance.max():.4f} mm"
+    assert (passes.depth[passes.mask == 0] == 0).all()
+
+
+def test_projected_tooth_silhouette_matches_the_mask(lone_tooth, tmp_path):
+    sample, passes = lone_tooth
+    cam = sample.camera
+    pts = cam.project(sample.tooth.vertices)
+    raster = np.zeros((cam.height, cam.width), np.uint8)
+    # sub-pixel rasterisation of every projected triangle (pixel centres at integers)
+    shift = 4
+    tris = np.round(pts[sample.tooth.faces] * (1 << shift)).astype(np.int32)
+    cv2.fillPoly(raster, list(tris), 255, lineType=cv2.LINE_8, shift=shift)
+    a, b = raster > 0, passes.mask > 0
+    iou = (a & b).sum() / (a | b).sum()
+    band = cv2.dilate(raster, np.ones((3, 3), np.uint8)) != cv2.erode(raster, np.ones((3, 3), np.uint8))
+    outside = (a ^ b) & ~band
+    if iou < 0.97 or outside.any():
+        cv2.imwrite(str(tmp_path / "silhouette.png"), np.dstack([raster, passes.mask, 0 * raster]))
+    assert iou > 0.97, f"IoU {iou:.4f}, see {tmp_path}"
+    assert not outside.any(), f"{outside.sum()} pixels differ by more than 1 px, see {tmp_path}"
+
+
+def test_depth_is_camera_z_and_normals_are_unit_and_face_the_camera(lone_tooth):
+    sample, passes = lone_tooth
+    m = passes.mask > 0
+    n = passes.normals[m]
+    assert np.allclose(np.linalg.norm(n, axis=1), 1, atol=1e-4)
+    assert (n[:, 2] < 0.2).mean() > 0.95  # camera looks along +z: visible surfaces face -z
+    z_cam = sample.camera.world_to_camera(sample.tooth.vertices)[:, 2]
+    assert z_cam.min() - 0.1 < passes.depth[m].min() and passes.depth[m].max() < z_cam.max() + 0.1
+
+
+def test_labels_hold_background_gingiva_and_each_tooth(full_scene):
+    sample, passes = full_scene
+    assert passes.labels.dtype == np.uint16
+    assert set(np.unique(passes.labels)) == {0, 1, 25, 26, 27}
+    assert np.array_equal(passes.mask > 0, passes.labels == 26)
+
+
+def test_diffuse_is_not_brighter_than_the_image_inside_the_tooth(full_scene, tmp_path):
+    sample, passes = full_scene
+    m = passes.mask > 0
+    img, dif = passes.image_linear[m], passes.diffuse_linear[m]
+    # In expectation diffuse <= image path by path; the two passes share the sampler seed, but the
+    # lobe choices differ, so per pixel they differ by Monte Carlo noise. Compare 5x5 box means
+    # (25x the samples) with a 10 % noise allowance, and the tooth's mean exactly.
+    assert dif.mean() < img.mean()
+    k = np.ones((5, 5), np.float32) / 25
+    blur = lambda x: cv2.filter2D(x, -1, k)
+    inner = cv2.erode(passes.mask, np.ones((5, 5), np.uint8)) > 0
+    bi, bd = blur(passes.image_linear)[inner], blur(passes.diffuse_linear)[inner]
+    assert (bd <= bi * 1.10 + 1e-4).mean() > 0.995, (bd > bi * 1.10 + 1e-4).mean()
+    # and after the sensor (noise on the image only): no brighter on average, few pixels beyond 3 sigma
+    d8, i8 = passes.diffuse[m].astype(float), passes.image[m].astype(float)
+    assert d8.mean() <= i8.mean() + 0.5
+    if not (d8 - i8 > 12).mean() < 0.01:
+        cv2.imwrite(str(tmp_path / "image_diffuse.png"), np.concatenate([passes.image, passes.diffuse], 1))
+        pytest.fail(f"diffuse.png brighter than image.png by > 12 levels on {(d8 - i8 > 12).mean():.3f}")
+
+
+def test_highlights_are_where_the_specular_share_is_large(full_scene):
+    sample, passes = full_scene
+    from synth.sensor import luminance
+
+    h = passes.highlight > 0
+    assert 0 < h.mean() < 0.2
+    Yi, Yd = luminance(passes.image_linear), luminance(passes.diffuse_linear)
+    share = (Yi - Yd) / np.maximum(Yi, 1e-12)
+    assert (share[h] > sample.params["render"]["highlight_threshold"]).all()
+
+
+def test_principled_diffuse_lobe_does_not_depend_on_the_specular_weights():
+    from synth.mitsuba_env import choose_variant
+
+    choose_variant()
+    import drjit as dr
+    import mitsuba as mi
+
+    si = dr.zeros(mi.SurfaceInteraction3f)
+    si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
+    si.wi = dr.normalize(mi.Vector3f(0.3, 0, 1))
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(3, 64))
+    w[2] = np.abs(w[2])
+    wo = dr.normalize(mi.Vector3f(*w))
+
+    def f(spec, cc):
+        bsdf = mi.load_dict({"type": "principled", "base_color": {"type": "rgb", "value": [0.8, 0.7, 0.6]},
+                             "roughness": 0.35, "specular": spec, "clearcoat": cc, "clearcoat_gloss": 0.9})
+        return np.array(bsdf.eval(mi.BSDFContext(), si, wo))
+
+    diffuse = f(0.0, 0.0)
+    for spec, cc in ((0.717, 0.0), (0.0, 0.51), (0.717, 0.51)):
+        assert (f(spec, cc) >= diffuse - 1e-7).all()

@@ -1,0 +1,122 @@
+import json
+import tomllib
+
+import numpy as np
+import pytest
+
+from synth.errors import InputError
+from synth.scene import (SCENES_DIR, Choice, Normal, Uniform, builtin_scenes, draw, load_scene,
+                         sample_scene, scene_from_dict)
+
+
+def _small() -> dict:
+    return tomllib.loads((SCENES_DIR / "test_small.toml").read_text())
+
+
+def test_builtin_scenes_load_by_name_and_by_file():
+    assert {"default", "paper_views", "test_small"} <= set(builtin_scenes())
+    for name in ("default", "paper_views", "test_small"):
+        assert load_scene(name).name == name
+    assert load_scene(SCENES_DIR / "default.toml").tooth.fdi == 26
+
+
+def test_distributions_draw_within_their_support():
+    rng = np.random.default_rng(0)
+    u = [draw(Uniform(uniform=(1.0, 2.0)), rng) for _ in range(200)]
+    assert 1 <= min(u) and max(u) <= 2
+    n = [draw(Normal(normal=(0.0, 5.0), clip=(-1.0, 1.0)), rng) for _ in range(200)]
+    assert min(n) == -1.0 and max(n) == 1.0
+    assert {draw(Choice(choice=[1, 2]), rng) for _ in range(50)} == {1, 2}
+    assert draw(0.3, rng) == 0.3
+
+
+def test_a_sample_depends_only_on_scene_seed_and_index_and_records_every_draw():
+    config = load_scene("test_small")
+    a = sample_scene(config, 3, with_geometry=False).params
+    b = sample_scene(config, 3, with_geometry=False).params
+    c = sample_scene(config, 4, with_geometry=False).params
+    assert a == b and a != c
+    text = json.dumps(a)  # plain JSON: every distribution replaced by its draw
+    assert "uniform" not in text and "normal" not in text and "choice" not in text
+    assert 2.0 <= a["light"]["offset_mm"][0] <= 4.0
+    other = sample_scene(config.model_copy(update={"seed": 1}), 3, with_geometry=False).params
+    assert other != a
+
+
+def test_paper_views_scene_draws_both_views():
+    config = load_scene("paper_views")
+    views = {sample_scene(config, i, with_geometry=False).params["camera"]["view"] for i in range(12)}
+    assert views == {1, 2}
+
+
+def test_neighbours_sit_mesial_and_distal_with_the_gap_and_gingiva_below_the_crowns():
+    data = _small()
+    data["neighbours"]["gap_mm"] = 0.2
+    data["neighbours"]["occlusal_offset_mm"] = 0.0
+    s = sample_scene(scene_from_dict(data), 0)
+    lo, hi = s.tooth.bounds
+    assert set(s.neighbours) == {25, 27}
+    assert s.neighbours[25].bounds[0, 1] == pytest.approx(hi[1] + 0.2)     # mesial at +Y
+    assert s.neighbours[27].bounds[1, 1] == pytest.approx(lo[1] - 0.2)     # distal at -Y
+    assert s.neighbours[25].bounds[1, 2] == pytest.approx(hi[2])           # occlusal level
+    g = s.gingiva.vertices
+    near = np.abs(g[:, 0]) < 3
+    assert g[near, 2].max() < hi[2] - 2.0 and g[near, 2].min() > lo[2] - 1.0
+    assert s.tooth_colors.shape == (len(s.tooth.vertices), 3)
+
+
+def test_a_mesh_file_can_be_the_target_tooth(tmp_path):
+    import trimesh
+
+    trimesh.creation.icosphere(2, 4.0).export(tmp_path / "ball.ply")
+    data = _small()
+    data["tooth"] = {"fdi": 36, "mesh": "ball.ply", "source": None}
+    data["neighbours"]["enabled"] = False
+    (tmp_path / "s.toml").write_text("")
+    config = scene_from_dict(data, base=tmp_path)
+    s = sample_scene(config, 0)
+    assert s.fdi == 36 and len(s.tooth.vertices) == 162
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d: d["tooth"].update(material="chalk"),
+     r"tooth.material: unknown material 'chalk'; defined materials: \['enamel', 'gingiva'\]"),
+    (lambda d: d["materials"]["enamel"].update(enamel_roughness=-0.1),
+     r"materials.enamel.wet_enamel.enamel_roughness: value -0.1 is outside the allowed range \[0, 1\]"),
+    (lambda d: d["materials"]["enamel"].update(enamel_roughness={"uniform": [-0.2, 0.3]}),
+     r"enamel_roughness: value -0.2 is outside the allowed range \[0, 1\]"),
+    (lambda d: d["tooth"].update(mesh="/nonexistent/tooth.ply"),
+     r"tooth.mesh: mesh file '/nonexistent/tooth.ply' does not exist"),
+    (lambda d: d["light"].update(colour=1.0),
+     r"light.colour: unknown key 'colour'; allowed keys: ambient, beam_width_deg"),
+    (lambda d: d.update(lights={}), r"lights: unknown key 'lights'; allowed keys: camera, gingiva"),
+    (lambda d: d["materials"]["enamel"].update(type="porcelain"),
+     r"materials.enamel: .*'porcelain'.*'wet_enamel', 'gingiva'"),
+    (lambda d: d["light"].update(intensity={"normal": [10.0, 1.0]}),
+     r"light.intensity: a normal distribution can leave the allowed range \[0, inf\]; add clip"),
+    (lambda d: d["camera"].update(view=3), r"camera.view"),
+    (lambda d: d["tooth"].update(fdi=19), r"tooth.fdi: .*19.* is not a permanent tooth"),
+    (lambda d: d["render"].update(spp=0), r"render.spp: Input should be greater than or equal to 1"),
+    (lambda d: d["materials"]["enamel"].update(enamel_roughness={"uniform": [0.4, 0.2]}),
+     r"uniform bounds \[0.4, 0.2\] are reversed"),
+])
+def test_bad_scene_files_name_the_field_value_and_what_is_allowed(tmp_path, change, message):
+    data = _small()
+    change(data)
+    with pytest.raises(InputError, match=message):
+        scene_from_dict(data, source="bad.toml")
+
+
+def test_unknown_scene_names_and_broken_toml_are_refused(tmp_path):
+    with pytest.raises(InputError, match="neither a file nor a built-in scene; built-in scenes: default"):
+        load_scene("nonesuch")
+    (tmp_path / "x.toml").write_text("seed = [")
+    with pytest.raises(InputError, match="is not valid TOML"):
+        load_scene(tmp_path / "x.toml")
+
+
+def test_jaw_neighbours_need_a_jaw_scan():
+    data = _small()
+    data["neighbours"]["kind"] = "jaw"
+    with pytest.raises(InputError, match="neighbours.kind = 'jaw' needs a tooth from a jaw scan"):
+        sample_scene(scene_from_dict(data), 0)
