@@ -17,7 +17,10 @@ Passes
   `Scene.ray_intersect`. Depth = t * (ray direction's camera z) (camera z, not ray length);
   normals = shading normals rotated into the camera frame; labels from the hit shape, looked up by
   its internal id (`dr.reinterpret_array(UInt32, ShapePtr)`). These maps need no resampling.
-- highlight: on the distorted linear images, with Rec. 709 luminance Y:
+- highlight: on the distorted linear images, with Rec. 709 luminance Y smoothed within each surface
+  (a Gaussian of sigma 1.5 px, normalised over the pixels of the same label, so surfaces do not
+  bleed into each other; it suppresses the Monte Carlo noise of the two passes, whose difference
+  would otherwise mark isolated pixels everywhere):
   ``highlight = (Y_img - Y_dif) / Y_img > render.highlight_threshold`` and
   ``Y_img > render.highlight_min_luminance * p95(Y_dif over the tooth mask)``.
 
@@ -49,6 +52,19 @@ from synth.sensor import apply_sensor, luminance
 __all__ = ["Passes", "RenderWorker"]
 
 _SLOTS = ("tooth", "nb0", "nb1", "gingiva")
+
+
+def _smooth_within_labels(values: np.ndarray, labels: np.ndarray, sigma_px: float = 1.5) -> np.ndarray:
+    """Gaussian smoothing of `values` (H, W) that averages only over pixels of the same label."""
+    import cv2
+
+    out = np.zeros_like(values, dtype=np.float32)
+    for label in np.unique(labels):
+        inside = (labels == label).astype(np.float32)
+        num = cv2.GaussianBlur(values.astype(np.float32) * inside, (0, 0), sigma_px)
+        den = cv2.GaussianBlur(inside, (0, 0), sigma_px)
+        out += np.where(inside > 0, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+    return out
 
 
 @dataclass
@@ -311,7 +327,8 @@ class RenderWorker:
         image = remap(image_c, self._maps)
         diffuse = remap(diffuse_c, self._maps)
         tooth = labels == sample.fdi
-        Yi, Yd = luminance(image), luminance(diffuse)
+        Yi = _smooth_within_labels(luminance(image), labels)
+        Yd = _smooth_within_labels(luminance(diffuse), labels)
         ref = float(np.percentile(Yd[tooth], 95)) if tooth.any() else float(Yd.max())
         share = (Yi - Yd) / np.maximum(Yi, 1e-12)
         highlight = (share > self.config.render.highlight_threshold) & \
