@@ -49,14 +49,14 @@ from synth.mitsuba_env import choose_variant
 from synth.scene import SampledScene, SceneConfig
 from synth.sensor import apply_sensor, luminance
 
-__all__ = ["Passes", "RenderWorker"]
+__all__ = ["Passes", "RenderWorker", "highlight_map"]
 
 _SLOTS = ("tooth", "nb0", "nb1", "gingiva")
 
 
 def _smooth_within_labels(values: np.ndarray, labels: np.ndarray, sigma_px: float = 1.5) -> np.ndarray:
     """Gaussian smoothing of `values` (H, W) that averages only over pixels of the same label."""
-    import cv2
+    import cv2  # noqa: PLC0415
 
     out = np.zeros_like(values, dtype=np.float32)
     for label in np.unique(labels):
@@ -65,6 +65,34 @@ def _smooth_within_labels(values: np.ndarray, labels: np.ndarray, sigma_px: floa
         den = cv2.GaussianBlur(inside, (0, 0), sigma_px)
         out += np.where(inside > 0, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
     return out
+
+
+def highlight_map(image: np.ndarray, diffuse: np.ndarray, labels: np.ndarray, tooth: np.ndarray, *,
+                  threshold: float, min_luminance: float, sigma_px: float = 1.5) -> np.ndarray:
+    """Pixels where specular light is a meaningful share of the image (see the module docstring).
+
+    Parameters
+    ----------
+    image, diffuse : (H, W, 3) float32
+        Linear radiance with and without the specular lobes.
+    labels : (H, W) int
+        Surface labels; smoothing stays within each.
+    tooth : (H, W) bool
+        The target tooth, whose diffuse 95th percentile sets the luminance floor.
+    threshold : float
+        Minimum specular share (Y_img - Y_dif) / Y_img.
+    min_luminance : float
+        Minimum Y_img as a fraction of that 95th percentile.
+
+    Returns
+    -------
+    (H, W) bool
+    """
+    Yi = _smooth_within_labels(luminance(image), labels, sigma_px)
+    Yd = _smooth_within_labels(luminance(diffuse), labels, sigma_px)
+    ref = float(np.percentile(Yd[tooth], 95)) if tooth.any() else float(Yd.max())
+    share = (Yi - Yd) / np.maximum(Yi, 1e-12)
+    return (share > threshold) & (Yi > min_luminance * ref) & (labels > 0)
 
 
 @dataclass
@@ -327,12 +355,9 @@ class RenderWorker:
         image = remap(image_c, self._maps)
         diffuse = remap(diffuse_c, self._maps)
         tooth = labels == sample.fdi
-        Yi = _smooth_within_labels(luminance(image), labels)
-        Yd = _smooth_within_labels(luminance(diffuse), labels)
-        ref = float(np.percentile(Yd[tooth], 95)) if tooth.any() else float(Yd.max())
-        share = (Yi - Yd) / np.maximum(Yi, 1e-12)
-        highlight = (share > self.config.render.highlight_threshold) & \
-            (Yi > self.config.render.highlight_min_luminance * ref)
+        highlight = highlight_map(image, diffuse, labels, tooth,
+                                  threshold=self.config.render.highlight_threshold,
+                                  min_luminance=self.config.render.highlight_min_luminance)
         out = apply_sensor(image, diffuse, ray_cos=self._dirs_cam[:, 2].reshape(labels.shape),
                            mask=tooth, surface=valid, params=sample.params["sensor"],
                            rng=np.random.default_rng(sample.params["seeds"]["sensor"]))

@@ -116,9 +116,30 @@ def test_highlights_are_where_the_specular_share_is_large(full_scene):
 
     h = passes.highlight > 0
     assert 0 < h.mean() < 0.2
+    # on the unsmoothed images the marked pixels still carry most of the specular light
     Yi, Yd = luminance(passes.image_linear), luminance(passes.diffuse_linear)
     share = (Yi - Yd) / np.maximum(Yi, 1e-12)
-    assert (share[h] > sample.params["render"]["highlight_threshold"]).all()
+    assert np.median(share[h]) > sample.params["render"]["highlight_threshold"]
+    assert np.median(share[~h & (passes.labels > 0)]) < sample.params["render"]["highlight_threshold"]
+
+
+def test_highlight_map_finds_a_specular_blob_and_ignores_pure_noise():
+    from synth.render import highlight_map
+
+    rng = np.random.default_rng(0)
+    diffuse = np.full((60, 80, 3), 0.5, np.float32)
+    labels = np.full((60, 80), 26, np.uint16)
+    noisy_diffuse = diffuse * rng.normal(1.0, 0.15, diffuse.shape).astype(np.float32)
+    noisy_image = diffuse * rng.normal(1.0, 0.15, diffuse.shape).astype(np.float32)
+    # noise alone (15% per pixel, independent in the two passes) marks no highlight
+    assert not highlight_map(noisy_image, noisy_diffuse, labels, labels > 0, threshold=0.2,
+                             min_luminance=0.02).any()
+    yy, xx = np.mgrid[:60, :80]
+    blob = ((yy - 30) ** 2 + (xx - 40) ** 2 < 36)[..., None] * np.float32(1.0)
+    found = highlight_map(noisy_image + blob, noisy_diffuse, labels, labels > 0, threshold=0.2,
+                          min_luminance=0.02)
+    inside = (yy - 30) ** 2 + (xx - 40) ** 2 < 16
+    assert found[inside].all() and found.sum() < 2 * blob.sum()
 
 
 def test_principled_diffuse_lobe_does_not_depend_on_the_specular_weights():
