@@ -14,7 +14,7 @@ APT_PACKAGES := libllvm19 libusb-1.0-0 libgl1 libegl1
 .PHONY: help setup system-deps demo test bench clean
 
 help:
-	@echo "make demo   sample procedural teeth of three types and write a contact sheet to $(DEMO_OUT)/"
+	@echo "make demo   sample procedural teeth, write a contact sheet, render and verify a small dataset in $(DEMO_OUT)/"
 	@echo "make test   run the test suite"
 	@echo "make bench  run the benchmarks (JSON under bench/results/)"
 	@echo "make setup  only set up: Debian packages (as root), $(VENV), the project with test extras"
@@ -47,7 +47,9 @@ $(STAMP): pyproject.toml | system-deps
 demo: setup
 	$(BIN)/toothbench teeth sample --tooth 26,36,45 --n 4 --seed 0 --out $(DEMO_OUT)/teeth --resume
 	$(BIN)/toothbench teeth sheet $(DEMO_OUT)/teeth --out $(DEMO_OUT)/teeth_sheet.png
-	@echo "demo: open $(DEMO_OUT)/teeth_sheet.png"
+	$(BIN)/toothbench generate default --out $(DEMO_OUT)/dataset --n 2 --seed 0 --resume
+	$(BIN)/toothbench verify $(DEMO_OUT)/dataset
+	@echo "demo: see $(DEMO_OUT)/teeth_sheet.png and $(DEMO_OUT)/dataset/samples/*/image.png"
 
 test: setup
 	$(BIN)/python -m pytest -q
@@ -55,6 +57,8 @@ test: setup
 bench: setup
 	mkdir -p bench/results
 	$(BIN)/python bench/realism.py --out bench/results/realism.json
+	$(BIN)/python bench/metrics.py --out bench/results/metrics.json
+	$(BIN)/python bench/render.py --out bench/results/render.json
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .hypothesis

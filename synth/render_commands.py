@@ -31,8 +31,8 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     """Add `generate`, `verify` and `scenes` to the top-level parser."""
     gen = subparsers.add_parser(
         "generate", help="render a ground-truth dataset of a scene", formatter_class=formatter_class,
-        description="Render N samples of SCENE (a TOML file or a built-in scene name) into DIR in the "
-                    "DESIGN.md dataset layout. Sample i depends only on the scene, --seed and i.",
+        description="Render N samples of SCENE (a TOML file or a built-in scene name) into --out in the "
+                    "dataset layout of the README ('Datasets'). Sample i depends only on the scene, --seed and i.",
         epilog="example:\n  toothbench generate default --out data26 --n 100 --seed 0\n"
                "  toothbench generate default --out data26 --n 100 --seed 0 --resume")
     gen.add_argument("scene", metavar="SCENE", help="scene file or built-in name (toothbench scenes)")
