@@ -1,0 +1,871 @@
+"""Real-population tooth SSM: loading the sjtu-teeth model, sampling crowns from it, fitting it to a mesh.
+
+The model (`../shared/data/sjtu-teeth/ssm`, see its SOURCE.md) holds, per FDI tooth, a mean shape of
+1500 corresponding surface points and 100 PCA modes. Its arch frame is x = the patient's left,
+y = the patient's up, z = anterior, with the upper teeth's occlusal faces towards -y and the lower
+teeth's towards +y. It is mapped to our tooth local frame (`synth.fdi`: +Z occlusal, +Y anterior,
++X = Y x Z) by the proper rotations
+
+    upper teeth: (X, Y, Z) = ( x, z, -y)
+    lower teeth: (X, Y, Z) = (-x, z,  y)
+
+and then moved so that the origin is the centroid of the enclosed volume.
+
+The 1500 points carry no faces. One triangulation of the mean, whose vertices are the 1500 points, is
+computed once per process and shared by every sample (the points correspond across samples, so the
+same faces serve all of them): the mean crowns are star-shaped about their centroid, so the convex hull
+of the points projected radially onto a unit sphere triangulates them; every face is checked to keep
+its orientation under that projection (no fold-overs), which makes the surface closed, manifold and
+outward-wound. (The folder's `Mu_normals.npy` is not used: measured, 41-53 % of those normals point
+inwards, so they carry no orientation.) Render-quality meshes come from a fixed sparse Loop-subdivision matrix
+(`RealSSM.refine`): a sample's fine vertices are ``S @ coarse_vertices``.
+
+Measured (DESIGN.md): the crowns in ``sjtu-teeth/crowns/patient0`` fit this SSM's mean to 0.1-0.17 mm
+RMS, so they are probably in its training set. Scores against them are optimistic.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import trimesh
+from scipy.optimize import lsq_linear
+from scipy.spatial import ConvexHull
+
+from synth import fdi as fdi_mod
+from synth.errors import InputError
+from synth.teeth.base import Tooth
+
+__all__ = [
+    "SSM_TEETH",
+    "RealSSM",
+    "SSMFit",
+    "SSMSource",
+    "available_teeth",
+    "fit_ssm",
+    "load_real_ssm",
+    "sample_shape",
+    "surface_distances",
+]
+
+#: Teeth of the sjtu-teeth model, in the order of `Mu_normals.npy` (no third molars).
+SSM_TEETH: tuple[int, ...] = tuple(q * 10 + p for q in (1, 2, 3, 4) for p in range(1, 8))
+
+_N_POINTS = 1500
+_UPPER_FROM_SJTU = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+_LOWER_FROM_SJTU = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+
+
+def _local_from_sjtu(fdi: int) -> np.ndarray:
+    """(3, 3) rotation taking sjtu arch-frame vectors to our local-frame axes."""
+    return _UPPER_FROM_SJTU if fdi_mod.is_upper(fdi) else _LOWER_FROM_SJTU
+
+
+# --------------------------------------------------------------------------------------------------
+# The model
+# --------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class RealSSM:
+    """The real-population SSM of one tooth, in the tooth's local frame.
+
+    Attributes
+    ----------
+    fdi : int
+        FDI number.
+    mean : (n, 3) float64
+        Mean shape, local frame (origin at the centroid of its enclosed volume), mm. n = 1500.
+    modes : (3n, k) float64
+        Orthonormal PCA modes as columns, rows flattened x0, y0, z0, x1, ... in the local frame.
+    variances : (k,) float64
+        Variance of each mode's coefficient, mm^2 (the coefficient's standard deviation is
+        ``sqrt(variances)``; a unit mode moves the points by ``1/sqrt(n)`` mm RMS per mm of
+        coefficient).
+    faces : (f, 3) int64
+        The one triangulation of the mean shared by every sample, outward-wound, closed, manifold.
+    refine : scipy.sparse.csr_matrix, (n_fine, n)
+        Fixed Loop-subdivision operator: a sample's render-quality vertices are ``refine @ vertices``.
+    fine_faces : (f_fine, 3) int64
+        Faces of the refined mesh.
+    path : pathlib.Path
+        The folder the model was read from.
+    subdivisions : int
+        Loop-subdivision levels in `refine`.
+    """
+
+    fdi: int
+    mean: np.ndarray
+    modes: np.ndarray
+    variances: np.ndarray
+    faces: np.ndarray
+    refine: sp.csr_matrix
+    fine_faces: np.ndarray
+    path: Path
+    subdivisions: int
+
+    @property
+    def n_points(self) -> int:
+        return int(self.mean.shape[0])
+
+    @property
+    def n_modes(self) -> int:
+        return int(self.modes.shape[1])
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """(k,) float64 standard deviation of each mode's coefficient, mm."""
+        return np.sqrt(self.variances)
+
+    def shape(self, coefficients: np.ndarray) -> np.ndarray:
+        """(n, 3) float64 vertices ``mean + modes[:, :len(b)] @ b`` (not recentred)."""
+        b = np.asarray(coefficients, dtype=np.float64)
+        return self.mean + (self.modes[:, : b.shape[0]] @ b).reshape(-1, 3)
+
+    def mesh(self, vertices: np.ndarray | None = None, *, refined: bool = False) -> trimesh.Trimesh:
+        """The mesh of `vertices` ((n, 3), default the mean) with the shared faces.
+
+        With ``refined=True`` the Loop-subdivided render-quality mesh.
+        """
+        v = self.mean if vertices is None else np.asarray(vertices, dtype=np.float64)
+        if refined:
+            return trimesh.Trimesh(self.refine @ v, self.fine_faces, process=False)
+        return trimesh.Trimesh(v, self.faces, process=False)
+
+
+def _volume_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(3,) centroid of the volume a closed outward-wound mesh encloses."""
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    vol6 = np.einsum("ij,ij->i", a, np.cross(b, c))
+    return (vol6[:, None] * (a + b + c)).sum(0) / (4.0 * vol6.sum())
+
+
+def _star_triangulation(points: np.ndarray, *, source: str) -> np.ndarray:
+    """Faces triangulating `points` (a star-shaped closed surface sample) by radial projection.
+
+    Raises
+    ------
+    InputError
+        If the points are not star-shaped about their mean so that the projected hull folds over.
+    """
+    centre = points.mean(0)
+    d = points - centre
+    r = np.linalg.norm(d, axis=1)
+    if np.any(r < 1e-9):
+        raise InputError(f"{source}: a point coincides with the points' mean; expected a closed crown "
+                         "surface sample")
+    faces = ConvexHull(d / r[:, None]).simplices.astype(np.int64)
+    # signed volume of the tetrahedron (centre, face): orient every face outward, then require that
+    # the real triangles agree with their spherical images (no fold-over anywhere)
+    vol = np.einsum("ij,ij->i", d[faces[:, 0]], np.cross(d[faces[:, 1]], d[faces[:, 2]]))
+    faces[vol < 0] = faces[vol < 0][:, ::-1]
+    u = d / r[:, None]
+    vol_sphere = np.einsum("ij,ij->i", u[faces[:, 0]], np.cross(u[faces[:, 1]], u[faces[:, 2]]))
+    if len(faces) != 2 * len(points) - 4 or np.any(vol_sphere <= 0):
+        raise InputError(f"{source}: the mean shape is not star-shaped about its centroid, so the "
+                         "radial triangulation folds over; expected an sjtu-teeth mean crown")
+    return faces
+
+
+def _loop_matrix(faces: np.ndarray, n_vertices: int) -> tuple[sp.csr_matrix, np.ndarray]:
+    """One Loop subdivision of a closed manifold mesh as a sparse matrix and the new faces.
+
+    The vertex order and faces match `trimesh.remesh.subdivide_loop` (even vertices first, then one
+    odd vertex per unique edge), with Loop's original weights.
+    """
+    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    edges_sorted = np.sort(edges, axis=1)
+    unique, inverse = np.unique(edges_sorted, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    n_edges = len(unique)
+    # the vertex opposite each directed edge in its face
+    opposite = faces[:, [2, 0, 1]].reshape(-1)
+    rows, cols, vals = [], [], []
+    # odd vertices: 3/8 on the edge ends, 1/8 on the two opposite vertices
+    e_ids = np.arange(n_edges)
+    rows += [n_vertices + e_ids, n_vertices + e_ids]
+    cols += [unique[:, 0], unique[:, 1]]
+    vals += [np.full(n_edges, 0.375), np.full(n_edges, 0.375)]
+    rows.append(n_vertices + inverse)
+    cols.append(opposite)
+    vals.append(np.full(len(inverse), 0.125))
+    # even vertices: (1 - k beta) v + beta * sum(neighbours)
+    k = np.bincount(unique.reshape(-1), minlength=n_vertices).astype(np.float64)
+    beta = (40.0 - (2.0 * np.cos(2.0 * np.pi / k) + 3.0) ** 2) / (64.0 * k)
+    rows += [np.arange(n_vertices), unique[:, 0], unique[:, 1]]
+    cols += [np.arange(n_vertices), unique[:, 1], unique[:, 0]]
+    vals += [1.0 - k * beta, beta[unique[:, 0]], beta[unique[:, 1]]]
+    matrix = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(n_vertices + n_edges, n_vertices))
+    odd = inverse.reshape(-1, 3) + n_vertices
+    new_faces = np.column_stack([faces[:, 0], odd[:, 0], odd[:, 2],
+                                 odd[:, 0], faces[:, 1], odd[:, 1],
+                                 odd[:, 2], odd[:, 1], faces[:, 2],
+                                 odd[:, 0], odd[:, 1], odd[:, 2]]).reshape(-1, 3)
+    return matrix, new_faces
+
+
+def _refinement(faces: np.ndarray, n_vertices: int, levels: int) -> tuple[sp.csr_matrix, np.ndarray]:
+    matrix = sp.identity(n_vertices, format="csr")
+    for _ in range(levels):
+        step, faces = _loop_matrix(faces, matrix.shape[0])
+        matrix = (step @ matrix).tocsr()
+    return matrix, faces
+
+
+def _ssm_files(folder: Path, fdi: int) -> dict[str, Path]:
+    return {"mean": folder / f"meanAlignedPG_{fdi}.npy",
+            "modes": folder / f"eigVec_{fdi}.npy",
+            "variances": folder / f"eigVal_{fdi}.npy"}
+
+
+def available_teeth(folder: str | os.PathLike) -> tuple[int, ...]:
+    """FDI numbers whose three files (mean, modes, variances) are all present in `folder`."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return ()
+    return tuple(f for f in SSM_TEETH if all(p.is_file() for p in _ssm_files(folder, f).values()))
+
+
+def _load_array(path: Path, shape: tuple[int | None, ...], what: str) -> np.ndarray:
+    try:
+        array = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: cannot read it as a .npy array ({exc}); expected the {what} of the "
+                         "sjtu-teeth SSM; restore the file from the data release") from None
+    if array.ndim != len(shape) or any(want is not None and got != want
+                                       for got, want in zip(array.shape, shape)) or 0 in array.shape:
+        shape = tuple("k" if want is None else want for want in shape)
+        raise InputError(f"{path} has shape {array.shape}, expected {shape} ({what}); is this the "
+                         "sjtu-teeth SSM folder?")
+    if not np.all(np.isfinite(array)):
+        raise InputError(f"{path} holds {int(np.sum(~np.isfinite(array)))} NaN/inf values; expected "
+                         f"finite {what}; restore the file from the data release")
+    return array.astype(np.float64)
+
+
+@functools.lru_cache(maxsize=64)
+def _load_cached(folder: str, fdi: int, subdivisions: int) -> RealSSM:
+    path = Path(folder)
+    files = _ssm_files(path, fdi)
+    mean = _load_array(files["mean"], (_N_POINTS, 3), "mean shape (points, xyz)")
+    modes = _load_array(files["modes"], (3 * _N_POINTS, None), "PCA modes (3 x points, modes)")
+    variances = _load_array(files["variances"], (modes.shape[1],), "PCA variances, mm^2")
+    if np.any(variances < 0):
+        raise InputError(f"{files['variances']} has negative variances; expected PCA variances >= 0")
+    rot = _local_from_sjtu(fdi)
+    mean = mean @ rot.T
+    k = modes.shape[1]
+    modes = np.einsum("ij,njk->nik", rot, modes.reshape(_N_POINTS, 3, k)).reshape(3 * _N_POINTS, k)
+    faces = _star_triangulation(mean, source=str(files["mean"]))
+    mean = mean - _volume_centroid(mean, faces)
+    refine, fine_faces = _refinement(faces, _N_POINTS, subdivisions)
+    for a in (mean, modes, variances, faces, fine_faces):
+        a.setflags(write=False)
+    return RealSSM(fdi=fdi, mean=mean, modes=modes, variances=variances, faces=faces, refine=refine,
+                   fine_faces=fine_faces, path=path, subdivisions=subdivisions)
+
+
+def load_real_ssm(folder: str | os.PathLike, fdi: int, *, subdivisions: int = 2) -> RealSSM:
+    """Read the sjtu-teeth SSM of tooth `fdi` from `folder`, in the tooth's local frame.
+
+    Parameters
+    ----------
+    folder : str or path
+        The SSM folder (``.../sjtu-teeth/ssm``) holding ``meanAlignedPG_<FDI>.npy`` (1500, 3),
+        ``eigVec_<FDI>.npy`` (4500, k) and ``eigVal_<FDI>.npy`` (k,).
+    fdi : int
+        FDI number (11-17, 21-27, 31-37, 41-47).
+    subdivisions : int, keyword-only
+        Loop-subdivision levels of the render-quality mesh (0-3; 2 gives ~24k vertices).
+
+    Returns
+    -------
+    RealSSM
+        Cached per (folder, fdi, subdivisions): calling again is free and returns the same object,
+        whose arrays are read-only.
+
+    Raises
+    ------
+    InputError
+        If the folder or one of the tooth's files is missing, `fdi` is not in the folder, an array
+        has the wrong shape or non-finite values, or `subdivisions` is out of range.
+    """
+    folder = Path(folder).expanduser()
+    fdi = fdi_mod.validate_fdi(fdi)
+    if isinstance(subdivisions, bool) or not isinstance(subdivisions, (int, np.integer)) \
+            or not 0 <= subdivisions <= 3:
+        raise InputError(f"subdivisions={subdivisions!r}; expected an integer 0-3 (levels of Loop "
+                         "subdivision of the render mesh)")
+    if not folder.is_dir():
+        raise InputError(f"SSM folder {folder} does not exist; expected the sjtu-teeth SSM folder "
+                         "(e.g. ../shared/data/sjtu-teeth/ssm)")
+    files = _ssm_files(folder, fdi)
+    missing = [p.name for p in files.values() if not p.is_file()]
+    if missing:
+        have = available_teeth(folder)
+        if len(missing) == 3:
+            raise InputError(f"tooth {fdi} is not in the SSM folder {folder} (no {', '.join(missing)}); "
+                             f"available: {list(have) if have else 'none'}")
+        raise InputError(f"SSM folder {folder} lacks {', '.join(missing)} for tooth {fdi}; expected "
+                         "meanAlignedPG_, eigVec_ and eigVal_ files for every tooth; restore them from "
+                         "the data release")
+    return _load_cached(str(folder.resolve()), fdi, int(subdivisions))
+
+
+# --------------------------------------------------------------------------------------------------
+# Sampling
+# --------------------------------------------------------------------------------------------------
+
+def _rng(rng: np.random.Generator | None, seed: int | None) -> np.random.Generator:
+    if rng is not None and seed is not None:
+        raise InputError("pass either rng or seed, not both")
+    if rng is not None:
+        if not isinstance(rng, np.random.Generator):
+            raise InputError(f"rng is {type(rng).__name__}; expected a numpy.random.Generator "
+                             "(np.random.default_rng(seed))")
+        return rng
+    if seed is None:
+        raise InputError("pass rng= (a numpy.random.Generator) or seed= (an int) so the result can be "
+                         "reproduced")
+    return np.random.default_rng(seed)
+
+
+def _check_modes(ssm: RealSSM, n_modes: int | None, *, low: int = 1) -> int:
+    if n_modes is None:
+        return ssm.n_modes
+    if isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) \
+            or not low <= n_modes <= ssm.n_modes:
+        raise InputError(f"n_modes={n_modes!r}; expected an integer {low}-{ssm.n_modes} (the modes "
+                         f"the SSM of tooth {ssm.fdi} has)")
+    return int(n_modes)
+
+
+def _check_sigma(value: float, name: str) -> float:
+    if not np.isfinite(value) or value <= 0:
+        raise InputError(f"{name}={value!r}; expected a positive number of standard deviations "
+                         "(e.g. 3.0)")
+    return float(value)
+
+
+def sample_shape(ssm: RealSSM, *, rng: np.random.Generator | None = None, seed: int | None = None,
+                 n_modes: int | None = None, truncate_sigma: float = 3.0
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Draw one shape from the SSM.
+
+    Each coefficient is drawn from N(0, variance) truncated to ``|b_i| <= truncate_sigma * sigma_i``
+    by resampling (rejection), so the draws follow the truncated normal rather than piling up at the
+    bound as clipping would.
+
+    Parameters
+    ----------
+    ssm : RealSSM
+    rng : numpy.random.Generator, keyword-only
+        Randomness (or give `seed`).
+    seed : int, keyword-only
+        Seed of a fresh generator (or give `rng`).
+    n_modes : int, keyword-only
+        Use the first `n_modes` modes (default all).
+    truncate_sigma : float, keyword-only
+        Bound on every coefficient, in standard deviations.
+
+    Returns
+    -------
+    coefficients : (n_modes,) float64
+        The coefficients b, mm (divide by ``ssm.sigma[:n_modes]`` for sigma units).
+    vertices : (n, 3) float64
+        ``mean + modes @ b`` in the local frame, moved so the enclosed volume's centroid is the origin.
+
+    Raises
+    ------
+    InputError
+        If `n_modes` or `truncate_sigma` is out of range, or neither/both of rng and seed are given.
+    """
+    gen = _rng(rng, seed)
+    k = _check_modes(ssm, n_modes)
+    bound = _check_sigma(truncate_sigma, "truncate_sigma")
+    z = gen.standard_normal(k)
+    bad = np.abs(z) > bound
+    while np.any(bad):
+        z[bad] = gen.standard_normal(int(bad.sum()))
+        bad = np.abs(z) > bound
+    b = z * ssm.sigma[:k]
+    vertices = ssm.shape(b)
+    vertices = vertices - _volume_centroid(vertices, ssm.faces)
+    return b, vertices
+
+
+class SSMSource:
+    """Teeth source: random crowns of the real-population sjtu-teeth SSM.
+
+    Parameters
+    ----------
+    folder : str or path
+        The SSM folder (``.../sjtu-teeth/ssm``).
+    n_modes : int, keyword-only
+        Modes to sample (default all 100).
+    truncate_sigma : float, keyword-only
+        Bound on every coefficient in standard deviations (resampled, see `sample_shape`).
+    subdivisions : int, keyword-only
+        Loop-subdivision levels of the returned mesh.
+
+    Raises
+    ------
+    InputError
+        If the folder does not exist or holds no tooth, or an option is out of range.
+    """
+
+    def __init__(self, folder: str | os.PathLike, *, n_modes: int | None = None,
+                 truncate_sigma: float = 3.0, subdivisions: int = 2) -> None:
+        self.folder = Path(folder).expanduser()
+        if not self.folder.is_dir():
+            raise InputError(f"SSM folder {self.folder} does not exist; expected the sjtu-teeth SSM "
+                             "folder (e.g. ../shared/data/sjtu-teeth/ssm)")
+        if not available_teeth(self.folder):
+            raise InputError(f"SSM folder {self.folder} holds no tooth (no meanAlignedPG_/eigVec_/"
+                             "eigVal_<FDI>.npy triple); point it at .../sjtu-teeth/ssm")
+        if isinstance(subdivisions, bool) or not isinstance(subdivisions, (int, np.integer)) \
+                or not 0 <= subdivisions <= 3:
+            raise InputError(f"subdivisions={subdivisions!r}; expected an integer 0-3")
+        if n_modes is not None and (isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer))
+                                    or n_modes < 1):
+            raise InputError(f"n_modes={n_modes!r}; expected a positive integer or None (all modes)")
+        self.n_modes = n_modes
+        self.truncate_sigma = _check_sigma(truncate_sigma, "truncate_sigma")
+        self.subdivisions = subdivisions
+        self.spec = f"ssm:{self.folder}"
+
+    def available(self) -> tuple[int, ...]:
+        """FDI numbers with all three files present."""
+        return available_teeth(self.folder)
+
+    def sample(self, fdi: int, seed: int) -> Tooth:
+        """The individual `seed` of tooth `fdi`: a refined, watertight crown in the local frame.
+
+        The generator is seeded with ``(seed, fdi)`` so different teeth of one seed are independent.
+
+        Raises
+        ------
+        InputError
+            If `fdi` is not in the folder or `seed` is not a non-negative integer.
+        """
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise InputError(f"seed={seed!r}; expected a non-negative integer")
+        ssm = load_real_ssm(self.folder, fdi, subdivisions=self.subdivisions)
+        k = _check_modes(ssm, self.n_modes)
+        b, vertices = sample_shape(ssm, rng=np.random.default_rng([int(seed), ssm.fdi]), n_modes=k,
+                                   truncate_sigma=self.truncate_sigma)
+        mesh = ssm.mesh(vertices, refined=True)
+        mesh.apply_translation(-mesh.center_mass)
+        params: dict[str, Any] = {
+            "coefficients": [float(x) for x in b],
+            "coefficients_sigma": [float(x) for x in b / ssm.sigma[:k]],
+            "n_modes": k,
+            "truncation_sigma": self.truncate_sigma,
+            "truncation": "resample",
+            "subdivisions": ssm.subdivisions,
+            "folder": str(self.folder),
+        }
+        return Tooth(mesh=mesh, fdi=ssm.fdi, seed=int(seed), source=self.spec, params=params)
+
+
+# --------------------------------------------------------------------------------------------------
+# Fitting
+# --------------------------------------------------------------------------------------------------
+
+@dataclass(eq=False)
+class SSMFit:
+    """An SSM fitted to a target mesh by a similarity transform and mode coefficients.
+
+    The fitted surface is ``scale * shape(b) @ rotation.T + translation`` with the SSM's faces, where
+    ``shape(b) = mean + modes[:, :k] @ b`` is in the SSM's local frame.
+
+    Attributes
+    ----------
+    fdi : int
+    scale : float
+    rotation : (3, 3) float64
+    translation : (3,) float64, mm
+    coefficients : (k,) float64
+        b, mm.
+    coefficients_sigma : (k,) float64
+        b / sigma: the coefficients in standard deviations.
+    vertices : (n, 3) float64
+        The fitted SSM vertices in the target's frame, mm.
+    faces : (f, 3) int64
+        The SSM's faces.
+    rms_mm, mean_mm, max_mm : float
+        Symmetric point-to-surface residual: area-uniform samples of both surfaces, each to the
+        other surface, pooled.
+    iterations : int
+        Alternation iterations run from the chosen start.
+    converged : bool
+        True if the objective's relative change fell below the tolerance before `max_iterations`.
+    n_modes : int
+    max_sigma : float
+    start : str
+        Which initial rotation won ('identity', 'pca+++', ...).
+    seed : int
+    history : list of float
+        The fitting objective per iteration of the joint refinement: weighted mean of squared
+        point-to-plane plus ``point_weight`` x squared point-to-point distances (mm^2), plus the
+        prior ``regularization * |c|^2``.
+    """
+
+    fdi: int
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+    coefficients: np.ndarray
+    coefficients_sigma: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    rms_mm: float
+    mean_mm: float
+    max_mm: float
+    iterations: int
+    converged: bool
+    n_modes: int
+    max_sigma: float
+    start: str
+    seed: int
+    history: list[float] = field(default_factory=list)
+
+    @property
+    def mesh(self) -> trimesh.Trimesh:
+        """The fitted SSM surface in the target's frame."""
+        return trimesh.Trimesh(self.vertices, self.faces, process=False)
+
+    @property
+    def rotation_deg(self) -> float:
+        """Angle of `rotation`, degrees."""
+        return float(np.degrees(np.arccos(np.clip((np.trace(self.rotation) - 1) / 2, -1, 1))))
+
+
+class _Surface:
+    """Closest-point queries on a triangle mesh (Open3D raycasting scene)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+                                 o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
+
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Closest points (m, 3), their face ids (m,) and barycentric weights (m, 3)."""
+        q = self._o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
+        r = self.scene.compute_closest_points(q)
+        uv = r["primitive_uvs"].numpy().astype(np.float64)
+        bary = np.column_stack([1.0 - uv.sum(1), uv[:, 0], uv[:, 1]])
+        return r["points"].numpy().astype(np.float64), r["primitive_ids"].numpy().astype(np.int64), bary
+
+    def closest_with_normals(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest points (m, 3) and the unit normals (m, 3) of the faces they lie on."""
+        q = self._o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
+        r = self.scene.compute_closest_points(q)
+        return (r["points"].numpy().astype(np.float64),
+                r["primitive_normals"].numpy().astype(np.float64))
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        q = self._o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
+        return self.scene.compute_distance(q).numpy().astype(np.float64)
+
+
+def _rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of the rotation vector `w` (Rodrigues)."""
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-15:
+        return np.eye(3)
+    kx, ky, kz = w / angle
+    kmat = np.array([[0.0, -kz, ky], [kz, 0.0, -kx], [-ky, kx, 0.0]])
+    return np.eye(3) + np.sin(angle) * kmat + (1.0 - np.cos(angle)) * kmat @ kmat
+
+
+def _sample(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int,
+            *, normals: bool = False):
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    points, face_ids = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    points = np.asarray(points, dtype=np.float64)
+    if normals:
+        return points, np.asarray(mesh.face_normals[face_ids], dtype=np.float64)
+    return points
+
+
+def surface_distances(a: trimesh.Trimesh, b: trimesh.Trimesh, *, n_samples: int = 20000,
+                      seed: int = 0) -> np.ndarray:
+    """Symmetric point-to-surface distances between two meshes.
+
+    Parameters
+    ----------
+    a, b : trimesh.Trimesh
+    n_samples : int, keyword-only
+        Area-uniform samples drawn on each surface.
+    seed : int, keyword-only
+
+    Returns
+    -------
+    (2 * n_samples,) float64
+        Distances of `a`'s samples to `b`'s surface, then of `b`'s samples to `a`'s surface, mm.
+    """
+    pa = _sample(a.vertices, a.faces, n_samples, seed)
+    pb = _sample(b.vertices, b.faces, n_samples, seed + 1)
+    return np.concatenate([_Surface(b.vertices, b.faces).distance(pa),
+                           _Surface(a.vertices, a.faces).distance(pb)])
+
+
+def _umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Weighted similarity (s, R, t) minimising sum w |s R src + t - dst|^2 (Umeyama 1991)."""
+    w = w / w.sum()
+    mu_s, mu_d = w @ src, w @ dst
+    xs, xd = src - mu_s, dst - mu_d
+    cov = (xd * w[:, None]).T @ xs
+    u, d, vt = np.linalg.svd(cov)
+    e = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        e[2] = -1.0
+    rot = (u * e) @ vt
+    var_s = w @ (xs ** 2).sum(1)
+    s = float((d * e).sum() / var_s)
+    return s, rot, mu_d - s * rot @ mu_s
+
+
+def _pca_axes(points: np.ndarray) -> np.ndarray:
+    c = points - points.mean(0)
+    _, vec = np.linalg.eigh(c.T @ c)
+    vec = vec[:, ::-1]
+    if np.linalg.det(vec) < 0:
+        vec[:, 2] *= -1
+    return vec
+
+
+def _starts(model_pts: np.ndarray, target_pts: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """Initial rotations: the identity (same frame convention) and principal-axes alignments."""
+    am, at = _pca_axes(model_pts), _pca_axes(target_pts)
+    starts = [("identity", np.eye(3))]
+    for signs in ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1)):
+        starts.append(("pca" + "".join("+" if s > 0 else "-" for s in signs),
+                       at @ np.diag(signs) @ am.T))
+    return starts
+
+
+def _check_target(target: Any) -> trimesh.Trimesh:
+    if not isinstance(target, trimesh.Trimesh):
+        raise InputError(f"target is {type(target).__name__}; expected a trimesh.Trimesh")
+    if len(target.faces) == 0 or target.area <= 0:
+        raise InputError("target mesh has no faces (or zero area); expected a crown surface")
+    if not np.all(np.isfinite(target.vertices)):
+        raise InputError("target mesh has NaN/inf vertices; expected finite coordinates in mm")
+    return target
+
+
+def fit_ssm(ssm: RealSSM, target: trimesh.Trimesh, *, n_modes: int = 30, max_sigma: float = 3.0,
+            regularization: float = 1e-5, point_weight: float = 0.1, iterations: int = 60,
+            tol: float = 1e-6,
+            n_fit_samples: int = 4000, n_eval_samples: int = 20000, seed: int = 0,
+            init_iterations: int = 8) -> SSMFit:
+    """Fit the SSM to a target surface: similarity transform plus bounded mode coefficients.
+
+    Method. Start: both shapes are centred at their centroids and scaled to the same RMS radius;
+    several starting rotations are tried (the identity, since both are meant to be in the tooth
+    local frame, and the four proper principal-axes alignments, i.e. the sign ambiguities), each
+    refined by `init_iterations` similarity-only ICP steps (weighted Umeyama), and the start with
+    the lowest error is kept. Then iterate to convergence: (1) symmetric closest-point
+    correspondences: every SSM vertex to the target surface, and `n_fit_samples` area-uniform target
+    samples to the current SSM surface (as barycentric combinations of its vertices), the two sets
+    weighted equally so the fit cannot cover only part of the target; (2) one regularised linear
+    least-squares step, solved jointly for the similarity (log-scale, rotation vector and
+    translation, linearised about the current pose) and the coefficients in sigma units
+    c = b / sigma, minimising the point-to-plane distances (target normals) plus `point_weight`
+    times the point-to-point distances, plus the Tikhonov prior ``regularization * |c|^2``, with the
+    bounds ``|c_i| <= max_sigma`` (`scipy.optimize.lsq_linear`, method 'bvls', on the normal
+    equations). Solving the similarity and the coefficients in one linearised step, with
+    point-to-plane terms, is the alternation "similarity update, then coefficients" done at once: it
+    converges in tens of iterations where point-to-point alternation needs hundreds.
+
+    Parameters
+    ----------
+    ssm : RealSSM
+    target : trimesh.Trimesh
+        The surface to fit, mm, in any frame (the result is in this frame).
+    n_modes : int, keyword-only
+        Modes used (the first `n_modes`; 0 fits the mean shape by a similarity alone).
+    max_sigma : float, keyword-only
+        Bound on every coefficient, standard deviations.
+    regularization : float, keyword-only
+        Weight of the prior |c|^2 against the mean squared correspondence distance (mm^2 per squared
+        sigma). The default 1e-5 is about (0.12 mm)^2 noise over 1500 independent points.
+    point_weight : float, keyword-only
+        Weight of the point-to-point term beside the point-to-plane one (keeps tangential sliding
+        and the scale well determined).
+    iterations : int, keyword-only
+        Maximum refinement iterations. SSM-made targets converge in 30-50; crowns from elsewhere
+        (procedural) often still improve slowly at 60 (measured on a procedural 44: RMS 0.134 mm at
+        60, 0.106 mm at 200), so `converged` False means the residuals are upper bounds.
+    tol : float, keyword-only
+        Stop when the objective's relative decrease over an iteration is below this.
+    n_fit_samples : int, keyword-only
+        Area-uniform target samples used for the target-to-SSM correspondences.
+    n_eval_samples : int, keyword-only
+        Samples per surface for the reported residual (`surface_distances`).
+    seed : int, keyword-only
+        Seed of the target and evaluation samples.
+    init_iterations : int, keyword-only
+        Similarity-only ICP iterations per starting rotation.
+
+    Returns
+    -------
+    SSMFit
+
+    Raises
+    ------
+    InputError
+        If the target is not a non-empty finite mesh, or an option is out of range.
+
+    Notes
+    -----
+    Scored against the ``sjtu-teeth/crowns/patient0`` crowns the residuals are optimistic: those
+    crowns fit this SSM's mean to 0.1-0.17 mm RMS and are probably in its training set.
+
+    References
+    ----------
+    Umeyama S. Least-squares estimation of transformation parameters between two point patterns.
+    IEEE TPAMI 1991;13(4):376-80.
+    """
+    target = _check_target(target)
+    k = _check_modes(ssm, n_modes, low=0)
+    bound = _check_sigma(max_sigma, "max_sigma")
+    for name, value, low in (("iterations", iterations, 1), ("n_fit_samples", n_fit_samples, 100),
+                             ("n_eval_samples", n_eval_samples, 100),
+                             ("init_iterations", init_iterations, 0)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise InputError(f"{name}={value!r}; expected an integer >= {low}")
+    for name, value in (("regularization", regularization), ("point_weight", point_weight)):
+        if not np.isfinite(value) or value < 0:
+            raise InputError(f"{name}={value!r}; expected a number >= 0")
+
+    n = ssm.n_points
+    sigma = ssm.sigma[:k]
+    basis = ssm.modes[:, :k] * sigma            # (3n, k): columns move the shape by one sigma
+    basis3 = basis.reshape(n, 3, k)
+    faces = ssm.faces
+    tgt_vertices = np.asarray(target.vertices, dtype=np.float64)
+    tgt_surface = _Surface(tgt_vertices, target.faces)
+    tgt_pts, tgt_normals = _sample(tgt_vertices, target.faces, n_fit_samples, seed, normals=True)
+    w_fwd = np.full(n, 0.5 / n)
+    w_bwd = np.full(len(tgt_pts), 0.5 / len(tgt_pts))
+    weights = np.concatenate([w_fwd, w_bwd])
+
+    def correspondences(model: np.ndarray):
+        """Model-side points (as vertex combinations) and their target-side partners."""
+        fwd_q, _, _ = tgt_surface.closest(model)
+        _, fid, bary = _Surface(model, faces).closest(tgt_pts)
+        return fwd_q, faces[fid], bary
+
+    def model_points(shape: np.ndarray, idx: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        return np.concatenate([shape, np.einsum("mj,mjd->md", bary, shape[idx])])
+
+    def objective(s, rot, t, shape, fwd_q, idx, bary) -> float:
+        x = s * model_points(shape, idx, bary) @ rot.T + t
+        q = np.concatenate([fwd_q, tgt_pts])
+        return float(weights @ ((x - q) ** 2).sum(1))
+
+    mean = ssm.mean
+    m_centre = mean.mean(0)
+    t_centre = tgt_pts.mean(0)
+    model_samples = _sample(mean, faces, n_fit_samples, seed + 7)
+    s0 = np.sqrt(((tgt_pts - t_centre) ** 2).sum(1).mean()
+                 / ((model_samples - model_samples.mean(0)) ** 2).sum(1).mean())
+
+    # -- robust start: similarity-only ICP from each candidate rotation, keep the best ----------
+    best = None
+    for name, rot0 in _starts(model_samples, tgt_pts):
+        s, rot = s0, rot0
+        t = t_centre - s * rot @ m_centre
+        err = np.inf
+        for _ in range(max(init_iterations, 1)):
+            fwd_q, idx, bary = correspondences(s * mean @ rot.T + t)
+            err = objective(s, rot, t, mean, fwd_q, idx, bary)
+            s, rot, t = _umeyama(model_points(mean, idx, bary), np.concatenate([fwd_q, tgt_pts]),
+                                 weights)
+        if best is None or err < best[0]:
+            best = (err, name, s, rot, t)
+    _, start, s, rot, t = best
+
+    # -- joint refinement ---------------------------------------------------------------------
+    c = np.zeros(k)
+    shape = mean.copy()
+    history: list[float] = []
+    converged = False
+    it = 0
+    n_var = 7 + k
+    lower = np.concatenate([np.full(7, -np.inf), np.zeros(k)])
+    upper = np.concatenate([np.full(7, np.inf), np.zeros(k)])
+    sw = np.sqrt(weights)
+    for it in range(1, iterations + 1):
+        x_fwd = s * shape @ rot.T + t
+        fwd_q, fwd_n = tgt_surface.closest_with_normals(x_fwd)
+        _, fid, bary = _Surface(x_fwd, faces).closest(tgt_pts)
+        idx = faces[fid]
+        x = model_points(x_fwd, idx, bary)                      # (m, 3) model side, target frame
+        q = np.concatenate([fwd_q, tgt_pts])
+        nrm = np.concatenate([fwd_n, tgt_normals])
+        diff = x - q
+        plane = (diff * nrm).sum(1)
+        history.append(float(weights @ (plane ** 2 + point_weight * (diff ** 2).sum(1))
+                             + regularization * c @ c))
+        if len(history) > 1 and abs(history[-2] - history[-1]) <= tol * max(history[-2], 1e-12):
+            converged = True
+            break
+        # Jacobian of x (m, 3, 7 + k) for the step (d_logscale, omega, dt, dc), rotating and scaling
+        # about the current centroid so the similarity part stays well conditioned
+        centre = weights @ x / weights.sum()
+        rel = x - centre
+        jac = np.zeros((len(x), 3, n_var))
+        jac[:, :, 0] = rel
+        jac[:, 0, 2], jac[:, 0, 3] = rel[:, 2], -rel[:, 1]      # omega x rel
+        jac[:, 1, 1], jac[:, 1, 3] = -rel[:, 2], rel[:, 0]
+        jac[:, 2, 1], jac[:, 2, 2] = rel[:, 1], -rel[:, 0]
+        jac[:, :, 4:7] = np.eye(3)
+        basis_rot = np.tensordot(basis3, s * rot, axes=([1], [1])).transpose(0, 2, 1)  # (n, 3, k)
+        jac[:n, :, 7:] = basis_rot
+        jac[n:, :, 7:] = (basis_rot[idx[:, 0]] * bary[:, 0, None, None]
+                          + basis_rot[idx[:, 1]] * bary[:, 1, None, None]
+                          + basis_rot[idx[:, 2]] * bary[:, 2, None, None])
+        rows_plane = (nrm[:, :, None] * jac).sum(1) * sw[:, None]
+        rows_point = jac.reshape(-1, n_var) * np.repeat(sw, 3)[:, None] * np.sqrt(point_weight)
+        lhs = np.concatenate([rows_plane, rows_point])
+        rhs = -np.concatenate([plane * sw, diff.reshape(-1) * np.repeat(sw, 3) * np.sqrt(point_weight)])
+        gram = lhs.T @ lhs
+        gram[7:, 7:] += regularization * np.eye(k)
+        grad = lhs.T @ rhs
+        grad[7:] -= regularization * c
+        gram[np.diag_indices(n_var)] += 1e-9 * np.maximum(np.diag(gram).max(), 1.0)
+        chol = np.linalg.cholesky(gram)
+        lower[7:], upper[7:] = -bound - c, bound - c
+        step = lsq_linear(chol.T, np.linalg.solve(chol, grad), bounds=(lower, upper),
+                          method="bvls").x
+        # apply the step: x' = centre + e^ds R_w (x - centre) + dt + s R B dc
+        dscale = float(np.exp(step[0]))
+        rot_step = _rotvec_to_matrix(step[1:4])
+        s = s * dscale
+        rot = rot_step @ rot
+        t = centre + dscale * rot_step @ (t - centre) + step[4:7]
+        c = np.clip(c + step[7:], -bound, bound)
+        shape = mean + (basis @ c).reshape(n, 3)
+
+    vertices = s * shape @ rot.T + t
+    fitted = trimesh.Trimesh(vertices, faces, process=False)
+    d = surface_distances(fitted, target, n_samples=n_eval_samples, seed=seed + 11)
+    return SSMFit(fdi=ssm.fdi, scale=float(s), rotation=rot, translation=np.asarray(t, dtype=float),
+                  coefficients=c * sigma, coefficients_sigma=c, vertices=vertices,
+                  faces=np.asarray(faces), rms_mm=float(np.sqrt(np.mean(d ** 2))),
+                  mean_mm=float(d.mean()), max_mm=float(d.max()), iterations=it,
+                  converged=converged, n_modes=k, max_sigma=bound, start=start, seed=int(seed),
+                  history=history)
