@@ -15,11 +15,33 @@ from collections.abc import Sequence
 from synth import __version__
 from synth.errors import InputError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "positive_int", "nonnegative_int"]
 
 # Modules that add subcommands, in the order they appear in --help. A module that is not there yet (a
 # package still to be written) is skipped.
 _COMMAND_MODULES = ("synth.commands", "synth.render_commands", "recon.commands", "eval.commands")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer of at least 1 (argparse reports the error against the option)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text} should be at least 1")
+    return value
+
+
+def nonnegative_int(text: str) -> int:
+    """argparse type: an integer of at least 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text} should be 0 or more")
+    return value
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter):

@@ -16,6 +16,8 @@ import trimesh
 from tqdm import tqdm
 
 from synth import __version__
+from synth.cli import nonnegative_int, positive_int
+from synth.dataset import json_default
 from synth.errors import InputError
 from synth.fdi import validate_fdi
 
@@ -45,8 +47,8 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                "example:\n  toothbench teeth sample --tooth 26 --n 50 --seed 0 --out teeth26")
     sample.add_argument("--tooth", required=True, type=_fdi_list, metavar="FDI[,FDI...]",
                         help="FDI number(s), e.g. 26 or 25,26,27")
-    sample.add_argument("--n", type=_positive_int, default=1, help="individuals per tooth")
-    sample.add_argument("--seed", type=_nonnegative_int, default=0, help="seed of the first individual")
+    sample.add_argument("--n", type=positive_int, default=1, help="individuals per tooth")
+    sample.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the first individual")
     sample.add_argument("--source", default="procedural", help="teeth source (see below)")
     sample.add_argument("--out", required=True, type=Path, help="output folder")
     sample.add_argument("--resume", action="store_true",
@@ -88,8 +90,8 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     sheet.add_argument("--out", required=True, type=Path, help="output .png")
     sheet.add_argument("--views", default="occlusal,oblique",
                        help="comma-separated views: occlusal, oblique, buccal, lingual, mesial")
-    sheet.add_argument("--tile", type=_positive_int, default=256, help="tile size in pixels")
-    sheet.add_argument("--columns", type=_positive_int, default=None, help="cells per row")
+    sheet.add_argument("--tile", type=positive_int, default=256, help="tile size in pixels")
+    sheet.add_argument("--columns", type=positive_int, default=None, help="cells per row")
     sheet.set_defaults(func=_cmd_sheet)
 
 
@@ -108,31 +110,7 @@ def _fdi_list(text: str) -> list[int]:
     return [_fdi(part.strip()) for part in text.split(",") if part.strip()]
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text} should be at least 1")
-    return value
-
-
-def _nonnegative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text} should be 0 or more")
-    return value
-
-
 # ---------------------------------------------------------------------------------------------------
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
-
 
 def _atomic_write(path: Path, data: bytes) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
@@ -163,7 +141,7 @@ def write_tooth(tooth, path: Path) -> dict[str, Any]:
         "params": tooth.params,
         "toothbench": __version__,
     }
-    text = json.dumps(record, indent=1, default=_json_default, sort_keys=False)
+    text = json.dumps(record, indent=1, default=json_default, sort_keys=False)
     _atomic_write(path.with_suffix(".json"), text.encode())
     return record
 

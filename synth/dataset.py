@@ -29,7 +29,7 @@ import numpy as np
 
 from synth.errors import InputError
 
-__all__ = ["SAMPLE_FILES", "encode", "decode", "DatasetWriter", "read_manifest", "VerifyReport", "verify"]
+__all__ = ["SAMPLE_FILES", "json_default", "encode", "decode", "DatasetWriter", "read_manifest", "VerifyReport", "verify"]
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # read when OpenCV first codes an EXR
 import cv2  # noqa: E402
@@ -40,7 +40,8 @@ MANIFEST = "manifest.jsonl"
 DATASET_JSON = "dataset.json"
 
 
-def _json_default(value: Any) -> Any:
+def json_default(value: Any) -> Any:
+    """`json.dumps` default: numpy arrays and scalars as lists and numbers, paths as strings."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
@@ -83,7 +84,7 @@ def encode(name: str, value: Any) -> bytes:
         ok, buffer = cv2.imencode(".exr", array, [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_FLOAT])
         return buffer.tobytes()
     if ext == ".json":
-        return (json.dumps(value, indent=1, default=_json_default, allow_nan=False) + "\n").encode()
+        return (json.dumps(value, indent=1, default=json_default, allow_nan=False) + "\n").encode()
     if isinstance(value, (bytes, bytearray)):
         return bytes(value)
     if hasattr(value, "export"):
@@ -247,7 +248,7 @@ class DatasetWriter:
         os.replace(partial, self.samples / sample_id)
         line = {"id": sample_id, **{k: v for k, v in record.items() if k not in ("id", "files")},
                 "files": hashes}
-        text = json.dumps(line, default=_json_default, allow_nan=False) + "\n"
+        text = json.dumps(line, default=json_default, allow_nan=False) + "\n"
         with open(self.root / MANIFEST, "a", encoding="utf-8") as handle:
             handle.write(text)
             handle.flush()

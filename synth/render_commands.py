@@ -8,23 +8,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from synth.cli import nonnegative_int, positive_int
 from synth.errors import InputError
 
 __all__ = ["register"]
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text} should be at least 1")
-    return value
-
-
-def _nonnegative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text} should be 0 or more")
-    return value
 
 
 def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -> None:
@@ -37,11 +24,11 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                "  toothbench generate default --out data26 --n 100 --seed 0 --resume")
     gen.add_argument("scene", metavar="SCENE", help="scene file or built-in name (toothbench scenes)")
     gen.add_argument("--out", required=True, type=Path, help="dataset folder")
-    gen.add_argument("--n", required=True, type=_positive_int, help="number of samples")
-    gen.add_argument("--seed", type=_nonnegative_int, default=None, help="seed (default: the scene's)")
-    gen.add_argument("--spp", type=_positive_int, default=None, help="samples per pixel (default: "
+    gen.add_argument("--n", required=True, type=positive_int, help="number of samples")
+    gen.add_argument("--seed", type=nonnegative_int, default=None, help="seed (default: the scene's)")
+    gen.add_argument("--spp", type=positive_int, default=None, help="samples per pixel (default: "
                      "the scene's render.spp)")
-    gen.add_argument("--workers", type=_positive_int, default=1, help="render processes")
+    gen.add_argument("--workers", type=positive_int, default=1, help="render processes")
     gen.add_argument("--resume", action="store_true", help="complete an interrupted run in --out")
     gen.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                      help="dask.distributed scheduler (not implemented yet)")
