@@ -8,7 +8,20 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import trimesh
 
-__all__ = ["Tooth", "TeethSource"]
+__all__ = ["Tooth", "TeethSource", "tooth_centroid"]
+
+
+def tooth_centroid(mesh: trimesh.Trimesh) -> np.ndarray:
+    """The origin of a tooth's local frame: the centroid of the enclosed volume for a watertight mesh,
+    else the area-weighted centroid of the surface. Every teeth source uses this one definition.
+
+    Returns
+    -------
+    (3,) float64
+    """
+    if mesh.is_watertight and mesh.volume > 0:
+        return np.asarray(mesh.center_mass, dtype=np.float64)
+    return np.asarray(mesh.centroid, dtype=np.float64)
 
 
 @dataclass
@@ -18,7 +31,7 @@ class Tooth:
     Attributes
     ----------
     mesh : trimesh.Trimesh
-        The crown surface in the tooth's local frame (origin at its centroid, +Z occlusal; see
+        The crown surface in the tooth's local frame (origin at `tooth_centroid`, +Z occlusal; see
         `synth.fdi`), mm. Watertight where the source allows (`watertight` says).
     fdi : int
         FDI number.

@@ -24,7 +24,7 @@ import trimesh
 
 from synth import fdi as _fdi
 from synth.errors import InputError
-from synth.teeth.base import Tooth
+from synth.teeth.base import Tooth, tooth_centroid
 from synth.teeth.cap import cap_boundaries, largest_component
 
 __all__ = [
@@ -312,7 +312,7 @@ class IOSSource:
     - a folder of single-tooth files, each naming its FDI number (files naming none are skipped,
       see `skipped`): seed i is the i-th file of that tooth in sorted name order.
 
-    A single-tooth file carries no arch, so its local frame is: origin at the mesh's centroid, axes
+    A single-tooth file carries no arch, so its local frame is: origin at `tooth_centroid` of the mesh, axes
     as in the file, unless `up=` gives the file's occlusal direction (which becomes +Z, by the
     smallest rotation) and optionally `anterior=` (which becomes +Y; for mesiodistal-along-Y teeth
     that is the mesial direction of a posterior tooth, see `synth.fdi`). Example: the sjtu-teeth
@@ -468,7 +468,7 @@ class IOSSource:
         if self._options["cap"] and not mesh.is_watertight:
             result = cap_boundaries(mesh)
             mesh, capped, n_cap = result.mesh, True, result.n_cap_faces
-        origin = np.asarray(mesh.centroid, dtype=np.float64)
+        origin = tooth_centroid(mesh)
         transform = np.eye(4)
         transform[:3, :3] = self._rotation
         transform[:3, 3] = -self._rotation @ origin

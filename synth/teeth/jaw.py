@@ -27,7 +27,7 @@ import trimesh
 
 from synth import fdi as _fdi
 from synth.errors import InputError
-from synth.teeth.base import Tooth
+from synth.teeth.base import Tooth, tooth_centroid
 from synth.teeth.cap import cap_boundaries, largest_component
 from synth.teeth.files import _as_single_trimesh, _check_path, _read_geometry, _validated_arrays, units_scale
 
@@ -540,7 +540,7 @@ def extract_tooth(scan: JawScan, fdi: int, *, cap: bool = True, neighbours: bool
     the label are dropped and counted in ``params``), then, with `cap`, every open boundary (the
     cervical opening where it met the gum, and any small holes) is closed by `cap_boundaries`; the
     cap faces are the last ``params['n_cap_faces']`` faces of the mesh.
-    The origin is the area-weighted centroid of that final mesh. Neighbours and gingiva are the
+    The origin is `tooth_centroid` of that final mesh (the volume centroid once it is capped). Neighbours and gingiva are the
     scan's faces with those labels, uncapped, in the same frame.
 
     Parameters
@@ -580,7 +580,7 @@ def extract_tooth(scan: JawScan, fdi: int, *, cap: bool = True, neighbours: bool
         mesh, n_loops, methods = result.mesh, result.n_loops, result.methods
         n_cap, n_removed = result.n_cap_faces, result.n_faces_removed
     rotation = frame[:3, :3]
-    centre = _area_centroid(mesh)
+    centre = tooth_centroid(mesh)
     local = np.eye(4)
     local[:3, :3] = rotation
     local[:3, 3] = -rotation @ centre

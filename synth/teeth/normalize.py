@@ -19,6 +19,7 @@ import numpy as np
 import trimesh
 
 from synth.errors import InputError
+from synth.teeth.base import tooth_centroid
 
 __all__ = [
     "Normalized",
@@ -44,11 +45,7 @@ def _check_mesh(mesh, what: str = "mesh") -> trimesh.Trimesh:
     return mesh
 
 
-def _centroid(mesh: trimesh.Trimesh) -> np.ndarray:
-    """Centroid of the enclosed volume for a closed mesh, else the area-weighted surface centroid."""
-    if mesh.is_watertight and mesh.volume > 0:
-        return np.asarray(mesh.center_mass, dtype=np.float64)
-    return np.asarray(mesh.centroid, dtype=np.float64)
+_centroid = tooth_centroid
 
 
 def aabb_diagonal(mesh: trimesh.Trimesh) -> float:

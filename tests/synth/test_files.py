@@ -313,7 +313,7 @@ def test_single_file_source_caps_an_open_mesh_and_applies_up(tmp_path):
     src = IOSSource(write(dome, tmp_path / "t.ply"), fdi=16, up="-y")
     tooth = src.sample(16, 0)
     assert tooth.params["capped"] and tooth.watertight
-    np.testing.assert_allclose(tooth.mesh.centroid, 0, atol=1e-9)
+    np.testing.assert_allclose(tooth.mesh.center_mass, 0, atol=1e-9)  # capped: volume centroid
     # The dome's apex (file: lowest y) is now the highest point, straight above the origin.
     apex = dome.vertices[np.argmin(dome.vertices[:, 1])]
     local = trimesh.transform_points([apex], np.array(tooth.params["T_local_from_file_mm"]))[0]
@@ -410,8 +410,8 @@ def test_sjtu_crowns_round_trip_into_the_arch_frame(sjtu_crowns_dir, tmp_path):
     raw = trimesh.load(sjtu_crowns_dir / "Ref_Mesh_Tag=0_FDI=26.obj", process=False)
     assert raw.is_watertight and tooth.watertight and not tooth.params["capped"]
     assert tooth.mesh.volume == pytest.approx(raw.volume, rel=1e-9)
-    # File (x, y, z) -> local (x, z, -y) about the centroid.
-    expected = (raw.vertices - raw.centroid) @ np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]]).T
+    # File (x, y, z) -> local (x, z, -y) about the volume centroid.
+    expected = (raw.vertices - raw.center_mass) @ np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]]).T
     np.testing.assert_allclose(np.sort(tooth.mesh.vertices, axis=0), np.sort(expected, axis=0),
                                atol=1e-6)
     # An upper first molar: a 9-13 mm footprint, the occlusal surface (cusps) at +Z.

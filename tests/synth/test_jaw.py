@@ -434,7 +434,7 @@ def test_extract_tooth_caps_and_moves_into_the_local_frame(tmp_path):
     assert tooth.fdi == 21 and tooth.seed is None and tooth.source == f"ios:{scan.path}"
     assert tooth.watertight and tooth.params["capped"] and tooth.params["n_cap_loops"] == 1
     assert tooth.params["n_components_dropped"] == 1 and tooth.params["n_faces_dropped"] == 20
-    np.testing.assert_allclose(tooth.mesh.centroid, 0, atol=1e-9)
+    np.testing.assert_allclose(tooth.mesh.center_mass if tooth.mesh.is_watertight else tooth.mesh.centroid, 0, atol=1e-9)
     # The dome's cusp (arch (4, 22, 4) before the scan pose) is the highest point, above the origin.
     local = np.array(tooth.params["T_local_from_scan"])
     cusp = trimesh.transform_points(trimesh.transform_points([[4.0, 22.0, 4.0]], t), local)[0]

@@ -93,9 +93,9 @@ def test_params_hold_the_seed_and_are_json_serialisable():
 
 
 @pytest.mark.parametrize("fdi", (26, 36, 25))
-def test_origin_is_the_area_weighted_centroid(fdi):
+def test_origin_is_the_volume_centroid(fdi):
     mesh = _crown(fdi, 0).mesh
-    np.testing.assert_allclose(mesh.centroid, 0.0, atol=1e-9)
+    np.testing.assert_allclose(mesh.center_mass, 0.0, atol=1e-9)
 
 
 @pytest.mark.parametrize("fdi", (26, 46, 34))

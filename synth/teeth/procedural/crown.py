@@ -9,7 +9,7 @@ import trimesh
 
 from synth import fdi as _fdi
 from synth.errors import InputError
-from synth.teeth.base import Tooth
+from synth.teeth.base import Tooth, tooth_centroid
 from synth.teeth.procedural.anatomy import SUPPORTED_TEETH, anatomy_for, sample_params
 from synth.teeth.procedural.surface import crown_mesh
 
@@ -107,7 +107,7 @@ def procedural_crown(fdi: int, *, seed: int, resolution_mm: float = 0.08, **over
     -------
     Tooth
         `mesh`: a closed, outward-oriented crown in the tooth's local frame, mm: origin at the
-        mesh's *surface-area-weighted* centroid (`trimesh.Trimesh.centroid`), +Z occlusal (cusps on
+        centroid of the enclosed volume (`synth.teeth.base.tooth_centroid`), +Z occlusal (cusps on
         top, the flat-ish cervical cap at the bottom), mesial = +Y, buccal = +X * `buccal_sign(fdi)`.
         `params`: every parameter used, plus 'seed', 'fdi', 'resolution_mm' and
         'centroid_offset_mm' (where the canonical-frame centroid was). `source` is 'procedural'.
@@ -132,7 +132,7 @@ def procedural_crown(fdi: int, *, seed: int, resolution_mm: float = 0.08, **over
         vertices[:, 0] *= -1.0
         faces = faces[:, ::-1]
     mesh = trimesh.Trimesh(vertices, faces, process=False)
-    centroid = np.array(mesh.centroid)
+    centroid = tooth_centroid(mesh)
     mesh.vertices = vertices - centroid
     record = dict(params)
     record.update(fdi=value, seed=int(seed), resolution_mm=float(resolution_mm),
