@@ -57,6 +57,26 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     c.add_argument("--json", action="store_true", help="print the comparison as JSON")
     c.set_defaults(func=_cmd_compare)
 
+    s = subparsers.add_parser(
+        "suite", help="run a benchmark suite: teeth x seeds x individuals x views x methods x ablations",
+        formatter_class=formatter_class,
+        description="Generate or reuse the datasets of SUITE.toml, run every method on every sample, "
+                    "score each case, and write RUN/results.csv, results.parquet, summary.json and "
+                    "report.html. Predictions are PLYs in the camera frame, mapped into the tooth "
+                    "frame with inv(T_cam_world) before scoring. Schema: eval.suite's docstring; "
+                    "examples: scenes/suites/.",
+        epilog="example:\n  toothbench suite scenes/suites/smoke.toml --out runs/smoke\n"
+               "  toothbench suite scenes/suites/smoke.toml --out runs/smoke --resume")
+    s.add_argument("suite", type=Path, metavar="SUITE.toml", help="suite file")
+    s.add_argument("--out", required=True, type=Path, metavar="RUN", help="run folder")
+    s.add_argument("--resume", action="store_true", help="continue a run: finished cases are kept")
+    s.add_argument("--retry-errors", action="store_true", help="with --resume, redo failed cases")
+    s.add_argument("--workers", type=int, default=1, help="cases at once (and render processes)")
+    s.add_argument("--data-dir", type=Path, default=None,
+                   help="dataset folder (default: the suite's data_dir, else RUN/datasets)")
+    s.add_argument("--no-report", action="store_true", help="skip report.html")
+    s.set_defaults(func=_cmd_suite)
+
 
 def load_prediction(path: Path, *, units: str = "mm") -> trimesh.Trimesh | np.ndarray:
     """A predicted surface as a mesh, or as (n, 3) points when the file has no faces; mm.
@@ -142,3 +162,17 @@ def _cmd_compare(args: argparse.Namespace) -> int:
                 print(f"    {case}")
     print("REGRESSION" if result.regressed else "no regression")
     return 1 if result.regressed else 0
+
+
+def _cmd_suite(args: argparse.Namespace) -> int:
+    from eval.suite import load_suite, run_suite
+
+    suite = load_suite(args.suite)
+    result = run_suite(suite, args.out, base=args.suite.resolve().parent, resume=args.resume,
+                       workers=args.workers, data_dir=args.data_dir, retry_errors=args.retry_errors,
+                       report=not args.no_report)
+    failed = int((result.table["status"] != "ok").sum()) if len(result.table) else 0
+    print(f"{result.n_cases} cases ({result.n_run} run now, {result.n_skipped} already done, {failed} "
+          f"failed) in {result.seconds:.1f} s; results in {result.run / 'results.csv'}"
+          + (f"; report: {result.report}" if result.report else ""))
+    return 0

@@ -1,0 +1,780 @@
+"""Suites: a grid of teeth x seeds x individuals x views x methods x ablation switches, run and scored.
+
+A suite file (TOML, `SuiteConfig`; examples in scenes/suites/)::
+
+    name = "smoke"
+    scene = "test_small"        # built-in scene name, or a scene file (relative to this file)
+    spp = 8                     # optional: override the scene's render.spp
+    scale = 0.25                # optional: override render.scale (1.0 = 1280x720)
+    teeth = [26]                # FDI numbers (override tooth.fdi)
+    views = [1]                 # paper views (override camera.view)
+    seeds = [0]                 # dataset seeds
+    individuals = 2             # samples per dataset (individual i = sample i); or a list [0, 3]
+    data_dir = "datasets"       # optional: where datasets live (relative to this file); default RUN/datasets
+
+    [metrics]                   # eval.evaluate options
+    align = true                # false: score in the calibrated camera's frame (scale errors count)
+    n_samples = 20000
+    tau_mm = 0.5
+    roi_percentile = 70.0
+    seed = 0
+
+    [ablations]                 # switches given to EVERY method; a list expands into one case per value
+    # segmenter = ["oracle", "classical"]
+
+    [[methods]]                 # a registered method ...
+    name = "proposed"
+    [methods.options]           # ... with its own switches (lists expand too)
+    # no_gating = [false, true]
+
+    [[methods]]                 # ... or an external command (placeholders: recon.methods.PLACEHOLDERS)
+    name = "mine"
+    command = "{python} my_method.py {image} {camera} {out}"
+    timeout_s = 120
+    oracle_files = []           # ground-truth files the program may read (an explicit oracle)
+
+A list always expands (every combination is a case); to pass a list as ONE value, nest it: [[1, 2]].
+
+Datasets: one per (tooth, view, seed), with max(individuals) + 1 samples, rendered by
+`synth.generate.generate` into DATA_DIR/<scene>-t<tooth>-v<view>-s<seed>-<hash of the resolved
+scene>, and reused when its manifest already holds every sample needed and its dataset.json records
+the same scene, seed and spp (otherwise it is completed with resume).
+
+Each case: the method sees a staging folder with only image.png, camera.json and mask.png (plus its
+`oracle_files`), writes RUN/cases/<case>/pred.ply in the CAMERA frame (mm); the prediction is mapped
+into the ground truth's tooth frame with inv(T_cam_world) from camera.json and scored by
+`eval.evaluate.evaluate` against tooth.ply. (With `align = true` the similarity ICP would hide a wrong
+frame; with `align = false` this mapping is what is scored.)
+
+Outputs in RUN: cases.jsonl (one JSON line per finished case, appended atomically: the resume log),
+results.csv and results.parquet (one row per case of the current grid, rewritten from the log),
+summary.json (per method x ablation, `summarize`), report.html (`eval.report`), suite.json (the
+resolved suite). Columns: the parameters (scene, tooth, view, seed, individual, method, ablation,
+opt_<switch>..., align, n_samples, tau_mm, roi_percentile), status ('ok' | 'error'), error, the
+metrics (dsc_at flattened to dsc_at_0.3 ...), the alignment (scale, rotation_deg, translation_*_mm),
+timings (*_s) and the pred/sample_dir paths, so `eval.compare` pairs cases by the parameters alone.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import os
+import shutil
+import sys
+import time
+import tomllib
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from synth.errors import InputError
+
+__all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
+           "expand_cases", "SuiteResult", "run_suite", "summarize", "read_cases", "METRIC_COLUMNS"]
+
+#: Metric columns of the results table, in report order.
+METRIC_COLUMNS: tuple[str, ...] = ("rmsd_mm", "assd_mm", "hd_mm", "cd_mm2", "dsc", "dsc_at_0.3",
+                                   "dsc_at_0.5", "dsc_at_0.7")
+_SCALAR = (bool, int, float, str)
+
+
+class MetricOptions(BaseModel):
+    """How each case is scored (`eval.evaluate.evaluate`)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    align: bool = Field(default=True, description="similarity + ICP first; false: calibrated frames")
+    n_samples: int = Field(default=20000, ge=100, description="area-uniform samples per surface")
+    tau_mm: float = Field(default=0.5, gt=0, description="DSC tolerance, mm")
+    roi_percentile: float = Field(default=70.0, ge=0, lt=100, description="occlusal ROI, percent")
+    seed: int = Field(default=0, ge=0, description="seed of the surface sampling")
+
+
+def _check_switches(value: dict[str, Any]) -> dict[str, Any]:
+    for key, v in value.items():
+        if not key.isidentifier():
+            raise ValueError(f"switch name {key!r} must be an identifier (letters, digits, _)")
+        values = v if isinstance(v, list) else [v]
+        if isinstance(v, list) and not v:
+            raise ValueError(f"switch {key!r}: an empty list expands to no case; give a value")
+        for item in values:
+            if not isinstance(item, (*_SCALAR, list)):
+                raise ValueError(f"switch {key!r}: value {item!r} should be a bool, number or string")
+    return value
+
+
+class MethodEntry(BaseModel):
+    """One method of the grid: a registered name, or a named external command template."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    name: str = Field(min_length=1, description="registered method, or the label of a command")
+    command: str | None = Field(default=None, description="external command template")
+    timeout_s: float = Field(default=600.0, gt=0, description="external command time limit, s")
+    env: dict[str, str] = Field(default_factory=dict, description="extra environment variables")
+    oracle_files: tuple[str, ...] = Field(default=(), description="ground-truth files it may read")
+    options: dict[str, Any] = Field(default_factory=dict, description="its switches; lists expand")
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if any(c.isspace() for c in v):
+            raise ValueError(f"method name {v!r} must not contain whitespace")
+        return v
+
+    @field_validator("options")
+    @classmethod
+    def _options(cls, v: dict[str, Any]) -> dict[str, Any]:
+        return _check_switches(v)
+
+    @field_validator("oracle_files")
+    @classmethod
+    def _oracle(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        from synth.dataset import SAMPLE_FILES
+
+        bad = sorted(set(v) - set(SAMPLE_FILES))
+        if bad:
+            raise ValueError(f"unknown sample file(s) {bad}; a sample holds {', '.join(SAMPLE_FILES)}")
+        return v
+
+
+class SuiteConfig(BaseModel):
+    """A suite file (see the module docstring for every key)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    name: str = Field(default="suite", min_length=1)
+    scene: str = Field(default="default", description="built-in scene name or scene file")
+    spp: int | None = Field(default=None, ge=1, description="override render.spp")
+    scale: float | None = Field(default=None, gt=0, le=1, description="override render.scale")
+    teeth: list[int] = Field(min_length=1, description="FDI numbers")
+    views: list[int] = Field(default=[1], min_length=1, description="paper views (1, 2)")
+    seeds: list[int] = Field(default=[0], min_length=1, description="dataset seeds")
+    individuals: int | list[int] = Field(default=1, description="count, or sample indices")
+    data_dir: str | None = Field(default=None, description="dataset folder (default RUN/datasets)")
+    metrics: MetricOptions = Field(default_factory=MetricOptions)
+    ablations: dict[str, Any] = Field(default_factory=dict, description="switches of every method")
+    methods: list[MethodEntry] = Field(min_length=1)
+
+    @field_validator("teeth")
+    @classmethod
+    def _teeth(cls, v: list[int]) -> list[int]:
+        from synth.fdi import validate_fdi
+
+        for fdi in v:
+            validate_fdi(fdi)
+        return v
+
+    @field_validator("views")
+    @classmethod
+    def _views(cls, v: list[int]) -> list[int]:
+        bad = [x for x in v if x not in (1, 2)]
+        if bad:
+            raise ValueError(f"views {bad}: the paper's views are 1 and 2")
+        return v
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, v: list[int]) -> list[int]:
+        if any(s < 0 for s in v) or len(set(v)) != len(v):
+            raise ValueError(f"seeds {v}: expected distinct non-negative integers")
+        return v
+
+    @field_validator("individuals")
+    @classmethod
+    def _individuals(cls, v: int | list[int]) -> int | list[int]:
+        if isinstance(v, int) and v < 1:
+            raise ValueError(f"{v}: expected at least 1 individual")
+        if isinstance(v, list) and (not v or any(i < 0 for i in v) or len(set(v)) != len(v)):
+            raise ValueError(f"{v}: expected a non-empty list of distinct sample indices >= 0")
+        return v
+
+    @field_validator("ablations")
+    @classmethod
+    def _ablations(cls, v: dict[str, Any]) -> dict[str, Any]:
+        return _check_switches(v)
+
+    @model_validator(mode="after")
+    def _unique(self) -> SuiteConfig:
+        names = [m.name for m in self.methods]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ValueError(f"methods: name(s) {twice} appear more than once; give each entry its "
+                             "own name")
+        for m in self.methods:
+            clash = sorted(set(m.options) & set(self.ablations))
+            if clash:
+                raise ValueError(f"methods: {m.name!r} sets switch(es) {clash} that [ablations] "
+                                 "also sets; set each switch in one place")
+        return self
+
+    @property
+    def individual_indices(self) -> list[int]:
+        return list(range(self.individuals)) if isinstance(self.individuals, int) else list(self.individuals)
+
+
+def _format_errors(error: ValidationError, source: str) -> str:
+    lines = []
+    for item in error.errors():
+        loc = ".".join(str(p) for p in item["loc"] if not (isinstance(p, str) and (
+            p.startswith(("function-", "list[", "int", "str")) and p not in ("individuals",)))) \
+            or "(top level)"
+        if item["type"] == "extra_forbidden":
+            lines.append(f"{loc}: unknown key (see eval.suite's docstring or scenes/suites/example.toml "
+                         "for the allowed keys)")
+            continue
+        msg = item["msg"].removeprefix("Value error, ")
+        lines.append(f"{loc}: {msg} (got {item.get('input')!r})")
+    return f"{source}: " + "; ".join(dict.fromkeys(lines))
+
+
+def suite_from_dict(data: dict, *, source: str = "suite") -> SuiteConfig:
+    """Validate a suite given as a dict (a parsed TOML file).
+
+    Raises
+    ------
+    InputError
+        Naming each bad field path (e.g. ``methods.0.timeout_s``), its value and what is allowed.
+    """
+    try:
+        return SuiteConfig.model_validate(data)
+    except ValidationError as error:
+        raise InputError(_format_errors(error, source)) from None
+
+
+def load_suite(path: str | os.PathLike) -> SuiteConfig:
+    """Read a suite file.
+
+    Raises
+    ------
+    InputError
+        If the file is missing, not TOML, or fails validation (the message names the field path).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"suite file {path} does not exist; see scenes/suites/ for examples")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"{path} is not valid TOML: {error}") from None
+    return suite_from_dict(data, source=str(path))
+
+
+# -- the grid -------------------------------------------------------------------------------------
+
+def _expand(switches: dict[str, Any]) -> list[dict[str, Any]]:
+    keys = sorted(switches)
+    lists = [switches[k] if isinstance(switches[k], list) else [switches[k]] for k in keys]
+    return [dict(zip(keys, combo)) for combo in itertools.product(*lists)]
+
+
+def _label(options: dict[str, Any]) -> str:
+    if not options:
+        return "default"
+    return ",".join(f"{k}={json.dumps(v) if not isinstance(v, str) else v}" for k, v in sorted(options.items()))
+
+
+@dataclass(frozen=True)
+class Case:
+    """One cell of the grid.
+
+    Attributes
+    ----------
+    id : str
+        16 hex digits, a hash of `params` (names the case's folder and its cases.jsonl line).
+    params : dict
+        The parameter columns of its results row.
+    method : MethodEntry
+    options : dict
+        The ablation switches given to the method.
+    """
+
+    id: str
+    params: dict[str, Any]
+    method: MethodEntry
+    options: dict[str, Any]
+
+    @property
+    def dataset_key(self) -> tuple[int, int, int]:
+        return self.params["tooth"], self.params["view"], self.params["seed"]
+
+
+def expand_cases(suite: SuiteConfig) -> list[Case]:
+    """Every case of the grid, in a fixed order (teeth, views, seeds, individuals, methods, switches).
+
+    Returns
+    -------
+    list of Case
+        len = teeth x views x seeds x individuals x sum over methods of its switch combinations.
+    """
+    scene_name = Path(suite.scene).stem
+    m = suite.metrics
+    cases = []
+    for tooth, view, seed, individual in itertools.product(suite.teeth, suite.views, suite.seeds,
+                                                           suite.individual_indices):
+        for method in suite.methods:
+            for options in _expand({**suite.ablations, **method.options}):
+                params = {"scene": scene_name, "tooth": tooth, "view": view, "seed": seed,
+                          "individual": individual, "method": method.name, "ablation": _label(options),
+                          **{f"opt_{k}": (json.dumps(v) if isinstance(v, list) else v)
+                             for k, v in options.items()},
+                          "align": m.align, "n_samples": m.n_samples, "tau_mm": m.tau_mm,
+                          "roi_percentile": m.roi_percentile}
+                digest = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:16]
+                cases.append(Case(digest, params, method, options))
+    return cases
+
+
+# -- datasets -------------------------------------------------------------------------------------
+
+def _scene_for(suite: SuiteConfig, base: Path, tooth: int, view: int):
+    from synth.scene import SCENES_DIR, load_scene, scene_from_dict
+
+    spec = suite.scene
+    path = Path(spec) if Path(spec).is_absolute() else base / spec
+    if not path.is_file() and not (SCENES_DIR / f"{spec}.toml").is_file():
+        raise InputError(f"suite scene {spec!r}: neither a file (looked at {path}) nor a built-in scene")
+    config = load_scene(path if path.is_file() else spec)
+    data = config.model_dump(mode="json")
+    data["tooth"]["fdi"] = tooth
+    data["camera"]["view"] = view
+    if suite.spp is not None:
+        data["render"]["spp"] = suite.spp
+    if suite.scale is not None:
+        data["render"]["scale"] = suite.scale
+    return scene_from_dict(data, source=f"suite scene {spec} (tooth {tooth}, view {view})")
+
+
+def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers: int = 1,
+                     progress: bool = True) -> dict[tuple[int, int, int], Path]:
+    """Generate, complete or reuse the dataset of every (tooth, view, seed) of the suite.
+
+    Returns
+    -------
+    dict of (tooth, view, seed) to Path
+        The dataset folders.
+
+    Raises
+    ------
+    InputError
+        From the scene or the dataset writer (e.g. a folder holding a dataset of other settings).
+    """
+    from synth.dataset import read_manifest
+
+    n = max(suite.individual_indices) + 1
+    folders = {}
+    for tooth, view, seed in itertools.product(suite.teeth, suite.views, suite.seeds):
+        config = _scene_for(suite, base, tooth, view)
+        scene_json = config.model_dump(mode="json")
+        digest = hashlib.sha1(json.dumps(scene_json, sort_keys=True).encode()).hexdigest()[:8]
+        root = data_dir / f"{config.name}-t{tooth}-v{view}-s{seed}-{digest}"
+        folders[(tooth, view, seed)] = root
+        info_path = root / "dataset.json"
+        if info_path.exists():
+            info = json.loads(info_path.read_text())
+            done = {r["id"] for r in read_manifest(root)}
+            same = info.get("scene") == scene_json and info.get("seed") == seed and \
+                info.get("spp") == config.render.spp
+            if same and all(f"{i:06d}" in done for i in suite.individual_indices):
+                continue
+        from synth.generate import generate
+
+        bar = _bar(n, f"render t{tooth} v{view} s{seed}", "sample") if progress else None
+
+        def report(done: int, total: int) -> None:
+            if bar is not None:
+                bar.n = done
+                bar.refresh()
+
+        try:
+            generate(config, root, n=n, seed=seed, workers=workers, resume=info_path.exists(),
+                     scene_file=suite.scene, progress=report)
+        finally:
+            if bar is not None:
+                bar.close()
+    return folders
+
+
+def _bar(total: int, desc: str, unit: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True)
+
+
+# -- running a case -------------------------------------------------------------------------------
+
+def _method_for(entry: MethodEntry, base: Path):
+    from recon.methods import CommandMethod, get_method
+
+    if entry.command is not None:
+        return CommandMethod(entry.name, entry.command, cwd=base, timeout_s=entry.timeout_s,
+                             env=dict(entry.env), oracle_files=tuple(entry.oracle_files))
+    method = get_method(entry.name)
+    if entry.oracle_files:
+        method.oracle_files = tuple(sorted(set(method.oracle_files) | set(entry.oracle_files)))
+    return method
+
+
+def _stage(sample: Path, folder: Path, names: Iterable[str]) -> None:
+    """Hard-link (or copy) the named files of `sample` into a fresh `folder`."""
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    for name in names:
+        source = sample / name
+        if not source.exists():
+            raise InputError(f"{source} is missing: the dataset is incomplete (run toothbench verify)")
+        try:
+            os.link(source, folder / name)
+        except OSError:
+            shutil.copy2(source, folder / name)
+
+
+def camera_to_world(points: np.ndarray, T_cam_world: np.ndarray) -> np.ndarray:
+    """Map camera-frame points into the world (tooth) frame: inv(T_cam_world).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Camera frame (OpenCV axes), mm.
+    T_cam_world : (4, 4) float
+        camera.json's world-to-camera transform.
+
+    Returns
+    -------
+    (n, 3) float64
+        World frame, mm.
+    """
+    T = np.linalg.inv(np.asarray(T_cam_world, dtype=np.float64))
+    return np.asarray(points, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def _prediction_in_world(pred_path: Path, camera_json: Path):
+    import trimesh
+
+    from eval.commands import load_prediction
+
+    pred = load_prediction(pred_path)
+    T = np.asarray(json.loads(camera_json.read_text())["T_cam_world"], dtype=np.float64)
+    if isinstance(pred, trimesh.Trimesh):
+        moved = pred.copy()
+        moved.vertices = camera_to_world(pred.vertices, T)
+        return moved
+    return camera_to_world(pred, T)
+
+
+def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricOptions) -> dict:
+    """Run one case; never raises for a failure of the method or the evaluation (status 'error')."""
+    from eval.evaluate import evaluate
+    from recon.methods import CONTRACT_FILES, SampleInputs
+    from synth.teeth.files import load_mesh
+
+    record: dict[str, Any] = {"case": case.id, "params": case.params,
+                              "sample_dir": str(sample), "status": "ok", "error": "",
+                              "metrics": {}, "alignment": {}, "timings": {}, "info": {}}
+    t_start = time.perf_counter()
+    stage = "stage inputs"
+    try:
+        inputs_dir = case_dir / "input"
+        _stage(sample, inputs_dir, (*CONTRACT_FILES, *method.oracle_files))
+        pred_path = case_dir / "pred.ply"
+        if pred_path.exists():
+            pred_path.unlink()
+        stage = "method"
+        t0 = time.perf_counter()
+        result = method(SampleInputs.from_folder(inputs_dir), pred_path, options=dict(case.options))
+        record["timings"]["method_s"] = time.perf_counter() - t0
+        for key, value in (result.timings or {}).items():
+            record["timings"][f"method_{key}_s"] = float(value)
+        record["info"] = result.info or {}
+        if not pred_path.is_file():
+            raise InputError(f"the method returned without writing its prediction {pred_path}")
+        record["pred"] = str(pred_path)
+        stage = "evaluate"
+        t0 = time.perf_counter()
+        pred = _prediction_in_world(pred_path, sample / "camera.json")
+        gt = load_mesh(sample / "tooth.ply", units="mm")
+        ev = evaluate(pred, gt, align=metrics.align, n_samples=metrics.n_samples, seed=metrics.seed,
+                      roi_percentile=metrics.roi_percentile, tau_mm=metrics.tau_mm)
+        record["timings"]["evaluate_s"] = time.perf_counter() - t0
+        out = ev.as_json()
+        record["metrics"] = {k: out[k] for k in ("rmsd_mm", "assd_mm", "hd_mm", "cd_mm2", "dsc")}
+        record["metrics"].update({f"dsc_at_{k}": v for k, v in out["dsc_at"].items()})
+        record["alignment"] = {"scale": out["scale"], "rotation_deg": out["rotation_deg"],
+                               "translation_mm": out["translation_mm"],
+                               "matrix": (out["alignment"] or {}).get("matrix")}
+        record["info"].update({"roi": out["roi"], "pred_is_point_cloud": out["pred_is_point_cloud"]})
+    except Exception as error:  # a method's failure or bug must not stop the suite: record it
+        from recon.methods import MethodError
+
+        kind = "" if isinstance(error, (InputError, MethodError)) else f"{type(error).__name__}: "
+        record["status"] = "error"
+        record["error"] = f"{stage}: {kind}{error}"
+    record["timings"]["total_s"] = time.perf_counter() - t_start
+    record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    return record
+
+
+# -- the log and the tables -----------------------------------------------------------------------
+
+def _append_line(path: Path, record: dict) -> None:
+    """Append one JSON line in a single write, flushed and fsynced (a torn line can only be the last)."""
+    line = (json.dumps(record, allow_nan=True, default=str) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, line)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def read_cases(run: str | os.PathLike, *, repair: bool = False) -> dict[str, dict]:
+    """The finished cases of a run's cases.jsonl, by case id (the last record wins).
+
+    A torn last line (an interrupted append) is ignored; with `repair` it is also cut from the file,
+    so the next append starts on a fresh line.
+
+    Raises
+    ------
+    InputError
+        If a line other than the last is not a JSON object with a 'case' key.
+    """
+    path = Path(run) / "cases.jsonl"
+    if not path.exists():
+        return {}
+    raw = path.read_bytes()
+    lines = raw.split(b"\n")
+    out, good_bytes = {}, 0
+    for number, line in enumerate(lines, start=1):
+        last = number == len(lines)
+        if line.strip():
+            try:
+                record = json.loads(line)
+                out[record["case"]] = record
+            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+                if last:
+                    break  # torn last line
+                raise InputError(f"{path}, line {number}: not a case record; the log is damaged: "
+                                 "remove that line to redo the case") from None
+        if not last:
+            good_bytes += len(line) + 1
+    if repair and good_bytes < len(raw):
+        with open(path, "r+b") as f:
+            f.truncate(good_bytes)
+    return out
+
+
+def _row(record: dict, run: Path) -> dict[str, Any]:
+    row = dict(record["params"])
+    row["status"], row["error"] = record["status"], record["error"]
+    for name in METRIC_COLUMNS:
+        row[name] = record["metrics"].get(name, math.nan)
+    a = record.get("alignment") or {}
+    row["scale"] = a.get("scale", math.nan)
+    row["rotation_deg"] = a.get("rotation_deg", math.nan)
+    t = a.get("translation_mm") or [math.nan] * 3
+    row.update({"translation_x_mm": t[0], "translation_y_mm": t[1], "translation_z_mm": t[2]})
+    row.update(record.get("timings", {}))
+    pred = record.get("pred")
+    row["pred"] = os.path.relpath(pred, run) if pred else ""
+    row["sample_dir"] = record["sample_dir"]
+    return row
+
+
+def results_table(records: Iterable[dict], run: Path) -> pd.DataFrame:
+    """The results table (one row per case) from case records."""
+    table = pd.DataFrame([_row(r, run) for r in records])
+    for column in [c for c in table.columns if c.startswith("opt_")]:
+        kinds = {type(v) for v in table[column] if v is not None and not (isinstance(v, float) and math.isnan(v))}
+        if len(kinds) > 1:  # pyarrow needs one type per column
+            table[column] = [None if v is None else str(v) for v in table[column]]
+    return table
+
+
+def _t_ci(values: np.ndarray, confidence: float = 0.95) -> tuple[float | None, float | None]:
+    from scipy import stats
+
+    n = len(values)
+    if n < 2:
+        return None, None
+    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * values.std(ddof=1) / math.sqrt(n))
+    mean = float(values.mean())
+    return mean - half, mean + half
+
+
+def summarize(table: pd.DataFrame, *, confidence: float = 0.95) -> dict[str, Any]:
+    """Per (method, ablation): n ok / n failed and, per metric over the ok cases, mean, std (ddof 1)
+    and the `confidence` interval of the mean from Student's t (n - 1 degrees of freedom).
+
+    Returns
+    -------
+    dict
+        ``{"confidence": .95, "groups": [{"method", "ablation", "n", "n_ok", "n_failed",
+        "metrics": {name: {"n", "mean", "std", "ci_low", "ci_high"}}, "timings": {name: mean}}]}``;
+        undefined values (fewer than 2 cases) are None.
+    """
+    groups = []
+    if table.empty:
+        return {"confidence": confidence, "groups": groups}
+    for (method, ablation), group in table.groupby(["method", "ablation"], sort=False):
+        ok = group[group["status"] == "ok"]
+        entry: dict[str, Any] = {"method": method, "ablation": ablation, "n": int(len(group)),
+                                 "n_ok": int(len(ok)), "n_failed": int(len(group) - len(ok)),
+                                 "metrics": {}, "timings": {}}
+        for name in [c for c in METRIC_COLUMNS if c in table.columns]:
+            values = pd.to_numeric(ok[name], errors="coerce").dropna().to_numpy(float)
+            lo, hi = _t_ci(values, confidence)
+            entry["metrics"][name] = {
+                "n": int(len(values)), "mean": float(values.mean()) if len(values) else None,
+                "std": float(values.std(ddof=1)) if len(values) > 1 else None, "ci_low": lo, "ci_high": hi}
+        for name in [c for c in table.columns if c.endswith("_s")]:
+            values = pd.to_numeric(ok[name], errors="coerce").dropna()
+            entry["timings"][name] = float(values.mean()) if len(values) else None
+        groups.append(entry)
+    return {"confidence": confidence, "groups": groups}
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+@dataclass
+class SuiteResult:
+    """What `run_suite` did.
+
+    Attributes
+    ----------
+    run : Path
+    table : pandas.DataFrame
+        The results table (one row per case).
+    summary : dict
+        `summarize` of the table.
+    n_cases, n_run, n_skipped : int
+        Cases in the grid; run now; already finished (resume).
+    seconds : float
+    report : Path or None
+    """
+
+    run: Path
+    table: pd.DataFrame
+    summary: dict
+    n_cases: int
+    n_run: int
+    n_skipped: int
+    seconds: float
+    report: Path | None = None
+    datasets: dict = field(default_factory=dict)
+
+
+def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.PathLike = ".",
+              resume: bool = False, workers: int = 1, data_dir: str | os.PathLike | None = None,
+              retry_errors: bool = False, report: bool = True, progress: bool = True,
+              on_case: Callable[[dict], None] | None = None) -> SuiteResult:
+    """Run every case of `suite` into the run folder `run`.
+
+    Parameters
+    ----------
+    suite : SuiteConfig
+    run : path
+        Output folder (see the module docstring for what it holds).
+    base : path
+        Folder that relative paths of the suite (scene, data_dir, commands) are relative to: the
+        suite file's folder.
+    resume : bool
+        Continue a run in `run`: cases in its cases.jsonl are not redone.
+    workers : int
+        Cases run at once (threads; external commands are processes) and render processes.
+    data_dir : path, optional
+        Overrides the suite's `data_dir`.
+    retry_errors : bool
+        With `resume`, redo the cases that failed.
+    report : bool
+        Write report.html.
+    on_case : callable(record), optional
+        Called with each finished case record.
+
+    Returns
+    -------
+    SuiteResult
+
+    Raises
+    ------
+    InputError
+        If `run` holds a run and `resume` is False, `workers` < 1, or a method or scene is unknown.
+    """
+    t_start = time.perf_counter()
+    if workers < 1:
+        raise InputError(f"--workers {workers}: expected at least 1")
+    run, base = Path(run), Path(base)
+    log = run / "cases.jsonl"
+    if log.exists() and not resume:
+        raise InputError(f"{run} already holds a suite run ({log}); pass --resume to continue it, "
+                         "or choose another --out")
+    run.mkdir(parents=True, exist_ok=True)
+    methods = {m.name: _method_for(m, base) for m in suite.methods}  # unknown names fail here, early
+    cases = expand_cases(suite)
+    _atomic_write(run / "suite.json", json.dumps(suite.model_dump(mode="json"), indent=1).encode())
+
+    root = Path(data_dir) if data_dir is not None else (
+        base / suite.data_dir if suite.data_dir is not None else run / "datasets")
+    datasets = prepare_datasets(suite, root, base=base, workers=workers, progress=progress)
+
+    finished = read_cases(run, repair=True)
+    if retry_errors:
+        finished = {k: v for k, v in finished.items() if v["status"] == "ok"}
+    todo = [c for c in cases if c.id not in finished]
+    bar = _bar(len(cases), f"suite {suite.name}", "case") if progress else None
+    if bar is not None:
+        bar.update(len(cases) - len(todo))
+
+    def job(case: Case) -> dict:
+        sample = datasets[case.dataset_key] / "samples" / f"{case.params['individual']:06d}"
+        return _run_case(case, methods[case.method.name], sample, run / "cases" / case.id, suite.metrics)
+
+    def finish(record: dict) -> None:
+        _append_line(log, record)
+        finished[record["case"]] = record
+        if bar is not None:
+            bar.update(1)
+            if record["status"] != "ok":
+                bar.write(f"case {record['case']} ({record['params']['method']}): {record['error'][:200]}")
+        if on_case:
+            on_case(record)
+
+    try:
+        if workers == 1:
+            for case in todo:
+                finish(job(case))
+        else:
+            with ThreadPoolExecutor(workers) as pool:
+                for future in as_completed([pool.submit(job, c) for c in todo]):
+                    finish(future.result())
+    finally:
+        if bar is not None:
+            bar.close()
+
+    records = [finished[c.id] for c in cases if c.id in finished]
+    table = results_table(records, run)
+    table.to_csv(run / ".results.csv.tmp", index=False)
+    os.replace(run / ".results.csv.tmp", run / "results.csv")
+    table.to_parquet(run / ".results.parquet.tmp", index=False)
+    os.replace(run / ".results.parquet.tmp", run / "results.parquet")
+    summary = summarize(table)
+    summary.update({"suite": suite.name, "n_cases": len(cases)})
+    _atomic_write(run / "summary.json", json.dumps(summary, indent=1, allow_nan=False).encode())
+    result = SuiteResult(run, table, summary, len(cases), len(todo), len(cases) - len(todo),
+                         0.0, datasets=datasets)
+    if report:
+        from eval.report import write_report
+
+        result.report = write_report(run, table=table, summary=summary, title=f"suite {suite.name}")
+    result.seconds = time.perf_counter() - t_start
+    return result

@@ -1,0 +1,184 @@
+"""Suites: the grid, the camera-frame mapping, failures, resume, the summary and pairing with compare."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from eval.compare import compare_runs, read_results
+from eval.suite import (METRIC_COLUMNS, camera_to_world, expand_cases, load_suite, read_cases,
+                        run_suite, suite_from_dict, summarize)
+from synth.errors import InputError
+
+from .conftest import DATA, oracle_suite
+
+
+def _grid(**extra):
+    data = {"scene": "test_small", "teeth": [26, 45], "views": [1, 2], "seeds": [0, 1], "individuals": 3,
+            "ablations": {"segmenter": ["oracle", "classical"]},
+            "methods": [{"name": "a", "command": "x {out}", "options": {"no_gating": [False, True]}},
+                        {"name": "b", "command": "y {out}", "options": {"d_max_mm": 0.6}}]}
+    data.update(extra)
+    return suite_from_dict(data)
+
+
+def test_grid_expands_every_combination_into_a_case_with_its_parameters():
+    cases = expand_cases(_grid())
+    # teeth x views x seeds x individuals x (a: 2 segmenters x 2 gating + b: 2 segmenters x 1)
+    assert len(cases) == 2 * 2 * 2 * 3 * (4 + 2)
+    assert len({c.id for c in cases}) == len(cases)
+    a = [c for c in cases if c.params["method"] == "a"][0]
+    assert {"scene", "tooth", "view", "seed", "individual", "method", "ablation", "opt_segmenter",
+            "opt_no_gating", "align", "n_samples", "tau_mm", "roi_percentile"} <= set(a.params)
+    assert a.options == {"no_gating": False, "segmenter": "oracle"}
+    assert a.params["ablation"] == "no_gating=false,segmenter=oracle"
+    assert expand_cases(_grid(individuals=[4, 7]))[0].params["individual"] == 4
+
+
+def test_a_list_inside_a_list_is_one_value_not_a_grid_axis():
+    cases = expand_cases(_grid(ablations={"prompt": [[10, 20]]}))
+    assert len(cases) == 2 * 2 * 2 * 3 * 3
+    assert cases[0].options["prompt"] == [10, 20]
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"methods": [{"name": "m", "command": "x {out}", "timeout_s": -1}]}, r"methods\.0\.timeout_s"),
+    ({"metrics": {"tau_mm": 0}}, r"metrics\.tau_mm"),
+    ({"metrics": {"colour": 1}}, r"metrics\.colour: unknown key"),
+    ({"views": [3]}, r"views: .*views are 1 and 2"),
+    ({"teeth": []}, r"teeth"),
+    ({"methods": [{"name": "m", "command": "x", "oracle_files": ["secret.ply"]}]},
+     r"methods\.0\.oracle_files.*unknown sample file"),
+    ({"methods": [{"name": "m", "command": "x"}, {"name": "m", "command": "y"}]}, r"more than once"),
+    ({"ablations": {"s": []}}, r"ablations: .*empty list"),
+])
+def test_a_bad_suite_names_the_field_path(change, match):
+    data = {"teeth": [26], "methods": [{"name": "m", "command": "x {out}"}], **change}
+    with pytest.raises(InputError, match=match):
+        suite_from_dict(data)
+
+
+def test_shipped_suites_validate():
+    for name in ("smoke", "example"):
+        suite = load_suite(DATA.parents[2] / "scenes" / "suites" / f"{name}.toml")
+        assert suite.methods[0].command and expand_cases(suite)
+
+
+def test_camera_to_world_inverts_T_cam_world():
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = q * np.sign(np.linalg.det(q)), [1.0, -2.0, 40.0]
+    world = rng.normal(size=(10, 3))
+    cam = world @ T[:3, :3].T + T[:3, 3]
+    assert np.allclose(camera_to_world(cam, T), world, atol=1e-12)
+
+
+def test_oracle_in_the_camera_frame_scores_near_zero_without_alignment(oracle_run):
+    result, _ = oracle_run
+    gt = result.table[result.table["method"] == "gt"]
+    assert len(gt) == 2 and (gt["status"] == "ok").all()
+    # align = false: only a correct inv(T_cam_world) mapping gives ~0 (float PLY: 1e-6 mm)
+    assert (gt["rmsd_mm"] < 1e-3).all() and (gt["hd_mm"] < 1e-2).all()
+    assert (gt["dsc"] > 0.999).all()
+    assert set(METRIC_COLUMNS) <= set(result.table.columns)
+    assert {"method_s", "evaluate_s", "total_s"} <= set(result.table.columns)
+
+
+def test_a_failing_command_is_an_error_case_with_its_stderr_and_the_rest_still_runs(oracle_run):
+    result, _ = oracle_run
+    broken = result.table[result.table["method"] == "broken"]
+    assert len(broken) == 2 and (broken["status"] == "error").all()
+    assert broken["error"].str.contains("exit status 3").all()
+    assert broken["error"].str.contains("deliberate failure").all()
+    assert broken["rmsd_mm"].isna().all()
+    groups = {g["method"]: g for g in result.summary["groups"]}
+    assert (groups["broken"]["n_failed"], groups["gt"]["n_ok"]) == (2, 2)
+
+
+def test_the_run_folder_holds_the_tables_and_a_resume_redoes_nothing(oracle_run, suite_data):
+    result, counter = oracle_run
+    run = result.run
+    for name in ("results.csv", "results.parquet", "summary.json", "cases.jsonl", "suite.json"):
+        assert (run / name).is_file(), name
+    assert len(pd.read_csv(run / "results.csv")) == 4
+    assert len(pd.read_parquet(run / "results.parquet")) == 4
+    calls = len(counter.read_text().splitlines())
+    assert calls == 4
+    suite = suite_from_dict(oracle_suite(counter))
+    with pytest.raises(InputError, match="--resume"):
+        run_suite(suite, run, base=DATA, data_dir=suite_data, report=False, progress=False)
+    again = run_suite(suite, run, base=DATA, data_dir=suite_data, resume=True, report=False,
+                      progress=False)
+    assert (again.n_run, again.n_skipped) == (0, 4)
+    assert len(counter.read_text().splitlines()) == calls
+    # a torn last line (a kill mid-append) is ignored and that case is redone
+    with open(run / "cases.jsonl", "a") as f:
+        f.write('{"case": "abc", "par')
+    retried = run_suite(suite, run, base=DATA, data_dir=suite_data, resume=True, retry_errors=True,
+                        report=False, progress=False)
+    assert (retried.n_run, retried.n_skipped) == (2, 2)
+    assert len(counter.read_text().splitlines()) == calls + 2
+    assert len(retried.table) == 4
+    assert len(read_cases(run)) == 4  # the torn line was cut: later appends start on a fresh line
+
+
+def test_results_pair_with_compare_and_a_run_does_not_regress_against_itself(oracle_run):
+    result, _ = oracle_run
+    table = read_results(result.run)
+    comparison = compare_runs(table, table)
+    assert not comparison.regressed
+    assert {"method", "tooth", "view", "seed", "individual", "ablation"} <= set(comparison.key_columns)
+    assert not {"pred", "sample_dir", "status", "error"} & set(comparison.key_columns)
+    assert all(m.n_pairs == 2 for m in comparison.metrics)
+    # a case that now fails is a regression
+    worse = table.copy()
+    worse.loc[worse["method"] == "gt", "status"] = "error"
+    assert compare_runs(table, worse).newly_failing
+
+
+def test_summary_mean_std_and_t_interval_match_scipy():
+    values = np.array([0.31, 0.42, 0.38, 0.29, 0.47])
+    table = pd.DataFrame({"method": "m", "ablation": "default", "status": ["ok"] * 5 + ["error"],
+                          "rmsd_mm": [*values, math.nan]})
+    group = summarize(table)["groups"][0]
+    assert (group["n_ok"], group["n_failed"]) == (5, 1)
+    m = group["metrics"]["rmsd_mm"]
+    half = stats.t.ppf(0.975, 4) * values.std(ddof=1) / math.sqrt(5)
+    assert m["mean"] == pytest.approx(values.mean())
+    assert m["std"] == pytest.approx(values.std(ddof=1))
+    assert (m["ci_low"], m["ci_high"]) == pytest.approx((values.mean() - half, values.mean() + half))
+    lo, hi = stats.t.interval(0.95, 4, loc=values.mean(), scale=stats.sem(values))
+    assert (m["ci_low"], m["ci_high"]) == pytest.approx((lo, hi))
+    one = summarize(table.iloc[:1])["groups"][0]["metrics"]["rmsd_mm"]
+    assert one["std"] is None and one["ci_low"] is None
+    json.dumps(summarize(table), allow_nan=False)
+
+
+def test_an_unknown_registered_method_fails_before_anything_renders(tmp_path):
+    suite = suite_from_dict({"teeth": [26], "scene": "test_small", "methods": [{"name": "nonesuch"}]})
+    with pytest.raises(InputError, match="unknown method 'nonesuch'"):
+        run_suite(suite, tmp_path / "run", report=False, progress=False)
+    assert not (tmp_path / "run" / "datasets").exists()
+
+
+def test_suite_command_runs_the_smoke_suite_shape(tmp_path, suite_data, capsys):
+    from synth.cli import main
+
+    suite = tmp_path / "s.toml"
+    suite.write_text(
+        'name = "cli"\nscene = "test_small"\nteeth = [26]\nindividuals = 1\n'
+        f'data_dir = "{suite_data}"\n'
+        '[metrics]\nalign = false\nn_samples = 1000\n'
+        '[[methods]]\nname = "plane"\n'
+        f'command = "{{python}} {DATA.parents[2] / "scenes/suites/methods/mask_plane.py"} '
+        '{image} {camera} {mask} {out}"\n')
+    assert main(["suite", str(suite), "--out", str(tmp_path / "run"), "--no-report"]) == 0
+    table = pd.read_csv(tmp_path / "run" / "results.csv")
+    assert list(table["status"]) == ["ok"] and table["rmsd_mm"].iloc[0] > 0
+    assert "1 cases" in capsys.readouterr().out
