@@ -179,7 +179,9 @@ def error_map_png(record: dict, *, clim_mm: float | None = None, size: int = 420
     clim_mm : float, optional
         Top of the colour scale (default: the 95th percentile of the distances, at least 0.1 mm).
     """
-    import pyvista as pv
+    from synth.teeth.sheet import offscreen_pyvista
+
+    pv = offscreen_pyvista()
 
     gt, d, _ = _vertex_errors(record)
     faces = np.column_stack([np.full(len(gt.faces), 3), gt.faces]).ravel()

@@ -13,7 +13,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from synth.errors import InputError
 
-__all__ = ["VIEWS", "render_views", "contact_sheet", "write_contact_sheet"]
+__all__ = ["VIEWS", "offscreen_pyvista", "render_views", "contact_sheet", "write_contact_sheet"]
 
 # View directions in the tooth local frame (+Z occlusal, +Y mesial): where the camera sits, looking at
 # the origin, and the screen-up vector.
@@ -24,6 +24,17 @@ VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] 
     "mesial": ((0.0, 1.0, 0.25), (0.0, 0.0, 1.0)),
     "oblique": ((0.6, -0.5, 0.8), (0.0, 0.0, 1.0)),
 }
+
+
+def offscreen_pyvista():
+    """pyvista, ready for off-screen plots: VTK's warning that there is no X display (it renders
+    off screen without one) is silenced, errors still print."""
+    import vtk
+
+    vtk.vtkLogger.SetStderrVerbosity(vtk.vtkLogger.VERBOSITY_ERROR)
+    import pyvista as pv
+
+    return pv
 
 
 def _check_views(views: Sequence[str]) -> None:
@@ -60,7 +71,7 @@ def render_views(meshes: Sequence[trimesh.Trimesh], *, views: Sequence[str] = ("
         If a view is unknown or a mesh is empty.
     """
     _check_views(views)
-    import pyvista as pv  # imported here: VTK start-up costs ~1 s and only sheets need it
+    pv = offscreen_pyvista()  # imported here: VTK start-up costs ~1 s and only sheets need it
 
     radius = 0.0
     for i, mesh in enumerate(meshes):
