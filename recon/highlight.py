@@ -1,0 +1,178 @@
+"""Specular-highlight detection and removal: a registry of single-image methods.
+
+Shared by the reconstruction (its "highlight removal" step) and the highlight stress tests. Each
+method takes an RGB uint8 image and an optional tooth mask and returns a `HighlightResult`; new
+methods register with `@register_highlight_method("name")`.
+
+Built in:
+
+- ``none``: the image unchanged (the ablation).
+- ``telea``, ``ns``: detect highlights (`detect_highlights`), then fill them with OpenCV's
+  inpainting (Telea's fast marching method, or Navier-Stokes).
+
+Detection does not rely on chromaticity (on enamel under a white LED, diffuse and specular colours
+nearly coincide; see DESIGN.md): a pixel is a highlight when its luminance exceeds `ratio` times the
+local background luminance (a median over `window_px`, taken inside the mask) and is among the
+brightest of the tooth; the detections are grown by `dilate_px` to cover the highlights' soft rims.
+
+References
+----------
+Telea A. An image inpainting technique based on the fast marching method. J Graph Tools 2004.
+Bertalmio M, Bertozzi AL, Sapiro G. Navier-Stokes, fluid dynamics, and image and video inpainting.
+CVPR 2001.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from synth.errors import InputError
+
+__all__ = ["HighlightResult", "HIGHLIGHT_METHODS", "register_highlight_method", "available_highlight_methods",
+           "detect_highlights", "remove_highlights"]
+
+
+@dataclass(frozen=True)
+class HighlightResult:
+    """A highlight-free estimate of an image.
+
+    Attributes
+    ----------
+    image : (H, W, 3) uint8
+        The estimate of the diffuse image.
+    detected : (H, W) bool
+        Pixels the method treated as highlights (all False for methods without a detection step).
+    method : str
+    params : dict
+    """
+
+    image: np.ndarray
+    detected: np.ndarray
+    method: str
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+HIGHLIGHT_METHODS: dict[str, Callable[..., HighlightResult]] = {}
+
+
+def register_highlight_method(name: str) -> Callable:
+    """Decorator: register `fn(image, mask, **options) -> HighlightResult` under `name`."""
+    def wrap(fn: Callable[..., HighlightResult]) -> Callable[..., HighlightResult]:
+        if name in HIGHLIGHT_METHODS:
+            raise ValueError(f"highlight method {name!r} is already registered")
+        HIGHLIGHT_METHODS[name] = fn
+        return fn
+    return wrap
+
+
+def available_highlight_methods() -> list[str]:
+    return sorted(HIGHLIGHT_METHODS)
+
+
+def _check(image: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise InputError(f"image is {image.shape} {image.dtype}; expected (H, W, 3) uint8 RGB")
+    if mask is None:
+        return image, np.ones(image.shape[:2], bool)
+    mask = np.asarray(mask) > 0
+    if mask.shape != image.shape[:2]:
+        raise InputError(f"mask is {mask.shape}, expected {image.shape[:2]} to match the image")
+    return image, mask
+
+
+def _luminance(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32)
+
+
+def detect_highlights(image: np.ndarray, mask: np.ndarray | None = None, *, ratio: float = 1.3,
+                      window_px: int = 31, top_percentile: float = 80.0,
+                      dilate_px: int = 2) -> np.ndarray:
+    """Pixels much brighter than their surroundings on the tooth (see the module docstring).
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8
+    mask : (H, W) bool, optional
+        Where to look (default everywhere).
+    ratio : float
+        Luminance over local background luminance that marks a highlight.
+    window_px : int
+        Side of the median window of the background (odd).
+    top_percentile : float
+        Only pixels brighter than this percentile of the masked luminance qualify.
+    dilate_px : int
+        Growth of the detections.
+
+    Returns
+    -------
+    (H, W) bool
+
+    Raises
+    ------
+    InputError
+        On a bad image or mask, ratio <= 1 or an even window.
+    """
+    image, mask = _check(image, mask)
+    if ratio <= 1:
+        raise InputError(f"ratio {ratio} should exceed 1 (a highlight is brighter than its surroundings)")
+    if window_px < 3 or window_px % 2 == 0:
+        raise InputError(f"window_px {window_px} should be an odd number of at least 3")
+    if not mask.any():
+        return np.zeros(mask.shape, bool)
+    y = _luminance(image)
+    # background: the median of the masked pixels only (outside pixels filled with the tooth's median)
+    filled = np.where(mask, y, np.median(y[mask])).astype(np.uint8)
+    background = cv2.medianBlur(filled, window_px).astype(np.float32)
+    floor = np.percentile(y[mask], top_percentile)
+    found = mask & (y > ratio * np.maximum(background, 1.0)) & (y >= floor)
+    if dilate_px > 0 and found.any():
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
+        found = cv2.dilate(found.astype(np.uint8), disk).astype(bool) & mask
+    return found
+
+
+@register_highlight_method("none")
+def _none(image: np.ndarray, mask: np.ndarray | None = None) -> HighlightResult:
+    image, mask = _check(image, mask)
+    return HighlightResult(image.copy(), np.zeros(mask.shape, bool), "none")
+
+
+def _inpaint(image, mask, flag, name, *, radius_px: float = 5.0, **detect) -> HighlightResult:
+    image, mask = _check(image, mask)
+    found = detect_highlights(image, mask, **detect)
+    out = cv2.inpaint(image, found.astype(np.uint8), radius_px, flag) if found.any() else image.copy()
+    return HighlightResult(out, found, name, {"radius_px": radius_px, **detect})
+
+
+@register_highlight_method("telea")
+def _telea(image: np.ndarray, mask: np.ndarray | None = None, **options) -> HighlightResult:
+    return _inpaint(image, mask, cv2.INPAINT_TELEA, "telea", **options)
+
+
+@register_highlight_method("ns")
+def _ns(image: np.ndarray, mask: np.ndarray | None = None, **options) -> HighlightResult:
+    return _inpaint(image, mask, cv2.INPAINT_NS, "ns", **options)
+
+
+def remove_highlights(image: np.ndarray, mask: np.ndarray | None = None, *, method: str = "telea",
+                      **options) -> HighlightResult:
+    """Run the registered highlight-removal `method` on `image`.
+
+    Raises
+    ------
+    InputError
+        If the method is not registered, or as the method raises.
+    """
+    if method not in HIGHLIGHT_METHODS:
+        raise InputError(f"highlight-removal method {method!r} not known; expected one of "
+                         f"{available_highlight_methods()}")
+    try:
+        return HIGHLIGHT_METHODS[method](image, mask, **options)
+    except TypeError as error:
+        raise InputError(f"highlight-removal method {method!r}: {error}") from None
