@@ -1,0 +1,350 @@
+"""SSM construction: reference choice, curvature-adaptive NICP of the reference to every member, PCA.
+
+References
+----------
+Seed paper, Methods, "Template construction" (reference S_ref chosen at random from the library,
+improved NICP, PCA x = mu + U alpha, per-vertex sigma_i of Eq. 6).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from recon.nicp import nicp
+from recon.ssm.library import MIN_MEMBERS, Library
+from recon.ssm.model import SSM, stability
+from recon.ssm.prepare import PreparedMember, prepare_member
+from synth.errors import InputError
+from synth.teeth.normalize import library_scale
+
+__all__ = ["BuildOptions", "BuildResult", "SSMBuildWarning", "build_ssm", "decimate", "pca"]
+
+
+class SSMBuildWarning(UserWarning):
+    """A library member registered badly, or a step fell back to a simpler method."""
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """Every option of `build_ssm` (recorded in the SSM's provenance).
+
+    Attributes
+    ----------
+    seed : int
+        Chooses the reference member and seeds the surface sampling.
+    n_samples, m : int
+        Surface samples per member and farthest-point samples kept (the paper: 20,000 and 2000).
+    depth : int
+        Poisson octree depth (the paper: 8).
+    z_method : str
+        'percentile' (default: one fixed percentile of heights per member) or 'contour' (the paper's
+        single-contour Z_th; falls back to 'percentile' for the whole library, with a warning, when
+        a member has no such height).
+    percentile : float
+    reference_vertices : int
+        The reference Poisson surface is decimated to about this many vertices (default m).
+    adaptive : bool
+        Curvature-adaptive stiffness (False: constant, conventional NICP).
+    beta : float
+    stiffness : tuple of float
+        NICP gamma levels, stiff to soft. Stiffer and fewer than `recon.nicp.DEFAULT_STIFFNESS`,
+        with at most 3 solves per level: measured on re-meshed real-SSM members this keeps the
+        surface residual under 0.05 mm RMS at a third of the time (the 120 s budget for 50 members),
+        and the softer levels did not lower the correspondence error.
+    max_iterations_per_level : int
+    mean_rerun : bool
+        Register the library again with the first pass's mean as the reference.
+    max_rms_mm : float
+        A member whose NICP residual exceeds this, or whose inlier fraction is below
+        `min_inlier_fraction`, counts as not converged (a warning; an error with `strict`).
+    min_inlier_fraction : float
+    strict : bool
+    workers : int
+        Processes (default: min(2, cpu count)).
+    """
+
+    seed: int = 0
+    n_samples: int = 20000
+    m: int = 2000
+    depth: int = 8
+    z_method: str = "percentile"
+    percentile: float = 70.0
+    reference_vertices: int | None = None
+    adaptive: bool = True
+    beta: float = 2.5
+    stiffness: tuple[float, ...] = (100.0, 50.0, 20.0, 10.0, 5.0)
+    max_iterations_per_level: int = 3
+    mean_rerun: bool = False
+    max_rms_mm: float = 0.1
+    min_inlier_fraction: float = 0.7
+    strict: bool = False
+    workers: int | None = None
+
+
+@dataclass(eq=False)
+class BuildResult:
+    """An SSM and how it was made.
+
+    Attributes
+    ----------
+    ssm : SSM
+    registered : (K, n, 3) float64
+        The reference registered onto every member (point-to-point correspondence).
+    prepared : list of PreparedMember
+    reference_index : int
+        The library member used as the reference.
+    reference : trimesh.Trimesh
+        The reference mesh (before registration), normalised frame.
+    rms_mm : (K,) float64
+        NICP residual per member.
+    inlier_fraction : (K,) float64
+    seconds : dict
+        Wall time of each stage.
+    warnings : list of str
+    options : BuildOptions
+    """
+
+    ssm: SSM
+    registered: np.ndarray
+    prepared: list[PreparedMember]
+    reference_index: int
+    reference: trimesh.Trimesh
+    rms_mm: np.ndarray
+    inlier_fraction: np.ndarray
+    seconds: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    options: BuildOptions = field(default_factory=BuildOptions)
+
+
+def decimate(mesh: trimesh.Trimesh, n_vertices: int) -> trimesh.Trimesh:
+    """Quadric-error decimation (Open3D) to about `n_vertices` vertices, largest component kept.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    n_vertices : int
+
+    Returns
+    -------
+    trimesh.Trimesh
+        `mesh` itself when it has no more than `n_vertices` vertices.
+    """
+    import open3d as o3d
+
+    if len(mesh.vertices) <= n_vertices:
+        return mesh
+    om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices)),
+                                   o3d.utility.Vector3iVector(np.asarray(mesh.faces)))
+    # an open surface has about 2 faces per vertex
+    om = om.simplify_quadric_decimation(target_number_of_triangles=int(2 * n_vertices))
+    out = trimesh.Trimesh(np.asarray(om.vertices), np.asarray(om.triangles), process=True)
+    parts = out.split(only_watertight=False)
+    return max(parts, key=lambda p: p.area) if len(parts) > 1 else out
+
+
+def pca(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PCA of corresponding shapes.
+
+    Parameters
+    ----------
+    samples : (K, n, 3) float
+        K shapes with point-to-point correspondence.
+
+    Returns
+    -------
+    mean : (n, 3) float64
+    modes : (3n, K-1) float64
+        Orthonormal columns, descending variance.
+    variances : (K-1,) float64
+        mm^2, unbiased (divided by K - 1).
+    """
+    x = np.asarray(samples, dtype=np.float64).reshape(len(samples), -1)
+    mean = x.mean(axis=0)
+    _, s, vt = np.linalg.svd(x - mean, full_matrices=False)
+    k = len(x) - 1
+    return mean.reshape(-1, 3), vt[:k].T.copy(), s[:k] ** 2 / max(len(x) - 1, 1)
+
+
+# ------------------------------------------------------------------------------------------------
+# per-member work (module level so that worker processes can run it)
+
+def _prepare_task(args: tuple) -> tuple[str, PreparedMember | str]:
+    mesh, name, l0, opts, seed = args
+    try:
+        return "ok", prepare_member(mesh, l0_mm=l0, name=name, z_method=opts.z_method,
+                                    percentile=opts.percentile, n_samples=opts.n_samples, m=opts.m,
+                                    depth=opts.depth, seed=seed)
+    except InputError as error:
+        return "error", str(error)
+
+
+def _register_task(args: tuple) -> tuple[np.ndarray, float, float, bool]:
+    reference, target, opts = args
+    res = nicp(reference, target, stiffness=opts.stiffness, beta=opts.beta, adaptive=opts.adaptive,
+               max_iterations_per_level=opts.max_iterations_per_level)
+    return res.vertices, res.rms_mm, res.inlier_fraction, res.converged
+
+
+def _map(func: Callable, tasks: list, workers: int, tick: Callable[[], None]) -> list:
+    if workers <= 1 or len(tasks) <= 1:
+        out = []
+        for t in tasks:
+            out.append(func(t))
+            tick()
+        return out
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    with ctx.Pool(workers) as pool:
+        out = []
+        for r in pool.imap(func, tasks):
+            out.append(r)
+            tick()
+        return out
+
+
+def _warn(messages: list[str], text: str) -> None:
+    messages.append(text)
+    warnings.warn(text, SSMBuildWarning, stacklevel=3)
+
+
+def build_ssm(library: Library, *, options: BuildOptions | None = None,
+              progress: Callable[[str, int, int], None] | None = None) -> BuildResult:
+    """Build the SSM of a library (the seed paper's template construction).
+
+    Steps: L0 = the library's mean AABB diagonal; every member prepared (`prepare_member`); the
+    reference chosen by ``options.seed`` among the members, its Poisson surface decimated to about
+    ``reference_vertices``; NICP of the reference onto every member (the reference included); PCA;
+    sigma_i, sigma_norm, w_i. With ``mean_rerun`` the registration and PCA are repeated with the
+    mean shape as the reference.
+
+    Parameters
+    ----------
+    library : Library
+    options : BuildOptions, keyword-only
+    progress : callable, optional
+        Called as ``progress(stage, done, total)`` with stage 'prepare', 'register' or 'rerun'.
+
+    Returns
+    -------
+    BuildResult
+
+    Raises
+    ------
+    InputError
+        If the library has fewer than 5 members, a member cannot be prepared (the message names
+        it), or with ``strict`` a member's NICP does not converge.
+
+    Warns
+    -----
+    SSMBuildWarning
+        A member's NICP did not converge (named), or Z_th fell back from 'contour' to 'percentile'.
+    """
+    opts = options or BuildOptions()
+    members = library.members
+    if len(members) < MIN_MEMBERS:
+        raise InputError(f"library {library.spec!r} has {len(members)} members; expected at least "
+                         f"{MIN_MEMBERS} for an SSM")
+    if opts.z_method not in ("contour", "percentile"):
+        raise InputError(f"z_method={opts.z_method!r}; expected 'contour' or 'percentile'")
+    workers = opts.workers or min(2, os.cpu_count() or 1)
+    messages: list[str] = []
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
+    l0 = library_scale([m.mesh for m in members])
+
+    def ticker(stage: str, total: int) -> Callable[[], None]:
+        done = [0]
+
+        def tick() -> None:
+            done[0] += 1
+            if progress is not None:
+                progress(stage, done[0], total)
+        return tick
+
+    def prepare_all(o: BuildOptions) -> list:
+        tasks = [(m.mesh, m.name, l0, o, o.seed + i) for i, m in enumerate(members)]
+        return _map(_prepare_task, tasks, workers, ticker("prepare", len(tasks)))
+
+    results = prepare_all(opts)
+    failed = [(m.name, r[1]) for m, r in zip(members, results) if r[0] == "error"]
+    if failed and opts.z_method == "contour" and all("contour" in text for _, text in failed):
+        _warn(messages, f"Z_th by 'contour' failed for {len(failed)} of {len(members)} members "
+                        f"(first: {failed[0][1]}); using 'percentile' ({opts.percentile:g}) for the "
+                        "whole library so every member is cropped alike")
+        opts = BuildOptions(**{**opts.__dict__, "z_method": "percentile"})
+        results = prepare_all(opts)
+        failed = [(m.name, r[1]) for m, r in zip(members, results) if r[0] == "error"]
+    if failed:
+        raise InputError(failed[0][1] + (f" (and {len(failed) - 1} more members failed)"
+                                          if len(failed) > 1 else ""))
+    prepared: list[PreparedMember] = [r[1] for r in results]
+    seconds["prepare"] = time.perf_counter() - t0
+
+    rng = np.random.default_rng(opts.seed)
+    ref_index = int(rng.integers(len(members)))
+    reference = decimate(prepared[ref_index].mesh, opts.reference_vertices or opts.m)
+
+    def register_all(ref: trimesh.Trimesh, stage: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        tasks = [(ref, p.mesh, opts) for p in prepared]
+        out = _map(_register_task, tasks, workers, ticker(stage, len(tasks)))
+        return (np.stack([o[0] for o in out]), np.array([o[1] for o in out]),
+                np.array([o[2] for o in out]))
+
+    t1 = time.perf_counter()
+    registered, rms, inliers = register_all(reference, "register")
+    template = reference
+    if opts.mean_rerun:
+        mean, _, _ = pca(registered)
+        template = trimesh.Trimesh(mean, reference.faces, process=False)
+        registered, rms, inliers = register_all(template, "rerun")
+    seconds["register"] = time.perf_counter() - t1
+    for p, r, f in zip(prepared, rms, inliers):
+        if r > opts.max_rms_mm or f < opts.min_inlier_fraction:
+            text = (f"library member {p.name}: NICP did not converge (residual {r:.3f} mm RMS, "
+                    f"limit {opts.max_rms_mm:g}; inliers {f:.0%}, limit {opts.min_inlier_fraction:.0%}); "
+                    "check the mesh, or remove it from the library")
+            if opts.strict:
+                raise InputError(text)
+            _warn(messages, text)
+
+    mean, modes, variances = pca(registered)
+    sigma = np.sqrt(np.mean(np.sum((registered - mean) ** 2, axis=2), axis=0))
+    sigma_norm, weights = stability(sigma)
+    z_th = float(np.mean([p.z_th for p in prepared]))
+    seconds["total"] = time.perf_counter() - t0
+    provenance: dict[str, Any] = {
+        "library": {**library.params, "fdi": library.fdi},
+        "members": [p.name for p in prepared],
+        "reference": {"index": ref_index, "name": prepared[ref_index].name,
+                      "vertices": int(len(reference.vertices)), "mean_rerun": opts.mean_rerun},
+        "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in opts.__dict__.items()},
+        "nicp_rms_mm": [float(r) for r in rms],
+        "z_th_members": [float(p.z_th) for p in prepared],
+        "warnings": messages,
+        "seconds": {k: round(v, 3) for k, v in seconds.items()},
+        "versions": _versions(),
+    }
+    ssm = SSM(fdi=library.fdi, mean=mean, modes=modes, variances=variances,
+              faces=np.asarray(template.faces, dtype=np.int64), sigma=sigma, sigma_norm=sigma_norm,
+              weights=weights, z_th=z_th, l0_mm=l0, provenance=provenance)
+    return BuildResult(ssm=ssm, registered=registered, prepared=prepared, reference_index=ref_index,
+                       reference=reference, rms_mm=rms, inlier_fraction=inliers, seconds=seconds,
+                       warnings=messages, options=opts)
+
+
+def _versions() -> dict[str, str]:
+    import open3d
+    import scipy
+
+    from synth import __version__
+
+    return {"toothbench": __version__, "numpy": np.__version__, "scipy": scipy.__version__,
+            "trimesh": trimesh.__version__, "open3d": open3d.__version__}

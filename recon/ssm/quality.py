@@ -1,0 +1,230 @@
+"""SSM quality: compactness, generalisation, specificity, and correspondence error against known truth.
+
+References
+----------
+Styner MA et al. Evaluation of 3D correspondence methods for model building. IPMI 2003 (the three
+standard measures). Seed paper, Methods, "Template construction".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import trimesh
+
+from recon.ssm.build import BuildResult, pca
+from synth.errors import InputError
+
+__all__ = ["compactness", "generalisation", "specificity", "CorrespondenceError",
+           "correspondence_error", "feature_vertices", "boundary_distance"]
+
+
+def compactness(variances: np.ndarray) -> np.ndarray:
+    """Cumulative share of the variance explained by the first k modes.
+
+    Parameters
+    ----------
+    variances : (k,) float
+
+    Returns
+    -------
+    (k,) float64
+        Entry j-1 is the share of the first j modes.
+    """
+    v = np.asarray(variances, dtype=np.float64)
+    return np.cumsum(v) / v.sum() if v.sum() > 0 else np.zeros_like(v)
+
+
+def _mean_vertex_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(a - b, axis=-1).mean(axis=-1)
+
+
+def generalisation(samples: np.ndarray, *, max_modes: int | None = None) -> np.ndarray:
+    """Leave-one-out reconstruction error against the number of modes.
+
+    For each shape, PCA of the others; the left-out shape is projected on the first k modes and
+    rebuilt; the error is the mean vertex distance, mm, averaged over the shapes.
+
+    Parameters
+    ----------
+    samples : (K, n, 3) float
+        Corresponding shapes, K >= 3.
+    max_modes : int, keyword-only
+        Largest k (default K - 2).
+
+    Returns
+    -------
+    (k_max + 1,) float64
+        Entry k is the error with k modes (entry 0: the mean alone).
+
+    Raises
+    ------
+    InputError
+        If K < 3.
+    """
+    x = np.asarray(samples, dtype=np.float64)
+    if len(x) < 3:
+        raise InputError(f"generalisation needs at least 3 shapes, got {len(x)}")
+    k_max = min(max_modes or len(x) - 2, len(x) - 2)
+    errors = np.zeros((len(x), k_max + 1))
+    for i in range(len(x)):
+        mean, modes, _ = pca(np.delete(x, i, axis=0))
+        d = (x[i] - mean).ravel()
+        b = modes[:, :k_max].T @ d
+        for k in range(k_max + 1):
+            rebuilt = mean.ravel() + modes[:, :k] @ b[:k]
+            errors[i, k] = _mean_vertex_distance(rebuilt.reshape(-1, 3), x[i])
+    return errors.mean(axis=0)
+
+
+def specificity(samples: np.ndarray, *, n_random: int = 200, max_modes: int | None = None,
+                seed: int = 0) -> np.ndarray:
+    """Mean distance of random model shapes to their nearest training shape, against k.
+
+    Coefficients are drawn from N(0, variance) on the first k modes of the PCA of `samples`.
+
+    Parameters
+    ----------
+    samples : (K, n, 3) float
+    n_random : int, keyword-only
+    max_modes : int, keyword-only
+        Largest k (default K - 1).
+    seed : int, keyword-only
+
+    Returns
+    -------
+    (k_max,) float64
+        Entry k-1: mean over the random shapes of the mean vertex distance to the nearest sample, mm.
+    """
+    x = np.asarray(samples, dtype=np.float64)
+    mean, modes, variances = pca(x)
+    k_max = min(max_modes or modes.shape[1], modes.shape[1])
+    rng = np.random.default_rng(seed)
+    z = rng.standard_normal((n_random, k_max)) * np.sqrt(variances[:k_max])
+    out = np.zeros(k_max)
+    for k in range(1, k_max + 1):
+        shapes = (mean.ravel() + z[:, :k] @ modes[:, :k].T).reshape(n_random, -1, 3)
+        d = np.stack([_mean_vertex_distance(shapes, s) for s in x], axis=1)
+        out[k - 1] = d.min(axis=1).mean()
+    return out
+
+
+def boundary_distance(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(n,) float64 Euclidean distance of each vertex to the nearest boundary vertex, mm (inf if closed)."""
+    from scipy.spatial import cKDTree
+
+    edges = mesh.edges_sorted
+    _, index, counts = np.unique(edges, axis=0, return_index=True, return_counts=True)
+    boundary = np.unique(edges[index[counts == 1]])
+    if len(boundary) == 0:
+        return np.full(len(mesh.vertices), np.inf)
+    return cKDTree(mesh.vertices[boundary]).query(mesh.vertices)[0]
+
+
+def feature_vertices(mesh: trimesh.Trimesh, *, quantile: float = 0.9) -> np.ndarray:
+    """(n,) bool: the high-curvature vertices (fissures, cusps, ridges): absolute mean curvature at or
+    above its `quantile`."""
+    from recon.nicp import vertex_curvature
+
+    k = vertex_curvature(mesh)
+    return k >= np.quantile(k, quantile)
+
+
+@dataclass(frozen=True)
+class CorrespondenceError:
+    """Registration error where the true correspondence is known (real-SSM members).
+
+    Attributes
+    ----------
+    per_vertex_mm : (K, n) float64
+        Distance of each registered vertex to its true position on member k.
+    surface_mm : (K, n) float64
+        Distance of each registered vertex to member k's true surface.
+    interior : (n,) bool
+        Vertices at least `margin_mm` from the reference's open boundary.
+    feature : (n,) bool
+        High-curvature interior vertices (`feature_vertices`).
+    """
+
+    per_vertex_mm: np.ndarray
+    surface_mm: np.ndarray
+    interior: np.ndarray
+    feature: np.ndarray
+
+    def summary(self) -> dict[str, float]:
+        """Mean correspondence error and RMS surface distance, all / interior / feature vertices."""
+        out = {}
+        for name, mask in (("all", np.ones_like(self.interior)), ("interior", self.interior),
+                           ("feature", self.feature)):
+            out[f"correspondence_mean_mm_{name}"] = float(self.per_vertex_mm[:, mask].mean())
+            out[f"surface_rms_mm_{name}"] = float(np.sqrt(np.mean(self.surface_mm[:, mask] ** 2)))
+        out["n_interior"], out["n_feature"] = int(self.interior.sum()), int(self.feature.sum())
+        return out
+
+
+def _barycentric_operator(points: np.ndarray, refine: sp.csr_matrix, fine_faces: np.ndarray,
+                          coarse: np.ndarray) -> sp.csr_matrix:
+    """Sparse (m, n_coarse) W with W @ coarse = the closest points of `points` on the fine mesh."""
+    fine = trimesh.Trimesh(refine @ coarse, fine_faces, process=False)
+    closest, _, face = trimesh.proximity.closest_point(fine, points)
+    bary = trimesh.triangles.points_to_barycentric(fine.triangles[face], closest)
+    rows = np.repeat(np.arange(len(points)), 3)
+    pick = sp.csr_matrix((bary.ravel(), (rows, fine_faces[face].ravel())),
+                         shape=(len(points), refine.shape[0]))
+    return (pick @ refine).tocsr()
+
+
+def correspondence_error(result: BuildResult, library, *, margin_mm: float = 0.5,
+                         feature_quantile: float = 0.9) -> CorrespondenceError:
+    """Correspondence and surface error of a build on a real-SSM library (known truth).
+
+    The reference's vertices are located on its member's true SSM surface (closest point, as
+    barycentric weights on the SSM's coarse vertices through the fixed subdivision operator); the
+    same weights on member k's true SSM vertices, normalised like member k, give the truth.
+
+    Parameters
+    ----------
+    result : BuildResult
+    library : Library
+        The library built from; its members must carry `ssm_vertices`.
+    margin_mm : float, keyword-only
+        Vertices nearer than this to the reference's open boundary are not 'interior'.
+    feature_quantile : float, keyword-only
+
+    Returns
+    -------
+    CorrespondenceError
+
+    Raises
+    ------
+    InputError
+        If the library has no known truth, or the build used `mean_rerun`.
+    """
+    if library.truth is None or any(m.ssm_vertices is None for m in library.members):
+        raise InputError(f"library {library.spec!r} has no known correspondence; use an "
+                         "'ssm:PATH[:N]' library")
+    if result.options.mean_rerun:
+        raise InputError("correspondence_error needs the registration from a library member (the "
+                         "mean-rerun template lies on no member's surface); build without mean_rerun")
+    real = library.truth
+    registered = result.registered
+    ref_member = library.members[result.reference_index]
+    ref_prep = result.prepared[result.reference_index]
+    raw = ref_prep.normalized.to_mm(result.reference.vertices)
+    W = _barycentric_operator(raw, real.refine, real.fine_faces, ref_member.ssm_vertices)
+    per_vertex = np.zeros(registered.shape[:2])
+    surface = np.zeros(registered.shape[:2])
+    for k, (member, prep) in enumerate(zip(library.members, result.prepared)):
+        T = prep.normalized.transform
+        truth = (W @ member.ssm_vertices) @ T[:3, :3].T + T[:3, 3]
+        per_vertex[k] = np.linalg.norm(registered[k] - truth, axis=1)
+        fine = trimesh.Trimesh(real.refine @ member.ssm_vertices, real.fine_faces, process=False)
+        fine.apply_transform(T)
+        surface[k] = trimesh.proximity.closest_point(fine, registered[k])[1]
+    ref_mesh = result.ssm.mesh(result.ssm.mean)
+    interior = boundary_distance(trimesh.Trimesh(result.reference.vertices, result.reference.faces,
+                                                 process=False)) >= margin_mm
+    feature = feature_vertices(ref_mesh, quantile=feature_quantile) & interior
+    return CorrespondenceError(per_vertex, surface, interior, feature)

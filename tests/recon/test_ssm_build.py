@@ -1,0 +1,107 @@
+"""SSM build end to end on small libraries, its bad-input errors, and the CLI."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+import trimesh
+
+from recon.ssm import BuildOptions, SSMBuildWarning, build_ssm, load_library, load_ssm
+from recon.ssm.library import Library, LibraryMember
+from recon.ssm.quality import correspondence_error
+from synth.cli import main
+from synth.errors import InputError
+
+# small and fast: 5 members, 600 points each, 4000 surface samples
+_FAST = dict(m=500, n_samples=3000, depth=7, stiffness=(100.0, 50.0, 20.0), workers=2, max_rms_mm=0.2)
+
+
+def test_build_on_resampled_real_ssm_recovers_the_surface_and_beats_no_registration(sjtu_ssm_dir):
+    library = load_library(f"ssm:{sjtu_ssm_dir}:5", fdi=26, seed=3)
+    assert len({len(m.mesh.vertices) for m in library.members}) == 5  # independently re-meshed
+    result = build_ssm(library, options=BuildOptions(seed=1, **_FAST))
+    ssm = result.ssm
+    assert ssm.modes.shape == (3 * ssm.n_points, 4) and result.registered.shape[0] == 5
+    assert np.all(np.diff(ssm.variances) <= 0) and ssm.weights.max() == pytest.approx(1.0)
+    err = correspondence_error(result, library).summary()
+    # tolerances for this reduced setting (m = 600); the benchmark measures the full-size build
+    assert err["surface_rms_mm_interior"] < 0.12, err
+    assert err["correspondence_mean_mm_interior"] < 0.6, err
+    assert result.ssm.provenance["reference"]["index"] == result.reference_index
+
+
+def test_nicp_that_does_not_converge_warns_or_fails_naming_the_member():
+    library = load_library("procedural:5", fdi=26)
+    opts = {**_FAST, "max_rms_mm": 1e-9, "stiffness": (100.0,)}
+    with pytest.warns(SSMBuildWarning, match=r"member procedural#\d+: NICP did not converge"):
+        build_ssm(library, options=BuildOptions(**opts))
+    with pytest.raises(InputError, match=r"member procedural#\d+: NICP did not converge"):
+        build_ssm(library, options=BuildOptions(strict=True, **opts))
+
+
+def test_contour_threshold_falls_back_to_percentile_with_a_warning():
+    library = load_library("procedural:5", fdi=26, seed=2)  # seeds 2-6: most have no single contour
+    with pytest.warns(SSMBuildWarning, match="using 'percentile'"):
+        result = build_ssm(library, options=BuildOptions(z_method="contour", **_FAST))
+    assert result.options.z_method == "percentile"
+
+
+def _box(path, size=10.0):
+    trimesh.creation.box(extents=(size, 0.8 * size, 0.6 * size)).export(path)
+
+
+def test_library_errors_name_the_member(tmp_path):
+    with pytest.raises(InputError, match="has 3 members .* at least 5"):
+        load_library("procedural:3", fdi=26)
+    with pytest.raises(InputError, match="neither a folder"):
+        load_library("nowhere/at/all", fdi=26)
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    for i in range(5):
+        _box(mixed / f"26_{i}.stl")
+    _box(mixed / "36_x.stl")
+    with pytest.raises(InputError, match="member 36_x.stl is tooth 36, expected 26"):
+        load_library(str(mixed), fdi=26)
+    (mixed / "36_x.stl").unlink()
+    _box(mixed / "26_metres.stl", size=0.01)
+    with pytest.raises(InputError, match="member 26_metres.stl .* mixed units"):
+        load_library(str(mixed), fdi=26)
+
+
+def test_degenerate_member_is_named():
+    members = [LibraryMember(f"m{i}", trimesh.creation.icosphere(radius=5.0), 26) for i in range(5)]
+    flat = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], [[0, 1, 2], [1, 3, 2]])
+    members.append(LibraryMember("flat.stl", flat, 26))
+    from recon.ssm.library import check_library
+
+    with pytest.raises(InputError, match="member flat.stl"):
+        check_library(members, fdi=26, spec="x")
+    members[-1] = LibraryMember("empty.stl", trimesh.Trimesh(), 26)
+    with pytest.raises(InputError, match="member empty.stl has an empty mesh"):
+        check_library(members, fdi=26, spec="x")
+    # a flat mesh of tooth size passes the library check but cannot be prepared
+    big_flat = trimesh.Trimesh(flat.vertices * 8.0, flat.faces)
+    lib = Library("x", 26, members[:5] + [LibraryMember("flat8.stl", big_flat, 26)])
+    with pytest.raises(InputError, match="library member flat8.stl: the mesh is degenerate"):
+        build_ssm(lib, options=BuildOptions(**_FAST))
+
+
+def test_cli_builds_and_describes_an_ssm(tmp_path, capsys):
+    out = tmp_path / "ssm26.npz"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rc = main(["ssm", "build", "--tooth", "26", "--library", "procedural:5", "--out", str(out),
+                   "--m", "500", "--constant-stiffness"])
+    assert rc == 0 and out.is_file()
+    ssm = load_ssm(out)
+    assert ssm.provenance["options"]["adaptive"] is False and ssm.n_modes == 4
+    capsys.readouterr()
+    assert main(["ssm", "info", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["fdi"] == 26 and info["n_modes"] == 4 and info["provenance"]["library"]["n"] == 5
+    assert main(["ssm", "build", "--tooth", "26", "--library", "procedural:2", "--out",
+                 str(out)]) == 2
+    assert "at least 5" in capsys.readouterr().err
