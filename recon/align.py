@@ -1,0 +1,335 @@
+"""Image-template alignment: the pose of a 3D template whose projected silhouette best covers the
+tooth mask (the seed paper's "Image-template alignment", first stage).
+
+1. Undistort the mask with `camera.json` (`undistort_mask`): everything after works with the
+   pinhole K.
+2. Multi-scale grid search: rotations that turn the template's occlusal side (+Z) towards the camera
+   within `max_tilt_deg` (tilt and its azimuth, and the roll about the viewing ray, on a coarse
+   grid), each placed so that its projection has the mask's centroid and area (which fixes the
+   translation for a given scale); the IoU of the rasterised silhouette with the mask, on a reduced
+   image, ranks them; the best few are refined on a grid of half the step.
+3. Gauss-Newton (Levenberg-Marquardt, `scipy.optimize.least_squares`) on
+   E_align = sum_i D(Project(v_i))^2 over the template's boundary vertices V_edge (vertices on
+   edges between front- and back-facing faces that project onto the silhouette's outline), D the
+   Euclidean distance to the mask's edge, over rotation, translation and scale; a weak prior keeps
+   log(scale) near 0, since scale and depth are nearly interchangeable in one calibrated view.
+
+References
+----------
+Seed paper, "Image-template alignment and occlusal surface reconstruction" (E_align, IoU grid search).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import trimesh
+from scipy import ndimage
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from synth.camera import Camera
+from synth.errors import InputError
+
+__all__ = ["Pose", "TemplateAlignment", "undistort_mask", "project", "render_silhouette",
+           "boundary_vertices", "align_template"]
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Template-to-camera similarity: x_cam = scale * rotation @ x + translation (mm).
+
+    Attributes
+    ----------
+    rotation : (3, 3) float64
+    translation : (3,) float64
+    scale : float
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    scale: float = 1.0
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """(4, 4) float64."""
+        m = np.eye(4)
+        m[:3, :3] = self.scale * self.rotation
+        m[:3, 3] = self.translation
+        return m
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """(n, 3) template points -> (n, 3) camera-frame points."""
+        return self.scale * np.asarray(points) @ self.rotation.T + self.translation
+
+
+@dataclass(frozen=True)
+class TemplateAlignment:
+    """The pose found and how well its silhouette matches the mask.
+
+    Attributes
+    ----------
+    pose : Pose
+    iou : float
+        Silhouette IoU at the final pose (full resolution, undistorted geometry).
+    grid_iou : float
+        Best IoU of the grid search.
+    boundary_rms_px : float
+        RMS of D over the boundary vertices at the final pose.
+    n_grid : int
+        Poses evaluated by the grid search.
+    history : list of float
+        IoU after each refinement round.
+    """
+
+    pose: Pose
+    iou: float
+    grid_iou: float
+    boundary_rms_px: float
+    n_grid: int
+    history: list[float] = field(default_factory=list)
+
+
+def undistort_mask(mask: np.ndarray, camera: Camera) -> np.ndarray:
+    """The mask resampled into the pinhole geometry of `camera.K` (nearest neighbour).
+
+    Raises
+    ------
+    InputError
+        If the mask's shape differs from the camera's image size.
+    """
+    mask = np.asarray(mask) > 0
+    if mask.shape != (camera.height, camera.width):
+        raise InputError(f"mask is {mask.shape}, expected ({camera.height}, {camera.width}) to match "
+                         "camera.json width/height")
+    map_x, map_y = cv2.initUndistortRectifyMap(camera.K, camera.dist, None, camera.K,
+                                               (camera.width, camera.height), cv2.CV_32FC1)
+    return cv2.remap(mask.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST) > 0
+
+
+def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(n, 3) camera-frame points -> (n, 2) pixels through the pinhole K."""
+    z = points_cam[:, 2:3]
+    return (points_cam[:, :2] / z) * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+
+
+def render_silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, pose: Pose,
+                      shape: tuple[int, int], *, scale: float = 1.0) -> np.ndarray:
+    """Rasterise the template's silhouette (every triangle in front of the camera) at `pose`.
+
+    Parameters
+    ----------
+    vertices : (n, 3)
+    faces : (f, 3)
+    K : (3, 3)
+    pose : Pose
+    shape : (H, W) of the full image
+    scale : float
+        Raster at this fraction of the full resolution (the grid search uses < 1).
+
+    Returns
+    -------
+    (round(H*scale), round(W*scale)) bool
+    """
+    cam = pose.apply(vertices)
+    h, w = int(round(shape[0] * scale)), int(round(shape[1] * scale))
+    out = np.zeros((h, w), np.uint8)
+    if (cam[:, 2] <= 1e-6).any():
+        return out.astype(bool)
+    px = project(cam, K)
+    tri = px[faces]
+    cross = ((tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1])
+             - (tri[:, 1, 1] - tri[:, 0, 1]) * (tri[:, 2, 0] - tri[:, 0, 0]))
+    # fillPoly combines its polygons by the even-odd rule, so overlapping triangles would cancel:
+    # draw one side only (the silhouette of a closed surface is covered by its front faces, and
+    # equally by its back faces) and fill the holes that folds of that side leave
+    side = cross < 0 if np.count_nonzero(cross < 0) >= np.count_nonzero(cross > 0) else cross > 0
+    pts = np.round(((tri[side] + 0.5) * scale - 0.5) * 16).astype(np.int32)
+    cv2.fillPoly(out, list(pts), 1, lineType=cv2.LINE_8, shift=4)
+    return ndimage.binary_fill_holes(out)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.count_nonzero(a | b)
+    return np.count_nonzero(a & b) / union if union else 0.0
+
+
+def boundary_vertices(mesh: trimesh.Trimesh, pose: Pose) -> np.ndarray:
+    """Vertices on contour generators at `pose`: edges between a front- and a back-facing face.
+
+    Returns
+    -------
+    (k,) int
+    """
+    cam = pose.apply(mesh.vertices)
+    tri = cam[mesh.faces]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    facing = np.einsum("ij,ij->i", normals, tri.mean(axis=1)) < 0
+    pairs = mesh.face_adjacency
+    edges = mesh.face_adjacency_edges[facing[pairs[:, 0]] != facing[pairs[:, 1]]]
+    open_edges = mesh.edges[trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)]
+    return np.unique(np.concatenate([edges.ravel(), open_edges.ravel()]))
+
+
+def _look_rotations(max_tilt_deg: float, tilt_step_deg: float, roll_step_deg: float) -> list[np.ndarray]:
+    """Rotations taking the template's +Z towards the camera (camera -z), tilted and rolled."""
+    base = np.diag([1.0, -1.0, -1.0])  # template +Z -> camera -z (facing the camera), proper rotation
+    out = []
+    tilts = np.arange(0.0, max_tilt_deg + 1e-9, tilt_step_deg)
+    for tilt in tilts:
+        azimuths = [0.0] if tilt == 0 else np.arange(0.0, 360.0, max(roll_step_deg, 360.0 / max(
+            1, round(360 * np.sin(np.radians(tilt)) / tilt_step_deg))))
+        for azimuth in azimuths:
+            tilt_rot = Rotation.from_rotvec(np.radians(tilt) * np.array(
+                [np.cos(np.radians(azimuth)), np.sin(np.radians(azimuth)), 0.0]))
+            for roll in np.arange(0.0, 360.0, roll_step_deg):
+                roll_rot = Rotation.from_rotvec([0, 0, np.radians(roll)])
+                out.append((roll_rot * tilt_rot).as_matrix() @ base)
+    return out
+
+
+def _projected_area(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, pose: Pose) -> float:
+    """Area in px of the template's silhouette: the summed projected area of its front-facing
+    triangles (exact for a closed surface without self-occlusion, and free of raster effects)."""
+    px = project(pose.apply(vertices), K)[faces]
+    cross = ((px[:, 1, 0] - px[:, 0, 0]) * (px[:, 2, 1] - px[:, 0, 1])
+             - (px[:, 1, 1] - px[:, 0, 1]) * (px[:, 2, 0] - px[:, 0, 0]))
+    # image y points down, so a triangle wound anticlockwise in 3D appears clockwise: front faces < 0
+    front = cross < 0
+    area = 0.5 * float(-cross[front].sum())
+    back = 0.5 * float(cross[~front].sum())
+    return max(area, back)  # whichever way the mesh is wound
+
+
+def _place(vertices: np.ndarray, rotation: np.ndarray, scale: float, K: np.ndarray, centroid: np.ndarray,
+           area: float, faces: np.ndarray, depth0: float) -> Pose:
+    """Translate the rotated template so its projection has the mask's centroid and area."""
+    ray = np.linalg.solve(K, np.array([centroid[0], centroid[1], 1.0]))
+    centre = scale * rotation @ vertices.mean(axis=0)
+    projected = _projected_area(vertices, faces, K, Pose(rotation, ray * depth0 - centre, scale))
+    depth = depth0 * np.sqrt(max(projected, 1e-9) / area)
+    return Pose(rotation, ray * depth - centre, scale)
+
+
+def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *,
+                   max_tilt_deg: float = 60.0, tilt_step_deg: float = 15.0, roll_step_deg: float = 15.0,
+                   raster_scale: float = 0.25, n_refine: int = 4, scale_prior_sigma: float = 0.05,
+                   rounds: int = 3) -> TemplateAlignment:
+    """Align `template` (tooth frame, mm) to an undistorted `mask` seen through the pinhole `K`.
+
+    Parameters
+    ----------
+    template : trimesh.Trimesh
+        E.g. the SSM mean; +Z occlusal.
+    mask : (H, W) bool
+        The tooth mask in the pinhole (undistorted) geometry (`undistort_mask`).
+    K : (3, 3)
+    max_tilt_deg, tilt_step_deg, roll_step_deg : float
+        The coarse rotation grid.
+    raster_scale : float
+        Resolution of the grid search's rasters.
+    n_refine : int
+        Best coarse poses refined on the half-step grid.
+    scale_prior_sigma : float
+        Standard deviation of the log-scale prior in the final least squares.
+    rounds : int
+        Re-selections of the boundary vertices in the final least squares.
+
+    Returns
+    -------
+    TemplateAlignment
+
+    Raises
+    ------
+    InputError
+        If the mask is empty or the template has no faces.
+    """
+    mask = np.asarray(mask) > 0
+    if mask.sum() < 50:
+        raise InputError(f"the mask holds {int(mask.sum())} pixels; alignment needs a visible tooth")
+    if len(template.faces) == 0:
+        raise InputError("the template mesh has no faces")
+    vertices, faces = np.asarray(template.vertices, float), np.asarray(template.faces)
+    shape = mask.shape
+    ys, xs = np.nonzero(mask)
+    centroid, area = np.array([xs.mean(), ys.mean()]), float(mask.sum())
+    depth0 = float(K[0, 0]) * float(np.linalg.norm(template.extents)) / np.sqrt(area)
+    small = cv2.resize(mask.astype(np.uint8), (int(round(shape[1] * raster_scale)),
+                                               int(round(shape[0] * raster_scale))),
+                       interpolation=cv2.INTER_AREA) > 0
+
+    def score(pose: Pose, full: bool = False) -> float:
+        if full:
+            return _iou(render_silhouette(vertices, faces, K, pose, shape), mask)
+        return _iou(render_silhouette(vertices, faces, K, pose, shape, scale=raster_scale), small)
+
+    candidates = []
+    for rotation in _look_rotations(max_tilt_deg, tilt_step_deg, roll_step_deg):
+        pose = _place(vertices, rotation, 1.0, K, centroid, area, faces, depth0)
+        candidates.append((score(pose), pose))
+    n_grid = len(candidates)
+    candidates.sort(key=lambda c: -c[0])
+    refined = []
+    half = np.radians([tilt_step_deg / 2, roll_step_deg / 2])
+    for _, pose in candidates[:n_refine]:
+        best = (score(pose, full=True), pose)
+        for axis in (np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0])):
+            step = half[1] if axis[2] else half[0]
+            for sign in (-1, 1):
+                rot = Rotation.from_rotvec(sign * step * axis).as_matrix() @ pose.rotation
+                p = _place(vertices, rot, 1.0, K, centroid, area, faces, depth0)
+                s = score(p, full=True)
+                n_grid += 1
+                if s > best[0]:
+                    best = (s, p)
+        refined.append(best)
+    grid_iou, pose = max(refined, key=lambda c: c[0])
+
+    edge = mask ^ cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    distance = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)
+
+    def sample(px: np.ndarray) -> np.ndarray:
+        x = np.clip(px[:, 0], 0, shape[1] - 1.001)
+        y = np.clip(px[:, 1], 0, shape[0] - 1.001)
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = x - x0, y - y0
+        d = distance
+        return ((1 - fx) * (1 - fy) * d[y0, x0] + fx * (1 - fy) * d[y0, x0 + 1]
+                + (1 - fx) * fy * d[y0 + 1, x0] + fx * fy * d[y0 + 1, x0 + 1])
+
+    history = [grid_iou]
+    rms = float("nan")
+    for _ in range(rounds):
+        sil = render_silhouette(vertices, faces, K, pose, shape)
+        outline = sil ^ cv2.erode(sil.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        near = cv2.dilate(outline.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        ids = boundary_vertices(template, pose)
+        px = project(pose.apply(vertices[ids]), K)
+        inside = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < shape[1] - 1) & (px[:, 1] < shape[0] - 1)
+        ids, px = ids[inside], px[inside]
+        on = near[np.round(px[:, 1]).astype(int), np.round(px[:, 0]).astype(int)]
+        ids = ids[on]
+        if len(ids) < 10:
+            break
+        pts = vertices[ids]
+        r0, t0, s0 = Rotation.from_matrix(pose.rotation), pose.translation, pose.scale
+
+        def residuals(x: np.ndarray) -> np.ndarray:
+            p = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
+            cam = p.apply(pts)
+            d = sample(project(cam, K)) if (cam[:, 2] > 1e-6).all() else np.full(len(pts), 1e3)
+            return np.concatenate([d / np.sqrt(len(pts)),
+                                   [np.log(p.scale) / scale_prior_sigma / np.sqrt(len(pts))]])
+
+        fit = least_squares(residuals, np.zeros(7), method="lm", x_scale=[0.01] * 3 + [0.1] * 3 + [0.01])
+        x = fit.x
+        candidate = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
+        new_iou = score(candidate, full=True)
+        if new_iou + 1e-4 < history[-1]:
+            break
+        pose = candidate
+        rms = float(np.sqrt(np.mean(sample(project(pose.apply(pts), K)) ** 2)))
+        history.append(new_iou)
+    return TemplateAlignment(pose, score(pose, full=True), grid_iou, rms, n_grid, history)

@@ -1,0 +1,84 @@
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from recon.align import Pose, align_template, render_silhouette, undistort_mask
+from synth.camera import OV9734_K, Camera, paper_view
+from synth.errors import InputError
+
+
+def _perturbed_view(seed=0):
+    T = paper_view(1)
+    rng = np.random.default_rng(seed)
+    return Pose(Rotation.from_rotvec(rng.normal(0, 0.1, 3)).as_matrix() @ T[:3, :3],
+                T[:3, 3] + rng.normal(0, 1, 3), 1.0)
+
+
+def _procedural_template():
+    from synth.teeth.procedural import procedural_crown
+
+    mesh = procedural_crown(26, seed=0, resolution_mm=0.35).mesh
+    return mesh
+
+
+def test_silhouette_of_a_sphere_has_the_analytic_area():
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=5.0)
+    pose = Pose(np.eye(3), np.array([0.0, 0.0, 40.0]))
+    sil = render_silhouette(sphere.vertices, sphere.faces, OV9734_K, pose, (720, 1280))
+    f = np.sqrt(OV9734_K[0, 0] * OV9734_K[1, 1])
+    r_px = f * 5.0 / np.sqrt(40.0**2 - 5.0**2)  # the tangent cone's half-angle
+    assert sil.sum() == pytest.approx(np.pi * r_px**2, rel=0.02)
+
+
+def test_alignment_recovers_a_known_pose_of_a_procedural_crown():
+    template = _procedural_template()
+    true = _perturbed_view(0)
+    mask = render_silhouette(template.vertices, template.faces, OV9734_K, true, (720, 1280))
+    found = align_template(template, mask, OV9734_K)
+    assert found.iou > 0.98
+    error = np.linalg.norm(found.pose.apply(template.vertices) - true.apply(template.vertices), axis=1)
+    assert error.mean() < 0.15
+    assert Rotation.from_matrix(found.pose.rotation @ true.rotation.T).magnitude() < np.radians(2)
+
+
+def test_alignment_recovers_a_known_pose_of_the_real_ssm_mean(sjtu_ssm_dir):
+    from synth.teeth.ssm import load_real_ssm
+
+    ssm = load_real_ssm(sjtu_ssm_dir, 26)
+    template = trimesh.Trimesh(ssm.mean, ssm.faces, process=False)
+    true = _perturbed_view(1)
+    mask = render_silhouette(template.vertices, template.faces, OV9734_K, true, (720, 1280))
+    found = align_template(template, mask, OV9734_K)
+    error = np.linalg.norm(found.pose.apply(template.vertices) - true.apply(template.vertices), axis=1)
+    assert found.iou > 0.99 and error.mean() < 0.15
+
+
+def test_undistort_mask_inverts_the_lens_distortion():
+    camera = Camera.ov9734(paper_view(1))
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=4.0)
+    sphere.apply_translation((14.0, -9.0, 0.0))
+    pose = Pose(camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3])
+    pinhole = render_silhouette(sphere.vertices, sphere.faces, camera.K, pose, (720, 1280))
+    # the distorted image of the same sphere: each distorted pixel looks along its undistorted ray
+    v, u = np.mgrid[:720, :1280]
+    rays = camera.undistort_pixels(np.c_[u.ravel(), v.ravel()])
+    px = rays * [camera.K[0, 0], camera.K[1, 1]] + camera.K[:2, 2]
+    xi, yi = np.round(px[:, 0]).astype(int), np.round(px[:, 1]).astype(int)
+    ok = (xi >= 0) & (xi < 1280) & (yi >= 0) & (yi < 720)
+    distorted = np.zeros(720 * 1280, bool)
+    distorted[ok] = pinhole[yi[ok], xi[ok]]
+    back = undistort_mask(distorted.reshape(720, 1280), camera)
+    iou = (back & pinhole).sum() / (back | pinhole).sum()
+    assert iou > 0.98
+    assert (distorted.reshape(720, 1280) ^ pinhole).sum() > 0.05 * pinhole.sum()  # distortion matters
+
+
+def test_alignment_errors():
+    sphere = trimesh.creation.icosphere()
+    with pytest.raises(InputError, match="alignment needs a visible tooth"):
+        align_template(sphere, np.zeros((720, 1280), bool), OV9734_K)
+    with pytest.raises(InputError, match="no faces"):
+        align_template(trimesh.Trimesh(), np.ones((720, 1280), bool), OV9734_K)
+    with pytest.raises(InputError, match="camera.json width/height"):
+        undistort_mask(np.zeros((10, 10), bool), Camera.ov9734(np.eye(4)))
