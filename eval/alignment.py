@@ -5,7 +5,8 @@ paper's "Geometric error evaluation").
 The initialisation tries the identity (the usual case: both already in the tooth frame) and the
 four proper rotations that map the prediction's principal axes onto the ground truth's, with the
 scale from the ratio of RMS radii; each start runs a short ICP and the best (lowest trimmed RMS)
-continues to convergence. Correspondences are closest points on the ground-truth SURFACE (not its
+continues to convergence, except that the identity is kept unless another start is better by more
+than `identity_margin` (crowns are nearly symmetric under a half turn about Z). Correspondences are closest points on the ground-truth SURFACE (not its
 vertices), so the converged transform does not depend on either tessellation. The worst
 `trim_fraction` of correspondences are left out of each update, which keeps a partial prediction
 (an occlusal surface only) from being pulled onto the whole crown.
@@ -149,7 +150,7 @@ def _icp(source: np.ndarray, closest: _ClosestPoints, start: Similarity, *, iter
 def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,
                      n_samples: int = 5000, seed: int = 0, scale: bool = True,
                      trim_fraction: float = 0.05, max_iterations: int = 200,
-                     tolerance_mm: float = 1e-6) -> Alignment:
+                     tolerance_mm: float = 1e-6, identity_margin: float = 0.25) -> Alignment:
     """Find the similarity that takes `source` onto the surface of `target`.
 
     Parameters
@@ -170,6 +171,9 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
         Iteration limit of the final ICP.
     tolerance_mm : float
         Convergence: change of the trimmed RMS between iterations.
+    identity_margin : float
+        The identity start (the frames as given) wins unless another start's trimmed RMS is lower
+        by more than this fraction.
 
     Returns
     -------
@@ -222,7 +226,13 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
         transform, rmse, _, _ = _icp(points, closest, start, iterations=15, trim_fraction=trim_fraction,
                                      tolerance_mm=tolerance_mm, scale=scale)
         trials.append((rmse, name, transform))
-    _, name, transform = min(trials, key=lambda t: t[0])
+    best_rmse, name, transform = min(trials, key=lambda t: t[0])
+    # A prediction given in the ground truth's frame keeps that frame unless another start is clearly
+    # better: crowns are nearly symmetric under a half turn about Z, and an imperfect prediction can
+    # fit a flipped pose a little better, which would hide a mesial-distal or buccal-lingual error.
+    identity_rmse, _, identity_transform = trials[0]
+    if identity_rmse <= (1.0 + identity_margin) * best_rmse:
+        name, transform = "identity", identity_transform
     transform, rmse, iterations, converged = _icp(points, closest, transform,
                                                   iterations=max_iterations,
                                                   trim_fraction=trim_fraction,

@@ -488,7 +488,8 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
             pred_path.unlink()
         stage = "method"
         t0 = time.perf_counter()
-        result = method(SampleInputs.from_folder(inputs_dir), pred_path, options=dict(case.options))
+        result = method(SampleInputs.from_folder(inputs_dir, tooth=int(case.params["tooth"])), pred_path,
+                        options=dict(case.options))
         record["timings"]["method_s"] = time.perf_counter() - t0
         for key, value in (result.timings or {}).items():
             record["timings"][f"method_{key}_s"] = float(value)

@@ -213,10 +213,22 @@ def _place(vertices: np.ndarray, rotation: np.ndarray, scale: float, K: np.ndarr
     return Pose(rotation, ray * depth - centre, scale)
 
 
+def _coarse(template: trimesh.Trimesh, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """The template decimated for the grid search (quadric decimation, Open3D)."""
+    if len(template.faces) <= n_faces:
+        return np.asarray(template.vertices, float), np.asarray(template.faces)
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.array(template.vertices, float)),
+                                     o3d.utility.Vector3iVector(np.array(template.faces, np.int32)))
+    small = mesh.simplify_quadric_decimation(target_number_of_triangles=int(n_faces))
+    return np.asarray(small.vertices, float), np.asarray(small.triangles)
+
+
 def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *,
                    max_tilt_deg: float = 60.0, tilt_step_deg: float = 15.0, roll_step_deg: float = 15.0,
                    raster_scale: float = 0.25, n_refine: int = 4, scale_prior_sigma: float = 0.05,
-                   rounds: int = 3) -> TemplateAlignment:
+                   rounds: int = 3, grid_faces: int = 1500) -> TemplateAlignment:
     """Align `template` (tooth frame, mm) to an undistorted `mask` seen through the pinhole `K`.
 
     Parameters
@@ -236,6 +248,8 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
         Standard deviation of the log-scale prior in the final least squares.
     rounds : int
         Re-selections of the boundary vertices in the final least squares.
+    grid_faces : int
+        The coarse grid search uses the template decimated to about this many faces.
 
     Returns
     -------
@@ -252,6 +266,7 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
     if len(template.faces) == 0:
         raise InputError("the template mesh has no faces")
     vertices, faces = np.asarray(template.vertices, float), np.asarray(template.faces)
+    coarse_v, coarse_f = _coarse(template, grid_faces)
     shape = mask.shape
     ys, xs = np.nonzero(mask)
     centroid, area = np.array([xs.mean(), ys.mean()]), float(mask.sum())
@@ -263,11 +278,11 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
     def score(pose: Pose, full: bool = False) -> float:
         if full:
             return _iou(render_silhouette(vertices, faces, K, pose, shape), mask)
-        return _iou(render_silhouette(vertices, faces, K, pose, shape, scale=raster_scale), small)
+        return _iou(render_silhouette(coarse_v, coarse_f, K, pose, shape, scale=raster_scale), small)
 
     candidates = []
     for rotation in _look_rotations(max_tilt_deg, tilt_step_deg, roll_step_deg):
-        pose = _place(vertices, rotation, 1.0, K, centroid, area, faces, depth0)
+        pose = _place(coarse_v, rotation, 1.0, K, centroid, area, coarse_f, depth0)
         candidates.append((score(pose), pose))
     n_grid = len(candidates)
     candidates.sort(key=lambda c: -c[0])
@@ -285,7 +300,7 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
                 if s > best[0]:
                     best = (s, p)
         refined.append(best)
-    grid_iou, pose = max(refined, key=lambda c: c[0])
+    grid_iou = max(c[0] for c in refined)
 
     edge = mask ^ cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     distance = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)
@@ -299,37 +314,42 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
         return ((1 - fx) * (1 - fy) * d[y0, x0] + fx * (1 - fy) * d[y0, x0 + 1]
                 + (1 - fx) * fy * d[y0 + 1, x0] + fx * fy * d[y0 + 1, x0 + 1])
 
-    history = [grid_iou]
-    rms = float("nan")
-    for _ in range(rounds):
-        sil = render_silhouette(vertices, faces, K, pose, shape)
-        outline = sil ^ cv2.erode(sil.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        near = cv2.dilate(outline.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        ids = boundary_vertices(template, pose)
-        px = project(pose.apply(vertices[ids]), K)
-        inside = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < shape[1] - 1) & (px[:, 1] < shape[0] - 1)
-        ids, px = ids[inside], px[inside]
-        on = near[np.round(px[:, 1]).astype(int), np.round(px[:, 0]).astype(int)]
-        ids = ids[on]
-        if len(ids) < 10:
-            break
-        pts = vertices[ids]
-        r0, t0, s0 = Rotation.from_matrix(pose.rotation), pose.translation, pose.scale
+    def polish(pose: Pose, start_iou: float) -> tuple[Pose, float, float, list[float]]:
+        history = [start_iou]
+        rms = float("nan")
+        for _ in range(rounds):
+            sil = render_silhouette(vertices, faces, K, pose, shape)
+            outline = sil ^ cv2.erode(sil.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+            near = cv2.dilate(outline.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+            ids = boundary_vertices(template, pose)
+            px = project(pose.apply(vertices[ids]), K)
+            inside = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < shape[1] - 1) & (px[:, 1] < shape[0] - 1)
+            ids, px = ids[inside], px[inside]
+            ids = ids[near[np.round(px[:, 1]).astype(int), np.round(px[:, 0]).astype(int)]]
+            if len(ids) < 10:
+                break
+            pts = vertices[ids]
+            r0, t0, s0 = Rotation.from_matrix(pose.rotation), pose.translation, pose.scale
 
-        def residuals(x: np.ndarray) -> np.ndarray:
-            p = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
-            cam = p.apply(pts)
-            d = sample(project(cam, K)) if (cam[:, 2] > 1e-6).all() else np.full(len(pts), 1e3)
-            return np.concatenate([d / np.sqrt(len(pts)),
-                                   [np.log(p.scale) / scale_prior_sigma / np.sqrt(len(pts))]])
+            def residuals(x: np.ndarray) -> np.ndarray:
+                p = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
+                cam = p.apply(pts)
+                d = sample(project(cam, K)) if (cam[:, 2] > 1e-6).all() else np.full(len(pts), 1e3)
+                return np.concatenate([d / np.sqrt(len(pts)),
+                                       [np.log(p.scale) / scale_prior_sigma / np.sqrt(len(pts))]])
 
-        fit = least_squares(residuals, np.zeros(7), method="lm", x_scale=[0.01] * 3 + [0.1] * 3 + [0.01])
-        x = fit.x
-        candidate = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
-        new_iou = score(candidate, full=True)
-        if new_iou + 1e-4 < history[-1]:
-            break
-        pose = candidate
-        rms = float(np.sqrt(np.mean(sample(project(pose.apply(pts), K)) ** 2)))
-        history.append(new_iou)
+            x = least_squares(residuals, np.zeros(7), method="lm",
+                              x_scale=[0.01] * 3 + [0.1] * 3 + [0.01]).x
+            candidate = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
+            new_iou = score(candidate, full=True)
+            if new_iou + 1e-4 < history[-1]:
+                break
+            pose = candidate
+            rms = float(np.sqrt(np.mean(sample(project(pose.apply(pts), K)) ** 2)))
+            history.append(new_iou)
+        return pose, history[-1], rms, history
+
+    # every refined candidate is polished: near-symmetric crowns give several poses of almost the
+    # same coarse IoU, and only the polished silhouettes tell them apart
+    pose, _, rms, history = max((polish(p, s) for s, p in refined), key=lambda r: r[1])
     return TemplateAlignment(pose, score(pose, full=True), grid_iou, rms, n_grid, history)

@@ -1,4 +1,4 @@
-"""recon's subcommands: `toothbench ssm build` and `toothbench ssm info`."""
+"""recon's subcommands: `toothbench ssm build|info` and `toothbench reconstruct`."""
 
 from __future__ import annotations
 
@@ -52,6 +52,37 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     i.add_argument("file", type=Path, help="SSM file (.npz)")
     i.add_argument("--json", action="store_true", help="print one JSON object")
     i.set_defaults(func=_cmd_info)
+
+    r = subparsers.add_parser(
+        "reconstruct", help="reconstruct a tooth's occlusal surface from one image",
+        formatter_class=formatter_class,
+        description="The seed paper's single-view reconstruction (or a baseline): segment the tooth "
+                    "from a prompt point, remove highlights, build the pseudo-height field, align the "
+                    "SSM to the mask, fit shape and pose, inject the detail. Writes PRED.ply in the "
+                    "camera frame (mm) and PRED.json (pose, shape coefficients, timings).",
+        epilog="switches (repeat --set): segmenter=oracle|classical, degrade_px=N, highlight=NAME, "
+               "illumination=flatfield|none,\n  no_illumination=true, no_highlight_removal=true, "
+               "no_stability=true, no_gating=true, n_modes=K, lambda2=X, ...\n\n"
+               "examples:\n  toothbench reconstruct DATASET/samples/000000 --ssm ssm26.npz --out pred.ply\n"
+               "  toothbench reconstruct --image photo.png --camera camera.json --prompt 640,360 "
+               "--ssm ssm26.npz --out pred.ply")
+    r.add_argument("sample", type=Path, nargs="?", default=None,
+                   help="a dataset sample folder (image.png, camera.json, mask.png)")
+    r.add_argument("--image", type=Path, default=None, help="an image instead of a sample folder")
+    r.add_argument("--camera", type=Path, default=None, help="its camera.json")
+    r.add_argument("--mask", type=Path, default=None, help="a mask.png (oracle segmentation / prompt)")
+    r.add_argument("--ssm", required=True,
+                   help="SSM file (toothbench ssm build; '{tooth}' is replaced by --tooth), or 'sjtu'")
+    r.add_argument("--tooth", type=int, default=None, help="FDI number (needed by --ssm sjtu)")
+    r.add_argument("--out", type=Path, required=True, help="PLY to write (camera frame, mm)")
+    r.add_argument("--method", default="proposed", choices=["proposed", "contour-ssm", "mean-shape"],
+                   help="the paper's method or a baseline")
+    r.add_argument("--segmenter", default=None, choices=["classical", "oracle"],
+                   help="segmentation backend (default classical; oracle needs a mask)")
+    r.add_argument("--prompt", default=None, metavar="X,Y", help="a point inside the crown, px")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a reconstruction switch (see below)")
+    r.set_defaults(func=_cmd_reconstruct)
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
@@ -121,4 +152,70 @@ def _cmd_info(args: argparse.Namespace) -> int:
             print(f"  warning: {w}")
     else:
         print(f"  provenance: {json.dumps(prov)}")
+    return 0
+
+
+def _parse_value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _cmd_reconstruct(args: argparse.Namespace) -> int:
+    import os
+
+    from recon.methods_builtin import resolve_ssm
+    from recon.reconstruct import reconstruct
+    from synth.camera import Camera
+    from synth.dataset import decode
+    from synth.errors import InputError
+
+    if args.sample is not None:
+        if args.image or args.camera:
+            raise InputError("give a sample folder or --image with --camera, not both")
+        image_path, camera_path = args.sample / "image.png", args.sample / "camera.json"
+        mask_path = args.mask or args.sample / "mask.png"
+    else:
+        if not (args.image and args.camera):
+            raise InputError("give a sample folder, or --image IMG --camera camera.json")
+        image_path, camera_path, mask_path = args.image, args.camera, args.mask
+    if args.out.suffix.lower() != ".ply":
+        raise InputError(f"--out {args.out} should end in .ply")
+    options = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise InputError(f"--set {item!r}: expected KEY=VALUE")
+        options[key.strip()] = _parse_value(value.strip())
+    if args.segmenter:
+        options["segmenter"] = args.segmenter
+    prompt = None
+    if args.prompt:
+        try:
+            x, y = (float(v) for v in args.prompt.split(","))
+        except ValueError:
+            raise InputError(f"--prompt {args.prompt!r}: expected X,Y in pixels, e.g. 640,360") from None
+        prompt = (x, y)
+    camera = Camera.load(camera_path)
+    image = decode(image_path)
+    if image.ndim != 3:
+        raise InputError(f"{image_path} is not an RGB image")
+    mask = decode(mask_path) > 0 if mask_path is not None and Path(mask_path).exists() else None
+    if mask is None and prompt is None:
+        raise InputError("without a mask the classical segmenter needs --prompt X,Y inside the crown")
+    ssm = resolve_ssm(args.ssm, args.tooth)
+    result = reconstruct(image, camera, ssm, method=args.method, options=options, oracle_mask=mask,
+                         prompt=prompt)
+    data = result.mesh.export(file_type="ply", encoding="binary")
+    tmp = args.out.with_name(f".{args.out.name}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, args.out)
+    info = result.info()
+    info.update({"method": args.method, "ssm": args.ssm, "image": str(image_path),
+                 "frame": "camera (OpenCV axes), mm"})
+    args.out.with_suffix(".json").write_text(json.dumps(info, indent=1))
+    total = sum(result.timings.values())
+    print(f"{args.method}: silhouette IoU {result.iou:.3f}, {result.n_injected} vertices injected, "
+          f"{total:.1f} s -> {args.out}")
     return 0

@@ -20,7 +20,7 @@ this mapping is hidden by the similarity ICP; with alignment off (the calibrated
 what makes the scores mean anything.
 
 Registered methods are added by their modules with `@register_method("name")` and imported here in
-`_BUILTIN_MODULES` (none yet: the seed paper's method and its baselines are issue 6). External methods
+`_BUILTIN_MODULES` (`recon.methods_builtin`: the seed paper's method and its baselines). External methods
 are command templates (`CommandMethod`), e.g. ``"{python} my_method.py {image} {camera} {out}"``.
 """
 
@@ -54,10 +54,11 @@ PLACEHOLDERS: dict[str, str] = {
     "out": "path of the PLY to write (camera frame, mm)",
     "options": "the case's ablation switches as one JSON object",
     "python": "the Python interpreter running toothbench",
+    "tooth": "the FDI number of the tooth being treated",
 }
 
 # Modules that register methods when imported. Modules not written yet are skipped.
-_BUILTIN_MODULES: tuple[str, ...] = ()
+_BUILTIN_MODULES: tuple[str, ...] = ("recon.methods_builtin",)
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,8 @@ class SampleInputs:
         mask.png (uint8 0/255, the target tooth's visible pixels).
     oracle : dict of str to Path
         Extra ground-truth files the method asked for in its `oracle_files`, by file name.
+    tooth : int or None
+        The FDI number of the tooth being treated (the surgeon knows it; it picks the SSM).
     """
 
     sample: Path
@@ -80,12 +83,14 @@ class SampleInputs:
     camera: Path
     mask: Path
     oracle: Mapping[str, Path] = field(default_factory=dict)
+    tooth: int | None = None
 
     @classmethod
-    def from_folder(cls, folder: str | os.PathLike) -> SampleInputs:
+    def from_folder(cls, folder: str | os.PathLike, *, tooth: int | None = None) -> SampleInputs:
         folder = Path(folder)
         oracle = {p.name: p for p in folder.iterdir() if p.name not in CONTRACT_FILES}
-        return cls(folder, folder / "image.png", folder / "camera.json", folder / "mask.png", oracle)
+        return cls(folder, folder / "image.png", folder / "camera.json", folder / "mask.png", oracle,
+                   tooth)
 
 
 @dataclass
@@ -189,7 +194,7 @@ def get_method(name: str) -> Method:
     """
     _load_builtins()
     if name not in _REGISTRY:
-        known = ", ".join(sorted(_REGISTRY)) or "none yet (issue 6 adds the paper's methods)"
+        known = ", ".join(sorted(_REGISTRY)) or "none"
         raise InputError(f"unknown method {name!r}; registered methods: {known}; or give the method a "
                          "'command' template to run an external program")
     method = _REGISTRY[name]()
@@ -262,7 +267,7 @@ class CommandMethod:
     def argv(self, inputs: SampleInputs, out: Path, options: Mapping[str, Any]) -> list[str]:
         """The program's argument list for one sample."""
         values = {"image": inputs.image, "camera": inputs.camera, "mask": inputs.mask,
-                  "sample": inputs.sample, "out": out, "python": sys.executable,
+                  "sample": inputs.sample, "out": out, "python": sys.executable, "tooth": inputs.tooth,
                   "options": json.dumps(dict(options), sort_keys=True)}
         return [arg.format(**{k: str(v) for k, v in values.items()}) for arg in self._args]
 

@@ -1,0 +1,102 @@
+"""The seed paper's method and its baselines as registered methods: ``proposed``, ``contour-ssm`` and
+``mean-shape`` (see `recon.reconstruct`).
+
+Every method takes, besides the reconstruction switches (`recon.reconstruct.parse_options`), the
+option ``ssm``: the shape model to use, either a path to an SSM file (``toothbench ssm build``), in
+which ``{tooth}`` is replaced by the case's FDI number, or ``"sjtu"`` (the default) for the real
+sjtu-teeth SSM of the tooth found under ``$TOOTHBENCH_SHARED/data/sjtu-teeth/ssm`` or
+``../shared/data/sjtu-teeth/ssm`` beside the checkout. Scored on the sjtu patient0 crowns, results
+with the sjtu SSM are optimistic (those crowns are probably in its training set).
+
+The benchmark prompt is the mask's centroid (`recon.segment.mask_centroid_prompt`): the methods read
+mask.png for the prompt point and, with ``segmenter = "oracle"``, as the segmentation.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from recon.methods import MethodResult, SampleInputs, register_method
+from recon.reconstruct import METHODS, reconstruct
+from recon.ssm.model import SSM, load_ssm, ssm_from_real
+from synth.errors import InputError
+
+__all__ = ["sjtu_ssm_dir", "resolve_ssm", "PaperMethod"]
+
+
+def sjtu_ssm_dir() -> Path:
+    """The sjtu-teeth SSM folder: $TOOTHBENCH_SHARED/data/..., else ../shared/data/... by the repo."""
+    root = os.environ.get("TOOTHBENCH_SHARED")
+    base = Path(root) if root else Path(__file__).resolve().parent.parent.parent / "shared"
+    return base / "data" / "sjtu-teeth" / "ssm"
+
+
+@functools.lru_cache(maxsize=8)
+def _load(spec: str, tooth: int | None) -> SSM:
+    if spec == "sjtu":
+        if tooth is None:
+            raise InputError("the sjtu SSM needs the tooth's FDI number; pass --tooth")
+        folder = sjtu_ssm_dir()
+        if not folder.exists():
+            raise InputError(f"ssm='sjtu' needs the sjtu-teeth SSM at {folder}; set TOOTHBENCH_SHARED, or "
+                             "build a model with 'toothbench ssm build' and pass its path as ssm")
+        return ssm_from_real(folder, tooth)
+    path = Path(spec.replace("{tooth}", str(tooth)) if "{tooth}" in spec else spec).expanduser()
+    if "{tooth}" in spec and tooth is None:
+        raise InputError(f"ssm {spec!r} names {{tooth}}, but the tooth is not known; pass --tooth")
+    return load_ssm(path)
+
+
+def resolve_ssm(spec: str, tooth: int | None) -> SSM:
+    """The SSM an ``ssm`` option names (see the module docstring).
+
+    Raises
+    ------
+    InputError
+        If the file or folder is missing, or its tooth type differs from `tooth`.
+    """
+    ssm = _load(str(spec), tooth)
+    if tooth is not None and int(ssm.fdi) != int(tooth):
+        raise InputError(f"the SSM {spec!r} models tooth {ssm.fdi}, but the case is tooth {tooth}")
+    return ssm
+
+
+class PaperMethod:
+    """One of `recon.reconstruct.METHODS`, as the suite runner calls it."""
+
+    oracle_files: tuple[str, ...] = ()
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
+        from synth.camera import Camera
+        from synth.dataset import decode
+
+        opts = dict(options)
+        spec = opts.pop("ssm", "sjtu")
+        t0 = time.perf_counter()
+        ssm = resolve_ssm(spec, inputs.tooth)
+        camera = Camera.load(inputs.camera)
+        image = decode(inputs.image)
+        mask = decode(inputs.mask) > 0
+        load_s = time.perf_counter() - t0
+        result = reconstruct(image, camera, ssm, method=self.name, options=opts, oracle_mask=mask)
+        data = result.mesh.export(file_type="ply", encoding="binary")
+        tmp = out.with_name(f".{out.name}.tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, out)
+        info = result.info()
+        info["ssm"] = str(spec)
+        json.dumps(info)  # must be JSON-serialisable for the run's cases.jsonl
+        return MethodResult(timings={"load": load_s, **result.timings}, info=info)
+
+
+for _name in METHODS:
+    register_method(_name)(functools.partial(PaperMethod, _name))

@@ -1,0 +1,345 @@
+"""Single-view occlusal-surface reconstruction: the seed paper's method and its baselines.
+
+Pipeline (`reconstruct`), every stage switchable for ablations (`ReconOptions`):
+
+1. Undistort the image with camera.json (everything after works in the pinhole geometry of K).
+2. Segment the target tooth (`recon.segment`: classical from a prompt point, or the oracle mask,
+   optionally degraded by N px).
+3. Remove highlights (`recon.highlight`) and build the pseudo-height field H
+   (`recon.heightfield`: illumination normalisation, valley map, H = d_max tanh(alpha I_norm)).
+4. Align the SSM mean to the mask (`recon.align`: IoU grid search, then LM on the distance field).
+5. Fit shape and pose to the silhouette: E_proj + lambda2 * E_reg over the first `n_modes` shape
+   coefficients and the similarity pose, coarse to fine (few modes first, then more), with
+   E_proj = sum over boundary vertices of D(Project(v_i))^2 (D the distance to the mask's edge)
+   and E_reg = sum_k b_k^2 / var_k.
+6. Detail injection: for each visible vertex (ray cast from the camera centre), Delta_i = H at its
+   projection; top gating g_i = [z_i > z_th and n_i . n_up > cos(theta)] in the template frame
+   (z_th the 70th percentile of the template's heights, theta = 45 deg); stability weight w_i from
+   the SSM; v_i' = v_i - g_i w_i Delta_i n_i. H is a depth offset (large in fissures), so vertices
+   move INTO the surface, along the inward normal.
+
+Reading of E_total. The paper minimises E_total = E_proj + lambda1 E_height + lambda2 E_reg over
+(alpha, T). With the injection applied as given, E_height (the agreement of the injected relief with
+H) is zero by construction, so the joint minimisation reduces to step 5 followed by step 6; lambda1
+is kept as a scale on the injected displacement (1.0: as given).
+
+Methods (registered in `recon.methods`): ``proposed`` (all of the above), ``contour-ssm`` (steps
+1-5: the SSM fitted to the silhouette only, reference 7's approach), ``mean-shape`` (steps 1, 2, 4:
+the aligned mean). Output: the mesh in the CAMERA frame, mm, plus pose, coefficients and timings.
+
+References
+----------
+Seed paper, "Surgical tooth segmentation", "Image feature enhancement and height field",
+"Image-template alignment and occlusal surface reconstruction", Table 2.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import trimesh
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from recon.align import Pose, align_template, boundary_vertices, project, render_silhouette, undistort_mask
+from recon.heightfield import height_field
+from recon.highlight import remove_highlights
+from recon.segment import segment
+from recon.ssm.model import SSM
+from synth.camera import Camera
+from synth.errors import InputError
+
+__all__ = ["METHODS", "ReconOptions", "Reconstruction", "parse_options", "reconstruct"]
+
+METHODS = ("proposed", "contour-ssm", "mean-shape")
+
+
+class ReconOptions(BaseModel):
+    """Every switch of the reconstruction (the ablations of the seed paper, and more)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    segmenter: str = Field(default="classical", pattern="^(classical|oracle)$")
+    degrade_px: int = Field(default=0, ge=-50, le=50, description="dilate (>0) / erode (<0) the mask")
+    highlight: str = Field(default="telea", description="highlight-removal method ('none' to skip)")
+    illumination: str = Field(default="flatfield", pattern="^(flatfield|none)$")
+    stability_weights: bool = True
+    top_gating: bool = True
+    gating_angle_deg: float = Field(default=45.0, gt=0, le=90)
+    z_th_percentile: float = Field(default=70.0, ge=0, lt=100)
+    d_max_mm: float = Field(default=0.60, gt=0)
+    alpha: float = Field(default=1.5, gt=0)
+    lambda1: float = Field(default=1.00, ge=0, description="scale of the injected displacement")
+    lambda2: float = Field(default=0.08, ge=0, description="shape regularisation weight")
+    n_modes: int = Field(default=10, ge=0)
+    fit_shape: bool = True
+    inject: bool = True
+
+
+_METHOD_DEFAULTS = {"proposed": {}, "contour-ssm": {"inject": False},
+                    "mean-shape": {"inject": False, "fit_shape": False}}
+_SWITCHES = {"no_illumination": ("illumination", "none"), "no_highlight_removal": ("highlight", "none"),
+             "no_stability": ("stability_weights", False), "no_gating": ("top_gating", False)}
+
+
+def parse_options(method: str, options: dict[str, Any] | None = None) -> ReconOptions:
+    """The options of `method` with a case's switches applied.
+
+    Switches: any `ReconOptions` field by name, plus the ablation shorthands ``no_illumination``,
+    ``no_highlight_removal``, ``no_stability``, ``no_gating`` (true to switch that stage off).
+
+    Raises
+    ------
+    InputError
+        For an unknown method or switch, or a value out of range (naming the field).
+    """
+    if method not in METHODS:
+        raise InputError(f"method {method!r} not known; expected one of {list(METHODS)}")
+    values: dict[str, Any] = dict(_METHOD_DEFAULTS[method])
+    for key, value in (options or {}).items():
+        if key in _SWITCHES:
+            if value:
+                name, off = _SWITCHES[key]
+                values[name] = off
+        else:
+            values[key] = value
+    try:
+        return ReconOptions(**values)
+    except ValidationError as error:
+        first = error.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        allowed = sorted(ReconOptions.model_fields) + sorted(_SWITCHES)
+        hint = f"; switches are {allowed}" if first["type"] == "extra_forbidden" else ""
+        raise InputError(f"{method} option {where}: {first['msg']} (got {first.get('input')!r}){hint}") from None
+
+
+@dataclass
+class Reconstruction:
+    """A reconstructed occlusal surface and what produced it.
+
+    Attributes
+    ----------
+    mesh : trimesh.Trimesh
+        The surface in the CAMERA frame, mm.
+    pose : Pose
+        Template-to-camera similarity.
+    coefficients : (k,) float64
+        Shape coefficients b (mm units of the modes).
+    mask : (H, W) bool
+        The segmentation used (undistorted geometry).
+    iou : float
+        Silhouette IoU of the final shape and pose.
+    n_injected : int
+        Vertices displaced by the height field.
+    timings : dict of str to float
+    options : ReconOptions
+    """
+
+    mesh: trimesh.Trimesh
+    pose: Pose
+    coefficients: np.ndarray
+    mask: np.ndarray
+    iou: float
+    n_injected: int
+    timings: dict[str, float] = field(default_factory=dict)
+    options: ReconOptions | None = None
+    height_mm: np.ndarray | None = field(default=None, repr=False)
+
+    def info(self) -> dict[str, Any]:
+        """JSON-serialisable summary (pose, coefficients, timings, options)."""
+        return {"pose": self.pose.matrix.tolist(), "scale": self.pose.scale,
+                "coefficients": self.coefficients.tolist(), "iou": self.iou,
+                "n_injected": self.n_injected, "timings": self.timings,
+                "options": self.options.model_dump() if self.options else None}
+
+
+def _distance_sampler(mask: np.ndarray):
+    edge = mask ^ cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    distance = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)
+    h, w = mask.shape
+
+    def sample(px: np.ndarray) -> np.ndarray:
+        x = np.clip(px[:, 0], 0, w - 1.001)
+        y = np.clip(px[:, 1], 0, h - 1.001)
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = x - x0, y - y0
+        d = distance
+        return ((1 - fx) * (1 - fy) * d[y0, x0] + fx * (1 - fy) * d[y0, x0 + 1]
+                + (1 - fx) * fy * d[y0 + 1, x0] + fx * fy * d[y0 + 1, x0 + 1])
+    return sample
+
+
+def _fit_shape(ssm: SSM, pose: Pose, mask: np.ndarray, K: np.ndarray, *, n_modes: int, lambda2: float,
+               rounds: int = 3) -> tuple[Pose, np.ndarray]:
+    """Coarse-to-fine fit of pose and the first modes to the silhouette (step 5)."""
+    sample = _distance_sampler(mask)
+    b = np.zeros(0)
+    faces = ssm.faces
+    schedule = sorted({min(n_modes, k) for k in (min(3, n_modes), n_modes)})
+    for k in schedule:
+        b = np.r_[b, np.zeros(k - len(b))]
+        sd = np.sqrt(np.maximum(ssm.variances[:k], 1e-12))
+        for _ in range(rounds):
+            vertices = ssm.shape(b) if k else ssm.mean
+            mesh = trimesh.Trimesh(vertices, faces, process=False)
+            ids = boundary_vertices(mesh, pose)
+            sil = render_silhouette(vertices, faces, K, pose, mask.shape)
+            outline = sil ^ cv2.erode(sil.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+            near = cv2.dilate(outline.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+            px = project(pose.apply(vertices[ids]), K)
+            ok = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < mask.shape[1] - 1) & \
+                (px[:, 1] < mask.shape[0] - 1)
+            ids, px = ids[ok], px[ok]
+            ids = ids[near[np.round(px[:, 1]).astype(int), np.round(px[:, 0]).astype(int)]]
+            if len(ids) < 10:
+                break
+            r0, t0, s0 = Rotation.from_matrix(pose.rotation), pose.translation, pose.scale
+            basis = ssm.modes[:, :k].reshape(-1, 3, k)[ids]  # (m, 3, k)
+            mean_ids = ssm.mean[ids]
+            m = len(ids)
+
+            def residuals(x: np.ndarray) -> np.ndarray:
+                p = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
+                coef = x[7:]
+                pts = mean_ids + (basis @ coef if k else 0.0)
+                cam = p.apply(pts)
+                d = sample(project(cam, K)) if (cam[:, 2] > 1e-6).all() else np.full(m, 1e3)
+                return np.concatenate([d / np.sqrt(m), np.sqrt(lambda2) * coef / sd,
+                                       [np.log(p.scale) / 0.05]])
+
+            x0 = np.r_[np.zeros(7), b]
+            fit = least_squares(residuals, x0, method="trf",
+                                x_scale=np.r_[[0.01] * 3, [0.1] * 3, [0.01], sd])
+            x = fit.x
+            pose = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
+            b = x[7:]
+    return pose, b
+
+
+def _visible(mesh_cam: trimesh.Trimesh) -> np.ndarray:
+    """(n,) bool: vertices the camera at the origin sees (the first hit along their ray is them)."""
+    import open3d as o3d
+
+    v = np.asarray(mesh_cam.vertices, dtype=np.float64)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh_cam.faces, dtype=np.uint32)))
+    dist = np.linalg.norm(v, axis=1)
+    rays = np.c_[np.zeros_like(v), v / dist[:, None]].astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return hit >= dist - 1e-3 * np.maximum(dist, 1.0)
+
+
+def _bilinear(image: np.ndarray, px: np.ndarray) -> np.ndarray:
+    h, w = image.shape
+    x = np.clip(px[:, 0], 0, w - 1.001)
+    y = np.clip(px[:, 1], 0, h - 1.001)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    return ((1 - fx) * (1 - fy) * image[y0, x0] + fx * (1 - fy) * image[y0, x0 + 1]
+            + (1 - fx) * fy * image[y0 + 1, x0] + fx * fy * image[y0 + 1, x0 + 1])
+
+
+def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "proposed",
+                options: ReconOptions | dict[str, Any] | None = None,
+                oracle_mask: np.ndarray | None = None,
+                prompt: tuple[float, float] | None = None) -> Reconstruction:
+    """Reconstruct the target tooth's occlusal surface from one image.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8
+        RGB as the camera delivers it (lens-distorted), the size of camera.json.
+    camera : Camera
+    ssm : SSM
+        Statistical shape model of the tooth type (its mean is the template), mm, +Z occlusal.
+    method : {'proposed', 'contour-ssm', 'mean-shape'}
+    options : ReconOptions or dict, optional
+        Switches (see `parse_options`).
+    oracle_mask : (H, W) bool, optional
+        The dataset's mask.png (distorted geometry): required by the oracle segmenter, and the
+        default source of the prompt point (its centroid) for benchmarks.
+    prompt : (x, y), optional
+        A point inside the crown in the distorted image, px.
+
+    Returns
+    -------
+    Reconstruction
+
+    Raises
+    ------
+    InputError
+        On inputs that do not match camera.json, an unknown method or switch, or an empty mask.
+    """
+    opts = options if isinstance(options, ReconOptions) else parse_options(method, options)
+    image = np.asarray(image)
+    if image.shape[:2] != (camera.height, camera.width) or image.ndim != 3:
+        raise InputError(f"image is {image.shape}, expected ({camera.height}, {camera.width}, 3) to "
+                         "match camera.json width/height")
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    K = camera.K
+    pinhole = cv2.undistort(image, K, camera.dist)
+    pin_mask = undistort_mask(oracle_mask, camera) if oracle_mask is not None else None
+    pin_prompt = None
+    if prompt is not None:
+        und = camera.undistort_pixels(np.array([prompt], dtype=np.float64))[0]
+        pin_prompt = (float(und[0] * K[0, 0] + K[0, 2]), float(und[1] * K[1, 1] + K[1, 2]))
+    seg = segment(pinhole, method=opts.segmenter, prompt=pin_prompt, oracle_mask=pin_mask,
+                  degrade_px=opts.degrade_px)
+    mask = seg.mask
+    if mask.sum() < 50:
+        raise InputError(f"the segmentation holds {int(mask.sum())} pixels: no tooth to reconstruct")
+    timings["segment"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    template = ssm.mesh()
+    alignment = align_template(template, mask, K)
+    pose = alignment.pose
+    timings["align"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    b = np.zeros(0)
+    if opts.fit_shape and opts.n_modes > 0:
+        pose, b = _fit_shape(ssm, pose, mask, K, n_modes=min(opts.n_modes, ssm.n_modes),
+                             lambda2=opts.lambda2)
+    vertices = ssm.shape(b) if len(b) else ssm.mean.copy()
+    timings["fit"] = time.perf_counter() - t
+
+    n_injected = 0
+    height = None
+    if opts.inject:
+        t = time.perf_counter()
+        clean = remove_highlights(pinhole, mask, method=opts.highlight).image
+        hf = height_field(clean, mask, d_max_mm=opts.d_max_mm, alpha=opts.alpha,
+                          illumination=opts.illumination)
+        height = hf.height_mm
+        mesh = trimesh.Trimesh(vertices, ssm.faces, process=False)
+        normals = np.asarray(mesh.vertex_normals)
+        cam_mesh = trimesh.Trimesh(pose.apply(vertices), ssm.faces, process=False)
+        visible = _visible(cam_mesh)
+        px = project(np.asarray(cam_mesh.vertices), K)
+        inside = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < mask.shape[1] - 1) & \
+            (px[:, 1] < mask.shape[0] - 1)
+        delta = np.zeros(len(vertices))
+        delta[inside] = _bilinear(height, px[inside])
+        gate = visible & inside
+        if opts.top_gating:
+            z_th = float(np.percentile(vertices[:, 2], opts.z_th_percentile))
+            gate &= (vertices[:, 2] > z_th) & (normals[:, 2] > np.cos(np.radians(opts.gating_angle_deg)))
+        w = ssm.weights if opts.stability_weights else np.ones(len(vertices))
+        # delta is in mm of the real tooth; the template is in the pose's units (scale s)
+        step = opts.lambda1 * gate * w * delta / max(pose.scale, 1e-9)
+        vertices = vertices - step[:, None] * normals
+        n_injected = int(np.count_nonzero(step > 0))
+        timings["inject"] = time.perf_counter() - t
+
+    final = trimesh.Trimesh(pose.apply(vertices), ssm.faces, process=False)
+    iou = float((render_silhouette(vertices, ssm.faces, K, pose, mask.shape) & mask).sum()
+                / max((render_silhouette(vertices, ssm.faces, K, pose, mask.shape) | mask).sum(), 1))
+    return Reconstruction(final, pose, np.asarray(b, dtype=np.float64), mask, iou, n_injected, timings,
+                          opts, height)
