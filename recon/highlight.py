@@ -176,3 +176,8 @@ def remove_highlights(image: np.ndarray, mask: np.ndarray | None = None, *, meth
         return HIGHLIGHT_METHODS[method](image, mask, **options)
     except TypeError as error:
         raise InputError(f"highlight-removal method {method!r}: {error}") from None
+
+
+# the published methods register themselves into HIGHLIGHT_METHODS on import (circular import safe:
+# everything they use from this module is defined above)
+import recon.highlight_methods  # noqa: E402,F401

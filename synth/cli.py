@@ -19,7 +19,8 @@ __all__ = ["main", "build_parser", "positive_int", "nonnegative_int"]
 
 # Modules that add subcommands, in the order they appear in --help. A module that is not there yet (a
 # package still to be written) is skipped.
-_COMMAND_MODULES = ("synth.commands", "synth.render_commands", "recon.commands", "eval.commands")
+_COMMAND_MODULES = ("synth.commands", "synth.render_commands", "recon.commands", "eval.commands",
+                    "eval.highlight_commands")
 
 
 def positive_int(text: str) -> int:

@@ -1,0 +1,401 @@
+"""Highlight-removal stress tests: score a method on a dataset, sweep wetness/lighting, report.
+
+- `score_dataset`: run one registered highlight method (`recon.highlight`) on every sample of a
+  dataset and score it against diffuse.png / highlight.png (`eval.highlight_scores`).
+- `run_sweep`: a sweep file (`SweepConfig`, e.g. scenes/suites/highlight_stress.toml) varies one scene
+  field at a time (saliva coverage, roughness, LED intensity, exposure, sensor noise); each sweep point
+  is its own dataset, rendered by `synth.generate.generate` with that field overridden, then every
+  method is scored on it. Writes sweep.csv / sweep.json and report.html (score against each axis
+  per method, as PNG plots, and example panels: input, output, ground truth, error).
+
+Downstream geometry (which removal gives the best reconstruction) needs a registered reconstruction
+method that takes a pre-processed image; none exists yet (issue 6), so `reconstruct=` raises an
+`InputError` saying so instead of reporting made-up numbers.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import math
+import os
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from eval.highlight_scores import score_highlight_removal
+from recon.highlight import remove_highlights
+from synth.dataset import decode, read_manifest
+from synth.errors import InputError
+
+__all__ = ["parse_method", "DatasetScores", "score_dataset", "SweepConfig", "load_sweep",
+           "sweep_from_dict", "SweepResult", "run_sweep", "SCORE_COLUMNS"]
+
+SCORE_COLUMNS = ("psnr_db", "ssim", "ciede2000", "precision", "recall", "f1", "energy_left")
+
+
+def parse_method(spec: str) -> tuple[str, dict[str, Any]]:
+    """A method given on the command line -> (registered name, options).
+
+    ``"command:python my.py {in} {out}"`` is the external-command method with that template; any
+    other text is a registered method's name.
+    """
+    if spec.startswith("command:"):
+        return "command", {"template": spec[len("command:"):].strip()}
+    return spec, {}
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        return _json_safe(value.item())
+    return value
+
+
+def _scene_fields(scene: dict) -> dict[str, Any]:
+    """The stress-axis values a sample was rendered with (scene.json), flattened."""
+    out: dict[str, Any] = {}
+    enamel = (scene.get("materials") or {}).get("enamel") or {}
+    for key in ("saliva_coverage", "saliva_roughness", "enamel_roughness"):
+        if isinstance(enamel.get(key), (int, float)):
+            out[key] = enamel[key]
+    for section, keys in (("light", ("intensity", "radius_mm")),
+                          ("sensor", ("exposure_ev", "read_noise_e", "full_well_e"))):
+        for key in keys:
+            value = (scene.get(section) or {}).get(key)
+            if isinstance(value, (int, float)):
+                out[f"{section}_{key}"] = value
+    return out
+
+
+@dataclass
+class DatasetScores:
+    """Per-sample scores of one method on one dataset.
+
+    Attributes
+    ----------
+    table : pandas.DataFrame
+        One row per sample: id, method, seconds, the `SCORE_COLUMNS`, pixel counts, scene fields.
+    method : str
+    options : dict
+    dataset : Path
+    outputs : dict
+        Sample id -> (H, W, 3) uint8 output, for the samples asked for with `keep_outputs`.
+    """
+
+    table: pd.DataFrame
+    method: str
+    options: dict
+    dataset: Path
+    outputs: dict = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """Mean of each score and of the seconds per image (NaNs skipped)."""
+        means = {c: float(self.table[c].mean()) for c in (*SCORE_COLUMNS, "seconds")
+                 if c in self.table}
+        return _json_safe({"method": self.method, "options": self.options, "n": len(self.table),
+                           **means})
+
+
+def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | None = None,
+                  out: str | os.PathLike | None = None, keep_outputs: int = 0,
+                  reconstruct: str | None = None, limit: int | None = None) -> DatasetScores:
+    """Run `method` on every sample of `dataset` and score it.
+
+    Parameters
+    ----------
+    dataset : path
+        A dataset folder (DESIGN.md, "A dataset").
+    method : str
+        A registered highlight method (`recon.highlight.available_highlight_methods`).
+    options : dict, optional
+        Its options.
+    out : path, optional
+        Writes scores.json (summary + rows) and scores.csv there.
+    keep_outputs : int
+        Keep the outputs of the first this many samples in the result (for report panels).
+    reconstruct : str, optional
+        Score downstream geometry with this reconstruction method: not available yet (see the module
+        docstring); giving it raises.
+    limit : int, optional
+        Score only the first `limit` samples.
+
+    Returns
+    -------
+    DatasetScores
+
+    Raises
+    ------
+    InputError
+        If the dataset has no complete samples, a file is missing or malformed, the method is unknown
+        or fails, or `reconstruct` is given.
+    """
+    if reconstruct is not None:
+        raise InputError(f"--reconstruct {reconstruct!r}: scoring the geometry reconstructed after "
+                         "highlight removal needs a registered reconstruction method that accepts a "
+                         "pre-processed image (issue 6, not finished); run without --reconstruct")
+    root = Path(dataset)
+    if not (root / "manifest.jsonl").is_file():
+        raise InputError(f"{root}: no manifest.jsonl; expected a dataset folder written by "
+                         "'toothbench generate'")
+    records = read_manifest(root)
+    if not records:
+        raise InputError(f"{root}/manifest.jsonl lists no complete sample; render some with "
+                         "'toothbench generate'")
+    records = records[:limit] if limit else records
+    options = dict(options or {})
+    rows, outputs = [], {}
+    for i, record in enumerate(records):
+        folder = root / "samples" / record["id"]
+        try:
+            image, truth = decode(folder / "image.png"), decode(folder / "diffuse.png")
+            mask, highlight = decode(folder / "mask.png") > 0, decode(folder / "highlight.png") > 0
+        except (FileNotFoundError, OSError) as error:
+            raise InputError(f"{folder}: {error}; the sample is incomplete (verify the dataset with "
+                             "'toothbench verify')") from None
+        scene = json.loads((folder / "scene.json").read_text()) if (folder / "scene.json").is_file() else {}
+        start = time.perf_counter()
+        result = remove_highlights(image, mask, method=method, **options)
+        seconds = time.perf_counter() - start
+        detected = None if method in ("none", "command") else result.detected
+        scores = score_highlight_removal(result.image, truth, mask, image=image, highlight=highlight,
+                                         detected=detected)
+        rows.append({"id": record["id"], "method": method, "seconds": seconds, **scores.as_dict(),
+                     **_scene_fields(scene)})
+        if i < keep_outputs:
+            outputs[record["id"]] = result.image
+    scored = DatasetScores(pd.DataFrame(rows), method, options, root, outputs)
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        scored.table.to_csv(out / "scores.csv", index=False)
+        payload = {"dataset": str(root), "summary": scored.summary(),
+                   "samples": _json_safe(scored.table.to_dict(orient="records"))}
+        (out / "scores.json").write_text(json.dumps(payload, indent=2))
+    return scored
+
+
+# -- sweeps ---------------------------------------------------------------------------------------
+
+class SweepConfig(BaseModel):
+    """A highlight stress sweep (TOML; scenes/suites/highlight_stress.toml).
+
+    Each entry of `axes` maps a dotted scene field (``materials.enamel.saliva_coverage``) to the
+    values it takes; axes are swept one at a time around the base scene (not a full grid), each value
+    rendered as its own dataset of `n` samples.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str = "highlight_stress"
+    scene: str = Field("test_small", description="built-in scene name or scene file (relative to "
+                       "the sweep file)")
+    n: int = Field(2, ge=1, le=1000, description="samples per sweep point")
+    seed: int = Field(0, ge=0)
+    spp: int | None = Field(None, ge=1, description="override render.spp (and diffuse_spp)")
+    scale: float | None = Field(None, gt=0, le=1, description="override render.scale")
+    methods: list[str] = Field(default_factory=lambda: ["none", "telea"], min_length=1)
+    axes: dict[str, list[float]] = Field(default_factory=dict)
+    panels: int = Field(1, ge=0, le=10, description="example panels per method in the report")
+
+
+def sweep_from_dict(data: dict, *, source: str = "sweep") -> SweepConfig:
+    """Validate a sweep given as a dict.
+
+    Raises
+    ------
+    InputError
+        Naming each bad field path and value.
+    """
+    try:
+        return SweepConfig.model_validate(data)
+    except ValidationError as error:
+        lines = [f"{source}: {'.'.join(map(str, e['loc']))}: {e['msg']} (got {e.get('input')!r})"
+                 for e in error.errors()]
+        raise InputError("; ".join(lines)) from None
+
+
+def load_sweep(path: str | os.PathLike) -> tuple[SweepConfig, Path]:
+    """Read a sweep TOML file; returns it and its folder (the base of relative paths).
+
+    Raises
+    ------
+    InputError
+        If the file is missing, not TOML, or fails validation.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"sweep file {path} not found")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"{path} is not valid TOML: {error}") from None
+    return sweep_from_dict(data, source=str(path)), path.parent
+
+
+def _override(scene: dict, dotted: str, value: Any) -> dict:
+    parts = dotted.split(".")
+    node = scene
+    for part in parts[:-1]:
+        if not isinstance(node, dict) or part not in node:
+            raise InputError(f"sweep axis {dotted!r}: the scene has no field {part!r}; expected a "
+                             "dotted scene field such as 'materials.enamel.saliva_coverage'")
+        node = node[part]
+    if not isinstance(node, dict) or parts[-1] not in node:
+        raise InputError(f"sweep axis {dotted!r}: the scene has no field {parts[-1]!r}")
+    node[parts[-1]] = value
+    return scene
+
+
+def _base_scene(config: SweepConfig, base: Path) -> dict:
+    from synth.scene import load_scene
+
+    candidate = base / config.scene
+    scene = load_scene(candidate if candidate.is_file() else config.scene).model_dump(mode="json")
+    if config.spp is not None:
+        scene["render"]["spp"] = config.spp
+        scene["render"]["diffuse_spp"] = config.spp
+    if config.scale is not None:
+        scene["render"]["scale"] = config.scale
+    return scene
+
+
+@dataclass
+class SweepResult:
+    """A finished sweep: one row per (axis, value, method, sample) in `table`; files in `run`."""
+
+    table: pd.DataFrame
+    run: Path
+    report: Path | None
+
+
+def run_sweep(config: SweepConfig, run: str | os.PathLike, *, base: str | os.PathLike = ".",
+              report: bool = True, progress: bool = True) -> SweepResult:
+    """Render every sweep point, score every method on it, write the tables and the report.
+
+    Parameters
+    ----------
+    config : SweepConfig
+    run : path
+        Output folder: datasets/<axis>=<value>/, sweep.csv, sweep.json, report.html.
+    base : path
+        Folder relative scene paths are read from (the sweep file's).
+    report : bool
+        Write report.html.
+    progress : bool
+        Print one line per sweep point.
+
+    Returns
+    -------
+    SweepResult
+
+    Raises
+    ------
+    InputError
+        On an unknown axis field, a value the scene rejects, or a failing method.
+    """
+    from synth.generate import generate
+    from synth.scene import scene_from_dict
+
+    run, base = Path(run), Path(base)
+    run.mkdir(parents=True, exist_ok=True)
+    points = [(axis, value) for axis, values in config.axes.items() for value in values] or [("base", None)]
+    rows, examples = [], {}
+    for axis, value in points:
+        scene = _base_scene(config, base)
+        if value is not None:
+            scene = _override(scene, axis, value)
+        scene_config = scene_from_dict(scene, source=f"sweep axis {axis}={value}")
+        folder = run / "datasets" / (f"{axis}={value}" if value is not None else "base")
+        generate(scene_config, folder, n=config.n, seed=config.seed, resume=True,
+                 scene_file=f"{config.scene} [{axis}={value}]")
+        for spec in config.methods:
+            name, options = parse_method(spec)
+            scored = score_dataset(folder, method=name, options=options, keep_outputs=config.panels)
+            table = scored.table.assign(axis=axis, value=value, method=spec)
+            rows.append(table)
+            for sample_id, image in scored.outputs.items():
+                examples.setdefault((axis, value), {}).setdefault(sample_id, {})[spec] = image
+            if progress:
+                s = scored.summary()
+                print(f"{axis}={value} {spec}: PSNR {s['psnr_db']:.2f} dB, SSIM {s['ssim']:.4f}, "
+                      f"dE00 {s['ciede2000']:.2f}, energy left {s.get('energy_left')}", flush=True)
+    table = pd.concat(rows, ignore_index=True)
+    table.to_csv(run / "sweep.csv", index=False)
+    (run / "sweep.json").write_text(json.dumps({"sweep": config.model_dump(),
+                                                "rows": _json_safe(table.to_dict(orient="records"))},
+                                               indent=2))
+    path = _write_report(config, table, examples, run) if report else None
+    return SweepResult(table, run, path)
+
+
+def _png(fig) -> str:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=90, bbox_inches="tight")
+    return base64.b64encode(buffer.getvalue()).decode()
+
+
+def _write_report(config: SweepConfig, table: pd.DataFrame, examples: dict, run: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    parts = [f"<h1>Highlight stress sweep: {html.escape(config.name)}</h1>",
+             f"<p>Scene {html.escape(config.scene)}, {config.n} sample(s) per point, seed "
+             f"{config.seed}. Scores inside the tooth mask against diffuse.png (eval.highlight_scores)."
+             "</p>"]
+    for axis in table["axis"].unique():
+        sub = table[table["axis"] == axis]
+        if sub["value"].isna().all():
+            continue
+        fig, axes = plt.subplots(1, 4, figsize=(16, 3.2))
+        for ax, metric in zip(axes, ("psnr_db", "ssim", "ciede2000", "energy_left")):
+            for method, group in sub.groupby("method"):
+                mean = group.groupby("value")[metric].mean()
+                ax.plot(mean.index, mean.values, "o-", label=method)
+            ax.set_xlabel(axis)
+            ax.set_title(metric)
+        axes[0].legend(fontsize=7)
+        parts.append(f"<h2>{html.escape(axis)}</h2><img src='data:image/png;base64,{_png(fig)}'>")
+        plt.close(fig)
+    summary = table.groupby(["axis", "value", "method"], dropna=False)[list(SCORE_COLUMNS)].mean()
+    parts.append("<h2>Means</h2>" + summary.to_html(float_format=lambda v: f"{v:.4g}"))
+    for (axis, value), samples in list(examples.items())[:: max(1, len(examples) // 3)][:3]:
+        folder = run / "datasets" / (f"{axis}={value}" if value is not None else "base")
+        for sample_id, outputs in samples.items():
+            sample = folder / "samples" / sample_id
+            image, truth = decode(sample / "image.png"), decode(sample / "diffuse.png")
+            mask = decode(sample / "mask.png") > 0
+            rows_ = len(outputs)
+            fig, axes = plt.subplots(rows_, 4, figsize=(14, 2.4 * rows_), squeeze=False)
+            for row, (method, output) in zip(axes, outputs.items()):
+                error = np.abs(output.astype(float) - truth).mean(-1) * mask
+                for ax, picture, title in zip(row, (image, output, truth, error),
+                                              ("input", f"output: {method}", "ground truth",
+                                               "|error| in mask")):
+                    ax.imshow(picture, cmap="magma" if picture.ndim == 2 else None,
+                              vmin=0 if picture.ndim == 2 else None,
+                              vmax=40 if picture.ndim == 2 else None)
+                    ax.set_title(title, fontsize=8)
+                    ax.axis("off")
+            parts.append(f"<h2>Examples: {html.escape(str(axis))}={value}, sample {sample_id}</h2>"
+                         f"<img src='data:image/png;base64,{_png(fig)}'>")
+            plt.close(fig)
+    path = run / "report.html"
+    path.write_text("<!doctype html><meta charset='utf-8'><title>highlight sweep</title>"
+                    "<body style='font-family:sans-serif'>" + "\n".join(parts) + "</body>")
+    return path

@@ -1,0 +1,91 @@
+"""`toothbench highlight score|sweep`: highlight-removal scores against exact diffuse ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+__all__ = ["register"]
+
+_TABLE = ("psnr_db", "ssim", "ciede2000", "precision", "recall", "f1", "energy_left", "seconds")
+
+
+def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -> None:
+    """Add the `highlight` command group to the top-level parser."""
+    group = subparsers.add_parser(
+        "highlight", help="score highlight-removal methods against diffuse.png / highlight.png",
+        formatter_class=formatter_class,
+        description="Highlight-removal stress tests (eval.highlight): scores inside the tooth mask "
+                    "against the exact diffuse ground truth.")
+    sub = group.add_subparsers(dest="highlight_command", metavar="ACTION", required=True)
+
+    score = sub.add_parser(
+        "score", help="run one method on every sample of a dataset and score it",
+        formatter_class=formatter_class,
+        epilog="Methods: a registered name (none, telea, ns, yang2010, shen2013, shen2008, ...) or\n"
+               "'command:PROGRAM ARGS {in} {out}' for an external program (image in, image out).")
+    score.add_argument("dataset", type=Path, help="dataset folder")
+    score.add_argument("--method", required=True, help="highlight-removal method")
+    score.add_argument("--option", action="append", default=[], metavar="KEY=JSON",
+                       help="method option, value as JSON (repeatable): --option tol=0.001")
+    score.add_argument("--out", type=Path, help="write scores.json and scores.csv here")
+    score.add_argument("--limit", type=int, help="score only the first N samples")
+    score.add_argument("--reconstruct", metavar="RECON_METHOD",
+                       help="also score the reconstructed geometry: needs a registered "
+                            "reconstruction method (issue 6; not available yet, errors)")
+    score.set_defaults(func=_cmd_score)
+
+    sweep = sub.add_parser("sweep", help="render and score a wetness / lighting sweep",
+                           formatter_class=formatter_class,
+                           description="Sweep file: scenes/suites/highlight_stress.toml "
+                                       "(eval.highlight.SweepConfig).")
+    sweep.add_argument("suite", type=Path, help="sweep TOML file")
+    sweep.add_argument("--out", type=Path, required=True, help="run folder")
+    sweep.add_argument("--no-report", action="store_true", help="skip report.html")
+    sweep.set_defaults(func=_cmd_sweep)
+
+
+def _options(pairs: list[str]) -> dict:
+    from synth.errors import InputError
+
+    options = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise InputError(f"--option {pair!r}: expected KEY=VALUE, e.g. --option tol=0.001")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
+
+
+def _fmt(value) -> str:
+    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.4g}"
+
+
+def _cmd_score(args: argparse.Namespace) -> int:
+    from eval.highlight import parse_method, score_dataset
+
+    name, options = parse_method(args.method)
+    scored = score_dataset(args.dataset, method=name, options={**options, **_options(args.option)},
+                           out=args.out, reconstruct=args.reconstruct, limit=args.limit)
+    print("id".ljust(10) + "".join(c.rjust(12) for c in _TABLE))
+    for row in scored.table.to_dict(orient="records"):
+        print(str(row["id"]).ljust(10) + "".join(_fmt(row.get(c)).rjust(12) for c in _TABLE))
+    summary = scored.summary()
+    print("mean".ljust(10) + "".join(_fmt(summary.get(c)).rjust(12) for c in _TABLE))
+    if args.out:
+        print(f"wrote {args.out / 'scores.json'} and {args.out / 'scores.csv'}")
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from eval.highlight import load_sweep, run_sweep
+
+    config, base = load_sweep(args.suite)
+    result = run_sweep(config, args.out, base=base, report=not args.no_report)
+    print(f"wrote {result.run / 'sweep.csv'}" + (f" and {result.report}" if result.report else ""))
+    return 0

@@ -1,0 +1,262 @@
+"""Highlight-removal scores: image fidelity against diffuse.png, detection against highlight.png.
+
+All fidelity scores are taken inside the tooth mask (mask.png), against the exact highlight-free
+ground truth diffuse.png (DESIGN.md, "A dataset"):
+
+- PSNR (dB) of the 8-bit RGB values of the mask's pixels (MSE over pixels and channels, peak 255),
+  capped at `PSNR_CAP_DB` (identical images give the cap, not infinity, so means stay finite).
+- SSIM (`skimage.metrics.structural_similarity`, 7x7 window, RGB, data range 255): the mean of the
+  SSIM map over the mask.
+- CIEDE2000 (`skimage.color.deltaE_ciede2000` on `skimage.color.rgb2lab` of the sRGB values, D65):
+  the mean over the mask.
+- Highlight detection precision, recall and F1 of the method's `detected` against highlight.png,
+  counted inside the mask. Undefined ratios (0/0: no detections, or no highlights) are NaN.
+- Highlight energy left: over the highlight pixels in the mask, the sum of max(0, Y_out - Y_diffuse)
+  divided by the sum of max(0, Y_in - Y_diffuse), with Y the linear luminance (Rec. 709 weights of
+  the sRGB-decoded values). 1 for the untouched input, 0 when every highlight is brought down to the
+  diffuse level or below (darkening is not rewarded: it shows in PSNR/SSIM/CIEDE2000). NaN when the
+  input holds no highlight energy.
+
+References
+----------
+Wang Z, Bovik AC, Sheikh HR, Simoncelli EP. Image quality assessment: from error visibility to
+structural similarity. IEEE TIP 2004 (SSIM).
+Sharma G, Wu W, Dalal EN. The CIEDE2000 color-difference formula: implementation notes,
+supplementary test data, and mathematical observations. Color Res Appl 2005.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from synth.errors import InputError
+
+__all__ = ["PSNR_CAP_DB", "HighlightScores", "psnr_in_mask", "ssim_in_mask", "ciede2000_in_mask",
+           "detection_scores", "highlight_energy_left", "score_highlight_removal"]
+
+PSNR_CAP_DB = 100.0
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+
+
+@dataclass(frozen=True)
+class HighlightScores:
+    """Scores of one highlight-free estimate (module docstring for each)."""
+
+    psnr_db: float
+    ssim: float
+    ciede2000: float
+    precision: float
+    recall: float
+    f1: float
+    energy_left: float
+    n_mask_px: int
+    n_highlight_px: int
+    n_detected_px: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _rgb(name: str, array: np.ndarray, shape: tuple | None = None) -> np.ndarray:
+    array = np.asarray(array)
+    if array.ndim != 3 or array.shape[2] != 3 or array.dtype != np.uint8:
+        raise InputError(f"{name} is {array.shape} {array.dtype}; expected (H, W, 3) uint8 RGB")
+    if shape is not None and array.shape[:2] != shape:
+        raise InputError(f"{name} is {array.shape[:2]}, expected {shape} to match the ground truth")
+    return array
+
+
+def _mask(name: str, mask: np.ndarray, shape: tuple) -> np.ndarray:
+    mask = np.asarray(mask)
+    if mask.shape != shape:
+        raise InputError(f"{name} is {mask.shape}, expected {shape} to match the ground truth")
+    return mask > 0
+
+
+def psnr_in_mask(output: np.ndarray, truth: np.ndarray, mask: np.ndarray, *,
+                 cap_db: float = PSNR_CAP_DB) -> float:
+    """PSNR (dB) of `output` against `truth` over the mask's pixels, peak 255, capped at `cap_db`.
+
+    Parameters
+    ----------
+    output, truth : (H, W, 3) uint8
+    mask : (H, W) bool
+
+    Returns
+    -------
+    float
+        NaN for an empty mask.
+
+    Raises
+    ------
+    InputError
+        On mismatched shapes or types.
+    """
+    truth = _rgb("truth", truth)
+    output = _rgb("output", output, truth.shape[:2])
+    mask = _mask("mask", mask, truth.shape[:2])
+    if not mask.any():
+        return float("nan")
+    mse = float(np.mean((output[mask].astype(np.float64) - truth[mask]) ** 2))
+    if mse == 0:
+        return float(cap_db)
+    return float(min(cap_db, 10 * np.log10(255.0 ** 2 / mse)))
+
+
+def ssim_in_mask(output: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> float:
+    """Mean SSIM map (7x7, RGB, data range 255) over the mask; NaN for an empty mask.
+
+    Raises
+    ------
+    InputError
+        On mismatched shapes or types.
+    """
+    from skimage.metrics import structural_similarity
+
+    truth = _rgb("truth", truth)
+    output = _rgb("output", output, truth.shape[:2])
+    mask = _mask("mask", mask, truth.shape[:2])
+    if not mask.any():
+        return float("nan")
+    _, ssim_map = structural_similarity(output, truth, channel_axis=-1, data_range=255, full=True)
+    return float(ssim_map.mean(-1)[mask].mean())
+
+
+def ciede2000_in_mask(output: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> float:
+    """Mean CIEDE2000 colour difference (sRGB -> Lab, D65) over the mask; NaN for an empty mask.
+
+    Raises
+    ------
+    InputError
+        On mismatched shapes or types.
+    """
+    from skimage.color import deltaE_ciede2000, rgb2lab
+
+    truth = _rgb("truth", truth)
+    output = _rgb("output", output, truth.shape[:2])
+    mask = _mask("mask", mask, truth.shape[:2])
+    if not mask.any():
+        return float("nan")
+    lab_out = rgb2lab(output[mask][None].astype(np.float64) / 255.0)
+    lab_true = rgb2lab(truth[mask][None].astype(np.float64) / 255.0)
+    return float(deltaE_ciede2000(lab_out, lab_true).mean())
+
+
+def detection_scores(detected: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None
+                     ) -> tuple[float, float, float]:
+    """Precision, recall and F1 of `detected` against `truth` (highlight.png), inside `mask`.
+
+    Parameters
+    ----------
+    detected, truth : (H, W) bool or uint8 0/255
+    mask : (H, W) bool, optional
+
+    Returns
+    -------
+    precision, recall, f1 : float
+        NaN where undefined (no detections: precision; no true highlights: recall; F1 when either is
+        NaN). F1 is 0 when precision and recall are both 0.
+
+    Raises
+    ------
+    InputError
+        On mismatched shapes.
+    """
+    truth = np.asarray(truth) > 0
+    detected = _mask("detected", detected, truth.shape)
+    mask = np.ones(truth.shape, bool) if mask is None else _mask("mask", mask, truth.shape)
+    tp = int((detected & truth & mask).sum())
+    n_det, n_true = int((detected & mask).sum()), int((truth & mask).sum())
+    precision = tp / n_det if n_det else float("nan")
+    recall = tp / n_true if n_true else float("nan")
+    if np.isnan(precision) or np.isnan(recall):
+        f1 = float("nan")
+    else:
+        f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return float(precision), float(recall), float(f1)
+
+
+def _linear_luminance(image: np.ndarray) -> np.ndarray:
+    c = image.astype(np.float64) / 255.0
+    linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return linear @ _LUMA
+
+
+def highlight_energy_left(image: np.ndarray, output: np.ndarray, truth: np.ndarray,
+                          highlight: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Share of the input's highlight energy still in `output` (module docstring).
+
+    Parameters
+    ----------
+    image, output, truth : (H, W, 3) uint8
+        The input, the method's estimate, diffuse.png.
+    highlight : (H, W) bool or uint8 0/255
+    mask : (H, W) bool, optional
+
+    Returns
+    -------
+    float
+        NaN when the input holds no highlight energy there.
+
+    Raises
+    ------
+    InputError
+        On mismatched shapes or types.
+    """
+    truth = _rgb("truth", truth)
+    image = _rgb("image", image, truth.shape[:2])
+    output = _rgb("output", output, truth.shape[:2])
+    where = _mask("highlight", highlight, truth.shape[:2])
+    if mask is not None:
+        where &= _mask("mask", mask, truth.shape[:2])
+    y_true = _linear_luminance(truth[where])
+    before = np.maximum(0.0, _linear_luminance(image[where]) - y_true).sum()
+    after = np.maximum(0.0, _linear_luminance(output[where]) - y_true).sum()
+    return float(after / before) if before > 0 else float("nan")
+
+
+def score_highlight_removal(output: np.ndarray, truth: np.ndarray, mask: np.ndarray, *,
+                            image: np.ndarray, highlight: np.ndarray,
+                            detected: np.ndarray | None = None) -> HighlightScores:
+    """Every score of one estimate.
+
+    Parameters
+    ----------
+    output : (H, W, 3) uint8
+        The method's highlight-free estimate.
+    truth : (H, W, 3) uint8
+        diffuse.png.
+    mask : (H, W) bool or uint8
+        mask.png (the tooth).
+    image : (H, W, 3) uint8
+        image.png (the input), for the energy left.
+    highlight : (H, W) bool or uint8
+        highlight.png.
+    detected : (H, W) bool, optional
+        The method's detections; without them precision, recall and F1 are NaN.
+
+    Returns
+    -------
+    HighlightScores
+
+    Raises
+    ------
+    InputError
+        On mismatched shapes or types.
+    """
+    truth = _rgb("diffuse.png", truth)
+    m = _mask("mask.png", mask, truth.shape[:2])
+    hl = _mask("highlight.png", highlight, truth.shape[:2])
+    if detected is None:
+        p = r = f = float("nan")
+        n_det = 0
+    else:
+        p, r, f = detection_scores(detected, hl, m)
+        n_det = int((np.asarray(detected) & m).sum())
+    return HighlightScores(
+        psnr_db=psnr_in_mask(output, truth, m), ssim=ssim_in_mask(output, truth, m),
+        ciede2000=ciede2000_in_mask(output, truth, m), precision=p, recall=r, f1=f,
+        energy_left=highlight_energy_left(image, output, truth, hl, m), n_mask_px=int(m.sum()),
+        n_highlight_px=int((hl & m).sum()), n_detected_px=n_det)

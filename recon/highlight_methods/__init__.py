@@ -1,0 +1,16 @@
+"""Published highlight-removal methods, registered into `recon.highlight` by name.
+
+- ``yang2010``: bilateral filtering of the maximum chromaticity (Yang, Wang & Ahuja, ECCV 2010).
+- ``shen2013``: modified specular-free image and intensity ratio (Shen & Zheng, Appl Opt 2013).
+- ``shen2008``: per-pixel dichromatic least squares with body-colour selection (Shen et al., Pattern
+  Recognition 2008).
+- ``command``: an external program, image in, image out (`recon.highlight_methods.command`).
+
+All three published methods rest on the dichromatic model with a white light and are close to
+ill-posed on near-white enamel (DESIGN.md, "Verified facts"); the tests in
+tests/recon/test_highlight_methods.py check each where its assumptions hold and measure it on enamel.
+"""
+
+from recon.highlight_methods import command, shen2008, shen2013, yang2010  # noqa: F401  (register)
+
+__all__ = ["yang2010", "shen2013", "shen2008", "command"]

@@ -1,0 +1,141 @@
+"""Shared pieces of the dichromatic highlight-removal methods: sRGB coding, cropping, results.
+
+Every dichromatic method here models a pixel as ``I = D + s * (1, 1, 1)`` in LINEAR RGB under a white
+(or white-balanced) light: ``D`` the diffuse (body) colour, ``s >= 0`` the specular amount. They take
+the 8-bit sRGB image of the dataset, decode it to linear RGB (``linear=True``, what the papers
+assume), work on the tooth mask's bounding box only, and encode the diffuse estimate back; pixels
+outside the mask are returned unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from recon.highlight import HighlightResult, _check
+from synth.errors import InputError
+
+__all__ = ["srgb_to_linear", "linear_to_srgb", "Prepared", "prepare", "finish", "kmeans_labels",
+           "check_positive"]
+
+
+def srgb_to_linear(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 sRGB -> (H, W, 3) float32 linear RGB in [0, 1] (IEC 61966-2-1)."""
+    c = np.asarray(image, np.float32) / 255.0
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float linear RGB -> (H, W, 3) uint8 sRGB (clipped to [0, 1] first)."""
+    c = np.clip(np.asarray(linear, np.float32), 0.0, 1.0)
+    s = np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
+    return np.clip(np.rint(s * 255.0), 0, 255).astype(np.uint8)
+
+
+class Prepared:
+    """The working crop of one call: linear (or plain [0, 1]) RGB on the mask's bounding box.
+
+    Attributes
+    ----------
+    image : (H, W, 3) uint8
+        The full input.
+    mask : (H, W) bool
+    box : tuple of slices
+        The mask's bounding box.
+    rgb : (h, w, 3) float32
+        The crop, linear RGB in [0, 1] (or sRGB/255 when ``linear=False``).
+    inside : (h, w) bool
+        The mask inside the crop.
+    linear : bool
+    """
+
+    def __init__(self, image, mask, box, rgb, inside, linear):
+        self.image, self.mask, self.box, self.rgb, self.inside, self.linear = (
+            image, mask, box, rgb, inside, linear)
+
+
+def prepare(image: np.ndarray, mask: np.ndarray | None, *, linear: bool) -> Prepared:
+    """Check the inputs and cut the working crop (see `Prepared`).
+
+    Raises
+    ------
+    InputError
+        On a bad image or mask (`recon.highlight._check`).
+    """
+    image, mask = _check(image, mask)
+    if mask.any():
+        rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    else:
+        box = (slice(0, 0), slice(0, 0))
+    crop = image[box]
+    rgb = srgb_to_linear(crop) if linear else crop.astype(np.float32) / 255.0
+    return Prepared(image, mask, box, rgb, mask[box], linear)
+
+
+def finish(prep: Prepared, diffuse: np.ndarray, specular: np.ndarray, name: str, params: dict, *,
+           detect_share: float) -> HighlightResult:
+    """Paste the diffuse estimate of the crop back into the image and build the result.
+
+    Parameters
+    ----------
+    prep : Prepared
+    diffuse : (h, w, 3) float
+        Diffuse estimate of the crop, in the crop's coding (linear or sRGB/255).
+    specular : (h, w) float
+        Specular amount per channel removed from each pixel (same coding as `diffuse`).
+    name : str
+    params : dict
+    detect_share : float
+        A pixel is reported as a highlight when the removed specular luminance exceeds this share of
+        its luminance (the dataset's own definition of highlight.png, `render.highlight_threshold`).
+
+    Returns
+    -------
+    HighlightResult
+    """
+    out = prep.image.copy()
+    detected = np.zeros(prep.mask.shape, bool)
+    if prep.inside.any():
+        coded = linear_to_srgb(diffuse) if prep.linear else np.clip(
+            np.rint(diffuse * 255.0), 0, 255).astype(np.uint8)
+        crop = out[prep.box]
+        crop[prep.inside] = coded[prep.inside]
+        luminance = prep.rgb @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+        share = np.asarray(specular, np.float32) / np.maximum(luminance, 1e-6)
+        detected[prep.box] = prep.inside & (share > detect_share)
+    return HighlightResult(out, detected, name, {**params, "linear": prep.linear,
+                                                 "detect_share": detect_share})
+
+
+def kmeans_labels(features: np.ndarray, k: int, *, seed: int = 0, max_fit: int = 20000
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """k-means clustering of (n, d) features (OpenCV, k-means++ seeding, fixed seed).
+
+    The centres are fitted on at most `max_fit` evenly spaced features (speed: a 1280x720 tooth has
+    ~400k pixels); every feature is then labelled by its nearest centre.
+
+    Returns
+    -------
+    labels : (n,) int
+    centres : (k', d) float32
+        k' = min(k, n).
+    """
+    features = np.ascontiguousarray(features, np.float32)
+    k = int(min(k, len(features)))
+    if k <= 1:
+        return np.zeros(len(features), int), features.mean(0, keepdims=True)
+    import cv2
+
+    cv2.setRNGSeed(seed)
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-5)
+    fit = features[:: max(1, len(features) // max_fit)]
+    _, _, centres = cv2.kmeans(fit, k, None, criteria, 2, cv2.KMEANS_PP_CENTERS)
+    distance = ((features[:, None, :] - centres[None]) ** 2).sum(-1)
+    return distance.argmin(1).astype(int), centres
+
+
+def check_positive(name: str, value: float, *, method: str, upper: float | None = None) -> None:
+    """Raise an InputError unless 0 < value (< upper)."""
+    if not value > 0 or (upper is not None and not value < upper):
+        bound = f"in (0, {upper})" if upper is not None else "above 0"
+        raise InputError(f"highlight method {method!r}: {name}={value!r}; expected a number {bound}")
