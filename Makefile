@@ -14,7 +14,7 @@ APT_PACKAGES := libllvm19 libusb-1.0-0 libgl1 libegl1
 .PHONY: help setup system-deps demo test bench clean
 
 help:
-	@echo "make demo   sample procedural teeth, write a contact sheet, render and verify a small dataset in $(DEMO_OUT)/"
+	@echo "make demo   procedural teeth and a contact sheet; an SSM; a rendered dataset reconstructed and scored, in $(DEMO_OUT)/"
 	@echo "make test   run the test suite"
 	@echo "make bench  run the benchmarks (JSON under bench/results/)"
 	@echo "make setup  only set up: Debian packages (as root), $(VENV), the project with test extras"
@@ -44,12 +44,16 @@ $(STAMP): pyproject.toml | system-deps
 	$(BIN)/python -m pip install -q -e ".[test]"
 	touch $@
 
-demo: setup
+demo: setup $(DEMO_OUT)/ssm26.npz
 	$(BIN)/toothbench teeth sample --tooth 26,36,45 --n 4 --seed 0 --out $(DEMO_OUT)/teeth --resume
 	$(BIN)/toothbench teeth sheet $(DEMO_OUT)/teeth --out $(DEMO_OUT)/teeth_sheet.png
-	$(BIN)/toothbench generate default --out $(DEMO_OUT)/dataset --n 2 --seed 0 --resume
-	$(BIN)/toothbench verify $(DEMO_OUT)/dataset
-	@echo "demo: see $(DEMO_OUT)/teeth_sheet.png and $(DEMO_OUT)/dataset/samples/*/image.png"
+	$(BIN)/toothbench suite scenes/suites/demo.toml --out $(DEMO_OUT)/run --resume
+	@echo "demo: see $(DEMO_OUT)/teeth_sheet.png, $(DEMO_OUT)/run/report.html and $(DEMO_OUT)/run/summary.json"
+
+# the demo suite reads its SSM from demo-out/ (scenes/suites/demo.toml)
+$(DEMO_OUT)/ssm26.npz: | setup
+	mkdir -p $(DEMO_OUT)
+	$(BIN)/toothbench ssm build --tooth 26 --library procedural:12 --z-percentile 20 --out $@
 
 test: setup
 	$(BIN)/python -m pytest -q

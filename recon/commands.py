@@ -42,6 +42,9 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                    help="conventional NICP (w_ij = 1) instead of curvature-adaptive stiffness")
     b.add_argument("--z-method", choices=("percentile", "contour"), default="percentile",
                    help="occlusal threshold Z_th")
+    b.add_argument("--z-percentile", type=float, default=70.0,
+                   help="with --z-method percentile: keep heights above this percentile (lower keeps "
+                        "more of the crown's walls)")
     b.add_argument("--mean-rerun", action="store_true",
                    help="register again with the first pass's mean as the reference")
     b.add_argument("--workers", type=int, default=None, help="processes (default: up to 2)")
@@ -103,7 +106,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
                            progress=lib_bar.update)
     lib_bar.close()
     options = BuildOptions(seed=args.seed, m=args.m, adaptive=not args.constant_stiffness,
-                           z_method=args.z_method, mean_rerun=args.mean_rerun,
+                           z_method=args.z_method, percentile=args.z_percentile,
+                           mean_rerun=args.mean_rerun,
                            workers=args.workers, strict=args.strict)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
