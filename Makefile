@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.toothbench-installed
-DEMO_OUT ?= demo-out
+DEMO_OUT := demo-out  # scenes/suites/demo.toml reads its SSM from here
 # libllvm19: Dr.Jit's fast LLVM backend (Debian's LLVM 15 crashes it; without 16+ Mitsuba falls back
 # to scalar_rgb). libusb-1.0-0: Open3D's wheel will not import without it. libgl1, libegl1: off-screen
 # VTK plots (contact sheets, error maps).
@@ -63,6 +63,8 @@ bench: setup
 	$(BIN)/python bench/realism.py --out bench/results/realism.json
 	$(BIN)/python bench/metrics.py --out bench/results/metrics.json
 	$(BIN)/python bench/render.py --out bench/results/render.json
+	$(BIN)/python -m bench.ssm --n 50 --out bench/results/ssm.json
+	$(BIN)/python bench/highlight.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .hypothesis
