@@ -8,9 +8,10 @@
   method is scored on it. Writes sweep.csv / sweep.json and report.html (score against each axis
   per method, as PNG plots, and example panels: input, output, ground truth, error).
 
-Downstream geometry (which removal gives the best reconstruction) needs a registered reconstruction
-method that takes a pre-processed image; none exists yet (issue 6), so `reconstruct=` raises an
-`InputError` saying so instead of reporting made-up numbers.
+Downstream geometry (which removal gives the best reconstruction) is a suite: the registered
+reconstruction methods take a `highlight` switch, so `scenes/suites/highlight_geometry.toml` (a list
+of removal methods under `[methods.options]`) scores the geometry per removal method with
+`toothbench suite`. `reconstruct=` here raises an `InputError` that points there.
 """
 
 from __future__ import annotations
@@ -144,9 +145,10 @@ def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | No
         or fails, or `reconstruct` is given.
     """
     if reconstruct is not None:
-        raise InputError(f"--reconstruct {reconstruct!r}: scoring the geometry reconstructed after "
-                         "highlight removal needs a registered reconstruction method that accepts a "
-                         "pre-processed image (issue 6, not finished); run without --reconstruct")
+        raise InputError(f"--reconstruct {reconstruct!r}: the geometry per highlight-removal method is "
+                         "scored by a suite: run 'toothbench suite scenes/suites/highlight_geometry.toml "
+                         "--out RUN' (its methods take a list of highlight methods); run this command "
+                         "without --reconstruct")
     root = Path(dataset)
     if not (root / "manifest.jsonl").is_file():
         raise InputError(f"{root}: no manifest.jsonl; expected a dataset folder written by "

@@ -33,8 +33,8 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     score.add_argument("--out", type=Path, help="write scores.json and scores.csv here")
     score.add_argument("--limit", type=int, help="score only the first N samples")
     score.add_argument("--reconstruct", metavar="RECON_METHOD",
-                       help="also score the reconstructed geometry: needs a registered "
-                            "reconstruction method (issue 6; not available yet, errors)")
+                       help="not here: geometry per removal method is scored by a suite "
+                            "(scenes/suites/highlight_geometry.toml); errors with that pointer")
     score.set_defaults(func=_cmd_score)
 
     sweep = sub.add_parser("sweep", help="render and score a wetness / lighting sweep",

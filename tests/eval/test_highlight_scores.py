@@ -129,7 +129,7 @@ def test_highlight_score_cli_refuses_reconstruct_and_bad_datasets(tiny_dataset, 
 
     assert main(["highlight", "score", str(tiny_dataset), "--method", "none",
                  "--reconstruct", "proposed"]) == 2
-    assert "needs a registered reconstruction method" in capsys.readouterr().err
+    assert "highlight_geometry.toml" in capsys.readouterr().err
     assert main(["highlight", "score", str(tmp_path), "--method", "none"]) == 2
     assert "no manifest.jsonl" in capsys.readouterr().err
     assert main(["highlight", "score", str(tiny_dataset), "--method", "nope"]) == 2

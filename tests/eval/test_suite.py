@@ -67,6 +67,10 @@ def test_shipped_suites_validate():
     for name in ("smoke", "example"):
         suite = load_suite(DATA.parents[2] / "scenes" / "suites" / f"{name}.toml")
         assert suite.methods[0].command and expand_cases(suite)
+    demo = load_suite(DATA.parents[2] / "scenes" / "suites" / "demo.toml")
+    assert {c.params["method"] for c in expand_cases(demo)} == {"proposed", "contour-ssm", "mean-shape"}
+    geometry = load_suite(DATA.parents[2] / "scenes" / "suites" / "highlight_geometry.toml")
+    assert len(expand_cases(geometry)) == 4 * 6  # individuals x highlight methods
 
 
 def test_camera_to_world_inverts_T_cam_world():
