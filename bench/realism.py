@@ -2,7 +2,7 @@
 
 For each tooth type that both the teeth source (default: the procedural generator) and the sjtu-teeth
 SSM have, generate crowns (seeds 0..n-1), fit the real SSM of the same FDI to each (similarity plus at
-most 30 modes within 3 sigma, `synth.teeth.ssm.fit_ssm`) and record the residual surface distance and
+most 30 modes within 3 sigma, `synth.teeth.ssm_fit.fit_ssm`) and record the residual surface distance and
 how far the coefficients had to go. A generated crown the real SSM fits to <= 0.35 mm RMS within
 3 sigma is taken as "looks like a real tooth of that type". Also compared: crown dimensions of the
 generated crowns against one real patient's crowns and the SSM mean, and, as a control, the same fit on
@@ -119,6 +119,7 @@ def run(args: argparse.Namespace) -> dict:
 
     from synth import fdi as fdi_mod
     from synth.teeth import ssm as ssm_mod
+    from synth.teeth import ssm_fit as fit_mod
     from synth.teeth.sources import source_from_spec
 
     shared = Path(args.shared) if args.shared else _shared_root()
@@ -174,7 +175,7 @@ def run(args: argparse.Namespace) -> dict:
             tooth = source.sample(fdi, seed)
             t_gen = time.perf_counter() - t0
             t0 = time.perf_counter()
-            fit = ssm_mod.fit_ssm(ssm, tooth.mesh, n_modes=args.n_modes, max_sigma=args.max_sigma,
+            fit = fit_mod.fit_ssm(ssm, tooth.mesh, n_modes=args.n_modes, max_sigma=args.max_sigma,
                                   iterations=args.iterations, seed=seed)
             rec = {"seed": seed, **_fit_record(fit, time.perf_counter() - t0),
                    "generate_seconds": t_gen, "dimensions": _dims(tooth.mesh),
@@ -199,7 +200,7 @@ def run(args: argparse.Namespace) -> dict:
                 entry["control_patient0"] = {"skipped": f"no crown of tooth {fdi} in {crowns_dir}"}
             else:
                 t0 = time.perf_counter()
-                fit = ssm_mod.fit_ssm(ssm, real, n_modes=args.n_modes, max_sigma=args.max_sigma,
+                fit = fit_mod.fit_ssm(ssm, real, n_modes=args.n_modes, max_sigma=args.max_sigma,
                                       iterations=args.iterations)
                 entry["control_patient0"] = {**_fit_record(fit, time.perf_counter() - t0),
                                              "note": TRAINING_SET_NOTE}

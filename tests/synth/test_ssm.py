@@ -16,15 +16,17 @@ from scipy.spatial import cKDTree
 
 from synth.errors import InputError
 from synth.teeth import ssm as ssm_mod
+from synth.teeth import ssm_fit as fit_mod
 from synth.teeth.base import TeethSource
-from synth.teeth.ssm import SSMSource, fit_ssm, load_real_ssm, sample_shape
+from synth.teeth.ssm import SSMSource, load_real_ssm, sample_shape
+from synth.teeth.ssm_fit import fit_ssm
 
 pytestmark = pytest.mark.shared
 
 
 def _rotation(axis, degrees: float) -> np.ndarray:
     axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
-    return ssm_mod._rotvec_to_matrix(np.radians(degrees) * axis)
+    return fit_mod._rotvec_to_matrix(np.radians(degrees) * axis)
 
 
 def _crown_local(crowns_dir: Path, fdi: int) -> trimesh.Trimesh:
@@ -95,7 +97,7 @@ def test_refined_mesh_is_watertight_render_quality(sjtu_ssm_dir):
     assert len(fine.vertices) == 16 * (1500 - 2) + 2
     assert np.median(fine.edges_unique_length) < 0.15
     # subdivision smooths but stays on the coarse surface to a small fraction of a mm
-    d = ssm_mod.surface_distances(fine, ssm.mesh(), n_samples=5000)
+    d = fit_mod.surface_distances(fine, ssm.mesh(), n_samples=5000)
     assert np.sqrt(np.mean(d ** 2)) < 0.05
 
 
