@@ -2,6 +2,11 @@
 samples per hour, and peak RSS with its growth over N samples. Writes one JSON object.
 
     python bench/render.py --scene default --n 10 --spp 32 --out bench_render.json
+    python bench/render.py --scene default --n 100 --scale 0.25 --spp 8 --out bench_rss.json  # RSS growth
+
+`--scale` overrides render.scale (RSS runs at reduced resolution); `--preset` overrides the preset.
+RSS is read from /proc/self/status after every sample; growth = (last - after first) / after first,
+and over the second half of the run (after the allocators have warmed up).
 
 'mitsuba' time = the two path-traced renders, the parameter writes for the diffuse pass and the
 geometry ray casts (`Passes.timings['mitsuba']`); overhead = (wall - mitsuba) / wall, where wall
@@ -34,6 +39,8 @@ def main(argv=None) -> int:
     parser.add_argument("--scene", default="default")
     parser.add_argument("--n", type=int, default=10)
     parser.add_argument("--spp", type=int, default=32)
+    parser.add_argument("--scale", type=float, default=None, help="override render.scale")
+    parser.add_argument("--preset", default=None, help="override the preset ('fast' or 'sss')")
     parser.add_argument("--out", type=Path, default=Path("bench_render.json"))
     args = parser.parse_args(argv)
 
@@ -44,6 +51,10 @@ def main(argv=None) -> int:
     from synth.scene import load_scene
 
     config = load_scene(args.scene)
+    if args.scale is not None:
+        config = config.model_copy(update={"render": config.render.model_copy(update={"scale": args.scale})})
+    if args.preset is not None:
+        config = config.model_copy(update={"preset": args.preset})
     variant = choose_variant()
     worker = RenderWorker(config, spp=args.spp)
     rows, rss = [], []
@@ -67,8 +78,8 @@ def main(argv=None) -> int:
     parts = {k: sum(r[k] for r in steady) / len(steady) for k in ("sample", "update", "post", "write")}
     half = max(1, len(rss) // 2)
     result = {
-        "scene": args.scene, "spp": args.spp, "n_timed": len(steady), "variant": variant,
-        "width": 1280 * config.render.scale, "height": 720 * config.render.scale,
+        "scene": args.scene, "preset": config.preset, "spp": args.spp, "n_timed": len(steady), "variant": variant,
+        "width": round(1280 * config.render.scale), "height": round(720 * config.render.scale),
         "first_sample_s": rows[0]["wall_s"],
         "seconds_per_sample": wall, "mitsuba_seconds_per_sample": mitsuba,
         "overhead_fraction": (wall - mitsuba) / wall, "overhead_parts_s": parts,
@@ -77,6 +88,7 @@ def main(argv=None) -> int:
         "rss_after_first_mib": rss[1] if len(rss) > 1 else rss[0], "rss_last_mib": rss[-1],
         "rss_growth_fraction": (rss[-1] - rss[1]) / rss[1] if len(rss) > 1 else 0.0,
         "rss_growth_second_half_fraction": (rss[-1] - rss[half]) / rss[half],
+        "rss_mib": rss,
         "per_sample": rows,
     }
     args.out.write_text(json.dumps(result, indent=1))

@@ -5,6 +5,14 @@ samples may be rendered in any order, by any number of workers, and an interrupt
 `--resume` writes exactly the samples it lacks: the result equals an uninterrupted run (same files,
 byte for byte, on the same machine and variant). Workers are separate processes (`spawn`), each with
 its own `RenderWorker` and Dr.Jit thread count cores / workers; the parent alone writes the dataset.
+
+With ``scheduler="tcp://HOST:PORT"`` the samples are submitted to a dask.distributed cluster
+(`_dask_render`): each dask worker process keeps one `RenderWorker` per (scene, spp) alive in a
+process-global cache, so its Mitsuba scene is built once and updated between samples. The client
+(this process) collects the results in sample order and writes them exactly as the local path does,
+so resume and determinism hold (on workers of the same machine type and Mitsuba variant; a result
+rendered with another variant than the client's is refused). Run dask workers with one thread each
+(``dask worker tcp://HOST:PORT --nthreads 1``): Dr.Jit uses every core of the process.
 """
 
 from __future__ import annotations
@@ -25,7 +33,7 @@ from synth.dataset import DatasetWriter
 from synth.errors import InputError
 from synth.scene import SceneConfig, sample_scene
 
-__all__ = ["dataset_info", "render_sample", "GenerateResult", "generate"]
+__all__ = ["GenerateResult", "dataset_info", "generate", "render_sample"]
 
 
 def dataset_info(config: SceneConfig, *, seed: int, spp: int | None, scene_file: str,
@@ -56,8 +64,13 @@ def dataset_info(config: SceneConfig, *, seed: int, spp: int | None, scene_file:
 
 
 def render_sample(worker, config: SceneConfig, index: int) -> tuple[str, dict, dict, dict]:
-    """Sample, render and package sample `index`: (id, files, manifest record, timings)."""
+    """Sample, render and package sample `index`: (id, files, manifest record, timings).
+
+    Starts by freeing the previous sample's memory (`synth.render.release_memory`)."""
+    from synth.render import release_memory
+
     t0 = time.perf_counter()
+    release_memory()
     sample = sample_scene(config, index)
     t1 = time.perf_counter()
     passes = worker.render(sample)
@@ -91,6 +104,51 @@ def _work(index: int):
     return render_sample(_WORKER["worker"], _WORKER["config"], index)
 
 
+_DASK_WORKERS: dict[tuple[str, int | None], Any] = {}
+_CONNECT_TIMEOUT = "20s"
+
+
+def _dask_render(config_json: str, spp: int | None, index: int) -> tuple[str, tuple]:
+    """Render sample `index` on a dask worker, reusing this process's `RenderWorker` for the scene."""
+    from synth.render import RenderWorker
+
+    key = (config_json, spp)
+    if key not in _DASK_WORKERS:
+        _DASK_WORKERS.clear()  # one loaded scene per process
+        config = SceneConfig.model_validate_json(config_json)
+        _DASK_WORKERS[key] = (config, RenderWorker(config, spp=spp))
+    config, worker = _DASK_WORKERS[key]
+    return worker.variant, render_sample(worker, config, index)
+
+
+def _dask_results(scheduler: str, config: SceneConfig, spp: int | None, todo: list[int],
+                  variant: str) -> Iterator:
+    try:
+        from distributed import Client
+    except ImportError as error:
+        raise ImportError("--scheduler needs dask.distributed: pip install "
+                          "'dask[distributed]>=2024.1,<2027'") from error
+    try:
+        client = Client(scheduler, timeout=_CONNECT_TIMEOUT)
+    except (OSError, TimeoutError, ValueError) as error:
+        raise InputError(f"--scheduler {scheduler}: could not connect to a dask scheduler ({error}); "
+                         "start one with `dask scheduler` and workers with `dask worker "
+                         f"{scheduler} --nthreads 1`, or run without --scheduler") from None
+    try:
+        config_json = config.model_dump_json()
+        futures = [client.submit(_dask_render, config_json, spp, i, pure=False) for i in todo]
+        for future in futures:  # in sample order, as the local path writes them
+            worker_variant, result = future.result()
+            future.release()
+            if worker_variant != variant:
+                raise InputError(f"a dask worker rendered with Mitsuba variant {worker_variant!r}, "
+                                 f"this client with {variant!r}: image.png would differ from a "
+                                 "local run; give the workers the same backend (libLLVM 16+ or CUDA)")
+            yield result
+    finally:
+        client.close()
+
+
 @dataclass
 class GenerateResult:
     """What a `generate` run did.
@@ -113,7 +171,8 @@ class GenerateResult:
 
 
 def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int | None = None,
-             spp: int | None = None, workers: int = 1, resume: bool = False, scene_file: str = "",
+             spp: int | None = None, workers: int = 1, scheduler: str | None = None,
+             resume: bool = False, scene_file: str = "",
              progress: Callable[[int, int], None] | None = None,
              stop_after: int | None = None) -> GenerateResult:
     """Write samples 0..n-1 of `config` into the dataset folder `out`.
@@ -130,6 +189,9 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
         Overrides render.spp.
     workers : int
         Render processes (1: render in this process).
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a dask.distributed scheduler: render on its workers (module
+        docstring); `workers` must then be 1.
     resume : bool
         Complete a dataset already in `out`.
     progress : callable(done, total), optional
@@ -140,12 +202,18 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
     Raises
     ------
     InputError
-        If `n` or `workers` is below 1, or `out` holds another dataset (see `DatasetWriter`).
+        If `n` or `workers` is below 1, `workers` > 1 with `scheduler`, the scheduler cannot be
+        reached, or `out` holds another dataset (see `DatasetWriter`).
+    ImportError
+        If `scheduler` is given and dask.distributed is not installed.
     """
     if n < 1:
         raise InputError(f"--n {n}: expected at least 1 sample")
     if workers < 1:
         raise InputError(f"--workers {workers}: expected at least 1")
+    if scheduler and workers != 1:
+        raise InputError(f"--workers {workers} with --scheduler {scheduler}: the cluster's workers "
+                         "render; drop --workers (start more dask workers instead)")
     if seed is not None:
         config = config.model_copy(update={"seed": int(seed)})
     from synth.mitsuba_env import choose_variant
@@ -163,7 +231,9 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
         progress(done, n)
 
     def results() -> Iterator:
-        if workers == 1 or len(todo) <= 1:
+        if scheduler:
+            yield from _dask_results(scheduler, config, spp, todo, variant)
+        elif workers == 1 or len(todo) <= 1:
             from synth.render import RenderWorker
 
             worker = RenderWorker(config, spp=spp)

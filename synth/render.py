@@ -17,6 +17,13 @@ Passes
   `Scene.ray_intersect`. Depth = t * (ray direction's camera z) (camera z, not ray length);
   normals = shading normals rotated into the camera frame; labels from the hit shape, looked up by
   its internal id (`dr.reinterpret_array(UInt32, ShapePtr)`). These maps need no resampling.
+- preset 'sss' (see `synth.materials`): `volpath` (render.max_depth, render.rr_depth); the enamel
+  slots get a `tooth_boundary` rough dielectric with a homogeneous medium inside and a diffuse
+  dentin core ('<slot>_core', the surface moved inwards by enamel_thickness_mm); the diffuse pass
+  sets the boundaries' `external_reflection` to 0 (and the gingiva's principled lobes to 0).
+  render.denoise = 'oidn': both canvases are denoised with Intel Open Image Denoise (pyoidn, HDR,
+  quality 'high') before the distortion resampling, guided by an `aov` pass (albedo, shading
+  normal; render.aov_spp). Measured noise and timings: bench/render.py and the issue's closing note.
 - highlight: on the distorted linear images, with Rec. 709 luminance Y smoothed within each surface
   (a Gaussian of sigma 1.5 px, normalised over the pixels of the same label, so surfaces do not
   bleed into each other; it suppresses the Monte Carlo noise of the two passes, whose difference
@@ -36,6 +43,7 @@ neighbour is a single degenerate triangle far behind the camera.
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -44,14 +52,106 @@ import numpy as np
 import trimesh
 
 from synth.camera import Camera, distortion_maps, mitsuba_sensor, remap, undistorted_canvas
-from synth.materials import SPECULAR_KEYS, principled_dict, principled_params
+from synth.materials import (
+    SPECULAR_KEYS,
+    principled_dict,
+    principled_params,
+    sss_boundary_alpha,
+    sss_boundary_dict,
+    sss_medium_dict,
+    sss_medium_params,
+)
 from synth.mitsuba_env import choose_variant
 from synth.scene import SampledScene, SceneConfig
 from synth.sensor import apply_sensor, luminance
 
-__all__ = ["Passes", "RenderWorker", "highlight_map"]
+__all__ = ["Passes", "RenderWorker", "highlight_map", "release_memory"]
 
 _SLOTS = ("tooth", "nb0", "nb1", "gingiva")
+_ENAMEL_SLOTS = ("tooth", "nb0", "nb1")  # 'sss': a medium inside, a dentin core '<slot>_core'
+
+
+def _register_boundary(mi, dr) -> None:
+    """Register the `tooth_boundary` BSDF (once per process).
+
+    It wraps a BSDF (the enamel's rough dielectric) and multiplies the weight of every *external*
+    reflection (incident and outgoing directions both on the outside, cos_theta(wi) > 0 and
+    cos_theta(wo) > 0 in the shading frame) by its parameter `external_reflection` (1: unchanged,
+    0: the diffuse pass). Sampling and pdfs are the inner BSDF's, so the random decisions of a
+    path are identical in both passes. `eval_diffuse_reflectance` returns its `albedo` texture (the
+    denoiser's albedo guide; a dielectric has no diffuse albedo of its own).
+    """
+    if "tooth_boundary" in _REGISTERED:
+        return
+
+    class ToothBoundary(mi.BSDF):
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            self.inner = props["inner"]
+            self.albedo = props["albedo"]
+            self.external_reflection = mi.Float(props.get("external_reflection", 1.0))
+            self.m_components = [self.inner.flags(i) for i in range(self.inner.component_count())]
+            self.m_flags = self.inner.flags()
+
+        def _factor(self, si, wo):
+            outside = mi.Frame3f.cos_theta(si.wi) > 0
+            reflected = mi.Frame3f.cos_theta(si.wi) * mi.Frame3f.cos_theta(wo) > 0
+            return dr.select(outside & reflected, self.external_reflection, 1.0)
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            bs, weight = self.inner.sample(ctx, si, sample1, sample2, active)
+            return bs, weight * self._factor(si, bs.wo)
+
+        def eval(self, ctx, si, wo, active=True):
+            return self.inner.eval(ctx, si, wo, active) * self._factor(si, wo)
+
+        def pdf(self, ctx, si, wo, active=True):
+            return self.inner.pdf(ctx, si, wo, active)
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            value, pdf = self.inner.eval_pdf(ctx, si, wo, active)
+            return value * self._factor(si, wo), pdf
+
+        def eval_diffuse_reflectance(self, si, active=True):
+            return self.albedo.eval(si, active)
+
+        def traverse(self, callback):
+            callback.put("external_reflection", self.external_reflection,
+                         mi.ParamFlags.NonDifferentiable)
+
+        def parameters_changed(self, keys):
+            pass
+
+        def to_string(self):
+            return f"ToothBoundary[inner={self.inner}]"
+
+    mi.register_bsdf("tooth_boundary", lambda props: ToothBoundary(props))
+    _REGISTERED.add("tooth_boundary")
+
+
+_REGISTERED: set[str] = set()
+
+
+def release_memory() -> None:
+    """Free the previous sample's memory before the next: a full `gc.collect()`, Dr.Jit's
+    allocation cache, and glibc's free heap pages (`malloc_trim`).
+
+    Why: trimesh meshes and the sampled scenes form reference cycles, which Python's cyclic
+    collector frees only after enough *object* allocations, however large the arrays they hold;
+    sampling alone grew RSS from 242 to 687 MiB over 10 default-scene samples. Dr.Jit keeps freed
+    buffers in a per-size cache, and meshes change size every sample. Measured with
+    bench/render.py (see its docstring).
+    """
+    import ctypes
+    import gc
+
+    gc.collect()
+    if "drjit" in sys.modules:
+        sys.modules["drjit"].flush_malloc_cache()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
 
 
 def _smooth_within_labels(values: np.ndarray, labels: np.ndarray, sigma_px: float = 1.5) -> np.ndarray:
@@ -165,10 +265,12 @@ class RenderWorker:
         self._camera_key = None
 
     # -- scene construction ----------------------------------------------------------------------
-    def _mesh(self, name: str, mesh: trimesh.Trimesh, colors: np.ndarray, material: dict):
+    def _mesh(self, name: str, mesh: trimesh.Trimesh, colors: np.ndarray, bsdf: dict, **media):
         mi = self._mi
         props = mi.Properties()
-        props["bsdf"] = mi.load_dict(principled_dict(material))
+        props["bsdf"] = mi.load_dict(bsdf)
+        for key, medium in media.items():
+            props[key] = medium
         m = mi.Mesh(name, len(mesh.vertices), len(mesh.faces), props, has_vertex_normals=True)
         m.add_attribute("vertex_color", 3, np.zeros(3 * len(mesh.vertices), np.float32))
         p = mi.traverse(m)
@@ -221,8 +323,7 @@ class RenderWorker:
         content = self._slot_content(sample)
         desc: dict[str, Any] = {
             "type": "scene",
-            "integrator": {"type": "path", "max_depth": self.config.render.max_depth,
-                           "hide_emitters": True},
+            "integrator": self._integrator_dict(),
             "sensor": {"type": "perspective", "fov": sensor["fov"], "fov_axis": "x",
                        "principal_point_offset_x": sensor["principal_point_offset_x"],
                        "principal_point_offset_y": sensor["principal_point_offset_y"],
@@ -243,16 +344,53 @@ class RenderWorker:
             desc["led"] = {"type": "disk", "to_world": mi.ScalarTransform4f(self._led_to_world(sample)),
                            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}}
         self._light_kind = light["kind"]
+        self._sss = self.config.preset == "sss"
+        if self._sss:
+            _register_boundary(mi, self._dr)
         for slot in _SLOTS:
             mesh, colors, material, _ = content[slot]
-            desc[slot] = self._mesh(slot, mesh, colors, material)
+            if self._sss and slot in _ENAMEL_SLOTS:
+                medium = mi.load_dict(sss_medium_dict(material))
+                desc[slot] = self._mesh(slot, mesh, colors, sss_boundary_dict(material), interior=medium)
+                core, core_colors = self._core(mesh, colors, material)
+                desc[slot + "_core"] = self._mesh(
+                    slot + "_core", core, core_colors,
+                    {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}},
+                    exterior=medium)
+            else:
+                desc[slot] = self._mesh(slot, mesh, colors, principled_dict(material))
         self._scene = mi.load_dict(desc)
+        self._inner_params = {}
+        if self._sss:
+            for shape in self._scene.shapes():
+                if shape.id() in _ENAMEL_SLOTS:
+                    self._inner_params[shape.id()] = mi.traverse(shape.bsdf().inner)
         self._params = mi.traverse(self._scene)
         self._shape_ids = {}
         dr = self._dr
         for shape in self._scene.shapes():
             sid = int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0])
             self._shape_ids[shape.id()] = sid
+
+    def _integrator_dict(self) -> dict[str, Any]:
+        r = self.config.render
+        if self.config.preset == "sss":
+            return {"type": "volpath", "max_depth": r.max_depth, "rr_depth": r.rr_depth,
+                    "hide_emitters": True}
+        return {"type": "path", "max_depth": r.max_depth, "hide_emitters": True}
+
+    def _core(self, mesh: trimesh.Trimesh, colors: np.ndarray,
+              material: dict) -> tuple[trimesh.Trimesh, np.ndarray]:
+        """The dentin core of an enamel mesh: its vertices moved `enamel_thickness_mm` inwards,
+        coloured with the surface tones times dentin_color / enamel_color (so the dentin tone and
+        fissure staining of `shade_tooth` show through the enamel)."""
+        if len(mesh.faces) == 1:  # an absent neighbour's placeholder
+            return mesh, np.ones((3, 3), np.float32)
+        t = float(material["enamel_thickness_mm"])
+        core = trimesh.Trimesh(np.asarray(mesh.vertices) - t * np.asarray(mesh.vertex_normals),
+                               mesh.faces, process=False)
+        ratio = np.asarray(material["dentin_color"]) / np.maximum(material["enamel_color"], 1e-3)
+        return core, np.clip(np.asarray(colors) * ratio, 0, 1).astype(np.float32)
 
     def _led_to_world(self, sample: SampledScene) -> np.ndarray:
         light = sample.params["light"]
@@ -273,6 +411,18 @@ class RenderWorker:
         for slot in _SLOTS:
             mesh, colors, material, _ = content[slot]
             self._write_mesh(p, f"{slot}.", mesh, colors)
+            if self._sss and slot in _ENAMEL_SLOTS:
+                core, core_colors = self._core(mesh, colors, material)
+                self._write_mesh(p, f"{slot}_core.", core, core_colors)
+                medium = sss_medium_params(material)
+                p[f"{slot}.interior_medium.sigma_t.value.value"] = mi.Color3f(*medium["sigma_t_rgb"])
+                p[f"{slot}.interior_medium.scale"] = medium["scale"]
+                p[f"{slot}.interior_medium.albedo.value.value"] = mi.Color3f(*medium["albedo"])
+                p[f"{slot}.interior_medium.phase_function.g"] = medium["g"]
+                inner = self._inner_params[slot]
+                inner["alpha.value"] = sss_boundary_alpha(material)
+                inner.update()
+                continue
             for key, value in principled_params(material).items():
                 name = f"{slot}.bsdf.{key}" if key == "specular" else f"{slot}.bsdf.{key}.value"
                 p[name] = value
@@ -292,6 +442,27 @@ class RenderWorker:
     def _render(self, spp: int, seed: int) -> np.ndarray:
         img = self._mi.render(self._scene, spp=spp, seed=seed)
         return np.array(img, dtype=np.float32)[..., :3]
+
+    def _denoise(self, image: np.ndarray, diffuse: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """OIDN (HDR, 'high' quality) on both canvases, guided by albedo and normal AOVs rendered
+        at render.aov_spp (the enamel's albedo guide is its vertex tone, see `_register_boundary`)."""
+        try:
+            import pyoidn
+        except ImportError as error:
+            raise ImportError("render.denoise = 'oidn' needs the pyoidn package (Intel Open Image "
+                              "Denoise): pip install 'pyoidn>=2.5,<3'") from error
+        mi = self._mi
+        if getattr(self, "_aov", None) is None:
+            self._aov = mi.load_dict({"type": "aov", "aovs": "albedo:albedo,nn:sh_normal"})
+        aov = np.array(mi.render(self._scene, integrator=self._aov, spp=self.config.render.aov_spp,
+                                 seed=seed), dtype=np.float32)
+        albedo = np.ascontiguousarray(np.clip(aov[..., 0:3], 0, 1))
+        normal = np.ascontiguousarray(np.clip(aov[..., 3:6], -1, 1))
+        out = []
+        for img in (image, diffuse):
+            out.append(pyoidn.denoise(np.ascontiguousarray(np.maximum(img, 0)), albedo, normal,
+                                      hdr=True, quality="high"))
+        return out[0], out[1]
 
     def _geometry(self, cam: Camera) -> tuple[np.ndarray, ...]:
         mi, dr = self._mi, self._dr
@@ -341,6 +512,10 @@ class RenderWorker:
         p = self._params
         saved = {}
         for slot in _SLOTS:
+            if self._sss and slot in _ENAMEL_SLOTS:
+                saved[f"{slot}.bsdf.external_reflection"] = 1.0
+                p[f"{slot}.bsdf.external_reflection"] = 0.0
+                continue
             for key_ in SPECULAR_KEYS:
                 name = f"{slot}.bsdf.{key_}"
                 saved[name] = float(p[name][0]) if hasattr(p[name], "__getitem__") else float(p[name])
@@ -351,6 +526,11 @@ class RenderWorker:
             p[name] = value
         p.update()
         depth, normals, labels, valid = self._geometry(cam)
+        t_denoise = 0.0
+        if self.config.render.denoise == "oidn":
+            td = time.perf_counter()
+            image_c, diffuse_c = self._denoise(image_c, diffuse_c, seed)
+            t_denoise = time.perf_counter() - td
         t2 = time.perf_counter()
         image = remap(image_c, self._maps)
         diffuse = remap(diffuse_c, self._maps)
@@ -369,4 +549,5 @@ class RenderWorker:
                       highlight=(highlight * 255).astype(np.uint8), mask=(tooth * 255).astype(np.uint8),
                       labels=labels, depth=depth, normals=normals, image_linear=image,
                       diffuse_linear=diffuse, exposure=out.exposure,
-                      timings={"update": t1 - t0, "mitsuba": t2 - t1, "post": t3 - t2, "total": t3 - t0})
+                      timings={"update": t1 - t0, "mitsuba": t2 - t1 - t_denoise, "denoise": t_denoise,
+                               "post": t3 - t2, "total": t3 - t0})

@@ -9,7 +9,6 @@ from pathlib import Path
 from tqdm import tqdm
 
 from synth.cli import nonnegative_int, positive_int
-from synth.errors import InputError
 
 __all__ = ["register"]
 
@@ -31,7 +30,8 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     gen.add_argument("--workers", type=positive_int, default=1, help="render processes")
     gen.add_argument("--resume", action="store_true", help="complete an interrupted run in --out")
     gen.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
-                     help="dask.distributed scheduler (not implemented yet)")
+                     help="render on the workers of this dask.distributed scheduler (start them "
+                     "with `dask worker tcp://HOST:PORT --nthreads 1`; needs dask[distributed])")
     gen.set_defaults(func=_cmd_generate)
 
     ver = subparsers.add_parser(
@@ -50,9 +50,6 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     from synth.generate import generate
     from synth.scene import load_scene
 
-    if args.scheduler:
-        raise InputError(f"--scheduler {args.scheduler}: dask.distributed scheduling is not "
-                         "implemented yet; run without --scheduler (use --workers for local processes)")
     config = load_scene(args.scene)
     bar = tqdm(total=args.n, unit="sample", file=sys.stderr, dynamic_ncols=True, desc="generate")
 
@@ -62,8 +59,8 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
     try:
         result = generate(config, args.out, n=args.n, seed=args.seed, spp=args.spp,
-                          workers=args.workers, resume=args.resume, scene_file=str(args.scene),
-                          progress=progress)
+                          workers=args.workers, scheduler=args.scheduler, resume=args.resume,
+                          scene_file=str(args.scene), progress=progress)
     finally:
         bar.close()
     print(f"{result.written} samples written, {result.skipped} already complete, in {result.root} "

@@ -138,7 +138,15 @@ class RenderConfig(_Model):
     spp: int = Field(32, ge=1, le=65536, description="samples per pixel of image.png's pass")
     diffuse_spp: int | None = Field(None, ge=1, description="spp of diffuse.png (default: spp); "
                                     "rendered with the same sampler seed as the image")
-    max_depth: int = Field(4, ge=2, le=64, description="path length (path tracer)")
+    max_depth: int = Field(4, ge=2, le=64, description="path length (path tracer; volpath for "
+                           "'sss', where scattering events inside the enamel count too)")
+    rr_depth: int = Field(5, ge=1, le=64, description="path length after which Russian roulette "
+                          "starts ('sss' only)")
+    denoise: Literal["none", "oidn"] = Field("none", description="'oidn': Intel Open Image Denoise "
+                                             "(pyoidn) on image and diffuse, guided by albedo and "
+                                             "normal AOVs ('sss' only; pip install pyoidn)")
+    aov_spp: int = Field(4, ge=1, le=256, description="spp of the albedo/normal guide pass of the "
+                         "denoiser")
     highlight_threshold: float = Field(0.2, gt=0, lt=1, description="specular share of the "
                                        "linear luminance above which highlight.png is 255")
     highlight_min_luminance: float = Field(0.02, ge=0, description="pixels darker than this "
@@ -249,6 +257,8 @@ class WetEnamel(_Model):
     fissure_width: P(0.01, 2) = 0.25
     scattering_per_mm: P(0) = 6.6
     anisotropy: P(-1, 1) = 0.68
+    absorption_per_mm: tuple[P(0), P(0), P(0)] = (0.01, 0.02, 0.04)
+    enamel_thickness_mm: P(0.05, 3) = 1.0
 
 
 class Gingiva(_Model):
@@ -282,8 +292,9 @@ class SceneConfig(_Model):
 
     name: str = "scene"
     seed: int = Field(0, ge=0)
-    preset: Literal["fast"] = Field("fast", description="'fast': layered surface model, no "
-                                    "volumetric transport ('sss' is not implemented yet)")
+    preset: Literal["fast", "sss"] = Field("fast", description="'fast': layered surface model, no "
+                                           "volumetric transport; 'sss': volumetric subsurface "
+                                           "scattering in the enamel (see synth.materials)")
     render: RenderConfig = RenderConfig()
     camera: CameraConfig = CameraConfig()
     tooth: ToothConfig = ToothConfig()
