@@ -34,7 +34,7 @@ from synth.camera import Camera
 from synth.errors import InputError
 
 __all__ = ["Pose", "TemplateAlignment", "undistort_mask", "project", "render_silhouette",
-           "boundary_vertices", "align_template"]
+           "boundary_vertices", "outline_vertices", "bilinear", "edge_distance", "align_template"]
 
 
 @dataclass(frozen=True)
@@ -149,6 +149,47 @@ def render_silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, po
     pts = np.round(((tri[side] + 0.5) * scale - 0.5) * 16).astype(np.int32)
     cv2.fillPoly(out, list(pts), 1, lineType=cv2.LINE_8, shift=4)
     return ndimage.binary_fill_holes(out)
+
+
+def bilinear(image: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a (H, W) map at (n, 2) pixel positions (clamped to the image).
+
+    Returns
+    -------
+    (n,) float64
+    """
+    h, w = image.shape
+    x = np.clip(px[:, 0], 0, w - 1.001)
+    y = np.clip(px[:, 1], 0, h - 1.001)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    return ((1 - fx) * (1 - fy) * image[y0, x0] + fx * (1 - fy) * image[y0, x0 + 1]
+            + (1 - fx) * fy * image[y0 + 1, x0] + fx * fy * image[y0 + 1, x0 + 1])
+
+
+def edge_distance(mask: np.ndarray) -> np.ndarray:
+    """(H, W) float32 Euclidean distance of every pixel to the mask's edge pixels: the D of E_align."""
+    edge = mask ^ cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    return cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def outline_vertices(mesh: trimesh.Trimesh, K: np.ndarray, pose: Pose, shape: tuple[int, int]) -> np.ndarray:
+    """V_edge: boundary vertices (`boundary_vertices`) that project onto the silhouette's outline
+    (within a pixel), i.e. the visible contour the mask's edge should meet.
+
+    Returns
+    -------
+    (k,) int
+    """
+    vertices = np.asarray(mesh.vertices)
+    sil = render_silhouette(vertices, mesh.faces, K, pose, shape)
+    outline = sil ^ cv2.erode(sil.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    near = cv2.dilate(outline.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    ids = boundary_vertices(mesh, pose)
+    px = project(pose.apply(vertices[ids]), K)
+    inside = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < shape[1] - 1) & (px[:, 1] < shape[0] - 1)
+    ids, px = ids[inside], px[inside]
+    return ids[near[np.round(px[:, 1]).astype(int), np.round(px[:, 0]).astype(int)]]
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -302,30 +343,16 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
         refined.append(best)
     grid_iou = max(c[0] for c in refined)
 
-    edge = mask ^ cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    distance = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)
+    distance = edge_distance(mask)
 
     def sample(px: np.ndarray) -> np.ndarray:
-        x = np.clip(px[:, 0], 0, shape[1] - 1.001)
-        y = np.clip(px[:, 1], 0, shape[0] - 1.001)
-        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-        fx, fy = x - x0, y - y0
-        d = distance
-        return ((1 - fx) * (1 - fy) * d[y0, x0] + fx * (1 - fy) * d[y0, x0 + 1]
-                + (1 - fx) * fy * d[y0 + 1, x0] + fx * fy * d[y0 + 1, x0 + 1])
+        return bilinear(distance, px)
 
     def polish(pose: Pose, start_iou: float) -> tuple[Pose, float, float, list[float]]:
         history = [start_iou]
         rms = float("nan")
         for _ in range(rounds):
-            sil = render_silhouette(vertices, faces, K, pose, shape)
-            outline = sil ^ cv2.erode(sil.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-            near = cv2.dilate(outline.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-            ids = boundary_vertices(template, pose)
-            px = project(pose.apply(vertices[ids]), K)
-            inside = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < shape[1] - 1) & (px[:, 1] < shape[0] - 1)
-            ids, px = ids[inside], px[inside]
-            ids = ids[near[np.round(px[:, 1]).astype(int), np.round(px[:, 0]).astype(int)]]
+            ids = outline_vertices(template, K, pose, shape)
             if len(ids) < 10:
                 break
             pts = vertices[ids]

@@ -46,7 +46,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from recon.align import Pose, align_template, boundary_vertices, project, render_silhouette, undistort_mask
+from recon.align import (Pose, align_template, bilinear, edge_distance, outline_vertices, project,
+                         render_silhouette, undistort_mask)
 from recon.heightfield import height_field
 from recon.highlight import remove_highlights
 from recon.segment import segment
@@ -157,26 +158,10 @@ class Reconstruction:
                 "options": self.options.model_dump() if self.options else None}
 
 
-def _distance_sampler(mask: np.ndarray):
-    edge = mask ^ cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    distance = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)
-    h, w = mask.shape
-
-    def sample(px: np.ndarray) -> np.ndarray:
-        x = np.clip(px[:, 0], 0, w - 1.001)
-        y = np.clip(px[:, 1], 0, h - 1.001)
-        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-        fx, fy = x - x0, y - y0
-        d = distance
-        return ((1 - fx) * (1 - fy) * d[y0, x0] + fx * (1 - fy) * d[y0, x0 + 1]
-                + (1 - fx) * fy * d[y0 + 1, x0] + fx * fy * d[y0 + 1, x0 + 1])
-    return sample
-
-
 def _fit_shape(ssm: SSM, pose: Pose, mask: np.ndarray, K: np.ndarray, *, n_modes: int, lambda2: float,
                rounds: int = 3) -> tuple[Pose, np.ndarray]:
     """Coarse-to-fine fit of pose and the first modes to the silhouette (step 5)."""
-    sample = _distance_sampler(mask)
+    distance = edge_distance(mask)
     b = np.zeros(0)
     faces = ssm.faces
     schedule = sorted({min(n_modes, k) for k in (min(3, n_modes), n_modes)})
@@ -185,16 +170,7 @@ def _fit_shape(ssm: SSM, pose: Pose, mask: np.ndarray, K: np.ndarray, *, n_modes
         sd = np.sqrt(np.maximum(ssm.variances[:k], 1e-12))
         for _ in range(rounds):
             vertices = ssm.shape(b) if k else ssm.mean
-            mesh = trimesh.Trimesh(vertices, faces, process=False)
-            ids = boundary_vertices(mesh, pose)
-            sil = render_silhouette(vertices, faces, K, pose, mask.shape)
-            outline = sil ^ cv2.erode(sil.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-            near = cv2.dilate(outline.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-            px = project(pose.apply(vertices[ids]), K)
-            ok = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < mask.shape[1] - 1) & \
-                (px[:, 1] < mask.shape[0] - 1)
-            ids, px = ids[ok], px[ok]
-            ids = ids[near[np.round(px[:, 1]).astype(int), np.round(px[:, 0]).astype(int)]]
+            ids = outline_vertices(trimesh.Trimesh(vertices, faces, process=False), K, pose, mask.shape)
             if len(ids) < 10:
                 break
             r0, t0, s0 = Rotation.from_matrix(pose.rotation), pose.translation, pose.scale
@@ -207,7 +183,7 @@ def _fit_shape(ssm: SSM, pose: Pose, mask: np.ndarray, K: np.ndarray, *, n_modes
                 coef = x[7:]
                 pts = mean_ids + (basis @ coef if k else 0.0)
                 cam = p.apply(pts)
-                d = sample(project(cam, K)) if (cam[:, 2] > 1e-6).all() else np.full(m, 1e3)
+                d = bilinear(distance, project(cam, K)) if (cam[:, 2] > 1e-6).all() else np.full(m, 1e3)
                 return np.concatenate([d / np.sqrt(m), np.sqrt(lambda2) * coef / sd,
                                        [np.log(p.scale) / 0.05]])
 
@@ -232,16 +208,6 @@ def _visible(mesh_cam: trimesh.Trimesh) -> np.ndarray:
     rays = np.c_[np.zeros_like(v), v / dist[:, None]].astype(np.float32)
     hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
     return hit >= dist - 1e-3 * np.maximum(dist, 1.0)
-
-
-def _bilinear(image: np.ndarray, px: np.ndarray) -> np.ndarray:
-    h, w = image.shape
-    x = np.clip(px[:, 0], 0, w - 1.001)
-    y = np.clip(px[:, 1], 0, h - 1.001)
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    fx, fy = x - x0, y - y0
-    return ((1 - fx) * (1 - fy) * image[y0, x0] + fx * (1 - fy) * image[y0, x0 + 1]
-            + (1 - fx) * fy * image[y0 + 1, x0] + fx * fy * image[y0 + 1, x0 + 1])
 
 
 def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "proposed",
@@ -326,7 +292,7 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
         inside = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < mask.shape[1] - 1) & \
             (px[:, 1] < mask.shape[0] - 1)
         delta = np.zeros(len(vertices))
-        delta[inside] = _bilinear(height, px[inside])
+        delta[inside] = bilinear(height, px[inside])
         gate = visible & inside
         if opts.top_gating:
             z_th = float(np.percentile(vertices[:, 2], opts.z_th_percentile))
