@@ -5,7 +5,8 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.toothbench-installed
-DEMO_OUT := demo-out  # scenes/suites/demo.toml reads its SSM from here
+# scenes/suites/demo.toml reads its SSM from demo-out/
+DEMO_OUT := demo-out
 # libllvm19: Dr.Jit's fast LLVM backend (Debian's LLVM 15 crashes it; without 16+ Mitsuba falls back
 # to scalar_rgb). libusb-1.0-0: Open3D's wheel will not import without it. libgl1, libegl1: off-screen
 # VTK plots (contact sheets, error maps).

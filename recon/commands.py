@@ -92,7 +92,12 @@ def _cmd_build(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from recon.ssm import BuildOptions, build_ssm, load_library, save_ssm
+    from synth.errors import InputError
 
+    if args.out.suffix.lower() != ".npz" or args.out.is_dir():
+        raise InputError(f"--out {args.out}: expected an .npz file path (e.g. ssm26.npz)")
+    if not args.out.parent.exists():
+        raise InputError(f"--out {args.out}: folder {args.out.parent} does not exist; create it first")
     bars: dict[str, tqdm] = {}
 
     def progress(stage: str, done: int, total: int) -> None:
