@@ -105,3 +105,11 @@ def test_cli_builds_and_describes_an_ssm(tmp_path, capsys):
     assert main(["ssm", "build", "--tooth", "26", "--library", "procedural:2", "--out",
                  str(out)]) == 2
     assert "at least 5" in capsys.readouterr().err
+
+
+def test_cli_refuses_an_out_that_is_not_an_npz_file(tmp_path, capsys):
+    assert main(["ssm", "build", "--tooth", "26", "--library", "procedural:5", "--out", str(tmp_path)]) == 2
+    assert "expected an .npz file path" in capsys.readouterr().err
+    assert main(["ssm", "build", "--tooth", "26", "--library", "procedural:5",
+                 "--out", str(tmp_path / "nope" / "m.npz")]) == 2
+    assert "does not exist" in capsys.readouterr().err
