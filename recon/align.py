@@ -148,7 +148,11 @@ def render_silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, po
     side = cross < 0 if np.count_nonzero(cross < 0) >= np.count_nonzero(cross > 0) else cross > 0
     pts = np.round(((tri[side] + 0.5) * scale - 0.5) * 16).astype(np.int32)
     cv2.fillPoly(out, list(pts), 1, lineType=cv2.LINE_8, shift=4)
-    return ndimage.binary_fill_holes(out)
+    x, y, bw, bh = cv2.boundingRect(out)
+    if bw and bh:  # fill holes in the silhouette's bounding box only: a few % of the image
+        box = out[y:y + bh, x:x + bw]
+        out[y:y + bh, x:x + bw] = ndimage.binary_fill_holes(box)
+    return out.astype(bool)
 
 
 def bilinear(image: np.ndarray, px: np.ndarray) -> np.ndarray:
