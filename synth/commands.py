@@ -53,6 +53,9 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     sample.add_argument("--out", required=True, type=Path, help="output folder")
     sample.add_argument("--resume", action="store_true",
                         help="keep the teeth already complete in --out and write the rest")
+    sample.add_argument("--require-watertight", action="store_true",
+                        help="stop with an error at a crown that is not closed (e.g. for volumetric "
+                             "rendering)")
     sample.set_defaults(func=_cmd_sample)
 
     extract = teeth_sub.add_parser(
@@ -181,7 +184,13 @@ def _cmd_sample(args: argparse.Namespace) -> int:
                 skipped += 1
                 continue
             bar.set_postfix_str(f"{fdi} seed {seed}")
-            write_tooth(source.sample(fdi, seed), path)
+            tooth = source.sample(fdi, seed)
+            if args.require_watertight:
+                from synth.teeth.base import require_watertight
+
+                what = tooth.params.get("file") or f"tooth {fdi} seed {seed} of {args.source}"
+                require_watertight(tooth.mesh, what=str(what), why="--require-watertight was given")
+            write_tooth(tooth, path)
             done += 1
     print(f"wrote {done} teeth to {out}" + (f" ({skipped} already there)" if skipped else ""))
     return 0

@@ -661,6 +661,12 @@ def sample_scene(config: SceneConfig, index: int, *, with_geometry: bool = True)
         tooth_record = {"source": tooth_cfg["source"], "seed": seeds["tooth"],
                         "params": jaw_tooth.params}
     params["tooth"]["generated"] = tooth_record
+    if config.preset == "sss":
+        from synth.teeth.base import require_watertight
+
+        require_watertight(mesh, what=f"the target tooth ({tooth_cfg['mesh'] or tooth_cfg['source']})",
+                           why="the sss preset fills the enamel with a scattering medium, which needs "
+                               "a closed surface")
     tooth_colors = shade_tooth(mesh, materials[tooth_cfg["material"]])
 
     out = SampledScene(index, [config.seed, index], params, camera, mesh, fdi, tooth_colors)

@@ -8,7 +8,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import trimesh
 
-__all__ = ["Tooth", "TeethSource", "tooth_centroid"]
+__all__ = ["Tooth", "TeethSource", "tooth_centroid", "require_watertight"]
 
 
 def tooth_centroid(mesh: trimesh.Trimesh) -> np.ndarray:
@@ -22,6 +22,33 @@ def tooth_centroid(mesh: trimesh.Trimesh) -> np.ndarray:
     if mesh.is_watertight and mesh.volume > 0:
         return np.asarray(mesh.center_mass, dtype=np.float64)
     return np.asarray(mesh.centroid, dtype=np.float64)
+
+
+def require_watertight(mesh: trimesh.Trimesh, *, what: str, why: str) -> None:
+    """Refuse an open crown where a closed one is needed.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    what : str
+        What the mesh is, for the message: its file, or its source and seed.
+    why : str
+        What needs it closed (e.g. "the sss preset fills the enamel with a medium").
+
+    Raises
+    ------
+    InputError
+        If `mesh` is not watertight, with the number of open edges and how to fix it.
+    """
+    if mesh.is_watertight:
+        return
+    from synth.errors import InputError
+
+    open_edges = int(len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)))
+    raise InputError(f"{what} is not watertight ({open_edges} open edges); {why}. Close it first "
+                     "(an ios: source caps the cervical opening unless cap=False; a mesh from "
+                     "elsewhere needs its holes filled), or use a source that makes closed crowns "
+                     "('procedural', 'ssm:PATH')")
 
 
 @dataclass

@@ -96,3 +96,24 @@ def test_info_reports_versions(capsys):
     assert main(["info"]) == 0
     out = capsys.readouterr().out
     assert "mitsuba" in out and "libLLVM" in out
+
+
+def test_an_open_crown_is_refused_where_a_closed_one_is_required(tmp_path, capsys):
+    # an open tooth file (a dome without its base), read with capping off
+    dome = trimesh.creation.icosphere(subdivisions=3, radius=5.0)
+    dome.update_faces(dome.triangles_center[:, 2] > -1.0)
+    dome.remove_unreferenced_vertices()
+    folder = tmp_path / "teeth"
+    folder.mkdir()
+    dome.export(folder / "tooth26.ply")
+    from synth.errors import InputError
+    from synth.teeth.base import require_watertight
+    from synth.teeth.files import IOSSource
+
+    tooth = IOSSource(folder / "tooth26.ply", cap=False).sample(26, 0)
+    with pytest.raises(InputError, match=r"tooth26.ply is not watertight \(\d+ open edges\); the sss"):
+        require_watertight(tooth.mesh, what=tooth.params["file"], why="the sss preset needs it")
+    require_watertight(trimesh.creation.box(), what="box", why="-")  # closed: no error
+    # the CLI: capping closes it, so the flag passes; the error names the file when it cannot
+    assert main(["teeth", "sample", "--tooth", "26", "--source", f"ios:{folder / 'tooth26.ply'}",
+                 "--out", str(tmp_path / "o"), "--require-watertight"]) == 0

@@ -78,6 +78,22 @@ def test_a_mesh_file_can_be_the_target_tooth(tmp_path):
     assert s.fdi == 36 and len(s.tooth.vertices) == 162
 
 
+def test_the_sss_preset_refuses_an_open_target_mesh(tmp_path):
+    import trimesh
+
+    dome = trimesh.creation.icosphere(2, 4.0)
+    dome.update_faces(dome.triangles_center[:, 2] > -1.0)
+    dome.remove_unreferenced_vertices()
+    dome.export(tmp_path / "dome.ply")
+    data = _small()
+    data["preset"] = "sss"
+    data["tooth"] = {"fdi": 36, "mesh": "dome.ply", "source": None}
+    data["neighbours"]["enabled"] = False
+    config = scene_from_dict(data, base=tmp_path)
+    with pytest.raises(InputError, match=r"dome.ply\) is not watertight .* sss preset"):
+        sample_scene(config, 0)
+
+
 @pytest.mark.parametrize("change, message", [
     (lambda d: d["tooth"].update(material="chalk"),
      r"tooth.material: unknown material 'chalk'; defined materials: \['enamel', 'gingiva'\]"),
