@@ -55,7 +55,7 @@ from recon.ssm.model import SSM
 from synth.camera import Camera
 from synth.errors import InputError
 
-__all__ = ["METHODS", "ReconOptions", "Reconstruction", "parse_options", "reconstruct"]
+__all__ = ["METHODS", "ABLATIONS", "ReconOptions", "Reconstruction", "parse_options", "reconstruct"]
 
 METHODS = ("proposed", "contour-ssm", "mean-shape")
 
@@ -85,13 +85,23 @@ _METHOD_DEFAULTS = {"proposed": {}, "contour-ssm": {"inject": False},
                     "mean-shape": {"inject": False, "fit_shape": False}}
 _SWITCHES = {"no_illumination": ("illumination", "none"), "no_highlight_removal": ("highlight", "none"),
              "no_stability": ("stability_weights", False), "no_gating": ("top_gating", False)}
+#: Named one-at-a-time ablations (the switch ``ablate = NAME``), the paper's Figure 13 and its weaker
+#: segmentations (UNet-ASPP stood in for by an eroded or dilated oracle mask).
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "none": {}, "no_illumination": {"illumination": "none"}, "no_stability": {"stability_weights": False},
+    "no_gating": {"top_gating": False}, "no_highlight_removal": {"highlight": "none"},
+    "classical_segmenter": {"segmenter": "classical"}, "eroded_6px": {"degrade_px": -6},
+    "dilated_6px": {"degrade_px": 6},
+}
 
 
 def parse_options(method: str, options: dict[str, Any] | None = None) -> ReconOptions:
     """The options of `method` with a case's switches applied.
 
     Switches: any `ReconOptions` field by name, plus the ablation shorthands ``no_illumination``,
-    ``no_highlight_removal``, ``no_stability``, ``no_gating`` (true to switch that stage off).
+    ``no_highlight_removal``, ``no_stability``, ``no_gating`` (true to switch that stage off), and
+    ``ablate = NAME`` for one named ablation of `ABLATIONS` (a suite lists several to get one case
+    each).
 
     Raises
     ------
@@ -102,7 +112,12 @@ def parse_options(method: str, options: dict[str, Any] | None = None) -> ReconOp
         raise InputError(f"method {method!r} not known; expected one of {list(METHODS)}")
     values: dict[str, Any] = dict(_METHOD_DEFAULTS[method])
     for key, value in (options or {}).items():
-        if key in _SWITCHES:
+        if key == "ablate":
+            if value not in ABLATIONS:
+                raise InputError(f"{method} option ablate: {value!r} is not an ablation; expected one of "
+                                 f"{sorted(ABLATIONS)}")
+            values.update(ABLATIONS[value])
+        elif key in _SWITCHES:
             if value:
                 name, off = _SWITCHES[key]
                 values[name] = off
@@ -113,7 +128,7 @@ def parse_options(method: str, options: dict[str, Any] | None = None) -> ReconOp
     except ValidationError as error:
         first = error.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
-        allowed = sorted(ReconOptions.model_fields) + sorted(_SWITCHES)
+        allowed = sorted(ReconOptions.model_fields) + sorted(_SWITCHES) + ["ablate"]
         hint = f"; switches are {allowed}" if first["type"] == "extra_forbidden" else ""
         raise InputError(f"{method} option {where}: {first['msg']} (got {first.get('input')!r}){hint}") from None
 

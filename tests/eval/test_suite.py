@@ -71,6 +71,10 @@ def test_shipped_suites_validate():
     assert {c.params["method"] for c in expand_cases(demo)} == {"proposed", "contour-ssm", "mean-shape"}
     geometry = load_suite(DATA.parents[2] / "scenes" / "suites" / "highlight_geometry.toml")
     assert len(expand_cases(geometry)) == 4 * 6  # individuals x highlight methods
+    counts = {"paper_table3": 2 * 2 * 3 * 3 * 3, "paper_ablation": 8 * 2 * 3 * 3, "paper_table4": 2 * 2 * 3 * 3,
+              "nightly": 2 * 3 * 3}
+    for name, n in counts.items():
+        assert len(expand_cases(load_suite(DATA.parents[2] / "scenes" / "suites" / f"{name}.toml"))) == n
 
 
 def test_camera_to_world_inverts_T_cam_world():

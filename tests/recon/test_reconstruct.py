@@ -90,6 +90,11 @@ def test_switches_map_to_options_and_bad_ones_are_named():
         parse_options("proposed", {"segmenter": "sam9"})
     with pytest.raises(InputError, match="method 'magic' not known"):
         parse_options("magic")
+    assert parse_options("proposed", {"ablate": "eroded_6px"}).degrade_px == -6
+    assert parse_options("proposed", {"ablate": "no_gating"}).top_gating is False
+    assert parse_options("proposed", {"ablate": "none"}) == parse_options("proposed")
+    with pytest.raises(InputError, match="ablate: 'no_everything' is not an ablation"):
+        parse_options("proposed", {"ablate": "no_everything"})
 
 
 def test_registered_methods_write_a_camera_frame_prediction(toy_ssm, tmp_path):
