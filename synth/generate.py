@@ -76,6 +76,7 @@ def render_sample(worker, config: SceneConfig, index: int) -> tuple[str, dict, d
     passes = worker.render(sample)
     params = dict(sample.params)
     params["exposure"] = passes.exposure
+    params["nonfinite_pixels"] = passes.nonfinite_pixels
     params["index"] = index
     files = {
         "image.png": passes.image, "diffuse.png": passes.diffuse, "highlight.png": passes.highlight,

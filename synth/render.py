@@ -65,7 +65,7 @@ from synth.mitsuba_env import choose_variant
 from synth.scene import SampledScene, SceneConfig
 from synth.sensor import apply_sensor, luminance
 
-__all__ = ["Passes", "RenderWorker", "highlight_map", "release_memory"]
+__all__ = ["Passes", "RenderWorker", "highlight_map", "release_memory", "zero_nonfinite"]
 
 _SLOTS = ("tooth", "nb0", "nb1", "gingiva")
 _ENAMEL_SLOTS = ("tooth", "nb0", "nb1")  # 'sss': a medium inside, a dentin core '<slot>_core'
@@ -167,6 +167,22 @@ def _smooth_within_labels(values: np.ndarray, labels: np.ndarray, sigma_px: floa
     return out
 
 
+def zero_nonfinite(*images: np.ndarray) -> int:
+    """Set pixels that are NaN or inf in ANY of the (H, W, 3) images to 0 in all of them, in place.
+
+    Returns
+    -------
+    int
+        The number of such pixels.
+    """
+    bad = np.zeros(images[0].shape[:2], bool)
+    for image in images:
+        bad |= ~np.isfinite(image).all(-1)
+    for image in images:
+        image[bad] = 0.0
+    return int(bad.sum())
+
+
 def highlight_map(image: np.ndarray, diffuse: np.ndarray, labels: np.ndarray, tooth: np.ndarray, *,
                   threshold: float, min_luminance: float, sigma_px: float = 1.5) -> np.ndarray:
     """Pixels where specular light is a meaningful share of the image (see the module docstring).
@@ -215,6 +231,9 @@ class Passes:
     exposure : float
     timings : dict[str, float]
         Seconds: 'mitsuba' (render and ray-cast calls), 'update' (parameter writes), 'total'.
+    nonfinite_pixels : int
+        Canvas pixels of either pass whose Monte Carlo estimate was NaN or inf (rare: paths through
+        degenerate triangles); they are set to 0 before resampling, and the count is recorded.
     """
 
     image: np.ndarray
@@ -228,6 +247,7 @@ class Passes:
     diffuse_linear: np.ndarray
     exposure: float
     timings: dict[str, float] = field(default_factory=dict)
+    nonfinite_pixels: int = 0
 
 
 def _placeholder() -> trimesh.Trimesh:
@@ -525,6 +545,7 @@ class RenderWorker:
         for name, value in saved.items():
             p[name] = value
         p.update()
+        nonfinite = zero_nonfinite(image_c, diffuse_c)  # before the denoiser, which would spread them
         depth, normals, labels, valid = self._geometry(cam)
         t_denoise = 0.0
         if self.config.render.denoise == "oidn":
@@ -550,4 +571,4 @@ class RenderWorker:
                       labels=labels, depth=depth, normals=normals, image_linear=image,
                       diffuse_linear=diffuse, exposure=out.exposure,
                       timings={"update": t1 - t0, "mitsuba": t2 - t1 - t_denoise, "denoise": t_denoise,
-                               "post": t3 - t2, "total": t3 - t0})
+                               "post": t3 - t2, "total": t3 - t0}, nonfinite_pixels=nonfinite)

@@ -165,3 +165,15 @@ def test_principled_diffuse_lobe_does_not_depend_on_the_specular_weights():
     diffuse = f(0.0, 0.0)
     for spec, cc in ((0.717, 0.0), (0.0, 0.51), (0.717, 0.51)):
         assert (f(spec, cc) >= diffuse - 1e-7).all()
+
+
+def test_nonfinite_estimates_are_zeroed_in_both_passes_and_counted():
+    from synth.render import zero_nonfinite
+
+    image = np.ones((4, 5, 3), np.float32)
+    diffuse = np.ones((4, 5, 3), np.float32)
+    image[1, 2, 0] = np.nan
+    diffuse[3, 4, 2] = np.inf
+    assert zero_nonfinite(image, diffuse) == 2
+    assert np.isfinite(image).all() and np.isfinite(diffuse).all()
+    assert image[3, 4].sum() == 0 and diffuse[1, 2].sum() == 0 and image.sum() == 3 * 18
