@@ -63,12 +63,14 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                     "from a prompt point, remove highlights, build the pseudo-height field, align the "
                     "SSM to the mask, fit shape and pose, inject the detail. Writes PRED.ply in the "
                     "camera frame (mm) and PRED.json (pose, shape coefficients, timings).",
-        epilog="switches (repeat --set): segmenter=oracle|classical, degrade_px=N, highlight=NAME, "
+        epilog="switches (repeat --set): segmenter=oracle|classical|sam, degrade_px=N, highlight=NAME, "
                "illumination=flatfield|none,\n  no_illumination=true, no_highlight_removal=true, "
-               "no_stability=true, no_gating=true, n_modes=K, lambda2=X, ...\n\n"
+               "no_stability=true, no_gating=true, n_modes=K, lambda2=X, sam_tau=P, ...\n\n"
                "examples:\n  toothbench reconstruct DATASET/samples/000000 --ssm ssm26.npz --out pred.ply\n"
                "  toothbench reconstruct --image photo.png --camera camera.json --prompt 640,360 "
-               "--ssm ssm26.npz --out pred.ply")
+               "--ssm ssm26.npz --out pred.ply\n"
+               "  toothbench reconstruct DATASET/samples/000000 --segmenter sam --sam-encoder "
+               "sam_encoder.onnx --sam-decoder sam_decoder.onnx --ssm ssm26.npz --out pred.ply")
     r.add_argument("sample", type=Path, nargs="?", default=None,
                    help="a dataset sample folder (image.png, camera.json, mask.png)")
     r.add_argument("--image", type=Path, default=None, help="an image instead of a sample folder")
@@ -80,8 +82,13 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     r.add_argument("--out", type=Path, required=True, help="PLY to write (camera frame, mm)")
     r.add_argument("--method", default="proposed", choices=["proposed", "contour-ssm", "mean-shape"],
                    help="the paper's method or a baseline")
-    r.add_argument("--segmenter", default=None, choices=["classical", "oracle"],
-                   help="segmentation backend (default classical; oracle needs a mask)")
+    r.add_argument("--segmenter", default=None, choices=["classical", "oracle", "sam"],
+                   help="segmentation backend (default classical, or sam when --sam-encoder/--sam-decoder "
+                        "are given; oracle needs a mask)")
+    r.add_argument("--sam-encoder", type=Path, default=None, metavar="FILE",
+                   help="SAM image encoder, ONNX (--segmenter sam; README, 'Segment Anything')")
+    r.add_argument("--sam-decoder", type=Path, default=None, metavar="FILE",
+                   help="SAM prompt decoder, ONNX, from segment-anything's export_onnx_model.py")
     r.add_argument("--prompt", default=None, metavar="X,Y", help="a point inside the crown, px")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="a reconstruction switch (see below)")
@@ -199,6 +206,10 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         options[key.strip()] = _parse_value(value.strip())
     if args.segmenter:
         options["segmenter"] = args.segmenter
+    for key in ("sam_encoder", "sam_decoder"):
+        if getattr(args, key) is not None:
+            options[key] = str(getattr(args, key))
+            options.setdefault("segmenter", "sam")
     prompt = None
     if args.prompt:
         try:
@@ -212,7 +223,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         raise InputError(f"{image_path} is not an RGB image")
     mask = decode(mask_path) > 0 if mask_path is not None and Path(mask_path).exists() else None
     if mask is None and prompt is None:
-        raise InputError("without a mask the classical segmenter needs --prompt X,Y inside the crown")
+        raise InputError(f"without a mask the {options.get('segmenter', 'classical')} segmenter needs "
+                         "--prompt X,Y inside the crown")
     ssm = resolve_ssm(args.ssm, args.tooth)
     result = reconstruct(image, camera, ssm, method=args.method, options=options, oracle_mask=mask,
                          prompt=prompt)

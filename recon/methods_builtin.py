@@ -9,7 +9,9 @@ sjtu-teeth SSM of the tooth found under ``$TOOTHBENCH_SHARED/data/sjtu-teeth/ssm
 with the sjtu SSM are optimistic (those crowns are probably in its training set).
 
 The benchmark prompt is the mask's centroid (`recon.segment.mask_centroid_prompt`): the methods read
-mask.png for the prompt point and, with ``segmenter = "oracle"``, as the segmentation.
+mask.png for the prompt point and, with ``segmenter = "oracle"``, as the segmentation. With
+``segmenter = "sam"`` the options ``sam_encoder`` and ``sam_decoder`` name SAM's ONNX files
+(`recon.sam`), and ``sam_tau`` its mask threshold.
 """
 
 from __future__ import annotations

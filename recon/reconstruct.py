@@ -3,8 +3,8 @@
 Pipeline (`reconstruct`), every stage switchable for ablations (`ReconOptions`):
 
 1. Undistort the image with camera.json (everything after works in the pinhole geometry of K).
-2. Segment the target tooth (`recon.segment`: classical from a prompt point, or the oracle mask,
-   optionally degraded by N px).
+2. Segment the target tooth (`recon.segment`: classical or SAM from a prompt point, or the oracle
+   mask, optionally degraded by N px).
 3. Remove highlights (`recon.highlight`) and build the pseudo-height field H
    (`recon.heightfield`: illumination normalisation, valley map, H = d_max tanh(alpha I_norm)).
 4. Align the SSM mean to the mask (`recon.align`: IoU grid search, then LM on the distance field).
@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -64,7 +65,10 @@ class ReconOptions(BaseModel):
     """Every switch of the reconstruction (the ablations of the seed paper, and more)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
-    segmenter: str = Field(default="classical", pattern="^(classical|oracle)$")
+    segmenter: str = Field(default="classical", pattern="^(classical|oracle|sam)$")
+    sam_encoder: Path | None = Field(default=None, description="SAM image encoder, ONNX (segmenter sam)")
+    sam_decoder: Path | None = Field(default=None, description="SAM prompt decoder, ONNX (segmenter sam)")
+    sam_tau: float = Field(default=0.5, gt=0, lt=1, description="SAM mask threshold on sigmoid(logit)")
     degrade_px: int = Field(default=0, ge=-50, le=50, description="dilate (>0) / erode (<0) the mask")
     highlight: str = Field(default="telea", description="highlight-removal method ('none' to skip)")
     illumination: str = Field(default="flatfield", pattern="^(flatfield|none)$")
@@ -124,13 +128,22 @@ def parse_options(method: str, options: dict[str, Any] | None = None) -> ReconOp
         else:
             values[key] = value
     try:
-        return ReconOptions(**values)
+        return _check_sam(method, ReconOptions(**values))
     except ValidationError as error:
         first = error.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
         allowed = sorted(ReconOptions.model_fields) + sorted(_SWITCHES) + ["ablate"]
         hint = f"; switches are {allowed}" if first["type"] == "extra_forbidden" else ""
         raise InputError(f"{method} option {where}: {first['msg']} (got {first.get('input')!r}){hint}") from None
+
+
+def _check_sam(method: str, opts: ReconOptions) -> ReconOptions:
+    missing = [name for name in ("sam_encoder", "sam_decoder") if getattr(opts, name) is None]
+    if opts.segmenter == "sam" and missing:
+        raise InputError(f"{method} option segmenter='sam' needs {' and '.join(missing)}: the ONNX "
+                         "files of SAM's image encoder and prompt decoder (toothbench reconstruct "
+                         "--sam-encoder FILE --sam-decoder FILE; README.md, 'Segment Anything')")
+    return opts
 
 
 @dataclass
@@ -170,7 +183,7 @@ class Reconstruction:
         return {"pose": self.pose.matrix.tolist(), "scale": self.pose.scale,
                 "coefficients": self.coefficients.tolist(), "iou": self.iou,
                 "n_injected": self.n_injected, "timings": self.timings,
-                "options": self.options.model_dump() if self.options else None}
+                "options": self.options.model_dump(mode="json") if self.options else None}
 
 
 def _fit_shape(ssm: SSM, pose: Pose, mask: np.ndarray, K: np.ndarray, *, n_modes: int, lambda2: float,
@@ -254,9 +267,18 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
     Raises
     ------
     InputError
-        On inputs that do not match camera.json, an unknown method or switch, or an empty mask.
+        On inputs that do not match camera.json, an unknown method or switch, an empty mask, or
+        (segmenter 'sam') missing or unusable SAM files.
+    ImportError
+        For segmenter 'sam' without onnxruntime (the ``sam`` extra).
     """
     opts = options if isinstance(options, ReconOptions) else parse_options(method, options)
+    sam = None
+    if opts.segmenter == "sam":
+        from recon.sam import load_segmenter
+
+        _check_sam(method, opts)
+        sam = load_segmenter(opts.sam_encoder, opts.sam_decoder)
     image = np.asarray(image)
     if image.shape[:2] != (camera.height, camera.width) or image.ndim != 3:
         raise InputError(f"image is {image.shape}, expected ({camera.height}, {camera.width}, 3) to "
@@ -271,7 +293,7 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
         und = camera.undistort_pixels(np.array([prompt], dtype=np.float64))[0]
         pin_prompt = (float(und[0] * K[0, 0] + K[0, 2]), float(und[1] * K[1, 1] + K[1, 2]))
     seg = segment(pinhole, method=opts.segmenter, prompt=pin_prompt, oracle_mask=pin_mask,
-                  degrade_px=opts.degrade_px)
+                  degrade_px=opts.degrade_px, sam=sam, sam_tau=opts.sam_tau)
     mask = seg.mask
     if mask.sum() < 50:
         raise InputError(f"the segmentation holds {int(mask.sum())} pixels: no tooth to reconstruct")

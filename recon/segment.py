@@ -8,14 +8,15 @@ Backends:
   is sure foreground, the image border sure background, and everything else probable background,
   inside a window about the point; the result is the connected component that holds the point, with
   its holes filled.
-
-The paper's SAM backend is selected among candidate masks by predicted IoU subject to containing the
-prompt point; `select_candidate` implements that rule for any backend that yields candidates.
+- ``sam``: the paper's Segment Anything, through onnxruntime from the user's ONNX exports
+  (`recon.sam`): among SAM's candidate masks that contain the prompt point, the one of highest
+  predicted IoU (`select_candidate`), binarised at sigmoid(logit) > tau.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -23,10 +24,13 @@ from scipy import ndimage
 
 from synth.errors import InputError
 
+if TYPE_CHECKING:
+    from recon.sam import SamSegmenter
+
 __all__ = ["SEGMENTERS", "Segmentation", "mask_centroid_prompt", "degrade_mask", "select_candidate",
            "segment"]
 
-SEGMENTERS = ("classical", "oracle")
+SEGMENTERS = ("classical", "oracle", "sam")
 
 
 @dataclass(frozen=True)
@@ -40,12 +44,15 @@ class Segmentation:
         The prompt point (x, y), px.
     method : str
     degrade_px : int
+    score : float or None
+        The segmenter's predicted IoU of the mask ('sam'), else None.
     """
 
     mask: np.ndarray
     prompt: tuple[float, float]
     method: str
     degrade_px: int = 0
+    score: float | None = None
 
 
 def mask_centroid_prompt(mask: np.ndarray) -> tuple[float, float]:
@@ -154,17 +161,18 @@ def _split_touching(fg: np.ndarray, point: tuple[int, int], *, min_separation_px
 
 def segment(image: np.ndarray, *, method: str = "classical", prompt: tuple[float, float] | None = None,
             oracle_mask: np.ndarray | None = None, degrade_px: int = 0, window_px: int = 220,
-            seed_radius_px: int = 12, iterations: int = 5) -> Segmentation:
+            seed_radius_px: int = 12, iterations: int = 5, sam: SamSegmenter | None = None,
+            sam_tau: float | None = None) -> Segmentation:
     """Segment the target tooth.
 
     Parameters
     ----------
     image : (H, W, 3) uint8
         RGB image (undistorted or not: the mask is in the image's own geometry).
-    method : {'classical', 'oracle'}
+    method : {'classical', 'oracle', 'sam'}
     prompt : (x, y), optional
         A point inside the target crown, px; default the oracle mask's centroid (benchmarks), and
-        required for 'classical' without an oracle mask.
+        required for 'classical' and 'sam' without an oracle mask.
     oracle_mask : (H, W) bool or uint8, optional
         The dataset's mask.png; required for 'oracle'.
     degrade_px : int
@@ -172,6 +180,10 @@ def segment(image: np.ndarray, *, method: str = "classical", prompt: tuple[float
     window_px, seed_radius_px, iterations
         GrabCut's working window half-size about the prompt, sure-foreground disk radius and
         iterations ('classical').
+    sam : SamSegmenter, optional
+        The loaded SAM model (`recon.sam.load_segmenter`); required for 'sam'.
+    sam_tau : float, optional
+        SAM's binarisation threshold on the mask probability; default the segmenter's own.
 
     Returns
     -------
@@ -180,8 +192,8 @@ def segment(image: np.ndarray, *, method: str = "classical", prompt: tuple[float
     Raises
     ------
     InputError
-        If the method is unknown, the image or mask has the wrong shape, or a prompt is missing or
-        outside the image.
+        If the method is unknown, the image or mask has the wrong shape, a prompt is missing or
+        outside the image, 'sam' is asked for without a model, or no SAM candidate holds the prompt.
     """
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
@@ -194,7 +206,9 @@ def segment(image: np.ndarray, *, method: str = "classical", prompt: tuple[float
             raise InputError(f"mask is {oracle_mask.shape}, expected {image.shape[:2]} to match the image")
     if prompt is None:
         if oracle_mask is None:
-            raise InputError("the classical segmenter needs a prompt point inside the crown "
+            if method == "oracle":
+                raise InputError("the oracle segmenter needs the dataset's mask.png")
+            raise InputError(f"the {method} segmenter needs a prompt point inside the crown "
                              "(--prompt X,Y)")
         prompt = mask_centroid_prompt(oracle_mask)
     x, y = prompt
@@ -204,6 +218,13 @@ def segment(image: np.ndarray, *, method: str = "classical", prompt: tuple[float
         if oracle_mask is None:
             raise InputError("the oracle segmenter needs the dataset's mask.png")
         mask = oracle_mask
+    elif method == "sam":
+        if sam is None:
+            raise InputError("the sam segmenter needs a SAM model: pass sam=recon.sam.load_segmenter("
+                             "ENCODER, DECODER) (options sam_encoder and sam_decoder)")
+        found = sam.predict(image, (x, y), tau=sam_tau)
+        return Segmentation(degrade_mask(found.mask, degrade_px), (float(x), float(y)), method,
+                            int(degrade_px), found.score)
     else:
         mask = _classical(image, prompt, window_px=window_px, seed_radius_px=seed_radius_px,
                           iterations=iterations)
