@@ -3,7 +3,8 @@
 - `score_dataset`: run one registered highlight method (`recon.highlight`) on every sample of a
   dataset and score it against diffuse.png / highlight.png (`eval.highlight_scores`).
 - `run_sweep`: a sweep file (`SweepConfig`, e.g. scenes/suites/highlight_stress.toml) varies one scene
-  field at a time (saliva coverage, roughness, LED intensity, exposure, sensor noise); each sweep point
+  field at a time (saliva coverage, roughness and film thickness, droplets, LED intensity, size and
+  position, exposure, sensor noise); each sweep point
   is its own dataset, rendered by `synth.generate.generate` with that field overridden, then every
   method is scored on it. Writes sweep.csv / sweep.json and report.html (score against each axis
   per method, as PNG plots, and example panels: input, output, ground truth, error).
@@ -74,11 +75,20 @@ def _scene_fields(scene: dict) -> dict[str, Any]:
         if isinstance(enamel.get(key), (int, float)):
             out[key] = enamel[key]
     for section, keys in (("light", ("intensity", "radius_mm")),
-                          ("sensor", ("exposure_ev", "read_noise_e", "full_well_e"))):
+                          ("sensor", ("exposure_ev", "read_noise_e", "full_well_e")),
+                          ("wetness", ("film_thickness_mm", "droplets_per_mm2"))):
         for key in keys:
             value = (scene.get(section) or {}).get(key)
             if isinstance(value, (int, float)):
                 out[f"{section}_{key}"] = value
+    light = scene.get("light") or {}
+    if isinstance(light.get("kind"), str):
+        out["light_kind"] = light["kind"]
+    offset = light.get("offset_mm")
+    if isinstance(offset, list) and len(offset) == 3:
+        out.update({f"light_offset_{c}_mm": v for c, v in zip("xyz", offset)})
+    generated = (scene.get("wetness") or {}).get("generated") or {}
+    out["droplet_count"] = generated.get("droplet_count", 0) if scene.get("wetness") else None
     return out
 
 
@@ -197,7 +207,10 @@ class SweepConfig(BaseModel):
 
     Each entry of `axes` maps a dotted scene field (``materials.enamel.saliva_coverage``) to the
     values it takes; axes are swept one at a time around the base scene (not a full grid), each value
-    rendered as its own dataset of `n` samples.
+    rendered as its own dataset of `n` samples. A value is a number or, for a vector field such as
+    ``light.offset_mm``, a list of numbers (``[[0.0, 0.0, 0.0], [4.0, 0.0, 0.0]]``).
+    `axis_overrides` sets further fields at every point of one axis: ``[axis_overrides.
+    "light.radius_mm"]`` with ``"light.kind" = "area"`` sweeps the LED's size as a disk.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -210,7 +223,9 @@ class SweepConfig(BaseModel):
     spp: int | None = Field(None, ge=1, description="override render.spp (and diffuse_spp)")
     scale: float | None = Field(None, gt=0, le=1, description="override render.scale")
     methods: list[str] = Field(default_factory=lambda: ["none", "telea"], min_length=1)
-    axes: dict[str, list[float]] = Field(default_factory=dict)
+    axes: dict[str, list[float | list[float]]] = Field(default_factory=dict)
+    axis_overrides: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="axis -> {dotted field: value} set at each of its points")
     panels: int = Field(1, ge=0, le=10, description="example panels per method in the report")
 
 
@@ -314,23 +329,29 @@ def run_sweep(config: SweepConfig, run: str | os.PathLike, *, base: str | os.Pat
 
     run, base = Path(run), Path(base)
     run.mkdir(parents=True, exist_ok=True)
+    for axis in config.axis_overrides:
+        if axis not in config.axes:
+            raise InputError(f"axis_overrides.{axis!r}: no such axis; axes: {sorted(config.axes)}")
     points = [(axis, value) for axis, values in config.axes.items() for value in values] or [("base", None)]
     rows, examples = [], {}
     for axis, value in points:
         scene = _base_scene(config, base)
         if value is not None:
             scene = _override(scene, axis, value)
+            for field_, fixed in config.axis_overrides.get(axis, {}).items():
+                scene = _override(scene, field_, fixed)
         scene_config = scene_from_dict(scene, source=f"sweep axis {axis}={value}")
-        folder = run / "datasets" / (f"{axis}={value}" if value is not None else "base")
+        folder = run / "datasets" / _point_folder(axis, value)
         generate(scene_config, folder, n=config.n, seed=config.seed, resume=True,
                  scene_file=f"{config.scene} [{axis}={value}]")
         for spec in config.methods:
             name, options = parse_method(spec)
             scored = score_dataset(folder, method=name, options=options, keep_outputs=config.panels)
-            table = scored.table.assign(axis=axis, value=value, method=spec)
+            table = scored.table.assign(axis=axis, value=_value_label(value), method=spec)
             rows.append(table)
             for sample_id, image in scored.outputs.items():
-                examples.setdefault((axis, value), {}).setdefault(sample_id, {})[spec] = image
+                key = (axis, tuple(value) if isinstance(value, list) else value)
+                examples.setdefault(key, {}).setdefault(sample_id, {})[spec] = image
             if progress:
                 s = scored.summary()
                 print(f"{axis}={value} {spec}: PSNR {s['psnr_db']:.2f} dB, SSIM {s['ssim']:.4f}, "
@@ -342,6 +363,22 @@ def run_sweep(config: SweepConfig, run: str | os.PathLike, *, base: str | os.Pat
                                                indent=2))
     path = _write_report(config, table, examples, run) if report else None
     return SweepResult(table, run, path)
+
+
+def _value_label(value: Any) -> Any:
+    """A sweep value as it appears in the table: numbers as they are, vectors as '[x, y, z]'."""
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(f"{v:g}" for v in value) + "]"
+    return value
+
+
+def _point_folder(axis: str, value: Any) -> str:
+    """datasets/ folder name of a sweep point (vectors as x,y,z: no spaces or brackets)."""
+    if value is None:
+        return "base"
+    if isinstance(value, (list, tuple)):
+        return f"{axis}=" + ",".join(f"{v:g}" for v in value)
+    return f"{axis}={value}"
 
 
 def _png(fig) -> str:
@@ -367,17 +404,19 @@ def _write_report(config: SweepConfig, table: pd.DataFrame, examples: dict, run:
         fig, axes = plt.subplots(1, 4, figsize=(16, 3.2))
         for ax, metric in zip(axes, ("psnr_db", "ssim", "ciede2000", "energy_left")):
             for method, group in sub.groupby("method"):
-                mean = group.groupby("value")[metric].mean()
+                mean = group.groupby("value", sort=False)[metric].mean()
                 ax.plot(mean.index, mean.values, "o-", label=method)
             ax.set_xlabel(axis)
             ax.set_title(metric)
         axes[0].legend(fontsize=7)
         parts.append(f"<h2>{html.escape(axis)}</h2><img src='data:image/png;base64,{_png(fig)}'>")
         plt.close(fig)
-    summary = table.groupby(["axis", "value", "method"], dropna=False)[list(SCORE_COLUMNS)].mean()
+    # sort=False: an axis of vectors has text values beside the numbers of the others
+    summary = table.groupby(["axis", "value", "method"], dropna=False,
+                            sort=False)[list(SCORE_COLUMNS)].mean()
     parts.append("<h2>Means</h2>" + summary.to_html(float_format=lambda v: f"{v:.4g}"))
     for (axis, value), samples in list(examples.items())[:: max(1, len(examples) // 3)][:3]:
-        folder = run / "datasets" / (f"{axis}={value}" if value is not None else "base")
+        folder = run / "datasets" / _point_folder(axis, value)
         for sample_id, outputs in samples.items():
             sample = folder / "samples" / sample_id
             image, truth = decode(sample / "image.png"), decode(sample / "diffuse.png")

@@ -10,6 +10,11 @@ Passes
   the diffuse pass has the throughput it has in the image pass, so diffuse <= image in expectation.
   The shared seed correlates the noise of the two passes only partly (lobe choices differ), so per
   pixel they differ by Monte Carlo noise; diffuse.png's noise is that of diffuse_spp samples.
+- wet target (`synth.wet`, scene `[wetness]`): the tooth slot holds the rendered (wet) surface, not
+  tooth.ply's enamel, in every pass including the geometry rays; its film weight is per vertex (a
+  'vertex_clearcoat' attribute read by a `mesh_attribute` clearcoat texture, full coverage on drops
+  and pools), and the diffuse pass sets that texture's scale to 0. Scenes that cannot wet keep the
+  uniform weight.
 - geometry (depth, normals, labels, mask): instead of an `aov` render on the canvas (box filter,
   1 spp, jittered inside each pixel) followed by a nearest-neighbour remap (up to half a canvas pixel
   off), one ray is cast per *distorted output pixel centre*, along the exact direction
@@ -283,6 +288,10 @@ class RenderWorker:
         self.diffuse_spp = int(config.render.diffuse_spp or self.spp) if spp is None else int(spp)
         self._scene = None
         self._camera_key = None
+        # wet target (synth.wet): its film lobe's weight per vertex (full coverage on drops and
+        # pools) through a 'vertex_clearcoat' attribute; only where wetness can be on, so dry
+        # scenes keep the uniform weight and render exactly as before
+        self._film_slots = ("tooth",) if config.preset == "fast" and config.wetness.can_wet() else ()
 
     # -- scene construction ----------------------------------------------------------------------
     def _mesh(self, name: str, mesh: trimesh.Trimesh, colors: np.ndarray, bsdf: dict, **media):
@@ -293,6 +302,8 @@ class RenderWorker:
             props[key] = medium
         m = mi.Mesh(name, len(mesh.vertices), len(mesh.faces), props, has_vertex_normals=True)
         m.add_attribute("vertex_color", 3, np.zeros(3 * len(mesh.vertices), np.float32))
+        if name in self._film_slots:
+            m.add_attribute("vertex_clearcoat", 1, np.zeros(len(mesh.vertices), np.float32))
         p = mi.traverse(m)
         self._write_mesh(p, "", mesh, colors)
         p.update()
@@ -305,10 +316,19 @@ class RenderWorker:
         p[prefix + "faces"] = mi.UInt32(np.asarray(mesh.faces, np.uint32).ravel())
         p[prefix + "vertex_color"] = mi.Float(np.asarray(colors, np.float32).ravel())
 
+    def _film_weight(self, sample: SampledScene, material: dict) -> np.ndarray:
+        """(n,) float32 film (clearcoat) weight per vertex of the rendered target: the material's
+        weight for ``saliva_coverage + (1 - saliva_coverage) * liquid`` (`synth.wet`)."""
+        mesh, _ = sample.rendered_tooth()
+        liquid = sample.surface.liquid if sample.surface is not None else np.zeros(len(mesh.vertices))
+        coverage = material["saliva_coverage"] + (1 - material["saliva_coverage"]) * liquid
+        weight = principled_params({**material, "saliva_coverage": 1.0})["clearcoat"]
+        return np.minimum(coverage * weight, 1.0).astype(np.float32)
+
     def _slot_content(self, sample: SampledScene) -> dict[str, tuple[trimesh.Trimesh, np.ndarray, dict, int]]:
         """slot -> (mesh, colours, material, label)."""
         mats = sample.params["materials"]
-        content = {"tooth": (sample.tooth, sample.tooth_colors, mats[sample.params["tooth"]["material"]],
+        content = {"tooth": (*sample.rendered_tooth(), mats[sample.params["tooth"]["material"]],
                              sample.fdi)}
         nb_items = list(sample.neighbours.items())
         for k, slot in enumerate(("nb0", "nb1")):
@@ -378,7 +398,10 @@ class RenderWorker:
                     {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}},
                     exterior=medium)
             else:
-                desc[slot] = self._mesh(slot, mesh, colors, principled_dict(material))
+                bsdf = principled_dict(material)
+                if slot in self._film_slots:
+                    bsdf["clearcoat"] = {"type": "mesh_attribute", "name": "vertex_clearcoat"}
+                desc[slot] = self._mesh(slot, mesh, colors, bsdf)
         self._scene = mi.load_dict(desc)
         self._inner_params = {}
         if self._sss:
@@ -443,7 +466,11 @@ class RenderWorker:
                 inner["alpha.value"] = sss_boundary_alpha(material)
                 inner.update()
                 continue
+            if slot in self._film_slots:
+                p[f"{slot}.vertex_clearcoat"] = mi.Float(self._film_weight(sample, material))
             for key, value in principled_params(material).items():
+                if key == "clearcoat" and slot in self._film_slots:
+                    continue  # per vertex, above
                 name = f"{slot}.bsdf.{key}" if key == "specular" else f"{slot}.bsdf.{key}.value"
                 p[name] = value
         sensor = mitsuba_sensor(self._canvas, sample.camera.T_cam_world)
@@ -537,6 +564,8 @@ class RenderWorker:
                 p[f"{slot}.bsdf.external_reflection"] = 0.0
                 continue
             for key_ in SPECULAR_KEYS:
+                if key_ == "clearcoat.value" and slot in self._film_slots:
+                    key_ = "clearcoat.scale"  # the per-vertex weight's texture scale
                 name = f"{slot}.bsdf.{key_}"
                 saved[name] = float(p[name][0]) if hasattr(p[name], "__getitem__") else float(p[name])
                 p[name] = 0.0

@@ -14,7 +14,7 @@ So a sample depends only on the scene file, `S` and `i`: never on the worker or 
 
 Schema (top level; see scenes/default.toml for every key with a comment):
 ``name, seed, preset, [render], [camera], [tooth], [neighbours], [gingiva], [light], [materials.NAME],
-[sensor]``.
+[sensor], [wetness]``.
 
 Raises `synth.errors.InputError` naming the field path, the bad value and what is allowed.
 """
@@ -36,10 +36,12 @@ from synth.camera import Camera, OV9734_DIST, OV9734_K, OV9734_SIZE, paper_view,
 from synth.errors import InputError
 from synth.fdi import neighbours as fdi_neighbours
 from synth.fdi import validate_fdi
+from synth.wet import WetSurface, wet_surface
 
 __all__ = [
     "Uniform", "Normal", "Choice", "draw", "SceneConfig", "RenderConfig", "CameraConfig", "ToothConfig",
     "NeighboursConfig", "GingivaConfig", "LightConfig", "WetEnamel", "Gingiva", "SensorConfig",
+    "WetnessConfig",
     "SCENES_DIR", "builtin_scenes", "load_scene", "scene_from_dict", "SampledScene", "sample_scene",
     "procedural_gingiva", "shade_tooth",
 ]
@@ -287,6 +289,41 @@ class SensorConfig(_Model):
     jpeg_quality: int = Field(0, ge=0, le=100, description="0: no JPEG round trip")
 
 
+class WetnessConfig(_Model):
+    """The saliva's geometry on the target tooth: a film that pools in concavities, and droplets
+    (`synth.wet`, which defines the models). The film's optics are the tooth material's
+    ``saliva_*`` fields. All zero by default: the rendered surface is then the enamel mesh."""
+
+    film_thickness_mm: P(0, 0.5) = Field(0.0, description="base film thickness t (0: no film)")
+    film_pool_factor: P(0, 20) = Field(4.0, description="pools in concavities are at most this "
+                                       "times t deep on top of the film")
+    film_meniscus_mm: P(0.01, 5) = Field(0.3, description="closing-ball radius: liquid bridges "
+                                         "concavities narrower than about twice this")
+    droplets_per_mm2: P(0, 20) = Field(0.0, description="mean droplets per mm^2 of occlusal-facing "
+                                       "area (Poisson)")
+    droplet_radius_mm: tuple[P(0.01, 2), P(0.01, 2)] = Field(
+        (0.1, 0.3), description="[low, high] footprint radius, uniform per drop")
+    droplet_height_ratio: P(0, 1) = Field(0.4, description="drop height / footprint radius "
+                                          "(contact angle 2 atan(ratio))")
+    droplet_profile: Literal["cap", "cos2"] = Field("cap", description="'cap': spherical cap "
+                                                    "(sessile drop); 'cos2': h cos^2(pi r / 2a)")
+    droplet_max_tilt_deg: P(0, 90) = Field(60.0, description="drops sit on faces whose normal is "
+                                           "within this angle of +Z (occlusal-facing)")
+
+    def can_wet(self) -> bool:
+        """Whether some sample may get a film or droplets (their largest possible value > 0)."""
+        return any(max(_support(v) or [1.0]) > 0
+                   for v in (self.film_thickness_mm, self.droplets_per_mm2))
+
+    @field_validator("droplet_radius_mm")
+    @classmethod
+    def _radius_range(cls, v: Any) -> Any:
+        lo, hi = v
+        if isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and lo > hi:
+            raise ValueError(f"droplet radius range [{lo}, {hi}] is reversed; write [low, high]")
+        return v
+
+
 class SceneConfig(_Model):
     """A whole scene file."""
 
@@ -304,6 +341,7 @@ class SceneConfig(_Model):
     materials: dict[str, Material] = Field(default_factory=lambda: {
         "enamel": WetEnamel(type="wet_enamel"), "gingiva": Gingiva(type="gingiva")})
     sensor: SensorConfig = SensorConfig()
+    wetness: WetnessConfig = WetnessConfig()
 
     @model_validator(mode="after")
     def _materials_exist(self) -> SceneConfig:
@@ -474,6 +512,10 @@ class SampledScene:
     neighbours : dict[int, trimesh.Trimesh]
     neighbour_colors : dict[int, (m, 3) float32]
     gingiva : trimesh.Trimesh or None
+    surface : WetSurface or None
+        The rendered surface of the target tooth when `[wetness]` adds a film or droplets
+        (`synth.wet`); None: the rendered surface is `tooth`. `tooth` stays the enamel surface
+        (tooth.ply), the geometry passes see the rendered one.
     """
 
     index: int
@@ -486,6 +528,13 @@ class SampledScene:
     neighbours: dict[int, trimesh.Trimesh] = field(default_factory=dict)
     neighbour_colors: dict[int, np.ndarray] = field(default_factory=dict)
     gingiva: trimesh.Trimesh | None = None
+    surface: WetSurface | None = None
+
+    def rendered_tooth(self) -> tuple[trimesh.Trimesh, np.ndarray]:
+        """The target tooth's rendered mesh and its (n, 3) float32 vertex albedo."""
+        if self.surface is None:
+            return self.tooth, self.tooth_colors
+        return self.surface.mesh, self.surface.colors
 
 
 def _vertex_concavity(mesh: trimesh.Trimesh) -> np.ndarray:
@@ -628,7 +677,8 @@ def sample_scene(config: SceneConfig, index: int, *, with_geometry: bool = True)
     # integer seeds of the stochastic builders, drawn after the parameters (fixed order)
     seeds = {"tooth": int(rng.integers(2 ** 31)), "neighbours": int(rng.integers(2 ** 31)),
              "gingiva": int(rng.integers(2 ** 31)), "view": int(rng.integers(2 ** 31)),
-             "sensor": int(rng.integers(2 ** 31)), "render": int(rng.integers(2 ** 31))}
+             "sensor": int(rng.integers(2 ** 31)), "render": int(rng.integers(2 ** 31)),
+             "wetness": int(rng.integers(2 ** 31))}
     params["seeds"] = seeds
     fdi = validate_fdi(params["tooth"]["fdi"], what="tooth.fdi")
     params["tooth"]["fdi"] = fdi
@@ -670,6 +720,11 @@ def sample_scene(config: SceneConfig, index: int, *, with_geometry: bool = True)
     tooth_colors = shade_tooth(mesh, materials[tooth_cfg["material"]])
 
     out = SampledScene(index, [config.seed, index], params, camera, mesh, fdi, tooth_colors)
+    surface = wet_surface(mesh, tooth_colors, params["wetness"],
+                          rng=np.random.default_rng(seeds["wetness"]), seed=seeds["wetness"])
+    if surface.mesh is not mesh:
+        out.surface = surface
+        params["wetness"]["generated"] = surface.record()
     nb = params["neighbours"]
     if nb["enabled"]:
         if nb["kind"] == "jaw":

@@ -152,3 +152,34 @@ def test_highlight_sweep_renders_scores_and_reports(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('methods = ["none"]\n[axes]\n"materials.enamel.wetness" = [1.0]\n')
     assert main(["highlight", "sweep", str(bad), "--out", str(tmp_path / "bad")]) == 2
+
+
+@pytest.mark.slow
+def test_highlight_sweep_takes_vector_values_and_per_axis_overrides(tmp_path):
+    from synth.cli import main
+
+    suite = tmp_path / "sweep.toml"
+    suite.write_text('name = "t"\nscene = "test_small"\nn = 1\nspp = 2\nscale = 0.15\n'
+                     'methods = ["none"]\n[axes]\n"light.offset_mm" = [[0.0, 0.0, 0.0]]\n'
+                     '"light.radius_mm" = [1.0]\n'
+                     '[axis_overrides."light.radius_mm"]\n"light.kind" = "area"\n')
+    assert main(["highlight", "sweep", str(suite), "--out", str(tmp_path / "run"), "--no-report"]) == 0
+    import pandas as pd
+
+    table = pd.read_csv(tmp_path / "run" / "sweep.csv")
+    assert list(table["value"]) == ["[0, 0, 0]", "1.0"]
+    assert table["light_offset_x_mm"].iloc[0] == 0 and list(table["light_kind"]) == ["spot", "area"]
+    datasets = tmp_path / "run" / "datasets"
+    assert {p.name for p in datasets.iterdir()} == {"light.offset_mm=0,0,0", "light.radius_mm=1.0"}
+    scene = json.loads((datasets / "light.radius_mm=1.0" / "samples" / "000000" / "scene.json").read_text())
+    assert scene["light"]["kind"] == "area" and scene["light"]["radius_mm"] == 1.0
+
+
+def test_highlight_sweep_refuses_overrides_of_an_axis_it_does_not_sweep(tmp_path):
+    from eval.highlight import run_sweep, sweep_from_dict
+
+    config = sweep_from_dict({"methods": ["none"], "axes": {"light.intensity": [100.0]},
+                              "axis_overrides": {"light.radius_mm": {"light.kind": "area"}}})
+    with pytest.raises(InputError, match=r"axis_overrides.'light.radius_mm': no such axis; axes: "
+                                         r"\['light.intensity'\]"):
+        run_sweep(config, tmp_path / "run", progress=False)

@@ -177,3 +177,75 @@ def test_nonfinite_estimates_are_zeroed_in_both_passes_and_counted():
     assert zero_nonfinite(image, diffuse) == 2
     assert np.isfinite(image).all() and np.isfinite(diffuse).all()
     assert image[3, 4].sum() == 0 and diffuse[1, 2].sum() == 0 and image.sum() == 3 * 18
+
+
+@pytest.fixture(scope="module")
+def droplet_pair():
+    """The lone target at 640x360 without a saliva film (saliva_coverage 0), dry and with saliva
+    droplets, same seed: the drops are the only smooth liquid."""
+    from synth.render import RenderWorker
+
+    out = {}
+    for name, density in (("dry", 0.0), ("drops", 1.0)):
+        data = tomllib.loads((SCENES_DIR / "test_small.toml").read_text())
+        data["neighbours"]["enabled"] = data["gingiva"]["enabled"] = False
+        data["render"].update(scale=0.5, spp=8, diffuse_spp=8)
+        data["materials"]["enamel"]["saliva_coverage"] = 0.0
+        data["wetness"] = {"droplets_per_mm2": density, "droplet_radius_mm": [0.2, 0.4]}
+        config = scene_from_dict(data)
+        sample = sample_scene(config, 0)
+        out[name] = (sample, RenderWorker(config).render(sample))
+    return out
+
+
+def _back_project(sample, passes):
+    cam = sample.camera
+    v, u = np.nonzero(passes.mask)
+    xy = cv2.undistortPointsIter(np.c_[u, v].astype(np.float64).reshape(-1, 1, 2), cam.K, cam.dist,
+                                 None, None, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12))
+    z = passes.depth[v, u].astype(np.float64)
+    p_cam = np.c_[xy.reshape(-1, 2) * z[:, None], z]
+    T_world_cam = np.linalg.inv(cam.T_cam_world)
+    return p_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+
+
+@pytest.mark.slow
+def test_droplets_add_specular_light_and_highlight_pixels_on_the_drops(droplet_pair, tmp_path):
+    from synth.sensor import luminance
+
+    (dry_sample, dry), (sample, wet) = droplet_pair["dry"], droplet_pair["drops"]
+    assert dry_sample.surface is None and len(sample.surface.droplets) > 50
+    cam = sample.camera
+    both = (dry.mask > 0) & (wet.mask > 0)
+    on_drops = np.zeros_like(both)
+    for u, v in np.round(cam.project(sample.surface.droplets.centres)).astype(int):
+        if 0 <= v < cam.height and 0 <= u < cam.width:
+            on_drops[max(v - 3, 0):v + 4, max(u - 3, 0):u + 4] = True
+    on_drops &= both
+    spec = {name: luminance(p.image_linear) - luminance(p.diffuse_linear)
+            for name, (_, p) in droplet_pair.items()}
+    ref = np.percentile(luminance(dry.diffuse_linear)[both], 95)
+    bright = {name: int((s[on_drops] > 0.25 * ref).sum()) for name, s in spec.items()}
+    marked = {name: int((p.highlight[on_drops] > 0).sum()) for name, (_, p) in droplet_pair.items()}
+    if not (spec["drops"][on_drops].mean() > 1.2 * spec["dry"][on_drops].mean()
+            and bright["drops"] > 1.2 * bright["dry"] and marked["drops"] > marked["dry"]):
+        cv2.imwrite(str(tmp_path / "dry_drops.png"), np.concatenate([dry.image, wet.image], 1)[..., ::-1])
+        pytest.fail(f"drops: specular {spec['drops'][on_drops].mean():.4f} vs dry "
+                    f"{spec['dry'][on_drops].mean():.4f}; bright pixels {bright}; highlight.png {marked}")
+    assert spec["drops"][both].sum() > 1.1 * spec["dry"][both].sum()
+    # diffuse.png stays the specular-free pass: 5x5 box means no brighter than the image's
+    k = np.ones((5, 5), np.float32) / 25
+    inner = cv2.erode(wet.mask, np.ones((5, 5), np.uint8)) > 0
+    bi, bd = cv2.filter2D(wet.image_linear, -1, k)[inner], cv2.filter2D(wet.diffuse_linear, -1, k)[inner]
+    assert (bd <= bi * 1.10 + 1e-4).mean() > 0.995
+
+
+@pytest.mark.slow
+def test_with_droplets_depth_lies_on_the_wet_surface_and_tooth_ply_stays_the_enamel(droplet_pair):
+    sample, passes = droplet_pair["drops"]
+    points = _back_project(sample, passes)
+    _, to_wet, _ = trimesh.proximity.closest_point(sample.surface.mesh, points)
+    assert to_wet.max() < 0.05, f"max {to_wet.max():.4f} mm from the rendered surface"
+    _, to_enamel, _ = trimesh.proximity.closest_point(sample.tooth, points)
+    moved = sample.params["wetness"]["generated"]["displacement_max_mm"]
+    assert to_enamel.max() < moved + 0.05 and to_enamel.max() > 0.05  # the drops stand out

@@ -115,6 +115,17 @@ def test_the_sss_preset_refuses_an_open_target_mesh(tmp_path):
     (lambda d: d["render"].update(spp=0), r"render.spp: Input should be greater than or equal to 1"),
     (lambda d: d["materials"]["enamel"].update(enamel_roughness={"uniform": [0.4, 0.2]}),
      r"uniform bounds \[0.4, 0.2\] are reversed"),
+    (lambda d: d.update(wetness={"droplets_per_mm2": -0.5}),
+     r"wetness.droplets_per_mm2: value -0.5 is outside the allowed range \[0, 20\]"),
+    (lambda d: d.update(wetness={"film_thickness_mm": -0.01}),
+     r"wetness.film_thickness_mm: value -0.01 is outside the allowed range \[0, 0.5\]"),
+    (lambda d: d.update(wetness={"droplet_height_ratio": {"uniform": [-0.1, 0.3]}}),
+     r"wetness.droplet_height_ratio: value -0.1 is outside the allowed range \[0, 1\]"),
+    (lambda d: d.update(wetness={"droplet_radius_mm": [-0.1, 0.3]}),
+     r"wetness.droplet_radius_mm.0: value -0.1 is outside the allowed range \[0.01, 2\]"),
+    (lambda d: d.update(wetness={"droplet_radius_mm": [0.4, 0.2]}),
+     r"wetness.droplet_radius_mm: .*droplet radius range \[0.4, 0.2\] is reversed"),
+    (lambda d: d.update(wetness={"droplet_profile": "cone"}), r"wetness.droplet_profile: .*'cap'"),
 ])
 def test_bad_scene_files_name_the_field_value_and_what_is_allowed(tmp_path, change, message):
     data = _small()
@@ -136,3 +147,30 @@ def test_jaw_neighbours_need_a_jaw_scan():
     data["neighbours"]["kind"] = "jaw"
     with pytest.raises(InputError, match="neighbours.kind = 'jaw' needs a tooth from a jaw scan"):
         sample_scene(scene_from_dict(data), 0)
+
+
+def _wet_small(**wetness) -> dict:
+    data = _small()
+    data["neighbours"]["enabled"] = False
+    data["gingiva"]["enabled"] = False
+    data["wetness"] = wetness
+    return data
+
+
+def test_wetness_changes_the_rendered_surface_only_and_tooth_ply_stays_the_enamel():
+    dry = sample_scene(scene_from_dict(_wet_small()), 0)
+    assert dry.surface is None and dry.rendered_tooth()[0] is dry.tooth
+    assert "generated" not in dry.params["wetness"]
+    config = scene_from_dict(_wet_small(droplets_per_mm2=0.5, film_thickness_mm=0.05))
+    wet = sample_scene(config, 0)
+    # the same draws before the wetness: same enamel mesh, camera and seeds
+    np.testing.assert_array_equal(wet.tooth.vertices, dry.tooth.vertices)
+    assert wet.params["seeds"] == dry.params["seeds"]
+    mesh, colors = wet.rendered_tooth()
+    assert mesh is wet.surface.mesh and len(colors) == len(mesh.vertices) > len(wet.tooth.vertices)
+    record = wet.params["wetness"]["generated"]
+    assert record["droplet_count"] == len(wet.surface.droplets) > 0
+    assert 0.05 <= record["film_max_mm"] <= 0.05 * 5 + 1e-9
+    again = sample_scene(config, 0)
+    np.testing.assert_array_equal(again.surface.mesh.vertices, mesh.vertices)
+    assert json.dumps(again.params) == json.dumps(wet.params)
