@@ -1,7 +1,14 @@
-"""Benchmark of the SSM build: registration accuracy on known truth, SSM quality, adaptive vs
+"""Benchmark of the SSM build: registration accuracy on known truth (against no-registration and
+rigid/affine-only baselines and the error floor), registration variants, SSM quality, adaptive vs
 constant stiffness, speed. Writes one JSON file.
 
 Run:  .venv/bin/python -m bench.ssm --n 50 --out bench/results/ssm.json
+
+On the real-SSM library (independently re-meshed samples of the sjtu-teeth SSM, so the true
+correspondence is known) every variant registers the same prepared members (prepared once, by the
+default build, whose time includes the preparation); `seconds.register` is each variant's own
+registration time. Baselines: 'none' pairs each template vertex with the closest point of every
+member after the normalisation alone; 'rigid' and 'affine' first fit one global transform by ICP.
 """
 
 from __future__ import annotations
@@ -11,14 +18,27 @@ import json
 import os
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from recon.nicp import global_icp
 from recon.ssm import BuildOptions, build_ssm, load_library
 from recon.ssm.quality import compactness, correspondence_error, generalisation, specificity
 
 _SSM_DIR = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "sjtu-teeth" / "ssm"
+
+#: Registration variants on the real-SSM library: name -> BuildOptions changes from the default.
+VARIANTS: dict[str, dict] = {
+    "paper_nicp": {"prealign": "none", "feature_weight_mm": 0.0},
+    "affine_prealign": {"feature_weight_mm": 0.0},
+    "default": {},
+    "default_mean_rerun": {"mean_rerun": True},
+    "default_constant_stiffness": {"adaptive": False},
+    "paper_nicp_constant_stiffness": {"prealign": "none", "feature_weight_mm": 0.0,
+                                      "adaptive": False},
+}
 
 
 def _quality(result) -> dict:
@@ -26,34 +46,98 @@ def _quality(result) -> dict:
     return {"compactness": [round(float(c), 4) for c in compactness(result.ssm.variances)[:10]],
             "generalisation_mm_vs_k": [round(float(g), 4) for g in generalisation(reg, max_modes=10)],
             "specificity_mm_vs_k": [round(float(s), 4)
-                                    for s in specificity(reg, n_random=200, max_modes=10)],
-            "nicp_rms_mm_median": float(np.median(result.rms_mm)),
+                                    for s in specificity(reg, n_random=200, max_modes=10)]}
+
+
+def _registration(result) -> dict:
+    return {"nicp_rms_mm_median": float(np.median(result.rms_mm)),
             "nicp_rms_mm_max": float(np.max(result.rms_mm)),
             "seconds": {k: round(v, 2) for k, v in result.seconds.items()},
             "n_warnings": len(result.warnings)}
 
 
+def _closest(mesh, points: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    found = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
+    return found["points"].numpy().astype(np.float64)
+
+
+def _baselines(result, library) -> dict:
+    """Correspondence error of the template vertices after no / rigid / affine registration."""
+    v = np.asarray(result.reference.vertices)
+    out = {}
+    for kind in ("none", "rigid", "affine"):
+        t = time.perf_counter()
+        registered = []
+        for p in result.prepared:
+            M = global_icp(result.reference, p.mesh, kind=kind)
+            registered.append(_closest(p.mesh, v @ M[:, :3].T + M[:, 3]))
+        summary = correspondence_error(result, library, registered=np.stack(registered)).summary()
+        out[kind] = {"truth": summary, "seconds": round(time.perf_counter() - t, 2)}
+        print("baseline", kind, json.dumps(out[kind]), flush=True)
+    return out
+
+
+def _round(d: dict) -> dict:
+    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in d.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=50)
+    parser.add_argument("--n", type=int, default=50, help="library members (default 50)")
     parser.add_argument("--tooth", type=int, default=26)
     parser.add_argument("--ssm-dir", type=Path, default=_SSM_DIR)
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS),
+                        help="registration variants on the real-SSM library (default all)")
+    parser.add_argument("--no-procedural", action="store_true",
+                        help="skip the procedural library")
     parser.add_argument("--out", type=Path, default=Path("bench/results/ssm.json"))
     args = parser.parse_args()
     warnings.simplefilter("ignore")
-    out: dict = {"n": args.n, "tooth": args.tooth, "cpus": os.cpu_count(), "libraries": {}}
-    for spec in (f"ssm:{args.ssm_dir}:{args.n}", f"procedural:{args.n}"):
+    out: dict = {"n": args.n, "tooth": args.tooth, "cpus": os.cpu_count(),
+                 "load_average_at_start": [round(x, 2) for x in os.getloadavg()],
+                 "default_options": {k: (list(v) if isinstance(v, tuple) else v)
+                                     for k, v in BuildOptions().__dict__.items()},
+                 "variants": VARIANTS, "libraries": {}}
+
+    t = time.perf_counter()
+    library = load_library(f"ssm:{args.ssm_dir}:{args.n}", fdi=args.tooth)
+    entry: dict = {"library_seconds": round(time.perf_counter() - t, 2)}
+    default = build_ssm(library, options=BuildOptions())
+    err = correspondence_error(default, library)
+    entry["floor"] = {"anchor_off_true_surface_mm_interior": err.summary()[
+        "floor_anchor_off_surface_mm_interior"],
+        "truth_off_prepared_surface_mm_interior": err.summary()[
+        "floor_truth_off_prepared_mm_interior"]}
+    entry["baselines"] = _baselines(default, library)
+    entry["variants"] = {}
+    for name in args.variants:
+        result = default if name == "default" else build_ssm(
+            library, options=replace(BuildOptions(), **VARIANTS[name]), prepared=default.prepared)
+        row = {"truth": _round(correspondence_error(result, library).summary()),
+               **_registration(result)}
+        if name in ("default", "default_constant_stiffness", "paper_nicp"):
+            row.update(_quality(result))
+        entry["variants"][name] = row
+        print("ssm", name, json.dumps(row), flush=True)
+    entry["build_seconds_default"] = round(default.seconds["total"], 2)
+    out["libraries"]["ssm"] = entry
+
+    if not args.no_procedural:
         t = time.perf_counter()
-        library = load_library(spec, fdi=args.tooth)
-        entry: dict = {"library_seconds": round(time.perf_counter() - t, 2)}
+        library = load_library(f"procedural:{args.n}", fdi=args.tooth)
+        entry = {"library_seconds": round(time.perf_counter() - t, 2)}
         for adaptive in (True, False):
             result = build_ssm(library, options=BuildOptions(adaptive=adaptive))
-            q = _quality(result)
-            if library.truth is not None:
-                q["truth"] = correspondence_error(result, library).summary()
+            q = {**_quality(result), **_registration(result)}
             entry["adaptive" if adaptive else "constant"] = q
-            print(spec.split(":")[0], adaptive, json.dumps(q), flush=True)
-        out["libraries"][spec.split(":")[0]] = entry
+            print("procedural", adaptive, json.dumps(q), flush=True)
+        out["libraries"]["procedural"] = entry
+    out["load_average_at_end"] = [round(x, 2) for x in os.getloadavg()]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1))
     print(f"wrote {args.out}")

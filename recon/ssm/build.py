@@ -61,6 +61,13 @@ class BuildOptions:
         surface residual under 0.05 mm RMS at a third of the time (the 120 s budget for 50 members),
         and the softer levels did not lower the correspondence error.
     max_iterations_per_level : int
+    prealign : str
+        Global ICP before the non-rigid levels ('affine', 'rigid', 'none'; `recon.nicp.nicp`).
+    feature_weight_mm, feature_radius_mm : float
+        Feature-aware (signed-curvature) correspondences of `recon.nicp.nicp`; weight 0 turns them
+        off.
+    symmetric_weight : float
+        Target-to-source data term of `recon.nicp.nicp` (0: off).
     mean_rerun : bool
         Register the library again with the first pass's mean as the reference.
     max_rms_mm : float
@@ -83,6 +90,10 @@ class BuildOptions:
     beta: float = 2.5
     stiffness: tuple[float, ...] = (100.0, 50.0, 20.0, 10.0, 5.0)
     max_iterations_per_level: int = 3
+    prealign: str = "affine"
+    feature_weight_mm: float = 0.6
+    feature_radius_mm: float = 0.5
+    symmetric_weight: float = 0.0
     mean_rerun: bool = False
     max_rms_mm: float = 0.1
     min_inlier_fraction: float = 0.7
@@ -190,7 +201,9 @@ def _prepare_task(args: tuple) -> tuple[str, PreparedMember | str]:
 def _register_task(args: tuple) -> tuple[np.ndarray, float, float, bool]:
     reference, target, opts = args
     res = nicp(reference, target, stiffness=opts.stiffness, beta=opts.beta, adaptive=opts.adaptive,
-               max_iterations_per_level=opts.max_iterations_per_level)
+               max_iterations_per_level=opts.max_iterations_per_level, prealign=opts.prealign,
+               feature_weight_mm=opts.feature_weight_mm, feature_radius_mm=opts.feature_radius_mm,
+               symmetric_weight=opts.symmetric_weight)
     return res.vertices, res.rms_mm, res.inlier_fraction, res.converged
 
 
@@ -216,7 +229,8 @@ def _warn(messages: list[str], text: str) -> None:
 
 
 def build_ssm(library: Library, *, options: BuildOptions | None = None,
-              progress: Callable[[str, int, int], None] | None = None) -> BuildResult:
+              progress: Callable[[str, int, int], None] | None = None,
+              prepared: list[PreparedMember] | None = None) -> BuildResult:
     """Build the SSM of a library (the seed paper's template construction).
 
     Steps: L0 = the library's mean AABB diagonal; every member prepared (`prepare_member`); the
@@ -231,6 +245,10 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
     options : BuildOptions, keyword-only
     progress : callable, optional
         Called as ``progress(stage, done, total)`` with stage 'prepare', 'register' or 'rerun'.
+    prepared : list of PreparedMember, keyword-only
+        The members already prepared (``BuildResult.prepared`` of an earlier build of this library
+        with the same preparation options): preparation is skipped, e.g. to compare registration
+        options.
 
     Returns
     -------
@@ -240,7 +258,8 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
     ------
     InputError
         If the library has fewer than 5 members, a member cannot be prepared (the message names
-        it), or with ``strict`` a member's NICP does not converge.
+        it), `prepared` does not match the library, or with ``strict`` a member's NICP does not
+        converge.
 
     Warns
     -----
@@ -273,7 +292,14 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
         tasks = [(m.mesh, m.name, l0, o, o.seed + i) for i, m in enumerate(members)]
         return _map(_prepare_task, tasks, workers, ticker("prepare", len(tasks)))
 
-    results = prepare_all(opts)
+    if prepared is not None:
+        if [p.name for p in prepared] != [m.name for m in members]:
+            raise InputError(f"prepared members {[p.name for p in prepared][:3]}... do not match "
+                             f"library {library.spec!r} ({len(members)} members); pass the "
+                             "`prepared` of a build of this library")
+        results = [("ok", p) for p in prepared]
+    else:
+        results = prepare_all(opts)
     failed = [(m.name, r[1]) for m, r in zip(members, results) if r[0] == "error"]
     if failed and opts.z_method == "contour" and all("contour" in text for _, text in failed):
         _warn(messages, f"Z_th by 'contour' failed for {len(failed)} of {len(members)} members "
@@ -285,7 +311,7 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
     if failed:
         raise InputError(failed[0][1] + (f" (and {len(failed) - 1} more members failed)"
                                           if len(failed) > 1 else ""))
-    prepared: list[PreparedMember] = [r[1] for r in results]
+    prepared = [r[1] for r in results]
     seconds["prepare"] = time.perf_counter() - t0
 
     rng = np.random.default_rng(opts.seed)

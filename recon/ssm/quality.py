@@ -8,7 +8,7 @@ standard measures). Seed paper, Methods, "Template construction".
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -146,49 +146,79 @@ class CorrespondenceError:
         Vertices at least `margin_mm` from the reference's open boundary.
     feature : (n,) bool
         High-curvature interior vertices (`feature_vertices`).
+    anchor_off_surface_mm : (n,) float64
+        Distance of the anchor vertices (the registration onto the reference's own member) to that
+        member's true surface: how far the rebuilt surfaces sit from the truth they are read on.
+    truth_off_prepared_mm : (K, n) float64
+        Distance of each true position to member k's prepared (Poisson) surface, which registration
+        sees instead of the true one: the floor of the correspondence error.
     """
 
     per_vertex_mm: np.ndarray
     surface_mm: np.ndarray
     interior: np.ndarray
     feature: np.ndarray
+    anchor_off_surface_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    truth_off_prepared_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     def summary(self) -> dict[str, float]:
-        """Mean correspondence error and RMS surface distance, all / interior / feature vertices."""
+        """Mean correspondence error and RMS surface distance, all / interior / feature vertices,
+        and the two floors (interior means)."""
         out = {}
         for name, mask in (("all", np.ones_like(self.interior)), ("interior", self.interior),
                            ("feature", self.feature)):
             out[f"correspondence_mean_mm_{name}"] = float(self.per_vertex_mm[:, mask].mean())
             out[f"surface_rms_mm_{name}"] = float(np.sqrt(np.mean(self.surface_mm[:, mask] ** 2)))
         out["n_interior"], out["n_feature"] = int(self.interior.sum()), int(self.feature.sum())
+        if self.anchor_off_surface_mm.size:
+            out["floor_anchor_off_surface_mm_interior"] = float(
+                self.anchor_off_surface_mm[self.interior].mean())
+        if self.truth_off_prepared_mm.size:
+            out["floor_truth_off_prepared_mm_interior"] = float(
+                self.truth_off_prepared_mm[:, self.interior].mean())
         return out
 
 
-def _barycentric_operator(points: np.ndarray, refine: sp.csr_matrix, fine_faces: np.ndarray,
-                          coarse: np.ndarray) -> sp.csr_matrix:
-    """Sparse (m, n_coarse) W with W @ coarse = the closest points of `points` on the fine mesh."""
-    fine = trimesh.Trimesh(refine @ coarse, fine_faces, process=False)
-    closest, _, face = trimesh.proximity.closest_point(fine, points)
+def _fine_mesh(real, vertices: np.ndarray, transform: np.ndarray) -> trimesh.Trimesh:
+    fine = trimesh.Trimesh(real.refine @ vertices, real.fine_faces, process=False)
+    fine.apply_transform(transform)
+    return fine
+
+
+def _barycentric_operator(points: np.ndarray, real, coarse: np.ndarray, transform: np.ndarray
+                          ) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Sparse (m, n_coarse) W with W @ coarse = the closest points of `points` on the fine mesh
+    (both mapped by `transform`), and the distances to it."""
+    fine = _fine_mesh(real, coarse, transform)
+    closest, distance, face = trimesh.proximity.closest_point(fine, points)
     bary = trimesh.triangles.points_to_barycentric(fine.triangles[face], closest)
     rows = np.repeat(np.arange(len(points)), 3)
-    pick = sp.csr_matrix((bary.ravel(), (rows, fine_faces[face].ravel())),
-                         shape=(len(points), refine.shape[0]))
-    return (pick @ refine).tocsr()
+    pick = sp.csr_matrix((bary.ravel(), (rows, real.fine_faces[face].ravel())),
+                         shape=(len(points), real.refine.shape[0]))
+    return (pick @ real.refine).tocsr(), distance
 
 
-def correspondence_error(result: BuildResult, library, *, margin_mm: float = 0.5,
-                         feature_quantile: float = 0.9) -> CorrespondenceError:
+def correspondence_error(result: BuildResult, library, *, registered: np.ndarray | None = None,
+                         margin_mm: float = 0.5, feature_quantile: float = 0.9
+                         ) -> CorrespondenceError:
     """Correspondence and surface error of a build on a real-SSM library (known truth).
 
-    The reference's vertices are located on its member's true SSM surface (closest point, as
-    barycentric weights on the SSM's coarse vertices through the fixed subdivision operator); the
-    same weights on member k's true SSM vertices, normalised like member k, give the truth.
+    A registration gives template vertex i a point on every member. The anchor is its point on the
+    reference's own member (for a build from a member this is the reference vertex itself, up to
+    the self-registration): located on that member's true SSM surface, as barycentric weights on
+    the SSM's coarse vertices through the fixed subdivision operator, the same weights on member
+    k's true SSM vertices, normalised like member k, give where vertex i truly belongs on member k.
+    The error is the distance of the registered vertex to it. This is the error of the
+    correspondence between members, so it applies alike to a mean-shape template (``mean_rerun``)
+    and to the baselines (`registered`).
 
     Parameters
     ----------
     result : BuildResult
     library : Library
         The library built from; its members must carry `ssm_vertices`.
+    registered : (K, n, 3) float, keyword-only
+        Score these registrations (e.g. a baseline) instead of ``result.registered``.
     margin_mm : float, keyword-only
         Vertices nearer than this to the reference's open boundary are not 'interior'.
     feature_quantile : float, keyword-only
@@ -200,31 +230,31 @@ def correspondence_error(result: BuildResult, library, *, margin_mm: float = 0.5
     Raises
     ------
     InputError
-        If the library has no known truth, or the build used `mean_rerun`.
+        If the library has no known truth, or `registered` does not match the build.
     """
     if library.truth is None or any(m.ssm_vertices is None for m in library.members):
         raise InputError(f"library {library.spec!r} has no known correspondence; use an "
                          "'ssm:PATH[:N]' library")
-    if result.options.mean_rerun:
-        raise InputError("correspondence_error needs the registration from a library member (the "
-                         "mean-rerun template lies on no member's surface); build without mean_rerun")
     real = library.truth
-    registered = result.registered
-    ref_member = library.members[result.reference_index]
-    ref_prep = result.prepared[result.reference_index]
-    raw = ref_prep.normalized.to_mm(result.reference.vertices)
-    W = _barycentric_operator(raw, real.refine, real.fine_faces, ref_member.ssm_vertices)
+    registered = result.registered if registered is None else np.asarray(registered, dtype=float)
+    if registered.shape != result.registered.shape:
+        raise InputError(f"registered is {registered.shape}; expected {result.registered.shape} "
+                         "(one registration of the template per library member)")
+    anchor = result.reference_index
+    ref_member = library.members[anchor]
+    W, anchor_off = _barycentric_operator(registered[anchor], real, ref_member.ssm_vertices,
+                                          result.prepared[anchor].normalized.transform)
     per_vertex = np.zeros(registered.shape[:2])
     surface = np.zeros(registered.shape[:2])
+    floor = np.zeros(registered.shape[:2])
     for k, (member, prep) in enumerate(zip(library.members, result.prepared)):
         T = prep.normalized.transform
         truth = (W @ member.ssm_vertices) @ T[:3, :3].T + T[:3, 3]
         per_vertex[k] = np.linalg.norm(registered[k] - truth, axis=1)
-        fine = trimesh.Trimesh(real.refine @ member.ssm_vertices, real.fine_faces, process=False)
-        fine.apply_transform(T)
-        surface[k] = trimesh.proximity.closest_point(fine, registered[k])[1]
-    ref_mesh = result.ssm.mesh(result.ssm.mean)
-    interior = boundary_distance(trimesh.Trimesh(result.reference.vertices, result.reference.faces,
-                                                 process=False)) >= margin_mm
-    feature = feature_vertices(ref_mesh, quantile=feature_quantile) & interior
-    return CorrespondenceError(per_vertex, surface, interior, feature)
+        surface[k] = trimesh.proximity.closest_point(_fine_mesh(real, member.ssm_vertices, T),
+                                                     registered[k])[1]
+        floor[k] = trimesh.proximity.closest_point(prep.mesh, truth)[1]
+    template = trimesh.Trimesh(result.ssm.mean, result.ssm.faces, process=False)
+    interior = boundary_distance(template) >= margin_mm
+    feature = feature_vertices(template, quantile=feature_quantile) & interior
+    return CorrespondenceError(per_vertex, surface, interior, feature, anchor_off, floor)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon.nicp import edge_weights, nicp
+from recon.nicp import edge_weights, global_icp, nicp
 from synth.errors import InputError
 
 
@@ -74,3 +74,56 @@ def test_nicp_input_errors():
         nicp(sphere, sphere, max_normal_angle_deg=0)
     with pytest.raises(InputError, match="beta"):
         edge_weights(sphere, beta=-1)
+
+
+def _cusps(x, y):
+    """A fissure along Y at x = 0 and a cusp at (2, 2): features that pin a tangential shift."""
+    return _groove(x, y) + 0.8 * np.exp(-((x - 2) ** 2 + (y - 2) ** 2) / (2 * 0.5**2))
+
+
+def test_feature_term_recovers_a_known_tangential_shift_better_than_closest_points():
+    # the truth: every point moves by (0.4, 0.3) mm along the surface's flat parts, and the cusp
+    # and fissure move with it; closest points see no reason to slide on the flat
+    shift = np.array([0.4, 0.3])
+    reference = _grid(41, _cusps)
+    target = _grid(141, lambda x, y: _cusps(x - shift[0], y - shift[1]))
+    target.vertices[:, :2] = target.vertices[:, :2] * 7 / 5  # the grid over [-7, 7]
+    target.vertices[:, 2] = _cusps(target.vertices[:, 0] - shift[0], target.vertices[:, 1] - shift[1])
+    truth = reference.vertices + np.r_[shift, 0.0]
+    inner = np.all(np.abs(reference.vertices[:, :2]) < 4, axis=1)
+    none = np.linalg.norm(target.nearest.on_surface(reference.vertices)[0] - truth, axis=1)[inner]
+    errors = {}
+    for weight in (0.0, 1.0):
+        result = nicp(reference, target, stiffness=(50.0, 20.0, 10.0), max_iterations_per_level=10,
+                      prealign="rigid", feature_weight_mm=weight)
+        errors[weight] = np.linalg.norm(result.vertices - truth, axis=1)[inner].mean()
+        assert result.rms_mm < 0.03
+    # measured: 0.16 mm with the feature term, 0.23 mm without, 0.47 mm without registration
+    assert errors[1.0] < 0.2, errors  # the shift is 0.5 mm
+    assert errors[1.0] < 0.5 * none.mean() and errors[1.0] < 0.8 * errors[0.0], (errors, none.mean())
+
+
+def test_global_icp_recovers_a_known_rigid_motion():
+    reference = _grid(41, _cusps)
+    angle = np.radians(4.0)
+    R = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    target = _grid(61, _cusps)
+    target.vertices = target.vertices @ R.T + [0.2, -0.1, 0.05]
+    inner = np.all(np.abs(reference.vertices[:, :2]) < 4, axis=1)
+    M = global_icp(reference, target, kind="rigid", iterations=100)
+    moved = reference.vertices @ M[:, :3].T + M[:, 3]
+    truth = reference.vertices @ R.T + [0.2, -0.1, 0.05]
+    assert np.linalg.norm(moved - truth, axis=1)[inner].mean() < 0.05
+    assert np.allclose(global_icp(reference, target, kind="none"), np.eye(3, 4))
+
+
+def test_new_nicp_options_are_checked():
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    with pytest.raises(InputError, match="prealign='similar'"):
+        nicp(sphere, sphere, prealign="similar")
+    with pytest.raises(InputError, match="feature_weight_mm -1"):
+        nicp(sphere, sphere, feature_weight_mm=-1)
+    with pytest.raises(InputError, match="symmetric_weight -1"):
+        nicp(sphere, sphere, symmetric_weight=-1)
+    with pytest.raises(InputError, match="kind='x'"):
+        global_icp(sphere, sphere, kind="x")

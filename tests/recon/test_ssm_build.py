@@ -31,6 +31,23 @@ def test_build_on_resampled_real_ssm_recovers_the_surface_and_beats_no_registrat
     assert err["surface_rms_mm_interior"] < 0.12, err
     assert err["correspondence_mean_mm_interior"] < 0.6, err
     assert result.ssm.provenance["reference"]["index"] == result.reference_index
+    # no registration: each template vertex paired with the closest point of every member
+    v = result.reference.vertices
+    free = np.stack([p.mesh.nearest.on_surface(v)[0] for p in result.prepared])
+    none = correspondence_error(result, library, registered=free).summary()
+    assert err["correspondence_mean_mm_interior"] < none["correspondence_mean_mm_interior"], (err, none)
+    # the truth of the reference's own member is read where its surface is: the floors are small
+    assert err["floor_anchor_off_surface_mm_interior"] < 0.03, err
+    assert err["floor_truth_off_prepared_mm_interior"] < 0.05, err
+    with pytest.raises(InputError, match=r"registered is \(5, 3, 3\)"):
+        correspondence_error(result, library, registered=np.zeros((5, 3, 3)))
+    # a mean-shape re-run of the same prepared members is scored the same way
+    rerun = build_ssm(library, options=BuildOptions(seed=1, mean_rerun=True, **_FAST),
+                      prepared=result.prepared)
+    assert rerun.seconds["prepare"] < 1.0
+    assert correspondence_error(rerun, library).summary()["correspondence_mean_mm_interior"] < 0.6
+    with pytest.raises(InputError, match="prepared members .* do not match"):
+        build_ssm(library, options=BuildOptions(**_FAST), prepared=result.prepared[:4])
 
 
 def test_nicp_that_does_not_converge_warns_or_fails_naming_the_member():
