@@ -53,8 +53,8 @@ def _sample(ssm, *, camera=None, line=False):
 
 def test_mean_shape_recovers_the_template_from_its_own_silhouette(toy_ssm):
     image, mask, camera, pose = _sample(toy_ssm)
-    result = reconstruct(image, camera, toy_ssm, method="mean-shape", options={"segmenter": "oracle"},
-                         oracle_mask=mask)
+    result = reconstruct(image, camera, toy_ssm, method="mean-shape",
+                         options={"segmenter": "oracle", "subdivide": 0}, oracle_mask=mask)
     truth = pose.apply(toy_ssm.mean)
     error = np.linalg.norm(np.asarray(result.mesh.vertices) - truth, axis=1)
     assert result.iou > 0.97 and error.mean() < 0.2
@@ -63,7 +63,7 @@ def test_mean_shape_recovers_the_template_from_its_own_silhouette(toy_ssm):
 
 def test_proposed_moves_vertices_inwards_where_the_image_shows_a_fissure(toy_ssm):
     image, mask, camera, pose = _sample(toy_ssm, line=True)
-    opts = {"segmenter": "oracle", "fit_shape": False}
+    opts = {"segmenter": "oracle", "fit_shape": False, "subdivide": 0, "detail": "absolute"}
     plain = reconstruct(image, camera, toy_ssm, method="contour-ssm", options=opts, oracle_mask=mask)
     injected = reconstruct(image, camera, toy_ssm, method="proposed", options=opts, oracle_mask=mask)
     assert injected.n_injected > 0
@@ -76,6 +76,62 @@ def test_proposed_moves_vertices_inwards_where_the_image_shows_a_fissure(toy_ssm
     # gating: only the top of the crown moved
     z = toy_ssm.mean[:, 2]
     assert z[changed].min() > np.percentile(z, 70)
+
+
+def test_relative_detail_adds_relief_without_a_net_offset(toy_ssm):
+    image, mask, camera, _ = _sample(toy_ssm, line=True)
+    opts = {"segmenter": "oracle", "fit_shape": False, "subdivide": 0}
+    plain = reconstruct(image, camera, toy_ssm, method="contour-ssm", options=opts, oracle_mask=mask)
+    injected = reconstruct(image, camera, toy_ssm, method="proposed", options={**opts, "detail": "relative"},
+                           oracle_mask=mask)
+    moved = np.asarray(injected.mesh.vertices) - np.asarray(plain.mesh.vertices)
+    along = np.einsum("ij,ij->i", moved, np.asarray(plain.mesh.vertex_normals))
+    changed = np.linalg.norm(moved, axis=1) > 1e-9
+    # the fissure line goes in, the rest of the gated top comes out: weighted mean zero
+    assert (along[changed] < 0).any() and (along[changed] > 0).any()
+    w = toy_ssm.weights[changed]
+    assert abs(np.average(along[changed] / w, weights=w)) < 1e-6
+
+
+def test_subdivided_output_keeps_the_template_surface(toy_ssm):
+    image, mask, camera, pose = _sample(toy_ssm)
+    coarse = reconstruct(image, camera, toy_ssm, method="mean-shape",
+                         options={"segmenter": "oracle", "subdivide": 0}, oracle_mask=mask)
+    fine = reconstruct(image, camera, toy_ssm, method="mean-shape",
+                       options={"segmenter": "oracle", "subdivide": 2}, oracle_mask=mask)
+    assert len(fine.mesh.faces) == 16 * len(coarse.mesh.faces)
+    # Loop subdivision smooths a little: within a tenth of a mm of the coarse surface
+    _, distance, _ = trimesh.proximity.closest_point(coarse.mesh, np.asarray(fine.mesh.vertices))
+    assert np.percentile(distance, 95) < 0.1 and fine.iou > 0.95
+
+
+def test_outline_residuals_are_square_inside_and_robust_beyond_the_mask():
+    from recon.reconstruct import _outline_residuals
+
+    s = np.array([-5.0, -0.5, 0.0, 0.01, 2.0, 20.0])
+    r = _outline_residuals(s, robust_px=2.0)
+    assert np.array_equal(r[:3], s[:3])
+    assert r[3] == pytest.approx(0.01, rel=1e-4)               # quadratic near the edge
+    rho = 2 * 4 * (np.sqrt(1 + (s[4:] / 2) ** 2) - 1)          # pseudo-Huber, c = 2
+    assert np.allclose(r[4:] ** 2, rho) and r[5] < 0.5 * s[5]   # cost linear, not quadratic, far out
+    assert np.array_equal(_outline_residuals(s, robust_px=None), s)
+
+
+def test_robust_outline_resists_an_occluded_mask(toy_ssm):
+    """A neighbour hides one side of the crown: the robust fit stays closer to the true pose (the
+    IoU alignment alone moves the template 3.7 mm away to shrink it onto the visible part)."""
+    image, mask, camera, pose = _sample(toy_ssm)
+    ys, xs = np.nonzero(mask)
+    hidden = mask & (np.arange(camera.width)[None, :] > np.percentile(xs, 85))
+    visible = mask & ~hidden
+    errors, shifts = {}, {}
+    for occlusion in ("robust", "symmetric"):
+        result = reconstruct(image, camera, toy_ssm, method="contour-ssm", oracle_mask=visible,
+                             options={"segmenter": "oracle", "subdivide": 0, "occlusion": occlusion})
+        truth = pose.apply(toy_ssm.mean)
+        errors[occlusion] = float(np.linalg.norm(np.asarray(result.mesh.vertices) - truth, axis=1).mean())
+        shifts[occlusion] = float(np.linalg.norm(result.pose.translation - pose.translation))
+    assert shifts["robust"] < 0.6 * shifts["symmetric"] and errors["robust"] < errors["symmetric"]
 
 
 def test_switches_map_to_options_and_bad_ones_are_named():
@@ -110,7 +166,8 @@ def test_registered_methods_write_a_camera_frame_prediction(toy_ssm, tmp_path):
     save_ssm(toy_ssm, tmp_path / "ssm26.npz")
     method = get_method("mean-shape")
     result = method(SampleInputs.from_folder(folder, tooth=26), tmp_path / "pred.ply",
-                    options={"ssm": str(tmp_path / "ssm{tooth}.npz"), "segmenter": "oracle"})
+                    options={"ssm": str(tmp_path / "ssm{tooth}.npz"), "segmenter": "oracle",
+                             "subdivide": 0})
     pred = trimesh.load(tmp_path / "pred.ply", process=False)
     assert np.linalg.norm(np.asarray(pred.vertices) - pose.apply(toy_ssm.mean), axis=1).mean() < 0.2
     assert json.dumps(result.info) and "align" in result.timings
