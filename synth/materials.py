@@ -25,26 +25,65 @@ throughput and the image adds the paths with a specular vertex: diffuse <= image
 
 The `sss` preset (volumetric subsurface scattering, `volpath` integrator)
 ------------------------------------------------------------------------
-- enamel boundary: a `roughdielectric` of IOR `enamel_ior` and GGX alpha ``enamel_roughness ** 2``
-  (the principled preset's roughness-to-alpha mapping), wrapped in the `tooth_boundary` BSDF of
-  `synth.render`, which can switch off *external* reflection (see diffuse pass below);
+- enamel boundary (render.sss_boundary): 'matched' (scenes/sss.toml), the `matched_boundary` of
+  `register_matched_boundary`: index-matched for transport, with the interface's Fresnel kept as a
+  GGX reflection lobe outside and a mirror inside, and the escaping radiance scaled by 1/n^2 as a
+  refracting interface does; or 'dielectric', a `roughdielectric` wrapped in the `tooth_boundary`
+  BSDF of `synth.render`. Both: IOR `enamel_ior`, GGX alpha ``enamel_roughness ** 2`` (the
+  principled preset's roughness-to-alpha mapping), and *external* reflection that can be switched
+  off (see diffuse pass below);
 - enamel interior: a `homogeneous` medium, ``sigma_s = scattering_per_mm`` (6.6 /mm), ``sigma_a =
   absorption_per_mm`` per RGB channel, `hg` phase function with ``g = anisotropy`` (0.68), Zijp 1995;
 - dentin: an opaque `diffuse` core inside the medium: the tooth surface moved inwards along its
   vertex normals by `enamel_thickness_mm` (same faces), coloured with the tooth's vertex tones
   times ``dentin_color / enamel_color`` (so the dentin tone and the fissure staining of
   `synth.scene.shade_tooth` show through the enamel);
-- saliva film: not modelled in `sss` (the boundary is one rough dielectric); coverage and film IOR
+- saliva film: not modelled in `sss` (the boundary is one rough interface); coverage and film IOR
   are ignored there. Gingiva stays the `fast` principled surface (opaque: an open height field has no
   inside for a medium).
 - diffuse.png: the same scene with the enamel boundary's reflection switched off *for light arriving
   from outside* (``external_reflection = 0``): refraction into and out of the enamel, internal
-  (total) reflection, scattering and the dentin are unchanged, and the gingiva's principled lobes are
+  (total) reflection ('matched': crossing and the internal mirror), scattering and the dentin are
+  unchanged, and the gingiva's principled lobes are
   off as in `fast`. Every path of the diffuse pass is a path of the image pass with the same
   throughput, or is dropped (it reflected off a tooth from outside): diffuse <= image per path, and
   with the shared sampler seed per pixel before denoising. Limit: light reflected off the outside of
   the enamel is removed whole, including what then lights a neighbour diffusely (inter-reflection of
   a highlight), which a "specular lobes off" renderer would also remove.
+
+Noise of `sss`, and the choice (bench/sss_noise.py, results in bench/results/sss_noise*.json; one
+sample of scenes/sss.toml; relative noise and bias of the linear image pass before the sensor
+model, inside the tooth mask, against the converged un-denoised image, as defined there; seconds
+on this 2-core machine while other jobs loaded it, load average 5-7, so compare within a run)
+
+- Where the noise came from: a refracting boundary blocks shadow rays, so no scattering event
+  inside the enamel can connect to the LED; light reaches the interior only at boundary vertices,
+  through the narrow GGX transmission lobe. The estimate is very heavy-tailed (raw relative noise
+  1.9 per pixel at 16 spp, 320x180). Rougher enamel (alpha 0.49) cut it to 0.6 but darkened the
+  tooth by 32 %; an area LED (1 mm disk, same on-axis intensity) did not help (1.8).
+- max_depth 16 (the earlier preset) truncated the random walks: the tooth came out 45 % too dark
+  (mean of the converged image 0.026 at depth 16, 0.047 at 64, 0.049 at 256). Russian roulette
+  (rr_depth 5 or 16) added more noise than it saved time; hence depth 256 without it.
+- The index-matched boundary ('matched') lets every scattering event sample the LED. Its model
+  error against the converged refracting boundary: +4 to +8 % mean brightness (1280x720 and
+  320x180 references), about 10 % rms over 9x9-pixel blocks (rays are not bent), against -45 %
+  for the earlier preset. Crossing it from outside with probability T_out rather than T_in
+  (see `register_matched_boundary`) halved the raw noise again (0.62 -> 0.33 at 16 spp, 320x180).
+- OIDN (HDR, 'high', albedo + normal guides from the 4-spp AOV pass) cut the noise 3-4x at
+  320x180 and 7-9x at 1280x720 (the image is smoother per pixel there, so exploring at 320x180
+  overstated the denoised noise ~2x). Guides at 16 spp with `clean_aux`, albedo-only or no guides,
+  or clamping fireflies first, changed it by under 10 % (clamping added bias). Ratio tracking of
+  the shadow rays (a 3x majorant through a heterogeneous medium; before the T_out change) left
+  the raw noise unchanged (0.60 vs 0.62) at 9x the time: the 0/1 shadow transmittance of a
+  homogeneous medium is not what is left.
+- At 1280x720 (image + diffuse + guide passes + denoising, per sample; same run): earlier preset
+  (dielectric, depth 16, 24 spp) noise 0.31, bias -51 %, 47 s; matched, depth 256: 8 spp 0.095
+  in 56 s, 16 spp 0.071 in 89 s (bias -0.7 % against its own converged image, +3.6 % against the
+  refracting one); 24 spp 0.063 (time not comparable: measured beside another run). 16 spp is
+  the preset's choice: 1.9x the earlier preset's time, which was ~29 s on a quieter machine
+  (~55 s by that ratio; scenes/sss.toml's earlier note of ~40 s would make it ~76 s).
+- Not reached: 0.05 relative noise in 60 s. The denoised noise falls as ~spp^-0.4 here, so 0.05
+  needs about 2.3x the 16-spp time (~40 spp).
 
 References
 ----------
@@ -62,6 +101,7 @@ __all__ = [
     "fresnel_f0",
     "principled_dict",
     "principled_params",
+    "register_matched_boundary",
     "sss_boundary_alpha",
     "sss_boundary_dict",
     "sss_medium_dict",
@@ -107,13 +147,161 @@ def sss_boundary_alpha(material: dict[str, Any]) -> float:
     return float(max(material["enamel_roughness"] ** 2, 1e-3))
 
 
-def sss_boundary_dict(material: dict[str, Any]) -> dict[str, Any]:
-    """`load_dict` description of the enamel boundary of `sss` (a `tooth_boundary` around a
-    `roughdielectric`; its albedo, the vertex tone, is only the denoiser's guide)."""
-    return {"type": "tooth_boundary",
-            "inner": {"type": "roughdielectric", "int_ior": float(material["enamel_ior"]),
-                      "ext_ior": 1.0, "distribution": "ggx", "alpha": sss_boundary_alpha(material)},
-            "albedo": {"type": "mesh_attribute", "name": "vertex_color"}}
+def sss_boundary_dict(material: dict[str, Any], *, boundary: str = "dielectric") -> dict[str, Any]:
+    """`load_dict` description of the enamel boundary of `sss` (its albedo, the vertex tone, is only
+    the denoiser's guide).
+
+    Parameters
+    ----------
+    material : dict
+        A resolved `WetEnamel`.
+    boundary : {'dielectric', 'matched'}
+        'dielectric': a `tooth_boundary` (`synth.render`) around a `roughdielectric`;
+        'matched': a `matched_boundary` (`register_matched_boundary`) around the same GGX
+        reflection lobe (a `roughconductor` of eta = enamel_ior, k = 0).
+
+    Raises
+    ------
+    ValueError
+        If `boundary` is neither.
+    """
+    alpha = sss_boundary_alpha(material)
+    albedo = {"type": "mesh_attribute", "name": "vertex_color"}
+    ior = float(material["enamel_ior"])
+    if boundary == "dielectric":
+        return {"type": "tooth_boundary",
+                "inner": {"type": "roughdielectric", "int_ior": ior, "ext_ior": 1.0,
+                          "distribution": "ggx", "alpha": alpha},
+                "albedo": albedo}
+    if boundary == "matched":
+        return {"type": "matched_boundary", "eta": ior,
+                "inner": {"type": "roughconductor", "eta": ior, "k": 0.0, "distribution": "ggx",
+                          "alpha": alpha},
+                "albedo": albedo}
+    raise ValueError(f"sss boundary {boundary!r} should be 'dielectric' or 'matched'")
+
+
+_REGISTERED: set[str] = set()
+
+
+def register_matched_boundary(mi, dr) -> None:
+    """Register the `matched_boundary` BSDF of `sss` (once per process).
+
+    An index-matched enamel boundary with the interface's Fresnel kept as surface lobes: light
+    crosses it along a straight line (a *null* component), so shadow rays from scattering events
+    inside the enamel reach the LED (through a refracting boundary they cannot: only paths that
+    happen to exit towards it do, the main source of noise of 'dielectric'). With F = F(|cos|, n)
+    the dielectric Fresnel reflectance (no total internal reflection), light
+
+    - arriving from outside enters with weight ``T_out = 1 - F`` and is reflected by `inner`, the
+      GGX reflection lobe of the rough dielectric (a `roughconductor` of eta = n, k = 0: the same
+      microfacet reflection);
+    - arriving from inside leaves with weight ``T_in = (1 - F) / n^2`` and is mirrored back with
+      ``1 - T_in``. This is the radiance a flat refracting interface lets out of an isotropic
+      radiance field inside, ``L_out = (1 - F) L_in / n^2``, so the escaping flux, ``1 - r_i`` (r_i
+      the internal diffuse reflectance, total internal reflection included), and the exitant
+      angular profile match the refracting boundary's; what is lost is the bending of the rays
+      (entering light is not steered towards the normal). Its bias is measured in
+      bench/sss_noise.py.
+
+    Camera paths sample the adjoint: outside, cross with probability T_out (weight T_in / T_out =
+    1/n^2) or reflect with probability F; inside, mirror with probability 1 - T_in (weight 1) or
+    cross (weight T_out / T_in = n^2).
+    `eval_null_transmission` is T_in for rays going in and T_out for rays going out (a shadow ray
+    from inside to the LED carries light inwards).
+
+    Parameter `external_reflection` scales the outside reflection lobe (0: the diffuse pass);
+    sampling decisions do not depend on it, so every path of the diffuse pass is a path of the image
+    pass with the same or zero throughput. `eval_diffuse_reflectance` returns `albedo` (the
+    denoiser's guide).
+    """
+    if "matched_boundary" in _REGISTERED:
+        return
+    Frame = mi.Frame3f
+
+    class MatchedBoundary(mi.BSDF):
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            self.inner = props["inner"]
+            self.albedo = props["albedo"]
+            self.eta = float(props["eta"])
+            self.external_reflection = mi.Float(props.get("external_reflection", 1.0))
+            outer = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
+            null = mi.BSDFFlags.Null | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
+            internal = mi.BSDFFlags.DeltaReflection | mi.BSDFFlags.BackSide
+            self.m_components = [outer, null, internal]
+            self.m_flags = outer | null | internal
+
+        def _weights(self, cos_theta):
+            """(T_out, T_in): weights of light crossing inwards and outwards."""
+            f, _, _, _ = mi.fresnel(dr.abs(cos_theta), self.eta)
+            return 1.0 - f, (1.0 - f) / (self.eta * self.eta)
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            cos_i = Frame.cos_theta(si.wi)
+            outside = cos_i > 0
+            t_out, t_in = self._weights(cos_i)
+            # outside, cross with probability T_out (not T_in, its value): most of a tooth's light
+            # comes from inside, and a rarer crossing made it a coin toss per pixel sample
+            p_cross = dr.select(outside, t_out, t_in)
+            cross = sample1 < p_cross
+            bs, weight = self.inner.sample(ctx, si, (sample1 - t_out) / dr.maximum(1.0 - t_out, 1e-7),
+                                           sample2, active & outside & ~cross)
+            weight = weight * self.external_reflection / dr.maximum(1.0 - t_out, 1e-7)
+            bs.pdf = bs.pdf * (1.0 - t_out)
+            bs.wo[cross] = -si.wi
+            bs.pdf[cross] = p_cross
+            bs.eta[cross] = 1.0
+            bs.sampled_type[cross] = mi.UInt32(+mi.BSDFFlags.Null)
+            bs.sampled_component[cross] = 1
+            weight[cross] = dr.select(outside, t_in / t_out, t_out / t_in)
+            mirror = ~outside & ~cross
+            bs.wo[mirror] = mi.reflect(si.wi)
+            bs.pdf[mirror] = 1.0 - t_in
+            bs.eta[mirror] = 1.0
+            bs.sampled_type[mirror] = mi.UInt32(+mi.BSDFFlags.DeltaReflection)
+            bs.sampled_component[mirror] = 2
+            weight[mirror] = 1.0
+            ok = active & (cos_i != 0)
+            weight[~ok] = 0.0
+            bs.pdf[~ok] = 0.0
+            return bs, weight
+
+        def _outer(self, si, wo):
+            return (Frame.cos_theta(si.wi) > 0) & (Frame.cos_theta(wo) > 0)
+
+        def eval(self, ctx, si, wo, active=True):
+            on = active & self._outer(si, wo)
+            return dr.select(on, self.inner.eval(ctx, si, wo, on) * self.external_reflection, 0.0)
+
+        def pdf(self, ctx, si, wo, active=True):
+            on = active & self._outer(si, wo)
+            t_out, _ = self._weights(Frame.cos_theta(si.wi))
+            return dr.select(on, self.inner.pdf(ctx, si, wo, on) * (1.0 - t_out), 0.0)
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            return self.eval(ctx, si, wo, active), self.pdf(ctx, si, wo, active)
+
+        def eval_null_transmission(self, si, active=True):
+            cos_i = Frame.cos_theta(si.wi)
+            t_out, t_in = self._weights(cos_i)
+            return mi.Spectrum(dr.select(active, dr.select(cos_i > 0, t_in, t_out), 0.0))
+
+        def eval_diffuse_reflectance(self, si, active=True):
+            return self.albedo.eval(si, active)
+
+        def traverse(self, callback):
+            callback.put("external_reflection", self.external_reflection,
+                         mi.ParamFlags.NonDifferentiable)
+
+        def parameters_changed(self, keys):
+            pass
+
+        def to_string(self):
+            return f"MatchedBoundary[eta={self.eta}, inner={self.inner}]"
+
+    mi.register_bsdf("matched_boundary", lambda props: MatchedBoundary(props))
+    _REGISTERED.add("matched_boundary")
 
 
 def sss_medium_params(material: dict[str, Any]) -> dict[str, Any]:

@@ -23,12 +23,15 @@ Passes
   normals = shading normals rotated into the camera frame; labels from the hit shape, looked up by
   its internal id (`dr.reinterpret_array(UInt32, ShapePtr)`). These maps need no resampling.
 - preset 'sss' (see `synth.materials`): `volpath` (render.max_depth, render.rr_depth); the enamel
-  slots get a `tooth_boundary` rough dielectric with a homogeneous medium inside and a diffuse
-  dentin core ('<slot>_core', the surface moved inwards by enamel_thickness_mm); the diffuse pass
-  sets the boundaries' `external_reflection` to 0 (and the gingiva's principled lobes to 0).
+  slots get a boundary BSDF (render.sss_boundary: 'matched', the index-matched
+  `matched_boundary`, or 'dielectric', a `tooth_boundary` rough dielectric) with a homogeneous
+  medium inside and a diffuse dentin core ('<slot>_core', the surface moved inwards by
+  enamel_thickness_mm); the diffuse pass sets the boundaries' `external_reflection` to 0 (and
+  the gingiva's principled lobes to 0).
   render.denoise = 'oidn': both canvases are denoised with Intel Open Image Denoise (pyoidn, HDR,
   quality 'high') before the distortion resampling, guided by an `aov` pass (albedo, shading
-  normal; render.aov_spp). Measured noise and timings: bench/render.py and the issue's closing note.
+  normal; render.aov_spp); the geometry maps are never denoised. Measured noise, bias and timings
+  of the transport options: bench/sss_noise.py (findings in `synth.materials`).
 - highlight: on the distorted linear images, with Rec. 709 luminance Y smoothed within each surface
   (a Gaussian of sigma 1.5 px, normalised over the pixels of the same label, so surfaces do not
   bleed into each other; it suppresses the Monte Carlo noise of the two passes, whose difference
@@ -61,6 +64,7 @@ from synth.materials import (
     SPECULAR_KEYS,
     principled_dict,
     principled_params,
+    register_matched_boundary,
     sss_boundary_alpha,
     sss_boundary_dict,
     sss_medium_dict,
@@ -387,11 +391,13 @@ class RenderWorker:
         self._sss = self.config.preset == "sss"
         if self._sss:
             _register_boundary(mi, self._dr)
+            register_matched_boundary(mi, self._dr)
         for slot in _SLOTS:
             mesh, colors, material, _ = content[slot]
             if self._sss and slot in _ENAMEL_SLOTS:
                 medium = mi.load_dict(sss_medium_dict(material))
-                desc[slot] = self._mesh(slot, mesh, colors, sss_boundary_dict(material), interior=medium)
+                desc[slot] = self._mesh(slot, mesh, colors, sss_boundary_dict(
+                    material, boundary=self.config.render.sss_boundary), interior=medium)
                 core, core_colors = self._core(mesh, colors, material)
                 desc[slot + "_core"] = self._mesh(
                     slot + "_core", core, core_colors,

@@ -140,15 +140,18 @@ class RenderConfig(_Model):
     spp: int = Field(32, ge=1, le=65536, description="samples per pixel of image.png's pass")
     diffuse_spp: int | None = Field(None, ge=1, description="spp of diffuse.png (default: spp); "
                                     "rendered with the same sampler seed as the image")
-    max_depth: int = Field(4, ge=2, le=64, description="path length (path tracer; volpath for "
+    max_depth: int = Field(4, ge=2, le=1024, description="path length (path tracer; volpath for "
                            "'sss', where scattering events inside the enamel count too)")
-    rr_depth: int = Field(5, ge=1, le=64, description="path length after which Russian roulette "
+    rr_depth: int = Field(5, ge=1, le=1024, description="path length after which Russian roulette "
                           "starts ('sss' only)")
     denoise: Literal["none", "oidn"] = Field("none", description="'oidn': Intel Open Image Denoise "
                                              "(pyoidn) on image and diffuse, guided by albedo and "
                                              "normal AOVs ('sss' only; pip install pyoidn)")
     aov_spp: int = Field(4, ge=1, le=256, description="spp of the albedo/normal guide pass of the "
                          "denoiser")
+    sss_boundary: Literal["dielectric", "matched"] = Field(
+        "dielectric", description="'sss' enamel boundary: 'dielectric' (refracting rough dielectric) "
+        "or 'matched' (index-matched, Fresnel kept as surface lobes; see synth.materials)")
     highlight_threshold: float = Field(0.2, gt=0, lt=1, description="specular share of the "
                                        "linear luminance above which highlight.png is 255")
     highlight_min_luminance: float = Field(0.02, ge=0, description="pixels darker than this "

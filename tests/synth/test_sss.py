@@ -93,3 +93,107 @@ def test_oidn_denoising_keeps_the_tooth_brightness():
     # and the 2-spp denoised image is smoother than the 16-spp raw one (neighbouring-pixel steps)
     step = lambda x: np.abs(np.diff(x, axis=1))[m[:, 1:] & m[:, :-1]].mean()
     assert step(passes.image_linear) < step(raw)
+
+
+def _matched_bsdf(ext=1.0, alpha=0.2, eta=1.63):
+    from synth.mitsuba_env import choose_variant
+
+    choose_variant()
+    import drjit as dr
+    import mitsuba as mi
+
+    from synth.materials import register_matched_boundary, sss_boundary_dict
+
+    register_matched_boundary(mi, dr)
+    desc = sss_boundary_dict({"enamel_ior": eta, "enamel_roughness": alpha ** 0.5}, boundary="matched")
+    desc["albedo"] = {"type": "rgb", "value": 0.5}
+    desc["external_reflection"] = ext
+    return mi, dr, mi.load_dict(desc)
+
+
+def _si(mi, dr, wi):
+    si = dr.zeros(mi.SurfaceInteraction3f)
+    si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
+    si.wi = dr.normalize(mi.Vector3f(*wi))
+    return si
+
+
+def test_matched_boundary_passes_fresnel_weighted_light_both_ways():
+    mi, dr, bsdf = _matched_bsdf()
+    first = lambda x: float(np.array(x).ravel()[0])
+    fresnel = lambda cos: ((1.63 - 1) / (1.63 + 1)) ** 2 if cos == 1 else first(mi.fresnel(mi.Float(cos), 1.63)[0])
+    # rays going in (wi outside) carry light out: (1 - F) / n^2; rays going out carry it in: 1 - F
+    t_in = first(bsdf.eval_null_transmission(_si(mi, dr, (0, 0, 1))))
+    t_out = first(bsdf.eval_null_transmission(_si(mi, dr, (0, 0, -1))))
+    assert t_out == pytest.approx(1 - fresnel(1), rel=1e-5)
+    assert t_in == pytest.approx((1 - fresnel(1)) / 1.63 ** 2, rel=1e-5)
+    # from inside, camera paths cross straight on with probability T_in and weight T_out / T_in = n^2,
+    # and are mirrored otherwise with weight 1
+    n = 4000
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
+    si.wi = dr.normalize(mi.Vector3f(0.3, 0.1, -1.0))
+    cos = abs(first(si.wi.z))
+    u = mi.Float((np.arange(n) + 0.5) / n)
+    bs, w = bsdf.sample(mi.BSDFContext(), si, u, mi.Point2f(0.3, 0.6))
+    w, wo, wi = np.array(w).reshape(3, -1)[0], np.array(bs.wo).reshape(3, -1), np.array(si.wi).reshape(3, -1)
+    crossed = np.abs(wo + wi).sum(0) < 1e-5
+    mirrored = (np.abs(wo[:2] + wi[:2]).sum(0) < 1e-5) & (np.abs(wo[2] - wi[2]) < 1e-5)
+    assert (crossed | mirrored).all()
+    assert crossed.mean() == pytest.approx((1 - fresnel(cos)) / 1.63 ** 2, abs=1e-3)
+    assert np.allclose(w[crossed], 1.63 ** 2, rtol=1e-4) and np.allclose(w[mirrored], 1.0)
+    # from outside, they cross with probability T_out and weight T_in / T_out = 1 / n^2
+    si.wi = -si.wi
+    bs, w = bsdf.sample(mi.BSDFContext(), si, u, mi.Point2f(0.3, 0.6))
+    w, wo, wi = np.array(w).reshape(3, -1)[0], np.array(bs.wo).reshape(3, -1), np.array(si.wi).reshape(3, -1)
+    crossed = np.abs(wo + wi).sum(0) < 1e-5
+    assert crossed.mean() == pytest.approx(1 - fresnel(cos), abs=1e-3)
+    assert np.allclose(w[crossed], 1 / 1.63 ** 2, rtol=1e-4)
+    assert (wo[2][~crossed] > 0).all()  # the rest is reflected
+
+
+def test_matched_boundary_diffuse_pass_drops_only_external_reflection():
+    mi, dr, on = _matched_bsdf(1.0)
+    _, _, off = _matched_bsdf(0.0)
+    ctx = mi.BSDFContext()
+    si_out, wo_up = _si(mi, dr, (0.2, 0, 1)), dr.normalize(mi.Vector3f(-0.2, 0.05, 1))
+    assert np.array(on.eval(ctx, si_out, wo_up)).max() > 0 and np.array(off.eval(ctx, si_out, wo_up)).max() == 0
+    # no value for directions across or inside (those are the null and mirror components)
+    assert np.array(on.eval(ctx, si_out, dr.normalize(mi.Vector3f(0, 0, -1)))).max() == 0
+    si_in = _si(mi, dr, (0.2, 0, -1))
+    assert np.allclose(np.array(on.eval_null_transmission(si_in)), np.array(off.eval_null_transmission(si_in)))
+    # the same random numbers make the same decisions in both passes
+    for u in (0.1, 0.5, 0.9):
+        a, wa = on.sample(ctx, si_out, u, mi.Point2f(0.4, 0.7))
+        b, wb = off.sample(ctx, si_out, u, mi.Point2f(0.4, 0.7))
+        assert np.allclose(np.array(a.wo), np.array(b.wo))
+        assert (np.array(wb) <= np.array(wa) + 1e-7).all()
+
+
+def test_sss_boundary_dict_names_the_choices():
+    from synth.materials import sss_boundary_dict
+
+    with pytest.raises(ValueError, match="'dielectric' or 'matched'"):
+        sss_boundary_dict({"enamel_ior": 1.63, "enamel_roughness": 0.3}, boundary="null")
+
+
+def test_matched_sss_diffuse_pass_is_no_brighter_than_the_image():
+    from synth.render import RenderWorker
+
+    config = _config(sss_boundary="matched", max_depth=64, rr_depth=64)
+    sample = sample_scene(config, 0)
+    passes = RenderWorker(config).render(sample)
+    m = passes.mask > 0
+    img, dif = passes.image_linear, passes.diffuse_linear
+    assert (dif[m] <= img[m] * (1 + 1e-5) + 1e-7).mean() > 0.9
+    assert 0.5 * img[m].mean() < dif[m].mean() < img[m].mean()
+
+
+def test_matched_sss_with_oidn_is_deterministic():
+    pytest.importorskip("pyoidn", reason="pyoidn (Intel Open Image Denoise) is not installed")
+    from synth.render import RenderWorker
+
+    config = _config(sss_boundary="matched", spp=2, diffuse_spp=2, denoise="oidn", aov_spp=2)
+    sample = sample_scene(config, 0)
+    a, b = (RenderWorker(config).render(sample) for _ in range(2))
+    assert a.image.tobytes() == b.image.tobytes() and a.diffuse.tobytes() == b.diffuse.tobytes()
