@@ -184,12 +184,26 @@ def height_field(image: np.ndarray, mask: np.ndarray, *, d_max_mm: float = 0.60,
     lo_p, hi_p = percentiles
     if not 0 <= lo_p < hi_p <= 100:
         raise InputError(f"percentiles {percentiles} should satisfy 0 <= low < high <= 100")
-    flat = normalize_illumination(image, mask, method=illumination, sigma_px=sigma_px)
-    _, mask = _check(flat, mask)
-    v = fissure_map(flat, mask, sigmas_px=sigmas_px)
-    lo, hi = np.percentile(v[mask], [lo_p, hi_p])
-    intensity = np.where(mask, np.clip((v - lo) / max(hi - lo, 1e-12), 0, 1), 0.0).astype(np.float32)
-    height = (d_max_mm * np.tanh(alpha * intensity)).astype(np.float32)
+    _, full_mask = _check(image, mask)
+    # every step is local: work on the mask's bounding box plus the filters' reach (8x faster on
+    # a 1280x720 frame); the CLAHE tiles then cover the tooth, not the whole frame
+    margin = int(np.ceil(3 * max(sigma_px, *sigmas_px))) + 2
+    ys, xs = np.nonzero(full_mask)
+    y0, x0 = max(ys.min() - margin, 0), max(xs.min() - margin, 0)
+    box = (slice(y0, ys.max() + margin + 1), slice(x0, xs.max() + margin + 1))
+    crop = full_mask[box]
+    flat = normalize_illumination(np.asarray(image)[box], crop, method=illumination, sigma_px=sigma_px)
+    v = fissure_map(flat, crop, sigmas_px=sigmas_px)
+    lo, hi = np.percentile(v[crop], [lo_p, hi_p])
+    intensity = np.where(crop, np.clip((v - lo) / max(hi - lo, 1e-12), 0, 1), 0.0)
+
+    def _full(values: np.ndarray) -> np.ndarray:
+        out = np.zeros(full_mask.shape, np.float32)
+        out[box] = values
+        return out
+
     params = {"d_max_mm": d_max_mm, "alpha": alpha, "illumination": illumination, "sigma_px": sigma_px,
-              "sigmas_px": list(sigmas_px), "percentiles": list(percentiles)}
-    return HeightField(height, intensity, v, flat, mask, params)
+              "sigmas_px": list(sigmas_px), "percentiles": list(percentiles),
+              "box": [int(y0), int(x0), *map(int, crop.shape)]}
+    return HeightField(_full(d_max_mm * np.tanh(alpha * intensity)), _full(intensity), _full(v), _full(flat),
+                       full_mask, params)

@@ -121,6 +121,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "no_gating": {"top_gating": False}, "no_highlight_removal": {"highlight": "none"},
     "classical_segmenter": {"segmenter": "classical"}, "eroded_6px": {"degrade_px": -6},
     "dilated_6px": {"degrade_px": 6},
+    # the choices beyond the paper, one at a time
+    "symmetric_outline": {"occlusion": "symmetric"}, "no_subdivision": {"subdivide": 0},
+    "absolute_detail": {"detail": "absolute"},
 }
 
 
