@@ -58,11 +58,13 @@ class BuildOptions:
     stiffness : tuple of float
         NICP gamma levels, stiff to soft. Stiffer and fewer than `recon.nicp.DEFAULT_STIFFNESS`,
         with at most 3 solves per level: measured on re-meshed real-SSM members this keeps the
-        surface residual under 0.05 mm RMS at a third of the time (the 120 s budget for 50 members),
-        and the softer levels did not lower the correspondence error.
+        surface residual under 0.05 mm RMS at a third of the time, and softer levels or more
+        solves did not lower the correspondence error (bench/ssm.py).
     max_iterations_per_level : int
     prealign : str
         Global ICP before the non-rigid levels ('affine', 'rigid', 'none'; `recon.nicp.nicp`).
+        Default 'affine' with feature weight 0.6 mm: on 50 re-meshed real-SSM members these lowered
+        the mean correspondence error from 0.34 mm (plain NICP) to 0.25 mm (bench/ssm.py).
     feature_weight_mm, feature_radius_mm : float
         Feature-aware (signed-curvature) correspondences of `recon.nicp.nicp`; weight 0 turns them
         off.
