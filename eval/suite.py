@@ -12,6 +12,9 @@ A suite file (TOML, `SuiteConfig`; examples in scenes/suites/)::
     individuals = 2             # samples per dataset (individual i = sample i); or a list [0, 3]
     data_dir = "datasets"       # optional: where datasets live (relative to this file); default RUN/datasets
 
+    [scene_overrides]           # optional: scene fields by dotted path, for every dataset
+    "tooth.source" = "ios:{shared}/data/sjtu-teeth/crowns/patient0?frame=arch"
+
     [metrics]                   # eval.evaluate options
     align = true                # false: score in the calibrated camera's frame (scale errors count)
     n_samples = 20000
@@ -158,6 +161,8 @@ class SuiteConfig(BaseModel):
     seeds: list[int] = Field(default=[0], min_length=1, description="dataset seeds")
     individuals: int | list[int] = Field(default=1, description="count, or sample indices")
     data_dir: str | None = Field(default=None, description="dataset folder (default RUN/datasets)")
+    scene_overrides: dict[str, Any] = Field(default_factory=dict,
+                                            description="scene fields by dotted path ('tooth.source')")
     metrics: MetricOptions = Field(default_factory=MetricOptions)
     ablations: dict[str, Any] = Field(default_factory=dict, description="switches of every method")
     methods: list[MethodEntry] = Field(min_length=1)
@@ -348,7 +353,16 @@ def _scene_for(suite: SuiteConfig, base: Path, tooth: int, view: int):
         data["render"]["spp"] = suite.spp
     if suite.scale is not None:
         data["render"]["scale"] = suite.scale
-    return scene_from_dict(data, source=f"suite scene {spec} (tooth {tooth}, view {view})")
+    for key, value in suite.scene_overrides.items():
+        *parents, last = key.split(".")
+        table = data
+        for part in parents:
+            if not isinstance(table.get(part), dict):
+                raise InputError(f"suite scene_overrides: {key!r}: the scene has no table {part!r}; "
+                                 f"expected a dotted path into the scene such as 'tooth.source'")
+            table = table[part]
+        table[last] = value
+    return scene_from_dict(data, source=f"suite scene {spec} (tooth {tooth}, view {view})", base=base)
 
 
 def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers: int = 1,

@@ -432,7 +432,7 @@ def _absolutise(data: dict, base: Path) -> dict:
         src = tooth.get("source")
         if isinstance(src, str) and ":" in src:
             kind, _, rest = src.partition(":")
-            if rest and not Path(rest).expanduser().is_absolute():
+            if rest and not rest.startswith("{shared}") and not Path(rest).expanduser().is_absolute():
                 tooth["source"] = f"{kind}:{(base / rest).resolve()}"
         data = {**data, "tooth": tooth}
     return data
@@ -709,9 +709,13 @@ def sample_scene(config: SceneConfig, index: int, *, with_geometry: bool = True)
         tooth_record: dict[str, Any] = {"mesh": tooth_cfg["mesh"]}
     else:
         source = _source(tooth_cfg["source"], tooth_cfg["resolution_mm"])
-        jaw_tooth = source.sample(fdi, seeds["tooth"])
+        tooth_seed = seeds["tooth"]
+        if hasattr(source, "n_individuals"):
+            # a finite source (files, a jaw scan): sample i shows individual i, cycling
+            tooth_seed = index % max(source.n_individuals(fdi), 1)
+        jaw_tooth = source.sample(fdi, tooth_seed)
         mesh = jaw_tooth.mesh
-        tooth_record = {"source": tooth_cfg["source"], "seed": seeds["tooth"],
+        tooth_record = {"source": tooth_cfg["source"], "seed": tooth_seed,
                         "params": jaw_tooth.params}
     params["tooth"]["generated"] = tooth_record
     if config.preset == "sss":

@@ -331,6 +331,10 @@ class IOSSource:
         The tooth of a single-tooth file whose name states none.
     up, anterior : str or (3,) array_like, optional
         Occlusal and anterior directions of single-tooth files, in file coordinates ('-y', [0, 0, 1]).
+    frame : {'arch'}, optional
+        Single-tooth files in the arch frame (x patient's left, y up, z anterior: the sjtu-teeth
+        crowns): up='-y', anterior='+z' for upper teeth and up='+y', anterior='+z' for lower ones,
+        chosen per tooth from its FDI number.
     units : str
         File units, as in `load_mesh`.
     labels, label_map, label_array, jaw
@@ -345,13 +349,19 @@ class IOSSource:
     """
 
     def __init__(self, path: str | Path, *, fdi: int | None = None, up: Any = None,
-                 anterior: Any = None, units: str = "auto", labels: str | Path | None = None,
+                 anterior: Any = None, frame: str | None = None, units: str = "auto", labels: str | Path | None = None,
                  label_map: Any = None, label_array: str | None = None, jaw: str | None = None,
                  cap: bool = True, neighbours: bool = True, gingiva: bool = True) -> None:
         from synth.teeth import jaw as _jaw  # jaw imports this module; import it when used
 
         self.path = Path(path)
         self.spec = f"ios:{self.path}"
+        if frame not in (None, "arch"):
+            raise InputError(f"ios:{path}: frame={frame!r} not known; expected 'arch' (files in the "
+                             "arch frame: x patient's left, y up, z anterior, as the sjtu-teeth crowns)")
+        if frame is not None and (up is not None or anterior is not None):
+            raise InputError(f"ios:{path}: frame= sets up= and anterior= per tooth; give one or the other")
+        self._frame_name = frame
         self._rotation = _file_rotation(up, anterior)
         self._up, self._anterior = up, anterior
         self._units = units
@@ -469,9 +479,13 @@ class IOSSource:
             result = cap_boundaries(mesh)
             mesh, capped, n_cap = result.mesh, True, result.n_cap_faces
         origin = tooth_centroid(mesh)
+        up, anterior, rotation = self._up, self._anterior, self._rotation
+        if self._frame_name == "arch":
+            up, anterior = ("-y" if _fdi.is_upper(fdi) else "+y"), "+z"
+            rotation = _file_rotation(up, anterior)
         transform = np.eye(4)
-        transform[:3, :3] = self._rotation
-        transform[:3, 3] = -self._rotation @ origin
+        transform[:3, :3] = rotation
+        transform[:3, 3] = -rotation @ origin
         mesh.apply_transform(transform)
         params = {
             "file": str(path), "fdi": fdi, "seed": seed, "kind": "single-tooth file",
@@ -479,7 +493,7 @@ class IOSSource:
             "n_faces_file": n_faces_file, "n_faces": int(len(mesh.faces)),
             "n_components_dropped": n_dropped, "n_faces_dropped": n_faces_dropped,
             "capped": capped, "n_cap_faces": n_cap, "watertight": bool(mesh.is_watertight),
-            "up": _jsonable(self._up), "anterior": _jsonable(self._anterior),
+            "up": _jsonable(up), "anterior": _jsonable(anterior), "frame": self._frame_name,
             "T_local_from_file_mm": transform.tolist(),
         }
         return Tooth(mesh=mesh, fdi=fdi, seed=seed, source=self.spec, params=params)

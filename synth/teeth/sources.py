@@ -7,14 +7,26 @@ from pathlib import Path
 from synth.errors import InputError
 from synth.teeth.base import TeethSource
 
-__all__ = ["SOURCE_KINDS", "source_from_spec"]
+__all__ = ["SOURCE_KINDS", "IOS_OPTIONS", "shared_root", "source_from_spec"]
+
+#: Options of 'ios:PATH?key=value&...' (passed to `synth.teeth.files.IOSSource`).
+IOS_OPTIONS = ("up", "anterior", "frame", "units", "cap")
+
+
+def shared_root() -> Path:
+    """The shared data folder: $TOOTHBENCH_SHARED, else ../shared beside the repository."""
+    import os
+
+    root = os.environ.get("TOOTHBENCH_SHARED")
+    return Path(root) if root else Path(__file__).resolve().parents[3] / "shared"
 
 SOURCE_KINDS = {
     "procedural": "our anatomical generator (no data needed)",
     "ssm:PATH": "samples of a real-population SSM folder in the sjtu-teeth layout "
                 "(e.g. ../shared/data/sjtu-teeth/ssm)",
     "ios:PATH": "intraoral-scan files: one tooth mesh (STL/OBJ/PLY), a folder of them, or a "
-                "labelled jaw scan (Teeth3DS OBJ + JSON, or VTK .vtp)",
+                "labelled jaw scan (Teeth3DS OBJ + JSON, or VTK .vtp); options as "
+                "'ios:PATH?frame=arch' or '?up=-y&anterior=+z&units=mm'",
 }
 
 
@@ -24,7 +36,8 @@ def source_from_spec(spec: str) -> TeethSource:
     Parameters
     ----------
     spec : str
-        'procedural', 'ssm:PATH' or 'ios:PATH'.
+        'procedural', 'ssm:PATH' or 'ios:PATH' (optionally 'ios:PATH?key=value&...' with keys
+        `IOS_OPTIONS`). '{shared}' in PATH stands for `shared_root()`.
 
     Returns
     -------
@@ -43,7 +56,16 @@ def source_from_spec(spec: str) -> TeethSource:
     if kind in ("ssm", "ios"):
         if not rest:
             raise InputError(f"teeth source {spec!r} needs a path: '{kind}:PATH'")
-        path = Path(rest).expanduser()
+        options: dict[str, object] = {}
+        if kind == "ios" and "?" in rest:
+            rest, _, query = rest.partition("?")
+            for item in filter(None, query.split("&")):
+                key, eq, value = item.partition("=")
+                if key not in IOS_OPTIONS or not eq or not value:
+                    raise InputError(f"teeth source {spec!r}: option {item!r} not understood; expected "
+                                     f"KEY=VALUE with KEY one of {list(IOS_OPTIONS)}")
+                options[key] = value if key != "cap" else value.lower() in ("1", "true", "yes")
+        path = Path(rest.replace("{shared}", str(shared_root()))).expanduser()
         if not path.exists():
             raise InputError(f"teeth source {spec!r}: {path} does not exist")
         if kind == "ssm":
@@ -52,6 +74,6 @@ def source_from_spec(spec: str) -> TeethSource:
             return SSMSource(path)
         from synth.teeth.files import IOSSource
 
-        return IOSSource(path)
+        return IOSSource(path, **options)
     choices = "; ".join(f"'{k}' ({v})" for k, v in SOURCE_KINDS.items())
     raise InputError(f"teeth source {spec!r} not understood; expected one of: {choices}")

@@ -71,10 +71,27 @@ def test_shipped_suites_validate():
     assert {c.params["method"] for c in expand_cases(demo)} == {"proposed", "contour-ssm", "mean-shape"}
     geometry = load_suite(DATA.parents[2] / "scenes" / "suites" / "highlight_geometry.toml")
     assert len(expand_cases(geometry)) == 4 * 6  # individuals x highlight methods
-    counts = {"paper_table3": 2 * 2 * 3 * 3 * 3, "paper_ablation": 8 * 2 * 3 * 3, "paper_table4": 2 * 2 * 3 * 3,
-              "nightly": 2 * 3 * 3}
+    counts = {"paper_table3": 2 * 2 * 3 * 3 * 3, "paper_ablation": 11 * 2 * 3 * 3,
+              "paper_table4": 2 * 2 * 3 * 3, "nightly": 2 * 3 * 3, "paper_table3_real": 2 * 2 * 3 * 3}
     for name, n in counts.items():
         assert len(expand_cases(load_suite(DATA.parents[2] / "scenes" / "suites" / f"{name}.toml"))) == n
+
+
+def test_scene_overrides_reach_every_dataset_scene_and_bad_paths_are_named(tmp_path):
+    from eval.suite import _scene_for
+
+    suite = suite_from_dict({"teeth": [26], "scene": "test_small", "methods": [{"name": "m", "command": "x"}],
+                             "scene_overrides": {"tooth.source": "ios:crowns?frame=arch",
+                                                 "light.intensity": 5.0}})
+    config = _scene_for(suite, tmp_path, 26, 1)
+    assert config.tooth.source == f"ios:{(tmp_path / 'crowns?frame=arch').resolve()}"
+    assert config.light.intensity == 5.0
+    real = load_suite(DATA.parents[2] / "scenes" / "suites" / "paper_table3_real.toml")
+    assert _scene_for(real, tmp_path, 26, 1).tooth.source.startswith("ios:{shared}/")
+    bad = suite_from_dict({"teeth": [26], "scene": "test_small", "methods": [{"name": "m", "command": "x"}],
+                           "scene_overrides": {"lights.intensity": 5.0}})
+    with pytest.raises(InputError, match=r"scene_overrides: 'lights.intensity': the scene has no table 'lights'"):
+        _scene_for(bad, tmp_path, 26, 1)
 
 
 def test_camera_to_world_inverts_T_cam_world():

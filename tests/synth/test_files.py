@@ -551,3 +551,29 @@ def test_fuzz_json_survives_a_fixed_random_sample_of_mixed_labels(teeth3ds_pair)
     scan = load_jaw_scan(obj)
     assert scan.teeth == (11, 21, 26) and scan.jaw == "upper"
     assert n == 126
+
+
+@pytest.mark.shared
+def test_arch_frame_option_picks_up_per_jaw_like_explicit_directions(sjtu_crowns_dir):
+    from synth.teeth.sources import source_from_spec
+
+    arch = source_from_spec(f"ios:{sjtu_crowns_dir}?frame=arch")
+    for fdi, up in ((26, "-y"), (45, "+y")):
+        explicit = IOSSource(sjtu_crowns_dir, up=up, anterior="+z").sample(fdi, 0)
+        tooth = arch.sample(fdi, 0)
+        np.testing.assert_allclose(tooth.mesh.vertices, explicit.mesh.vertices, atol=1e-9)
+        assert tooth.params["up"] == up and tooth.params["frame"] == "arch"
+
+
+def test_ios_spec_options_and_their_errors(tmp_path):
+    from synth.teeth.sources import source_from_spec
+
+    write(sphere_mm(), tmp_path / "tooth26.stl")
+    src = source_from_spec(f"ios:{tmp_path}?up=-y&anterior=%2Bz".replace("%2B", "+"))
+    assert src.sample(26, 0).params["up"] == "-y"
+    with pytest.raises(InputError, match=r"option 'colour=red' not understood; expected KEY=VALUE"):
+        source_from_spec(f"ios:{tmp_path}?colour=red")
+    with pytest.raises(InputError, match=r"frame='jaw' not known; expected 'arch'"):
+        source_from_spec(f"ios:{tmp_path}?frame=jaw")
+    with pytest.raises(InputError, match=r"frame= sets up= and anterior= per tooth"):
+        source_from_spec(f"ios:{tmp_path}?frame=arch&up=-y")

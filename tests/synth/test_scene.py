@@ -78,6 +78,25 @@ def test_a_mesh_file_can_be_the_target_tooth(tmp_path):
     assert s.fdi == 36 and len(s.tooth.vertices) == 162
 
 
+def test_a_folder_source_shows_individual_i_in_sample_i_cycling(tmp_path):
+    import trimesh
+
+    folder = tmp_path / "crowns"
+    folder.mkdir()
+    for name, radius in (("a_FDI=36.ply", 4.0), ("b_FDI=36.ply", 5.0)):
+        trimesh.creation.icosphere(2, radius).export(folder / name)
+    data = _small()
+    data["tooth"] = {"fdi": 36, "source": "ios:crowns", "material": data["tooth"].get("material", "enamel")}
+    data["neighbours"]["enabled"] = False
+    config = scene_from_dict(data, base=tmp_path)
+    radii = []
+    for index in range(3):
+        s = sample_scene(config, index)
+        assert s.params["tooth"]["generated"]["seed"] == index % 2
+        radii.append(float(np.linalg.norm(s.tooth.vertices, axis=1).max()))
+    assert radii == pytest.approx([4.0, 5.0, 4.0], abs=1e-6)
+
+
 def test_the_sss_preset_refuses_an_open_target_mesh(tmp_path):
     import trimesh
 
