@@ -66,6 +66,8 @@ bench: setup
 	$(BIN)/python bench/render.py --out bench/results/render.json
 	$(BIN)/python -m bench.ssm --n 50 --out bench/results/ssm.json
 	$(BIN)/python bench/highlight.py
+	$(BIN)/python bench/recon.py --out bench/results/recon.json
+	$(BIN)/python -m bench.sss_noise --out bench/results/sss_noise.json
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .hypothesis
