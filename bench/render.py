@@ -6,7 +6,12 @@ samples per hour, and peak RSS with its growth over N samples. Writes one JSON o
 
 `--scale` overrides render.scale (RSS runs at reduced resolution); `--preset` overrides the preset.
 RSS is read from /proc/self/status after every sample; growth = (last - after first) / after first,
-and over the second half of the run (after the allocators have warmed up).
+and over the second half of the run (after the allocators have warmed up). Single readings scatter
+by a few MiB (whichever transient buffers are resident at that moment), so two steadier measures
+come with them: `rss_growth_median_fraction`, the median of the last 10 readings against the median
+of the first 10 after sample 0, and `rss_slope_second_half_mib_per_sample`, a least-squares slope
+over the second half (a leak shows as a positive slope; the glibc heap's warm-up over the first
+samples does not).
 
 'mitsuba' time = the two path-traced renders, the parameter writes for the diffuse pass and the
 geometry ray casts (`Passes.timings['mitsuba']`); overhead = (wall - mitsuba) / wall, where wall
@@ -19,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import statistics
 import sys
 import tempfile
 import time
@@ -77,6 +83,10 @@ def main(argv=None) -> int:
     mitsuba = sum(r["mitsuba"] for r in steady) / len(steady)
     parts = {k: sum(r[k] for r in steady) / len(steady) for k in ("sample", "update", "post", "write")}
     half = max(1, len(rss) // 2)
+    window = max(1, min(10, (len(rss) - 1) // 2))
+    first, last = statistics.median(rss[1:1 + window] or rss), statistics.median(rss[-window:])
+    tail = rss[half:]
+    slope = statistics.linear_regression(range(len(tail)), tail).slope if len(tail) > 1 else 0.0
     result = {
         "scene": args.scene, "preset": config.preset, "spp": args.spp, "n_timed": len(steady), "variant": variant,
         "width": round(1280 * config.render.scale), "height": round(720 * config.render.scale),
@@ -88,6 +98,8 @@ def main(argv=None) -> int:
         "rss_after_first_mib": rss[1] if len(rss) > 1 else rss[0], "rss_last_mib": rss[-1],
         "rss_growth_fraction": (rss[-1] - rss[1]) / rss[1] if len(rss) > 1 else 0.0,
         "rss_growth_second_half_fraction": (rss[-1] - rss[half]) / rss[half],
+        "rss_growth_median_fraction": (last - first) / first,
+        "rss_slope_second_half_mib_per_sample": slope,
         "rss_mib": rss,
         "per_sample": rows,
     }

@@ -163,6 +163,28 @@ def release_memory() -> None:
         pass
 
 
+_JIT_ALIGN = 64  # bytes; the alignment Dr.Jit's LLVM backend assumes of its own buffers
+
+
+def _jit_input(values: np.ndarray, dtype: type = np.float32) -> np.ndarray:
+    """A C-contiguous copy of `values` (any shape) as `dtype`, its data starting on a 64-byte boundary.
+
+    Why: Dr.Jit's LLVM backend reads a NumPy array given to `mi.Float` in place and compiles the
+    kernel that loads it for that pointer's alignment (``align 64`` if it is 64-byte aligned, else
+    ``align 1``). NumPy only guarantees 16 bytes, so arrays built per sample gave a new kernel
+    whenever the alignments of a kernel's inputs changed (up to 2^6 variants of each geometry
+    kernel for the six ray arrays), each compiled or read from the disk cache and kept in memory
+    for the life of the process: RSS grew ~0.17 MiB per 320x180 sample (bench/render.py). Arrays
+    from this helper always give the ``align 64`` kernel.
+    """
+    values = np.asarray(values, dtype)
+    raw = np.empty(values.nbytes + _JIT_ALIGN, np.uint8)
+    start = -raw.ctypes.data % _JIT_ALIGN
+    out = raw[start:start + values.nbytes].view(dtype).reshape(values.shape)
+    out[...] = values
+    return out
+
+
 def _smooth_within_labels(values: np.ndarray, labels: np.ndarray, sigma_px: float = 1.5) -> np.ndarray:
     """Gaussian smoothing of `values` (H, W) that averages only over pixels of the same label."""
     import cv2  # noqa: PLC0415
@@ -523,9 +545,9 @@ class RenderWorker:
         dirs_world = self._dirs_cam @ R  # R^T d, row-wise
         o = cam.position
         n = len(dirs_world)
-        ray = mi.Ray3f(mi.Point3f(np.full(n, o[0], np.float32), np.full(n, o[1], np.float32),
-                                  np.full(n, o[2], np.float32)),
-                       mi.Vector3f(*(dirs_world[:, i].astype(np.float32) for i in range(3))))
+        # aligned copies: otherwise the kernels below depend on NumPy's alignment (`_jit_input`)
+        ray = mi.Ray3f(mi.Point3f(*(_jit_input(np.full(n, o[i])) for i in range(3))),
+                       mi.Vector3f(*(_jit_input(dirs_world[:, i]) for i in range(3))))
         si = self._scene.ray_intersect(ray)
         valid = np.array(si.is_valid(), dtype=bool)
         t = np.array(si.t, dtype=np.float64)

@@ -249,3 +249,40 @@ def test_with_droplets_depth_lies_on_the_wet_surface_and_tooth_ply_stays_the_ena
     _, to_enamel, _ = trimesh.proximity.closest_point(sample.tooth, points)
     moved = sample.params["wetness"]["generated"]["displacement_max_mm"]
     assert to_enamel.max() < moved + 0.05 and to_enamel.max() > 0.05  # the drops stand out
+
+
+def test_jit_input_is_a_64_byte_aligned_copy_with_the_same_values():
+    from synth.render import _jit_input
+
+    base = np.arange(40, dtype=np.float64).reshape(10, 4)
+    for values in (base[:, 1], base.ravel()[1:], np.float32([1.5, -2.0, 3.25])[1:]):
+        out = _jit_input(values)
+        assert out.ctypes.data % 64 == 0 and out.flags.c_contiguous and out.dtype == np.float32
+        assert np.array_equal(out, values.astype(np.float32))
+    source = np.ones(7, np.float32)
+    out = _jit_input(source)
+    source[0] = 5.0
+    assert out[0] == 1.0  # a copy: Dr.Jit may read it in place after the source is reused
+
+
+def test_geometry_rays_reuse_their_kernels_between_samples():
+    # Dr.Jit compiles a kernel for each alignment of its NumPy inputs; per-sample ray arrays of
+    # varying alignment made new kernels (kept in memory for good) in about every other sample.
+    import drjit as dr
+
+    from synth.render import RenderWorker
+
+    config = _config(render={"scale": 0.125, "spp": 1, "diffuse_spp": 1})
+    worker = RenderWorker(config)
+    sample = sample_scene(config, 0)
+    worker.render(sample)
+    worker._geometry(sample.camera)
+    new = []
+    with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+        dr.kernel_history_clear()
+        for k in range(8):
+            _ = [np.empty(1000 * k + 3) for _ in range(k)]  # move NumPy's next allocations about
+            worker._geometry(sample.camera)
+            new += [h["hash"] for h in dr.kernel_history([dr.KernelType.JIT])
+                    if not h["cache_hit"] or h["cache_disk"]]
+    assert new == [], f"{len(new)} kernels traced anew for repeated geometry rays: {new[:3]}"
