@@ -47,6 +47,11 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                         "more of the crown's walls)")
     b.add_argument("--mean-rerun", action="store_true",
                    help="register again with the first pass's mean as the reference")
+    b.add_argument("--prealign", choices=("affine", "rigid", "none"), default="affine",
+                   help="global ICP of each member before the non-rigid levels")
+    b.add_argument("--feature-weight-mm", type=float, default=0.6,
+                   help="weight of signed curvature in the correspondence search, mm (0: plain "
+                        "closest points)")
     b.add_argument("--workers", type=int, default=None, help="processes (default: up to 2)")
     b.add_argument("--strict", action="store_true", help="fail on a member whose NICP does not converge")
     b.set_defaults(func=_cmd_build)
@@ -119,7 +124,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
     lib_bar.close()
     options = BuildOptions(seed=args.seed, m=args.m, adaptive=not args.constant_stiffness,
                            z_method=args.z_method, percentile=args.z_percentile,
-                           mean_rerun=args.mean_rerun,
+                           mean_rerun=args.mean_rerun, prealign=args.prealign,
+                           feature_weight_mm=args.feature_weight_mm,
                            workers=args.workers, strict=args.strict)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

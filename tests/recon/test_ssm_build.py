@@ -111,10 +111,12 @@ def test_cli_builds_and_describes_an_ssm(tmp_path, capsys):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         rc = main(["ssm", "build", "--tooth", "26", "--library", "procedural:5", "--out", str(out),
-                   "--m", "500", "--constant-stiffness"])
+                   "--m", "500", "--constant-stiffness", "--prealign", "rigid", "--feature-weight-mm", "0"])
     assert rc == 0 and out.is_file()
     ssm = load_ssm(out)
     assert ssm.provenance["options"]["adaptive"] is False and ssm.n_modes == 4
+    assert ssm.provenance["options"]["prealign"] == "rigid"
+    assert ssm.provenance["options"]["feature_weight_mm"] == 0
     capsys.readouterr()
     assert main(["ssm", "info", str(out), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
