@@ -56,6 +56,10 @@ resolved suite). Columns: the parameters (scene, tooth, view, seed, individual, 
 opt_<switch>..., align, n_samples, tau_mm, roi_percentile), status ('ok' | 'error'), error, the
 metrics (dsc_at flattened to dsc_at_0.3 ...), the alignment (scale, rotation_deg, translation_*_mm),
 timings (*_s) and the pred/sample_dir paths, so `eval.compare` pairs cases by the parameters alone.
+
+This module runs a suite (datasets, cases, outputs); the suite file's model and its grid are in
+`eval.suite_config`, the case log, results table and summary in `eval.suite_results`. Their public
+names are importable from here too.
 """
 
 from __future__ import annotations
@@ -63,12 +67,10 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-import math
 import os
 import shutil
 import sys
 import time
-import tomllib
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -77,263 +79,14 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from eval.suite_config import (Case, MethodEntry, MetricOptions, SuiteConfig, expand_cases, load_suite,
+                               suite_from_dict)
+from eval.suite_results import METRIC_COLUMNS, _append_line, read_cases, results_table, summarize
 from synth.errors import InputError
 
 __all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
            "expand_cases", "SuiteResult", "run_suite", "summarize", "read_cases", "METRIC_COLUMNS"]
-
-#: Metric columns of the results table, in report order.
-METRIC_COLUMNS: tuple[str, ...] = ("rmsd_mm", "assd_mm", "hd_mm", "cd_mm2", "dsc", "dsc_at_0.3",
-                                   "dsc_at_0.5", "dsc_at_0.7")
-_SCALAR = (bool, int, float, str)
-
-
-class MetricOptions(BaseModel):
-    """How each case is scored (`eval.evaluate.evaluate`)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-    align: bool = Field(default=True, description="similarity + ICP first; false: calibrated frames")
-    n_samples: int = Field(default=20000, ge=100, description="area-uniform samples per surface")
-    tau_mm: float = Field(default=0.5, gt=0, description="DSC tolerance, mm")
-    roi_percentile: float = Field(default=70.0, ge=0, lt=100, description="occlusal ROI, percent")
-    seed: int = Field(default=0, ge=0, description="seed of the surface sampling")
-
-
-def _check_switches(value: dict[str, Any]) -> dict[str, Any]:
-    for key, v in value.items():
-        if not key.isidentifier():
-            raise ValueError(f"switch name {key!r} must be an identifier (letters, digits, _)")
-        values = v if isinstance(v, list) else [v]
-        if isinstance(v, list) and not v:
-            raise ValueError(f"switch {key!r}: an empty list expands to no case; give a value")
-        for item in values:
-            if not isinstance(item, (*_SCALAR, list)):
-                raise ValueError(f"switch {key!r}: value {item!r} should be a bool, number or string")
-    return value
-
-
-class MethodEntry(BaseModel):
-    """One method of the grid: a registered name, or a named external command template."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-    name: str = Field(min_length=1, description="registered method, or the label of a command")
-    command: str | None = Field(default=None, description="external command template")
-    timeout_s: float = Field(default=600.0, gt=0, description="external command time limit, s")
-    env: dict[str, str] = Field(default_factory=dict, description="extra environment variables")
-    oracle_files: tuple[str, ...] = Field(default=(), description="ground-truth files it may read")
-    options: dict[str, Any] = Field(default_factory=dict, description="its switches; lists expand")
-
-    @field_validator("name")
-    @classmethod
-    def _name(cls, v: str) -> str:
-        if any(c.isspace() for c in v):
-            raise ValueError(f"method name {v!r} must not contain whitespace")
-        return v
-
-    @field_validator("options")
-    @classmethod
-    def _options(cls, v: dict[str, Any]) -> dict[str, Any]:
-        return _check_switches(v)
-
-    @field_validator("oracle_files")
-    @classmethod
-    def _oracle(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        from synth.dataset import SAMPLE_FILES
-
-        bad = sorted(set(v) - set(SAMPLE_FILES))
-        if bad:
-            raise ValueError(f"unknown sample file(s) {bad}; a sample holds {', '.join(SAMPLE_FILES)}")
-        return v
-
-
-class SuiteConfig(BaseModel):
-    """A suite file (see the module docstring for every key)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-    name: str = Field(default="suite", min_length=1)
-    scene: str = Field(default="default", description="built-in scene name or scene file")
-    spp: int | None = Field(default=None, ge=1, description="override render.spp")
-    scale: float | None = Field(default=None, gt=0, le=1, description="override render.scale")
-    teeth: list[int] = Field(min_length=1, description="FDI numbers")
-    views: list[int] = Field(default=[1], min_length=1, description="paper views (1, 2)")
-    seeds: list[int] = Field(default=[0], min_length=1, description="dataset seeds")
-    individuals: int | list[int] = Field(default=1, description="count, or sample indices")
-    data_dir: str | None = Field(default=None, description="dataset folder (default RUN/datasets)")
-    scene_overrides: dict[str, Any] = Field(default_factory=dict,
-                                            description="scene fields by dotted path ('tooth.source')")
-    metrics: MetricOptions = Field(default_factory=MetricOptions)
-    ablations: dict[str, Any] = Field(default_factory=dict, description="switches of every method")
-    methods: list[MethodEntry] = Field(min_length=1)
-
-    @field_validator("teeth")
-    @classmethod
-    def _teeth(cls, v: list[int]) -> list[int]:
-        from synth.fdi import validate_fdi
-
-        for fdi in v:
-            validate_fdi(fdi)
-        return v
-
-    @field_validator("views")
-    @classmethod
-    def _views(cls, v: list[int]) -> list[int]:
-        bad = [x for x in v if x not in (1, 2)]
-        if bad:
-            raise ValueError(f"views {bad}: the paper's views are 1 and 2")
-        return v
-
-    @field_validator("seeds")
-    @classmethod
-    def _seeds(cls, v: list[int]) -> list[int]:
-        if any(s < 0 for s in v) or len(set(v)) != len(v):
-            raise ValueError(f"seeds {v}: expected distinct non-negative integers")
-        return v
-
-    @field_validator("individuals")
-    @classmethod
-    def _individuals(cls, v: int | list[int]) -> int | list[int]:
-        if isinstance(v, int) and v < 1:
-            raise ValueError(f"{v}: expected at least 1 individual")
-        if isinstance(v, list) and (not v or any(i < 0 for i in v) or len(set(v)) != len(v)):
-            raise ValueError(f"{v}: expected a non-empty list of distinct sample indices >= 0")
-        return v
-
-    @field_validator("ablations")
-    @classmethod
-    def _ablations(cls, v: dict[str, Any]) -> dict[str, Any]:
-        return _check_switches(v)
-
-    @model_validator(mode="after")
-    def _unique(self) -> SuiteConfig:
-        names = [m.name for m in self.methods]
-        twice = sorted({n for n in names if names.count(n) > 1})
-        if twice:
-            raise ValueError(f"methods: name(s) {twice} appear more than once; give each entry its "
-                             "own name")
-        for m in self.methods:
-            clash = sorted(set(m.options) & set(self.ablations))
-            if clash:
-                raise ValueError(f"methods: {m.name!r} sets switch(es) {clash} that [ablations] "
-                                 "also sets; set each switch in one place")
-        return self
-
-    @property
-    def individual_indices(self) -> list[int]:
-        return list(range(self.individuals)) if isinstance(self.individuals, int) else list(self.individuals)
-
-
-def _format_errors(error: ValidationError, source: str) -> str:
-    lines = []
-    for item in error.errors():
-        loc = ".".join(str(p) for p in item["loc"] if not (isinstance(p, str) and (
-            p.startswith(("function-", "list[", "int", "str")) and p not in ("individuals",)))) \
-            or "(top level)"
-        if item["type"] == "extra_forbidden":
-            lines.append(f"{loc}: unknown key (see eval.suite's docstring or scenes/suites/example.toml "
-                         "for the allowed keys)")
-            continue
-        msg = item["msg"].removeprefix("Value error, ")
-        lines.append(f"{loc}: {msg} (got {item.get('input')!r})")
-    return f"{source}: " + "; ".join(dict.fromkeys(lines))
-
-
-def suite_from_dict(data: dict, *, source: str = "suite") -> SuiteConfig:
-    """Validate a suite given as a dict (a parsed TOML file).
-
-    Raises
-    ------
-    InputError
-        Naming each bad field path (e.g. ``methods.0.timeout_s``), its value and what is allowed.
-    """
-    try:
-        return SuiteConfig.model_validate(data)
-    except ValidationError as error:
-        raise InputError(_format_errors(error, source)) from None
-
-
-def load_suite(path: str | os.PathLike) -> SuiteConfig:
-    """Read a suite file.
-
-    Raises
-    ------
-    InputError
-        If the file is missing, not TOML, or fails validation (the message names the field path).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"suite file {path} does not exist; see scenes/suites/ for examples")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"{path} is not valid TOML: {error}") from None
-    return suite_from_dict(data, source=str(path))
-
-
-# -- the grid -------------------------------------------------------------------------------------
-
-def _expand(switches: dict[str, Any]) -> list[dict[str, Any]]:
-    keys = sorted(switches)
-    lists = [switches[k] if isinstance(switches[k], list) else [switches[k]] for k in keys]
-    return [dict(zip(keys, combo)) for combo in itertools.product(*lists)]
-
-
-def _label(options: dict[str, Any]) -> str:
-    if not options:
-        return "default"
-    return ",".join(f"{k}={json.dumps(v) if not isinstance(v, str) else v}" for k, v in sorted(options.items()))
-
-
-@dataclass(frozen=True)
-class Case:
-    """One cell of the grid.
-
-    Attributes
-    ----------
-    id : str
-        16 hex digits, a hash of `params` (names the case's folder and its cases.jsonl line).
-    params : dict
-        The parameter columns of its results row.
-    method : MethodEntry
-    options : dict
-        The ablation switches given to the method.
-    """
-
-    id: str
-    params: dict[str, Any]
-    method: MethodEntry
-    options: dict[str, Any]
-
-    @property
-    def dataset_key(self) -> tuple[int, int, int]:
-        return self.params["tooth"], self.params["view"], self.params["seed"]
-
-
-def expand_cases(suite: SuiteConfig) -> list[Case]:
-    """Every case of the grid, in a fixed order (teeth, views, seeds, individuals, methods, switches).
-
-    Returns
-    -------
-    list of Case
-        len = teeth x views x seeds x individuals x sum over methods of its switch combinations.
-    """
-    scene_name = Path(suite.scene).stem
-    m = suite.metrics
-    cases = []
-    for tooth, view, seed, individual in itertools.product(suite.teeth, suite.views, suite.seeds,
-                                                           suite.individual_indices):
-        for method in suite.methods:
-            for options in _expand({**suite.ablations, **method.options}):
-                params = {"scene": scene_name, "tooth": tooth, "view": view, "seed": seed,
-                          "individual": individual, "method": method.name, "ablation": _label(options),
-                          **{f"opt_{k}": (json.dumps(v) if isinstance(v, list) else v)
-                             for k, v in options.items()},
-                          "align": m.align, "n_samples": m.n_samples, "tau_mm": m.tau_mm,
-                          "roi_percentile": m.roi_percentile}
-                digest = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:16]
-                cases.append(Case(digest, params, method, options))
-    return cases
 
 
 # -- datasets -------------------------------------------------------------------------------------
@@ -534,125 +287,6 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
     record["timings"]["total_s"] = time.perf_counter() - t_start
     record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     return record
-
-
-# -- the log and the tables -----------------------------------------------------------------------
-
-def _append_line(path: Path, record: dict) -> None:
-    """Append one JSON line in a single write, flushed and fsynced (a torn line can only be the last)."""
-    line = (json.dumps(record, allow_nan=True, default=str) + "\n").encode()
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-    try:
-        os.write(fd, line)
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def read_cases(run: str | os.PathLike, *, repair: bool = False) -> dict[str, dict]:
-    """The finished cases of a run's cases.jsonl, by case id (the last record wins).
-
-    A torn last line (an interrupted append) is ignored; with `repair` it is also cut from the file,
-    so the next append starts on a fresh line.
-
-    Raises
-    ------
-    InputError
-        If a line other than the last is not a JSON object with a 'case' key.
-    """
-    path = Path(run) / "cases.jsonl"
-    if not path.exists():
-        return {}
-    raw = path.read_bytes()
-    lines = raw.split(b"\n")
-    out, good_bytes = {}, 0
-    for number, line in enumerate(lines, start=1):
-        last = number == len(lines)
-        if line.strip():
-            try:
-                record = json.loads(line)
-                out[record["case"]] = record
-            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
-                if last:
-                    break  # torn last line
-                raise InputError(f"{path}, line {number}: not a case record; the log is damaged: "
-                                 "remove that line to redo the case") from None
-        if not last:
-            good_bytes += len(line) + 1
-    if repair and good_bytes < len(raw):
-        with open(path, "r+b") as f:
-            f.truncate(good_bytes)
-    return out
-
-
-def _row(record: dict, run: Path) -> dict[str, Any]:
-    row = dict(record["params"])
-    row["status"], row["error"] = record["status"], record["error"]
-    for name in METRIC_COLUMNS:
-        row[name] = record["metrics"].get(name, math.nan)
-    a = record.get("alignment") or {}
-    row["scale"] = a.get("scale", math.nan)
-    row["rotation_deg"] = a.get("rotation_deg", math.nan)
-    t = a.get("translation_mm") or [math.nan] * 3
-    row.update({"translation_x_mm": t[0], "translation_y_mm": t[1], "translation_z_mm": t[2]})
-    row.update(record.get("timings", {}))
-    pred = record.get("pred")
-    row["pred"] = os.path.relpath(pred, run) if pred else ""
-    row["sample_dir"] = record["sample_dir"]
-    return row
-
-
-def results_table(records: Iterable[dict], run: Path) -> pd.DataFrame:
-    """The results table (one row per case) from case records."""
-    table = pd.DataFrame([_row(r, run) for r in records])
-    for column in [c for c in table.columns if c.startswith("opt_")]:
-        kinds = {type(v) for v in table[column] if v is not None and not (isinstance(v, float) and math.isnan(v))}
-        if len(kinds) > 1:  # pyarrow needs one type per column
-            table[column] = [None if v is None else str(v) for v in table[column]]
-    return table
-
-
-def _t_ci(values: np.ndarray, confidence: float = 0.95) -> tuple[float | None, float | None]:
-    from scipy import stats
-
-    n = len(values)
-    if n < 2:
-        return None, None
-    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * values.std(ddof=1) / math.sqrt(n))
-    mean = float(values.mean())
-    return mean - half, mean + half
-
-
-def summarize(table: pd.DataFrame, *, confidence: float = 0.95) -> dict[str, Any]:
-    """Per (method, ablation): n ok / n failed and, per metric over the ok cases, mean, std (ddof 1)
-    and the `confidence` interval of the mean from Student's t (n - 1 degrees of freedom).
-
-    Returns
-    -------
-    dict
-        ``{"confidence": .95, "groups": [{"method", "ablation", "n", "n_ok", "n_failed",
-        "metrics": {name: {"n", "mean", "std", "ci_low", "ci_high"}}, "timings": {name: mean}}]}``;
-        undefined values (fewer than 2 cases) are None.
-    """
-    groups = []
-    if table.empty:
-        return {"confidence": confidence, "groups": groups}
-    for (method, ablation), group in table.groupby(["method", "ablation"], sort=False):
-        ok = group[group["status"] == "ok"]
-        entry: dict[str, Any] = {"method": method, "ablation": ablation, "n": int(len(group)),
-                                 "n_ok": int(len(ok)), "n_failed": int(len(group) - len(ok)),
-                                 "metrics": {}, "timings": {}}
-        for name in [c for c in METRIC_COLUMNS if c in table.columns]:
-            values = pd.to_numeric(ok[name], errors="coerce").dropna().to_numpy(float)
-            lo, hi = _t_ci(values, confidence)
-            entry["metrics"][name] = {
-                "n": int(len(values)), "mean": float(values.mean()) if len(values) else None,
-                "std": float(values.std(ddof=1)) if len(values) > 1 else None, "ci_low": lo, "ci_high": hi}
-        for name in [c for c in table.columns if c.endswith("_s")]:
-            values = pd.to_numeric(ok[name], errors="coerce").dropna()
-            entry["timings"][name] = float(values.mean()) if len(values) else None
-        groups.append(entry)
-    return {"confidence": confidence, "groups": groups}
 
 
 def _atomic_write(path: Path, data: bytes) -> None:

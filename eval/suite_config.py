@@ -1,0 +1,271 @@
+"""Suite files: the suite's model (pydantic), reading a suite file, and the case grid it expands to.
+
+The file format, key by key, is in `eval.suite`'s module docstring; `eval.suite` re-exports every
+public name of this module.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from synth.errors import InputError
+
+__all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
+           "expand_cases"]
+
+_SCALAR = (bool, int, float, str)
+
+
+class MetricOptions(BaseModel):
+    """How each case is scored (`eval.evaluate.evaluate`)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    align: bool = Field(default=True, description="similarity + ICP first; false: calibrated frames")
+    n_samples: int = Field(default=20000, ge=100, description="area-uniform samples per surface")
+    tau_mm: float = Field(default=0.5, gt=0, description="DSC tolerance, mm")
+    roi_percentile: float = Field(default=70.0, ge=0, lt=100, description="occlusal ROI, percent")
+    seed: int = Field(default=0, ge=0, description="seed of the surface sampling")
+
+
+def _check_switches(value: dict[str, Any]) -> dict[str, Any]:
+    for key, v in value.items():
+        if not key.isidentifier():
+            raise ValueError(f"switch name {key!r} must be an identifier (letters, digits, _)")
+        values = v if isinstance(v, list) else [v]
+        if isinstance(v, list) and not v:
+            raise ValueError(f"switch {key!r}: an empty list expands to no case; give a value")
+        for item in values:
+            if not isinstance(item, (*_SCALAR, list)):
+                raise ValueError(f"switch {key!r}: value {item!r} should be a bool, number or string")
+    return value
+
+
+class MethodEntry(BaseModel):
+    """One method of the grid: a registered name, or a named external command template."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    name: str = Field(min_length=1, description="registered method, or the label of a command")
+    command: str | None = Field(default=None, description="external command template")
+    timeout_s: float = Field(default=600.0, gt=0, description="external command time limit, s")
+    env: dict[str, str] = Field(default_factory=dict, description="extra environment variables")
+    oracle_files: tuple[str, ...] = Field(default=(), description="ground-truth files it may read")
+    options: dict[str, Any] = Field(default_factory=dict, description="its switches; lists expand")
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if any(c.isspace() for c in v):
+            raise ValueError(f"method name {v!r} must not contain whitespace")
+        return v
+
+    @field_validator("options")
+    @classmethod
+    def _options(cls, v: dict[str, Any]) -> dict[str, Any]:
+        return _check_switches(v)
+
+    @field_validator("oracle_files")
+    @classmethod
+    def _oracle(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        from synth.dataset import SAMPLE_FILES
+
+        bad = sorted(set(v) - set(SAMPLE_FILES))
+        if bad:
+            raise ValueError(f"unknown sample file(s) {bad}; a sample holds {', '.join(SAMPLE_FILES)}")
+        return v
+
+
+class SuiteConfig(BaseModel):
+    """A suite file (see the module docstring for every key)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    name: str = Field(default="suite", min_length=1)
+    scene: str = Field(default="default", description="built-in scene name or scene file")
+    spp: int | None = Field(default=None, ge=1, description="override render.spp")
+    scale: float | None = Field(default=None, gt=0, le=1, description="override render.scale")
+    teeth: list[int] = Field(min_length=1, description="FDI numbers")
+    views: list[int] = Field(default=[1], min_length=1, description="paper views (1, 2)")
+    seeds: list[int] = Field(default=[0], min_length=1, description="dataset seeds")
+    individuals: int | list[int] = Field(default=1, description="count, or sample indices")
+    data_dir: str | None = Field(default=None, description="dataset folder (default RUN/datasets)")
+    scene_overrides: dict[str, Any] = Field(default_factory=dict,
+                                            description="scene fields by dotted path ('tooth.source')")
+    metrics: MetricOptions = Field(default_factory=MetricOptions)
+    ablations: dict[str, Any] = Field(default_factory=dict, description="switches of every method")
+    methods: list[MethodEntry] = Field(min_length=1)
+
+    @field_validator("teeth")
+    @classmethod
+    def _teeth(cls, v: list[int]) -> list[int]:
+        from synth.fdi import validate_fdi
+
+        for fdi in v:
+            validate_fdi(fdi)
+        return v
+
+    @field_validator("views")
+    @classmethod
+    def _views(cls, v: list[int]) -> list[int]:
+        bad = [x for x in v if x not in (1, 2)]
+        if bad:
+            raise ValueError(f"views {bad}: the paper's views are 1 and 2")
+        return v
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, v: list[int]) -> list[int]:
+        if any(s < 0 for s in v) or len(set(v)) != len(v):
+            raise ValueError(f"seeds {v}: expected distinct non-negative integers")
+        return v
+
+    @field_validator("individuals")
+    @classmethod
+    def _individuals(cls, v: int | list[int]) -> int | list[int]:
+        if isinstance(v, int) and v < 1:
+            raise ValueError(f"{v}: expected at least 1 individual")
+        if isinstance(v, list) and (not v or any(i < 0 for i in v) or len(set(v)) != len(v)):
+            raise ValueError(f"{v}: expected a non-empty list of distinct sample indices >= 0")
+        return v
+
+    @field_validator("ablations")
+    @classmethod
+    def _ablations(cls, v: dict[str, Any]) -> dict[str, Any]:
+        return _check_switches(v)
+
+    @model_validator(mode="after")
+    def _unique(self) -> SuiteConfig:
+        names = [m.name for m in self.methods]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ValueError(f"methods: name(s) {twice} appear more than once; give each entry its "
+                             "own name")
+        for m in self.methods:
+            clash = sorted(set(m.options) & set(self.ablations))
+            if clash:
+                raise ValueError(f"methods: {m.name!r} sets switch(es) {clash} that [ablations] "
+                                 "also sets; set each switch in one place")
+        return self
+
+    @property
+    def individual_indices(self) -> list[int]:
+        return list(range(self.individuals)) if isinstance(self.individuals, int) else list(self.individuals)
+
+
+def _format_errors(error: ValidationError, source: str) -> str:
+    lines = []
+    for item in error.errors():
+        loc = ".".join(str(p) for p in item["loc"] if not (isinstance(p, str) and (
+            p.startswith(("function-", "list[", "int", "str")) and p not in ("individuals",)))) \
+            or "(top level)"
+        if item["type"] == "extra_forbidden":
+            lines.append(f"{loc}: unknown key (see eval.suite's docstring or scenes/suites/example.toml "
+                         "for the allowed keys)")
+            continue
+        msg = item["msg"].removeprefix("Value error, ")
+        lines.append(f"{loc}: {msg} (got {item.get('input')!r})")
+    return f"{source}: " + "; ".join(dict.fromkeys(lines))
+
+
+def suite_from_dict(data: dict, *, source: str = "suite") -> SuiteConfig:
+    """Validate a suite given as a dict (a parsed TOML file).
+
+    Raises
+    ------
+    InputError
+        Naming each bad field path (e.g. ``methods.0.timeout_s``), its value and what is allowed.
+    """
+    try:
+        return SuiteConfig.model_validate(data)
+    except ValidationError as error:
+        raise InputError(_format_errors(error, source)) from None
+
+
+def load_suite(path: str | os.PathLike) -> SuiteConfig:
+    """Read a suite file.
+
+    Raises
+    ------
+    InputError
+        If the file is missing, not TOML, or fails validation (the message names the field path).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"suite file {path} does not exist; see scenes/suites/ for examples")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"{path} is not valid TOML: {error}") from None
+    return suite_from_dict(data, source=str(path))
+
+
+# -- the grid -------------------------------------------------------------------------------------
+
+def _expand(switches: dict[str, Any]) -> list[dict[str, Any]]:
+    keys = sorted(switches)
+    lists = [switches[k] if isinstance(switches[k], list) else [switches[k]] for k in keys]
+    return [dict(zip(keys, combo)) for combo in itertools.product(*lists)]
+
+
+def _label(options: dict[str, Any]) -> str:
+    if not options:
+        return "default"
+    return ",".join(f"{k}={json.dumps(v) if not isinstance(v, str) else v}" for k, v in sorted(options.items()))
+
+
+@dataclass(frozen=True)
+class Case:
+    """One cell of the grid.
+
+    Attributes
+    ----------
+    id : str
+        16 hex digits, a hash of `params` (names the case's folder and its cases.jsonl line).
+    params : dict
+        The parameter columns of its results row.
+    method : MethodEntry
+    options : dict
+        The ablation switches given to the method.
+    """
+
+    id: str
+    params: dict[str, Any]
+    method: MethodEntry
+    options: dict[str, Any]
+
+    @property
+    def dataset_key(self) -> tuple[int, int, int]:
+        return self.params["tooth"], self.params["view"], self.params["seed"]
+
+
+def expand_cases(suite: SuiteConfig) -> list[Case]:
+    """Every case of the grid, in a fixed order (teeth, views, seeds, individuals, methods, switches).
+
+    Returns
+    -------
+    list of Case
+        len = teeth x views x seeds x individuals x sum over methods of its switch combinations.
+    """
+    scene_name = Path(suite.scene).stem
+    m = suite.metrics
+    cases = []
+    for tooth, view, seed, individual in itertools.product(suite.teeth, suite.views, suite.seeds,
+                                                           suite.individual_indices):
+        for method in suite.methods:
+            for options in _expand({**suite.ablations, **method.options}):
+                params = {"scene": scene_name, "tooth": tooth, "view": view, "seed": seed,
+                          "individual": individual, "method": method.name, "ablation": _label(options),
+                          **{f"opt_{k}": (json.dumps(v) if isinstance(v, list) else v)
+                             for k, v in options.items()},
+                          "align": m.align, "n_samples": m.n_samples, "tau_mm": m.tau_mm,
+                          "roi_percentile": m.roi_percentile}
+                digest = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:16]
+                cases.append(Case(digest, params, method, options))
+    return cases

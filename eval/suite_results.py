@@ -1,0 +1,142 @@
+"""Suite results: the run's case log (cases.jsonl), the results table and its per-group summary.
+
+The columns are listed in `eval.suite`'s module docstring; `eval.suite` re-exports every public name
+of this module.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from synth.errors import InputError
+
+__all__ = ["METRIC_COLUMNS", "read_cases", "results_table", "summarize"]
+
+#: Metric columns of the results table, in report order.
+METRIC_COLUMNS: tuple[str, ...] = ("rmsd_mm", "assd_mm", "hd_mm", "cd_mm2", "dsc", "dsc_at_0.3",
+                                   "dsc_at_0.5", "dsc_at_0.7")
+
+
+def _append_line(path: Path, record: dict) -> None:
+    """Append one JSON line in a single write, flushed and fsynced (a torn line can only be the last)."""
+    line = (json.dumps(record, allow_nan=True, default=str) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, line)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def read_cases(run: str | os.PathLike, *, repair: bool = False) -> dict[str, dict]:
+    """The finished cases of a run's cases.jsonl, by case id (the last record wins).
+
+    A torn last line (an interrupted append) is ignored; with `repair` it is also cut from the file,
+    so the next append starts on a fresh line.
+
+    Raises
+    ------
+    InputError
+        If a line other than the last is not a JSON object with a 'case' key.
+    """
+    path = Path(run) / "cases.jsonl"
+    if not path.exists():
+        return {}
+    raw = path.read_bytes()
+    lines = raw.split(b"\n")
+    out, good_bytes = {}, 0
+    for number, line in enumerate(lines, start=1):
+        last = number == len(lines)
+        if line.strip():
+            try:
+                record = json.loads(line)
+                out[record["case"]] = record
+            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+                if last:
+                    break  # torn last line
+                raise InputError(f"{path}, line {number}: not a case record; the log is damaged: "
+                                 "remove that line to redo the case") from None
+        if not last:
+            good_bytes += len(line) + 1
+    if repair and good_bytes < len(raw):
+        with open(path, "r+b") as f:
+            f.truncate(good_bytes)
+    return out
+
+
+def _row(record: dict, run: Path) -> dict[str, Any]:
+    row = dict(record["params"])
+    row["status"], row["error"] = record["status"], record["error"]
+    for name in METRIC_COLUMNS:
+        row[name] = record["metrics"].get(name, math.nan)
+    a = record.get("alignment") or {}
+    row["scale"] = a.get("scale", math.nan)
+    row["rotation_deg"] = a.get("rotation_deg", math.nan)
+    t = a.get("translation_mm") or [math.nan] * 3
+    row.update({"translation_x_mm": t[0], "translation_y_mm": t[1], "translation_z_mm": t[2]})
+    row.update(record.get("timings", {}))
+    pred = record.get("pred")
+    row["pred"] = os.path.relpath(pred, run) if pred else ""
+    row["sample_dir"] = record["sample_dir"]
+    return row
+
+
+def results_table(records: Iterable[dict], run: Path) -> pd.DataFrame:
+    """The results table (one row per case) from case records."""
+    table = pd.DataFrame([_row(r, run) for r in records])
+    for column in [c for c in table.columns if c.startswith("opt_")]:
+        kinds = {type(v) for v in table[column] if v is not None and not (isinstance(v, float) and math.isnan(v))}
+        if len(kinds) > 1:  # pyarrow needs one type per column
+            table[column] = [None if v is None else str(v) for v in table[column]]
+    return table
+
+
+def _t_ci(values: np.ndarray, confidence: float = 0.95) -> tuple[float | None, float | None]:
+    from scipy import stats
+
+    n = len(values)
+    if n < 2:
+        return None, None
+    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * values.std(ddof=1) / math.sqrt(n))
+    mean = float(values.mean())
+    return mean - half, mean + half
+
+
+def summarize(table: pd.DataFrame, *, confidence: float = 0.95) -> dict[str, Any]:
+    """Per (method, ablation): n ok / n failed and, per metric over the ok cases, mean, std (ddof 1)
+    and the `confidence` interval of the mean from Student's t (n - 1 degrees of freedom).
+
+    Returns
+    -------
+    dict
+        ``{"confidence": .95, "groups": [{"method", "ablation", "n", "n_ok", "n_failed",
+        "metrics": {name: {"n", "mean", "std", "ci_low", "ci_high"}}, "timings": {name: mean}}]}``;
+        undefined values (fewer than 2 cases) are None.
+    """
+    groups = []
+    if table.empty:
+        return {"confidence": confidence, "groups": groups}
+    for (method, ablation), group in table.groupby(["method", "ablation"], sort=False):
+        ok = group[group["status"] == "ok"]
+        entry: dict[str, Any] = {"method": method, "ablation": ablation, "n": int(len(group)),
+                                 "n_ok": int(len(ok)), "n_failed": int(len(group) - len(ok)),
+                                 "metrics": {}, "timings": {}}
+        for name in [c for c in METRIC_COLUMNS if c in table.columns]:
+            values = pd.to_numeric(ok[name], errors="coerce").dropna().to_numpy(float)
+            lo, hi = _t_ci(values, confidence)
+            entry["metrics"][name] = {
+                "n": int(len(values)), "mean": float(values.mean()) if len(values) else None,
+                "std": float(values.std(ddof=1)) if len(values) > 1 else None, "ci_low": lo, "ci_high": hi}
+        for name in [c for c in table.columns if c.endswith("_s")]:
+            values = pd.to_numeric(ok[name], errors="coerce").dropna()
+            entry["timings"][name] = float(values.mean()) if len(values) else None
+        groups.append(entry)
+    return {"confidence": confidence, "groups": groups}
