@@ -26,6 +26,7 @@ import numpy as np
 from recon.nicp import global_icp
 from recon.ssm import BuildOptions, build_ssm, load_library
 from recon.ssm.quality import compactness, correspondence_error, generalisation, specificity
+from synth.surface import Surface
 
 _SSM_DIR = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "sjtu-teeth" / "ssm"
 
@@ -57,13 +58,7 @@ def _registration(result) -> dict:
 
 
 def _closest(mesh, points: np.ndarray) -> np.ndarray:
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-    found = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
-    return found["points"].numpy().astype(np.float64)
+    return Surface(mesh.vertices, mesh.faces).closest(points).points
 
 
 def _baselines(result, library) -> dict:

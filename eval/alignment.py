@@ -21,6 +21,7 @@ import trimesh
 from trimesh.registration import procrustes
 
 from synth.errors import InputError
+from synth.surface import Surface
 
 __all__ = ["Similarity", "Alignment", "align_similarity"]
 
@@ -103,39 +104,21 @@ class Alignment:
     converged: bool
 
 
-class _ClosestPoints:
-    """Closest points on a triangle mesh (Open3D BVH, float32 about a local origin)."""
-
-    def __init__(self, mesh: trimesh.Trimesh):
-        import open3d as o3d
-
-        self._o3d = o3d
-        self.origin = mesh.bounds.mean(axis=0)
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor((mesh.vertices - self.origin).astype(np.float32)),
-                                 o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-
-    def __call__(self, points: np.ndarray) -> np.ndarray:
-        query = self._o3d.core.Tensor((points - self.origin).astype(np.float32))
-        result = self.scene.compute_closest_points(query)
-        return result["points"].numpy().astype(np.float64) + self.origin
-
-
 def _principal_axes(points: np.ndarray) -> np.ndarray:
     centred = points - points.mean(axis=0)
     _, vectors = np.linalg.eigh(centred.T @ centred)
     return vectors[:, ::-1]  # columns: major to minor
 
 
-def _icp(source: np.ndarray, closest: _ClosestPoints, start: Similarity, *, iterations: int,
+def _icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations: int,
          trim_fraction: float, tolerance_mm: float, scale: bool) -> tuple[Similarity, float, int, bool]:
     transform = start
     previous = np.inf
     keep = max(3, int(round(len(source) * (1.0 - trim_fraction))))
     for iteration in range(1, iterations + 1):
         moved = transform.apply(source)
-        targets = closest(moved)
-        distances = np.linalg.norm(moved - targets, axis=1)
+        found = surface.closest(moved)
+        targets, distances = found.points, found.distances
         kept = np.argpartition(distances, keep - 1)[:keep] if keep < len(source) else slice(None)
         rmse = float(np.sqrt(np.mean(distances[kept] ** 2)))
         matrix, _, _ = procrustes(source[kept], targets[kept], reflection=False, scale=scale,
@@ -203,7 +186,7 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
     if not np.isfinite(points).all() or not np.isfinite(target.vertices).all():
         raise InputError("non-finite coordinates (NaN or inf) in the prediction or ground truth")
 
-    closest = _ClosestPoints(target)
+    surface = Surface(target.vertices, target.faces)
     target_points = np.asarray(trimesh.sample.sample_surface(target, n_samples, seed=seed + 1)[0])
     src_c, tgt_c = points.mean(axis=0), target_points.mean(axis=0)
     ratio = 1.0
@@ -223,7 +206,7 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
 
     trials = []
     for name, start in starts.items():
-        transform, rmse, _, _ = _icp(points, closest, start, iterations=15, trim_fraction=trim_fraction,
+        transform, rmse, _, _ = _icp(points, surface, start, iterations=15, trim_fraction=trim_fraction,
                                      tolerance_mm=tolerance_mm, scale=scale)
         trials.append((rmse, name, transform))
     best_rmse, name, transform = min(trials, key=lambda t: t[0])
@@ -233,7 +216,7 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
     identity_rmse, _, identity_transform = trials[0]
     if identity_rmse <= (1.0 + identity_margin) * best_rmse:
         name, transform = "identity", identity_transform
-    transform, rmse, iterations, converged = _icp(points, closest, transform,
+    transform, rmse, iterations, converged = _icp(points, surface, transform,
                                                   iterations=max_iterations,
                                                   trim_fraction=trim_fraction,
                                                   tolerance_mm=tolerance_mm, scale=scale)

@@ -27,6 +27,7 @@ import numpy as np
 import trimesh
 
 from synth.errors import InputError
+from synth.surface import Surface
 
 __all__ = ["DEFAULT_TAUS_MM", "SurfaceMetrics", "surface_distances", "cloud_distances",
            "metrics_from_distances"]
@@ -96,25 +97,18 @@ def surface_distances(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
     Returns
     -------
     (n,) float64
-        Distances, mm (Open3D's BVH in float32: about 1e-6 relative precision).
+        Distances, mm (`synth.surface.Surface.distance`: float32 about the mesh's centre, about
+        1e-6 relative precision).
 
     Raises
     ------
     InputError
-        If the points are empty or non-finite, or the mesh has no faces.
+        If the points are empty or non-finite, or the mesh has no faces or non-finite vertices.
     """
-    import open3d as o3d
-
     points = _check_points(points, "query points")
     if len(mesh.faces) == 0:
         raise InputError("the surface to measure against has no faces")
-    # Open3D works in float32: measure relative to a local origin to keep the precision.
-    origin = mesh.bounds.mean(axis=0)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor((mesh.vertices - origin).astype(np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-    query = o3d.core.Tensor((points - origin).astype(np.float32))
-    return scene.compute_distance(query).numpy().astype(np.float64)
+    return Surface(mesh.vertices, mesh.faces).distance(points)
 
 
 def cloud_distances(points: np.ndarray, cloud: np.ndarray) -> np.ndarray:

@@ -51,6 +51,7 @@ import scipy.sparse.linalg as spla
 import trimesh
 
 from synth.errors import InputError
+from synth.surface import Surface
 
 __all__ = ["DEFAULT_STIFFNESS", "NICPResult", "vertex_curvature", "signed_curvature", "edge_weights",
            "global_icp", "nicp"]
@@ -182,31 +183,10 @@ class _FeatureTarget:
         return self.points[index], self.normals[index]
 
 
-class _Target:
-    """Closest points and their face normals on the target surface."""
-
-    def __init__(self, mesh: trimesh.Trimesh):
-        import open3d as o3d
-
-        self._o3d = o3d
-        self.origin = mesh.bounds.mean(axis=0)
-        self.normals = np.asarray(mesh.face_normals)
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor((mesh.vertices - self.origin).astype(np.float32)),
-                                 o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-
-    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        closest, face, _ = self.closest_faces(points)
-        return closest, self.normals[face]
-
-    def closest_faces(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Closest points (m, 3), their faces (m,) and barycentric coordinates (m, 3)."""
-        result = self.scene.compute_closest_points(
-            self._o3d.core.Tensor((points - self.origin).astype(np.float32)))
-        face = result["primitive_ids"].numpy().astype(np.int64)
-        uv = result["primitive_uvs"].numpy().astype(np.float64)
-        bary = np.c_[1.0 - uv.sum(axis=1), uv]
-        return result["points"].numpy().astype(np.float64) + self.origin, face, bary
+def _closest_with_normals(surface: Surface, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closest points (m, 3) on `surface` and the unit normals (m, 3) of the faces they lie on."""
+    found = surface.closest(points)
+    return found.points, found.normals
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -286,11 +266,11 @@ def global_icp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *, kind: str
     Raises
     ------
     InputError
-        If `kind` is unknown.
+        If `kind` is unknown, or the target has no faces or non-finite vertices.
     """
     if kind not in ("affine", "rigid", "none"):
         raise InputError(f"kind={kind!r}; expected 'affine', 'rigid' or 'none'")
-    tgt = _Target(target)
+    surface = Surface(target.vertices, target.faces)
     max_distance = max_distance_mm or 0.1 * float(np.linalg.norm(target.extents))
     cos_limit = np.cos(np.radians(max_normal_angle_deg))
     if feature_weight_mm > 0:
@@ -298,7 +278,7 @@ def global_icp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *, kind: str
         k_ref = signed_curvature(reference, radius_mm=feature_radius_mm)
         pairs = lambda p: features.closest(p, k_ref)  # noqa: E731
     else:
-        pairs = tgt.closest
+        pairs = lambda p: _closest_with_normals(surface, p)
     return _prealign(np.asarray(reference.vertices, dtype=np.float64), np.asarray(reference.faces),
                      pairs, kind, max_distance=max_distance, cos_limit=cos_limit,
                      iterations=iterations)
@@ -398,7 +378,7 @@ def nicp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *,
     w = edge_weights(reference, beta=beta, adaptive=adaptive)
     max_distance = max_distance_mm or 0.1 * float(np.linalg.norm(target.extents))
     cos_limit = np.cos(np.radians(max_normal_angle_deg))
-    tgt = _Target(target)
+    surface = Surface(target.vertices, target.faces)
     features = None
     if feature_weight_mm > 0:
         features = _FeatureTarget(target, weight_mm=feature_weight_mm, radius_mm=feature_radius_mm)
@@ -408,7 +388,7 @@ def nicp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *,
                             dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3 or not np.isfinite(points).all():
             raise InputError(f"target_points has shape {points.shape}; expected finite (m, 3)")
-        point_normals = tgt.closest(points)[1]
+        point_normals = surface.closest(points).normals
         open_face = _boundary_vertices(faces, n)[faces].any(axis=1)
         sym_scale = np.sqrt(symmetric_weight * n / len(points))
 
@@ -425,7 +405,7 @@ def nicp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *,
     def pairs(moved: np.ndarray, use_features: bool) -> tuple[np.ndarray, np.ndarray]:
         if use_features and features is not None:
             return features.closest(moved, k_ref)
-        return tgt.closest(moved)
+        return _closest_with_normals(surface, moved)
 
     initial = _prealign(v, faces, lambda p: pairs(p, True), prealign, max_distance=max_distance,
                         cos_limit=cos_limit, iterations=prealign_iterations)
@@ -448,8 +428,8 @@ def nicp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *,
                                     shape=(n, 4 * n))]
             rhs = [np.zeros((stiff.shape[0], 3)), closest * valid[:, None]]
             if symmetric_weight > 0:
-                on_source, face, bary = _Target(trimesh.Trimesh(moved, faces, process=False)) \
-                    .closest_faces(points)
+                on_moved = Surface(moved, faces).closest(points)
+                on_source, face, bary = on_moved.points, on_moved.triangle_ids, on_moved.barycentric
                 source_normals = np.einsum("ij,ijk->ik", bary, normals[faces[face]])
                 source_normals /= np.linalg.norm(source_normals, axis=1, keepdims=True) + 1e-12
                 keep = ~open_face[face] & _compatible(points, point_normals, on_source,
@@ -477,7 +457,7 @@ def nicp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *,
         all_converged &= converged
 
     final = np.einsum("ij,ijk->ik", homogeneous, X.reshape(n, 4, 3))
-    closest, _ = tgt.closest(final)
+    closest = surface.closest(final).points
     rms = float(np.sqrt(np.mean(np.sum((final - closest) ** 2, axis=1))))
     mesh = trimesh.Trimesh(final, faces, process=False)
     transforms = X.reshape(n, 4, 3).transpose(0, 2, 1)

@@ -70,6 +70,7 @@ from recon.segment import segment
 from recon.ssm.model import SSM
 from synth.camera import Camera
 from synth.errors import InputError
+from synth.surface import Surface
 
 __all__ = ["METHODS", "ABLATIONS", "ReconOptions", "Reconstruction", "parse_options", "reconstruct"]
 
@@ -282,15 +283,9 @@ def _subdivide(vertices: np.ndarray, values: np.ndarray, faces: np.ndarray
 
 def _visible(mesh_cam: trimesh.Trimesh) -> np.ndarray:
     """(n,) bool: vertices the camera at the origin sees (the first hit along their ray is them)."""
-    import open3d as o3d
-
     v = np.asarray(mesh_cam.vertices, dtype=np.float64)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh_cam.faces, dtype=np.uint32)))
     dist = np.linalg.norm(v, axis=1)
-    rays = np.c_[np.zeros_like(v), v / dist[:, None]].astype(np.float32)
-    hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    hit = Surface(v, mesh_cam.faces).cast(np.zeros_like(v), v / dist[:, None])
     return hit >= dist - 1e-3 * np.maximum(dist, 1.0)
 
 

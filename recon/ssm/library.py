@@ -25,6 +25,7 @@ import numpy as np
 import trimesh
 
 from synth.errors import InputError
+from synth.surface import Surface
 
 __all__ = ["Library", "LibraryMember", "MIN_MEMBERS", "load_library", "remesh_marching_cubes",
            "check_library"]
@@ -98,17 +99,13 @@ def remesh_marching_cubes(mesh: trimesh.Trimesh, *, pitch_mm: float = 0.15,
     trimesh.Trimesh
         Outward-wound, vertices on the zero level set (up to marching-cubes interpolation).
     """
-    import open3d as o3d
     from skimage.measure import marching_cubes
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
     lo = mesh.bounds[0] - 3 * pitch_mm + rng.uniform(0, pitch_mm, 3)
     shape = np.ceil((mesh.bounds[1] + 3 * pitch_mm - lo) / pitch_mm).astype(int)
     axes = [lo[k] + pitch_mm * np.arange(shape[k]) for k in range(3)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
-    sdf = scene.compute_signed_distance(o3d.core.Tensor(grid)).numpy().reshape(shape)
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    sdf = Surface(mesh.vertices, mesh.faces).signed_distance(grid).reshape(shape)
     verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(pitch_mm,) * 3)
     # skimage winds faces with normals towards increasing values (outward for a signed distance)
     out = trimesh.Trimesh(verts + lo, faces[:, ::-1], process=True)

@@ -17,6 +17,7 @@ import trimesh
 from scipy.optimize import lsq_linear
 
 from synth.errors import InputError
+from synth.surface import Surface
 from synth.teeth.ssm import RealSSM, _check_modes, _check_sigma
 
 
@@ -92,37 +93,6 @@ class SSMFit:
         return float(np.degrees(np.arccos(np.clip((np.trace(self.rotation) - 1) / 2, -1, 1))))
 
 
-class _Surface:
-    """Closest-point queries on a triangle mesh (Open3D raycasting scene)."""
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
-        import open3d as o3d
-
-        self._o3d = o3d
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
-                                 o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
-
-    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Closest points (m, 3), their face ids (m,) and barycentric weights (m, 3)."""
-        q = self._o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
-        r = self.scene.compute_closest_points(q)
-        uv = r["primitive_uvs"].numpy().astype(np.float64)
-        bary = np.column_stack([1.0 - uv.sum(1), uv[:, 0], uv[:, 1]])
-        return r["points"].numpy().astype(np.float64), r["primitive_ids"].numpy().astype(np.int64), bary
-
-    def closest_with_normals(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closest points (m, 3) and the unit normals (m, 3) of the faces they lie on."""
-        q = self._o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
-        r = self.scene.compute_closest_points(q)
-        return (r["points"].numpy().astype(np.float64),
-                r["primitive_normals"].numpy().astype(np.float64))
-
-    def distance(self, points: np.ndarray) -> np.ndarray:
-        q = self._o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
-        return self.scene.compute_distance(q).numpy().astype(np.float64)
-
-
 def _rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
     """(3, 3) rotation of the rotation vector `w` (Rodrigues)."""
     angle = float(np.linalg.norm(w))
@@ -157,12 +127,18 @@ def surface_distances(a: trimesh.Trimesh, b: trimesh.Trimesh, *, n_samples: int 
     Returns
     -------
     (2 * n_samples,) float64
-        Distances of `a`'s samples to `b`'s surface, then of `b`'s samples to `a`'s surface, mm.
+        Distances of `a`'s samples to `b`'s surface, then of `b`'s samples to `a`'s surface, mm
+        (`synth.surface.Surface.distance`).
+
+    Raises
+    ------
+    InputError
+        If either mesh has no faces or non-finite vertices.
     """
     pa = _sample(a.vertices, a.faces, n_samples, seed)
     pb = _sample(b.vertices, b.faces, n_samples, seed + 1)
-    return np.concatenate([_Surface(b.vertices, b.faces).distance(pa),
-                           _Surface(a.vertices, a.faces).distance(pb)])
+    return np.concatenate([Surface(b.vertices, b.faces).distance(pa),
+                           Surface(a.vertices, a.faces).distance(pb)])
 
 
 def _umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -301,7 +277,7 @@ def fit_ssm(ssm: RealSSM, target: trimesh.Trimesh, *, n_modes: int = 30, max_sig
     basis3 = basis.reshape(n, 3, k)
     faces = ssm.faces
     tgt_vertices = np.asarray(target.vertices, dtype=np.float64)
-    tgt_surface = _Surface(tgt_vertices, target.faces)
+    tgt_surface = Surface(tgt_vertices, target.faces)
     tgt_pts, tgt_normals = _sample(tgt_vertices, target.faces, n_fit_samples, seed, normals=True)
     w_fwd = np.full(n, 0.5 / n)
     w_bwd = np.full(len(tgt_pts), 0.5 / len(tgt_pts))
@@ -309,9 +285,8 @@ def fit_ssm(ssm: RealSSM, target: trimesh.Trimesh, *, n_modes: int = 30, max_sig
 
     def correspondences(model: np.ndarray):
         """Model-side points (as vertex combinations) and their target-side partners."""
-        fwd_q, _, _ = tgt_surface.closest(model)
-        _, fid, bary = _Surface(model, faces).closest(tgt_pts)
-        return fwd_q, faces[fid], bary
+        bwd = Surface(model, faces).closest(tgt_pts)
+        return tgt_surface.closest(model).points, faces[bwd.triangle_ids], bwd.barycentric
 
     def model_points(shape: np.ndarray, idx: np.ndarray, bary: np.ndarray) -> np.ndarray:
         return np.concatenate([shape, np.einsum("mj,mjd->md", bary, shape[idx])])
@@ -355,9 +330,10 @@ def fit_ssm(ssm: RealSSM, target: trimesh.Trimesh, *, n_modes: int = 30, max_sig
     sw = np.sqrt(weights)
     for it in range(1, iterations + 1):
         x_fwd = s * shape @ rot.T + t
-        fwd_q, fwd_n = tgt_surface.closest_with_normals(x_fwd)
-        _, fid, bary = _Surface(x_fwd, faces).closest(tgt_pts)
-        idx = faces[fid]
+        fwd = tgt_surface.closest(x_fwd)
+        fwd_q, fwd_n = fwd.points, fwd.normals
+        bwd = Surface(x_fwd, faces).closest(tgt_pts)
+        idx, bary = faces[bwd.triangle_ids], bwd.barycentric
         x = model_points(x_fwd, idx, bary)                      # (m, 3) model side, target frame
         q = np.concatenate([fwd_q, tgt_pts])
         nrm = np.concatenate([fwd_n, tgt_normals])
