@@ -22,61 +22,9 @@ from trimesh.registration import procrustes
 
 from synth.errors import InputError
 from synth.surface import Surface
+from synth.transform import Similarity
 
 __all__ = ["Similarity", "Alignment", "align_similarity"]
-
-
-@dataclass(frozen=True)
-class Similarity:
-    """x -> scale * rotation @ x + translation.
-
-    Attributes
-    ----------
-    scale : float
-    rotation : (3, 3) float64
-        Proper rotation.
-    translation : (3,) float64
-        mm.
-    """
-
-    scale: float
-    rotation: np.ndarray
-    translation: np.ndarray
-
-    @classmethod
-    def identity(cls) -> Similarity:
-        return cls(1.0, np.eye(3), np.zeros(3))
-
-    @classmethod
-    def from_matrix(cls, matrix: np.ndarray) -> Similarity:
-        """From a 4x4 similarity matrix (uniform scale times a rotation, plus translation)."""
-        m = np.asarray(matrix, dtype=np.float64)
-        linear = m[:3, :3]
-        scale = float(np.cbrt(np.linalg.det(linear)))
-        return cls(scale, linear / scale, m[:3, 3].copy())
-
-    @property
-    def matrix(self) -> np.ndarray:
-        """(4, 4) float64 homogeneous matrix."""
-        m = np.eye(4)
-        m[:3, :3] = self.scale * self.rotation
-        m[:3, 3] = self.translation
-        return m
-
-    @property
-    def rotation_deg(self) -> float:
-        """Angle of the rotation about its axis, degrees."""
-        c = (np.trace(self.rotation) - 1.0) / 2.0
-        return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        """(n, 3) -> (n, 3)."""
-        return self.scale * np.asarray(points) @ self.rotation.T + self.translation
-
-    def compose(self, inner: Similarity) -> Similarity:
-        """self after inner."""
-        return Similarity(self.scale * inner.scale, self.rotation @ inner.rotation,
-                          self.scale * self.rotation @ inner.translation + self.translation)
 
 
 @dataclass(frozen=True)

@@ -32,37 +32,10 @@ from scipy.spatial.transform import Rotation
 
 from synth.camera import Camera
 from synth.errors import InputError
+from synth.transform import Similarity
 
-__all__ = ["Pose", "TemplateAlignment", "undistort_mask", "project", "render_silhouette",
+__all__ = ["TemplateAlignment", "undistort_mask", "project", "render_silhouette",
            "boundary_vertices", "outline_vertices", "bilinear", "edge_distance", "align_template"]
-
-
-@dataclass(frozen=True)
-class Pose:
-    """Template-to-camera similarity: x_cam = scale * rotation @ x + translation (mm).
-
-    Attributes
-    ----------
-    rotation : (3, 3) float64
-    translation : (3,) float64
-    scale : float
-    """
-
-    rotation: np.ndarray
-    translation: np.ndarray
-    scale: float = 1.0
-
-    @property
-    def matrix(self) -> np.ndarray:
-        """(4, 4) float64."""
-        m = np.eye(4)
-        m[:3, :3] = self.scale * self.rotation
-        m[:3, 3] = self.translation
-        return m
-
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        """(n, 3) template points -> (n, 3) camera-frame points."""
-        return self.scale * np.asarray(points) @ self.rotation.T + self.translation
 
 
 @dataclass(frozen=True)
@@ -71,7 +44,7 @@ class TemplateAlignment:
 
     Attributes
     ----------
-    pose : Pose
+    pose : Similarity
     iou : float
         Silhouette IoU at the final pose (full resolution, undistorted geometry).
     grid_iou : float
@@ -84,7 +57,7 @@ class TemplateAlignment:
         IoU after each refinement round.
     """
 
-    pose: Pose
+    pose: Similarity
     iou: float
     grid_iou: float
     boundary_rms_px: float
@@ -115,7 +88,7 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     return (points_cam[:, :2] / z) * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
 
 
-def render_silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, pose: Pose,
+def render_silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, pose: Similarity,
                       shape: tuple[int, int], *, scale: float = 1.0) -> np.ndarray:
     """Rasterise the template's silhouette (every triangle in front of the camera) at `pose`.
 
@@ -124,7 +97,7 @@ def render_silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, po
     vertices : (n, 3)
     faces : (f, 3)
     K : (3, 3)
-    pose : Pose
+    pose : Similarity
     shape : (H, W) of the full image
     scale : float
         Raster at this fraction of the full resolution (the grid search uses < 1).
@@ -177,7 +150,8 @@ def edge_distance(mask: np.ndarray) -> np.ndarray:
     return cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)
 
 
-def outline_vertices(mesh: trimesh.Trimesh, K: np.ndarray, pose: Pose, shape: tuple[int, int]) -> np.ndarray:
+def outline_vertices(mesh: trimesh.Trimesh, K: np.ndarray, pose: Similarity,
+                     shape: tuple[int, int]) -> np.ndarray:
     """V_edge: boundary vertices (`boundary_vertices`) that project onto the silhouette's outline
     (within a pixel), i.e. the visible contour the mask's edge should meet.
 
@@ -201,7 +175,7 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return np.count_nonzero(a & b) / union if union else 0.0
 
 
-def boundary_vertices(mesh: trimesh.Trimesh, pose: Pose) -> np.ndarray:
+def boundary_vertices(mesh: trimesh.Trimesh, pose: Similarity) -> np.ndarray:
     """Vertices on contour generators at `pose`: edges between a front- and a back-facing face.
 
     Returns
@@ -235,7 +209,7 @@ def _look_rotations(max_tilt_deg: float, tilt_step_deg: float, roll_step_deg: fl
     return out
 
 
-def _projected_area(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, pose: Pose) -> float:
+def _projected_area(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, pose: Similarity) -> float:
     """Area in px of the template's silhouette: the summed projected area of its front-facing
     triangles (exact for a closed surface without self-occlusion, and free of raster effects)."""
     px = project(pose.apply(vertices), K)[faces]
@@ -249,13 +223,13 @@ def _projected_area(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, pose
 
 
 def _place(vertices: np.ndarray, rotation: np.ndarray, scale: float, K: np.ndarray, centroid: np.ndarray,
-           area: float, faces: np.ndarray, depth0: float) -> Pose:
+           area: float, faces: np.ndarray, depth0: float) -> Similarity:
     """Translate the rotated template so its projection has the mask's centroid and area."""
     ray = np.linalg.solve(K, np.array([centroid[0], centroid[1], 1.0]))
     centre = scale * rotation @ vertices.mean(axis=0)
-    projected = _projected_area(vertices, faces, K, Pose(rotation, ray * depth0 - centre, scale))
+    projected = _projected_area(vertices, faces, K, Similarity(scale, rotation, ray * depth0 - centre))
     depth = depth0 * np.sqrt(max(projected, 1e-9) / area)
-    return Pose(rotation, ray * depth - centre, scale)
+    return Similarity(scale, rotation, ray * depth - centre)
 
 
 def _coarse(template: trimesh.Trimesh, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
@@ -320,7 +294,7 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
                                                int(round(shape[0] * raster_scale))),
                        interpolation=cv2.INTER_AREA) > 0
 
-    def score(pose: Pose, full: bool = False) -> float:
+    def score(pose: Similarity, full: bool = False) -> float:
         if full:
             return _iou(render_silhouette(vertices, faces, K, pose, shape), mask)
         return _iou(render_silhouette(coarse_v, coarse_f, K, pose, shape, scale=raster_scale), small)
@@ -352,7 +326,7 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
     def sample(px: np.ndarray) -> np.ndarray:
         return bilinear(distance, px)
 
-    def polish(pose: Pose, start_iou: float) -> tuple[Pose, float, float, list[float]]:
+    def polish(pose: Similarity, start_iou: float) -> tuple[Similarity, float, float, list[float]]:
         history = [start_iou]
         rms = float("nan")
         for _ in range(rounds):
@@ -360,10 +334,10 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
             if len(ids) < 10:
                 break
             pts = vertices[ids]
-            r0, t0, s0 = Rotation.from_matrix(pose.rotation), pose.translation, pose.scale
+            start = pose
 
             def residuals(x: np.ndarray) -> np.ndarray:
-                p = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
+                p = start.perturbed(x[:7])
                 cam = p.apply(pts)
                 d = sample(project(cam, K)) if (cam[:, 2] > 1e-6).all() else np.full(len(pts), 1e3)
                 return np.concatenate([d / np.sqrt(len(pts)),
@@ -371,7 +345,7 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
 
             x = least_squares(residuals, np.zeros(7), method="lm",
                               x_scale=[0.01] * 3 + [0.1] * 3 + [0.01]).x
-            candidate = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
+            candidate = start.perturbed(x[:7])
             new_iou = score(candidate, full=True)
             if new_iou + 1e-4 < history[-1]:
                 break

@@ -60,9 +60,8 @@ import numpy as np
 import trimesh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
-from recon.align import (Pose, align_template, bilinear, edge_distance, outline_vertices, project,
+from recon.align import (align_template, bilinear, edge_distance, outline_vertices, project,
                          render_silhouette, undistort_mask)
 from recon.heightfield import height_field
 from recon.highlight import remove_highlights
@@ -70,6 +69,7 @@ from recon.segment import segment
 from recon.ssm.model import SSM
 from synth.camera import Camera
 from synth.errors import InputError
+from synth.transform import Similarity
 from synth.surface import Surface
 
 __all__ = ["METHODS", "ABLATIONS", "ReconOptions", "Reconstruction", "parse_options", "reconstruct"]
@@ -183,7 +183,7 @@ class Reconstruction:
     ----------
     mesh : trimesh.Trimesh
         The surface in the CAMERA frame, mm.
-    pose : Pose
+    pose : Similarity
         Template-to-camera similarity.
     coefficients : (k,) float64
         Shape coefficients b (mm units of the modes).
@@ -198,7 +198,7 @@ class Reconstruction:
     """
 
     mesh: trimesh.Trimesh
-    pose: Pose
+    pose: Similarity
     coefficients: np.ndarray
     mask: np.ndarray
     iou: float
@@ -231,8 +231,8 @@ def _outline_residuals(signed: np.ndarray, *, robust_px: float | None) -> np.nda
     return np.where(signed > 0, out, signed)
 
 
-def _fit_shape(ssm: SSM, pose: Pose, mask: np.ndarray, K: np.ndarray, *, n_modes: int, lambda2: float,
-               robust_px: float | None = None, rounds: int = 3) -> tuple[Pose, np.ndarray]:
+def _fit_shape(ssm: SSM, pose: Similarity, mask: np.ndarray, K: np.ndarray, *, n_modes: int, lambda2: float,
+               robust_px: float | None = None, rounds: int = 3) -> tuple[Similarity, np.ndarray]:
     """Coarse-to-fine fit of pose and the first modes to the silhouette (step 5)."""
     distance = np.where(mask, -1.0, 1.0).astype(np.float32) * edge_distance(mask)
     b = np.zeros(0)
@@ -246,13 +246,13 @@ def _fit_shape(ssm: SSM, pose: Pose, mask: np.ndarray, K: np.ndarray, *, n_modes
             ids = outline_vertices(trimesh.Trimesh(vertices, faces, process=False), K, pose, mask.shape)
             if len(ids) < 10:
                 break
-            r0, t0, s0 = Rotation.from_matrix(pose.rotation), pose.translation, pose.scale
+            start = pose
             basis = ssm.modes[:, :k].reshape(-1, 3, k)[ids]  # (m, 3, k)
             mean_ids = ssm.mean[ids]
             m = len(ids)
 
             def residuals(x: np.ndarray) -> np.ndarray:
-                p = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
+                p = start.perturbed(x[:7])
                 coef = x[7:]
                 pts = mean_ids + (basis @ coef if k else 0.0)
                 cam = p.apply(pts)
@@ -265,7 +265,7 @@ def _fit_shape(ssm: SSM, pose: Pose, mask: np.ndarray, K: np.ndarray, *, n_modes
             fit = least_squares(residuals, x0, method="trf",
                                 x_scale=np.r_[[0.01] * 3, [0.1] * 3, [0.01], sd])
             x = fit.x
-            pose = Pose((Rotation.from_rotvec(x[:3]) * r0).as_matrix(), t0 + x[3:6], s0 * np.exp(x[6]))
+            pose = start.perturbed(x[:7])
             b = x[7:]
     return pose, b
 

@@ -3,16 +3,17 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from recon.align import Pose, align_template, render_silhouette, undistort_mask
+from recon.align import align_template, render_silhouette, undistort_mask
 from synth.camera import OV9734_K, Camera, paper_view
 from synth.errors import InputError
+from synth.transform import Similarity
 
 
 def _perturbed_view(seed=0):
     T = paper_view(1)
     rng = np.random.default_rng(seed)
-    return Pose(Rotation.from_rotvec(rng.normal(0, 0.1, 3)).as_matrix() @ T[:3, :3],
-                T[:3, 3] + rng.normal(0, 1, 3), 1.0)
+    return Similarity(1.0, Rotation.from_rotvec(rng.normal(0, 0.1, 3)).as_matrix() @ T[:3, :3],
+                      T[:3, 3] + rng.normal(0, 1, 3))
 
 
 def _procedural_template():
@@ -24,7 +25,7 @@ def _procedural_template():
 
 def test_silhouette_of_a_sphere_has_the_analytic_area():
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=5.0)
-    pose = Pose(np.eye(3), np.array([0.0, 0.0, 40.0]))
+    pose = Similarity(1.0, np.eye(3), np.array([0.0, 0.0, 40.0]))
     sil = render_silhouette(sphere.vertices, sphere.faces, OV9734_K, pose, (720, 1280))
     f = np.sqrt(OV9734_K[0, 0] * OV9734_K[1, 1])
     r_px = f * 5.0 / np.sqrt(40.0**2 - 5.0**2)  # the tangent cone's half-angle
@@ -58,7 +59,7 @@ def test_undistort_mask_inverts_the_lens_distortion():
     camera = Camera.ov9734(paper_view(1))
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=4.0)
     sphere.apply_translation((14.0, -9.0, 0.0))
-    pose = Pose(camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3])
+    pose = Similarity(1.0, camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3])
     pinhole = render_silhouette(sphere.vertices, sphere.faces, camera.K, pose, (720, 1280))
     # the distorted image of the same sphere: each distorted pixel looks along its undistorted ray
     v, u = np.mgrid[:720, :1280]

@@ -4,13 +4,14 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon.align import Pose, render_silhouette
+from recon.align import render_silhouette
 from recon.methods import SampleInputs, available_methods, get_method
 from recon.reconstruct import parse_options, reconstruct
 from recon.ssm.model import SSM, save_ssm, stability
 from synth.camera import Camera, paper_view
 from synth.cli import main
 from synth.errors import InputError
+from synth.transform import Similarity
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def toy_ssm():
 def _sample(ssm, *, camera=None, line=False):
     """The SSM mean seen from the paper's view 1: a distorted image and mask (a flat grey tooth)."""
     camera = camera or Camera.ov9734(paper_view(1))
-    pose = Pose(camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3])
+    pose = Similarity(1.0, camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3])
     pinhole = render_silhouette(ssm.mean, ssm.faces, camera.K, pose, (camera.height, camera.width))
     # distort: each output pixel takes the pinhole pixel its ray goes through
     v, u = np.mgrid[:camera.height, :camera.width]

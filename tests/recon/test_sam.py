@@ -24,6 +24,7 @@ from recon.sam import (PIXEL_MEAN, PIXEL_STD, SamSegmenter, load_segmenter, prep
                        resized_size, to_model_frame)
 from recon.segment import segment
 from synth.errors import InputError
+from synth.transform import Similarity
 
 F = TensorProto.FLOAT
 
@@ -331,7 +332,7 @@ def test_reconstruction_options_select_sam_and_need_both_files(files):
 def tooth_case(tmp_path_factory):
     """A coarse procedural 26 as a one-mode SSM, seen through a quarter-size distortion-free camera
     (keeps the reconstruction fast), as a flat bright tooth on a dark background."""
-    from recon.align import Pose, render_silhouette
+    from recon.align import render_silhouette
     from recon.ssm.model import SSM, save_ssm, stability
     from synth.camera import OV9734_K, Camera, paper_view
     from synth.dataset import encode
@@ -348,7 +349,7 @@ def tooth_case(tmp_path_factory):
     K = OV9734_K.copy()
     K[:2] /= 4
     camera = Camera(320, 180, K, np.zeros(5), paper_view(1))
-    pose = Pose(camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3])
+    pose = Similarity(1.0, camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3])
     mask = render_silhouette(ssm.mean, ssm.faces, K, pose, (camera.height, camera.width))
     image = np.full((camera.height, camera.width, 3), 40, np.uint8)
     image[mask] = 200

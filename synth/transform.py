@@ -1,0 +1,83 @@
+"""Similarity transforms x -> scale * rotation @ x + translation (mm): the template-to-camera pose of
+the reconstruction and the prediction-to-ground-truth alignment of the evaluation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Similarity"]
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """x -> scale * rotation @ x + translation.
+
+    Attributes
+    ----------
+    scale : float
+    rotation : (3, 3) float64
+        Proper rotation.
+    translation : (3,) float64
+        mm.
+    """
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+
+    @classmethod
+    def identity(cls) -> Similarity:
+        return cls(1.0, np.eye(3), np.zeros(3))
+
+    @classmethod
+    def from_matrix(cls, matrix: np.ndarray) -> Similarity:
+        """From a 4x4 similarity matrix (uniform scale times a rotation, plus translation)."""
+        m = np.asarray(matrix, dtype=np.float64)
+        linear = m[:3, :3]
+        scale = float(np.cbrt(np.linalg.det(linear)))
+        return cls(scale, linear / scale, m[:3, 3].copy())
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """(4, 4) float64 homogeneous matrix."""
+        m = np.eye(4)
+        m[:3, :3] = self.scale * self.rotation
+        m[:3, 3] = self.translation
+        return m
+
+    @property
+    def rotation_deg(self) -> float:
+        """Angle of the rotation about its axis, degrees."""
+        c = (np.trace(self.rotation) - 1.0) / 2.0
+        return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """(n, 3) -> (n, 3)."""
+        return self.scale * np.asarray(points) @ self.rotation.T + self.translation
+
+    def compose(self, inner: Similarity) -> Similarity:
+        """self after inner."""
+        return Similarity(self.scale * inner.scale, self.rotation @ inner.rotation,
+                          self.scale * self.rotation @ inner.translation + self.translation)
+
+    def perturbed(self, x: np.ndarray) -> Similarity:
+        """The transform moved by a local 7-vector, the parametrisation of the pose optimisers.
+
+        Parameters
+        ----------
+        x : (7,) float
+            Rotation vector (rad) applied after this rotation, translation added (mm), log of
+            the scale factor.
+
+        Returns
+        -------
+        Similarity
+            ``Similarity(scale * exp(x[6]), R(x[:3]) @ rotation, translation + x[3:6])``.
+        """
+        from scipy.spatial.transform import Rotation
+
+        x = np.asarray(x, dtype=np.float64)
+        return Similarity(self.scale * float(np.exp(x[6])),
+                          Rotation.from_rotvec(x[:3]).as_matrix() @ self.rotation, self.translation + x[3:6])

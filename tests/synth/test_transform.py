@@ -1,0 +1,22 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from synth.transform import Similarity
+
+
+def test_perturbed_matches_its_definition_and_zero_is_the_identity_move():
+    rng = np.random.default_rng(0)
+    base = Similarity(1.3, Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), rng.normal(size=3))
+    same = base.perturbed(np.zeros(7))
+    assert same.scale == base.scale and np.allclose(same.matrix, base.matrix, atol=1e-15)
+    x = np.r_[0.1, -0.2, 0.05, 1.0, 2.0, -3.0, np.log(1.1)]
+    moved = base.perturbed(x)
+    points = rng.normal(size=(20, 3))
+    # the extra rotation and scale act on the template side, before the (shifted) translation
+    R = Rotation.from_rotvec(x[:3]).as_matrix()
+    expected = (1.3 * 1.1) * points @ (R @ base.rotation).T + base.translation + x[3:6]
+    assert moved.scale == pytest.approx(1.3 * 1.1)
+    assert np.allclose(moved.rotation, Rotation.from_rotvec(x[:3]).as_matrix() @ base.rotation)
+    assert np.allclose(moved.apply(points), expected)
+    assert np.allclose(Similarity.from_matrix(moved.matrix).matrix, moved.matrix)
