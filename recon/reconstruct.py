@@ -134,7 +134,8 @@ def parse_options(method: str, options: dict[str, Any] | None = None) -> ReconOp
     Switches: any `ReconOptions` field by name, plus the ablation shorthands ``no_illumination``,
     ``no_highlight_removal``, ``no_stability``, ``no_gating`` (true to switch that stage off), and
     ``ablate = NAME`` for one named ablation of `ABLATIONS` (a suite lists several to get one case
-    each).
+    each). The ablation is applied last, over the other switches, whatever their order: a suite's
+    common ``segmenter = "oracle"`` must not undo ``ablate = "classical_segmenter"``.
 
     Raises
     ------
@@ -144,18 +145,20 @@ def parse_options(method: str, options: dict[str, Any] | None = None) -> ReconOp
     if method not in METHODS:
         raise InputError(f"method {method!r} not known; expected one of {list(METHODS)}")
     values: dict[str, Any] = dict(_METHOD_DEFAULTS[method])
+    ablation: dict[str, Any] = {}
     for key, value in (options or {}).items():
         if key == "ablate":
             if value not in ABLATIONS:
                 raise InputError(f"{method} option ablate: {value!r} is not an ablation; expected one of "
                                  f"{sorted(ABLATIONS)}")
-            values.update(ABLATIONS[value])
+            ablation = ABLATIONS[value]
         elif key in _SWITCHES:
             if value:
                 name, off = _SWITCHES[key]
                 values[name] = off
         else:
             values[key] = value
+    values.update(ablation)
     try:
         return _check_sam(method, ReconOptions(**values))
     except ValidationError as error:

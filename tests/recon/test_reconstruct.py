@@ -148,6 +148,11 @@ def test_switches_map_to_options_and_bad_ones_are_named():
     with pytest.raises(InputError, match="method 'magic' not known"):
         parse_options("magic")
     assert parse_options("proposed", {"ablate": "eroded_6px"}).degrade_px == -6
+    # the ablation wins over a common switch, in either order
+    for opts in ({"ablate": "classical_segmenter", "segmenter": "oracle"},
+                 {"segmenter": "oracle", "ablate": "classical_segmenter"}):
+        assert parse_options("proposed", opts).segmenter == "classical"
+    assert parse_options("proposed", {"segmenter": "oracle", "ablate": "eroded_6px"}).segmenter == "oracle"
     assert parse_options("proposed", {"ablate": "no_gating"}).top_gating is False
     assert parse_options("proposed", {"ablate": "none"}) == parse_options("proposed")
     with pytest.raises(InputError, match="ablate: 'no_everything' is not an ablation"):
