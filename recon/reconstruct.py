@@ -18,7 +18,7 @@ Pipeline (`reconstruct`), every stage switchable for ablations (`ReconOptions`):
    ``"symmetric"``: the square on both sides, as the paper writes it).
 6. Subdivide the fitted template (`subdivide` Loop steps, every method, so all outputs have the
    same resolution; the stability weights are subdivided alike). The sjtu SSM's 1500 points are
-   about 0.4 mm apart, too coarse for fissures 0.2-0.5 mm wide.
+   0.52 mm apart (mean edge), too coarse for fissures 0.2-0.5 mm wide.
 7. Detail injection: for each visible vertex (ray cast from the camera centre), Delta_i = H at its
    projection; top gating g_i = [z_i > z_th and n_i . n_up > cos(theta)] in the template frame
    (z_th the 70th percentile of the template's heights, theta = 45 deg); stability weight w_i from
