@@ -16,7 +16,10 @@ samples does not).
 'mitsuba' time = the two path-traced renders, the parameter writes for the diffuse pass and the
 geometry ray casts (`Passes.timings['mitsuba']`); overhead = (wall - mitsuba) / wall, where wall
 includes sampling the scene (procedural teeth, gingiva), parameter updates, resampling, the sensor
-model and writing the sample folder. The first sample (kernel compilation) is reported apart.
+model and writing the sample folder. `overhead_excluding_sampling_fraction` leaves out sampling the
+scene as well ((wall - mitsuba - sample) / wall): what the harness adds beyond Mitsuba and beyond
+making the content (a procedural crown at 0.08 mm takes 0.15-0.4 s; a mesh-file source less). The
+first sample (kernel compilation) is reported apart.
 """
 
 from __future__ import annotations
@@ -93,6 +96,7 @@ def main(argv=None) -> int:
         "first_sample_s": rows[0]["wall_s"],
         "seconds_per_sample": wall, "mitsuba_seconds_per_sample": mitsuba,
         "overhead_fraction": (wall - mitsuba) / wall, "overhead_parts_s": parts,
+        "overhead_excluding_sampling_fraction": (wall - mitsuba - parts["sample"]) / wall,
         "samples_per_hour": 3600 / wall,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "rss_after_first_mib": rss[1] if len(rss) > 1 else rss[0], "rss_last_mib": rss[-1],

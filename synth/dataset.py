@@ -21,6 +21,7 @@ import json
 import os
 import shutil
 from collections.abc import Iterable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -241,10 +242,18 @@ class DatasetWriter:
             shutil.rmtree(partial)
         partial.mkdir()
         hashes = {}
-        for name, value in files.items():
-            data = encode(name, value)
-            (partial / name).write_bytes(data)
-            hashes[name] = hashlib.sha256(data).hexdigest()
+        # PNG/EXR encoding and hashing release the GIL: encode the files side by side (the bytes do
+        # not depend on it), which halves the writer's share of a sample on 2 cores
+        names = list(files)
+
+        def _encoded(name: str) -> tuple[bytes, str]:
+            data = encode(name, files[name])
+            return data, hashlib.sha256(data).hexdigest()
+
+        with ThreadPoolExecutor(max_workers=max(1, min(len(names), os.cpu_count() or 1))) as pool:
+            for name, (data, digest) in zip(names, pool.map(_encoded, names)):
+                (partial / name).write_bytes(data)
+                hashes[name] = digest
         os.replace(partial, self.samples / sample_id)
         line = {"id": sample_id, **{k: v for k, v in record.items() if k not in ("id", "files")},
                 "files": hashes}
