@@ -75,6 +75,13 @@ def _mask(name: str, mask: np.ndarray, shape: tuple) -> np.ndarray:
     return mask > 0
 
 
+def _scored(name: str, output: np.ndarray, truth: np.ndarray, mask: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`output` and `truth` checked as RGB images of one size, and `mask` as bool of that size."""
+    truth = _rgb("truth", truth)
+    return _rgb(name, output, truth.shape[:2]), truth, _mask("mask", mask, truth.shape[:2])
+
+
 def psnr_in_mask(output: np.ndarray, truth: np.ndarray, mask: np.ndarray, *,
                  cap_db: float = PSNR_CAP_DB) -> float:
     """PSNR (dB) of `output` against `truth` over the mask's pixels, peak 255, capped at `cap_db`.
@@ -94,9 +101,7 @@ def psnr_in_mask(output: np.ndarray, truth: np.ndarray, mask: np.ndarray, *,
     InputError
         On mismatched shapes or types.
     """
-    truth = _rgb("truth", truth)
-    output = _rgb("output", output, truth.shape[:2])
-    mask = _mask("mask", mask, truth.shape[:2])
+    output, truth, mask = _scored("output", output, truth, mask)
     if not mask.any():
         return float("nan")
     mse = float(np.mean((output[mask].astype(np.float64) - truth[mask]) ** 2))
@@ -115,9 +120,7 @@ def ssim_in_mask(output: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> flo
     """
     from skimage.metrics import structural_similarity
 
-    truth = _rgb("truth", truth)
-    output = _rgb("output", output, truth.shape[:2])
-    mask = _mask("mask", mask, truth.shape[:2])
+    output, truth, mask = _scored("output", output, truth, mask)
     if not mask.any():
         return float("nan")
     _, ssim_map = structural_similarity(output, truth, channel_axis=-1, data_range=255, full=True)
@@ -134,9 +137,7 @@ def ciede2000_in_mask(output: np.ndarray, truth: np.ndarray, mask: np.ndarray) -
     """
     from skimage.color import deltaE_ciede2000, rgb2lab
 
-    truth = _rgb("truth", truth)
-    output = _rgb("output", output, truth.shape[:2])
-    mask = _mask("mask", mask, truth.shape[:2])
+    output, truth, mask = _scored("output", output, truth, mask)
     if not mask.any():
         return float("nan")
     lab_out = rgb2lab(output[mask][None].astype(np.float64) / 255.0)

@@ -28,15 +28,14 @@ from recon.methods import MethodResult, SampleInputs, register_method
 from recon.reconstruct import METHODS, reconstruct
 from recon.ssm.model import SSM, load_ssm, ssm_from_real
 from synth.errors import InputError
+from synth.teeth.sources import shared_root
 
 __all__ = ["sjtu_ssm_dir", "resolve_ssm", "PaperMethod"]
 
 
 def sjtu_ssm_dir() -> Path:
     """The sjtu-teeth SSM folder: $TOOTHBENCH_SHARED/data/..., else ../shared/data/... by the repo."""
-    root = os.environ.get("TOOTHBENCH_SHARED")
-    base = Path(root) if root else Path(__file__).resolve().parent.parent.parent / "shared"
-    return base / "data" / "sjtu-teeth" / "ssm"
+    return shared_root() / "data" / "sjtu-teeth" / "ssm"
 
 
 @functools.lru_cache(maxsize=8)

@@ -23,26 +23,24 @@ _COMMAND_MODULES = ("synth.commands", "synth.render_commands", "recon.commands",
                     "eval.highlight_commands")
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an integer of at least 1 (argparse reports the error against the option)."""
+def _int_at_least(text: str, minimum: int, words: str) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text} should be at least 1")
+    if value < minimum:
+        raise argparse.ArgumentTypeError(f"{text} should be {words}")
     return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer of at least 1 (argparse reports the error against the option)."""
+    return _int_at_least(text, 1, "at least 1")
 
 
 def nonnegative_int(text: str) -> int:
     """argparse type: an integer of at least 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text} should be 0 or more")
-    return value
+    return _int_at_least(text, 0, "0 or more")
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter):
