@@ -3,6 +3,7 @@ samples per hour, and peak RSS with its growth over N samples. Writes one JSON o
 
     python bench/render.py --scene default --n 10 --spp 32 --out bench_render.json
     python bench/render.py --scene default --n 100 --scale 0.25 --spp 8 --out bench_rss.json  # RSS growth
+    python bench/render.py --scene default --n 10 --spp 32 --serial --out bench_serial.json
 
 `--scale` overrides render.scale (RSS runs at reduced resolution); `--preset` overrides the preset.
 RSS is read from /proc/self/status after every sample; growth = (last - after first) / after first,
@@ -14,12 +15,25 @@ over the second half (a leak shows as a positive slope; the glibc heap's warm-up
 samples does not).
 
 'mitsuba' time = the two path-traced renders, the parameter writes for the diffuse pass and the
-geometry ray casts (`Passes.timings['mitsuba']`); overhead = (wall - mitsuba) / wall, where wall
-includes sampling the scene (procedural teeth, gingiva), parameter updates, resampling, the sensor
-model and writing the sample folder. `overhead_excluding_sampling_fraction` leaves out sampling the
-scene as well ((wall - mitsuba - sample) / wall): what the harness adds beyond Mitsuba and beyond
-making the content (a procedural crown at 0.08 mm takes 0.15-0.4 s; a mesh-file source less). The
-first sample (kernel compilation) is reported apart.
+geometry ray casts (`Passes.timings['mitsuba']`; zeroing non-finite pixels counts as 'post' since
+the geometry pass evaluates its outputs in one kernel, before that as 'mitsuba'). Samples go through `synth.generate.pipelined_samples`
+as `toothbench generate` runs them (the next scene is sampled in a background thread while this one
+is post-processed and written); `--serial` samples each scene on the main path instead
+(`render_sample`, the path before pipelining). wall (`seconds_per_sample`) = time from one sample's
+files being written to the next one's, so work overlapped with the main path counts once; overhead
+= (wall - mitsuba) / wall, which includes sampling the scene (procedural teeth, gingiva) as far as it
+is not hidden, parameter updates, resampling, the sensor model and writing the sample folder.
+`overhead_parts_s`: seconds per sample of each part on its own thread: 'sample' (in the background
+when pipelined; on the main path, with freeing the previous sample's memory, when serial),
+'sample_wait' (what the main path spent on sampling: waiting for the scene and freeing memory;
+= 'sample' when serial), 'update', 'post', 'write'. Overlapped parts slow one another down on 2
+cores, so when pipelined the parts do not add up to wall - mitsuba.
+`overhead_excluding_sampling_fraction` = (wall - mitsuba - sample_wait) / wall: what the harness
+adds beyond Mitsuba and beyond making the content (a procedural crown at 0.08 mm takes 0.15-0.4 s; a
+mesh-file source less); for a serial run this is the older definition (wall - mitsuba - sample) / wall.
+`overhead_serial_sum_fraction` = sum of the parts / (mitsuba + sum of the parts): the overhead the
+same parts would give one after another. The first sample (kernel compilation) is reported apart.
+Timings on a shared machine are noisy: compare `--serial` and the default in one sitting.
 """
 
 from __future__ import annotations
@@ -51,10 +65,12 @@ def main(argv=None) -> int:
     parser.add_argument("--scale", type=float, default=None, help="override render.scale")
     parser.add_argument("--preset", default=None, help="override the preset ('fast' or 'sss')")
     parser.add_argument("--out", type=Path, default=Path("bench_render.json"))
+    parser.add_argument("--serial", action="store_true",
+                        help="sample each scene on the main path (no background sampling)")
     args = parser.parse_args(argv)
 
     from synth.dataset import DatasetWriter
-    from synth.generate import dataset_info, render_sample
+    from synth.generate import dataset_info, pipelined_samples, render_sample
     from synth.mitsuba_env import choose_variant
     from synth.render import RenderWorker
     from synth.scene import load_scene
@@ -66,17 +82,23 @@ def main(argv=None) -> int:
         config = config.model_copy(update={"preset": args.preset})
     variant = choose_variant()
     worker = RenderWorker(config, spp=args.spp)
+    indices = list(range(args.n + 1))
+    if args.serial:
+        samples = (render_sample(worker, config, i) for i in indices)
+    else:
+        samples = pipelined_samples(worker, config, indices)
     rows, rss = [], []
     with tempfile.TemporaryDirectory() as tmp:
         writer = DatasetWriter(Path(tmp) / "ds", dataset_info(config, seed=config.seed, spp=args.spp,
                                                               scene_file=args.scene, variant=variant))
-        for i in range(args.n + 1):
-            t0 = time.perf_counter()
-            sid, files, record, timings = render_sample(worker, config, i)
+        t_end = time.perf_counter()
+        for i, (sid, files, record, timings) in enumerate(samples):
             t1 = time.perf_counter()
             writer.write_sample(sid, files, record)
             timings["write"] = time.perf_counter() - t1
-            wall = time.perf_counter() - t0
+            wall = time.perf_counter() - t_end  # previous sample written -> this one written
+            t_end += wall
+            timings.setdefault("sample_wait", timings["sample"])
             rows.append({"wall_s": wall, **timings})
             rss.append(_rss_mib())
             print(f"sample {i}: {wall:.2f} s (mitsuba {timings['mitsuba']:.2f} s), RSS {rss[-1]:.0f} MiB",
@@ -84,7 +106,8 @@ def main(argv=None) -> int:
     steady = rows[1:]
     wall = sum(r["wall_s"] for r in steady) / len(steady)
     mitsuba = sum(r["mitsuba"] for r in steady) / len(steady)
-    parts = {k: sum(r[k] for r in steady) / len(steady) for k in ("sample", "update", "post", "write")}
+    parts = {k: sum(r[k] for r in steady) / len(steady)
+             for k in ("sample", "sample_wait", "update", "post", "write")}
     half = max(1, len(rss) // 2)
     window = max(1, min(10, (len(rss) - 1) // 2))
     first, last = statistics.median(rss[1:1 + window] or rss), statistics.median(rss[-window:])
@@ -92,11 +115,14 @@ def main(argv=None) -> int:
     slope = statistics.linear_regression(range(len(tail)), tail).slope if len(tail) > 1 else 0.0
     result = {
         "scene": args.scene, "preset": config.preset, "spp": args.spp, "n_timed": len(steady), "variant": variant,
+        "pipelined": not args.serial,
         "width": round(1280 * config.render.scale), "height": round(720 * config.render.scale),
         "first_sample_s": rows[0]["wall_s"],
         "seconds_per_sample": wall, "mitsuba_seconds_per_sample": mitsuba,
         "overhead_fraction": (wall - mitsuba) / wall, "overhead_parts_s": parts,
-        "overhead_excluding_sampling_fraction": (wall - mitsuba - parts["sample"]) / wall,
+        "overhead_excluding_sampling_fraction": (wall - mitsuba - parts["sample_wait"]) / wall,
+        "overhead_serial_sum_fraction": sum(parts[k] for k in ("sample", "update", "post", "write"))
+        / (mitsuba + sum(parts[k] for k in ("sample", "update", "post", "write"))),
         "samples_per_hour": 3600 / wall,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "rss_after_first_mib": rss[1] if len(rss) > 1 else rss[0], "rss_last_mib": rss[-1],

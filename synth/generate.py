@@ -33,7 +33,7 @@ from synth.dataset import DatasetWriter
 from synth.errors import InputError
 from synth.scene import SceneConfig, sample_scene
 
-__all__ = ["GenerateResult", "dataset_info", "generate", "render_sample"]
+__all__ = ["GenerateResult", "dataset_info", "generate", "pipelined_samples", "render_sample"]
 
 
 def dataset_info(config: SceneConfig, *, seed: int, spp: int | None, scene_file: str,
@@ -63,17 +63,8 @@ def dataset_info(config: SceneConfig, *, seed: int, spp: int | None, scene_file:
     }
 
 
-def render_sample(worker, config: SceneConfig, index: int) -> tuple[str, dict, dict, dict]:
-    """Sample, render and package sample `index`: (id, files, manifest record, timings).
-
-    Starts by freeing the previous sample's memory (`synth.render.release_memory`)."""
-    from synth.render import release_memory
-
-    t0 = time.perf_counter()
-    release_memory()
-    sample = sample_scene(config, index)
-    t1 = time.perf_counter()
-    passes = worker.render(sample)
+def _package(sample, passes, index: int, t_sample: float) -> tuple[str, dict, dict, dict]:
+    """(id, files, manifest record, timings) of one rendered sample."""
     params = dict(sample.params)
     params["exposure"] = passes.exposure
     params["nonfinite_pixels"] = passes.nonfinite_pixels
@@ -86,8 +77,63 @@ def render_sample(worker, config: SceneConfig, index: int) -> tuple[str, dict, d
     }
     record = {"seed": sample.seed, "index": index, "tooth": sample.fdi,
               "view": params["camera"]["view"]}
-    timings = dict(passes.timings, sample=t1 - t0)
+    timings = dict(passes.timings, sample=t_sample)
     return f"{index:06d}", files, record, timings
+
+
+def render_sample(worker, config: SceneConfig, index: int) -> tuple[str, dict, dict, dict]:
+    """Sample, render and package sample `index`: (id, files, manifest record, timings).
+
+    Starts by freeing the previous sample's memory (`synth.render.release_memory`)."""
+    from synth.render import release_memory
+
+    t0 = time.perf_counter()
+    release_memory()
+    sample = sample_scene(config, index)
+    t1 = time.perf_counter()
+    passes = worker.render(sample)
+    return _package(sample, passes, index, t1 - t0)
+
+
+def _timed_sample(config: SceneConfig, index: int):
+    t0 = time.perf_counter()
+    sample = sample_scene(config, index)
+    return sample, time.perf_counter() - t0
+
+
+def pipelined_samples(worker, config: SceneConfig, indices: list[int]) -> Iterator[tuple[str, dict, dict, dict]]:
+    """`render_sample` of each index in turn, with the next scene sampled in a background thread
+    while this sample is post-processed and written (while the caller handles what is yielded).
+
+    The files are those of `render_sample` byte for byte: a sample depends only on (scene, seed,
+    index), not on when it was drawn. The background thread starts only after the Mitsuba calls
+    of the current sample (`RenderWorker.render`'s `after_mitsuba`): Dr.Jit's render already keeps
+    both cores busy, and sharing them with a third thread made the render slower by more than the
+    sampling it hid (bench/render.py, module docstring). Timings as `render_sample`'s ('sample'
+    is the background thread's time), plus 'sample_wait': seconds the main path spent before this
+    sample's render waiting for its scene and freeing the previous sample's memory.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from synth.render import release_memory
+
+    if not indices:
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sample_scene") as pool:
+        pending = [pool.submit(_timed_sample, config, indices[0])]
+        for k, index in enumerate(indices):
+            t0 = time.perf_counter()
+            sample, t_sample = pending.pop().result()
+            release_memory()  # the previous sample's cycles, before this one's buffers
+            t_wait = time.perf_counter() - t0
+            after = None
+            if k + 1 < len(indices):
+                def after(next_index=indices[k + 1]):
+                    pending.append(pool.submit(_timed_sample, config, next_index))
+            passes = worker.render(sample, after_mitsuba=after)
+            sid, files, record, timings = _package(sample, passes, index, t_sample)
+            timings["sample_wait"] = t_wait
+            yield sid, files, record, timings
 
 
 _WORKER: dict[str, Any] = {}
@@ -175,7 +221,7 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
              spp: int | None = None, workers: int = 1, scheduler: str | None = None,
              resume: bool = False, scene_file: str = "",
              progress: Callable[[int, int], None] | None = None,
-             stop_after: int | None = None) -> GenerateResult:
+             stop_after: int | None = None, pipeline: bool = True) -> GenerateResult:
     """Write samples 0..n-1 of `config` into the dataset folder `out`.
 
     Parameters
@@ -199,6 +245,9 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
         Called after each sample.
     stop_after : int, optional
         Stop after writing this many samples (tests of resume).
+    pipeline : bool
+        With one local worker, sample the next scene while this one is post-processed and
+        written (`pipelined_samples`; the same files as without).
 
     Raises
     ------
@@ -238,8 +287,11 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
             from synth.render import RenderWorker
 
             worker = RenderWorker(config, spp=spp)
-            for i in todo:
-                yield render_sample(worker, config, i)
+            if pipeline:
+                yield from pipelined_samples(worker, config, todo)
+            else:
+                for i in todo:
+                    yield render_sample(worker, config, i)
         else:
             threads = max(1, (os.cpu_count() or 1) // workers)
             ctx = mp.get_context("spawn")

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -185,17 +186,48 @@ def _jit_input(values: np.ndarray, dtype: type = np.float32) -> np.ndarray:
     return out
 
 
-def _smooth_within_labels(values: np.ndarray, labels: np.ndarray, sigma_px: float = 1.5) -> np.ndarray:
-    """Gaussian smoothing of `values` (H, W) that averages only over pixels of the same label."""
+def _rows_times(rows: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``rows @ M`` for (n, 3) float64 `rows` and a 3x3 `M`, column by column without BLAS.
+
+    Why: OpenBLAS's threads compete with Dr.Jit's for the cores; a (921600, 3) @ (3, 3) product
+    took 0.35 s here between renders (0.01 s this way), and its result does not depend on BLAS's
+    build or thread count.
+    """
+    return np.stack([rows[:, 0] * M[0, j] + rows[:, 1] * M[1, j] + rows[:, 2] * M[2, j]
+                     for j in range(3)], axis=1)
+
+
+def _smooth_within_labels(values: np.ndarray, labels: np.ndarray, sigma_px: float = 1.5, *,
+                          skip: tuple[int, ...] = ()) -> np.ndarray:
+    """Gaussian smoothing of `values` (H, W) or (H, W, C) that averages only over pixels of the
+    same label; 0 on the labels in `skip`.
+
+    Each label is blurred on its bounding box plus a margin beyond the kernel's reach (OpenCV's
+    float kernel ends at 4 sigma), so pixels outside the box contribute zero exactly as on the full
+    image, and the C maps and the label's indicator are blurred as one multi-channel image.
+    """
     import cv2  # noqa: PLC0415
 
-    out = np.zeros_like(values, dtype=np.float32)
+    values = np.asarray(values, np.float32)
+    flat = values.ndim == 2
+    stack = values[..., None] if flat else values
+    C = stack.shape[2]
+    out = np.zeros_like(stack)
+    H, W = labels.shape
+    margin = int(np.ceil(4 * sigma_px)) + 1
     for label in np.unique(labels):
-        inside = (labels == label).astype(np.float32)
-        num = cv2.GaussianBlur(values.astype(np.float32) * inside, (0, 0), sigma_px)
-        den = cv2.GaussianBlur(inside, (0, 0), sigma_px)
-        out += np.where(inside > 0, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
-    return out
+        if label in skip:
+            continue
+        where = labels == label
+        rows, cols = np.flatnonzero(where.any(1)), np.flatnonzero(where.any(0))
+        y0, y1 = max(rows[0] - margin, 0), min(rows[-1] + margin + 1, H)
+        x0, x1 = max(cols[0] - margin, 0), min(cols[-1] + margin + 1, W)
+        inside = where[y0:y1, x0:x1]
+        weight = inside.astype(np.float32)[..., None]
+        block = np.concatenate([stack[y0:y1, x0:x1] * weight, weight], axis=2)
+        blurred = cv2.GaussianBlur(block, (0, 0), sigma_px).reshape(inside.shape + (C + 1,))
+        out[y0:y1, x0:x1][inside] = blurred[inside][:, :C] / np.maximum(blurred[inside][:, C:], 1e-6)
+    return out[..., 0] if flat else out
 
 
 def zero_nonfinite(*images: np.ndarray) -> int:
@@ -206,6 +238,8 @@ def zero_nonfinite(*images: np.ndarray) -> int:
     int
         The number of such pixels.
     """
+    if all(np.isfinite(image.sum(dtype=np.float64)) for image in images):
+        return 0  # the usual case, one pass each (a sum of finite float32 cannot overflow float64)
     bad = np.zeros(images[0].shape[:2], bool)
     for image in images:
         bad |= ~np.isfinite(image).all(-1)
@@ -235,8 +269,10 @@ def highlight_map(image: np.ndarray, diffuse: np.ndarray, labels: np.ndarray, to
     -------
     (H, W) bool
     """
-    Yi = _smooth_within_labels(luminance(image), labels, sigma_px)
-    Yd = _smooth_within_labels(luminance(diffuse), labels, sigma_px)
+    # background pixels are never marked, and hold no light (hidden emitters): left unsmoothed (0)
+    smooth = _smooth_within_labels(np.stack([luminance(image), luminance(diffuse)], axis=2), labels,
+                                   sigma_px, skip=(0,))
+    Yi, Yd = smooth[..., 0], smooth[..., 1]
     ref = float(np.percentile(Yd[tooth], 95)) if tooth.any() else float(Yd.max())
     share = (Yi - Yd) / np.maximum(Yi, 1e-12)
     return (share > threshold) & (Yi > min_luminance * ref) & (labels > 0)
@@ -542,34 +578,41 @@ class RenderWorker:
     def _geometry(self, cam: Camera) -> tuple[np.ndarray, ...]:
         mi, dr = self._mi, self._dr
         R = cam.T_cam_world[:3, :3]
-        dirs_world = self._dirs_cam @ R  # R^T d, row-wise
+        dirs_world = _rows_times(self._dirs_cam, R)  # R^T d, row-wise
         o = cam.position
         n = len(dirs_world)
         # aligned copies: otherwise the kernels below depend on NumPy's alignment (`_jit_input`)
         ray = mi.Ray3f(mi.Point3f(*(_jit_input(np.full(n, o[i])) for i in range(3))),
                        mi.Vector3f(*(_jit_input(dirs_world[:, i]) for i in range(3))))
         si = self._scene.ray_intersect(ray)
-        valid = np.array(si.is_valid(), dtype=bool)
+        hit, shape, sh_n = si.is_valid(), dr.reinterpret_array(mi.UInt32, si.shape), si.sh_frame.n
+        # one kernel for all outputs: converting each lazy output alone re-traced every ray per
+        # output (six kernels; 1.0 s instead of 0.1 s per 1280x720 sample, bench/render.py)
+        dr.eval(hit, si.t, shape, sh_n)
+        valid = np.array(hit, dtype=bool)
         t = np.array(si.t, dtype=np.float64)
-        ids = np.array(dr.reinterpret_array(mi.UInt32, si.shape), dtype=np.int64)
-        normal = np.stack([np.array(c, dtype=np.float64) for c in si.sh_frame.n], axis=1)
+        ids = np.array(shape, dtype=np.int64)
+        normal = np.stack([np.array(c, dtype=np.float64) for c in sh_n], axis=1)
         H, W = cam.height, cam.width
         depth = np.where(valid, t * self._dirs_cam[:, 2], 0.0).astype(np.float32).reshape(H, W)
-        n_cam = normal @ R.T
-        n_cam /= np.maximum(np.linalg.norm(n_cam, axis=1, keepdims=True), 1e-12)
+        n_cam = _rows_times(normal, R.T)
+        n_cam /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n_cam, n_cam)), 1e-12)[:, None]
         normals = np.where(valid[:, None], n_cam, 0.0).astype(np.float32).reshape(H, W, 3)
         labels = np.zeros(n, np.uint16)
         for sid, label in self._labels_of.items():
             labels[valid & (ids == sid)] = label
         return depth, normals, labels.reshape(H, W), valid.reshape(H, W)
 
-    def render(self, sample: SampledScene) -> Passes:
+    def render(self, sample: SampledScene, *, after_mitsuba: Callable[[], Any] | None = None) -> Passes:
         """All passes of one sample.
 
         Parameters
         ----------
         sample : SampledScene
             From `synth.scene.sample_scene` with geometry.
+        after_mitsuba : callable, optional
+            Called once the Mitsuba calls of this sample are done, before the post-processing
+            (`synth.generate` starts sampling the next scene there).
 
         Returns
         -------
@@ -602,14 +645,17 @@ class RenderWorker:
         for name, value in saved.items():
             p[name] = value
         p.update()
-        nonfinite = zero_nonfinite(image_c, diffuse_c)  # before the denoiser, which would spread them
         depth, normals, labels, valid = self._geometry(cam)
+        t_mitsuba = time.perf_counter() - t1
+        if after_mitsuba is not None:
+            after_mitsuba()
+        t2 = time.perf_counter()
+        nonfinite = zero_nonfinite(image_c, diffuse_c)  # before the denoiser, which would spread them
         t_denoise = 0.0
         if self.config.render.denoise == "oidn":
             td = time.perf_counter()
             image_c, diffuse_c = self._denoise(image_c, diffuse_c, seed)
             t_denoise = time.perf_counter() - td
-        t2 = time.perf_counter()
         image = remap(image_c, self._maps)
         diffuse = remap(diffuse_c, self._maps)
         tooth = labels == sample.fdi
@@ -627,5 +673,6 @@ class RenderWorker:
                       highlight=(highlight * 255).astype(np.uint8), mask=(tooth * 255).astype(np.uint8),
                       labels=labels, depth=depth, normals=normals, image_linear=image,
                       diffuse_linear=diffuse, exposure=out.exposure,
-                      timings={"update": t1 - t0, "mitsuba": t2 - t1 - t_denoise, "denoise": t_denoise,
-                               "post": t3 - t2, "total": t3 - t0}, nonfinite_pixels=nonfinite)
+                      timings={"update": t1 - t0, "mitsuba": t_mitsuba, "denoise": t_denoise,
+                               "post": t3 - t2 - t_denoise, "total": t3 - t0},
+                      nonfinite_pixels=nonfinite)

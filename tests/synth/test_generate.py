@@ -51,6 +51,16 @@ def test_a_killed_run_resumed_equals_an_uninterrupted_one_byte_for_byte(full_run
     assert main(["verify", str(root)]) == 0
 
 
+def test_pipelined_generation_writes_the_same_bytes_as_the_serial_path(full_run, tmp_path):
+    from synth.generate import generate
+
+    root = tmp_path / "serial"
+    result = generate(load_scene("test_small"), root, n=2, seed=5, scene_file="test_small",
+                      pipeline=False)
+    assert result.written == 2 and "sample_wait" not in result.timings[0]
+    assert _hashes(root) == _hashes(full_run)  # full_run: the CLI's default, pipelined path
+
+
 def test_verify_names_the_sample_with_a_changed_byte(full_run, tmp_path, capsys):
     root = tmp_path / "copy"
     shutil.copytree(full_run, root)
