@@ -165,6 +165,17 @@ class Surface:
         """
         return self._scene.compute_signed_distance(self._query(points)).numpy().astype(np.float64)
 
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        """(m,) bool: the points inside the surface, by the ray parity `signed_distance` uses for
+        its sign (needs a closed mesh); much cheaper than a distance.
+
+        Raises
+        ------
+        InputError
+            If `points` is not (m, 3).
+        """
+        return self._scene.compute_occupancy(self._query(points)).numpy() > 0.5
+
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """Where each ray first meets the surface.
 

@@ -132,3 +132,28 @@ def test_cli_refuses_an_out_that_is_not_an_npz_file(tmp_path, capsys):
     assert main(["ssm", "build", "--tooth", "26", "--library", "procedural:5",
                  "--out", str(tmp_path / "nope" / "m.npz")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_narrow_band_remesh_equals_marching_cubes_of_the_full_signed_distance():
+    from skimage.measure import marching_cubes
+
+    from recon.ssm.library import remesh_marching_cubes
+    from synth.surface import Surface
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=3.0)
+    sphere.apply_scale([1.0, 0.8, 0.6])
+    pitch = 0.2
+    fast = remesh_marching_cubes(sphere, pitch_mm=pitch, rng=np.random.default_rng(5))
+    # the same grid (same rng draw), the distance computed everywhere
+    lo = sphere.bounds[0] - 3 * pitch + np.random.default_rng(5).uniform(0, pitch, 3)
+    shape = np.ceil((sphere.bounds[1] + 3 * pitch - lo) / pitch).astype(int)
+    axes = [lo[k] + pitch * np.arange(shape[k]) for k in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    sdf = Surface(sphere.vertices, sphere.faces).signed_distance(grid).reshape(shape)
+    verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(pitch,) * 3)
+    full = trimesh.Trimesh(verts + lo, faces[:, ::-1], process=True)
+    if full.volume < 0:
+        full.invert()
+    np.testing.assert_array_equal(fast.faces, full.faces)
+    np.testing.assert_allclose(fast.vertices, full.vertices, atol=1e-9)
+    assert fast.is_watertight and abs(fast.volume - sphere.volume) / sphere.volume < 0.02

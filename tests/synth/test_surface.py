@@ -114,3 +114,12 @@ def test_surface_errors_say_what_was_expected():
         surface.distance(np.zeros((2, 2)))
     with pytest.raises(InputError, match="2 ray origins but 3 directions"):
         surface.cast(np.zeros((2, 3)), np.ones((3, 3)))
+
+
+def test_inside_agrees_with_the_sign_of_the_signed_distance_and_the_analytic_cube():
+    rng = np.random.default_rng(1)
+    points = FAR + rng.uniform(-1.5, 1.5, (2000, 3))
+    surface = _cube(FAR)
+    inside = surface.inside(points)
+    np.testing.assert_array_equal(inside, _cube_distance(points, FAR) < 0)
+    np.testing.assert_array_equal(inside, surface.signed_distance(points) < 0)
