@@ -46,7 +46,9 @@ built once per worker. Each sample writes its meshes into the slots through `mi.
 (vertex_positions, vertex_normals, faces and the 'vertex_color' attribute; Mitsuba resizes a mesh
 whose buffers change size), its BSDF weights, sensor and LED poses and light intensities, then calls
 `params.update()`: no scene reload, and the kernels traced for the first sample are reused. An absent
-neighbour is a single degenerate triangle far behind the camera.
+neighbour is a single degenerate triangle far behind the camera. Every triangle is written with its
+largest angle first (`largest_angle_first`): Mitsuba's float32 vertex-attribute interpolation
+returned NaN on needle triangles written tip first, the source of the non-finite pixels.
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ from synth.mitsuba_env import choose_variant
 from synth.scene import SampledScene, SceneConfig
 from synth.sensor import apply_sensor, luminance
 
-__all__ = ["Passes", "RenderWorker", "highlight_map", "release_memory", "zero_nonfinite"]
+__all__ = ["Passes", "RenderWorker", "highlight_map", "largest_angle_first", "release_memory", "zero_nonfinite"]
 
 _SLOTS = ("tooth", "nb0", "nb1", "gingiva")
 _ENAMEL_SLOTS = ("tooth", "nb0", "nb1")  # 'sss': a medium inside, a dentin core '<slot>_core'
@@ -162,6 +164,36 @@ def release_memory() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):  # not glibc
         pass
+
+
+def largest_angle_first(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """`faces` with each triangle's indices rotated (orientation kept) so that its first vertex is
+    the one at its largest angle (opposite its longest edge).
+
+    Why: Mitsuba evaluates a vertex attribute (our 'vertex_color' and 'vertex_clearcoat'
+    textures) with barycentrics it recomputes in float32 from the edges at the first vertex,
+    dividing by their Gram determinant ``|e1|^2 |e2|^2 - (e1 . e2)^2``. For a needle triangle whose
+    first vertex is at its sharp tip (angle below ~3e-4 rad) that difference cancels to 0 or
+    below, the texture returns NaN (or a huge value), and so does every path through the
+    triangle: the non-finite pixels `zero_nonfinite` counted. Marching cubes makes a few dozen
+    such needles per procedural crown (where the field is near zero at a grid node) and scans have
+    them too. From the largest angle (at least 60 degrees) the determinant is well conditioned;
+    only a cap whose three vertices are collinear to float32 precision stays degenerate.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int
+
+    Returns
+    -------
+    (m, 3) int64
+    """
+    faces = np.asarray(faces, np.int64)
+    p = np.asarray(vertices, np.float64)[faces]
+    edge2 = np.stack([((p[:, (k + 1) % 3] - p[:, (k + 2) % 3]) ** 2).sum(1) for k in range(3)], axis=1)
+    first = edge2.argmax(1)
+    return np.take_along_axis(faces, (first[:, None] + np.arange(3)) % 3, axis=1)
 
 
 _JIT_ALIGN = 64  # bytes; the alignment Dr.Jit's LLVM backend assumes of its own buffers
@@ -299,8 +331,11 @@ class Passes:
     timings : dict[str, float]
         Seconds: 'mitsuba' (render and ray-cast calls), 'update' (parameter writes), 'total'.
     nonfinite_pixels : int
-        Canvas pixels of either pass whose Monte Carlo estimate was NaN or inf (rare: paths through
-        degenerate triangles); they are set to 0 before resampling, and the count is recorded.
+        Canvas pixels of either pass whose Monte Carlo estimate was NaN or inf; they are set to 0
+        before resampling, and the count is recorded. The cause seen so far (1 pixel in each of 5
+        of 205 samples of earlier 1280x720 runs, procedural and scanned crowns alike, in both
+        passes): needle triangles whose vertex-colour texture Mitsuba evaluated as NaN, removed by
+        `largest_angle_first`; the zeroing stays as a guard.
     """
 
     image: np.ndarray
@@ -375,7 +410,8 @@ class RenderWorker:
         mi = self._mi
         p[prefix + "vertex_positions"] = mi.Float(np.asarray(mesh.vertices, np.float32).ravel())
         p[prefix + "vertex_normals"] = mi.Float(np.asarray(mesh.vertex_normals, np.float32).ravel())
-        p[prefix + "faces"] = mi.UInt32(np.asarray(mesh.faces, np.uint32).ravel())
+        faces = largest_angle_first(mesh.vertices, mesh.faces)
+        p[prefix + "faces"] = mi.UInt32(faces.astype(np.uint32).ravel())
         p[prefix + "vertex_color"] = mi.Float(np.asarray(colors, np.float32).ravel())
 
     def _film_weight(self, sample: SampledScene, material: dict) -> np.ndarray:

@@ -286,3 +286,67 @@ def test_geometry_rays_reuse_their_kernels_between_samples():
             new += [h["hash"] for h in dr.kernel_history([dr.KernelType.JIT])
                     if not h["cache_hit"] or h["cache_disk"]]
     assert new == [], f"{len(new)} kernels traced anew for repeated geometry rays: {new[:3]}"
+
+
+# A needle triangle of a marching-cubes crown (scene 'default' as of seed 1, sample 2: face 9191
+# of the target, where a non-finite pixel came from), its first vertex at the sharp tip.
+_NEEDLE = np.array([[-5.216440761843234, 1.7318685355769066, 1.460282135264701],
+                    [-5.1851983912377655, 1.8118684592829613, 1.4603074076340858],
+                    [-5.185214246073276, 1.8118684592829613, 1.460282135264701]])
+
+
+def _vertex_colour_hits(faces):
+    """Mitsuba's 'vertex_color' attribute (1 at every vertex) where rays hit the needle."""
+    from synth.mitsuba_env import choose_variant
+
+    choose_variant()
+    import drjit as dr
+    import mitsuba as mi
+
+    mesh = mi.Mesh("needle", 3, 1, has_vertex_normals=False)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(_NEEDLE.astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
+    params.update()
+    mesh.add_attribute("vertex_color", 3, np.ones(9, np.float32))
+    scene = mi.load_dict({"type": "scene", "needle": mesh})
+    rng = np.random.default_rng(0)
+    b = rng.uniform(0.05, 0.95, (2000, 2))
+    b = np.where(b.sum(1, keepdims=True) > 1, 1 - b, b)
+    points = _NEEDLE[0] + b[:, :1] * (_NEEDLE[1] - _NEEDLE[0]) + b[:, 1:] * (_NEEDLE[2] - _NEEDLE[0])
+    normal = trimesh.Trimesh(_NEEDLE, [[0, 1, 2]], process=False).face_normals[0]
+    origins = (points + normal).astype(np.float32)
+    ray = mi.Ray3f(mi.Point3f(*origins.T), mi.Vector3f(*np.tile(-normal, (len(points), 1)).astype(np.float32).T))
+    si = scene.ray_intersect(ray)
+    colour = scene.shapes()[0].eval_attribute_3("vertex_color", si)
+    dr.eval(colour, si.t)
+    valid = np.array(si.is_valid())
+    return np.array(colour)[:, valid]
+
+
+def test_needle_triangles_start_at_their_largest_angle_so_vertex_colours_stay_finite():
+    from synth.render import largest_angle_first
+
+    # the cause of the non-finite pixels: Mitsuba's float32 barycentrics from the sharp tip
+    tip_first = _vertex_colour_hits([[0, 1, 2]])
+    assert tip_first.shape[1] > 100 and not np.isfinite(tip_first).all()
+    faces = largest_angle_first(_NEEDLE, [[0, 1, 2]])
+    assert faces.tolist() == [[2, 0, 1]]  # vertex 2's angle (~90 deg) faces the longest edge
+    fixed = _vertex_colour_hits(faces)
+    assert fixed.shape[1] > 100 and np.allclose(fixed, 1.0, atol=1e-3)
+
+
+def test_largest_angle_first_keeps_every_triangle_and_its_orientation():
+    from synth.render import largest_angle_first
+
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    rng = np.random.default_rng(3)
+    vertices = mesh.vertices * rng.uniform(0.5, 2.0, (1, 3))  # unequal angles
+    faces = largest_angle_first(vertices, mesh.faces)
+    assert (np.sort(faces, 1) == np.sort(mesh.faces, 1)).all()
+    rotated = trimesh.Trimesh(vertices, faces, process=False)
+    assert np.allclose(rotated.face_normals, trimesh.Trimesh(vertices, mesh.faces, process=False).face_normals)
+    p = vertices[faces]
+    opposite = np.linalg.norm(p[:, 1] - p[:, 2], axis=1)
+    others = np.linalg.norm(p[:, [0, 0]] - p[:, [1, 2]], axis=2)
+    assert (opposite[:, None] >= others - 1e-12).all()
