@@ -55,7 +55,7 @@ def json_default(value: Any) -> Any:
 def encode(name: str, value: Any) -> bytes:
     """The bytes of file `name` holding `value`, by extension.
 
-    - .png: (H, W) uint8 or uint16, or (H, W, 3) uint8 RGB.
+    - .png: (H, W) uint8 or uint16 (zlib level 6), or (H, W, 3) uint8 RGB (level 1).
     - .exr: (H, W) or (H, W, 3) float32 (stored as 32-bit float, RGB order).
     - .json: a JSON-serialisable object (numpy arrays become lists).
     - .ply and anything else: bytes as given, or a trimesh mesh (binary PLY).
@@ -72,9 +72,13 @@ def encode(name: str, value: Any) -> bytes:
                 (array.ndim == 3 and array.shape[2] != 3):
             raise InputError(f"{name}: expected (H, W) uint8/uint16 or (H, W, 3) uint8 RGB, got "
                              f"{array.shape} {array.dtype}")
+        level = 6
         if array.ndim == 3:
             array = np.ascontiguousarray(array[..., ::-1])
-        ok, buffer = cv2.imencode(".png", array, [cv2.IMWRITE_PNG_COMPRESSION, 6])
+            # zlib level 1: a noisy 1280x720 image.png encodes in 0.08 s instead of 0.35 s (the
+            # longest part of writing a sample) and is 9% larger; diffuse.png is even smaller
+            level = 1
+        ok, buffer = cv2.imencode(".png", array, [cv2.IMWRITE_PNG_COMPRESSION, level])
         return buffer.tobytes()
     if ext == ".exr":
         array = np.asarray(value)
