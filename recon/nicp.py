@@ -292,7 +292,7 @@ def nicp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *,
          prealign_iterations: int = 30, symmetric_weight: float = 0.0,
          target_points: np.ndarray | None = None, feature_weight_mm: float = 0.0,
          feature_radius_mm: float = 0.5, feature_final_levels: int = 1,
-         progress: Callable[[float, int, float], None] | None = None) -> NICPResult:
+         start: np.ndarray | None = None, progress: Callable[[float, int, float], None] | None = None) -> NICPResult:
     """Register `reference` onto `target` by curvature-adaptive non-rigid ICP.
 
     Parameters
@@ -340,6 +340,9 @@ def nicp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *,
     feature_final_levels : int
         The last this many stiffness levels use plain closest points (to settle the surface
         residual once the features have set the tangential placement).
+    start : (n, 3) float, optional
+        Start the reference's vertices here (X_i = [I | start_i - v_i]) instead of at the prealigned
+        reference, e.g. to continue from an earlier registration. The prealignment is skipped.
     progress : callable, optional
         Called with (gamma, iteration, rms_mm) after each solve.
 
@@ -407,9 +410,19 @@ def nicp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *,
             return features.closest(moved, k_ref)
         return _closest_with_normals(surface, moved)
 
-    initial = _prealign(v, faces, lambda p: pairs(p, True), prealign, max_distance=max_distance,
-                        cos_limit=cos_limit, iterations=prealign_iterations)
-    X = np.tile(initial.T, (n, 1))  # (4n, 3): X_i^T stacked
+    if start is None:
+        initial = _prealign(v, faces, lambda p: pairs(p, True), prealign, max_distance=max_distance,
+                            cos_limit=cos_limit, iterations=prealign_iterations)
+        X = np.tile(initial.T, (n, 1))  # (4n, 3): X_i^T stacked
+    else:
+        start = np.asarray(start, dtype=np.float64)
+        if start.shape != v.shape or not np.isfinite(start).all():
+            raise InputError(f"start has shape {start.shape}; expected finite {v.shape} (one point "
+                             "per reference vertex)")
+        initial = np.c_[np.eye(3), np.zeros(3)]
+        X = np.tile(initial.T, (n, 1)).reshape(n, 4, 3)
+        X[:, 3, :] = start - v
+        X = X.reshape(4 * n, 3)
     history: list[tuple[float, int, float]] = []
     total, all_converged, inliers = 0, True, 1.0
 

@@ -127,3 +127,22 @@ def test_new_nicp_options_are_checked():
         nicp(sphere, sphere, symmetric_weight=-1)
     with pytest.raises(InputError, match="kind='x'"):
         global_icp(sphere, sphere, kind="x")
+
+
+def test_a_start_at_the_true_correspondence_is_kept_where_a_cold_start_slides():
+    shift = np.array([0.4, 0.3])
+    reference = _grid(41, _cusps)
+    target = _grid(141, lambda x, y: _cusps(x - shift[0], y - shift[1]))
+    target.vertices[:, :2] = target.vertices[:, :2] * 7 / 5
+    target.vertices[:, 2] = _cusps(target.vertices[:, 0] - shift[0], target.vertices[:, 1] - shift[1])
+    truth = reference.vertices + np.r_[shift, 0.0]
+    inner = np.all(np.abs(reference.vertices[:, :2]) < 4, axis=1)
+    options = dict(stiffness=(20.0, 10.0), max_iterations_per_level=10)
+    warm = nicp(reference, target, start=truth, **options)
+    cold = nicp(reference, target, prealign="none", **options)
+    warm_error = np.linalg.norm(warm.vertices - truth, axis=1)[inner].mean()
+    cold_error = np.linalg.norm(cold.vertices - truth, axis=1)[inner].mean()
+    assert warm_error < 0.05 and warm_error < 0.25 * cold_error, (warm_error, cold_error)
+    assert np.allclose(warm.prealignment, np.eye(3, 4))
+    with pytest.raises(InputError, match=r"start has shape \(3, 3\)"):
+        nicp(reference, target, start=np.zeros((3, 3)))
