@@ -352,6 +352,9 @@ def crown_mesh(params: dict, *, resolution_mm: float = 0.08) -> trimesh.Trimesh:
                                                 allow_degenerate=False)
     verts = verts + np.array([xs[0], ys[0], zs[0]])
     mesh = trimesh.Trimesh(verts.astype(np.float64), faces.astype(np.int64), process=False)
-    if mesh.volume < 0:
+    # the sign of the enclosed volume (sum of signed tetrahedra) without trimesh's full mass
+    # properties, which the crown's centroid computes again on the final mesh
+    v = mesh.vertices[mesh.faces]
+    if np.einsum("ij,ij->", v[:, 0], np.cross(v[:, 1], v[:, 2])) < 0:
         mesh.invert()
     return mesh
