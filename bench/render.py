@@ -33,6 +33,8 @@ adds beyond Mitsuba and beyond making the content (a procedural crown at 0.08 mm
 mesh-file source less); for a serial run this is the older definition (wall - mitsuba - sample) / wall.
 `overhead_serial_sum_fraction` = sum of the parts / (mitsuba + sum of the parts): the overhead the
 same parts would give one after another. The first sample (kernel compilation) is reported apart.
+`cpu_seconds_per_sample`: CPU time of this process (every thread) per sample, and `cores_busy` =
+that / wall: below the core count, cores were idle (or taken by other processes) during the run.
 Timings on a shared machine are noisy: compare `--serial` and the default in one sitting.
 """
 
@@ -55,6 +57,11 @@ def _rss_mib() -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def _cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)  # every thread of this process
+    return usage.ru_utime + usage.ru_stime
 
 
 def main(argv=None) -> int:
@@ -91,13 +98,16 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         writer = DatasetWriter(Path(tmp) / "ds", dataset_info(config, seed=config.seed, spp=args.spp,
                                                               scene_file=args.scene, variant=variant))
-        t_end = time.perf_counter()
+        t_end, cpu_end = time.perf_counter(), _cpu_s()
         for i, (sid, files, record, timings) in enumerate(samples):
             t1 = time.perf_counter()
             writer.write_sample(sid, files, record)
             timings["write"] = time.perf_counter() - t1
             wall = time.perf_counter() - t_end  # previous sample written -> this one written
             t_end += wall
+            cpu = _cpu_s() - cpu_end
+            cpu_end += cpu
+            timings["cpu_s"] = cpu
             timings.setdefault("sample_wait", timings["sample"])
             rows.append({"wall_s": wall, **timings})
             rss.append(_rss_mib())
@@ -124,6 +134,8 @@ def main(argv=None) -> int:
         "overhead_serial_sum_fraction": sum(parts[k] for k in ("sample", "update", "post", "write"))
         / (mitsuba + sum(parts[k] for k in ("sample", "update", "post", "write"))),
         "samples_per_hour": 3600 / wall,
+        "cpu_seconds_per_sample": sum(r["cpu_s"] for r in steady) / len(steady),
+        "cores_busy": sum(r["cpu_s"] for r in steady) / len(steady) / wall,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "rss_after_first_mib": rss[1] if len(rss) > 1 else rss[0], "rss_last_mib": rss[-1],
         "rss_growth_fraction": (rss[-1] - rss[1]) / rss[1] if len(rss) > 1 else 0.0,
