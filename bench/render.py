@@ -26,7 +26,8 @@ is not hidden, parameter updates, resampling, the sensor model and writing the s
 `overhead_parts_s`: seconds per sample of each part on its own thread: 'sample' (in the background
 when pipelined; on the main path, with freeing the previous sample's memory, when serial),
 'sample_wait' (what the main path spent on sampling: waiting for the scene and freeing memory;
-= 'sample' when serial), 'update', 'post', 'write'. Overlapped parts slow one another down on 2
+= 'sample' when serial), 'update' (of which 'update_accel' is Mitsuba's `params.update()`,
+mostly its BVH rebuild), 'post', 'write'. Overlapped parts slow one another down on 2
 cores, so when pipelined the parts do not add up to wall - mitsuba.
 `overhead_excluding_sampling_fraction` = (wall - mitsuba - sample_wait) / wall: what the harness
 adds beyond Mitsuba and beyond making the content (a procedural crown at 0.08 mm takes 0.15-0.4 s; a
@@ -117,7 +118,7 @@ def main(argv=None) -> int:
     wall = sum(r["wall_s"] for r in steady) / len(steady)
     mitsuba = sum(r["mitsuba"] for r in steady) / len(steady)
     parts = {k: sum(r[k] for r in steady) / len(steady)
-             for k in ("sample", "sample_wait", "update", "post", "write")}
+             for k in ("sample", "sample_wait", "update", "update_accel", "post", "write")}
     half = max(1, len(rss) // 2)
     window = max(1, min(10, (len(rss) - 1) // 2))
     first, last = statistics.median(rss[1:1 + window] or rss), statistics.median(rss[-window:])

@@ -329,7 +329,9 @@ class Passes:
         Linear radiance of the two passes before the sensor model.
     exposure : float
     timings : dict[str, float]
-        Seconds: 'mitsuba' (render and ray-cast calls), 'update' (parameter writes), 'total'.
+        Seconds: 'mitsuba' (render and ray-cast calls), 'update' (parameter writes, including
+        'update_accel': Mitsuba's `params.update()`, which rebuilds the BVH), 'post'
+        (resampling, highlight map, sensor model), 'denoise', 'total'.
     nonfinite_pixels : int
         Canvas pixels of either pass whose Monte Carlo estimate was NaN or inf; they are set to 0
         before resampling, and the count is recorded. The cause seen so far (1 pixel in each of 5
@@ -583,7 +585,9 @@ class RenderWorker:
             # same radiant intensity on axis as a spot of `intensity`: I = L * pi r^2
             r = float(light["radius_mm"])
             p["led.emitter.radiance.value"] = mi.Color3f(float(light["intensity"]) / (np.pi * r * r))
-        p.update()
+        ta = time.perf_counter()
+        p.update()  # Mitsuba rebuilds the scene's BVH here (Embree, spatial splits)
+        self._accel_s = time.perf_counter() - ta
         self._labels_of = {self._shape_ids[slot]: content[slot][3] for slot in _SLOTS}
 
     def _render(self, spp: int, seed: int) -> np.ndarray:
@@ -709,6 +713,7 @@ class RenderWorker:
                       highlight=(highlight * 255).astype(np.uint8), mask=(tooth * 255).astype(np.uint8),
                       labels=labels, depth=depth, normals=normals, image_linear=image,
                       diffuse_linear=diffuse, exposure=out.exposure,
-                      timings={"update": t1 - t0, "mitsuba": t_mitsuba, "denoise": t_denoise,
+                      timings={"update": t1 - t0, "update_accel": self._accel_s,
+                               "mitsuba": t_mitsuba, "denoise": t_denoise,
                                "post": t3 - t2 - t_denoise, "total": t3 - t0},
                       nonfinite_pixels=nonfinite)
