@@ -9,6 +9,16 @@ correspondence is known) every variant registers the same prepared members (prep
 default build, whose time includes the preparation); `seconds.register` is each variant's own
 registration time. Baselines: 'none' pairs each template vertex with the closest point of every
 member after the normalisation alone; 'rigid' and 'affine' first fit one global transform by ICP.
+
+Two references for reading the correspondence error:
+- `truth_quality`: compactness, generalisation and specificity of the *true* correspondence (the
+  SSM built from the true positions of the template vertices on every member), against which the
+  variants' quality measures compare;
+- `start_at_truth`: the default NICP started at the true correspondence (`nicp(start=...)`) on
+  `--drift-members` members: how far the energy's own minimum lies from the truth (a registration
+  cannot be expected to end nearer the truth than where it goes from the truth itself).
+Every error summary also splits the mean error into its parts along / across the true surface and
+shared by all members / the members' own (`CorrespondenceError.decomposition`).
 """
 
 from __future__ import annotations
@@ -23,8 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.nicp import global_icp
+from recon.nicp import global_icp, nicp
 from recon.ssm import BuildOptions, build_ssm, load_library
+from recon.ssm.build import pca
 from recon.ssm.quality import compactness, correspondence_error, generalisation, specificity
 from synth.surface import Surface
 
@@ -44,7 +55,7 @@ VARIANTS: dict[str, dict] = {
 
 def _quality(result) -> dict:
     reg = result.registered
-    return {"compactness": [round(float(c), 4) for c in compactness(result.ssm.variances)[:10]],
+    return {"compactness": [round(float(c), 4) for c in compactness(pca(reg)[2])[:10]],
             "generalisation_mm_vs_k": [round(float(g), 4) for g in generalisation(reg, max_modes=10)],
             "specificity_mm_vs_k": [round(float(s), 4)
                                     for s in specificity(reg, n_random=200, max_modes=10)]}
@@ -77,6 +88,26 @@ def _baselines(result, library) -> dict:
     return out
 
 
+def _start_at_truth(result, err, count: int) -> dict:
+    """The default NICP on `count` members (not the reference's), started at the true positions."""
+    o = result.options
+    ref = result.reference_index
+    members = [k for k in np.linspace(0, len(result.prepared) - 1, count + 1).astype(int)
+               if k != ref][:count]
+    drift, rms = [], []
+    t = time.perf_counter()
+    for k in members:
+        r = nicp(result.reference, result.prepared[k].mesh, start=err.truth[k], stiffness=o.stiffness,
+                 beta=o.beta, adaptive=o.adaptive, max_iterations_per_level=o.max_iterations_per_level,
+                 feature_weight_mm=o.feature_weight_mm, feature_radius_mm=o.feature_radius_mm,
+                 symmetric_weight=o.symmetric_weight)
+        drift.append(float(np.linalg.norm(r.vertices - err.truth[k], axis=1).mean()))
+        rms.append(r.rms_mm)
+    return {"members": [int(k) for k in members], "drift_from_truth_mean_mm": float(np.mean(drift)),
+            "default_error_on_these_mm": float(err.per_vertex_mm[members].mean()),
+            "nicp_rms_mm_median": float(np.median(rms)), "seconds": round(time.perf_counter() - t, 2)}
+
+
 def _round(d: dict) -> dict:
     return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in d.items()}
 
@@ -90,6 +121,8 @@ def main() -> None:
                         help="registration variants on the real-SSM library (default all)")
     parser.add_argument("--no-procedural", action="store_true",
                         help="skip the procedural library")
+    parser.add_argument("--drift-members", type=int, default=10,
+                        help="members for the start-at-truth run (default 10; 0 skips it)")
     parser.add_argument("--out", type=Path, default=Path("bench/results/ssm.json"))
     args = parser.parse_args()
     warnings.simplefilter("ignore")
@@ -108,6 +141,12 @@ def main() -> None:
         "floor_anchor_off_surface_mm_interior"],
         "truth_off_prepared_surface_mm_interior": err.summary()[
         "floor_truth_off_prepared_mm_interior"]}
+    truth = replace(default, registered=err.truth)
+    entry["truth_quality"] = _quality(truth)
+    print("truth quality", json.dumps(entry["truth_quality"]), flush=True)
+    if args.drift_members > 0:
+        entry["start_at_truth"] = _start_at_truth(default, err, args.drift_members)
+        print("start at truth", json.dumps(entry["start_at_truth"]), flush=True)
     entry["baselines"] = _baselines(default, library)
     entry["variants"] = {}
     for name in args.variants:

@@ -16,6 +16,7 @@ import trimesh
 
 from recon.ssm.build import BuildResult, pca
 from synth.errors import InputError
+from synth.surface import Surface
 
 __all__ = ["compactness", "generalisation", "specificity", "CorrespondenceError",
            "correspondence_error", "feature_vertices", "boundary_distance"]
@@ -152,6 +153,12 @@ class CorrespondenceError:
     truth_off_prepared_mm : (K, n) float64
         Distance of each true position to member k's prepared (Poisson) surface, which registration
         sees instead of the true one: the floor of the correspondence error.
+    truth : (K, n, 3) float64
+        Where each template vertex truly belongs on every member (the true correspondence).
+    error : (K, n, 3) float64
+        Registered minus true position.
+    normal_mm, tangential_mm : (K, n) float64
+        The error's part along the true surface's normal (absolute) and across it (length).
     """
 
     per_vertex_mm: np.ndarray
@@ -160,10 +167,27 @@ class CorrespondenceError:
     feature: np.ndarray
     anchor_off_surface_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
     truth_off_prepared_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    truth: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)), repr=False)
+    error: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)), repr=False)
+    normal_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
+    tangential_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
+
+    def decomposition(self) -> dict[str, float]:
+        """Mean error (mm, all vertices) split two ways: along / across the true surface
+        (``normal_mean_mm``, ``tangential_mean_mm``); and into the part every member shares
+        (``systematic_mean_mm``: the length of the error averaged over the members, per vertex)
+        and the rest (``member_mean_mm``: the length of each member's error less that average)."""
+        if not self.error.size:
+            return {}
+        shared = self.error.mean(axis=0)
+        return {"normal_mean_mm": float(self.normal_mm.mean()),
+                "tangential_mean_mm": float(self.tangential_mm.mean()),
+                "systematic_mean_mm": float(np.linalg.norm(shared, axis=1).mean()),
+                "member_mean_mm": float(np.linalg.norm(self.error - shared, axis=2).mean())}
 
     def summary(self) -> dict[str, float]:
         """Mean correspondence error and RMS surface distance, all / interior / feature vertices,
-        and the two floors (interior means)."""
+        the two floors (interior means) and the `decomposition`."""
         out = {}
         for name, mask in (("all", np.ones_like(self.interior)), ("interior", self.interior),
                            ("feature", self.feature)):
@@ -176,6 +200,7 @@ class CorrespondenceError:
         if self.truth_off_prepared_mm.size:
             out["floor_truth_off_prepared_mm_interior"] = float(
                 self.truth_off_prepared_mm[:, self.interior].mean())
+        out.update(self.decomposition())
         return out
 
 
@@ -244,17 +269,24 @@ def correspondence_error(result: BuildResult, library, *, registered: np.ndarray
     ref_member = library.members[anchor]
     W, anchor_off = _barycentric_operator(registered[anchor], real, ref_member.ssm_vertices,
                                           result.prepared[anchor].normalized.transform)
-    per_vertex = np.zeros(registered.shape[:2])
     surface = np.zeros(registered.shape[:2])
     floor = np.zeros(registered.shape[:2])
+    truth = np.zeros(registered.shape)
+    normal = np.zeros(registered.shape[:2])
     for k, (member, prep) in enumerate(zip(library.members, result.prepared)):
         T = prep.normalized.transform
-        truth = (W @ member.ssm_vertices) @ T[:3, :3].T + T[:3, 3]
-        per_vertex[k] = np.linalg.norm(registered[k] - truth, axis=1)
-        surface[k] = trimesh.proximity.closest_point(_fine_mesh(real, member.ssm_vertices, T),
-                                                     registered[k])[1]
-        floor[k] = trimesh.proximity.closest_point(prep.mesh, truth)[1]
+        truth[k] = (W @ member.ssm_vertices) @ T[:3, :3].T + T[:3, 3]
+        fine = _fine_mesh(real, member.ssm_vertices, T)
+        surface[k] = trimesh.proximity.closest_point(fine, registered[k])[1]
+        floor[k] = trimesh.proximity.closest_point(prep.mesh, truth[k])[1]
+        # the true surface's normal at each true position (the anchor's faces and barycentrics)
+        n_true = Surface(fine.vertices, fine.faces).closest(truth[k]).normals
+        normal[k] = np.abs(np.einsum("ij,ij->i", registered[k] - truth[k], n_true))
+    error = registered - truth
+    per_vertex = np.linalg.norm(error, axis=2)
+    tangential = np.sqrt(np.maximum(per_vertex**2 - normal**2, 0.0))
     template = trimesh.Trimesh(result.ssm.mean, result.ssm.faces, process=False)
     interior = boundary_distance(template) >= margin_mm
     feature = feature_vertices(template, quantile=feature_quantile) & interior
-    return CorrespondenceError(per_vertex, surface, interior, feature, anchor_off, floor)
+    return CorrespondenceError(per_vertex, surface, interior, feature, anchor_off, floor, truth,
+                               error, normal, tangential)

@@ -39,6 +39,8 @@ def test_build_on_resampled_real_ssm_recovers_the_surface_and_beats_no_registrat
     # the truth of the reference's own member is read where its surface is: the floors are small
     assert err["floor_anchor_off_surface_mm_interior"] < 0.03, err
     assert err["floor_truth_off_prepared_mm_interior"] < 0.05, err
+    # the registered vertices lie on the members' surfaces: what error is left slides along them
+    assert err["normal_mean_mm"] < 0.3 * err["tangential_mean_mm"], err
     with pytest.raises(InputError, match=r"registered is \(5, 3, 3\)"):
         correspondence_error(result, library, registered=np.zeros((5, 3, 3)))
     # a mean-shape re-run of the same prepared members is scored the same way
@@ -157,3 +159,23 @@ def test_narrow_band_remesh_equals_marching_cubes_of_the_full_signed_distance():
     np.testing.assert_array_equal(fast.faces, full.faces)
     np.testing.assert_allclose(fast.vertices, full.vertices, atol=1e-9)
     assert fast.is_watertight and abs(fast.volume - sphere.volume) / sphere.volume < 0.02
+
+
+def test_error_decomposition_separates_the_shared_error_from_each_members():
+    from recon.ssm.quality import CorrespondenceError
+
+    rng = np.random.default_rng(0)
+    shared = rng.normal(0, 0.2, (50, 3))
+    own = rng.normal(0, 0.1, (8, 50, 3))
+    own -= own.mean(axis=0)
+    error = shared + own
+    per_vertex = np.linalg.norm(error, axis=2)
+    normal = np.abs(error[:, :, 2])
+    err = CorrespondenceError(per_vertex, np.zeros_like(per_vertex), np.ones(50, bool),
+                              np.zeros(50, bool), error=error, normal_mm=normal,
+                              tangential_mm=np.linalg.norm(error[:, :, :2], axis=2))
+    d = err.decomposition()
+    assert d["systematic_mean_mm"] == pytest.approx(np.linalg.norm(shared, axis=1).mean())
+    assert d["member_mean_mm"] == pytest.approx(np.linalg.norm(own, axis=2).mean())
+    assert d["normal_mean_mm"] == pytest.approx(normal.mean())
+    assert "systematic_mean_mm" in err.summary()
