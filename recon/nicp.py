@@ -42,6 +42,7 @@ CVPR 2007.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -162,6 +163,24 @@ def edge_weights(mesh: trimesh.Trimesh, *, beta: float = 2.5, adaptive: bool = T
     return np.exp(beta * (k[edges[:, 0]] + k[edges[:, 1]]) / 2.0)
 
 
+_REFERENCE_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _cached(mesh: trimesh.Trimesh, what: tuple, compute: Callable[[], np.ndarray]) -> np.ndarray:
+    """`compute()` for this mesh (by the bytes of its vertices and faces), kept for the next few
+    calls: an SSM build registers one reference onto every member, and its curvatures cost more
+    than a solve."""
+    digest = hashlib.blake2b(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes()
+                             + np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes(),
+                             digest_size=16).digest()
+    key = (digest, *what)
+    if key not in _REFERENCE_CACHE:
+        while len(_REFERENCE_CACHE) >= 8:
+            _REFERENCE_CACHE.pop(next(iter(_REFERENCE_CACHE)))
+        _REFERENCE_CACHE[key] = compute()
+    return _REFERENCE_CACHE[key].copy()
+
+
 class _FeatureTarget:
     """Nearest target samples in (position, feature_weight_mm * signed curvature) space."""
 
@@ -275,7 +294,8 @@ def global_icp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *, kind: str
     cos_limit = np.cos(np.radians(max_normal_angle_deg))
     if feature_weight_mm > 0:
         features = _FeatureTarget(target, weight_mm=feature_weight_mm, radius_mm=feature_radius_mm)
-        k_ref = signed_curvature(reference, radius_mm=feature_radius_mm)
+        k_ref = _cached(reference, ("signed_curvature", feature_radius_mm),
+                        lambda: signed_curvature(reference, radius_mm=feature_radius_mm))
         pairs = lambda p: features.closest(p, k_ref)  # noqa: E731
     else:
         pairs = lambda p: _closest_with_normals(surface, p)
@@ -378,14 +398,16 @@ def nicp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *,
     faces = np.asarray(reference.faces)
     n = len(v)
     edges = reference.edges_unique
-    w = edge_weights(reference, beta=beta, adaptive=adaptive)
+    w = _cached(reference, ("weights", beta, adaptive),
+                lambda: edge_weights(reference, beta=beta, adaptive=adaptive))
     max_distance = max_distance_mm or 0.1 * float(np.linalg.norm(target.extents))
     cos_limit = np.cos(np.radians(max_normal_angle_deg))
     surface = Surface(target.vertices, target.faces)
     features = None
     if feature_weight_mm > 0:
         features = _FeatureTarget(target, weight_mm=feature_weight_mm, radius_mm=feature_radius_mm)
-        k_ref = signed_curvature(reference, radius_mm=feature_radius_mm)
+        k_ref = _cached(reference, ("signed_curvature", feature_radius_mm),
+                        lambda: signed_curvature(reference, radius_mm=feature_radius_mm))
     if symmetric_weight > 0:
         points = np.asarray(target.vertices if target_points is None else target_points,
                             dtype=np.float64)
@@ -425,6 +447,7 @@ def nicp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *,
         X = X.reshape(4 * n, 3)
     history: list[tuple[float, int, float]] = []
     total, all_converged, inliers = 0, True, 1.0
+    lu, lu_key = None, None
 
     for level, gamma in enumerate(stiffness):
         use_features = level < len(stiffness) - feature_final_levels
@@ -456,7 +479,12 @@ def nicp(reference: trimesh.Trimesh, target: trimesh.Trimesh, *,
                 rhs.append(sym_scale * points[keep])
             A = sp.vstack(blocks).tocsc()
             B = np.vstack(rhs)
-            X_new = spla.splu((A.T @ A).tocsc()).solve(np.asarray(A.T @ B))
+            # the normal matrix changes only with gamma and the rejected pairs (and the symmetric
+            # term): while they stay, the factorisation is reused (the same matrix, the same LU)
+            key = (gamma, valid.tobytes()) if symmetric_weight == 0 else None
+            if key is None or key != lu_key:
+                lu, lu_key = spla.splu((A.T @ A).tocsc()), key
+            X_new = lu.solve(np.asarray(A.T @ B))
             change = float(np.linalg.norm((X_new - X).reshape(n, 12), axis=1).mean())
             X = X_new
             total += 1
