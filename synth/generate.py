@@ -109,9 +109,12 @@ def pipelined_samples(worker, config: SceneConfig, indices: list[int]) -> Iterat
     index), not on when it was drawn. The background thread starts only after the Mitsuba calls
     of the current sample (`RenderWorker.render`'s `after_mitsuba`): Dr.Jit's render already keeps
     both cores busy, and sharing them with a third thread made the render slower by more than the
-    sampling it hid (bench/render.py, module docstring). Timings as `render_sample`'s ('sample'
-    is the background thread's time), plus 'sample_wait': seconds the main path spent before this
-    sample's render waiting for its scene and freeing the previous sample's memory.
+    sampling it hid (default scene, 1280x720, 16 spp, 2 cores: render 2.26 s and sampling 0.62 s
+    one after the other took 2.83 s, side by side 3.10 s; with the sampling in a second process
+    4.75-4.99 s against 4.10-4.38 s, on a machine shared with other jobs). Timings as
+    `render_sample`'s ('sample' is the background thread's time), plus 'sample_wait': seconds the
+    main path spent before this sample's render waiting for its scene and freeing the previous
+    sample's memory.
     """
     from concurrent.futures import ThreadPoolExecutor
 
