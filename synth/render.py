@@ -176,9 +176,10 @@ def largest_angle_first(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     first vertex is at its sharp tip (angle below ~3e-4 rad) that difference cancels to 0 or
     below, the texture returns NaN (or a huge value), and so does every path through the
     triangle: the non-finite pixels `zero_nonfinite` counted. Marching cubes makes a few dozen
-    such needles per procedural crown (where the field is near zero at a grid node) and scans have
-    them too. From the largest angle (at least 60 degrees) the determinant is well conditioned;
-    only a cap whose three vertices are collinear to float32 precision stays degenerate.
+    such needles per procedural crown (where the field is near zero at a grid node); the scanned
+    crown checked (sjtu patient0, 26) had none. From the largest angle (at least 60 degrees) the
+    determinant is well conditioned; only a cap whose three vertices are collinear to float32
+    precision stays degenerate.
 
     Parameters
     ----------
@@ -335,9 +336,10 @@ class Passes:
     nonfinite_pixels : int
         Canvas pixels of either pass whose Monte Carlo estimate was NaN or inf; they are set to 0
         before resampling, and the count is recorded. The cause seen so far (1 pixel in each of 5
-        of 205 samples of earlier 1280x720 runs, procedural and scanned crowns alike, in both
-        passes): needle triangles whose vertex-colour texture Mitsuba evaluated as NaN, removed by
-        `largest_angle_first`; the zeroing stays as a guard.
+        of 205 samples of earlier 1280x720 runs, in both passes; the two reproduced hit a needle
+        of a procedural crown, the target in one and a neighbour of a scanned target in the
+        other): needle triangles whose vertex-colour texture Mitsuba evaluated as NaN, removed
+        by `largest_angle_first`; the zeroing stays as a guard.
     """
 
     image: np.ndarray
