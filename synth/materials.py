@@ -34,13 +34,51 @@ The `sss` preset (volumetric subsurface scattering, `volpath` integrator)
   off (see diffuse pass below);
 - enamel interior: a `homogeneous` medium, ``sigma_s = scattering_per_mm`` (6.6 /mm), ``sigma_a =
   absorption_per_mm`` per RGB channel, `hg` phase function with ``g = anisotropy`` (0.68), Zijp 1995;
+  with render.sss_similarity (scenes/sss.toml) the similarity relation instead: ``sigma_s (1 - g)``
+  (2.1 /mm) with an isotropic phase function and the same absorption (Wyman, Patterson and Wilson
+  1989), measured below;
 - dentin: an opaque `diffuse` core inside the medium: the tooth surface moved inwards along its
   vertex normals by `enamel_thickness_mm` (same faces), coloured with the tooth's vertex tones
   times ``dentin_color / enamel_color`` (so the dentin tone and the fissure staining of
   `synth.scene.shade_tooth` show through the enamel);
 - saliva film: not modelled in `sss` (the boundary is one rough interface); coverage and film IOR
-  are ignored there. Gingiva stays the `fast` principled surface (opaque: an open height field has no
-  inside for a medium).
+  are ignored there (enamel and gingiva alike).
+- gingiva (materials.<gingiva>.translucent = true, the default; false keeps the `fast` principled
+  surface): the procedural ridge, an open height field, is closed into a slab by
+  `synth.scene.gingiva_base` (vertical walls down from its boundary to a flat bottom
+  gingiva.slab_depth_mm below its lowest point) and filled with a homogeneous medium behind a
+  `matched_boundary` of eta = `ior` (1.4) and GGX alpha ``roughness ** 2``, index-matched like the
+  enamel's so that every scattering event inside sees the LED. Coefficients per RGB channel
+  (about 610, 550 and 465 nm), `gingiva_medium_params`:
+
+  - reduced scattering mu_s' = (2.1, 2.5, 3.3) /mm with an isotropic phase function: the power law
+    through the in-vivo dermis values of the Swedish cohort study (3.22 /mm at 475 nm, 1.20 /mm at
+    850 nm; exponent -1.7), of the order of Jacques' (2013) soft-tissue review. Tissue is strongly
+    forward scattering (g ~ 0.9, so mu_s ~ 20-30 /mm); the similarity relation (isotropic phase,
+    mu_s' = mu_s (1 - g)) holds for the mm-scale diffusion that makes gingiva look translucent and
+    costs ~10x fewer scattering events;
+  - absorption mu_a = (0.04, 0.37, 0.50) /mm: whole blood (150 g/L haemoglobin, ~70 % oxygen
+    saturation; Prahl's tabulated extinction coefficients give ~2, ~25 and ~24 /mm at the three
+    wavelengths) at a blood volume fraction of ~1.5 % (gingiva is more perfused than dermis, whose
+    cohort median is 0.094 /mm at 475 nm), plus ~0.15 /mm in blue and ~0.01 /mm in red for the
+    other chromophores. These are literature-plausible values for perfused soft tissue, not a
+    measurement of gingiva; they make red light diffuse ~2 mm (1 / sqrt(3 mu_a mu_s')) and green
+    and blue ~0.5 mm, hence the pink glow at thin margins and the red halo of a lit spot.
+
+  The material's `color` is then only the denoiser's albedo guide. The walls and bottom are not
+  anatomy: the geometry rays pass through them (`synth.render`), so labels, mask, depth and normals
+  equal those of the opaque gingiva, while image.png shows the slab's cut sides where they are in
+  view (the edges of the ridge). Limits: the crowns reach into the slab below the gum line, and a
+  path inside the gingiva that meets a crown continues in the crown's exterior (vacuum), so the
+  buried part of a tooth is not embedded in the tissue; the jaw scan's gingiva ('jaw') is an open
+  shell with a hole at every tooth and cannot be closed this way (the scene refuses
+  translucent = true with it in `sss`).
+- `fast` has no translucent gingiva, on purpose. Mitsuba's `principled` BSDF has no subsurface
+  lobe (its `spec_trans` is specular transmission through a dielectric, glass-like, not
+  scattering); `principledthin`'s `diff_trans` and `flatness` model a thin two-sided sheet and it
+  has no clear coat, which carries the saliva film here. The gingiva's `color` is the tissue's
+  diffuse (multiple-scattering) albedo, so its mean appearance is right; what `fast` lacks is the
+  light bleeding of `sss` (mm-scale softening of shading and shadows, the glow at thin margins).
 - diffuse.png: the same scene with the enamel boundary's reflection switched off *for light arriving
   from outside* (``external_reflection = 0``): refraction into and out of the enamel, internal
   (total) reflection ('matched': crossing and the internal mirror), scattering and the dentin are
@@ -54,7 +92,7 @@ The `sss` preset (volumetric subsurface scattering, `volpath` integrator)
 Noise of `sss`, and the choice (bench/sss_noise.py, results in bench/results/sss_noise*.json; one
 sample of scenes/sss.toml; relative noise and bias of the linear image pass before the sensor
 model, inside the tooth mask, against the converged un-denoised image, as defined there; seconds
-on this 2-core machine while other jobs loaded it, load average 5-7, so compare within a run)
+on this 2-core machine, with the load average beside each, so compare within a run)
 
 - Where the noise came from: a refracting boundary blocks shadow rays, so no scattering event
   inside the enamel can connect to the LED; light reaches the interior only at boundary vertices,
@@ -76,20 +114,64 @@ on this 2-core machine while other jobs loaded it, load average 5-7, so compare 
   the shadow rays (a 3x majorant through a heterogeneous medium; before the T_out change) left
   the raw noise unchanged (0.60 vs 0.62) at 9x the time: the 0/1 shadow transmittance of a
   homogeneous medium is not what is left.
-- At 1280x720 (image + diffuse + guide passes + denoising, per sample; same run): earlier preset
-  (dielectric, depth 16, 24 spp) noise 0.31, bias -51 %, 47 s; matched, depth 256: 8 spp 0.095
-  in 56 s, 16 spp 0.071 in 89 s (bias -0.7 % against its own converged image, +3.6 % against the
-  refracting one); 24 spp 0.063 (time not comparable: measured beside another run). 16 spp is
-  the preset's choice: 1.9x the earlier preset's time, which was ~29 s on a quieter machine
-  (~55 s by that ratio; scenes/sss.toml's earlier note of ~40 s would make it ~76 s).
-- Not reached: 0.05 relative noise in 60 s. The denoised noise falls as ~spp^-0.4 here, so 0.05
-  needs about 2.3x the 16-spp time (~40 spp).
+- At 1280x720 (image + diffuse + guide passes + denoising, per sample; an earlier run, against a
+  64-spp-per-half reference): earlier preset (dielectric, depth 16, 24 spp) noise 0.31, bias -51 %;
+  matched, depth 256: 8 spp 0.095, 16 spp 0.071, 24 spp 0.063.
+- That reference was itself too noisy to measure 0.05: its own per-pixel noise (0.26) was 93 % of
+  the measured spread, so the figure was a small difference of two large numbers. The benchmark now
+  renders the reference on the canvas crop under the tooth only (1024 spp per half: per-pixel noise
+  0.035, 17-25 % of the measured spread), renders every option twice with independent seeds, and
+  splits its noise into a reference-free Monte Carlo part and a structural part (denoiser blur,
+  model error); see bench/sss_noise.py. The error's top 1 % pixels hold 25-29 % of its variance
+  (about 3x a Gaussian's share): moderately heavy-tailed, not a handful of fireflies.
+- The similarity relation (render.sss_similarity; `sss_medium_params`): the enamel's medium becomes
+  ``sigma_s (1 - g)`` = 2.1 /mm with an isotropic phase function, about 3x fewer scattering events
+  per path. Same sample, 1280x720, against the exact medium's converged image (opaque gingiva):
+
+  ============================  =======  ======  ==========  ======  ========  ================
+  option                        noise    MC      structural  bias    9x9 rms   seconds
+  ============================  =======  ======  ==========  ======  ========  ================
+  exact, 16 spp (the old one)   0.077    0.056   0.053       -0.9 %  0.033     29.8 (53-111)
+  similarity, 24 spp            0.061    0.042   0.045       +7.1 %  0.047     28.0 (28-51)
+  ============================  =======  ======  ==========  ======  ========  ================
+
+  (noise = relative_noise, the issue's figure; MC and structural its two parts; 9x9 rms: the pair
+  mean's error over 9x9-pixel block means after matching the global mean, i.e. structure rather
+  than brightness. Seconds: one sample, all passes, on a quiet machine (load average 1.1-1.6), in
+  brackets the same renders while other jobs loaded it (load 3.5-6.3).) At equal time the
+  similarity relation is 1.5x the spp and a quarter less noise. Its cost is bias: +7 % mean
+  brightness (isotropic scattering sends light back out before it reaches the dentin), mostly
+  removed by the sensor's auto exposure (the tooth's p95 diffuse luminance is mapped to a fixed
+  fraction of full scale, `synth.sensor`), and a structure error of about 0.03 at the 9x9-block
+  scale (sqrt(0.047^2 - 0.033^2)), a little less yellow where the dentin shows through. Time split
+  of the similarity row (seconds): image 12.0, diffuse 11.5, guide pass + OIDN 3.6, geometry 0.3.
+- The translucent gingiva (below) costs more than the enamel: without Russian roulette a walk in
+  its slab ends only by escaping or at max_depth, and it covers much of the frame. Quiet machine,
+  similarity, 24 spp: 80.0 s with rr_depth 256, 40.2-41.6 s with rr_depth 32 (load ~2), at an
+  unchanged Monte Carlo noise on the tooth (0.041 and 0.041; exact medium, 16 spp: 62.6 s without
+  roulette). Enamel walks with the similarity relation rarely reach 32 events, so the roulette
+  there adds no noise (it did at depth 5-16 with the exact medium, above).
+- The preset's choice (scenes/sss.toml): similarity relation, 32 spp for both passes, rr_depth 32,
+  translucent gingiva: 52.2-52.7 s per sample on a quiet machine (load 0.5-1.8; image pass 24-25,
+  diffuse 23, guide pass + OIDN 3.6, geometry 0.3), Monte Carlo noise 0.036 on the tooth (24 spp:
+  0.041 in 40-42 s). Not shown: 0.05 relative noise. A reference with the translucent gingiva was
+  not rendered, so the full figure of this setting is not measured: against the exact
+  opaque-gingiva reference it is 0.070, but that counts the gingiva's own change of the tooth's
+  light (sqrt(0.061^2 - 0.045^2) ~ 0.04 at 24 spp) as error. With the opaque gingiva's structural
+  part (0.045 at 24 spp) it would be about sqrt(0.036^2 + 0.045^2) ~ 0.058: an estimate. The
+  structural part is as large as the Monte Carlo part, and more spp shrink both slowly (the
+  denoised noise fell as ~spp^-0.4 with the exact medium).
 
 References
 ----------
 Burley B. Physically-based shading at Disney (2012), the principled BRDF. Zijp JR, ten Bosch JJ.
 Optical properties of bovine incisor enamel (1995): enamel scattering ~6.6 /mm, g ~0.68 (the `sss`
-preset).
+preset). Wyman DR, Patterson MS, Wilson BC. Similarity relations for the interaction parameters
+in radiation transport (Applied Optics 28, 1989): the similarity relation. Jacques SL. Optical
+properties of biological tissues: a review (Phys. Med. Biol. 58, R37, 2013). Absorption and
+reduced scattering coefficients in epidermis and dermis from a Swedish cohort study (J. Biomed.
+Opt. 28(11) 115001, 2023). Prahl S. Tabulated molar extinction coefficient for hemoglobin in
+water (Oregon Medical Laser Center, 1999).
 """
 
 from __future__ import annotations
@@ -99,6 +181,9 @@ from typing import Any
 __all__ = [
     "SPECULAR_KEYS",
     "fresnel_f0",
+    "gingiva_boundary_dict",
+    "gingiva_medium_dict",
+    "gingiva_medium_params",
     "principled_dict",
     "principled_params",
     "register_matched_boundary",
@@ -304,23 +389,67 @@ def register_matched_boundary(mi, dr) -> None:
     _REGISTERED.add("matched_boundary")
 
 
-def sss_medium_params(material: dict[str, Any]) -> dict[str, Any]:
+def sss_medium_params(material: dict[str, Any], *, similarity: bool = False) -> dict[str, Any]:
     """sigma_t (RGB, /mm; also as `scale` times `sigma_t_rgb` in [0, 1]), single-scattering albedo
-    (RGB) and hg g of the enamel medium."""
+    (RGB) and hg g of the enamel medium.
+
+    Parameters
+    ----------
+    material : dict
+        A resolved `WetEnamel`.
+    similarity : bool
+        Use the similarity relation: reduced scattering ``sigma_s (1 - g)`` with an isotropic phase
+        function (g = 0), same absorption (Wyman, Patterson and Star 1989).
+    """
     s = float(material["scattering_per_mm"])
+    g = float(material["anisotropy"])
+    if similarity:
+        s, g = s * (1.0 - g), 0.0
     a = [float(x) for x in material["absorption_per_mm"]]
     sigma_t = [s + x for x in a]
     albedo = [s / t if t > 0 else 0.0 for t in sigma_t]
     scale = max(max(sigma_t), 1e-6)
-    return {"sigma_t": sigma_t, "albedo": albedo, "g": float(material["anisotropy"]), "scale": scale,
+    return {"sigma_t": sigma_t, "albedo": albedo, "g": g, "scale": scale,
             "sigma_t_rgb": [t / scale for t in sigma_t]}
 
 
-def sss_medium_dict(material: dict[str, Any]) -> dict[str, Any]:
-    """`load_dict` description of the enamel's homogeneous medium (units: mm)."""
-    p = sss_medium_params(material)
+def sss_medium_dict(material: dict[str, Any], *, similarity: bool = False) -> dict[str, Any]:
+    """`load_dict` description of the enamel's homogeneous medium (units: mm; `sss_medium_params`)."""
+    p = sss_medium_params(material, similarity=similarity)
     # Mitsuba's RGB values must lie in [0, 1]: sigma_t = scale * (rgb / scale)
     return {"type": "homogeneous", "sigma_t": {"type": "rgb", "value": p["sigma_t_rgb"]},
             "albedo": {"type": "rgb", "value": p["albedo"]}, "scale": p["scale"],
             "phase": {"type": "hg", "g": p["g"]}}
 
+
+
+def gingiva_boundary_dict(material: dict[str, Any]) -> dict[str, Any]:
+    """`load_dict` description of a translucent gingiva's boundary in `sss`: a `matched_boundary`
+    (`register_matched_boundary`) of eta = `ior` around a GGX reflection lobe of alpha
+    ``roughness ** 2`` (at least 0.001); its albedo, the gingiva colour, is the denoiser's guide."""
+    alpha = float(max(material["roughness"] ** 2, 1e-3))
+    ior = float(material["ior"])
+    return {"type": "matched_boundary", "eta": ior,
+            "inner": {"type": "roughconductor", "eta": ior, "k": 0.0, "distribution": "ggx",
+                      "alpha": alpha},
+            "albedo": {"type": "mesh_attribute", "name": "vertex_color"}}
+
+
+def gingiva_medium_params(material: dict[str, Any]) -> dict[str, Any]:
+    """sigma_t (RGB, /mm; also as `scale` times `sigma_t_rgb` in [0, 1]), single-scattering albedo
+    (RGB) and g (0: the coefficients are the reduced ones) of a translucent gingiva's medium."""
+    s = [float(x) for x in material["scattering_per_mm"]]
+    a = [float(x) for x in material["absorption_per_mm"]]
+    sigma_t = [x + y for x, y in zip(s, a)]
+    albedo = [x / t if t > 0 else 0.0 for x, t in zip(s, sigma_t)]
+    scale = max(max(sigma_t), 1e-6)
+    return {"sigma_t": sigma_t, "albedo": albedo, "g": 0.0, "scale": scale,
+            "sigma_t_rgb": [t / scale for t in sigma_t]}
+
+
+def gingiva_medium_dict(material: dict[str, Any]) -> dict[str, Any]:
+    """`load_dict` description of a translucent gingiva's homogeneous medium (units: mm)."""
+    p = gingiva_medium_params(material)
+    return {"type": "homogeneous", "sigma_t": {"type": "rgb", "value": p["sigma_t_rgb"]},
+            "albedo": {"type": "rgb", "value": p["albedo"]}, "scale": p["scale"],
+            "phase": {"type": "isotropic"}}

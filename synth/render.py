@@ -27,7 +27,12 @@ Passes
   `matched_boundary`, or 'dielectric', a `tooth_boundary` rough dielectric) with a homogeneous
   medium inside and a diffuse dentin core ('<slot>_core', the surface moved inwards by
   enamel_thickness_mm); the diffuse pass sets the boundaries' `external_reflection` to 0 (and
-  the gingiva's principled lobes to 0).
+  the gingiva's principled lobes to 0). A translucent gingiva (materials.<gingiva>.translucent,
+  procedural kind) gets a `matched_boundary` and a homogeneous medium inside, and a second slot
+  'gingiva_base' (`synth.scene.gingiva_base`: walls and a bottom that close the open height field
+  into a slab) with the same boundary and medium; the diffuse pass sets both boundaries'
+  `external_reflection` to 0. The geometry rays pass through 'gingiva_base' (`_pass_base`), so
+  labels, mask, depth and normals are those of the open surface, as with an opaque gingiva.
   render.denoise = 'oidn': both canvases are denoised with Intel Open Image Denoise (pyoidn, HDR,
   quality 'high') before the distortion resampling, guided by an `aov` pass (albedo, shading
   normal; render.aov_spp); the geometry maps are never denoised. Measured noise, bias and timings
@@ -41,8 +46,8 @@ Passes
 
 Parameter updates
 -----------------
-The scene (integrator, two emitters, one sensor, and mesh slots 'tooth', 'nb0', 'nb1', 'gingiva') is
-built once per worker. Each sample writes its meshes into the slots through `mi.traverse`
+The scene (integrator, two emitters, one sensor, and mesh slots 'tooth', 'nb0', 'nb1', 'gingiva', plus
+'gingiva_base' for a translucent gingiva) is built once per worker. Each sample writes its meshes into the slots through `mi.traverse`
 (vertex_positions, vertex_normals, faces and the 'vertex_color' attribute; Mitsuba resizes a mesh
 whose buffers change size), its BSDF weights, sensor and LED poses and light intensities, then calls
 `params.update()`: no scene reload, and the kernels traced for the first sample are reused. An absent
@@ -65,6 +70,9 @@ import trimesh
 from synth.camera import Camera, distortion_maps, mitsuba_sensor, remap, undistorted_canvas
 from synth.materials import (
     SPECULAR_KEYS,
+    gingiva_boundary_dict,
+    gingiva_medium_dict,
+    gingiva_medium_params,
     principled_dict,
     principled_params,
     register_matched_boundary,
@@ -74,13 +82,14 @@ from synth.materials import (
     sss_medium_params,
 )
 from synth.mitsuba_env import choose_variant
-from synth.scene import SampledScene, SceneConfig
+from synth.scene import SampledScene, SceneConfig, gingiva_base
 from synth.sensor import apply_sensor, luminance
 
 __all__ = ["Passes", "RenderWorker", "highlight_map", "largest_angle_first", "release_memory", "zero_nonfinite"]
 
 _SLOTS = ("tooth", "nb0", "nb1", "gingiva")
 _ENAMEL_SLOTS = ("tooth", "nb0", "nb1")  # 'sss': a medium inside, a dentin core '<slot>_core'
+_GUM_SLOTS = ("gingiva", "gingiva_base")  # 'sss' translucent gingiva: surface, and walls + bottom
 
 
 def _register_boundary(mi, dr) -> None:
@@ -393,6 +402,12 @@ class RenderWorker:
         # pools) through a 'vertex_clearcoat' attribute; only where wetness can be on, so dry
         # scenes keep the uniform weight and render exactly as before
         self._film_slots = ("tooth",) if config.preset == "fast" and config.wetness.can_wet() else ()
+        # 'sss' translucent gingiva: a medium inside the procedural surface closed by a
+        # 'gingiva_base' slot (walls and bottom), which the geometry rays pass through
+        gum = config.materials[config.gingiva.material]
+        self._gum_medium = (config.preset == "sss" and config.gingiva.enabled
+                            and bool(getattr(gum, "translucent", False)))
+        self._slots = _SLOTS + (("gingiva_base",) if self._gum_medium else ())
 
     # -- scene construction ----------------------------------------------------------------------
     def _mesh(self, name: str, mesh: trimesh.Trimesh, colors: np.ndarray, bsdf: dict, **media):
@@ -448,6 +463,11 @@ class RenderWorker:
         else:
             col = np.tile(np.float32(gmat["color"]), (len(g.vertices), 1))
             content["gingiva"] = (g, col, gmat, 1)
+        if self._gum_medium:
+            base = _placeholder() if g is None else gingiva_base(
+                g, depth_mm=sample.params["gingiva"]["slab_depth_mm"])
+            content["gingiva_base"] = (base, np.tile(np.float32(gmat["color"]), (len(base.vertices), 1)),
+                                       gmat, 0)
         return content
 
     def _build(self, sample: SampledScene) -> None:
@@ -490,10 +510,15 @@ class RenderWorker:
         if self._sss:
             _register_boundary(mi, self._dr)
             register_matched_boundary(mi, self._dr)
-        for slot in _SLOTS:
+        for slot in self._slots:
             mesh, colors, material, _ = content[slot]
-            if self._sss and slot in _ENAMEL_SLOTS:
-                medium = mi.load_dict(sss_medium_dict(material))
+            if self._gum_medium and slot in _GUM_SLOTS:
+                # one medium per slot (same coefficients): a path's medium is the interior of the
+                # last boundary it entered, and no path crosses from one slot's inside to the other's
+                desc[slot] = self._mesh(slot, mesh, colors, gingiva_boundary_dict(material),
+                                        interior=mi.load_dict(gingiva_medium_dict(material)))
+            elif self._sss and slot in _ENAMEL_SLOTS:
+                medium = mi.load_dict(sss_medium_dict(material, similarity=self.config.render.sss_similarity))
                 desc[slot] = self._mesh(slot, mesh, colors, sss_boundary_dict(
                     material, boundary=self.config.render.sss_boundary), interior=medium)
                 core, core_colors = self._core(mesh, colors, material)
@@ -510,7 +535,7 @@ class RenderWorker:
         self._inner_params = {}
         if self._sss:
             for shape in self._scene.shapes():
-                if shape.id() in _ENAMEL_SLOTS:
+                if shape.id() in _ENAMEL_SLOTS or (self._gum_medium and shape.id() in _GUM_SLOTS):
                     self._inner_params[shape.id()] = mi.traverse(shape.bsdf().inner)
         self._params = mi.traverse(self._scene)
         self._shape_ids = {}
@@ -555,13 +580,22 @@ class RenderWorker:
         if light["kind"] != self._light_kind:
             raise ValueError("light.kind changed between samples; it must be a constant")
         content = self._slot_content(sample)
-        for slot in _SLOTS:
+        for slot in self._slots:
             mesh, colors, material, _ = content[slot]
             self._write_mesh(p, f"{slot}.", mesh, colors)
+            if self._gum_medium and slot in _GUM_SLOTS:
+                medium = gingiva_medium_params(material)
+                p[f"{slot}.interior_medium.sigma_t.value.value"] = mi.Color3f(*medium["sigma_t_rgb"])
+                p[f"{slot}.interior_medium.scale"] = medium["scale"]
+                p[f"{slot}.interior_medium.albedo.value.value"] = mi.Color3f(*medium["albedo"])
+                inner = self._inner_params[slot]
+                inner["alpha.value"] = float(max(material["roughness"] ** 2, 1e-3))
+                inner.update()
+                continue
             if self._sss and slot in _ENAMEL_SLOTS:
                 core, core_colors = self._core(mesh, colors, material)
                 self._write_mesh(p, f"{slot}_core.", core, core_colors)
-                medium = sss_medium_params(material)
+                medium = sss_medium_params(material, similarity=self.config.render.sss_similarity)
                 p[f"{slot}.interior_medium.sigma_t.value.value"] = mi.Color3f(*medium["sigma_t_rgb"])
                 p[f"{slot}.interior_medium.scale"] = medium["scale"]
                 p[f"{slot}.interior_medium.albedo.value.value"] = mi.Color3f(*medium["albedo"])
@@ -591,6 +625,7 @@ class RenderWorker:
         p.update()  # Mitsuba rebuilds the scene's BVH here (Embree, spatial splits)
         self._accel_s = time.perf_counter() - ta
         self._labels_of = {self._shape_ids[slot]: content[slot][3] for slot in _SLOTS}
+        self._pass_through = self._shape_ids["gingiva_base"] if self._gum_medium else None
 
     def _render(self, spp: int, seed: int) -> np.ndarray:
         img = self._mi.render(self._scene, spp=spp, seed=seed)
@@ -617,6 +652,29 @@ class RenderWorker:
                                       hdr=True, quality="high"))
         return out[0], out[1]
 
+    def _pass_base(self, o, dirs_world, valid, t, ids, normal) -> tuple[np.ndarray, ...]:
+        """The geometry rays' hits with the translucent gingiva's walls and bottom skipped: they
+        close its medium but are not anatomy, so every map stays that of the open surface."""
+        mi, dr = self._mi, self._dr
+        o = np.asarray(o, dtype=np.float64)
+        for _ in range(4):  # a ray crosses a slab's walls and bottom at most twice
+            again = np.flatnonzero(valid & (ids == self._pass_through))
+            if len(again) == 0:
+                break
+            step = t[again] + 1e-4  # mm past the hit
+            start = o + step[:, None] * dirs_world[again]
+            ray = mi.Ray3f(mi.Point3f(*(_jit_input(start[:, i]) for i in range(3))),
+                           mi.Vector3f(*(_jit_input(dirs_world[again, i]) for i in range(3))))
+            si = self._scene.ray_intersect(ray)
+            hit, shape, sh_n = si.is_valid(), dr.reinterpret_array(mi.UInt32, si.shape), si.sh_frame.n
+            dr.eval(hit, si.t, shape, sh_n)
+            valid[again] = np.array(hit, dtype=bool)
+            t[again] = step + np.array(si.t, dtype=np.float64)
+            ids[again] = np.array(shape, dtype=np.int64)
+            normal[again] = np.stack([np.array(c, dtype=np.float64) for c in sh_n], axis=1)
+        valid = valid & (ids != self._pass_through)
+        return valid, t, ids, normal
+
     def _geometry(self, cam: Camera) -> tuple[np.ndarray, ...]:
         mi, dr = self._mi, self._dr
         R = cam.T_cam_world[:3, :3]
@@ -635,6 +693,8 @@ class RenderWorker:
         t = np.array(si.t, dtype=np.float64)
         ids = np.array(shape, dtype=np.int64)
         normal = np.stack([np.array(c, dtype=np.float64) for c in sh_n], axis=1)
+        if self._pass_through is not None:
+            valid, t, ids, normal = self._pass_base(o, dirs_world, valid, t, ids, normal)
         H, W = cam.height, cam.width
         depth = np.where(valid, t * self._dirs_cam[:, 2], 0.0).astype(np.float32).reshape(H, W)
         n_cam = _rows_times(normal, R.T)
@@ -671,8 +731,8 @@ class RenderWorker:
         image_c = self._render(self.spp, seed)
         p = self._params
         saved = {}
-        for slot in _SLOTS:
-            if self._sss and slot in _ENAMEL_SLOTS:
+        for slot in self._slots:
+            if (self._sss and slot in _ENAMEL_SLOTS) or (self._gum_medium and slot in _GUM_SLOTS):
                 saved[f"{slot}.bsdf.external_reflection"] = 1.0
                 p[f"{slot}.bsdf.external_reflection"] = 0.0
                 continue

@@ -46,7 +46,7 @@ __all__ = [
     "NeighboursConfig", "GingivaConfig", "LightConfig", "WetEnamel", "Gingiva", "SensorConfig",
     "WetnessConfig",
     "SCENES_DIR", "builtin_scenes", "load_scene", "scene_from_dict", "SampledScene", "sample_scene",
-    "procedural_gingiva", "shade_tooth",
+    "gingiva_base", "procedural_gingiva", "shade_tooth",
 ]
 
 
@@ -212,6 +212,63 @@ def procedural_gingiva(teeth: list[trimesh.Trimesh], *, cover_mm: float, papilla
     a, b, c_, d_ = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
     faces = np.r_[np.c_[a, b, d_], np.c_[a, d_, c_]]
     return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def gingiva_base(surface: trimesh.Trimesh, *, depth_mm: float) -> trimesh.Trimesh:
+    """The walls and flat bottom that close an open height-field surface into a slab.
+
+    Each boundary edge of `surface` gets a vertical wall down to ``z_min - depth_mm``, and the
+    bottom is a fan around the boundary's centroid (valid where the boundary is star-shaped about
+    it in XY, as the rectangular grid of `procedural_gingiva` is). The wall and bottom triangles
+    have their own vertices (flat normals); the ones on the surface's boundary are the surface's
+    own positions, so `surface` plus this mesh is a closed, consistently wound surface (outward
+    normals) once coincident vertices are merged.
+
+    Parameters
+    ----------
+    surface : trimesh.Trimesh
+        An open height field, normals up (+Z), with one boundary loop (a topological disc).
+    depth_mm : float
+        The bottom lies this far below the surface's lowest vertex.
+
+    Returns
+    -------
+    trimesh.Trimesh
+        (2 k + k) triangles for k boundary edges, mm.
+
+    Raises
+    ------
+    InputError
+        If the surface's boundary is not one closed loop.
+    """
+    faces = np.asarray(surface.faces)
+    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    key = np.sort(edges, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    boundary = edges[counts[inverse.ravel()] == 1]  # directed as in their face: the face on the left
+    nxt = dict(zip(boundary[:, 0].tolist(), boundary[:, 1].tolist()))
+    if len(boundary) < 3 or len(nxt) != len(boundary):
+        raise InputError(f"the gingiva surface has {len(boundary)} boundary edges that do not form "
+                         "one loop; a translucent gingiva needs a height field with one outer boundary")
+    loop = [int(boundary[0, 0])]
+    while len(loop) <= len(boundary):
+        loop.append(nxt[loop[-1]])
+        if loop[-1] == loop[0]:
+            break
+    if loop[-1] != loop[0] or len(loop) - 1 != len(boundary):
+        raise InputError(f"the gingiva surface's boundary is {len(boundary)} edges in more than one "
+                         "loop (holes?); a translucent gingiva needs a height field with one outer "
+                         "boundary")
+    v = np.asarray(surface.vertices, dtype=np.float64)
+    top = v[loop[:-1]]
+    low = top.copy()
+    low[:, 2] = v[:, 2].min() - float(depth_mm)
+    centre = np.r_[top[:, :2].mean(0), low[0, 2]]
+    a, b = top, np.roll(top, -1, axis=0)
+    a2, b2 = low, np.roll(low, -1, axis=0)
+    c = np.broadcast_to(centre, a.shape)
+    tris = np.concatenate([np.stack([b, a, a2], 1), np.stack([b, a2, b2], 1), np.stack([c, b2, a2], 1)])
+    return trimesh.Trimesh(tris.reshape(-1, 3), np.arange(3 * len(tris)).reshape(-1, 3), process=False)
 
 
 def _load_mesh(path: Path) -> trimesh.Trimesh:

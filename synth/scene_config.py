@@ -133,6 +133,9 @@ class RenderConfig(_Model):
     sss_boundary: Literal["dielectric", "matched"] = Field(
         "dielectric", description="'sss' enamel boundary: 'dielectric' (refracting rough dielectric) "
         "or 'matched' (index-matched, Fresnel kept as surface lobes; see synth.materials)")
+    sss_similarity: bool = Field(False, description="'sss' media: replace (sigma_s, hg g) by the "
+                                 "reduced scattering sigma_s (1 - g) with an isotropic phase function "
+                                 "(similarity relation; see synth.materials)")
     highlight_threshold: float = Field(0.2, gt=0, lt=1, description="specular share of the "
                                        "linear luminance above which highlight.png is 255")
     highlight_min_luminance: float = Field(0.02, ge=0, description="pixels darker than this "
@@ -211,6 +214,9 @@ class GingivaConfig(_Model):
     drop_per_mm2: P(0, 2) = 0.08
     bumps_mm: P(0, 1) = 0.15
     grid_mm: float = Field(0.2, ge=0.05, le=1.0)
+    slab_depth_mm: float = Field(3.0, gt=0, le=20, description="'sss' translucent gingiva: the "
+                                 "procedural surface is closed into a slab whose flat bottom lies "
+                                 "this far below its lowest point (synth.scene.gingiva_base)")
     material: str = "gingiva"
 
 
@@ -257,6 +263,14 @@ class Gingiva(_Model):
     saliva_coverage: P(0, 1) = 0.6
     saliva_ior: P(1, 2) = 1.333
     saliva_roughness: P(0.001, 0.1) = 0.02
+    translucent: bool = Field(True, description="'sss' only: a homogeneous medium inside the "
+                              "(closed) gingiva, with an index-matched boundary of `ior` and "
+                              "`roughness`; false: the opaque principled surface of 'fast'")
+    scattering_per_mm: tuple[P(0, 100), P(0, 100), P(0, 100)] = Field(
+        (2.1, 2.5, 3.3), description="reduced scattering coefficient mu_s' per RGB channel, /mm "
+        "(isotropic phase function; see synth.materials)")
+    absorption_per_mm: tuple[P(0, 100), P(0, 100), P(0, 100)] = Field(
+        (0.04, 0.37, 0.50), description="absorption coefficient mu_a per RGB channel, /mm")
 
 
 Material = Annotated[Union[WetEnamel, Gingiva], Field(discriminator="type")]
@@ -344,6 +358,13 @@ class SceneConfig(_Model):
                 expected = "wet_enamel" if cls is WetEnamel else "gingiva"
                 raise ValueError(f"{where}: material {name!r} has type "
                                  f"{self.materials[name].type!r}, expected {expected!r}")
+        gum = self.materials[self.gingiva.material]
+        if (self.preset == "sss" and self.gingiva.enabled and self.gingiva.kind == "jaw"
+                and gum.translucent):
+            raise ValueError(f"materials.{self.gingiva.material}.translucent: a translucent gingiva "
+                             "needs a closed surface, and the jaw scan's gingiva is an open shell "
+                             "with a hole at every tooth; set translucent = false or "
+                             "gingiva.kind = 'procedural'")
         return self
 
     def camera_model(self, T_cam_world: np.ndarray) -> Camera:

@@ -197,3 +197,162 @@ def test_matched_sss_with_oidn_is_deterministic():
     sample = sample_scene(config, 0)
     a, b = (RenderWorker(config).render(sample) for _ in range(2))
     assert a.image.tobytes() == b.image.tobytes() and a.diffuse.tobytes() == b.diffuse.tobytes()
+
+
+# -- translucent gingiva ------------------------------------------------------------------------
+
+def _sheet(n=12, size=6.0, z=0.0):
+    """A flat open height field (n x n grid, normals up), like `procedural_gingiva`'s."""
+    import trimesh
+
+    X, Y = np.meshgrid(np.linspace(-size / 2, size / 2, n), np.linspace(-size / 2, size / 2, n))
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    return trimesh.Trimesh(np.c_[X.ravel(), Y.ravel(), np.full(n * n, z)],
+                           np.r_[np.c_[a, b, d], np.c_[a, d, c]], process=False)
+
+
+def test_gingiva_base_closes_the_procedural_gingiva_into_an_outward_slab():
+    import trimesh
+
+    from synth.scene import gingiva_base
+
+    sample = sample_scene(_config(), 0, with_geometry=True)
+    surface = sample.gingiva
+    assert not surface.is_watertight
+    base = gingiva_base(surface, depth_mm=2.5)
+    slab = trimesh.util.concatenate([surface, base])
+    slab.merge_vertices()
+    assert slab.is_watertight and slab.is_winding_consistent
+    assert slab.volume > 0  # outward normals
+    assert base.bounds[0, 2] == pytest.approx(surface.bounds[0, 2] - 2.5)
+    # a flat sheet of area 36 closed 1 mm deep is a 36 mm^3 box
+    sheet = _sheet()
+    box = trimesh.util.concatenate([sheet, gingiva_base(sheet, depth_mm=1.0)])
+    box.merge_vertices()
+    assert box.is_watertight and box.volume == pytest.approx(36.0, rel=1e-9)
+
+
+def test_gingiva_base_refuses_a_surface_with_a_hole():
+    from synth.scene import gingiva_base
+
+    sheet = _sheet()
+    centre = np.linalg.norm(sheet.triangles_center[:, :2], axis=1) < 1.0
+    sheet.update_faces(~centre)
+    with pytest.raises(InputError, match="more than one loop"):
+        gingiva_base(sheet, depth_mm=1.0)
+
+
+def test_translucent_gingiva_config_is_validated():
+    data = tomllib.loads((SCENES_DIR / "test_small.toml").read_text())
+    data["preset"] = "sss"
+    data["gingiva"]["kind"] = "jaw"
+    with pytest.raises(InputError, match="translucent.*open shell.*translucent = false"):
+        scene_from_dict(data)
+    data["materials"]["gingiva"]["translucent"] = False
+    scene_from_dict(data)  # an opaque jaw gingiva is fine
+    data["gingiva"]["kind"] = "procedural"
+    data["materials"]["gingiva"]["absorption_per_mm"] = [0.04, -0.1, 0.5]
+    with pytest.raises(InputError, match=r"materials.gingiva.gingiva.absorption_per_mm.1: value -0.1 "
+                                         r"is outside the allowed range \[0, 100\]"):
+        scene_from_dict(data)
+    data["materials"]["gingiva"]["absorption_per_mm"] = [0.04, 0.37, 0.5]
+    data["gingiva"]["slab_depth_mm"] = 0
+    with pytest.raises(InputError, match="gingiva.slab_depth_mm"):
+        scene_from_dict(data)
+
+
+def _backlit_slab(translucent: bool) -> np.ndarray:
+    """A 6 x 6 x 1 mm gingiva slab seen from above, lit only by a spot light below it: (H, W, 3)."""
+    from synth.mitsuba_env import choose_variant
+
+    choose_variant()
+    import drjit as dr
+    import mitsuba as mi
+
+    from synth.materials import (
+        gingiva_boundary_dict,
+        gingiva_medium_dict,
+        principled_dict,
+        register_matched_boundary,
+    )
+    from synth.scene import Gingiva, gingiva_base
+
+    register_matched_boundary(mi, dr)
+    material = Gingiva(type="gingiva").model_dump()
+    sheet = _sheet()
+    base = gingiva_base(sheet, depth_mm=1.0)
+
+    def mesh(name, m, bsdf, medium):
+        props = mi.Properties()
+        props["bsdf"] = mi.load_dict(bsdf)
+        if medium:
+            props["interior"] = mi.load_dict(gingiva_medium_dict(material))
+        out = mi.Mesh(name, len(m.vertices), len(m.faces), props, has_vertex_normals=False)
+        out.add_attribute("vertex_color", 3, np.tile(np.float32(material["color"]), len(m.vertices)))
+        p = mi.traverse(out)
+        p["vertex_positions"] = mi.Float(np.asarray(m.vertices, np.float32).ravel())
+        p["faces"] = mi.UInt32(np.asarray(m.faces, np.uint32).ravel())
+        p.update()
+        return out
+
+    bsdf = gingiva_boundary_dict(material) if translucent else principled_dict(material)
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "volpath", "max_depth": 128, "hide_emitters": True},
+        "sensor": {"type": "perspective", "fov": 30, "to_world": mi.ScalarTransform4f.look_at(
+            origin=[0, 0, 20], target=[0, 0, 0], up=[0, 1, 0]),
+            "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent", "sample_count": 32}},
+        "light": {"type": "spot", "intensity": 1000.0, "cutoff_angle": 40.0, "to_world":
+                  mi.ScalarTransform4f.look_at(origin=[0, 0, -5], target=[0, 0, 0], up=[0, 1, 0])},
+        "top": mesh("top", sheet, bsdf, translucent),
+        "base": mesh("base", base, bsdf, translucent),
+    })
+    return np.array(mi.render(scene, seed=1), dtype=np.float32)[..., :3]
+
+
+def test_a_translucent_gingiva_transmits_light_from_behind_and_an_opaque_one_does_not():
+    lit = _backlit_slab(True)
+    dark = _backlit_slab(False)
+    centre = lit[8:16, 8:16]
+    assert dark.max() == 0.0
+    assert centre.mean() > 1e-3
+    # soft tissue passes red light furthest (lowest absorption): the glow is red
+    assert centre[..., 0].mean() > 2 * centre[..., 1].mean()
+
+
+def test_translucent_gingiva_leaves_labels_mask_depth_and_normals_unchanged():
+    from synth.render import RenderWorker
+
+    passes = {}
+    for translucent in (False, True):
+        data = tomllib.loads((SCENES_DIR / "test_small.toml").read_text())
+        data["preset"] = "sss"
+        data["render"].update({"spp": 1, "diffuse_spp": 1, "max_depth": 16, "scale": 0.125})
+        data["materials"]["gingiva"]["translucent"] = translucent
+        config = scene_from_dict(data)
+        passes[translucent] = RenderWorker(config).render(sample_scene(config, 0))
+    a, b = passes[False], passes[True]
+    assert (b.labels == 1).sum() > 100
+    for name in ("labels", "mask", "depth", "normals"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    gum = a.labels == 1
+    assert not np.allclose(a.image_linear[gum].mean(0), b.image_linear[gum].mean(0), rtol=0.05)
+
+
+def test_similarity_relation_keeps_absorption_and_reduces_scattering_to_isotropic():
+    from synth.materials import sss_medium_dict, sss_medium_params
+
+    enamel = {"scattering_per_mm": 6.6, "anisotropy": 0.68, "absorption_per_mm": [0.01, 0.02, 0.04]}
+    exact = sss_medium_params(enamel)
+    reduced = sss_medium_params(enamel, similarity=True)
+    assert exact["g"] == 0.68 and reduced["g"] == 0.0
+    s_exact = [t * a for t, a in zip(exact["sigma_t"], exact["albedo"])]
+    s_reduced = [t * a for t, a in zip(reduced["sigma_t"], reduced["albedo"])]
+    assert s_reduced == pytest.approx([x * (1 - 0.68) for x in s_exact])
+    absorption = lambda p: [t * (1 - a) for t, a in zip(p["sigma_t"], p["albedo"])]
+    assert absorption(reduced) == pytest.approx([0.01, 0.02, 0.04])
+    assert absorption(exact) == pytest.approx([0.01, 0.02, 0.04])
+    assert sss_medium_dict(enamel, similarity=True)["phase"] == {"type": "hg", "g": 0.0}
+    with pytest.raises(InputError, match="render.sss_similarity"):
+        _config(sss_similarity="maybe")
