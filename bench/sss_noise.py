@@ -4,6 +4,10 @@
         --cache /tmp/sss_refs --save /tmp/sss_options \
         --options matched_d256_spp16_oidn matched_sim_d256_spp24_oidn matched_sim_gum_d256_spp24_oidn \
         --out bench/results/sss_noise_1280x720.json
+    python -m bench.sss_noise --scale 1.0 --ref-spp 16384 0 --ref-chunk-spp 128 --ref-seconds 780 \
+        --translucent-gingiva-reference --cache /tmp/sss_refs \
+        --options matched_sim_gum_d256_rr32_spp24_oidn matched_sim_gum_d256_rr32_spp32_oidn \
+        --out /tmp/sss_noise_gum.json               # the preset's choice, against its own reference
     python -m bench.sss_noise --options list          # the options and their overrides
 
 One sample of the scene (`--scene`, `--index`) is drawn once; every option renders that same sample
@@ -36,7 +40,7 @@ share of the error's variance held by its 1 % largest pixels (heavy tails: firef
 Y_ref is the *un-denoised* mean of two independent halves (`--ref-spp` each at most,
 `--ref-seconds` at most; seeds other than the options') of the converged transport of the option's
 boundary model (render.sss_boundary; spot LED, max_depth 256, no Russian roulette, exact medium,
-opaque gingiva). Only the canvas rectangle under the tooth mask is rendered (`_reference`), which
+opaque gingiva, or the translucent one with `--translucent-gingiva-reference`). Only the canvas rectangle under the tooth mask is rendered (`_reference`), which
 buys ~3x the spp per second of a full frame (the rest of the frame is cheap; the tooth and its
 neighbours' volumetric paths dominate). `relative_bias_vs_dielectric` (when the refracting
 reference is rendered, `--ref-spp M D` with D > 0) compares with the refracting boundary's converged
@@ -215,7 +219,7 @@ def _pair_score(y1: np.ndarray, y2: np.ndarray, ref: np.ndarray, var_ref: float,
 
 
 def _reference(base, sample, boundary: str, spp: int, cache: Path | None = None, *,
-               chunk_spp: int = 128, max_seconds: float | None = None):
+               chunk_spp: int = 128, max_seconds: float | None = None, translucent_gingiva: bool = False):
     """Two independent un-denoised halves of the converged image of a boundary model (spot LED,
     max_depth 256, no Russian roulette): (Y_ref, var_ref, mask, seconds, spp per half).
 
@@ -227,12 +231,13 @@ def _reference(base, sample, boundary: str, spp: int, cache: Path | None = None,
     halves are kept in (and read back from) an .npz named by scene, sample, size, model and spp."""
     from synth.camera import mitsuba_sensor, remap
 
-    opt = {"render": {"sss_boundary": boundary, **_FULL, "spp": 1, "diffuse_spp": 1, "denoise": "none"}}
+    opt = {"render": {"sss_boundary": boundary, **_FULL, "spp": 1, "diffuse_spp": 1, "denoise": "none"},
+           "gingiva": {"translucent": translucent_gingiva}}
     file = None
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
         file = cache / (f"{base.name}_{sample.index}_{sample.camera.width}x{sample.camera.height}_"
-                        f"{boundary}_{spp}_crop.npz")
+                        f"{boundary}_{spp}{'_gum' if translucent_gingiva else ''}_crop.npz")
         if file.exists():
             z = np.load(file)
             return (0.5 * (z["a"] + z["b"]), float(z["var_ref"]), z["mask"], float(z["seconds"]),
@@ -300,6 +305,8 @@ def main(argv=None) -> int:
     parser.add_argument("--ref-chunk-spp", type=int, default=128, help="spp per reference chunk")
     parser.add_argument("--ref-seconds", type=float, default=None, help="stop a reference after "
                         "this long (at a complete pair of chunks) even short of --ref-spp")
+    parser.add_argument("--translucent-gingiva-reference", action="store_true", help="render the "
+                        "references with the translucent gingiva (score the 'gum' options)")
     parser.add_argument("--repeats", type=int, default=2, choices=(1, 2), help="independent renders "
                         "per option (2: Monte Carlo noise from their difference, no reference needed)")
     parser.add_argument("--options", nargs="*", default=None, help="option names (default: all); "
@@ -338,7 +345,8 @@ def main(argv=None) -> int:
         if spp > 0 and (any(boundary_of(n) == boundary for n in names) or boundary == "dielectric"):
             load0 = os.getloadavg()[0]
             refs[boundary] = _reference(base, sample, boundary, spp, args.cache,
-                                        chunk_spp=args.ref_chunk_spp, max_seconds=args.ref_seconds)
+                                        chunk_spp=args.ref_chunk_spp, max_seconds=args.ref_seconds,
+                                        translucent_gingiva=args.translucent_gingiva_reference)
             y, var_ref, mask, sec, per_half = refs[boundary]
             ref_info[boundary] = {"spp_per_half": per_half, "seconds": sec, "crop": True,
                                   "load_average_1min": [load0, os.getloadavg()[0]],

@@ -154,11 +154,10 @@ on this 2-core machine, with the load average beside each, so compare within a r
 - The preset's choice (scenes/sss.toml): similarity relation, 32 spp for both passes, rr_depth 32,
   translucent gingiva: 52.2-52.7 s per sample on a quiet machine (load 0.5-1.8; image pass 24-25,
   diffuse 23, guide pass + OIDN 3.6, geometry 0.3), Monte Carlo noise 0.036 on the tooth (24 spp:
-  0.041 in 40-42 s). Not shown: 0.05 relative noise. A reference with the translucent gingiva was
-  not rendered, so the full figure of this setting is not measured: against the exact
-  opaque-gingiva reference it is 0.070, but that counts the gingiva's own change of the tooth's
-  light (sqrt(0.061^2 - 0.045^2) ~ 0.04 at 24 spp) as error. With the opaque gingiva's structural
-  part (0.045 at 24 spp) it would be about sqrt(0.036^2 + 0.045^2) ~ 0.058: an estimate. The
+  0.041 in 40-42 s). Against the exact medium's converged image with the same translucent gingiva
+  (1152 spp per half on the tooth crop, per-pixel noise 0.035, 24-27 % of the measured spread):
+  relative noise 0.057 (Monte Carlo 0.037, structural 0.044), bias +7.9 %; at 24 spp 0.062 (0.042,
+  0.046), +7.3 %. Not reached: 0.05 relative noise in 60 s; 0.057 in 52 s is the best measured. The
   structural part is as large as the Monte Carlo part, and more spp shrink both slowly (the
   denoised noise fell as ~spp^-0.4 with the exact medium).
 
