@@ -65,10 +65,10 @@ The `sss` preset (volumetric subsurface scattering, `volpath` integrator)
     measurement of gingiva; they make red light diffuse ~2 mm (1 / sqrt(3 mu_a mu_s')) and green
     and blue ~0.5 mm, hence the pink glow at thin margins and the red halo of a lit spot.
 
-  The material's `color` is then only the denoiser's albedo guide. The walls and bottom are not
-  anatomy: the geometry rays pass through them (`synth.render`), so labels, mask, depth and normals
-  equal those of the opaque gingiva, while image.png shows the slab's cut sides where they are in
-  view (the edges of the ridge). Limits: the crowns reach into the slab below the gum line, and a
+  The material's `color` is then only the denoiser's albedo guide. Where the slab's cut sides are
+  in view (the ends of the ridge) image.png shows them, and the geometry pass labels them gingiva
+  (`synth.render`); elsewhere labels, mask, depth and normals equal those of the opaque gingiva.
+  Limits: the crowns reach into the slab below the gum line, and a
   path inside the gingiva that meets a crown continues in the crown's exterior (vacuum), so the
   buried part of a tooth is not embedded in the tissue; the jaw scan's gingiva ('jaw') is an open
   shell with a hole at every tooth and cannot be closed this way (the scene refuses

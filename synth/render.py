@@ -31,8 +31,10 @@ Passes
   procedural kind) gets a `matched_boundary` and a homogeneous medium inside, and a second slot
   'gingiva_base' (`synth.scene.gingiva_base`: walls and a bottom that close the open height field
   into a slab) with the same boundary and medium; the diffuse pass sets both boundaries'
-  `external_reflection` to 0. The geometry rays pass through 'gingiva_base' (`_pass_base`), so
-  labels, mask, depth and normals are those of the open surface, as with an opaque gingiva.
+  `external_reflection` to 0. Where the ridge ends in view, the camera sees the slab's walls
+  (under 1% of the default sss view's pixels): the geometry pass labels them gingiva, with their
+  depth and normals, so every map describes the surface the image shows; elsewhere the maps are
+  those of an opaque gingiva.
   render.denoise = 'oidn': both canvases are denoised with Intel Open Image Denoise (pyoidn, HDR,
   quality 'high') before the distortion resampling, guided by an `aov` pass (albedo, shading
   normal; render.aov_spp); the geometry maps are never denoised. Measured noise, bias and timings
@@ -403,7 +405,7 @@ class RenderWorker:
         # scenes keep the uniform weight and render exactly as before
         self._film_slots = ("tooth",) if config.preset == "fast" and config.wetness.can_wet() else ()
         # 'sss' translucent gingiva: a medium inside the procedural surface closed by a
-        # 'gingiva_base' slot (walls and bottom), which the geometry rays pass through
+        # 'gingiva_base' slot (walls and bottom), labelled gingiva in the geometry pass
         gum = config.materials[config.gingiva.material]
         self._gum_medium = (config.preset == "sss" and config.gingiva.enabled
                             and bool(getattr(gum, "translucent", False)))
@@ -625,7 +627,8 @@ class RenderWorker:
         p.update()  # Mitsuba rebuilds the scene's BVH here (Embree, spatial splits)
         self._accel_s = time.perf_counter() - ta
         self._labels_of = {self._shape_ids[slot]: content[slot][3] for slot in _SLOTS}
-        self._pass_through = self._shape_ids["gingiva_base"] if self._gum_medium else None
+        if self._gum_medium:  # the slab's walls are seen where the ridge ends: they are gingiva
+            self._labels_of[self._shape_ids["gingiva_base"]] = content["gingiva"][3]
 
     def _render(self, spp: int, seed: int) -> np.ndarray:
         img = self._mi.render(self._scene, spp=spp, seed=seed)
@@ -652,29 +655,6 @@ class RenderWorker:
                                       hdr=True, quality="high"))
         return out[0], out[1]
 
-    def _pass_base(self, o, dirs_world, valid, t, ids, normal) -> tuple[np.ndarray, ...]:
-        """The geometry rays' hits with the translucent gingiva's walls and bottom skipped: they
-        close its medium but are not anatomy, so every map stays that of the open surface."""
-        mi, dr = self._mi, self._dr
-        o = np.asarray(o, dtype=np.float64)
-        for _ in range(4):  # a ray crosses a slab's walls and bottom at most twice
-            again = np.flatnonzero(valid & (ids == self._pass_through))
-            if len(again) == 0:
-                break
-            step = t[again] + 1e-4  # mm past the hit
-            start = o + step[:, None] * dirs_world[again]
-            ray = mi.Ray3f(mi.Point3f(*(_jit_input(start[:, i]) for i in range(3))),
-                           mi.Vector3f(*(_jit_input(dirs_world[again, i]) for i in range(3))))
-            si = self._scene.ray_intersect(ray)
-            hit, shape, sh_n = si.is_valid(), dr.reinterpret_array(mi.UInt32, si.shape), si.sh_frame.n
-            dr.eval(hit, si.t, shape, sh_n)
-            valid[again] = np.array(hit, dtype=bool)
-            t[again] = step + np.array(si.t, dtype=np.float64)
-            ids[again] = np.array(shape, dtype=np.int64)
-            normal[again] = np.stack([np.array(c, dtype=np.float64) for c in sh_n], axis=1)
-        valid = valid & (ids != self._pass_through)
-        return valid, t, ids, normal
-
     def _geometry(self, cam: Camera) -> tuple[np.ndarray, ...]:
         mi, dr = self._mi, self._dr
         R = cam.T_cam_world[:3, :3]
@@ -693,8 +673,6 @@ class RenderWorker:
         t = np.array(si.t, dtype=np.float64)
         ids = np.array(shape, dtype=np.int64)
         normal = np.stack([np.array(c, dtype=np.float64) for c in sh_n], axis=1)
-        if self._pass_through is not None:
-            valid, t, ids, normal = self._pass_base(o, dirs_world, valid, t, ids, normal)
         H, W = cam.height, cam.width
         depth = np.where(valid, t * self._dirs_cam[:, 2], 0.0).astype(np.float32).reshape(H, W)
         n_cam = _rows_times(normal, R.T)

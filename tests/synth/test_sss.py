@@ -321,7 +321,7 @@ def test_a_translucent_gingiva_transmits_light_from_behind_and_an_opaque_one_doe
     assert centre[..., 0].mean() > 2 * centre[..., 1].mean()
 
 
-def test_translucent_gingiva_leaves_labels_mask_depth_and_normals_unchanged():
+def test_translucent_gingiva_keeps_the_maps_and_labels_its_walls_gingiva():
     from synth.render import RenderWorker
 
     passes = {}
@@ -334,8 +334,14 @@ def test_translucent_gingiva_leaves_labels_mask_depth_and_normals_unchanged():
         passes[translucent] = RenderWorker(config).render(sample_scene(config, 0))
     a, b = passes[False], passes[True]
     assert (b.labels == 1).sum() > 100
-    for name in ("labels", "mask", "depth", "normals"):
-        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert np.array_equal(a.mask, b.mask)
+    # where the open surface is hit the maps are the same; the slab's walls add gingiva pixels
+    # (seen against the background at the ridge's ends), with a depth, never other labels
+    seen = a.depth > 0
+    for name in ("labels", "depth", "normals"):
+        assert np.array_equal(getattr(a, name)[seen], getattr(b, name)[seen]), name
+    walls = ~seen & (b.depth > 0)
+    assert np.all(b.labels[walls] == 1) and np.all(b.labels[~seen & ~walls] == 0)
     gum = a.labels == 1
     assert not np.allclose(a.image_linear[gum].mean(0), b.image_linear[gum].mean(0), rtol=0.05)
 
