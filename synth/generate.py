@@ -112,11 +112,12 @@ def pipelined_samples(worker, config: SceneConfig, indices: list[int]) -> Iterat
     sampling it hid (default scene, 1280x720, 16 spp, 2 cores: render 2.26 s and sampling 0.62 s
     one after the other took 2.83 s, side by side 3.10 s; with the sampling in a second process
     4.75-4.99 s against 4.10-4.38 s, on a machine shared with other jobs). Overlapped with the
-    post-processing and writing only, it hides sampling where a core would idle; on that shared
-    machine it gained nothing measurable (bench/render.py, default scene, 1280x720, 32 spp, both
-    runs with ~1 core free: 10.84 s per sample pipelined against 10.86 s serial; the thread hid
-    0.30 s of sampling and slowed post-processing and writing by 0.27 s) and costs one scene of
-    memory (peak RSS 854 against 764 MiB); `generate(pipeline=False)` turns it off. Timings as
+    post-processing and writing only, it hides sampling where a core would idle. With both cores
+    free it gains about 5% (bench/render.py --scene default --n 8 --spp 32, 1280x720, load
+    average about 2: 5.66 s per sample pipelined against 5.97 s serial, overhead 16.1% against
+    18.9%); with only one core free it gained nothing measurable (10.84 against 10.86 s; the
+    thread hid 0.30 s of sampling and slowed post-processing and writing by 0.27 s). It costs one
+    scene of memory (peak RSS 840 against 757 MiB); `generate(pipeline=False)` turns it off. Timings as
     `render_sample`'s ('sample' is the background thread's time), plus 'sample_wait': seconds the
     main path spent before this sample's render waiting for its scene and freeing the previous
     sample's memory.
