@@ -26,7 +26,7 @@ rendered twice (`--repeats 2`) with different seeds, Y_1 and Y_2:
     relative_bias    = mean_k mean_M(Y_k - Y_ref) / mean_M(Y_ref)
     var_ref          = var_M(Y_ref_a - Y_ref_b) / 4
 
-`relative_noise` is the issue's "std/mean of pixel values inside the tooth mask, against a high-spp
+`relative_noise` is the target's "std/mean of pixel values inside the tooth mask, against a high-spp
 reference": the per-pixel spread of the error of one render, with the reference's own noise
 (var_ref; its halves are independent, so var(Y_ref) per pixel = var(a - b) / 4) subtracted. It has
 two parts: `relative_mc_noise`, the Monte Carlo noise left after denoising, measured without any

@@ -44,7 +44,7 @@ __all__ = ["SampleInputs", "MethodResult", "Method", "MethodError", "register_me
            "available_methods", "CommandMethod", "PLACEHOLDERS", "CONTRACT_FILES"]
 
 #: The files every method may read: what a real endoscope setup also has (the mask stands in for a
-#: segmenter's output; issue 6's segmenters may ignore it).
+#: segmenter's output; the built-in segmenters may ignore it).
 CONTRACT_FILES: tuple[str, ...] = ("image.png", "camera.json", "mask.png")
 
 #: Placeholders of a command template.

@@ -135,7 +135,7 @@ on this 2-core machine, with the load average beside each, so compare within a r
   similarity, 24 spp            0.061    0.042   0.045       +7.1 %  0.047     28.0 (28-51)
   ============================  =======  ======  ==========  ======  ========  ================
 
-  (noise = relative_noise, the issue's figure; MC and structural its two parts; 9x9 rms: the pair
+  (noise = relative_noise, the target's figure; MC and structural its two parts; 9x9 rms: the pair
   mean's error over 9x9-pixel block means after matching the global mean, i.e. structure rather
   than brightness. Seconds: one sample, all passes, on a quiet machine (load average 1.1-1.6), in
   brackets the same renders while other jobs loaded it (load 3.5-6.3).) At equal time the
