@@ -19,8 +19,17 @@ def tooth_centroid(mesh: trimesh.Trimesh) -> np.ndarray:
     -------
     (3,) float64
     """
-    if mesh.is_watertight and mesh.volume > 0:
-        return np.asarray(mesh.center_mass, dtype=np.float64)
+    if mesh.is_watertight:
+        # signed tetrahedra against a point inside the bounds (precision far from the origin);
+        # what trimesh's mass properties give, without the inertia they also integrate
+        ref = np.asarray(mesh.bounds, dtype=np.float64).mean(axis=0)
+        v = np.asarray(mesh.vertices, dtype=np.float64) - ref
+        f = np.asarray(mesh.faces)
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        six_volume = np.einsum("ij,ij->i", a, np.cross(b, c))
+        total = float(six_volume.sum())
+        if total > 0:
+            return ref + (six_volume[:, None] * (a + b + c)).sum(axis=0) / (4.0 * total)
     return np.asarray(mesh.centroid, dtype=np.float64)
 
 

@@ -245,3 +245,24 @@ def test_bad_override_seed_or_resolution_raises_input_error():
         procedural_crown(26, seed=-3)
     with pytest.raises(InputError, match="resolution_mm is 1.0"):
         procedural_crown(26, seed=0, resolution_mm=1.0)
+
+
+def test_tooth_centroid_is_the_volume_centroid_and_falls_back_for_open_meshes():
+    import trimesh
+
+    from synth.teeth.base import tooth_centroid
+
+    # an L-shaped solid far from the origin: volume centroid known analytically
+    a = trimesh.creation.box(extents=[2.0, 1.0, 1.0])
+    a.apply_translation([1.0, 0.5, 0.5])
+    b = trimesh.creation.box(extents=[1.0, 2.0, 1.0])
+    b.apply_translation([0.5, 2.0, 0.5])
+    solid = trimesh.util.concatenate([a, b])  # two closed boxes, volumes 2 and 2
+    solid.apply_translation([500.0, -300.0, 200.0])
+    expected = (2.0 * np.array([1.0, 0.5, 0.5]) + 2.0 * np.array([0.5, 2.0, 0.5])) / 4.0
+    np.testing.assert_allclose(tooth_centroid(solid), expected + [500.0, -300.0, 200.0], atol=1e-9)
+    crown = ProceduralSource().sample(26, 3).mesh
+    crown.apply_translation([0.3, -0.2, 0.1])
+    np.testing.assert_allclose(tooth_centroid(crown), crown.center_mass, atol=1e-9)
+    open_crown = trimesh.Trimesh(crown.vertices, crown.faces[:-10], process=False)
+    np.testing.assert_allclose(tooth_centroid(open_crown), open_crown.centroid)
