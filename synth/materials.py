@@ -180,6 +180,7 @@ from typing import Any
 __all__ = [
     "SPECULAR_KEYS",
     "fresnel_f0",
+    "gingiva_boundary_alpha",
     "gingiva_boundary_dict",
     "gingiva_medium_dict",
     "gingiva_medium_params",
@@ -228,7 +229,7 @@ def principled_dict(material: dict[str, Any]) -> dict[str, Any]:
 
 def sss_boundary_alpha(material: dict[str, Any]) -> float:
     """GGX alpha of the enamel boundary in `sss`: ``enamel_roughness ** 2`` (at least 0.001)."""
-    return float(max(material["enamel_roughness"] ** 2, 1e-3))
+    return _ggx_alpha(material["enamel_roughness"])
 
 
 def sss_boundary_dict(material: dict[str, Any], *, boundary: str = "dielectric") -> dict[str, Any]:
@@ -388,6 +389,28 @@ def register_matched_boundary(mi, dr) -> None:
     _REGISTERED.add("matched_boundary")
 
 
+def _homogeneous(scattering: list[float], absorption: list[float], g: float) -> dict[str, Any]:
+    """sigma_t (RGB, /mm; also as `scale` times `sigma_t_rgb` in [0, 1]), single-scattering albedo
+    (RGB) and phase g of a homogeneous medium from its scattering and absorption coefficients."""
+    sigma_t = [float(x) + float(y) for x, y in zip(scattering, absorption)]
+    albedo = [float(x) / t if t > 0 else 0.0 for x, t in zip(scattering, sigma_t)]
+    scale = max(max(sigma_t), 1e-6)
+    return {"sigma_t": sigma_t, "albedo": albedo, "g": float(g), "scale": scale,
+            "sigma_t_rgb": [t / scale for t in sigma_t]}
+
+
+def _homogeneous_dict(p: dict[str, Any], phase: dict[str, Any]) -> dict[str, Any]:
+    """`load_dict` description of the medium `_homogeneous` describes (units: mm)."""
+    # Mitsuba's RGB values must lie in [0, 1]: sigma_t = scale * (rgb / scale)
+    return {"type": "homogeneous", "sigma_t": {"type": "rgb", "value": p["sigma_t_rgb"]},
+            "albedo": {"type": "rgb", "value": p["albedo"]}, "scale": p["scale"], "phase": phase}
+
+
+def _ggx_alpha(roughness: float) -> float:
+    """GGX alpha of a boundary's reflection lobe: ``roughness ** 2``, at least 0.001."""
+    return float(max(roughness ** 2, 1e-3))
+
+
 def sss_medium_params(material: dict[str, Any], *, similarity: bool = False) -> dict[str, Any]:
     """sigma_t (RGB, /mm; also as `scale` times `sigma_t_rgb` in [0, 1]), single-scattering albedo
     (RGB) and hg g of the enamel medium.
@@ -404,51 +427,37 @@ def sss_medium_params(material: dict[str, Any], *, similarity: bool = False) -> 
     g = float(material["anisotropy"])
     if similarity:
         s, g = s * (1.0 - g), 0.0
-    a = [float(x) for x in material["absorption_per_mm"]]
-    sigma_t = [s + x for x in a]
-    albedo = [s / t if t > 0 else 0.0 for t in sigma_t]
-    scale = max(max(sigma_t), 1e-6)
-    return {"sigma_t": sigma_t, "albedo": albedo, "g": g, "scale": scale,
-            "sigma_t_rgb": [t / scale for t in sigma_t]}
+    return _homogeneous([s] * 3, material["absorption_per_mm"], g)
 
 
 def sss_medium_dict(material: dict[str, Any], *, similarity: bool = False) -> dict[str, Any]:
     """`load_dict` description of the enamel's homogeneous medium (units: mm; `sss_medium_params`)."""
     p = sss_medium_params(material, similarity=similarity)
-    # Mitsuba's RGB values must lie in [0, 1]: sigma_t = scale * (rgb / scale)
-    return {"type": "homogeneous", "sigma_t": {"type": "rgb", "value": p["sigma_t_rgb"]},
-            "albedo": {"type": "rgb", "value": p["albedo"]}, "scale": p["scale"],
-            "phase": {"type": "hg", "g": p["g"]}}
+    return _homogeneous_dict(p, {"type": "hg", "g": p["g"]})
 
+
+def gingiva_boundary_alpha(material: dict[str, Any]) -> float:
+    """GGX alpha of a translucent gingiva's boundary in `sss`: ``roughness ** 2`` (at least 0.001)."""
+    return _ggx_alpha(material["roughness"])
 
 
 def gingiva_boundary_dict(material: dict[str, Any]) -> dict[str, Any]:
     """`load_dict` description of a translucent gingiva's boundary in `sss`: a `matched_boundary`
     (`register_matched_boundary`) of eta = `ior` around a GGX reflection lobe of alpha
-    ``roughness ** 2`` (at least 0.001); its albedo, the gingiva colour, is the denoiser's guide."""
-    alpha = float(max(material["roughness"] ** 2, 1e-3))
+    `gingiva_boundary_alpha`; its albedo, the gingiva colour, is the denoiser's guide."""
     ior = float(material["ior"])
     return {"type": "matched_boundary", "eta": ior,
             "inner": {"type": "roughconductor", "eta": ior, "k": 0.0, "distribution": "ggx",
-                      "alpha": alpha},
+                      "alpha": gingiva_boundary_alpha(material)},
             "albedo": {"type": "mesh_attribute", "name": "vertex_color"}}
 
 
 def gingiva_medium_params(material: dict[str, Any]) -> dict[str, Any]:
     """sigma_t (RGB, /mm; also as `scale` times `sigma_t_rgb` in [0, 1]), single-scattering albedo
     (RGB) and g (0: the coefficients are the reduced ones) of a translucent gingiva's medium."""
-    s = [float(x) for x in material["scattering_per_mm"]]
-    a = [float(x) for x in material["absorption_per_mm"]]
-    sigma_t = [x + y for x, y in zip(s, a)]
-    albedo = [x / t if t > 0 else 0.0 for x, t in zip(s, sigma_t)]
-    scale = max(max(sigma_t), 1e-6)
-    return {"sigma_t": sigma_t, "albedo": albedo, "g": 0.0, "scale": scale,
-            "sigma_t_rgb": [t / scale for t in sigma_t]}
+    return _homogeneous(material["scattering_per_mm"], material["absorption_per_mm"], 0.0)
 
 
 def gingiva_medium_dict(material: dict[str, Any]) -> dict[str, Any]:
     """`load_dict` description of a translucent gingiva's homogeneous medium (units: mm)."""
-    p = gingiva_medium_params(material)
-    return {"type": "homogeneous", "sigma_t": {"type": "rgb", "value": p["sigma_t_rgb"]},
-            "albedo": {"type": "rgb", "value": p["albedo"]}, "scale": p["scale"],
-            "phase": {"type": "isotropic"}}
+    return _homogeneous_dict(gingiva_medium_params(material), {"type": "isotropic"})

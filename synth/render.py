@@ -72,6 +72,7 @@ import trimesh
 from synth.camera import Camera, distortion_maps, mitsuba_sensor, remap, undistorted_canvas
 from synth.materials import (
     SPECULAR_KEYS,
+    gingiva_boundary_alpha,
     gingiva_boundary_dict,
     gingiva_medium_dict,
     gingiva_medium_params,
@@ -435,6 +436,13 @@ class RenderWorker:
         p[prefix + "faces"] = mi.UInt32(faces.astype(np.uint32).ravel())
         p[prefix + "vertex_color"] = mi.Float(np.asarray(colors, np.float32).ravel())
 
+    def _write_medium(self, p, slot: str, medium: dict) -> None:
+        """The homogeneous medium inside `slot` (`synth.materials` params: sigma_t, albedo)."""
+        mi = self._mi
+        p[f"{slot}.interior_medium.sigma_t.value.value"] = mi.Color3f(*medium["sigma_t_rgb"])
+        p[f"{slot}.interior_medium.scale"] = medium["scale"]
+        p[f"{slot}.interior_medium.albedo.value.value"] = mi.Color3f(*medium["albedo"])
+
     def _film_weight(self, sample: SampledScene, material: dict) -> np.ndarray:
         """(n,) float32 film (clearcoat) weight per vertex of the rendered target: the material's
         weight for ``saliva_coverage + (1 - saliva_coverage) * liquid`` (`synth.wet`)."""
@@ -586,21 +594,16 @@ class RenderWorker:
             mesh, colors, material, _ = content[slot]
             self._write_mesh(p, f"{slot}.", mesh, colors)
             if self._gum_medium and slot in _GUM_SLOTS:
-                medium = gingiva_medium_params(material)
-                p[f"{slot}.interior_medium.sigma_t.value.value"] = mi.Color3f(*medium["sigma_t_rgb"])
-                p[f"{slot}.interior_medium.scale"] = medium["scale"]
-                p[f"{slot}.interior_medium.albedo.value.value"] = mi.Color3f(*medium["albedo"])
+                self._write_medium(p, slot, gingiva_medium_params(material))
                 inner = self._inner_params[slot]
-                inner["alpha.value"] = float(max(material["roughness"] ** 2, 1e-3))
+                inner["alpha.value"] = gingiva_boundary_alpha(material)
                 inner.update()
                 continue
             if self._sss and slot in _ENAMEL_SLOTS:
                 core, core_colors = self._core(mesh, colors, material)
                 self._write_mesh(p, f"{slot}_core.", core, core_colors)
                 medium = sss_medium_params(material, similarity=self.config.render.sss_similarity)
-                p[f"{slot}.interior_medium.sigma_t.value.value"] = mi.Color3f(*medium["sigma_t_rgb"])
-                p[f"{slot}.interior_medium.scale"] = medium["scale"]
-                p[f"{slot}.interior_medium.albedo.value.value"] = mi.Color3f(*medium["albedo"])
+                self._write_medium(p, slot, medium)
                 p[f"{slot}.interior_medium.phase_function.g"] = medium["g"]
                 inner = self._inner_params[slot]
                 inner["alpha.value"] = sss_boundary_alpha(material)
