@@ -117,10 +117,10 @@ def pipelined_samples(worker, config: SceneConfig, indices: list[int]) -> Iterat
     average about 2: 5.66 s per sample pipelined against 5.97 s serial, overhead 16.1% against
     18.9%); with only one core free it gained nothing measurable (10.84 against 10.86 s; the
     thread hid 0.30 s of sampling and slowed post-processing and writing by 0.27 s). It costs one
-    scene of memory (peak RSS 840 against 757 MiB); `generate(pipeline=False)` turns it off. Timings as
-    `render_sample`'s ('sample' is the background thread's time), plus 'sample_wait': seconds the
-    main path spent before this sample's render waiting for its scene and freeing the previous
-    sample's memory.
+    scene of memory (peak RSS 840 against 757 MiB); `generate(pipeline=False)` turns it off.
+    Timings as `render_sample`'s ('sample' is the background thread's time), plus 'sample_wait':
+    seconds the main path spent before this sample's render waiting for its scene and freeing the
+    previous sample's memory.
     """
     from concurrent.futures import ThreadPoolExecutor
 

@@ -8,7 +8,30 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import trimesh
 
-__all__ = ["Tooth", "TeethSource", "tooth_centroid", "require_watertight"]
+__all__ = ["Tooth", "TeethSource", "require_watertight", "tooth_centroid", "volume_and_centroid"]
+
+
+def volume_and_centroid(mesh: trimesh.Trimesh) -> tuple[float, np.ndarray]:
+    """Signed enclosed volume and its centroid, from signed tetrahedra about the bounds' centre
+    (precise far from the origin); what trimesh's mass properties give for a closed mesh, without
+    the inertia they also integrate. The volume is negative for an inward-wound mesh.
+
+    Returns
+    -------
+    volume : float
+        mm^3.
+    centroid : (3,) float64
+        The bounds' centre when the volume is 0.
+    """
+    ref = np.asarray(mesh.bounds, dtype=np.float64).mean(axis=0)
+    v = np.asarray(mesh.vertices, dtype=np.float64) - ref
+    f = np.asarray(mesh.faces)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    six_volume = np.einsum("ij,ij->i", a, np.cross(b, c))
+    total = float(six_volume.sum())
+    if total == 0:
+        return 0.0, ref
+    return total / 6.0, ref + (six_volume[:, None] * (a + b + c)).sum(axis=0) / (4.0 * total)
 
 
 def tooth_centroid(mesh: trimesh.Trimesh) -> np.ndarray:
@@ -20,16 +43,9 @@ def tooth_centroid(mesh: trimesh.Trimesh) -> np.ndarray:
     (3,) float64
     """
     if mesh.is_watertight:
-        # signed tetrahedra against a point inside the bounds (precision far from the origin);
-        # what trimesh's mass properties give, without the inertia they also integrate
-        ref = np.asarray(mesh.bounds, dtype=np.float64).mean(axis=0)
-        v = np.asarray(mesh.vertices, dtype=np.float64) - ref
-        f = np.asarray(mesh.faces)
-        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-        six_volume = np.einsum("ij,ij->i", a, np.cross(b, c))
-        total = float(six_volume.sum())
-        if total > 0:
-            return ref + (six_volume[:, None] * (a + b + c)).sum(axis=0) / (4.0 * total)
+        volume, centroid = volume_and_centroid(mesh)
+        if volume > 0:
+            return centroid
     return np.asarray(mesh.centroid, dtype=np.float64)
 
 

@@ -26,6 +26,7 @@ import trimesh
 from skimage import measure
 
 from synth.errors import InputError
+from synth.teeth.base import volume_and_centroid
 from synth.teeth.procedural.anatomy import ANATOMY, TypeAnatomy
 
 __all__ = ["CrownGeometry", "crown_geometry", "occlusal_height", "crown_mesh"]
@@ -352,9 +353,6 @@ def crown_mesh(params: dict, *, resolution_mm: float = 0.08) -> trimesh.Trimesh:
                                                 allow_degenerate=False)
     verts = verts + np.array([xs[0], ys[0], zs[0]])
     mesh = trimesh.Trimesh(verts.astype(np.float64), faces.astype(np.int64), process=False)
-    # the sign of the enclosed volume (sum of signed tetrahedra) without trimesh's full mass
-    # properties, which the crown's centroid computes again on the final mesh
-    v = mesh.vertices[mesh.faces]
-    if np.einsum("ij,ij->", v[:, 0], np.cross(v[:, 1], v[:, 2])) < 0:
+    if volume_and_centroid(mesh)[0] < 0:  # the sign alone, without trimesh's mass properties
         mesh.invert()
     return mesh
