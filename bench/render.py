@@ -16,15 +16,20 @@ samples does not).
 
 'mitsuba' time = the two path-traced renders, the parameter writes for the diffuse pass and the
 geometry ray casts (`Passes.timings['mitsuba']`; zeroing non-finite pixels counts as 'post' since
-the geometry pass evaluates its outputs in one kernel, before that as 'mitsuba'). Samples go through `synth.generate.pipelined_samples`
-as `toothbench generate` runs them (the next scene is sampled in a background thread while this one
-is post-processed and written); `--serial` samples each scene on the main path instead
-(`render_sample`, the path before pipelining). wall (`seconds_per_sample`) = time from one sample's
+the geometry pass evaluates its outputs in one kernel, before that as 'mitsuba'). Samples go through
+`synth.generate.pipelined_samples` as `toothbench generate` runs them: the next scene is sampled in
+the background, by default (`--background process`) in a nice-19 process while this sample renders,
+or (`--background thread`) in a thread while this sample is post-processed and written; `--serial`
+samples each scene on the main path instead (`render_sample`). Compare the 'mitsuba' seconds of the
+modes in one sitting: background work that slowed the render would show there.
+`children_rss_mib` is the resident memory of the child processes (the background sampler) after
+every sample, next to this process's `rss_mib`. wall (`seconds_per_sample`) = time from one sample's
 files being written to the next one's, so work overlapped with the main path counts once; overhead
 = (wall - mitsuba) / wall, which includes sampling the scene (procedural teeth, gingiva) as far as it
 is not hidden, parameter updates, resampling, the sensor model and writing the sample folder.
 `overhead_parts_s`: seconds per sample of each part on its own thread: 'sample' (in the background
-when pipelined; on the main path, with freeing the previous sample's memory, when serial),
+when pipelined, wall time: the nice-19 process takes ~4 s to sample a scene on the cycles a 1280x720
+render leaves idle; on the main path, with freeing the previous sample's memory, when serial),
 'sample_wait' (what the main path spent on sampling: waiting for the scene and freeing memory;
 = 'sample' when serial), 'update' (of which 'update_accel' is Mitsuba's `params.update()`,
 mostly its BVH rebuild), 'post', 'write'. Overlapped parts slow one another down on 2
@@ -43,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import sys
@@ -60,6 +66,27 @@ def _rss_mib() -> float:
     return float("nan")
 
 
+def _children_rss_mib() -> float:
+    """VmRSS summed over this process's child processes (the background sampler, the resource tracker)."""
+    me, total = str(os.getpid()), 0.0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if fields[1] == me:
+                for line in (stat.parent / "status").read_text().splitlines():
+                    if line.startswith("VmRSS:"):
+                        total += int(line.split()[1]) / 1024
+        except (OSError, IndexError):
+            continue
+    return total
+
+
+def _median_growth(values: list[float], window: int) -> float:
+    """Median of the last `window` readings against the median of the first `window` after sample 0."""
+    first = statistics.median(values[1:1 + window] or values)
+    return (statistics.median(values[-window:]) - first) / first if first else 0.0
+
+
 def _cpu_s() -> float:
     usage = resource.getrusage(resource.RUSAGE_SELF)  # every thread of this process
     return usage.ru_utime + usage.ru_stime
@@ -75,6 +102,10 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("bench_render.json"))
     parser.add_argument("--serial", action="store_true",
                         help="sample each scene on the main path (no background sampling)")
+    parser.add_argument("--background", choices=("process", "thread"), default="process",
+                        help="where the next scene is sampled when pipelined (synth.generate."
+                        "pipelined_samples): a nice-19 process during the render (default), or a "
+                        "thread after the Mitsuba calls")
     args = parser.parse_args(argv)
 
     from synth.dataset import DatasetWriter
@@ -94,8 +125,8 @@ def main(argv=None) -> int:
     if args.serial:
         samples = (render_sample(worker, config, i) for i in indices)
     else:
-        samples = pipelined_samples(worker, config, indices)
-    rows, rss = [], []
+        samples = pipelined_samples(worker, config, indices, background=args.background)
+    rows, rss, child_rss = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         writer = DatasetWriter(Path(tmp) / "ds", dataset_info(config, seed=config.seed, spp=args.spp,
                                                               scene_file=args.scene, variant=variant))
@@ -112,6 +143,7 @@ def main(argv=None) -> int:
             timings.setdefault("sample_wait", timings["sample"])
             rows.append({"wall_s": wall, **timings})
             rss.append(_rss_mib())
+            child_rss.append(_children_rss_mib())
             print(f"sample {i}: {wall:.2f} s (mitsuba {timings['mitsuba']:.2f} s), RSS {rss[-1]:.0f} MiB",
                   file=sys.stderr)
     steady = rows[1:]
@@ -126,7 +158,7 @@ def main(argv=None) -> int:
     slope = statistics.linear_regression(range(len(tail)), tail).slope if len(tail) > 1 else 0.0
     result = {
         "scene": args.scene, "preset": config.preset, "spp": args.spp, "n_timed": len(steady), "variant": variant,
-        "pipelined": not args.serial,
+        "pipelined": not args.serial, "background": None if args.serial else args.background,
         "width": round(1280 * config.render.scale), "height": round(720 * config.render.scale),
         "first_sample_s": rows[0]["wall_s"],
         "seconds_per_sample": wall, "mitsuba_seconds_per_sample": mitsuba,
@@ -144,6 +176,9 @@ def main(argv=None) -> int:
         "rss_growth_median_fraction": (last - first) / first,
         "rss_slope_second_half_mib_per_sample": slope,
         "rss_mib": rss,
+        "children_rss_mib": child_rss, "children_peak_rss_mib": max(child_rss),
+        "children_rss_growth_median_fraction": _median_growth(child_rss, window),
+        "total_rss_growth_median_fraction": _median_growth([a + b for a, b in zip(rss, child_rss)], window),
         "per_sample": rows,
     }
     args.out.write_text(json.dumps(result, indent=1))

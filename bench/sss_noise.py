@@ -8,6 +8,10 @@
         --translucent-gingiva-reference --cache /tmp/sss_refs \
         --options matched_sim_gum_d256_rr32_spp24_oidn matched_sim_gum_d256_rr32_spp32_oidn \
         --out /tmp/sss_noise_gum.json               # the preset's choice, against its own reference
+    python -m bench.sss_noise --scale 1.0 --ref-spp 2048 0 --ref-chunk-spp 128 --ref-seconds 1100 \
+        --translucent-gingiva-reference --similarity-reference --cache /tmp/sss_refs --save /tmp/sss_split \
+        --options matched_sim_gum_d256_rr32_spp32_oidn matched_sim_gum_d256_rr32_spp32_split_clean_oidn \
+        --out bench/results/sss_noise_split.json     # the split denoiser, against the preset's own model
     python -m bench.sss_noise --options list          # the options and their overrides
 
 One sample of the scene (`--scene`, `--index`) is drawn once; every option renders that same sample
@@ -34,7 +38,10 @@ reference (the two renders differ only by it); and `relative_structural_error`, 
 (blur) and the option's model (similarity relation) change against the exact converged image.
 `reference_noise_share` = var_ref / var_M(Y - Y_ref) says how much of the measured spread was the
 reference's: near 1 the subtraction is a small difference of large numbers and the noise figure is
-fragile; then trust `relative_mc_noise`. `top1pct_share_of_error_variance` (per render) is the
+fragile; then trust `relative_mc_noise`. `without_reference_outliers` repeats the pair scores
+without the 0.1 % of mask pixels where the reference's halves differ most (fireflies in one half;
+`_calm`): a converged volumetric reference is heavy-tailed, and with `--similarity-reference` a
+dozen pixels held 90 % of var_ref. `top1pct_share_of_error_variance` (per render) is the
 share of the error's variance held by its 1 % largest pixels (heavy tails: fireflies).
 
 Y_ref is the *un-denoised* mean of two independent halves (`--ref-spp` each at most,
@@ -117,6 +124,13 @@ def _options() -> dict[str, dict[str, dict[str, Any]]]:
         opts[f"matched_sim_gum_d256_rr{rr}_spp{spp}_oidn"] = {
             "render": {**_MATCH, "max_depth": 256, "rr_depth": rr, "sss_similarity": True, "spp": spp,
                        "denoise": "oidn"}, "gingiva": {"translucent": True}}
+    for spp in (24, 32):  # the split denoiser (render.denoise_split, denoise_clean_aux)
+        for split, clean, tag in ((True, "all", "split_clean"), (True, "none", "split"),
+                                  (False, "all", "clean"), (True, "specular", "split_sclean")):
+            opts[f"matched_sim_gum_d256_rr32_spp{spp}_{tag}_oidn"] = {
+                "render": {**_MATCH, "max_depth": 256, "rr_depth": 32, "sss_similarity": True, "spp": spp,
+                           "denoise": "oidn", "denoise_split": split, "denoise_clean_aux": clean},
+                "gingiva": {"translucent": True}}
     opts["matched_gum_d256_spp16_oidn"] = {"render": {**_MATCH, **_FULL, "spp": 16, "denoise": "oidn"},
                                            "gingiva": {"translucent": True}}
     opts["matched_area1mm_d256_spp8_oidn"] = {"render": {**_MATCH, **_FULL, "spp": 8, "denoise": "oidn"},
@@ -133,7 +147,8 @@ def _luminance(rgb: np.ndarray) -> np.ndarray:
 def _config_for(base, option: dict[str, dict[str, Any]]):
     """The scene with an option's render overrides; the exact enamel medium unless the option asks
     for the similarity relation, and an opaque gingiva unless it asks for a translucent one."""
-    render = {"diffuse_spp": None, "sss_similarity": False, **option.get("render", {})}
+    render = {"diffuse_spp": None, "sss_similarity": False, "denoise_split": False,
+              "denoise_clean_aux": "none", **option.get("render", {})}
     gum = base.gingiva.material
     materials = {**base.materials, gum: base.materials[gum].model_copy(
         update={"translucent": False, **option.get("gingiva", {})})}
@@ -219,7 +234,8 @@ def _pair_score(y1: np.ndarray, y2: np.ndarray, ref: np.ndarray, var_ref: float,
 
 
 def _reference(base, sample, boundary: str, spp: int, cache: Path | None = None, *,
-               chunk_spp: int = 128, max_seconds: float | None = None, translucent_gingiva: bool = False):
+               chunk_spp: int = 128, max_seconds: float | None = None, translucent_gingiva: bool = False,
+               similarity: bool = False):
     """Two independent un-denoised halves of the converged image of a boundary model (spot LED,
     max_depth 256, no Russian roulette): (Y_ref, var_ref, mask, seconds, spp per half).
 
@@ -231,17 +247,19 @@ def _reference(base, sample, boundary: str, spp: int, cache: Path | None = None,
     halves are kept in (and read back from) an .npz named by scene, sample, size, model and spp."""
     from synth.camera import mitsuba_sensor, remap
 
-    opt = {"render": {"sss_boundary": boundary, **_FULL, "spp": 1, "diffuse_spp": 1, "denoise": "none"},
+    opt = {"render": {"sss_boundary": boundary, **_FULL, "spp": 1, "diffuse_spp": 1, "denoise": "none",
+                      "sss_similarity": similarity},
            "gingiva": {"translucent": translucent_gingiva}}
     file = None
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
         file = cache / (f"{base.name}_{sample.index}_{sample.camera.width}x{sample.camera.height}_"
-                        f"{boundary}_{spp}{'_gum' if translucent_gingiva else ''}_crop.npz")
+                        f"{boundary}_{spp}{'_gum' if translucent_gingiva else ''}{'_sim' if similarity else ''}"
+                        "_crop.npz")
         if file.exists():
             z = np.load(file)
             return (0.5 * (z["a"] + z["b"]), float(z["var_ref"]), z["mask"], float(z["seconds"]),
-                    int(z["spp_per_half"]))
+                    int(z["spp_per_half"]), _calm(z["a"], z["b"], z["mask"]))
     from synth.render import RenderWorker, zero_nonfinite
 
     t0 = time.perf_counter()
@@ -291,7 +309,19 @@ def _reference(base, sample, boundary: str, spp: int, cache: Path | None = None,
     if file is not None:
         np.savez_compressed(file, a=halves[0], b=halves[1], var_ref=var_ref, mask=mask, seconds=seconds,
                             spp_per_half=per_half, crop=np.array([x0, y0, x1, y1]))
-    return 0.5 * (halves[0] + halves[1]), var_ref, mask, seconds, per_half
+    return (0.5 * (halves[0] + halves[1]), var_ref, mask, seconds, per_half,
+            _calm(halves[0], halves[1], mask))
+
+
+def _calm(a: np.ndarray, b: np.ndarray, mask: np.ndarray, share: float = 0.001) -> tuple[np.ndarray, float]:
+    """(pixels, var_ref) of the mask without the `share` of its pixels where the reference's halves
+    differ most: a volumetric reference's own noise is heavy-tailed (a few pixels with a firefly in
+    one half can hold most of var_ref), and scoring without them shows that the subtraction of
+    var_ref, not the option, made the figure."""
+    d = np.abs(a - b)
+    cut = np.quantile(d[mask], 1 - share)
+    calm = mask & (d <= cut)
+    return calm, float(((a - b)[calm]).var()) / 4
 
 
 def main(argv=None) -> int:
@@ -307,6 +337,10 @@ def main(argv=None) -> int:
                         "this long (at a complete pair of chunks) even short of --ref-spp")
     parser.add_argument("--translucent-gingiva-reference", action="store_true", help="render the "
                         "references with the translucent gingiva (score the 'gum' options)")
+    parser.add_argument("--similarity-reference", action="store_true", help="render the references "
+                        "with the similarity relation (render.sss_similarity) instead of the exact "
+                        "medium: the converged image of the preset's own model, so that the score is "
+                        "its noise and denoiser error alone, without the model's difference")
     parser.add_argument("--repeats", type=int, default=2, choices=(1, 2), help="independent renders "
                         "per option (2: Monte Carlo noise from their difference, no reference needed)")
     parser.add_argument("--options", nargs="*", default=None, help="option names (default: all); "
@@ -346,15 +380,19 @@ def main(argv=None) -> int:
             load0 = os.getloadavg()[0]
             refs[boundary] = _reference(base, sample, boundary, spp, args.cache,
                                         chunk_spp=args.ref_chunk_spp, max_seconds=args.ref_seconds,
-                                        translucent_gingiva=args.translucent_gingiva_reference)
-            y, var_ref, mask, sec, per_half = refs[boundary]
+                                        translucent_gingiva=args.translucent_gingiva_reference,
+                                        similarity=args.similarity_reference)
+            y, var_ref, mask, sec, per_half, (calm, var_calm) = refs[boundary]
             ref_info[boundary] = {"spp_per_half": per_half, "seconds": sec, "crop": True,
                                   "load_average_1min": [load0, os.getloadavg()[0]],
                                   "relative_noise_per_pixel": float(np.sqrt(var_ref)) / float(y[mask].mean()),
-                                  "mean_luminance": float(y[mask].mean())}
+                                  "mean_luminance": float(y[mask].mean()),
+                                  "relative_noise_per_pixel_without_outliers":
+                                      float(np.sqrt(var_calm)) / float(y[mask].mean()),
+                                  "outlier_pixels": int(mask.sum() - calm.sum())}
     truth = refs["dielectric"][0] if "dielectric" in refs else None
     mask = next(iter(refs.values()))[2]
-    for boundary, (y, _, _, _, _) in refs.items():
+    for boundary, (y, *_) in refs.items():
         if truth is None:
             break
         # the boundary model's own error against the refracting one: global, and per 9x9 block
@@ -369,7 +407,7 @@ def main(argv=None) -> int:
     for name in names:
         opt = opts[name]
         boundary = boundary_of(name)
-        ref, var_ref, _, _, _ = refs[boundary]
+        ref, var_ref, _, _, _, (calm, var_calm) = refs[boundary]
         load0 = os.getloadavg()[0]
         renders = [_render(_config_for(base, opt), _sample_for(sample, opt, seed_offset=7919 * k))
                    for k in range(args.repeats)]
@@ -377,7 +415,8 @@ def main(argv=None) -> int:
         if args.save is not None:
             args.save.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(args.save / f"{name}.npz", mask=mask, raw=_luminance(raw),
-                                y=np.stack([_luminance(r[0].image_linear) for r in renders]))
+                                y=np.stack([_luminance(r[0].image_linear) for r in renders]),
+                                dif=np.stack([_luminance(r[0].diffuse_linear) for r in renders]))
         t = passes.timings
         y = _luminance(passes.image_linear)
         row = {"option": name, **opt, "reference": boundary, "seconds": t["total"],
@@ -386,7 +425,9 @@ def main(argv=None) -> int:
                "load_average_1min": [load0, os.getloadavg()[0]],
                "denoise_seconds": t["denoise"], "first_render": _score(y, ref, var_ref, mask)}
         if args.repeats == 2:
-            row.update(_pair_score(y, _luminance(renders[1][0].image_linear), ref, var_ref, mask))
+            y2 = _luminance(renders[1][0].image_linear)
+            row.update(_pair_score(y, y2, ref, var_ref, mask))
+            row["without_reference_outliers"] = _pair_score(y, y2, ref, var_calm, calm)
         else:
             row.update({k: row["first_render"][k] for k in ("relative_noise", "relative_bias")})
         if truth is not None:

@@ -33,7 +33,8 @@ from synth.dataset import DatasetWriter
 from synth.errors import InputError
 from synth.scene import SceneConfig, sample_scene
 
-__all__ = ["GenerateResult", "dataset_info", "generate", "pipelined_samples", "render_sample"]
+__all__ = ["BackgroundSampler", "GenerateResult", "dataset_info", "generate", "pipelined_samples",
+           "render_sample"]
 
 
 def dataset_info(config: SceneConfig, *, seed: int, spp: int | None, scene_file: str,
@@ -101,24 +102,118 @@ def _timed_sample(config: SceneConfig, index: int):
     return sample, time.perf_counter() - t0
 
 
-def pipelined_samples(worker, config: SceneConfig, indices: list[int]) -> Iterator[tuple[str, dict, dict, dict]]:
-    """`render_sample` of each index in turn, with the next scene sampled in a background thread
-    while this sample is post-processed and written (while the caller handles what is yielded).
+def _sampler_main(conn, config_json: str) -> None:
+    """The background sampling process: at the lowest CPU priority (nice 19), so that it runs on
+    the cycles the render leaves idle and yields the cores to it otherwise. Receives sample
+    indices, sends back (SampledScene, seconds) or the exception; None ends it."""
+    from synth.render import release_memory
+
+    try:
+        os.nice(19)
+    except OSError:  # not permitted: it still works, it only competes at normal priority
+        pass
+    config = SceneConfig.model_validate_json(config_json)
+    while (index := conn.recv()) is not None:
+        if index == "nice":
+            conn.send(os.nice(0))
+            continue
+        # the previous scene's reference cycles: without this the process grew 2.5x over 100 samples
+        release_memory()
+        try:
+            conn.send(_timed_sample(config, index))
+        except Exception as error:  # noqa: BLE001 - raised again in the parent
+            conn.send(error)
+
+
+class BackgroundSampler:
+    """`sample_scene` of one index at a time in a spawned nice-19 process (`_sampler_main`).
+
+    The parent receives the pickled scene on its own thread (`result`), so its arrays are
+    allocated where the render frees them (received by a pool's helper thread instead, they went
+    to another glibc arena and the parent's RSS settled ~7 % higher, bench/render.py --n 100).
+    """
+
+    def __init__(self, config: SceneConfig):
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._process = ctx.Process(target=_sampler_main, args=(child, config.model_dump_json()),
+                                    name="sample_scene", daemon=True)
+        self._process.start()
+        child.close()
+        self._pending = False
+
+    def submit(self, index: int) -> None:
+        if self._pending:
+            raise RuntimeError("BackgroundSampler.submit: the previous sample was not collected")
+        self._conn.send(int(index))
+        self._pending = True
+
+    def result(self):
+        """(SampledScene, seconds) of the submitted index; its exception is raised here."""
+        self._pending = False
+        try:
+            out = self._conn.recv()
+        except EOFError:
+            raise RuntimeError(f"the background sampling process ended unexpectedly (exit code "
+                               f"{self._process.exitcode}); run with pipeline=False to sample in "
+                               "this process and see the error") from None
+        if isinstance(out, BaseException):
+            raise out
+        return out
+
+    def niceness(self) -> int:
+        self._conn.send("nice")
+        return self._conn.recv()
+
+    def close(self) -> None:
+        if self._process.is_alive():
+            try:
+                if self._pending:
+                    self._conn.recv()
+                self._conn.send(None)
+            except (OSError, EOFError):
+                pass
+            self._process.join(timeout=10)
+            if self._process.is_alive():
+                self._process.terminate()
+        self._conn.close()
+
+    def __enter__(self) -> BackgroundSampler:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def pipelined_samples(worker, config: SceneConfig, indices: list[int], *,
+                      background: str = "process") -> Iterator[tuple[str, dict, dict, dict]]:
+    """`render_sample` of each index in turn, with the next scene sampled in the background.
 
     The files are those of `render_sample` byte for byte: a sample depends only on (scene, seed,
-    index), not on when it was drawn. The background thread starts only after the Mitsuba calls
-    of the current sample (`RenderWorker.render`'s `after_mitsuba`): Dr.Jit's render already keeps
-    both cores busy, and sharing them with a third thread made the render slower by more than the
-    sampling it hid (default scene, 1280x720, 16 spp, 2 cores: render 2.26 s and sampling 0.62 s
-    one after the other took 2.83 s, side by side 3.10 s; with the sampling in a second process
-    4.75-4.99 s against 4.10-4.38 s, on a machine shared with other jobs). Overlapped with the
-    post-processing and writing only, it hides sampling where a core would idle. With both cores
-    free it gains about 5% (bench/render.py --scene default --n 8 --spp 32, 1280x720, load
-    average about 2: 5.66 s per sample pipelined against 5.97 s serial, overhead 16.1% against
-    18.9%); with only one core free it gained nothing measurable (10.84 against 10.86 s; the
-    thread hid 0.30 s of sampling and slowed post-processing and writing by 0.27 s). It costs one
-    scene of memory (peak RSS 840 against 757 MiB); `generate(pipeline=False)` turns it off.
-    Timings as `render_sample`'s ('sample' is the background thread's time), plus 'sample_wait':
+    index), not on where or when it was drawn (tested).
+
+    background='process' (default): one spawned process at the lowest CPU priority (nice 19)
+    samples scene i+1 from the moment scene i's render starts, and hands it over pickled. Dr.Jit's
+    render does not keep both cores busy all the time (tracing and launching the kernels, the
+    film, the passes' parameter writes are single-threaded), and a nice-19 process gets the cores
+    only when nothing of normal priority wants them, so the sampling runs on cycles the render
+    leaves idle instead of slowing it. Default scene, 1280x720, 32 spp, 8 samples each, one sitting
+    on a quiet 2-core machine (bench/render.py --background ...): per sample 5.62-5.65 s
+    (process), 5.72 s (thread), 5.92 s (serial), with Mitsuba's own calls taking 4.83-4.89, 4.83
+    and 4.78 s: the nice-19 process slowed the render by 1-2 % and hid all but 0.13-0.16 s of the
+    0.54 s of sampling. It costs a second Python process of about 340 MiB (the scene modules and
+    one scene); this one's peak RSS stayed as it was (799-805 MiB, thread 852, serial 779).
+    See `BackgroundSampler`.
+
+    background='thread': a thread of this process samples scene i+1 only after scene i's Mitsuba
+    calls (`RenderWorker.render`'s `after_mitsuba`), overlapped with the post-processing and the
+    writing. A low-priority thread was not tried: it shares the interpreter lock with the render's
+    Python side, which it could hold while it waits for a core. At normal priority, sharing the
+    cores with the render made the render slower by more than the sampling it hid (default scene,
+    1280x720, 16 spp, 2 cores: render 2.26 s and sampling 0.62 s one after the other took 2.83 s,
+    side by side 3.10 s).
+
+    Timings as `render_sample`'s ('sample' is the background's own time), plus 'sample_wait':
     seconds the main path spent before this sample's render waiting for its scene and freeing the
     previous sample's memory.
     """
@@ -126,14 +221,32 @@ def pipelined_samples(worker, config: SceneConfig, indices: list[int]) -> Iterat
 
     from synth.render import release_memory
 
+    if background not in ("process", "thread"):
+        raise ValueError(f"background={background!r}: expected 'process' or 'thread'")
     if not indices:
+        return
+    if background == "process":
+        with BackgroundSampler(config) as sampler:
+            if len(indices) > 1:
+                sampler.submit(indices[1])  # sampled there while the first scene is sampled here
+            for k, index in enumerate(indices):
+                t0 = time.perf_counter()
+                sample, t_sample = _timed_sample(config, index) if k == 0 else sampler.result()
+                release_memory()  # the previous sample's cycles, before this one's buffers
+                t_wait = time.perf_counter() - t0
+                if 0 < k < len(indices) - 1:
+                    sampler.submit(indices[k + 1])  # sampled there while this one renders
+                passes = worker.render(sample)
+                sid, files, record, timings = _package(sample, passes, index, t_sample)
+                timings["sample_wait"] = t_wait
+                yield sid, files, record, timings
         return
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sample_scene") as pool:
         pending = [pool.submit(_timed_sample, config, indices[0])]
         for k, index in enumerate(indices):
             t0 = time.perf_counter()
             sample, t_sample = pending.pop().result()
-            release_memory()  # the previous sample's cycles, before this one's buffers
+            release_memory()
             t_wait = time.perf_counter() - t0
             after = None
             if k + 1 < len(indices):

@@ -157,9 +157,42 @@ on this 2-core machine, with the load average beside each, so compare within a r
   0.041 in 40-42 s). Against the exact medium's converged image with the same translucent gingiva
   (1152 spp per half on the tooth crop, per-pixel noise 0.035, 24-27 % of the measured spread):
   relative noise 0.057 (Monte Carlo 0.037, structural 0.044), bias +7.9 %; at 24 spp 0.062 (0.042,
-  0.046), +7.3 %. Not reached: 0.05 relative noise in 60 s; 0.057 in 52 s is the best measured. The
-  structural part is as large as the Monte Carlo part, and more spp shrink both slowly (the
-  denoised noise fell as ~spp^-0.4 with the exact medium).
+  0.046), +7.3 %. The structural part was as large as the Monte Carlo part.
+- Where the structural part came from. With the exact medium (no model error; the raw render's
+  structural part is 0), half of the denoised image's structural error sat in the brightest 5 % of
+  the tooth's pixels: the denoiser blurred the highlights, which it sees mixed into the noisy
+  subsurface light. On this preset the image and diffuse passes trace the same paths sample by
+  sample, so s = image - diffuse is the exact light of the paths with an external reflection
+  (>= 0 in every pixel), and the two parts can be denoised apart (render.denoise_split,
+  `synth.render`): image = D(diffuse) + D(s). OIDN's clean-guide mode (cleanAux; the guides are
+  first-hit AOVs) sharpens further but runs its larger model, about 2.3x slower per call, so it
+  is used on the specular part only (render.denoise_clean_aux = 'specular').
+- The noise figure has two references. The target's "relative noise against a high-spp
+  reference" is the render's deviation from the converged image of the same scene: the preset's
+  own model (similarity relation, translucent gingiva; 1792 spp per half on the tooth crop, 1134
+  s). Against the exact anisotropic medium's converged image (same gingiva, 1152 spp per half) the
+  figure also holds the similarity relation's model error (a raw render's structural part is
+  0.037 there, 0.019 against its own model, which is within the estimate's own spread). Quiet
+  machine (load 0.8-1.9), one sitting, sample 0, 1280x720, all passes, two seeds:
+
+  ===============================================  ======  ======  =====  =======  =======
+  option (similarity, translucent gingiva, rr 32)   own     MC      bias   exact    seconds
+  ===============================================  ======  ======  =====  =======  =======
+  32 spp, D(image) (the preset before)               0.0475  0.034   -0.5%  0.0570   51.9
+  32 spp, split                                      0.0426  0.032   -0.4%  0.0503   52.1
+  32 spp, split, clean guides on the specular part   0.0417  0.032   -0.2%  0.0491   56.1
+  32 spp, split, clean guides everywhere             0.0410  0.032   +0.2%  0.0486   68.4
+  24 spp, split, clean guides everywhere             0.0454  0.036   -0.2%  0.0521   53.5
+  ===============================================  ======  ======  =====  =======  =======
+
+  (own: relative_noise against the preset's own converged image, MC its Monte Carlo part, bias
+  against it; exact: relative_noise against the exact medium's converged image, where the bias is
+  +7.9 to +8.7 %.) The reference's own noise is heavy-tailed: 28 pixels (0.1 % of the mask) held
+  90 % of its variance; without them the figures are the same to 0.0002 (bench field
+  `without_reference_outliers`).
+- The preset's choice (scenes/sss.toml): the split with clean guides on the specular part, 32 spp:
+  relative noise 0.042 against its own converged image and 0.049 against the exact medium's, in
+  56 s per 1280x720 sample (image 25.1, diffuse 23.8, guide pass + OIDN 6.2, geometry 0.2).
 
 References
 ----------

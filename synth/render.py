@@ -35,10 +35,20 @@ Passes
   (under 1% of the default sss view's pixels): the geometry pass labels them gingiva, with their
   depth and normals, so every map describes the surface the image shows; elsewhere the maps are
   those of an opaque gingiva.
-  render.denoise = 'oidn': both canvases are denoised with Intel Open Image Denoise (pyoidn, HDR,
-  quality 'high') before the distortion resampling, guided by an `aov` pass (albedo, shading
-  normal; render.aov_spp); the geometry maps are never denoised. Measured noise, bias and timings
-  of the transport options: bench/sss_noise.py (findings in `synth.materials`).
+  render.denoise = 'oidn': the canvases are denoised with Intel Open Image Denoise (pyoidn, HDR,
+  quality 'high'; render.denoise_clean_aux says which calls get the guides as clean) before the distortion
+  resampling, guided by an `aov` pass (albedo, shading normal; render.aov_spp); the geometry maps
+  are never denoised. render.denoise_split (default): diffuse = D(diffuse) and image =
+  D(diffuse) + D(s+) + s-, s = image - diffuse, instead of D(image). On the 'sss' preset the two
+  passes trace the same paths sample by sample (same seed and spp; the boundaries' sampling does
+  not depend on `external_reflection`), so s is exactly the light of the paths with an external
+  reflection: it is >= 0 everywhere (s- = 0; measured: min 0.0 over a 1280x720 canvas), and image
+  >= diffuse holds pixel by pixel after denoising too. Where a principled surface (an opaque
+  gingiva) changes its lobe choices between the passes, s has a negative part, added back raw so
+  that nothing is clipped. Denoising the sharp specular light apart from the noisy subsurface
+  light keeps the denoiser from blurring the highlights (which held half of the denoised image's
+  structural error). Measured noise, bias and timings of the transport options:
+  bench/sss_noise.py (findings in `synth.materials`).
 - highlight: on the distorted linear images, with Rec. 709 luminance Y smoothed within each surface
   (a Gaussian of sigma 1.5 px, normalised over the pixels of the same label, so surfaces do not
   bleed into each other; it suppresses the Monte Carlo noise of the two passes, whose difference
@@ -638,25 +648,35 @@ class RenderWorker:
         return np.array(img, dtype=np.float32)[..., :3]
 
     def _denoise(self, image: np.ndarray, diffuse: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
-        """OIDN (HDR, 'high' quality) on both canvases, guided by albedo and normal AOVs rendered
-        at render.aov_spp (the enamel's albedo guide is its vertex tone, see `_register_boundary`)."""
+        """OIDN (HDR, 'high' quality) guided by albedo and normal AOVs rendered at render.aov_spp
+        (the enamel's albedo guide is its vertex tone, see `_register_boundary`): (image, diffuse).
+
+        diffuse = D(diffuse). With render.denoise_split, image = D(diffuse) + D(s+) + s-, where
+        s = image - diffuse and s+, s- its positive and negative parts; else image = D(image)."""
         try:
             import pyoidn
         except ImportError as error:
             raise ImportError("render.denoise = 'oidn' needs the pyoidn package (Intel Open Image "
                               "Denoise): pip install 'pyoidn>=2.5,<3'") from error
-        mi = self._mi
+        mi, r = self._mi, self.config.render
         if getattr(self, "_aov", None) is None:
             self._aov = mi.load_dict({"type": "aov", "aovs": "albedo:albedo,nn:sh_normal"})
-        aov = np.array(mi.render(self._scene, integrator=self._aov, spp=self.config.render.aov_spp,
-                                 seed=seed), dtype=np.float32)
+        aov = np.array(mi.render(self._scene, integrator=self._aov, spp=r.aov_spp, seed=seed),
+                       dtype=np.float32)
         albedo = np.ascontiguousarray(np.clip(aov[..., 0:3], 0, 1))
         normal = np.ascontiguousarray(np.clip(aov[..., 3:6], -1, 1))
-        out = []
-        for img in (image, diffuse):
-            out.append(pyoidn.denoise(np.ascontiguousarray(np.maximum(img, 0)), albedo, normal,
-                                      hdr=True, quality="high"))
-        return out[0], out[1]
+
+        def D(x: np.ndarray, clean: bool) -> np.ndarray:
+            return pyoidn.denoise(np.ascontiguousarray(np.maximum(x, 0), dtype=np.float32), albedo,
+                                  normal, hdr=True, quality="high", clean_aux=clean)
+
+        everywhere = r.denoise_clean_aux == "all"
+        diffuse_d = D(diffuse, everywhere)
+        if not (r.denoise_split and self.diffuse_spp == self.spp):
+            return D(image, everywhere), diffuse_d
+        s = image - diffuse
+        specular = D(s, r.denoise_clean_aux != "none")
+        return diffuse_d + np.maximum(specular, 0) + np.minimum(s, 0), diffuse_d
 
     def _geometry(self, cam: Camera) -> tuple[np.ndarray, ...]:
         mi, dr = self._mi, self._dr

@@ -130,6 +130,15 @@ class RenderConfig(_Model):
                                              "normal AOVs ('sss' only; pip install pyoidn)")
     aov_spp: int = Field(4, ge=1, le=256, description="spp of the albedo/normal guide pass of the "
                          "denoiser")
+    denoise_split: bool = Field(True, description="denoise='oidn': image.png = D(diffuse) + "
+                                "D(image - diffuse), the diffuse pass and the specular difference "
+                                "denoised apart (needs diffuse_spp = spp; see synth.render); false: "
+                                "D(image)")
+    denoise_clean_aux: Literal["none", "specular", "all"] = Field(
+        "specular", description="denoise='oidn': which denoiser calls are told that the guides are "
+        "noise-free (OIDN cleanAux; they are first-hit albedo and normals): 'specular', the "
+        "specular difference's call of the split (sharper highlights; OIDN then uses its larger, "
+        "about 2.3x slower model), 'all' or 'none'")
     sss_boundary: Literal["dielectric", "matched"] = Field(
         "dielectric", description="'sss' enamel boundary: 'dielectric' (refracting rough dielectric) "
         "or 'matched' (index-matched, Fresnel kept as surface lobes; see synth.materials)")
@@ -143,6 +152,16 @@ class RenderConfig(_Model):
                                            "luminance are never highlights")
     scale: float = Field(1.0, gt=0, le=1, description="image size factor (tests): width, height, "
                          "fx, fy, cx, cy scaled")
+
+    @model_validator(mode="after")
+    def _split_needs_equal_spp(self) -> RenderConfig:
+        if (self.denoise == "oidn" and self.denoise_split and self.diffuse_spp is not None
+                and self.diffuse_spp != self.spp):
+            raise ValueError(f"render.diffuse_spp = {self.diffuse_spp} with render.spp = {self.spp} "
+                             "and render.denoise_split = true: the split denoiser subtracts the "
+                             "diffuse pass from the image pass sample by sample, so both need the "
+                             "same spp; set diffuse_spp = spp (or drop it), or denoise_split = false")
+        return self
 
 
 class CameraConfig(_Model):

@@ -61,6 +61,47 @@ def test_pipelined_generation_writes_the_same_bytes_as_the_serial_path(full_run,
     assert _hashes(root) == _hashes(full_run)  # full_run: the CLI's default, pipelined path
 
 
+def test_thread_background_writes_the_same_bytes_and_a_bad_mode_is_refused(full_run, tmp_path):
+    from synth.dataset import DatasetWriter
+    from synth.generate import dataset_info, pipelined_samples
+    from synth.render import RenderWorker
+
+    config = load_scene("test_small").model_copy(update={"seed": 5})
+    with pytest.raises(ValueError, match="background='gpu'.*'process' or 'thread'"):
+        next(pipelined_samples(None, config, [0], background="gpu"))
+    root = tmp_path / "thread"
+    writer = DatasetWriter(root, dataset_info(config, seed=5, spp=None, scene_file="test_small",
+                                              variant="llvm_ad_rgb"))
+    for sid, files, record, timings in pipelined_samples(RenderWorker(config), config, [0, 1],
+                                                         background="thread"):
+        writer.write_sample(sid, files, record)
+        assert timings["sample_wait"] >= 0
+    assert _hashes(root) == _hashes(full_run)
+
+
+def test_background_sampler_runs_at_the_lowest_priority_and_passes_errors_on():
+    import os
+
+    from synth.generate import BackgroundSampler
+    from synth.scene import sample_scene
+
+    config = load_scene("test_small").model_copy(update={"seed": 5})
+    with BackgroundSampler(config) as sampler:
+        assert sampler.niceness() == 19
+        sampler.submit(1)
+        sample, seconds = sampler.result()
+        assert seconds > 0 and sample.index == 1
+        here = sample_scene(config, 1)
+        assert (sample.tooth.vertices == here.tooth.vertices).all()
+        assert sample.params == here.params
+        sampler.submit(-1)  # an index sample_scene refuses: the same error, raised here
+        with pytest.raises(Exception) as raised:
+            sampler.result()
+        with pytest.raises(type(raised.value)):
+            sample_scene(config, -1)
+    assert os.nice(0) < 19  # this process keeps its priority
+
+
 def test_verify_names_the_sample_with_a_changed_byte(full_run, tmp_path, capsys):
     root = tmp_path / "copy"
     shutil.copytree(full_run, root)

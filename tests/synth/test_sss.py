@@ -199,6 +199,72 @@ def test_matched_sss_with_oidn_is_deterministic():
     assert a.image.tobytes() == b.image.tobytes() and a.diffuse.tobytes() == b.diffuse.tobytes()
 
 
+def _translucent_config(**render):
+    data = tomllib.loads((SCENES_DIR / "test_small.toml").read_text())
+    data["preset"] = "sss"
+    data["render"].update({"spp": 2, "diffuse_spp": 2, "max_depth": 64, "rr_depth": 8,
+                           "sss_boundary": "matched", **render})
+    data["materials"]["gingiva"]["translucent"] = True
+    return scene_from_dict(data)
+
+
+def test_matched_passes_trace_the_same_paths_so_the_specular_difference_is_never_negative():
+    # every surface of this scene is a matched boundary (enamel, translucent gingiva) or diffuse
+    # (dentin): the diffuse pass only zeroes the weight of external reflections, so with the same
+    # seed and spp each path of the diffuse pass is a path of the image pass, cut at its first
+    # external reflection; image - diffuse is then >= 0 in every pixel, with no Monte Carlo slack
+    from synth.render import RenderWorker
+
+    config = _translucent_config(denoise="oidn")
+    worker = RenderWorker(config)
+    seen = {}
+
+    def capture(image, diffuse, seed):
+        seen["image"], seen["diffuse"] = image.copy(), diffuse.copy()
+        return image, diffuse
+
+    worker._denoise = capture
+    worker.render(sample_scene(config, 0))
+    s = seen["image"] - seen["diffuse"]
+    assert s.min() >= 0.0
+    assert (s > 0).mean() > 0.03 and (seen["diffuse"] > 0).mean() > 0.05  # both parts are there
+    # against an image pass with another seed the difference goes negative in many pixels
+    other = worker._render(2, 12345) - seen["diffuse"]
+    assert (other < 0).mean() > 0.3 * (seen["diffuse"] > 0).mean()
+
+
+def test_split_denoising_recombines_exactly_and_keeps_diffuse_below_the_image(monkeypatch):
+    pyoidn = pytest.importorskip("pyoidn", reason="pyoidn (Intel Open Image Denoise) is not installed")
+    from synth.render import RenderWorker
+
+    config = _translucent_config(denoise="oidn", aov_spp=2)
+    sample = sample_scene(config, 0)
+    passes = RenderWorker(config).render(sample)
+    assert (passes.diffuse_linear <= passes.image_linear + 1e-6).all()  # every pixel, every channel
+    m = passes.mask > 0
+    assert passes.diffuse_linear[m].mean() < passes.image_linear[m].mean()
+    # with an identity "denoiser" the split gives the raw image back exactly, including a negative
+    # part of image - diffuse (where a principled surface changes its lobe choices)
+    monkeypatch.setattr(pyoidn, "denoise", lambda color, *a, **k: color.copy())
+    worker = RenderWorker(config)
+    worker.render(sample)  # builds the scene the guide pass needs
+    rng = np.random.default_rng(0)
+    image = rng.random((worker._canvas.height, worker._canvas.width, 3), dtype=np.float32)
+    diffuse = image + rng.normal(0, 0.1, image.shape).astype(np.float32) ** 2 * np.sign(rng.random(image.shape) - 0.7)
+    diffuse = np.maximum(diffuse, 0).astype(np.float32)
+    out_image, out_diffuse = worker._denoise(image, diffuse, 0)
+    assert ((image - diffuse) < 0).any()
+    np.testing.assert_allclose(out_image, image, atol=1e-6)
+    np.testing.assert_array_equal(out_diffuse, diffuse)
+
+
+def test_split_denoising_needs_equal_spp():
+    with pytest.raises(InputError, match=r"render.diffuse_spp = 4 with render.spp = 8.*same spp"):
+        _config(spp=8, diffuse_spp=4, denoise="oidn")
+    assert _config(spp=8, diffuse_spp=4, denoise="oidn", denoise_split=False).render.diffuse_spp == 4
+    assert _config(spp=8, diffuse_spp=4).render.denoise == "none"  # no denoiser: no constraint
+
+
 # -- translucent gingiva ------------------------------------------------------------------------
 
 def _sheet(n=12, size=6.0, z=0.0):
