@@ -368,8 +368,9 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
     stop_after : int, optional
         Stop after writing this many samples (tests of resume).
     pipeline : bool
-        With one local worker, sample the next scene while this one is post-processed and
-        written (`pipelined_samples`; the same files as without).
+        With one local worker, sample the next scene in a nice-19 background process while this
+        one renders (`pipelined_samples`; in a thread when this process is daemonic; the same
+        files as without).
 
     Raises
     ------
@@ -410,7 +411,9 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
 
             worker = RenderWorker(config, spp=spp)
             if pipeline:
-                yield from pipelined_samples(worker, config, todo)
+                # a daemonic process (a pool's worker) may not start the background process
+                background = "thread" if mp.current_process().daemon else "process"
+                yield from pipelined_samples(worker, config, todo, background=background)
             else:
                 for i in todo:
                     yield render_sample(worker, config, i)

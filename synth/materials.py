@@ -190,9 +190,16 @@ on this 2-core machine, with the load average beside each, so compare within a r
   +7.9 to +8.7 %.) The reference's own noise is heavy-tailed: 28 pixels (0.1 % of the mask) held
   90 % of its variance; without them the figures are the same to 0.0002 (bench field
   `without_reference_outliers`).
-- The preset's choice (scenes/sss.toml): the split with clean guides on the specular part, 32 spp:
-  relative noise 0.042 against its own converged image and 0.049 against the exact medium's, in
-  56 s per 1280x720 sample (image 25.1, diffuse 23.8, guide pass + OIDN 6.2, geometry 0.2).
+- These rows drew half of the light samples from the ambient light (Mitsuba's uniform emitter
+  choice). With light.ambient_sampling = 0.02 (`synth.render`, "Light sampling") the same option
+  at 32 spp gives 0.0355 (Monte Carlo 0.025, bias -0.2 %) against its own converged image and
+  0.0437 against the exact medium's, in 51.8-51.9 s (image 22.8, diffuse 22.2, guide pass + OIDN
+  5.8, geometry 0.3); at 24 spp 0.0381 (0.028) and 0.0456 in 41.9-42.3 s. Same sitting, load
+  0.9-1.8.
+- The preset's choice (scenes/sss.toml): similarity relation, translucent gingiva, rr_depth 32,
+  32 spp, the split with clean guides on the specular part, 2 % of the light samples on the
+  ambient light: relative noise 0.036 against its own converged image and 0.044 against the exact
+  medium's, in 52 s per 1280x720 sample.
 
 References
 ----------

@@ -56,6 +56,18 @@ Passes
   ``highlight = (Y_img - Y_dif) / Y_img > render.highlight_threshold`` and
   ``Y_img > render.highlight_min_luminance * p95(Y_dif over the tooth mask)``.
 
+Light sampling
+--------------
+Mitsuba's next-event estimation picks one emitter per light sample. Picked uniformly, half of the
+samples went to the ambient light, which gives a few % of the light: half of the samples of a lit
+pixel saw no LED (a 0 or 2x coin flip per sample), the largest part of the `fast` preset's noise.
+The emitters' `sampling_weight` now draws light.ambient_sampling (default 0.02) of the samples
+from the ambient light and the rest from the LED; the path tracer's BSDF samples still reach the
+ambient light (multiple importance sampling), so the estimate stays unbiased for any share.
+Default scene, 640x360, 32 spp, seed-to-seed relative noise of the canvas: 0.210 (uniform) ->
+0.105 (share 0.1) -> 0.093 (0.05) -> 0.086 (0.02) -> 0.084 (0.01), the mean unchanged to 0.2 %.
+The `sss` preset's raw noise, dominated by its heavy-tailed volumetric paths, fell by 8 % (4 spp).
+
 Parameter updates
 -----------------
 The scene (integrator, two emitters, one sensor, and mesh slots 'tooth', 'nb0', 'nb1', 'gingiva', plus
@@ -502,6 +514,7 @@ class RenderWorker:
         self._camera_key = (cam.width, cam.height, cam.K.tobytes(), cam.dist.tobytes())
         sensor = mitsuba_sensor(self._canvas, cam.T_cam_world)
         light = sample.params["light"]
+        share = float(self.config.light.ambient_sampling)  # of the emitter samples (module docstring)
         content = self._slot_content(sample)
         desc: dict[str, Any] = {
             "type": "scene",
@@ -515,16 +528,18 @@ class RenderWorker:
                                 "height": self._canvas.height, "rfilter": {"type": "box"},
                                 "pixel_format": "rgb"},
                        "sampler": {"type": "independent", "sample_count": self.spp}},
-            "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
+            "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0},
+                        "sampling_weight": share},
         }
         if light["kind"] == "spot":
             desc["led"] = {"type": "spot", "to_world": mi.ScalarTransform4f(self._led_to_world(sample)),
                            "intensity": {"type": "rgb", "value": 1.0},
                            "cutoff_angle": float(light["cutoff_deg"]),
-                           "beam_width": float(light["beam_width_deg"])}
+                           "beam_width": float(light["beam_width_deg"]), "sampling_weight": 1 - share}
         else:
             desc["led"] = {"type": "disk", "to_world": mi.ScalarTransform4f(self._led_to_world(sample)),
-                           "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}}
+                           "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0},
+                                       "sampling_weight": 1 - share}}
         self._light_kind = light["kind"]
         self._sss = self.config.preset == "sss"
         if self._sss:

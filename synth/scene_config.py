@@ -249,6 +249,10 @@ class LightConfig(_Model):
     beam_width_deg: P(1, 89) = 40.0
     radius_mm: P(0.01, 5) = 0.5
     ambient: P(0) = 0.01
+    ambient_sampling: float = Field(0.02, gt=0, lt=1, description="share of the light samples "
+                                    "(next-event estimation) drawn from the ambient light, the rest "
+                                    "from the LED; any share is unbiased, it only sets the noise "
+                                    "(Mitsuba's emitter sampling_weight; see synth.render)")
 
 
 class WetEnamel(_Model):

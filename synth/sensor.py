@@ -26,7 +26,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-__all__ = ["LUMINANCE", "luminance", "srgb_encode", "srgb_decode", "exposure_scale", "SensorOutput",
+__all__ = ["LUMINANCE", "luminance", "srgb_encode", "srgb_encode8", "srgb_decode", "exposure_scale", "SensorOutput",
            "apply_sensor"]
 
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)  # Rec. 709 / sRGB primaries
@@ -41,6 +41,38 @@ def srgb_encode(linear: np.ndarray) -> np.ndarray:
     """Linear [0, 1] -> sRGB-encoded [0, 1] (IEC 61966-2-1), float32."""
     x = np.clip(np.asarray(linear, np.float32), 0, 1)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+_LUT_BINS = 1 << 16
+_LUT: tuple[np.ndarray, np.ndarray] | None = None
+
+
+def _srgb8_tables() -> tuple[np.ndarray, np.ndarray]:
+    """Tables of `srgb_encode8`: for each of 2^16 equal bins of [0, 1], the 8-bit code at its
+    start, and the one code threshold inside it (+inf where there is none). The thresholds are
+    the linear values where round(255 sRGB(x)) steps, from the exact inverse curve in float64;
+    they lie at least 3e-4 apart, 20 bins, so no bin holds two."""
+    global _LUT
+    if _LUT is None:
+        v = (np.arange(255) + 0.5) / 255
+        thresholds = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
+        start = np.arange(_LUT_BINS, dtype=np.float32) / np.float32(_LUT_BINS - 1)
+        code = np.searchsorted(thresholds, start, side="right")  # also the next threshold's index
+        end = np.r_[start[1:], np.float32(np.inf)]
+        nxt = thresholds[np.minimum(code, 254)]
+        inside = (code < 255) & (nxt < end)
+        _LUT = (code.astype(np.uint8), np.where(inside, nxt, np.float32(np.inf)).astype(np.float32))
+    return _LUT
+
+
+def srgb_encode8(linear: np.ndarray) -> np.ndarray:
+    """Linear [0, 1] -> 8-bit sRGB codes, round(255 * sRGB(x)) with the curve evaluated exactly
+    (two table look-ups per value instead of a power; equal to a binary search over the code
+    thresholds, tested)."""
+    code, threshold = _srgb8_tables()
+    x = np.clip(np.asarray(linear, np.float32), 0, 1)
+    i = (x * np.float32(_LUT_BINS - 1)).astype(np.int32)
+    return (code[i] + (x >= threshold[i])).astype(np.uint8)
 
 
 def srgb_decode(encoded: np.ndarray) -> np.ndarray:
@@ -121,12 +153,12 @@ def apply_sensor(image: np.ndarray, diffuse: np.ndarray, *, ray_cos: np.ndarray,
     dif = np.asarray(diffuse, np.float32) * (k * v)
     well = float(params["full_well_e"])
     electrons = rng.poisson(np.clip(img, 0, 4) * well).astype(np.float32)
-    electrons += rng.normal(0.0, params["read_noise_e"], size=img.shape).astype(np.float32)
-    noisy = np.clip(electrons / well, 0, 1)
-    out = np.round(srgb_encode(noisy) * 255).astype(np.uint8)
+    electrons += np.float32(params["read_noise_e"]) * rng.standard_normal(img.shape, dtype=np.float32)
+    noisy = np.clip(electrons / np.float32(well), 0, 1)
+    out = srgb_encode8(noisy)
     quality = int(params["jpeg_quality"])
     if quality > 0:
         ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
         out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
-    dif8 = np.round(srgb_encode(dif) * 255).astype(np.uint8)
+    dif8 = srgb_encode8(dif)
     return SensorOutput(out, dif8, k, img, dif)

@@ -210,7 +210,7 @@ def _back_project(sample, passes):
 
 
 @pytest.mark.slow
-def test_droplets_add_specular_light_and_highlight_pixels_on_the_drops(droplet_pair, tmp_path):
+def test_droplets_add_specular_light_on_the_drops_and_nowhere_else(droplet_pair, tmp_path):
     from synth.sensor import luminance
 
     (dry_sample, dry), (sample, wet) = droplet_pair["dry"], droplet_pair["drops"]
@@ -222,17 +222,16 @@ def test_droplets_add_specular_light_and_highlight_pixels_on_the_drops(droplet_p
         if 0 <= v < cam.height and 0 <= u < cam.width:
             on_drops[max(v - 3, 0):v + 4, max(u - 3, 0):u + 4] = True
     on_drops &= both
+    off_drops = both & ~(cv2.dilate(on_drops.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0)
     spec = {name: luminance(p.image_linear) - luminance(p.diffuse_linear)
             for name, (_, p) in droplet_pair.items()}
-    ref = np.percentile(luminance(dry.diffuse_linear)[both], 95)
-    bright = {name: int((s[on_drops] > 0.25 * ref).sum()) for name, s in spec.items()}
-    marked = {name: int((p.highlight[on_drops] > 0).sum()) for name, (_, p) in droplet_pair.items()}
-    if not (spec["drops"][on_drops].mean() > 1.2 * spec["dry"][on_drops].mean()
-            and bright["drops"] > 1.2 * bright["dry"] and marked["drops"] > marked["dry"]):
+    on = spec["drops"][on_drops].mean() / spec["dry"][on_drops].mean()
+    off = spec["drops"][off_drops].mean() / spec["dry"][off_drops].mean()
+    if not (on > 1.2 and abs(off - 1) < 0.1):
         cv2.imwrite(str(tmp_path / "dry_drops.png"), np.concatenate([dry.image, wet.image], 1)[..., ::-1])
-        pytest.fail(f"drops: specular {spec['drops'][on_drops].mean():.4f} vs dry "
-                    f"{spec['dry'][on_drops].mean():.4f}; bright pixels {bright}; highlight.png {marked}")
-    assert spec["drops"][both].sum() > 1.1 * spec["dry"][both].sum()
+        pytest.fail(f"specular light, drops over dry: {on:.3f} on the drops, {off:.3f} away from them")
+    # (highlight.png need not gain pixels there: a smooth drop trades the enamel's broad specular
+    # lobe for a small glint; measured 139 -> 110 marked pixels with well-converged light)
     # diffuse.png stays the specular-free pass: 5x5 box means no brighter than the image's
     k = np.ones((5, 5), np.float32) / 25
     inner = cv2.erode(wet.mask, np.ones((5, 5), np.uint8)) > 0
@@ -350,3 +349,24 @@ def test_largest_angle_first_keeps_every_triangle_and_its_orientation():
     opposite = np.linalg.norm(p[:, 1] - p[:, 2], axis=1)
     others = np.linalg.norm(p[:, [0, 0]] - p[:, [1, 2]], axis=2)
     assert (opposite[:, None] >= others - 1e-12).all()
+
+
+def test_light_samples_go_mostly_to_the_led_which_lowers_the_noise_not_the_mean():
+    from synth.render import RenderWorker
+
+    def canvas(share, seed):
+        config = _config(light={"ambient_sampling": share}, render={"spp": 8, "diffuse_spp": 1})
+        worker = RenderWorker(config)
+        worker.render(sample_scene(config, 1))  # builds the scene
+        return worker._render(8, seed)
+
+    uniform = [canvas(0.5, s) for s in (1, 2)]
+    led = [canvas(0.02, s) for s in (1, 2)]
+    lit = (uniform[0] + uniform[1] + led[0] + led[1])[..., 1] > 1e-3
+    noise = lambda a, b: (a - b)[lit].std() / np.sqrt(2) / a[lit].mean()
+    # a uniform pick sends half of the light samples to the weak ambient light: about twice the noise
+    assert noise(*led) < 0.7 * noise(*uniform)
+    # the same image in expectation: the means agree within the noise of 4 x 8 spp
+    assert abs(sum(x[lit].mean() for x in led) / sum(x[lit].mean() for x in uniform) - 1) < 0.01
+    with pytest.raises(Exception, match="ambient_sampling"):
+        _config(light={"ambient_sampling": 1.0})

@@ -123,7 +123,7 @@ def test_the_sss_preset_refuses_an_open_target_mesh(tmp_path):
     (lambda d: d["tooth"].update(mesh="/nonexistent/tooth.ply"),
      r"tooth.mesh: mesh file '/nonexistent/tooth.ply' does not exist"),
     (lambda d: d["light"].update(colour=1.0),
-     r"light.colour: unknown key 'colour'; allowed keys: ambient, beam_width_deg"),
+     r"light.colour: unknown key 'colour'; allowed keys: ambient, ambient_sampling, beam_width_deg"),
     (lambda d: d.update(lights={}), r"lights: unknown key 'lights'; allowed keys: camera, gingiva"),
     (lambda d: d["materials"]["enamel"].update(type="porcelain"),
      r"materials.enamel: .*'porcelain'.*'wet_enamel', 'gingiva'"),

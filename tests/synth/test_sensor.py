@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from synth.sensor import apply_sensor, exposure_scale, luminance, srgb_decode, srgb_encode
+from synth.sensor import apply_sensor, exposure_scale, luminance, srgb_decode, srgb_encode, srgb_encode8
 
 PARAMS = {"exposure_target": 0.5, "exposure_ev": 0.0, "vignetting": 0.0, "full_well_e": 1000.0,
           "read_noise_e": 3.0, "jpeg_quality": 0}
@@ -13,6 +13,26 @@ def test_srgb_encoding_matches_the_standard_and_round_trips():
         [0.0, 0.04045, 0.46135, 1.0], abs=2e-5)
     x = np.linspace(0, 1, 101, dtype=np.float32)
     assert np.allclose(srgb_decode(srgb_encode(x)), x, atol=1e-5)
+
+
+def test_8_bit_encoding_rounds_the_exact_curve():
+    def exact(x):  # float64 curve, round half up
+        x = np.clip(np.asarray(x, np.float64), 0, 1)
+        y = np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+        return np.floor(y * 255 + 0.5).astype(int)
+
+    rng = np.random.default_rng(3)
+    x = np.r_[rng.random(200_000) ** 3, -0.5, 0.0, 1.0, 7.0].astype(np.float32)
+    got = srgb_encode8(x)
+    assert got.dtype == np.uint8 and (got.astype(int) == exact(x)).all()
+    # next to every code step, where a table could put a value in the wrong code
+    v = (np.arange(255) + 0.5) / 255
+    steps = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    for side in (np.nextafter(steps, np.float32(0)), np.nextafter(steps, np.float32(1))):
+        assert (srgb_encode8(side).astype(int) == exact(side)).mean() > 0.99  # half-way ties aside
+        assert np.abs(srgb_encode8(side).astype(int) - exact(side)).max() <= 1
+    assert (srgb_encode8(np.nextafter(steps, np.float32(1))).astype(int) == np.arange(1, 256)).all()
+    assert (srgb_encode8(np.nextafter(steps, np.float32(0))).astype(int) == np.arange(0, 255)).all()
 
 
 def test_exposure_puts_the_tooth_p95_at_the_target():
