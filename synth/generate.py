@@ -21,6 +21,7 @@ import multiprocessing as mp
 import os
 import platform
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +34,7 @@ from synth.dataset import DatasetWriter
 from synth.errors import InputError
 from synth.scene import SceneConfig, sample_scene
 
-__all__ = ["BackgroundSampler", "GenerateResult", "dataset_info", "generate", "pipelined_samples",
+__all__ = ["BackgroundSampler", "BackgroundSamplerDied", "GenerateResult", "dataset_info", "generate", "pipelined_samples",
            "render_sample"]
 
 
@@ -102,17 +103,21 @@ def _timed_sample(config: SceneConfig, index: int):
     return sample, time.perf_counter() - t0
 
 
-def _sampler_main(conn, config_json: str) -> None:
-    """The background sampling process: at the lowest CPU priority (nice 19), so that it runs on
-    the cycles the render leaves idle and yields the cores to it otherwise. Receives sample
-    indices, sends back (SampledScene, seconds) or the exception; None ends it."""
+def _sampler_main(fd: int) -> None:
+    """The background sampling process (`python -c ... FD`, see `BackgroundSampler`): at the
+    lowest CPU priority (nice 19), so that it runs on the cycles the render leaves idle and yields
+    the cores to it otherwise. Receives the scene's JSON, then sample indices; sends back
+    (SampledScene, seconds) or the exception; None ends it."""
+    from multiprocessing.connection import Connection
+
     from synth.render import release_memory
 
     try:
         os.nice(19)
     except OSError:  # not permitted: it still works, it only competes at normal priority
         pass
-    config = SceneConfig.model_validate_json(config_json)
+    conn = Connection(fd)
+    config = SceneConfig.model_validate_json(conn.recv())
     while (index := conn.recv()) is not None:
         if index == "nice":
             conn.send(os.nice(0))
@@ -125,38 +130,68 @@ def _sampler_main(conn, config_json: str) -> None:
             conn.send(error)
 
 
-class BackgroundSampler:
-    """`sample_scene` of one index at a time in a spawned nice-19 process (`_sampler_main`).
+class BackgroundSamplerDied(RuntimeError):
+    """The background sampling process is gone (it failed to start, or was killed)."""
 
-    The parent receives the pickled scene on its own thread (`result`), so its arrays are
-    allocated where the render frees them (received by a pool's helper thread instead, they went
-    to another glibc arena and the parent's RSS settled ~7 % higher, bench/render.py --n 100).
+
+class BackgroundSampler:
+    """`sample_scene` of one index at a time in a nice-19 child process (`_sampler_main`).
+
+    The child is a fresh interpreter (``python -c``) that imports only toothbench, talking over a
+    socket pair: unlike multiprocessing's spawn, it never imports the caller's main script, so a
+    script without an ``if __name__ == "__main__":`` guard works, and its top-level code does
+    not run twice. The parent receives the pickled scene on its own thread (`result`), so the
+    arrays are allocated where the render frees them (received by a pool's helper thread
+    instead, they went to another glibc arena and this process's RSS settled ~7 % higher,
+    bench/render.py --n 100).
     """
 
     def __init__(self, config: SceneConfig):
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self._process = ctx.Process(target=_sampler_main, args=(child, config.model_dump_json()),
-                                    name="sample_scene", daemon=True)
-        self._process.start()
-        child.close()
+        import socket
+        import subprocess
+        import sys
+        from multiprocessing.connection import Connection
+
+        mine, theirs = socket.socketpair()
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        self._process = subprocess.Popen(
+            [sys.executable, "-c", "import sys; from synth.generate import _sampler_main; "
+             "_sampler_main(int(sys.argv[1]))", str(theirs.fileno())],
+            pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)
+        theirs.close()
+        self._conn = Connection(mine.detach())
         self._pending = False
+        try:
+            self._conn.send(config.model_dump_json())
+        except OSError:
+            raise self._died() from None
+
+    def _died(self) -> BackgroundSamplerDied:
+        try:
+            code = self._process.wait(timeout=5)
+        except Exception:  # noqa: BLE001 - still running, but its socket is gone
+            code = None
+        return BackgroundSamplerDied(f"the background sampling process ended (exit code {code}); "
+                                     "generate(pipeline=False) samples in this process instead")
 
     def submit(self, index: int) -> None:
+        """Start sampling `index` there; BackgroundSamplerDied if the process is gone."""
         if self._pending:
             raise RuntimeError("BackgroundSampler.submit: the previous sample was not collected")
-        self._conn.send(int(index))
+        try:
+            self._conn.send(int(index))
+        except OSError:
+            raise self._died() from None
         self._pending = True
 
     def result(self):
-        """(SampledScene, seconds) of the submitted index; its exception is raised here."""
+        """(SampledScene, seconds) of the submitted index; its exception is raised here, and
+        BackgroundSamplerDied if the process is gone."""
         self._pending = False
         try:
             out = self._conn.recv()
-        except EOFError:
-            raise RuntimeError(f"the background sampling process ended unexpectedly (exit code "
-                               f"{self._process.exitcode}); run with pipeline=False to sample in "
-                               "this process and see the error") from None
+        except (EOFError, OSError):
+            raise self._died() from None
         if isinstance(out, BaseException):
             raise out
         return out
@@ -166,16 +201,18 @@ class BackgroundSampler:
         return self._conn.recv()
 
     def close(self) -> None:
-        if self._process.is_alive():
+        if self._process.poll() is None:
             try:
                 if self._pending:
                     self._conn.recv()
                 self._conn.send(None)
             except (OSError, EOFError):
                 pass
-            self._process.join(timeout=10)
-            if self._process.is_alive():
-                self._process.terminate()
+            try:
+                self._process.wait(timeout=10)
+            except Exception:  # noqa: BLE001 - it does not end: stop it
+                self._process.kill()
+                self._process.wait()
         self._conn.close()
 
     def __enter__(self) -> BackgroundSampler:
@@ -192,7 +229,7 @@ def pipelined_samples(worker, config: SceneConfig, indices: list[int], *,
     The files are those of `render_sample` byte for byte: a sample depends only on (scene, seed,
     index), not on where or when it was drawn (tested).
 
-    background='process' (default): one spawned process at the lowest CPU priority (nice 19)
+    background='process' (default): one child process at the lowest CPU priority (nice 19)
     samples scene i+1 from the moment scene i's render starts, and hands it over pickled. Dr.Jit's
     render does not keep both cores busy all the time (tracing and launching the kernels, the
     film, the passes' parameter writes are single-threaded), and a nice-19 process gets the cores
@@ -227,15 +264,36 @@ def pipelined_samples(worker, config: SceneConfig, indices: list[int], *,
         return
     if background == "process":
         with BackgroundSampler(config) as sampler:
+            alive = True
+
+            def fall_back(error: BackgroundSamplerDied) -> None:
+                nonlocal alive
+                alive = False
+                warnings.warn(f"{error}; the remaining scenes are sampled in this process",
+                              RuntimeWarning, stacklevel=3)
+
             if len(indices) > 1:
-                sampler.submit(indices[1])  # sampled there while the first scene is sampled here
+                try:
+                    sampler.submit(indices[1])  # sampled there while the first is sampled here
+                except BackgroundSamplerDied as error:
+                    fall_back(error)
             for k, index in enumerate(indices):
                 t0 = time.perf_counter()
-                sample, t_sample = _timed_sample(config, index) if k == 0 else sampler.result()
+                sample = None
+                if k > 0 and alive:
+                    try:
+                        sample, t_sample = sampler.result()
+                    except BackgroundSamplerDied as error:
+                        fall_back(error)
+                if sample is None:
+                    sample, t_sample = _timed_sample(config, index)
                 release_memory()  # the previous sample's cycles, before this one's buffers
                 t_wait = time.perf_counter() - t0
-                if 0 < k < len(indices) - 1:
-                    sampler.submit(indices[k + 1])  # sampled there while this one renders
+                if alive and 0 < k < len(indices) - 1:
+                    try:
+                        sampler.submit(indices[k + 1])  # sampled there while this one renders
+                    except BackgroundSamplerDied as error:
+                        fall_back(error)
                 passes = worker.render(sample)
                 sid, files, record, timings = _package(sample, passes, index, t_sample)
                 timings["sample_wait"] = t_wait
@@ -369,8 +427,7 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
         Stop after writing this many samples (tests of resume).
     pipeline : bool
         With one local worker, sample the next scene in a nice-19 background process while this
-        one renders (`pipelined_samples`; in a thread when this process is daemonic; the same
-        files as without).
+        one renders (`pipelined_samples`; the same files as without).
 
     Raises
     ------
@@ -411,9 +468,7 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
 
             worker = RenderWorker(config, spp=spp)
             if pipeline:
-                # a daemonic process (a pool's worker) may not start the background process
-                background = "thread" if mp.current_process().daemon else "process"
-                yield from pipelined_samples(worker, config, todo, background=background)
+                yield from pipelined_samples(worker, config, todo)
             else:
                 for i in todo:
                     yield render_sample(worker, config, i)

@@ -79,6 +79,29 @@ def test_thread_background_writes_the_same_bytes_and_a_bad_mode_is_refused(full_
     assert _hashes(root) == _hashes(full_run)
 
 
+def test_a_dead_background_sampler_falls_back_to_sampling_here(full_run, tmp_path, monkeypatch):
+    import synth.generate as generate_module
+    from synth.dataset import DatasetWriter
+    from synth.generate import dataset_info, pipelined_samples
+    from synth.render import RenderWorker
+
+    class Dying(generate_module.BackgroundSampler):
+        def __init__(self, config):
+            super().__init__(config)
+            self._process.kill()  # as if it had failed at start-up
+            self._process.wait()
+
+    monkeypatch.setattr(generate_module, "BackgroundSampler", Dying)
+    config = load_scene("test_small").model_copy(update={"seed": 5})
+    root = tmp_path / "fallback"
+    writer = DatasetWriter(root, dataset_info(config, seed=5, spp=None, scene_file="test_small",
+                                              variant="llvm_ad_rgb"))
+    with pytest.warns(RuntimeWarning, match=r"exit code -9.*sampled in this process"):
+        for sid, files, record, _ in pipelined_samples(RenderWorker(config), config, [0, 1]):
+            writer.write_sample(sid, files, record)
+    assert _hashes(root) == _hashes(full_run)
+
+
 def test_background_sampler_runs_at_the_lowest_priority_and_passes_errors_on():
     import os
 
