@@ -235,12 +235,12 @@ def pipelined_samples(worker, config: SceneConfig, indices: list[int], *,
     film, the passes' parameter writes are single-threaded), and a nice-19 process gets the cores
     only when nothing of normal priority wants them, so the sampling runs on cycles the render
     leaves idle instead of slowing it. Default scene, 1280x720, 32 spp, 8 samples each, one sitting
-    on a quiet 2-core machine (bench/render.py --background ...): per sample 5.62-5.65 s
-    (process), 5.72 s (thread), 5.92 s (serial), with Mitsuba's own calls taking 4.83-4.89, 4.83
-    and 4.78 s: the nice-19 process slowed the render by 1-2 % and hid all but 0.13-0.16 s of the
-    0.54 s of sampling. It costs a second Python process of about 340 MiB (the scene modules and
-    one scene); this one's peak RSS stayed as it was (799-805 MiB, thread 852, serial 779).
-    See `BackgroundSampler`.
+    on a quiet 2-core machine (bench/render.py): per sample 4.89-4.95 s with the process, 5.28 s
+    serial, Mitsuba's own calls taking 4.23-4.29 and 4.27 s: the nice-19 process did not slow the
+    render measurably and hid all but 0.16 s of the 0.53 s of sampling (overhead 13.4-13.6 %
+    against 19.0 %). An earlier sitting with the thread: 5.72 s against 5.62-5.65 s with the
+    process and 5.92 s serial. The process holds about 310 MiB (the scene modules and one scene);
+    this one's peak RSS is 802-812 MiB (serial 770). See `BackgroundSampler`.
 
     background='thread': a thread of this process samples scene i+1 only after scene i's Mitsuba
     calls (`RenderWorker.render`'s `after_mitsuba`), overlapped with the post-processing and the
