@@ -108,26 +108,33 @@ def _sampler_main(fd: int) -> None:
     lowest CPU priority (nice 19), so that it runs on the cycles the render leaves idle and yields
     the cores to it otherwise. Receives the scene's JSON, then sample indices; sends back
     (SampledScene, seconds) or the exception; None ends it."""
+    import signal
     from multiprocessing.connection import Connection
 
     from synth.render import release_memory
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's; its exit ends this one
     try:
         os.nice(19)
     except OSError:  # not permitted: it still works, it only competes at normal priority
         pass
     conn = Connection(fd)
-    config = SceneConfig.model_validate_json(conn.recv())
-    while (index := conn.recv()) is not None:
-        if index == "nice":
-            conn.send(os.nice(0))
-            continue
-        # the previous scene's reference cycles: without this the process grew 2.5x over 100 samples
-        release_memory()
-        try:
-            conn.send(_timed_sample(config, index))
-        except Exception as error:  # noqa: BLE001 - raised again in the parent
-            conn.send(error)
+    try:
+        config = SceneConfig.model_validate_json(conn.recv())
+        while (index := conn.recv()) is not None:
+            if index == "nice":
+                conn.send(os.nice(0))
+                continue
+            # the previous scene's reference cycles: without this the process grew 2.5x over 100
+            # samples
+            release_memory()
+            try:
+                result = _timed_sample(config, index)
+            except Exception as error:  # noqa: BLE001 - raised again in the parent
+                result = error
+            conn.send(result)
+    except (EOFError, OSError):  # the parent is gone (ended, interrupted or killed)
+        pass
 
 
 class BackgroundSamplerDied(RuntimeError):
@@ -201,19 +208,16 @@ class BackgroundSampler:
         return self._conn.recv()
 
     def close(self) -> None:
-        if self._process.poll() is None:
-            try:
-                if self._pending:
-                    self._conn.recv()
-                self._conn.send(None)
-            except (OSError, EOFError):
-                pass
-            try:
-                self._process.wait(timeout=10)
-            except Exception:  # noqa: BLE001 - it does not end: stop it
-                self._process.kill()
-                self._process.wait()
+        """End the child: closing the socket makes its next receive or send fail, and it exits
+        (`_sampler_main`), also when an interruption left a message half read."""
+        import subprocess
+
         self._conn.close()
+        try:
+            self._process.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            self._process.wait()
 
     def __enter__(self) -> BackgroundSampler:
         return self

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import time
 
 import pytest
 
@@ -122,6 +123,9 @@ def test_background_sampler_runs_at_the_lowest_priority_and_passes_errors_on():
             sampler.result()
         with pytest.raises(type(raised.value)):
             sample_scene(config, -1)
+        sampler.submit(0)  # left pending: closing must not wait for it or hang
+        t0 = time.perf_counter()
+    assert sampler._process.poll() is not None and time.perf_counter() - t0 < 5
     assert os.nice(0) < 19  # this process keeps its priority
 
 
