@@ -153,7 +153,6 @@ def main(argv=None) -> int:
              for k in ("sample", "sample_wait", "update", "update_accel", "post", "write")}
     half = max(1, len(rss) // 2)
     window = max(1, min(10, (len(rss) - 1) // 2))
-    first, last = statistics.median(rss[1:1 + window] or rss), statistics.median(rss[-window:])
     tail = rss[half:]
     slope = statistics.linear_regression(range(len(tail)), tail).slope if len(tail) > 1 else 0.0
     result = {
@@ -173,7 +172,7 @@ def main(argv=None) -> int:
         "rss_after_first_mib": rss[1] if len(rss) > 1 else rss[0], "rss_last_mib": rss[-1],
         "rss_growth_fraction": (rss[-1] - rss[1]) / rss[1] if len(rss) > 1 else 0.0,
         "rss_growth_second_half_fraction": (rss[-1] - rss[half]) / rss[half],
-        "rss_growth_median_fraction": (last - first) / first,
+        "rss_growth_median_fraction": _median_growth(rss, window),
         "rss_slope_second_half_mib_per_sample": slope,
         "rss_mib": rss,
         "children_rss_mib": child_rss, "children_peak_rss_mib": max(child_rss),

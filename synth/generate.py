@@ -34,7 +34,7 @@ from synth.dataset import DatasetWriter
 from synth.errors import InputError
 from synth.scene import SceneConfig, sample_scene
 
-__all__ = ["BackgroundSampler", "BackgroundSamplerDied", "GenerateResult", "dataset_info", "generate", "pipelined_samples",
+__all__ = ["BackgroundSampler", "GenerateResult", "dataset_info", "generate", "pipelined_samples",
            "render_sample"]
 
 
@@ -137,10 +137,6 @@ def _sampler_main(fd: int) -> None:
         pass
 
 
-class BackgroundSamplerDied(RuntimeError):
-    """The background sampling process is gone (it failed to start, or was killed)."""
-
-
 class BackgroundSampler:
     """`sample_scene` of one index at a time in a nice-19 child process (`_sampler_main`).
 
@@ -159,6 +155,7 @@ class BackgroundSampler:
         import sys
         from multiprocessing.connection import Connection
 
+        self._config = config
         mine, theirs = socket.socketpair()
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
         self._process = subprocess.Popen(
@@ -167,41 +164,51 @@ class BackgroundSampler:
             pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)
         theirs.close()
         self._conn = Connection(mine.detach())
-        self._pending = False
-        try:
-            self._conn.send(config.model_dump_json())
-        except OSError:
-            raise self._died() from None
+        self._pending: int | None = None
+        self.alive = True
+        self._send(config.model_dump_json())
 
-    def _died(self) -> BackgroundSamplerDied:
+    def _fall_back(self) -> None:
+        """The child is gone: warn once; from now on `result` samples in this process."""
+        self.alive, self._pending = False, None
         try:
             code = self._process.wait(timeout=5)
         except Exception:  # noqa: BLE001 - still running, but its socket is gone
             code = None
-        return BackgroundSamplerDied(f"the background sampling process ended (exit code {code}); "
-                                     "generate(pipeline=False) samples in this process instead")
+        warnings.warn(f"the background sampling process ended (exit code {code}); the remaining "
+                      "scenes are sampled in this process", RuntimeWarning, stacklevel=4)
+
+    def _send(self, message) -> None:
+        try:
+            self._conn.send(message)
+        except OSError:
+            self._fall_back()
 
     def submit(self, index: int) -> None:
-        """Start sampling `index` there; BackgroundSamplerDied if the process is gone."""
-        if self._pending:
+        """Start sampling `index` there (nothing, once the child is gone)."""
+        if self._pending is not None:
             raise RuntimeError("BackgroundSampler.submit: the previous sample was not collected")
-        try:
-            self._conn.send(int(index))
-        except OSError:
-            raise self._died() from None
-        self._pending = True
+        if self.alive:
+            self._send(int(index))
+            self._pending = int(index) if self.alive else None
 
-    def result(self):
-        """(SampledScene, seconds) of the submitted index; its exception is raised here, and
-        BackgroundSamplerDied if the process is gone."""
-        self._pending = False
-        try:
-            out = self._conn.recv()
-        except (EOFError, OSError):
-            raise self._died() from None
-        if isinstance(out, BaseException):
-            raise out
-        return out
+    def result(self, index: int):
+        """(SampledScene, seconds) of `index`: the child's if it was submitted there (its
+        exception is raised here), else sampled in this process."""
+        if self._pending is not None:
+            if self._pending != index:
+                raise RuntimeError(f"BackgroundSampler.result({index}): sample {self._pending} "
+                                   "was submitted")
+            self._pending = None
+            try:
+                out = self._conn.recv()
+            except (EOFError, OSError):
+                self._fall_back()
+            else:
+                if isinstance(out, BaseException):
+                    raise out
+                return out
+        return _timed_sample(self._config, index)
 
     def niceness(self) -> int:
         self._conn.send("nice")
@@ -266,42 +273,24 @@ def pipelined_samples(worker, config: SceneConfig, indices: list[int], *,
         raise ValueError(f"background={background!r}: expected 'process' or 'thread'")
     if not indices:
         return
+    def rendered(sample, index, t_sample, t_wait, after=None):
+        passes = worker.render(sample, after_mitsuba=after)
+        sid, files, record, timings = _package(sample, passes, index, t_sample)
+        timings["sample_wait"] = t_wait
+        return sid, files, record, timings
+
     if background == "process":
         with BackgroundSampler(config) as sampler:
-            alive = True
-
-            def fall_back(error: BackgroundSamplerDied) -> None:
-                nonlocal alive
-                alive = False
-                warnings.warn(f"{error}; the remaining scenes are sampled in this process",
-                              RuntimeWarning, stacklevel=3)
-
             if len(indices) > 1:
-                try:
-                    sampler.submit(indices[1])  # sampled there while the first is sampled here
-                except BackgroundSamplerDied as error:
-                    fall_back(error)
+                sampler.submit(indices[1])  # sampled there while the first is sampled here
             for k, index in enumerate(indices):
                 t0 = time.perf_counter()
-                sample = None
-                if k > 0 and alive:
-                    try:
-                        sample, t_sample = sampler.result()
-                    except BackgroundSamplerDied as error:
-                        fall_back(error)
-                if sample is None:
-                    sample, t_sample = _timed_sample(config, index)
+                sample, t_sample = _timed_sample(config, index) if k == 0 else sampler.result(index)
                 release_memory()  # the previous sample's cycles, before this one's buffers
                 t_wait = time.perf_counter() - t0
-                if alive and 0 < k < len(indices) - 1:
-                    try:
-                        sampler.submit(indices[k + 1])  # sampled there while this one renders
-                    except BackgroundSamplerDied as error:
-                        fall_back(error)
-                passes = worker.render(sample)
-                sid, files, record, timings = _package(sample, passes, index, t_sample)
-                timings["sample_wait"] = t_wait
-                yield sid, files, record, timings
+                if 0 < k < len(indices) - 1:
+                    sampler.submit(indices[k + 1])  # sampled there while this one renders
+                yield rendered(sample, index, t_sample, t_wait)
         return
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sample_scene") as pool:
         pending = [pool.submit(_timed_sample, config, indices[0])]
@@ -314,10 +303,7 @@ def pipelined_samples(worker, config: SceneConfig, indices: list[int], *,
             if k + 1 < len(indices):
                 def after(next_index=indices[k + 1]):
                     pending.append(pool.submit(_timed_sample, config, next_index))
-            passes = worker.render(sample, after_mitsuba=after)
-            sid, files, record, timings = _package(sample, passes, index, t_sample)
-            timings["sample_wait"] = t_wait
-            yield sid, files, record, timings
+            yield rendered(sample, index, t_sample, t_wait, after)
 
 
 _WORKER: dict[str, Any] = {}

@@ -43,6 +43,11 @@ def srgb_encode(linear: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
 
 
+def _decode_curve(x: np.ndarray) -> np.ndarray:
+    """The inverse sRGB curve (IEC 61966-2-1) in x's own precision."""
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
 _LUT_BINS = 1 << 16
 _LUT: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -54,8 +59,7 @@ def _srgb8_tables() -> tuple[np.ndarray, np.ndarray]:
     they lie at least 3e-4 apart, 20 bins, so no bin holds two."""
     global _LUT
     if _LUT is None:
-        v = (np.arange(255) + 0.5) / 255
-        thresholds = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
+        thresholds = _decode_curve((np.arange(255) + 0.5) / 255).astype(np.float32)
         start = np.arange(_LUT_BINS, dtype=np.float32) / np.float32(_LUT_BINS - 1)
         code = np.searchsorted(thresholds, start, side="right")  # also the next threshold's index
         end = np.r_[start[1:], np.float32(np.inf)]
@@ -79,7 +83,7 @@ def srgb_decode(encoded: np.ndarray) -> np.ndarray:
     """sRGB-encoded [0, 1] (or uint8) -> linear [0, 1], float32."""
     x = np.asarray(encoded)
     x = x.astype(np.float32) / 255.0 if x.dtype == np.uint8 else x.astype(np.float32)
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    return _decode_curve(x).astype(np.float32)
 
 
 def exposure_scale(diffuse: np.ndarray, mask: np.ndarray, surface: np.ndarray, *,

@@ -113,14 +113,14 @@ def test_background_sampler_runs_at_the_lowest_priority_and_passes_errors_on():
     with BackgroundSampler(config) as sampler:
         assert sampler.niceness() == 19
         sampler.submit(1)
-        sample, seconds = sampler.result()
+        sample, seconds = sampler.result(1)
         assert seconds > 0 and sample.index == 1
         here = sample_scene(config, 1)
         assert (sample.tooth.vertices == here.tooth.vertices).all()
         assert sample.params == here.params
         sampler.submit(-1)  # an index sample_scene refuses: the same error, raised here
         with pytest.raises(Exception) as raised:
-            sampler.result()
+            sampler.result(-1)
         with pytest.raises(type(raised.value)):
             sample_scene(config, -1)
         sampler.submit(0)  # left pending: closing must not wait for it or hang
