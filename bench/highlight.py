@@ -24,10 +24,10 @@ def _image(dataset: str | None):
     import numpy as np
 
     if dataset:
-        from synth.dataset import decode, read_manifest
+        from synth.dataset import decode, read_manifest, sample_folder
 
         record = read_manifest(dataset)[0]
-        folder = Path(dataset) / "samples" / record["id"]
+        folder = sample_folder(dataset, record)
         image, mask = decode(folder / "image.png"), decode(folder / "mask.png") > 0
         if image.shape[:2] != (720, 1280):
             raise SystemExit(f"{folder}/image.png is {image.shape[:2]}; the benchmark needs 1280x720")

@@ -10,11 +10,19 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from synth.cli import nonnegative_int, percentile, positive_float, positive_int
 from synth.errors import InputError
 
 __all__ = ["register", "load_prediction"]
 
 _UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "um": 1e-3}
+
+
+def _at_least_100(text: str) -> int:
+    value = positive_int(text)
+    if value < 100:
+        raise argparse.ArgumentTypeError(f"{text} should be at least 100 (samples per surface)")
+    return value
 
 
 def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -> None:
@@ -32,13 +40,16 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--no-align", action="store_true",
                    help="score in the given frames (a calibrated camera: scale errors count)")
-    p.add_argument("--n-samples", type=int, default=20000, help="samples per whole surface")
-    p.add_argument("--seed", type=int, default=0, help="seed of the surface sampling")
-    p.add_argument("--roi-percentile", type=float, default=70.0,
+    p.add_argument("--n-samples", type=_at_least_100, default=20000, help="samples per whole surface")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the surface sampling")
+    p.add_argument("--roi-percentile", type=percentile, default=70.0,
                    help="occlusal ROI: keep z >= this percentile of GT heights")
-    p.add_argument("--tau", type=float, default=0.5, help="DSC tolerance, mm")
+    p.add_argument("--tau", type=positive_float, default=0.5, help="DSC tolerance, mm")
     p.add_argument("--pred-units", default="mm", choices=sorted(_UNITS_MM),
                    help="units of PRED (converted to mm)")
+    p.add_argument("--gt-units", default="auto", choices=["auto", *sorted(_UNITS_MM)],
+                   help="units of GT ('auto': mm, and a mesh that looks like metres or micrometres "
+                   "is refused)")
     p.set_defaults(func=_cmd_evaluate)
 
     c = subparsers.add_parser(
@@ -71,7 +82,7 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     s.add_argument("--out", required=True, type=Path, metavar="RUN", help="run folder")
     s.add_argument("--resume", action="store_true", help="continue a run: finished cases are kept")
     s.add_argument("--retry-errors", action="store_true", help="with --resume, redo failed cases")
-    s.add_argument("--workers", type=int, default=1, help="cases at once (and render processes)")
+    s.add_argument("--workers", type=positive_int, default=1, help="cases at once (and render processes)")
     s.add_argument("--data-dir", type=Path, default=None,
                    help="dataset folder (default: the suite's data_dir, else RUN/datasets)")
     s.add_argument("--no-report", action="store_true", help="skip report.html")
@@ -107,7 +118,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from synth.teeth.files import load_mesh
 
     pred = load_prediction(args.pred, units=args.pred_units)
-    gt = load_mesh(args.gt, units="mm")
+    gt = load_mesh(args.gt, units=args.gt_units)
     result = evaluate(pred, gt, align=not args.no_align, n_samples=args.n_samples, seed=args.seed,
                       roi_percentile=args.roi_percentile, tau_mm=args.tau)
     out = result.as_json()

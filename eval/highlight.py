@@ -35,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from eval.highlight_scores import score_highlight_removal
 from recon.highlight import remove_highlights
-from synth.dataset import decode, read_manifest
+from synth.dataset import decode, read_manifest, sample_folder
 from synth.errors import InputError
 
 __all__ = ["parse_method", "DatasetScores", "score_dataset", "SweepConfig", "load_sweep",
@@ -171,14 +171,14 @@ def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | No
     options = dict(options or {})
     rows, outputs = [], {}
     for i, record in enumerate(records):
-        folder = root / "samples" / record["id"]
+        folder = sample_folder(root, record)
         try:
             image, truth = decode(folder / "image.png"), decode(folder / "diffuse.png")
             mask, highlight = decode(folder / "mask.png") > 0, decode(folder / "highlight.png") > 0
         except (FileNotFoundError, OSError) as error:
             raise InputError(f"{folder}: {error}; the sample is incomplete (verify the dataset with "
                              "'toothbench verify')") from None
-        scene = json.loads((folder / "scene.json").read_text()) if (folder / "scene.json").is_file() else {}
+        scene = decode(folder / "scene.json") if (folder / "scene.json").is_file() else {}
         start = time.perf_counter()
         result = remove_highlights(image, mask, method=method, **options)
         seconds = time.perf_counter() - start
@@ -327,13 +327,16 @@ def run_sweep(config: SweepConfig, run: str | os.PathLike, *, base: str | os.Pat
     from synth.generate import generate
     from synth.scene import scene_from_dict
 
+    from synth.paths import confined
+
     run, base = Path(run), Path(base)
-    run.mkdir(parents=True, exist_ok=True)
+    if run.exists() and not run.is_dir():
+        raise InputError(f"--out {run} is a file; give a folder for the sweep")
     for axis in config.axis_overrides:
         if axis not in config.axes:
             raise InputError(f"axis_overrides.{axis!r}: no such axis; axes: {sorted(config.axes)}")
     points = [(axis, value) for axis, values in config.axes.items() for value in values] or [("base", None)]
-    rows, examples = [], {}
+    scenes = []  # every point's scene checked before anything is written
     for axis, value in points:
         scene = _base_scene(config, base)
         if value is not None:
@@ -341,7 +344,11 @@ def run_sweep(config: SweepConfig, run: str | os.PathLike, *, base: str | os.Pat
             for field_, fixed in config.axis_overrides.get(axis, {}).items():
                 scene = _override(scene, field_, fixed)
         scene_config = scene_from_dict(scene, source=f"sweep axis {axis}={value}")
-        folder = run / "datasets" / _point_folder(axis, value)
+        scenes.append((axis, value, scene_config, confined(run / "datasets", _point_folder(axis, value),
+                                                           what=f"sweep point {axis}={value}")))
+    run.mkdir(parents=True, exist_ok=True)
+    rows, examples = [], {}
+    for axis, value, scene_config, folder in scenes:
         generate(scene_config, folder, n=config.n, seed=config.seed, resume=True,
                  scene_file=f"{config.scene} [{axis}={value}]")
         for spec in config.methods:

@@ -64,6 +64,7 @@ names are importable from here too.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
@@ -118,6 +119,35 @@ def _scene_for(suite: SuiteConfig, base: Path, tooth: int, view: int):
     return scene_from_dict(data, source=f"suite scene {spec} (tooth {tooth}, view {view})", base=base)
 
 
+def plan_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path) -> dict[tuple[int, int, int], tuple]:
+    """The scene and folder of every (tooth, view, seed) dataset of the suite, checked (scene
+    fields, the files the scene names) but not rendered.
+
+    Returns
+    -------
+    dict of (tooth, view, seed) to (SceneConfig, Path)
+        The folder is DATA_DIR/<scene name>-t<tooth>-v<view>-s<seed>-<hash of the resolved scene>,
+        confined to DATA_DIR.
+
+    Raises
+    ------
+    InputError
+        From the scene (a bad field, a missing or bad mesh or teeth source).
+    """
+    from synth.paths import confined
+    from synth.scene import check_scene_files
+
+    plan = {}
+    for tooth, view, seed in itertools.product(suite.teeth, suite.views, suite.seeds):
+        config = _scene_for(suite, base, tooth, view)
+        check_scene_files(config)
+        scene_json = config.model_dump(mode="json")
+        digest = hashlib.sha1(json.dumps(scene_json, sort_keys=True).encode()).hexdigest()[:8]
+        name = f"{config.name}-t{tooth}-v{view}-s{seed}-{digest}"
+        plan[(tooth, view, seed)] = (config, confined(data_dir, name, what="dataset folder"))
+    return plan
+
+
 def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers: int = 1,
                      progress: bool = True) -> dict[tuple[int, int, int], Path]:
     """Generate, complete or reuse the dataset of every (tooth, view, seed) of the suite.
@@ -132,19 +162,19 @@ def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers:
     InputError
         From the scene or the dataset writer (e.g. a folder holding a dataset of other settings).
     """
-    from synth.dataset import read_manifest
+    from synth.dataset import decode, read_manifest
 
     n = max(suite.individual_indices) + 1
     folders = {}
-    for tooth, view, seed in itertools.product(suite.teeth, suite.views, suite.seeds):
-        config = _scene_for(suite, base, tooth, view)
+    for (tooth, view, seed), (config, root) in plan_datasets(suite, data_dir, base=base).items():
         scene_json = config.model_dump(mode="json")
-        digest = hashlib.sha1(json.dumps(scene_json, sort_keys=True).encode()).hexdigest()[:8]
-        root = data_dir / f"{config.name}-t{tooth}-v{view}-s{seed}-{digest}"
         folders[(tooth, view, seed)] = root
         info_path = root / "dataset.json"
         if info_path.exists():
-            info = json.loads(info_path.read_text())
+            info = decode(info_path)
+            if not isinstance(info, dict):
+                raise InputError(f"{info_path} is not a dataset.json (a JSON object); the dataset "
+                                 "folder is damaged: remove it to render it again")
             done = {r["id"] for r in read_manifest(root)}
             same = info.get("scene") == scene_json and info.get("seed") == seed and \
                 info.get("spp") == config.render.spp
@@ -166,6 +196,48 @@ def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers:
             if bar is not None:
                 bar.close()
     return folders
+
+
+def _check_case_options(suite: SuiteConfig, cases: list[Case], methods: dict) -> None:
+    """Every case's switches, checked by its method (`check_options`, where it has one) before
+    any work: a misspelt switch stops the suite instead of failing every case."""
+    seen = set()
+    for case in cases:
+        method = methods[case.method.name]
+        check = getattr(method, "check_options", None)
+        key = (case.method.name, json.dumps(case.options, sort_keys=True), case.params["tooth"])
+        if check is None or key in seen:
+            continue
+        seen.add(key)
+        try:
+            check(dict(case.options), tooth=int(case.params["tooth"]))
+        except InputError as error:
+            raise InputError(f"suite {suite.name!r}, method {case.method.name!r} (switches "
+                             f"{case.params['ablation']}, tooth {case.params['tooth']}): {error}") from None
+
+
+class _Created:
+    """Undo a run folder this run created, if the run fails before finishing a case: only the
+    names a run writes are removed, so anything else in the folder keeps it."""
+
+    def __init__(self, run: Path):
+        self.run = run
+        self.existed = run.exists()
+
+    def undo(self) -> None:
+        if self.existed or not self.run.is_dir() or (self.run / "cases.jsonl").exists():
+            return
+        for name in ("suite.json", ".suite.json.tmp"):
+            path = self.run / name
+            if path.is_file() and not path.is_symlink():
+                path.unlink()
+        for name in ("datasets", "cases"):
+            folder = self.run / name
+            if folder.is_dir() and not folder.is_symlink():
+                with contextlib.suppress(OSError):
+                    folder.rmdir()  # only if empty: a dataset that holds samples is kept
+        with contextlib.suppress(OSError):
+            self.run.rmdir()
 
 
 def _bar(total: int, desc: str, unit: str):
@@ -364,17 +436,30 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
         raise InputError(f"--workers {workers}: expected at least 1")
     run, base = Path(run), Path(base)
     log = run / "cases.jsonl"
+    if run.exists() and not run.is_dir():
+        raise InputError(f"--out {run} is a file; give a folder for the run")
     if log.exists() and not resume:
         raise InputError(f"{run} already holds a suite run ({log}); pass --resume to continue it, "
                          "or choose another --out")
-    run.mkdir(parents=True, exist_ok=True)
+    if run.is_dir() and not log.exists() and not (run / "suite.json").exists() and any(run.iterdir()):
+        raise InputError(f"--out {run} is not empty and holds no suite run; choose an empty or new "
+                         "folder")
+    # everything that can be checked without rendering is checked before anything is written
     methods = {m.name: _method_for(m, base) for m in suite.methods}  # unknown names fail here, early
     cases = expand_cases(suite)
-    _atomic_write(run / "suite.json", json.dumps(suite.model_dump(mode="json"), indent=1).encode())
-
+    _check_case_options(suite, cases, methods)
     root = Path(data_dir) if data_dir is not None else (
         base / suite.data_dir if suite.data_dir is not None else run / "datasets")
-    datasets = prepare_datasets(suite, root, base=base, workers=workers, progress=progress)
+    plan_datasets(suite, root, base=base)
+
+    created = _Created(run)
+    try:
+        run.mkdir(parents=True, exist_ok=True)
+        _atomic_write(run / "suite.json", json.dumps(suite.model_dump(mode="json"), indent=1).encode())
+        datasets = prepare_datasets(suite, root, base=base, workers=workers, progress=progress)
+    except BaseException:
+        created.undo()
+        raise
 
     finished = read_cases(run, repair=True)
     if retry_errors:

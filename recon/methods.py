@@ -12,7 +12,9 @@ is explicitly an oracle (an ablation with the true highlight map, say) lists the
 read in `oracle_files`; they are then staged too, and the case's `oracle_files` column records it.
 
 `options` is the dict of the case's ablation switches (`segmenter = "oracle"`, `no_gating = true`,
-...). A method raises `InputError` for a switch it does not know.
+...). A method raises `InputError` for a switch it does not know; a method that can tell before
+running has ``check_options(options, *, tooth)``, which a suite calls for every case before any
+rendering, so a misspelt switch stops the suite at once instead of failing every case.
 
 The evaluation (see `eval.suite`) maps the prediction from the camera frame into the ground truth's
 tooth (world) frame with the inverse of camera.json's `T_cam_world` before scoring. With alignment on

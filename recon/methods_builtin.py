@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from recon.methods import MethodResult, SampleInputs, register_method
-from recon.reconstruct import METHODS, reconstruct
+from recon.reconstruct import METHODS, parse_options, reconstruct
 from recon.ssm.model import SSM, load_ssm, ssm_from_real
 from synth.errors import InputError
 from synth.teeth.sources import shared_root
@@ -75,6 +75,19 @@ class PaperMethod:
 
     def __init__(self, name: str):
         self.name = name
+
+    def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
+        """Refuse a switch this method does not know, a value out of range, or an SSM that cannot
+        be found, before any work (a suite checks every case's switches up front).
+
+        Raises
+        ------
+        InputError
+            Naming the switch or the SSM.
+        """
+        opts = dict(options)
+        resolve_ssm(opts.pop("ssm", "sjtu"), tooth)
+        parse_options(self.name, opts)
 
     def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
         from synth.camera import Camera

@@ -9,13 +9,18 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
+import signal
 import sys
+import threading
+import warnings
 from collections.abc import Sequence
 
 from synth import __version__
 from synth.errors import InputError
 
-__all__ = ["main", "build_parser", "positive_int", "nonnegative_int"]
+__all__ = ["main", "build_parser", "positive_int", "nonnegative_int", "positive_float", "percentile",
+           "Terminated"]
 
 # Modules that add subcommands, in the order they appear in --help. A module that is not there yet (a
 # package still to be written) is skipped.
@@ -30,6 +35,28 @@ def _int_at_least(text: str, minimum: int, words: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
     if value < minimum:
         raise argparse.ArgumentTypeError(f"{text} should be {words}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number above 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"{text} should be a finite number above 0")
+    return value
+
+
+def percentile(text: str) -> float:
+    """argparse type: a percentile in [0, 100)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 <= value < 100:
+        raise argparse.ArgumentTypeError(f"{text} should be a percentile in [0, 100)")
     return value
 
 
@@ -55,8 +82,15 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
         return text
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line that names the option and points at --help (exit status 2)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="toothbench",
         description="Synthetic ground truth and validation for single-view reconstruction of a "
                     "tooth's occlusal surface.",
@@ -76,18 +110,45 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread: a KeyboardInterrupt, so every clean-up that an
+    interruption runs (partial samples removed, pools closed) runs for it too."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit status."""
+    """Run the command line; returns the exit status (0 ok, 1 a check failed, 2 bad input, 130
+    interrupted, 143 terminated)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    command = args.command
+
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        print(f"toothbench {command}: warning: {message}", file=sys.stderr)
+
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main_thread else None
     try:
-        return int(args.func(args) or 0)
+        with warnings.catch_warnings():
+            warnings.showwarning = show
+            return int(args.func(args) or 0)
     except InputError as error:
-        print(f"toothbench {args.command}: error: {error}", file=sys.stderr)
+        print(f"toothbench {command}: error: {error}", file=sys.stderr)
         return 2
+    except Terminated:
+        print(f"toothbench {command}: terminated (SIGTERM); what was complete is kept, rerun with "
+              "--resume where the command has it", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print(f"toothbench {command}: interrupted; what was complete is kept, rerun with --resume "
+              "where the command has it", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -32,7 +32,7 @@ import numpy as np
 from synth import __version__
 from synth.dataset import DatasetWriter
 from synth.errors import InputError
-from synth.scene import SceneConfig, sample_scene
+from synth.scene import SceneConfig, check_scene_files, sample_scene
 
 __all__ = ["BackgroundSampler", "GenerateResult", "dataset_info", "generate", "pipelined_samples",
            "render_sample"]
@@ -436,12 +436,14 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
                          "render; drop --workers (start more dask workers instead)")
     if seed is not None:
         config = config.model_copy(update={"seed": int(seed)})
+    check_scene_files(config)
     from synth.mitsuba_env import choose_variant
 
     variant = choose_variant()
     info = dataset_info(config, seed=config.seed, spp=spp, scene_file=scene_file, variant=variant)
     writer = DatasetWriter(out, info, resume=resume)
     todo = [i for i in range(n) if f"{i:06d}" not in writer.done]
+    writer.reserve(f"{i:06d}" for i in todo)
     skipped = n - len(todo)
     if stop_after is not None:
         todo = todo[:stop_after]
@@ -469,13 +471,17 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
                           initargs=(config.model_dump_json(), spp, threads)) as pool:
                 yield from pool.imap(_work, todo)
 
-    for sample_id, files, record, t in results():
-        t0 = time.perf_counter()
-        writer.write_sample(sample_id, files, record)
-        t["write"] = time.perf_counter() - t0
-        timings.append(t)
-        done += 1
-        if progress:
-            progress(done, n)
+    try:
+        for sample_id, files, record, t in results():
+            t0 = time.perf_counter()
+            writer.write_sample(sample_id, files, record)
+            t["write"] = time.perf_counter() - t0
+            timings.append(t)
+            done += 1
+            if progress:
+                progress(done, n)
+    except BaseException:
+        writer.abandon()  # a run that wrote nothing leaves no folder behind
+        raise
     return GenerateResult(Path(out), len(timings), skipped, timings, variant)
 

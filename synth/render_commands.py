@@ -37,8 +37,11 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     ver = subparsers.add_parser(
         "verify", help="check every file of a dataset against its manifest",
         formatter_class=formatter_class,
-        description="Recompute the sha256 of every file of every sample in DIR/manifest.jsonl; exit "
-                    "1 naming each bad sample.")
+        description="Check DIR against everything a dataset promises: every file of every sample "
+                    "in DIR/manifest.jsonl against its sha256, each manifest line against its "
+                    "line_sha256 chain (edited metadata, swapped or removed lines, an edited "
+                    "dataset.json), each sample's own record, symbolic links (refused), and files "
+                    "or folders that are not part of the dataset. Exit 1 naming each problem.")
     ver.add_argument("dataset", type=Path, metavar="DIR")
     ver.set_defaults(func=_cmd_verify)
 
@@ -73,11 +76,14 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
     report = verify(args.dataset)
     for sid, problems in report.problems.items():
-        print(f"{sid}: {'; '.join(problems)}")
+        for problem in problems:
+            print(f"{sid}: {problem}")
     if report.ok:
         print(f"{args.dataset}: {report.n_samples} samples, all files match the manifest")
         return 0
-    print(f"{args.dataset}: {len(report.problems)} bad of {report.n_samples} samples", file=sys.stderr)
+    bad = len([k for k in report.problems if k != "dataset"])
+    whole = " and problems with the dataset as a whole" if "dataset" in report.problems else ""
+    print(f"{args.dataset}: {bad} bad of {report.n_samples} samples{whole}", file=sys.stderr)
     return 1
 
 

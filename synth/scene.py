@@ -46,6 +46,7 @@ __all__ = [
     "NeighboursConfig", "GingivaConfig", "LightConfig", "WetEnamel", "Gingiva", "SensorConfig",
     "WetnessConfig",
     "SCENES_DIR", "builtin_scenes", "load_scene", "scene_from_dict", "SampledScene", "sample_scene",
+    "load_tooth_mesh", "check_scene_files",
     "gingiva_base", "procedural_gingiva", "shade_tooth",
 ]
 
@@ -271,11 +272,21 @@ def gingiva_base(surface: trimesh.Trimesh, *, depth_mm: float) -> trimesh.Trimes
     return trimesh.Trimesh(tris.reshape(-1, 3), np.arange(3 * len(tris)).reshape(-1, 3), process=False)
 
 
-def _load_mesh(path: Path) -> trimesh.Trimesh:
-    mesh = trimesh.load(path, force="mesh", process=False)
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise InputError(f"tooth.mesh {str(path)!r} holds no triangles; give a triangle mesh")
-    return mesh
+def load_tooth_mesh(path: str | Path, *, units: str = "auto") -> trimesh.Trimesh:
+    """A scene's `tooth.mesh` file in mm, checked (`synth.teeth.files.load_mesh`: a mesh, finite,
+    in millimetres unless `units` says otherwise).
+
+    Raises
+    ------
+    InputError
+        Naming the file (and the field tooth.mesh) and what was wrong with it.
+    """
+    from synth.teeth.files import load_mesh
+
+    try:
+        return load_mesh(path, units=units)
+    except InputError as error:
+        raise InputError(f"tooth.mesh: {error}") from None
 
 
 _SOURCES: dict[tuple[str, float], Any] = {}
@@ -291,6 +302,22 @@ def _source(spec: str, resolution_mm: float):
             source.resolution_mm = resolution_mm
         _SOURCES[key] = source
     return _SOURCES[key]
+
+
+def check_scene_files(config: SceneConfig) -> None:
+    """Read what a scene names on disk (its tooth mesh, or its teeth source) before any output is
+    created, so a bad file stops a run with its name and nothing written. The source is cached for
+    `sample_scene`.
+
+    Raises
+    ------
+    InputError
+        From `load_tooth_mesh` or `synth.teeth.sources.source_from_spec`.
+    """
+    if config.tooth.mesh is not None:
+        load_tooth_mesh(config.tooth.mesh, units=config.tooth.mesh_units)
+    elif config.tooth.source:
+        _source(config.tooth.source, config.tooth.resolution_mm)
 
 
 def sample_scene(config: SceneConfig, index: int, *, with_geometry: bool = True) -> SampledScene:
@@ -335,7 +362,7 @@ def sample_scene(config: SceneConfig, index: int, *, with_geometry: bool = True)
     tooth_cfg = params["tooth"]
     jaw_tooth = None
     if tooth_cfg["mesh"]:
-        mesh = _load_mesh(Path(tooth_cfg["mesh"]))
+        mesh = load_tooth_mesh(tooth_cfg["mesh"], units=tooth_cfg.get("mesh_units", "auto"))
         tooth_record: dict[str, Any] = {"mesh": tooth_cfg["mesh"]}
     else:
         source = _source(tooth_cfg["source"], tooth_cfg["resolution_mm"])

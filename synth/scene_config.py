@@ -20,6 +20,7 @@ from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationEr
 from synth.camera import Camera, OV9734_DIST, OV9734_K, OV9734_SIZE
 from synth.errors import InputError
 from synth.fdi import validate_fdi
+from synth.paths import SAFE_NAME_RULE, is_safe_name
 
 __all__ = [
     "Uniform", "Normal", "Choice", "draw", "SceneConfig", "RenderConfig", "CameraConfig", "ToothConfig",
@@ -31,7 +32,8 @@ SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # allow_inf_nan=False: a `nan` or `inf` in a scene file (TOML has both) is refused with its field
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 # -- distributions --------------------------------------------------------------------------------
@@ -53,6 +55,12 @@ class Normal(_Model):
 
     normal: tuple[float, Annotated[float, Field(ge=0)]]
     clip: tuple[float, float] | None = None
+
+    @model_validator(mode="after")
+    def _clip_ordered(self) -> Normal:
+        if self.clip is not None and self.clip[0] > self.clip[1]:
+            raise ValueError(f"clip bounds {list(self.clip)} are reversed; write [low, high]")
+        return self
 
 
 class Choice(_Model):
@@ -186,6 +194,9 @@ class ToothConfig(_Model):
     fdi: Union[int, Choice] = 26
     source: str | None = Field("procedural", description="'procedural', 'ssm:PATH' or 'ios:PATH'")
     mesh: Path | None = Field(None, description="a mesh file instead of a source")
+    mesh_units: Literal["auto", "mm", "cm", "m", "um"] = Field(
+        "auto", description="units of the mesh file; 'auto' refuses files that look like metres or "
+        "micrometres (synth.teeth.files.load_mesh)")
     resolution_mm: float = Field(0.08, ge=0.02, le=0.5, description="procedural marching-cubes step")
     material: str = "enamel"
 
@@ -348,7 +359,8 @@ class WetnessConfig(_Model):
 class SceneConfig(_Model):
     """A whole scene file."""
 
-    name: str = "scene"
+    name: str = Field("scene", description="names the suite's dataset folders: a plain name "
+                      "(letters, digits, '.', '_', '-')")
     seed: int = Field(0, ge=0)
     preset: Literal["fast", "sss"] = Field("fast", description="'fast': layered surface model, no "
                                            "volumetric transport; 'sss': volumetric subsurface "
@@ -363,6 +375,13 @@ class SceneConfig(_Model):
         "enamel": WetEnamel(type="wet_enamel"), "gingiva": Gingiva(type="gingiva")})
     sensor: SensorConfig = SensorConfig()
     wetness: WetnessConfig = WetnessConfig()
+
+    @field_validator("name")
+    @classmethod
+    def _plain_name(cls, v: str) -> str:
+        if not is_safe_name(v):
+            raise ValueError(f"scene name {v!r} is not {SAFE_NAME_RULE}")
+        return v
 
     @model_validator(mode="after")
     def _materials_exist(self) -> SceneConfig:

@@ -40,3 +40,24 @@ def sjtu_crowns_dir() -> Path:
 def vtp_scan() -> Path:
     """The labelled upper-jaw scan `mesh-labeler/Example_01.vtp`, or skip."""
     return _require(SHARED_DATA / "mesh-labeler" / "Example_01.vtp")
+
+
+@pytest.fixture(scope="session")
+def tiny_scene():
+    """test_small at 128x72 and 2 spp: a real rendered dataset in about a second per sample."""
+    from synth.scene import load_scene, scene_from_dict
+
+    data = load_scene("test_small").model_dump(mode="json")
+    data["name"] = "tiny"
+    data["render"].update(scale=0.1, spp=2, diffuse_spp=2)
+    return scene_from_dict(data, source="tiny scene")
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory, tiny_scene) -> Path:
+    """A real 3-sample dataset of `tiny_scene` (seed 3). Read only: copy it before changing it."""
+    from synth.generate import generate
+
+    root = tmp_path_factory.mktemp("tiny") / "ds"
+    generate(tiny_scene, root, n=3, seed=3, scene_file="tiny")
+    return root

@@ -56,14 +56,18 @@ def test_written_samples_verify_and_a_changed_byte_is_caught(tmp_path):
     assert report.problems["000002"] == ["mask.png missing"]
 
 
-def test_resume_drops_what_an_interruption_left_and_continues(tmp_path):
+def test_resume_removes_only_its_own_leftovers_and_continues(tmp_path):
     root = tmp_path / "d"
     writer = DatasetWriter(root, CONFIG)
     writer.write_sample("000000", _files(0), {"seed": 0})
     writer.write_sample("000001", _files(1), {"seed": 1})
-    # an interruption: a half-written folder, a complete but unrecorded folder, a torn manifest line
-    (root / "samples" / ".000002.partial").mkdir()
-    (root / "samples" / "000003").mkdir()
+    # an interruption: a partial folder holding its stub record, an empty one (killed right after
+    # mkdir), and a torn manifest line
+    partial = root / "samples" / ".000002.partial"
+    partial.mkdir()
+    (partial / ".sample.json").write_text('{"id": "000002", "partial": true}')
+    (partial / "image.png").write_bytes(b"half")
+    (root / "samples" / ".000004.partial").mkdir()
     with open(root / "manifest.jsonl", "a") as handle:
         handle.write('{"id": "000002", "fi')
     resumed = DatasetWriter(root, CONFIG, resume=True)
@@ -115,5 +119,14 @@ def test_bad_values_and_files_are_named(tmp_path):
         verify(tmp_path)
     (tmp_path / "dataset.json").write_text("{}")
     (tmp_path / "manifest.jsonl").write_text('garbage\n{"id": "a", "files": {}}\n')
+    with pytest.raises(InputError, match="manifest.jsonl line 1: not valid JSON"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.jsonl").write_text('{"id": "a"}\n{"id": "b", "files": {}}\n')
     with pytest.raises(InputError, match="line 1: not a sample record"):
         read_manifest(tmp_path)
+    (tmp_path / "manifest.jsonl").write_text('{"id": "a", "files": {"../../x": "00"}}\n')
+    with pytest.raises(InputError, match="line 1: file name '../../x' is not a plain name"):
+        read_manifest(tmp_path)
+    (tmp_path / "camera.json").mkdir()
+    with pytest.raises(InputError, match="camera.json is not a regular file"):
+        decode(tmp_path / "camera.json")

@@ -40,8 +40,10 @@ def test_a_killed_run_resumed_equals_an_uninterrupted_one_byte_for_byte(full_run
     config = load_scene("test_small")
     root = tmp_path / "resumed"
     generate(config, root, n=2, seed=5, stop_after=1, scene_file="test_small")
-    # what a kill mid-sample leaves: a partial folder and a torn manifest line
+    # what a kill mid-sample leaves: a partial folder (with the writer's stub record) and a torn
+    # manifest line
     (root / "samples" / ".000001.partial").mkdir()
+    (root / "samples" / ".000001.partial" / ".sample.json").write_text('{"id": "000001", "partial": true}')
     (root / "samples" / ".000001.partial" / "image.png").write_bytes(b"half")
     with open(root / "manifest.jsonl", "a") as f:
         f.write('{"id": "000001", "fil')

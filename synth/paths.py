@@ -1,0 +1,85 @@
+"""Confinement of paths built from user data: safe names, and resolved paths that stay in their root.
+
+Every folder or file name that toothbench builds from something a user wrote (a scene, suite or
+method name, a manifest's sample id or file key) is checked against `SAFE_NAME` when it is read, and
+every path joined from such names is resolved and checked to lie inside its root before it is read,
+written or deleted (`confined`). A name like ``../../elsewhere`` or ``/etc`` is refused with an
+`InputError` naming the field and the rule.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+from synth.errors import InputError
+
+__all__ = ["SAFE_NAME", "SAFE_NAME_RULE", "is_safe_name", "safe_name", "confined"]
+
+#: A plain file or folder name: starts with a letter or digit, then letters, digits, '.', '_', '-';
+#: at most 128 characters. No separators, no '..', no hidden names, no spaces.
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+SAFE_NAME_RULE = ("a plain name: a letter or digit, then letters, digits, '.', '_' or '-' "
+                  "(at most 128 characters, no '/' and no '..')")
+
+
+def is_safe_name(value: object) -> bool:
+    """Whether `value` is a str that `SAFE_NAME` matches in full."""
+    return isinstance(value, str) and SAFE_NAME.fullmatch(value) is not None and ".." not in value
+
+
+def safe_name(value: object, *, what: str) -> str:
+    """`value` if it is a safe plain name (`SAFE_NAME`), else an error naming `what`.
+
+    Parameters
+    ----------
+    value : object
+        The name as read (a str is expected).
+    what : str
+        Where it came from, for the message (``"scene name"``, ``"manifest.jsonl line 3: id"``).
+
+    Returns
+    -------
+    str
+
+    Raises
+    ------
+    InputError
+        If `value` is not a str or not a plain name.
+    """
+    if not is_safe_name(value):
+        raise InputError(f"{what} {value!r} is not {SAFE_NAME_RULE}")
+    return value  # type: ignore[return-value]
+
+
+def confined(root: str | os.PathLike, *parts: str, what: str = "path") -> Path:
+    """``root / parts...``, refused unless it resolves (symlinks followed) to a path inside `root`.
+
+    Parameters
+    ----------
+    root : path
+        The folder the result must stay inside.
+    *parts : str
+        Components joined onto `root`.
+    what : str
+        What the path is, for the message.
+
+    Returns
+    -------
+    Path
+        The joined path (not resolved: messages show what the user wrote).
+
+    Raises
+    ------
+    InputError
+        If the resolved path is not `root` itself or inside it.
+    """
+    root = Path(root)
+    path = root.joinpath(*parts)
+    real_root = root.resolve()
+    real = path.resolve()
+    if real != real_root and real_root not in real.parents:
+        raise InputError(f"{what} {path} resolves to {real}, outside {real_root}; names from user "
+                         f"data must be {SAFE_NAME_RULE}")
+    return path
