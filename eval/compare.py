@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from synth.errors import InputError
+from synth.paths import read_toml
 
 __all__ = ["METRIC_DIRECTIONS", "NON_KEY_COLUMNS", "Tolerance", "DEFAULT_TOLERANCES", "load_tolerances",
            "read_results", "MetricChange", "Comparison", "compare_runs"]
@@ -73,12 +73,7 @@ def load_tolerances(path: str | os.PathLike) -> tuple[dict[str, Tolerance], floa
         If the file is missing, not TOML, or has an unknown key, metric or negative tolerance.
     """
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"tolerances file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"{path} is not valid TOML: {error}") from None
+    raw = read_toml(path, what="tolerances file")
     try:
         parsed = _TolerancesFile.model_validate(raw)
     except ValidationError as error:

@@ -24,7 +24,6 @@ import json
 import math
 import os
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ from eval.highlight_scores import score_highlight_removal
 from recon.highlight import remove_highlights
 from synth.dataset import decode, read_manifest, sample_folder
 from synth.errors import InputError
+from synth.paths import read_toml
 
 __all__ = ["parse_method", "DatasetScores", "score_dataset", "SweepConfig", "load_sweep",
            "sweep_from_dict", "SweepResult", "run_sweep", "SCORE_COLUMNS"]
@@ -256,10 +256,7 @@ def load_sweep(path: str | os.PathLike) -> tuple[SweepConfig, Path]:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"sweep file {path} not found")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"{path} is not valid TOML: {error}") from None
+    data = read_toml(path, what="sweep file")
     return sweep_from_dict(data, source=str(path)), path.parent
 
 

@@ -10,6 +10,7 @@ A suite file (TOML, `SuiteConfig`; examples in scenes/suites/)::
     views = [1]                 # paper views (override camera.view)
     seeds = [0]                 # dataset seeds
     individuals = 2             # samples per dataset (individual i = sample i); or a list [0, 3]
+    max_cases = 100000          # optional: a larger grid is refused (a guard against typos)
     data_dir = "datasets"       # optional: where datasets live (relative to this file); default RUN/datasets
 
     [scene_overrides]           # optional: scene fields by dotted path, for every dataset
@@ -87,7 +88,8 @@ from eval.suite_results import METRIC_COLUMNS, _append_line, read_cases, results
 from synth.errors import InputError
 
 __all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
-           "expand_cases", "SuiteResult", "run_suite", "summarize", "read_cases", "METRIC_COLUMNS"]
+           "expand_cases", "SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "run_suite",
+           "summarize", "read_cases", "METRIC_COLUMNS"]
 
 
 # -- datasets -------------------------------------------------------------------------------------
@@ -98,7 +100,7 @@ def _scene_for(suite: SuiteConfig, base: Path, tooth: int, view: int):
     spec = suite.scene
     path = Path(spec) if Path(spec).is_absolute() else base / spec
     if not path.is_file() and not (SCENES_DIR / f"{spec}.toml").is_file():
-        raise InputError(f"suite scene {spec!r}: neither a file (looked at {path}) nor a built-in scene")
+        raise InputError(f"suite scene {spec!r}: neither a file (looked at {str(path)!r}) nor a built-in scene")
     config = load_scene(path if path.is_file() else spec)
     data = config.model_dump(mode="json")
     data["tooth"]["fdi"] = tooth
@@ -196,6 +198,32 @@ def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers:
             if bar is not None:
                 bar.close()
     return folders
+
+
+def check_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.PathLike = ".",
+                data_dir: str | os.PathLike | None = None) -> tuple[dict, list[Case], Path]:
+    """Everything about a suite that can be checked without rendering: its methods exist, every
+    case's switches are known to its method, every dataset's scene and the files it names are good.
+    Writes nothing.
+
+    Returns
+    -------
+    (dict of method name to method, list of Case, Path)
+        The methods, the cases, and the folder the datasets live in.
+
+    Raises
+    ------
+    InputError
+        Naming the method, switch, scene field or file that is wrong.
+    """
+    run, base = Path(run), Path(base)
+    methods = {m.name: _method_for(m, base) for m in suite.methods}
+    cases = expand_cases(suite)
+    _check_case_options(suite, cases, methods)
+    root = Path(data_dir) if data_dir is not None else (
+        base / suite.data_dir if suite.data_dir is not None else run / "datasets")
+    plan_datasets(suite, root, base=base)
+    return methods, cases, root
 
 
 def _check_case_options(suite: SuiteConfig, cases: list[Case], methods: dict) -> None:
@@ -445,12 +473,7 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
         raise InputError(f"--out {run} is not empty and holds no suite run; choose an empty or new "
                          "folder")
     # everything that can be checked without rendering is checked before anything is written
-    methods = {m.name: _method_for(m, base) for m in suite.methods}  # unknown names fail here, early
-    cases = expand_cases(suite)
-    _check_case_options(suite, cases, methods)
-    root = Path(data_dir) if data_dir is not None else (
-        base / suite.data_dir if suite.data_dir is not None else run / "datasets")
-    plan_datasets(suite, root, base=base)
+    methods, cases, root = check_suite(suite, run, base=base, data_dir=data_dir)
 
     created = _Created(run)
     try:

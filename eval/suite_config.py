@@ -10,7 +10,6 @@ import hashlib
 import itertools
 import json
 import os
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from synth.errors import InputError
+from synth.paths import read_toml
 
 __all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
            "expand_cases"]
@@ -95,6 +95,8 @@ class SuiteConfig(BaseModel):
     views: list[int] = Field(default=[1], min_length=1, description="paper views (1, 2)")
     seeds: list[int] = Field(default=[0], min_length=1, description="dataset seeds")
     individuals: int | list[int] = Field(default=1, description="count, or sample indices")
+    max_cases: int = Field(default=100_000, ge=1, description="refuse a grid of more cases than this "
+                           "(a typo such as individuals = 100000 would otherwise run for months)")
     data_dir: str | None = Field(default=None, description="dataset folder (default RUN/datasets)")
     scene_overrides: dict[str, Any] = Field(default_factory=dict,
                                             description="scene fields by dotted path ('tooth.source')")
@@ -154,6 +156,19 @@ class SuiteConfig(BaseModel):
                                  "also sets; set each switch in one place")
         return self
 
+    @model_validator(mode="after")
+    def _grid_size(self) -> SuiteConfig:
+        n_individuals = self.individuals if isinstance(self.individuals, int) else len(self.individuals)
+        per_sample = sum(_n_combinations({**self.ablations, **m.options}) for m in self.methods)
+        n = len(self.teeth) * len(self.views) * len(self.seeds) * n_individuals * per_sample
+        if n > self.max_cases:
+            raise ValueError(f"the grid has {n} cases, more than max_cases = {self.max_cases}; shrink "
+                             "it, or raise max_cases if you mean it")
+        if not isinstance(self.individuals, int) and max(self.individuals) >= 10 * self.max_cases:
+            raise ValueError(f"individuals: sample index {max(self.individuals)} would render that many "
+                             "samples; expected indices below 10 x max_cases")
+        return self
+
     @property
     def individual_indices(self) -> list[int]:
         return list(range(self.individuals)) if isinstance(self.individuals, int) else list(self.individuals)
@@ -199,14 +214,18 @@ def load_suite(path: str | os.PathLike) -> SuiteConfig:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"suite file {path} does not exist; see scenes/suites/ for examples")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"{path} is not valid TOML: {error}") from None
+    data = read_toml(path, what="suite file")
     return suite_from_dict(data, source=str(path))
 
 
 # -- the grid -------------------------------------------------------------------------------------
+
+def _n_combinations(switches: dict[str, Any]) -> int:
+    n = 1
+    for value in switches.values():
+        n *= len(value) if isinstance(value, list) else 1
+    return n
+
 
 def _expand(switches: dict[str, Any]) -> list[dict[str, Any]]:
     keys = sorted(switches)

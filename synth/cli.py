@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
+import os
 import signal
 import sys
 import threading
@@ -115,7 +116,16 @@ class Terminated(KeyboardInterrupt):
     interruption runs (partial samples removed, pools closed) runs for it too."""
 
 
+_MAIN_PID: list[int] = []
+
+
 def _on_sigterm(signum: int, frame: object) -> None:
+    if _MAIN_PID and os.getpid() != _MAIN_PID[-1]:
+        # a forked worker (multiprocessing's fork pools) inherits this handler; it must die as a
+        # worker does on SIGTERM (Pool.terminate sends it), not raise
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return
     raise Terminated()
 
 
@@ -130,13 +140,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"toothbench {command}: warning: {message}", file=sys.stderr)
 
     in_main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main_thread else None
+    previous = None
+    if in_main_thread:
+        _MAIN_PID.append(os.getpid())
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         with warnings.catch_warnings():
             warnings.showwarning = show
             return int(args.func(args) or 0)
     except InputError as error:
-        print(f"toothbench {command}: error: {error}", file=sys.stderr)
+        # one line, whatever a file name or value in the message holds
+        text = str(error).strip().replace("\r", "\\r").replace("\n", "\\n")
+        print(f"toothbench {command}: error: {text}", file=sys.stderr)
         return 2
     except Terminated:
         print(f"toothbench {command}: terminated (SIGTERM); what was complete is kept, rerun with "
@@ -147,8 +162,9 @@ def main(argv: Sequence[str] | None = None) -> int:
               "where the command has it", file=sys.stderr)
         return 130
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+            _MAIN_PID.pop()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -344,7 +344,9 @@ class DatasetWriter:
       is appended) when every file matches that record, and removed (it is this writer's, and
       damaged) when not; one that holds other files too stops the run, naming them;
     - everything else (a user's notes or annotations in ``samples/``, say) is left alone, with a
-      `DatasetWarning`; if it sits where a sample must be written, `reserve` refuses it.
+      `DatasetWarning`; if it sits where a sample must be written, `reserve` refuses it;
+    - the samples already in the manifest are kept as they are, not read again (`verify` reads
+      every byte); one with a file or its folder visibly missing gets a `DatasetWarning`.
 
     Parameters
     ----------
@@ -403,6 +405,7 @@ class DatasetWriter:
                                  + "; run 'toothbench verify' to see every problem")
             self.records, torn = parsed.records, parsed.torn
             remove, adopt = self._plan_resume({r["id"] for r in self.records})
+            self._warn_damaged()
             self._created = True
         elif self.root.is_dir() and any(self.root.iterdir()):
             raise InputError(f"{self.root} is not empty and holds no dataset.json; choose an empty "
@@ -413,9 +416,9 @@ class DatasetWriter:
             read_manifest(self.root, repair=True)
         for leftover in remove:
             shutil.rmtree(leftover)
-        for stale in self.root.glob(f".*{_TMP}"):  # an interrupted atomic write of ours
-            if stale.is_file() and not stale.is_symlink():
-                stale.unlink()
+        stale = self.root / f".{DATASET_JSON}{_TMP}"  # an interrupted atomic write of ours
+        if stale.is_file() and not stale.is_symlink():
+            stale.unlink()
         self.done = {r["id"] for r in self.records}
         for record in adopt:
             self._append(record)
@@ -463,6 +466,22 @@ class DatasetWriter:
                           + (" ..." if len(foreign) > 8 else "") + " ('toothbench verify' reports them)",
                           DatasetWarning, stacklevel=3)
         return remove, adopt
+
+    def _warn_damaged(self) -> None:
+        """A cheap look (no hashing) at the complete samples: resume does not render them again,
+        so say when one is visibly damaged; `verify` reads every byte."""
+        damaged = []
+        for record in self.records:
+            folder = self.samples / record["id"]
+            if folder.is_symlink() or not folder.is_dir() or any(
+                    (folder / name).is_symlink() or not (folder / name).is_file() for name in record["files"]):
+                damaged.append(record["id"])
+        if damaged:
+            warnings.warn(f"{len(damaged)} complete sample(s) of the manifest are damaged (a file or "
+                          f"folder missing or replaced): {', '.join(damaged[:8])}"
+                          + (" ..." if len(damaged) > 8 else "") + "; resume does not render complete "
+                          "samples again: 'toothbench verify' lists every problem", DatasetWarning,
+                          stacklevel=3)
 
     def reserve(self, sample_ids: Iterable[str]) -> None:
         """Check that every sample id can be written: a plain name, not yet complete, and nothing in
@@ -648,8 +667,7 @@ def _check_sample(folder: Path, record: Mapping[str, Any], required: tuple[str, 
     except OSError as error:
         extra = []
         problems.append(f"the folder cannot be listed ({error.strerror or error})")
-    if extra:
-        problems.append(f"holds files not in its manifest record: {', '.join(extra)}")
+    problems += [f"holds a file not in its manifest record: {name}" for name in extra]
     return problems
 
 
@@ -703,9 +721,8 @@ def verify(root: str | os.PathLike, *, required: Iterable[str] = SAMPLE_FILES) -
         report.add("dataset", f"{MANIFEST}: the last line is torn (an interrupted run; "
                               "'toothbench generate --resume' repairs it)")
     allowed_top = {DATASET_JSON, MANIFEST, "samples"}
-    extra_top = sorted(p.name for p in root.iterdir() if p.name not in allowed_top)
-    if extra_top:
-        report.add("dataset", f"files or folders that are not part of a dataset: {', '.join(extra_top)}")
+    for name in sorted(p.name for p in root.iterdir() if p.name not in allowed_top):
+        report.add("dataset", f"not part of a dataset: {name}")
     samples = root / "samples"
     if samples.is_symlink() or (samples.exists() and not samples.is_dir()):
         report.add("dataset", "samples is not a real folder")
@@ -716,8 +733,8 @@ def verify(root: str | os.PathLike, *, required: Iterable[str] = SAMPLE_FILES) -
             report.add(record["id"], problem)
     if samples.is_dir():
         listed = {r["id"] for r in parsed.records}
-        strays = sorted(p.name for p in samples.iterdir() if p.name not in listed)
-        if strays:
-            report.add("dataset", f"in samples/ but not in the manifest: {', '.join(strays)} (a "
-                                  "sample folder of this dataset is re-adopted by 'generate --resume')")
+        for name in sorted(p.name for p in samples.iterdir() if p.name not in listed):
+            own = _read_own_record(samples / name)
+            hint = " (a sample of this dataset: 'generate --resume' re-adopts it)" if own else ""
+            report.add("dataset", f"in samples/ but not in the manifest: {name}{hint}")
     return report

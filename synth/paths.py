@@ -83,3 +83,24 @@ def confined(root: str | os.PathLike, *parts: str, what: str = "path") -> Path:
         raise InputError(f"{what} {path} resolves to {real}, outside {real_root}; names from user "
                          f"data must be {SAFE_NAME_RULE}")
     return path
+
+
+def read_toml(path: str | os.PathLike, *, what: str = "file") -> dict:
+    """A TOML file a user wrote (scene, suite, tolerances, sweep), parsed.
+
+    Raises
+    ------
+    InputError
+        If it is missing, not a regular file, not UTF-8 text, or not valid TOML.
+    """
+    import tomllib
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} {path} does not exist or is not a file")
+    try:
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as error:
+        raise InputError(f"{path} is not UTF-8 text (byte {error.start}); expected a TOML {what}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"{path} is not valid TOML: {error}") from None

@@ -54,18 +54,22 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     from synth.scene import load_scene
 
     config = load_scene(args.scene)
-    bar = tqdm(total=args.n, unit="sample", file=sys.stderr, dynamic_ncols=True, desc="generate")
+    bars: list[tqdm] = []  # made at the first progress report: a refused run prints no bar
 
     def progress(done: int, total: int) -> None:
-        bar.n = done
-        bar.refresh()
+        if not bars:
+            bars.append(tqdm(total=total, unit="sample", file=sys.stderr, dynamic_ncols=True,
+                             desc="generate"))
+        bars[0].n = done
+        bars[0].refresh()
 
     try:
         result = generate(config, args.out, n=args.n, seed=args.seed, spp=args.spp,
                           workers=args.workers, scheduler=args.scheduler, resume=args.resume,
                           scene_file=str(args.scene), progress=progress)
     finally:
-        bar.close()
+        for bar in bars:
+            bar.close()
     print(f"{result.written} samples written, {result.skipped} already complete, in {result.root} "
           f"({result.variant})", file=sys.stderr)
     return 0

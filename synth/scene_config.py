@@ -9,7 +9,6 @@ Raises `synth.errors.InputError` naming the field path, the bad value and what i
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
@@ -20,7 +19,7 @@ from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationEr
 from synth.camera import Camera, OV9734_DIST, OV9734_K, OV9734_SIZE
 from synth.errors import InputError
 from synth.fdi import validate_fdi
-from synth.paths import SAFE_NAME_RULE, is_safe_name
+from synth.paths import SAFE_NAME_RULE, is_safe_name, read_toml
 
 __all__ = [
     "Uniform", "Normal", "Choice", "draw", "SceneConfig", "RenderConfig", "CameraConfig", "ToothConfig",
@@ -449,12 +448,57 @@ def _field_names(model: type[BaseModel], loc: tuple) -> list[str] | None:
     return sorted(current.model_fields) if isinstance(current, type) else None
 
 
-def _format_errors(error: ValidationError, source: str) -> str:
+_BRANCHES = {"float": "float", "int": "float", "Uniform": "uniform", "Normal": "normal", "Choice": "choice"}
+
+
+def _branch(part: Any) -> str | None:
+    """The union member a loc part names ('float', 'uniform', ...), or None."""
+    if not isinstance(part, str):
+        return None
+    if part in _BRANCHES:
+        return _BRANCHES[part]
+    for name, branch in _BRANCHES.items():
+        if part.startswith("function-after[") and part.endswith(f", {name}]"):
+            return branch
+    return None
+
+
+def _intended(data: Any, loc: tuple) -> str | None:
+    """Which member of a number-or-distribution union the input at `loc` meant."""
+    value = data
+    for part in loc:
+        try:
+            value = value[part]
+        except (KeyError, IndexError, TypeError):
+            return None
+    if isinstance(value, dict):
+        return next((k for k in ("uniform", "normal", "choice") if k in value), None)
+    return "float" if isinstance(value, (int, float)) else None
+
+
+def _one_branch(errors: list[dict], data: Any) -> list[dict]:
+    """A value that fits no member of a union gets an error per member; keep those of the member
+    the input meant (``{uniform = ...}`` -> Uniform), so the message says what is wrong with it."""
+    kept = []
+    for item in errors:
+        loc = tuple(item["loc"])
+        at = next((i for i, part in enumerate(loc) if _branch(part)), None)
+        if at is None:
+            kept.append(item)
+            continue
+        field = tuple(p for p in loc[:at] if not (isinstance(p, str) and p.startswith("function-")))
+        intended = _intended(data, field)
+        if intended is None or _branch(loc[at]) == intended:
+            kept.append(item)
+    return kept or errors
+
+
+def _format_errors(error: ValidationError, source: str, data: Any = None) -> str:
     lines = []
-    for item in error.errors():
-        loc = tuple(p for p in item["loc"] if not (isinstance(p, str) and p in (
+    for item in _one_branch(error.errors(), data):
+        loc = tuple(p for p in item["loc"] if not (isinstance(p, str) and (p in (
             "float", "int", "str", "Uniform", "Normal", "Choice", "function-after[check(), "
-            "union[float,Uniform,Normal,Choice]]")))
+            "union[float,Uniform,Normal,Choice]]") or _branch(p))))
         path = ".".join(str(p) for p in loc) or "(top level)"
         if item["type"] == "extra_forbidden":
             allowed = _field_names(SceneConfig, loc[:-1])
@@ -495,7 +539,7 @@ def scene_from_dict(data: dict, *, source: str = "scene", base: Path | None = No
     try:
         return SceneConfig.model_validate(data)
     except ValidationError as error:
-        raise InputError(_format_errors(error, source)) from None
+        raise InputError(_format_errors(error, source, data)) from None
 
 
 def load_scene(scene: str | Path) -> SceneConfig:
@@ -514,8 +558,5 @@ def load_scene(scene: str | Path) -> SceneConfig:
         else:
             raise InputError(f"scene {str(scene)!r} is neither a file nor a built-in scene; "
                              f"built-in scenes: {', '.join(builtin_scenes())}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"{path} is not valid TOML: {error}") from None
+    data = read_toml(path, what="scene file")
     return scene_from_dict(data, source=str(path), base=path.parent)

@@ -52,9 +52,8 @@ def test_resume_leaves_a_users_files_in_samples_alone_and_warns(tmp_path):
     assert (root / "samples" / "NOTES.txt").read_text() == "rendered for the ISBI paper\n"
     # verify still says the folder is not a clean dataset
     report = verify(root, required=NAMES)
-    assert report.problems == {"dataset": ["in samples/ but not in the manifest: NOTES.txt, my_annotations "
-                                           "(a sample folder of this dataset is re-adopted by "
-                                           "'generate --resume')"]}
+    assert report.problems == {"dataset": ["in samples/ but not in the manifest: NOTES.txt",
+                                           "in samples/ but not in the manifest: my_annotations"]}
 
 
 def test_an_emptied_manifest_re_adopts_every_complete_sample_instead_of_deleting_it(tmp_path):
