@@ -159,6 +159,8 @@ def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | No
                          "scored by a suite: run 'toothbench suite scenes/suites/highlight_geometry.toml "
                          "--out RUN' (its methods take a list of highlight methods); run this command "
                          "without --reconstruct")
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise InputError(f"--out {out} is a file; give a folder for scores.csv and scores.json")
     root = Path(dataset)
     if not (root / "manifest.jsonl").is_file():
         raise InputError(f"{root}: no manifest.jsonl; expected a dataset folder written by "

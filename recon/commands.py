@@ -108,8 +108,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
     if args.out.suffix.lower() != ".npz" or args.out.is_dir():
         raise InputError(f"--out {args.out}: expected an .npz file path (e.g. ssm26.npz)")
-    if not args.out.parent.exists():
-        raise InputError(f"--out {args.out}: folder {args.out.parent} does not exist; create it first")
+    if not args.out.parent.is_dir():
+        raise InputError(f"--out {args.out}: {args.out.parent} is not an existing folder; create it first")
     bars: dict[str, tqdm] = {}
 
     def progress(stage: str, done: int, total: int) -> None:
@@ -196,6 +196,9 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     if args.sample is not None:
         if args.image or args.camera:
             raise InputError("give a sample folder or --image with --camera, not both")
+        if not args.sample.is_dir():
+            raise InputError(f"SAMPLE {args.sample} is not a folder; give a dataset sample folder "
+                             "(DATASET/samples/<id>), or --image IMG --camera camera.json")
         image_path, camera_path = args.sample / "image.png", args.sample / "camera.json"
         mask_path = args.mask or args.sample / "mask.png"
     else:

@@ -139,6 +139,9 @@ class Camera:
             data = json.loads(path.read_text())
         except FileNotFoundError:
             raise InputError(f"{path} does not exist") from None
+        except OSError as error:  # a folder in its place, no permission, ...
+            raise InputError(f"{path} cannot be read ({error.strerror or error}); expected a "
+                             "camera.json file") from None
         except (json.JSONDecodeError, UnicodeDecodeError) as error:
             raise InputError(f"{path} is not valid JSON: {error}") from None
         return cls.from_dict(data, source=str(path))

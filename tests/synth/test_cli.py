@@ -117,3 +117,29 @@ def test_an_open_crown_is_refused_where_a_closed_one_is_required(tmp_path, capsy
     # the CLI: capping closes it, so the flag passes; the error names the file when it cannot
     assert main(["teeth", "sample", "--tooth", "26", "--source", f"ios:{folder / 'tooth26.ply'}",
                  "--out", str(tmp_path / "o"), "--require-watertight"]) == 0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["highlight", "score", "{dataset}", "--method", "none", "--out", "{file}"], "is a file; give a folder"),
+    (["highlight", "score", "{file}", "--method", "none"], "no manifest.jsonl"),
+    (["reconstruct", "{file}", "--ssm", "{file}", "--out", "{tmp}/p.ply"], "SAMPLE {file} is not a folder"),
+    (["reconstruct", "{dataset}/samples/000000", "--ssm", "{file}", "--out", "{tmp}/p.ply"],
+     "is not a toothbench SSM file"),
+    (["ssm", "build", "--tooth", "26", "--library", "procedural:6", "--out", "{file}/x.npz"],
+     "is not an existing folder"),
+    (["ssm", "info", "{file}"], "is not a toothbench SSM file"),
+    (["suite", "{file}", "--out", "{tmp}/run"], "is not valid TOML"),
+    (["generate", "{file}", "--out", "{tmp}/ds", "--n", "1"], "is not valid TOML"),
+    (["teeth", "sheet", "{file}", "--out", "{tmp}/s.png"], "is not a folder of .ply files"),
+    (["evaluate", "{file}", "{file}"], "could not be read as a mesh or point cloud"),
+    (["verify", "{file}"], "is not a folder"),
+    (["compare", "{file}", "{file}"], "has no metric column"),
+])
+def test_a_file_where_a_folder_or_format_is_expected_is_one_line_and_exit_2(tiny_dataset, tmp_path, capsys,
+                                                                            argv, message):
+    (tmp_path / "afile").write_text("garbage = \n")
+    values = {"file": str(tmp_path / "afile"), "tmp": str(tmp_path), "dataset": str(tiny_dataset)}
+    assert main([part.format(**values) for part in argv]) == 2
+    err = capsys.readouterr().err
+    assert message.format(**values) in err and "Traceback" not in err
+    assert err.strip().count("\n") == 0 or err.count("error:") == 1
