@@ -58,14 +58,17 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
         description="Pair the cases of RUN and BASELINE_RUN by their parameter columns and flag each "
                     "metric whose mean paired change is worse than its absolute AND relative "
                     "tolerance AND noise_k standard errors of the paired change. Exits 1 on a "
-                    "regression (or a case that newly fails), 0 otherwise; cases in only one run "
-                    "are listed.",
+                    "regression, a case that newly fails, or a comparison that cannot vouch for RUN: "
+                    "baseline cases missing from it (see --allow-missing), nothing paired, a metric "
+                    "that is NaN or absent in RUN, runs of different suites. 0 otherwise.",
         epilog="tolerances file (TOML):\n  noise_k = 2.0\n  [metrics.rmsd_mm]\n  abs = 0.01\n"
                "  rel = 0.03\n\nexample:\n  toothbench compare baselines/nightly runs/2026-12-13")
     c.add_argument("baseline", type=Path, metavar="BASELINE_RUN", help="run folder (or results file)")
     c.add_argument("run", type=Path, metavar="RUN", help="run folder (or results file)")
     c.add_argument("--tolerances", type=Path, default=None, help="TOML file of tolerances")
     c.add_argument("--json", action="store_true", help="print the comparison as JSON")
+    c.add_argument("--allow-missing", action="store_true",
+                   help="baseline cases missing from RUN are listed but do not fail it")
     c.set_defaults(func=_cmd_compare)
 
     s = subparsers.add_parser(
@@ -147,7 +150,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
     tolerances, noise_k = (load_tolerances(args.tolerances) if args.tolerances else (None, 2.0))
     result = compare_runs(read_results(args.baseline), read_results(args.run), tolerances=tolerances,
-                          noise_k=noise_k)
+                          noise_k=noise_k, allow_missing=args.allow_missing)
     if args.json:
         out = asdict(result)
         for m in out["metrics"]:
@@ -155,7 +158,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         out["regressed"] = result.regressed
         print(json.dumps(out, default=str))
         return 1 if result.regressed else 0
-    print(f"cases paired by {', '.join(result.key_columns)}")
+    for problem in result.problems:
+        print(f"FAIL: {problem}")
+    print(f"cases paired by {', '.join(result.key_columns) or '(nothing)'}")
     print(f"{'metric':12s} {'n':>4s} {'baseline':>10s} {'new':>10s} {'worse by':>10s} {'+-SE':>8s} "
           f"{'abs tol':>8s} {'rel tol':>8s}  verdict")
     for m in result.metrics:

@@ -11,7 +11,12 @@ runs are paired; for each metric the per-case change is signed so that positive 
 SE(d) = std(d) / sqrt(n) over the n paired cases: all three, so a change must be large in absolute
 terms, large relative to the metric's scale, and larger than the case-to-case noise of the pairing.
 A case that succeeded in the baseline and failed in the new run ('status' column) is a regression
-too. Cases only in one run are reported, not failed.
+too.
+
+A comparison that could hide a failure fails as well (`Comparison.problems`, exit 1): cases of the
+baseline missing from the new run (unless `allow_missing`), no case paired at all, a metric of the
+baseline absent from the new run, or NaN in a paired case that succeeded (named), and runs of two
+different suites (when both folders say which suite they ran: summary.json or suite.json).
 """
 
 from __future__ import annotations
@@ -86,8 +91,25 @@ def load_tolerances(path: str | os.PathLike) -> tuple[dict[str, Tolerance], floa
     return {**DEFAULT_TOLERANCES, **parsed.metrics}, parsed.noise_k
 
 
+def _suite_name(folder: Path) -> str | None:
+    """The suite a run folder ran, from its summary.json or suite.json (None if neither says)."""
+    import json
+
+    for name in ("summary.json", "suite.json"):
+        path = folder / name
+        if path.is_file():
+            try:
+                value = json.loads(path.read_text()).get("suite" if name == "summary.json" else "name")
+            except (ValueError, UnicodeDecodeError, AttributeError):
+                continue
+            if isinstance(value, str):
+                return value
+    return None
+
+
 def read_results(run: str | os.PathLike) -> pd.DataFrame:
     """The results table of a run folder (results.parquet if present, else results.csv), or a file.
+    ``attrs["suite"]`` holds the suite's name when the folder's summary.json or suite.json says it.
 
     Raises
     ------
@@ -102,9 +124,10 @@ def read_results(run: str | os.PathLike) -> pd.DataFrame:
                 table = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
             except Exception as error:  # pandas/pyarrow raise many types for damaged files
                 raise InputError(f"{path} could not be read as a results table: {error}") from None
-            if not set(table.columns) & set(METRIC_DIRECTIONS):
+            if not set(table.columns) & set(METRIC_DIRECTIONS) and len(table):
                 raise InputError(f"{path} has no metric column; expected some of "
                                  f"{sorted(METRIC_DIRECTIONS)}")
+            table.attrs["suite"] = _suite_name(path.parent)
             return table
     raise InputError(f"{run} holds no results.parquet or results.csv; run 'toothbench suite' first")
 
@@ -125,7 +148,14 @@ class MetricChange:
 
 @dataclass
 class Comparison:
-    """Everything `compare_runs` found."""
+    """Everything `compare_runs` found.
+
+    Attributes
+    ----------
+    problems : list of str
+        Why the comparison cannot vouch for the new run (missing or unpaired cases, NaN metrics,
+        another suite), one line each; any of them fails it like a regression.
+    """
 
     key_columns: list[str]
     metrics: list[MetricChange]
@@ -133,10 +163,11 @@ class Comparison:
     missing_cases: list[dict] = field(default_factory=list)
     newly_failing: list[dict] = field(default_factory=list)
     worst_cases: dict[str, list[dict]] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
 
     @property
     def regressed(self) -> bool:
-        return bool(self.newly_failing) or any(m.regressed for m in self.metrics)
+        return bool(self.newly_failing) or bool(self.problems) or any(m.regressed for m in self.metrics)
 
 
 def _infer_keys(table: pd.DataFrame) -> list[str]:
@@ -151,9 +182,14 @@ def _ok(table: pd.DataFrame) -> pd.Series:
     return table["status"].fillna("ok").astype(str).eq("ok")
 
 
+def _case(row: dict) -> str:
+    return ", ".join(f"{k}={v}" for k, v in row.items())
+
+
 def compare_runs(baseline: pd.DataFrame, run: pd.DataFrame, *,
                  tolerances: dict[str, Tolerance] | None = None, noise_k: float = 2.0,
-                 key_columns: list[str] | None = None, n_worst: int = 3) -> Comparison:
+                 key_columns: list[str] | None = None, n_worst: int = 3,
+                 allow_missing: bool = False) -> Comparison:
     """Pair the cases of two results tables and decide, per metric, whether the new run regressed.
 
     Parameters
@@ -168,6 +204,8 @@ def compare_runs(baseline: pd.DataFrame, run: pd.DataFrame, *,
         Columns that identify a case; inferred when omitted (see the module docstring).
     n_worst : int
         Worst cases listed per metric.
+    allow_missing : bool
+        Baseline cases missing from the new run are reported but do not fail it.
 
     Returns
     -------
@@ -179,6 +217,12 @@ def compare_runs(baseline: pd.DataFrame, run: pd.DataFrame, *,
         If a key column is missing from either table, or a key is not unique.
     """
     tolerances = {**DEFAULT_TOLERANCES, **(tolerances or {})}
+    suites = (baseline.attrs.get("suite"), run.attrs.get("suite"))
+    if len(run) == 0:
+        return Comparison(key_columns=list(key_columns or []), metrics=[],
+                          missing_cases=[{"cases": len(baseline)}] if len(baseline) else [],
+                          problems=[f"the new run has no case (the baseline has {len(baseline)}); "
+                                    "it produced nothing"])
     keys = key_columns or sorted(set(_infer_keys(baseline)) & set(_infer_keys(run)))
     if not keys:
         raise InputError("the results tables share no parameter column to pair cases by")
@@ -201,12 +245,29 @@ def compare_runs(baseline: pd.DataFrame, run: pd.DataFrame, *,
     failing = both[both["_ok_base"].astype(bool) & ~both["_ok_new"].astype(bool)]
     comparison.newly_failing = failing[keys].to_dict("records")
     paired = both[both["_ok_base"].astype(bool) & both["_ok_new"].astype(bool)]
+    problems = comparison.problems
+    if None not in suites and suites[0] != suites[1]:
+        problems.append(f"the runs are of different suites: baseline {suites[0]!r}, new {suites[1]!r}")
+    if comparison.missing_cases and not allow_missing:
+        problems.append(f"{len(comparison.missing_cases)} of the baseline's {len(baseline)} cases are "
+                        f"missing from the new run, e.g. {_case(comparison.missing_cases[0])} (pass "
+                        "--allow-missing if that is intended)")
+    if len(both) == 0:
+        problems.append(f"no case of the new run pairs with the baseline (paired by {', '.join(keys)})")
 
     for metric, direction in METRIC_DIRECTIONS.items():
-        if f"{metric}_base" not in paired.columns or f"{metric}_new" not in paired.columns:
+        if metric not in baseline.columns:
+            continue
+        if metric not in run.columns:
+            problems.append(f"{metric}: the baseline has it, the new run has no such column")
             continue
         base = pd.to_numeric(paired[f"{metric}_base"], errors="coerce").to_numpy(float)
         new = pd.to_numeric(paired[f"{metric}_new"], errors="coerce").to_numpy(float)
+        lost = np.isfinite(base) & ~np.isfinite(new)
+        if lost.any():
+            example = paired[lost].iloc[0]
+            problems.append(f"{metric}: NaN or infinite in {int(lost.sum())} case(s) of the new run that "
+                            f"were finite in the baseline, e.g. {_case({k: example[k] for k in keys})}")
         valid = np.isfinite(base) & np.isfinite(new)
         if not valid.any():
             continue

@@ -61,7 +61,10 @@ def test_new_and_missing_cases_are_reported_and_new_failures_regress():
     result = compare_runs(base, new)
     assert result.missing_cases == [{"individual": "0", "method": "proposed", "tooth": "26", "view": "view2"}]
     assert [c["individual"] for c in result.new_cases] == ["99"]
-    assert not result.regressed
+    assert result.regressed and result.problems == [
+        "1 of the baseline's 20 cases are missing from the new run, e.g. individual=0, method=proposed, "
+        "tooth=26, view=view2 (pass --allow-missing if that is intended)"]
+    assert not compare_runs(base, new, allow_missing=True).regressed
     failing = _table().assign(status="ok")
     failing.loc[3, "status"] = "error"
     result = compare_runs(_table().assign(status="ok"), failing)
@@ -106,3 +109,43 @@ def test_read_results_refuses_tables_without_metrics(tmp_path):
     pd.DataFrame({"a": [1]}).to_csv(tmp_path / "results.csv", index=False)
     with pytest.raises(InputError, match="no metric column"):
         read_results(tmp_path)
+
+
+def _run_folder(folder, table, suite="nightly"):
+    folder.mkdir()
+    table.to_csv(folder / "results.csv", index=False)
+    (folder / "summary.json").write_text(f'{{"suite": "{suite}"}}')
+    return folder
+
+
+@pytest.mark.parametrize("make_new, message", [
+    (lambda t: t.iloc[:0], "FAIL: the new run has no case (the baseline has 20); it produced nothing"),
+    (lambda t: t.assign(method="other"), "FAIL: no case of the new run pairs with the baseline"),
+    (lambda t: t.assign(rmsd_mm=np.nan), "FAIL: rmsd_mm: NaN or infinite in 20 case(s) of the new run"),
+    (lambda t: t.assign(rmsd_mm=np.where(np.arange(len(t)) < 3, np.nan, t["rmsd_mm"])),
+     "FAIL: rmsd_mm: NaN or infinite in 3 case(s) of the new run that were finite in the baseline, e.g. "
+     "individual=0, method=proposed, tooth=26, view=view2"),
+    (lambda t: t.drop(columns=["hd_mm"]), "FAIL: hd_mm: the baseline has it, the new run has no such column"),
+    (lambda t: t.iloc[:15], "FAIL: 5 of the baseline's 20 cases are missing from the new run"),
+])
+def test_compare_fails_loudly_on_a_run_that_could_hide_a_failure(tmp_path, capsys, make_new, message):
+    base = _run_folder(tmp_path / "base", _table())
+    new = _run_folder(tmp_path / "new", make_new(_table()))
+    assert main(["compare", str(base), str(new)]) == 1
+    out = capsys.readouterr().out
+    assert message in out and "REGRESSION" in out
+
+
+def test_compare_fails_on_runs_of_different_suites_and_passes_a_self_compare(tmp_path, capsys):
+    base = _run_folder(tmp_path / "base", _table())
+    assert main(["compare", str(base), str(_run_folder(tmp_path / "same", _table()))]) == 0
+    assert main(["compare", str(base), str(_run_folder(tmp_path / "other", _table(), suite="smoke"))]) == 1
+    assert "FAIL: the runs are of different suites: baseline 'nightly', new 'smoke'" in capsys.readouterr().out
+
+
+def test_the_committed_nightly_baseline_passes_against_itself(capsys):
+    from pathlib import Path
+
+    baseline = Path(__file__).resolve().parents[2] / "scenes" / "suites" / "baselines" / "nightly"
+    assert main(["compare", str(baseline), str(baseline), "--tolerances", str(baseline / "tolerances.toml")]) == 0
+    assert "FAIL" not in capsys.readouterr().out
