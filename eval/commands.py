@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,10 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     p.add_argument("pred", type=Path, help="prediction: mesh (PLY/OBJ/STL) or point cloud (PLY)")
     p.add_argument("gt", type=Path, help="ground-truth mesh in its tooth frame (e.g. tooth.ply)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--camera", type=Path, default=None, metavar="camera.json",
+                   help="PRED is in this camera's frame (what 'toothbench reconstruct' writes): map it "
+                   "into GT's tooth frame with inv(T_cam_world) first. Found by itself when PRED's "
+                   ".json says it is in a camera frame and GT is a dataset sample's tooth.ply")
     p.add_argument("--no-align", action="store_true",
                    help="score in the given frames (a calibrated camera: scale errors count)")
     p.add_argument("--n-samples", type=_at_least_100, default=20000, help="samples per whole surface")
@@ -116,16 +121,77 @@ def load_prediction(path: Path, *, units: str = "mm") -> trimesh.Trimesh | np.nd
     return load_mesh(path, units=units)
 
 
+def _prediction_frame(pred_path: Path) -> str | None:
+    """The frame PRED's .json (written beside it by `toothbench reconstruct`) says it is in."""
+    meta = pred_path.with_suffix(".json")
+    if not meta.is_file():
+        return None
+    try:
+        frame = json.loads(meta.read_text()).get("frame")
+    except (ValueError, UnicodeDecodeError, AttributeError):
+        return None
+    return frame if isinstance(frame, str) else None
+
+
+def _camera_for(args: argparse.Namespace) -> Path | None:
+    """The camera.json to map PRED out of, or None when PRED is in the tooth frame already."""
+    if args.camera is not None:
+        return args.camera
+    frame = _prediction_frame(args.pred)
+    if frame is None or not frame.startswith("camera"):
+        return None
+    beside = args.gt.parent / "camera.json"
+    if beside.is_file():
+        print(f"toothbench evaluate: note: {args.pred.with_suffix('.json')} says the prediction is in the camera frame; mapping "
+              f"it into the tooth frame with {beside}", file=sys.stderr)
+        return beside
+    raise InputError(f"{args.pred.with_suffix('.json')} says the prediction is in the {frame} frame, and "
+                     f"no camera.json lies beside {args.gt}; pass --camera camera.json (the sample's) to "
+                     "map it into the tooth frame")
+
+
+def _to_tooth_frame(pred, camera_path: Path):
+    from synth.camera import Camera
+
+    T = Camera.load(camera_path).T_cam_world
+    inverse = np.linalg.inv(T)
+    if isinstance(pred, trimesh.Trimesh):
+        moved = pred.copy()
+        moved.vertices = np.asarray(pred.vertices) @ inverse[:3, :3].T + inverse[:3, 3]
+        return moved
+    return np.asarray(pred) @ inverse[:3, :3].T + inverse[:3, 3]
+
+
+def _overlap_warning(pred, gt: trimesh.Trimesh) -> str | None:
+    """A warning when PRED and GT do not overlap at all in the given frames."""
+    points = np.asarray(pred.vertices if isinstance(pred, trimesh.Trimesh) else pred)
+    lo, hi = gt.bounds
+    margin = 0.25 * float(np.linalg.norm(gt.extents))
+    if np.any(points.max(0) < lo - margin) or np.any(points.min(0) > hi + margin):
+        gap = float(np.linalg.norm(points.mean(0) - np.asarray(gt.centroid)))
+        return (f"the prediction does not overlap the ground truth in the given frames (centroids "
+                f"{gap:.1f} mm apart): it is probably in another frame; a 'toothbench reconstruct' "
+                "output is in the camera frame: pass --camera camera.json")
+    return None
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from eval.evaluate import evaluate
     from synth.teeth.files import load_mesh
 
     pred = load_prediction(args.pred, units=args.pred_units)
     gt = load_mesh(args.gt, units=args.gt_units)
+    camera = _camera_for(args)
+    if camera is not None:
+        pred = _to_tooth_frame(pred, camera)
+    warning = _overlap_warning(pred, gt) if args.no_align else None
+    if warning:
+        print(f"toothbench evaluate: warning: {warning}", file=sys.stderr)
     result = evaluate(pred, gt, align=not args.no_align, n_samples=args.n_samples, seed=args.seed,
                       roi_percentile=args.roi_percentile, tau_mm=args.tau)
     out = result.as_json()
     out["pred"], out["gt"] = str(args.pred), str(args.gt)
+    out["camera"] = str(camera) if camera is not None else None
     if args.json:
         print(json.dumps(out, allow_nan=False))
         return 0

@@ -103,3 +103,39 @@ def test_cli_json_carries_the_contract_keys(tmp_path, capsys):
     assert set(out["dsc_at"]) == {"0.3", "0.5", "0.7"}
     assert out["rmsd_mm"] < 0.01
     assert np.linalg.norm(out["translation_mm"]) == pytest.approx(0.5, abs=0.01)
+
+
+def test_evaluate_maps_a_camera_frame_prediction_with_its_camera_and_warns_without(tiny_dataset, tmp_path,
+                                                                                  capsys):
+    import json as json_
+
+    from synth.camera import Camera
+    from synth.cli import main
+
+    sample = tiny_dataset / "samples" / "000001"
+    gt = trimesh.load(sample / "tooth.ply", process=False)
+    T = Camera.load(sample / "camera.json").T_cam_world
+    in_camera = gt.copy()
+    in_camera.vertices = np.asarray(gt.vertices) @ T[:3, :3].T + T[:3, 3]  # what reconstruct writes
+    pred = tmp_path / "pred.ply"
+    in_camera.export(pred)
+    common = ["evaluate", str(pred), str(sample / "tooth.ply"), "--no-align", "--json", "--n-samples", "3000"]
+    assert main([*common, "--camera", str(sample / "camera.json")]) == 0
+    scored = json_.loads(capsys.readouterr().out)
+    assert scored["rmsd_mm"] < 0.05 and scored["camera"] == str(sample / "camera.json")
+    # without the camera: scored as given (tens of mm off), with a warning that names the likely cause
+    assert main(common) == 0
+    captured = capsys.readouterr()
+    assert json_.loads(captured.out)["rmsd_mm"] > 5
+    assert "warning: the prediction does not overlap the ground truth" in captured.err
+    assert "pass --camera" in captured.err
+    # the .json reconstruct writes beside its PLY says the frame: the sample's camera.json is used
+    (tmp_path / "pred.json").write_text(json_.dumps({"frame": "camera (OpenCV axes), mm"}))
+    assert main(common) == 0
+    captured = capsys.readouterr()
+    assert json_.loads(captured.out)["rmsd_mm"] < 0.05 and "mapping it into the tooth frame" in captured.err
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    (other / "tooth.ply").write_bytes((sample / "tooth.ply").read_bytes())
+    assert main(["evaluate", str(pred), str(other / "tooth.ply"), "--no-align"]) == 2
+    assert "pass --camera camera.json" in capsys.readouterr().err
