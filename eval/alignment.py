@@ -1,15 +1,23 @@
-"""Similarity alignment of a prediction to the ground truth: multi-start initialisation, then ICP
-with scale to convergence ("automatic scaling, similarity transformation and ICP" in the seed
-paper's "Geometric error evaluation").
+"""Similarity alignment of a prediction to the ground truth by ICP with scale ("automatic scaling,
+similarity transformation and ICP" in the seed paper's "Geometric error evaluation"), two ways:
 
-The initialisation tries the identity (the usual case: both already in the tooth frame) and the
-four proper rotations that map the prediction's principal axes onto the ground truth's, with the
-scale from the ratio of RMS radii; each start runs a short ICP and the best (lowest trimmed RMS)
-continues to convergence, except that the identity is kept unless another start is better by more
-than `identity_margin` (crowns are nearly symmetric under a half turn about Z). Correspondences are closest points on the ground-truth SURFACE (not its
-vertices), so the converged transform does not depend on either tessellation. The worst
-`trim_fraction` of correspondences are left out of each update, which keeps a partial prediction
-(an occlusal surface only) from being pulled onto the whole crown.
+- `refine_similarity`, LOCAL: from the prediction's own pose (and from its own rotation with the
+  centroids matched, whichever fits better). This is the aligned score's transform: it cannot turn
+  a prediction around, so a pose error stays visible (`eval.evaluate` reports it).
+- `align_similarity`, GLOBAL (shape only): centroids and scale (ratio of RMS radii) matched first,
+  then rotations tried: the prediction's own and its quarter turns about its Z, and the rotations
+  that map its height (minor principal) axis onto the ground truth's, either way up, each turned
+  in eighths about that axis (a crown's in-plane principal axes are too ill-defined to trust); each
+  runs a short ICP on a subsample and the best continues on every sample to convergence. It
+  answers "how good is the shape, whatever its pose".
+
+Starts are ranked by a symmetric score (the RMS of the trimmed prediction-to-surface distances and
+of the ground truth's samples to the nearest moved prediction point), so a start where ICP shrank
+the prediction onto one patch of the crown (small one-sided distances) does not win.
+Correspondences are closest points on the ground-truth SURFACE (not its vertices), so the converged
+transform does not depend on either tessellation. The worst `trim_fraction` of correspondences are
+left out of each update, which keeps a partial prediction (an occlusal surface only) from being
+pulled onto the whole crown.
 """
 
 from __future__ import annotations
@@ -18,13 +26,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 from trimesh.registration import procrustes
 
 from synth.errors import InputError
 from synth.surface import Surface
 from synth.transform import Similarity
 
-__all__ = ["Similarity", "Alignment", "align_similarity"]
+__all__ = ["Similarity", "Alignment", "align_similarity", "refine_similarity", "rotation_between_deg"]
 
 
 @dataclass(frozen=True)
@@ -78,11 +87,113 @@ def _icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations:
     return transform, previous, iterations, False
 
 
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    """The 3x3 rotation by `angle` (radians) about the unit vector `axis` (Rodrigues)."""
+    x, y, z = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    k = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
+def rotation_between_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle of the rotation that takes rotation `a` to rotation `b` (3x3 each), degrees."""
+    relative = np.asarray(b) @ np.asarray(a).T
+    c = (np.trace(relative) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+@dataclass
+class _Problem:
+    points: np.ndarray          # source samples
+    surface: Surface            # the target surface
+    target_points: np.ndarray   # target samples
+    tree: cKDTree | None = None
+
+    def score(self, transform: Similarity, trim_fraction: float) -> float:
+        """Symmetric trimmed RMS of `transform` (see the module docstring), mm."""
+        moved = transform.apply(self.points)
+        d1 = self.surface.closest(moved).distances
+        keep = max(3, int(round(len(d1) * (1.0 - trim_fraction))))
+        d1 = np.partition(d1, keep - 1)[:keep]
+        d2, _ = cKDTree(moved).query(self.target_points)
+        d2 = np.partition(d2, keep - 1)[:keep] if keep < len(d2) else d2
+        return float(np.sqrt(0.5 * (np.mean(d1 ** 2) + np.mean(d2 ** 2))))
+
+
+def _problem(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *, n_samples: int,
+             seed: int, trim_fraction: float) -> _Problem:
+    if not 0 <= trim_fraction < 0.5:
+        raise InputError(f"trim_fraction {trim_fraction} should be in [0, 0.5)")
+    if n_samples < 10:
+        raise InputError(f"n_samples {n_samples} should be at least 10")
+    if len(target.faces) == 0:
+        raise InputError("the ground-truth mesh has no faces: nothing to align to")
+    if isinstance(source, trimesh.Trimesh):
+        if len(source.faces) == 0:
+            raise InputError("the predicted mesh has no faces: nothing to align")
+        points = np.asarray(trimesh.sample.sample_surface(source, n_samples, seed=seed)[0])
+    else:
+        points = np.asarray(source, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
+            raise InputError(f"the predicted point cloud has shape {points.shape}, expected (n>=3, 3)")
+        if len(points) > n_samples:
+            points = points[np.random.default_rng(seed).choice(len(points), n_samples, replace=False)]
+    if not np.isfinite(points).all() or not np.isfinite(target.vertices).all():
+        raise InputError("non-finite coordinates (NaN or inf) in the prediction or ground truth")
+    target_points = np.asarray(trimesh.sample.sample_surface(target, n_samples, seed=seed + 1)[0])
+    return _Problem(points, Surface(target.vertices, target.faces), target_points)
+
+
+def _best(problem: _Problem, starts: dict[str, Similarity], *, scale: bool, trim_fraction: float,
+          max_iterations: int, tolerance_mm: float, coarse_points: int = 1000,
+          coarse_iterations: int = 12) -> Alignment:
+    """A short ICP from each start on a subsample (`coarse_points`), then the best (symmetric
+    score) on every sample to convergence."""
+    rng = np.random.default_rng(0)
+    pick = rng.permutation(len(problem.points))[:coarse_points]
+    coarse = _Problem(problem.points[pick], problem.surface,
+                      problem.target_points[rng.permutation(len(problem.target_points))[:coarse_points]])
+    trials = []
+    for name, start in starts.items():
+        transform, _, _, _ = _icp(coarse.points, coarse.surface, start, iterations=coarse_iterations,
+                                  trim_fraction=trim_fraction, tolerance_mm=tolerance_mm, scale=scale)
+        trials.append((coarse.score(transform, trim_fraction), name, transform))
+    _, name, transform = min(trials, key=lambda t: t[0])
+    transform, rmse, iterations, converged = _icp(problem.points, problem.surface, transform,
+                                                  iterations=max_iterations, trim_fraction=trim_fraction,
+                                                  tolerance_mm=tolerance_mm, scale=scale)
+    return Alignment(transform, rmse, iterations, name, converged)
+
+
+def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,
+                      n_samples: int = 5000, seed: int = 0, scale: bool = True,
+                      trim_fraction: float = 0.05, max_iterations: int = 200,
+                      tolerance_mm: float = 1e-6) -> Alignment:
+    """The LOCAL similarity that takes `source` onto `target`: ICP from the prediction's own pose
+    ('own pose'), or from its own rotation and scale with the centroids matched ('own rotation'),
+    whichever scores better. Parameters as `align_similarity`.
+
+    Returns
+    -------
+    Alignment
+
+    Raises
+    ------
+    InputError
+        If either input is empty or non-finite, or an option is out of range.
+    """
+    problem = _problem(source, target, n_samples=n_samples, seed=seed, trim_fraction=trim_fraction)
+    shift = problem.target_points.mean(axis=0) - problem.points.mean(axis=0)
+    starts = {"own pose": Similarity.identity(), "own rotation": Similarity(1.0, np.eye(3), shift)}
+    return _best(problem, starts, scale=scale, trim_fraction=trim_fraction,
+                 max_iterations=max_iterations, tolerance_mm=tolerance_mm)
+
+
 def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,
                      n_samples: int = 5000, seed: int = 0, scale: bool = True,
                      trim_fraction: float = 0.05, max_iterations: int = 200,
-                     tolerance_mm: float = 1e-6, identity_margin: float = 0.25) -> Alignment:
-    """Find the similarity that takes `source` onto the surface of `target`.
+                     tolerance_mm: float = 1e-6) -> Alignment:
+    """The GLOBAL similarity that takes `source` onto the surface of `target`, from any pose (the
+    shape-only score; see the module docstring).
 
     Parameters
     ----------
@@ -102,9 +213,6 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
         Iteration limit of the final ICP.
     tolerance_mm : float
         Convergence: change of the trimmed RMS between iterations.
-    identity_margin : float
-        The identity start (the frames as given) wins unless another start's trimmed RMS is lower
-        by more than this fraction.
 
     Returns
     -------
@@ -115,57 +223,32 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
     InputError
         If either input is empty or non-finite, or an option is out of range.
     """
-    if not 0 <= trim_fraction < 0.5:
-        raise InputError(f"trim_fraction {trim_fraction} should be in [0, 0.5)")
-    if n_samples < 10:
-        raise InputError(f"n_samples {n_samples} should be at least 10")
-    if len(target.faces) == 0:
-        raise InputError("the ground-truth mesh has no faces: nothing to align to")
-    if isinstance(source, trimesh.Trimesh):
-        if len(source.faces) == 0:
-            raise InputError("the predicted mesh has no faces: nothing to align")
-        points = np.asarray(trimesh.sample.sample_surface(source, n_samples, seed=seed)[0])
-    else:
-        points = np.asarray(source, dtype=np.float64)
-        if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
-            raise InputError(f"the predicted point cloud has shape {points.shape}, expected (n>=3, 3)")
-        if len(points) > n_samples:
-            points = points[np.random.default_rng(seed).choice(len(points), n_samples, replace=False)]
-    if not np.isfinite(points).all() or not np.isfinite(target.vertices).all():
-        raise InputError("non-finite coordinates (NaN or inf) in the prediction or ground truth")
-
-    surface = Surface(target.vertices, target.faces)
-    target_points = np.asarray(trimesh.sample.sample_surface(target, n_samples, seed=seed + 1)[0])
+    problem = _problem(source, target, n_samples=n_samples, seed=seed, trim_fraction=trim_fraction)
+    points, target_points = problem.points, problem.target_points
     src_c, tgt_c = points.mean(axis=0), target_points.mean(axis=0)
     ratio = 1.0
     if scale:
         ratio = float(np.sqrt(np.mean(np.sum((target_points - tgt_c) ** 2, 1)) /
                               np.mean(np.sum((points - src_c) ** 2, 1))))
 
-    starts: dict[str, Similarity] = {"identity": Similarity.identity()}
+    rotations: dict[str, np.ndarray] = {}
+    for quarter in range(4):  # the prediction's own rotation, and quarter turns about Z
+        a = np.pi / 2 * quarter
+        rotations[f"own+{90 * quarter}z"] = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0],
+                                                      [0, 0, 1]])
+    # the principal axes give the crown's height axis (the minor one) well, its in-plane axes
+    # poorly (a lower molar is nearly as long as wide): the minor axes matched both ways up, then
+    # eight turns about the ground truth's minor axis
     axes_s, axes_t = _principal_axes(points), _principal_axes(target_points)
     if np.linalg.det(axes_s) * np.linalg.det(axes_t) < 0:
         axes_s = axes_s * np.array([1.0, 1.0, -1.0])
-    for signs in ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1)):  # the proper sign flips
-        rotation = axes_t @ (axes_s * np.array(signs, dtype=float)).T
-        key = "pca" + "".join("+" if s > 0 else "-" for s in signs)
-        starts[key] = Similarity(ratio, rotation, tgt_c - ratio * rotation @ src_c)
-    starts["centroids"] = Similarity(ratio, np.eye(3), tgt_c - ratio * src_c)
-
-    trials = []
-    for name, start in starts.items():
-        transform, rmse, _, _ = _icp(points, surface, start, iterations=15, trim_fraction=trim_fraction,
-                                     tolerance_mm=tolerance_mm, scale=scale)
-        trials.append((rmse, name, transform))
-    best_rmse, name, transform = min(trials, key=lambda t: t[0])
-    # A prediction given in the ground truth's frame keeps that frame unless another start is clearly
-    # better: crowns are nearly symmetric under a half turn about Z, and an imperfect prediction can
-    # fit a flipped pose a little better, which would hide a mesial-distal or buccal-lingual error.
-    identity_rmse, _, identity_transform = trials[0]
-    if identity_rmse <= (1.0 + identity_margin) * best_rmse:
-        name, transform = "identity", identity_transform
-    transform, rmse, iterations, converged = _icp(points, surface, transform,
-                                                  iterations=max_iterations,
-                                                  trim_fraction=trim_fraction,
-                                                  tolerance_mm=tolerance_mm, scale=scale)
-    return Alignment(transform, rmse, iterations, name, converged)
+    minor = axes_t[:, 2]
+    for up, signs in (("up", (1, 1, 1)), ("down", (1, -1, -1))):
+        matched = axes_t @ (axes_s * np.array(signs, dtype=float)).T
+        for eighth in range(8):
+            turn = _axis_angle(minor, np.pi / 4 * eighth)
+            rotations[f"pca-{up}+{45 * eighth}"] = turn @ matched
+    starts = {name: Similarity(ratio, rotation, tgt_c - ratio * rotation @ src_c)
+              for name, rotation in rotations.items()}
+    return _best(problem, starts, scale=scale, trim_fraction=trim_fraction,
+                 max_iterations=max_iterations, tolerance_mm=tolerance_mm)

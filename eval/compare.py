@@ -37,12 +37,16 @@ __all__ = ["METRIC_DIRECTIONS", "NON_KEY_COLUMNS", "Tolerance", "DEFAULT_TOLERAN
            "read_results", "MetricChange", "Comparison", "compare_runs"]
 
 #: +1: higher is better; -1: lower is better.
+_FIVE = {"rmsd_mm": -1, "assd_mm": -1, "hd_mm": -1, "cd_mm2": -1, "dsc": +1}
 METRIC_DIRECTIONS: dict[str, int] = {
-    "rmsd_mm": -1, "assd_mm": -1, "hd_mm": -1, "cd_mm2": -1, "dsc": +1,
-    "dsc_at_0.3": +1, "dsc_at_0.5": +1, "dsc_at_0.7": +1,
+    **_FIVE, "dsc_at_0.3": +1, "dsc_at_0.5": +1, "dsc_at_0.7": +1,
+    "pose_rotation_deg": -1, "pose_translation_mm": -1, "tre_centroid_mm": -1, "tre_cusps_mm": -1,
+    "tre_max_mm": -1, "axis_error_deg": -1,
+    **{f"placed_{k}": v for k, v in _FIVE.items()}, **{f"shape_{k}": v for k, v in _FIVE.items()},
 }
+#: Columns that neither identify a case nor are compared as a metric (pose_flip is counted).
 NON_KEY_COLUMNS = frozenset({"status", "error", "pred", "gt", "sample_dir", "run", "host", "started",
-                             "finished", "toothbench"})
+                             "finished", "toothbench", "pose_scale", "flip_deg", "pose_flip"})
 
 
 class Tolerance(BaseModel):
@@ -53,11 +57,18 @@ class Tolerance(BaseModel):
     rel: float = Field(ge=0, description="relative tolerance, a fraction of the baseline mean")
 
 
-DEFAULT_TOLERANCES: dict[str, Tolerance] = {
+_FIVE_TOLERANCES = {
     "rmsd_mm": Tolerance(abs=0.01, rel=0.03), "assd_mm": Tolerance(abs=0.01, rel=0.03),
     "hd_mm": Tolerance(abs=0.05, rel=0.05), "cd_mm2": Tolerance(abs=0.01, rel=0.05),
-    "dsc": Tolerance(abs=0.01, rel=0.03), "dsc_at_0.3": Tolerance(abs=0.01, rel=0.03),
+    "dsc": Tolerance(abs=0.01, rel=0.03)}
+DEFAULT_TOLERANCES: dict[str, Tolerance] = {
+    **_FIVE_TOLERANCES, "dsc_at_0.3": Tolerance(abs=0.01, rel=0.03),
     "dsc_at_0.5": Tolerance(abs=0.01, rel=0.03), "dsc_at_0.7": Tolerance(abs=0.01, rel=0.03),
+    "pose_rotation_deg": Tolerance(abs=0.5, rel=0.05), "pose_translation_mm": Tolerance(abs=0.02, rel=0.05),
+    "tre_centroid_mm": Tolerance(abs=0.02, rel=0.05), "tre_cusps_mm": Tolerance(abs=0.02, rel=0.05),
+    "tre_max_mm": Tolerance(abs=0.05, rel=0.05), "axis_error_deg": Tolerance(abs=0.5, rel=0.05),
+    **{f"placed_{k}": v for k, v in _FIVE_TOLERANCES.items()},
+    **{f"shape_{k}": v for k, v in _FIVE_TOLERANCES.items()},
 }
 
 
@@ -255,6 +266,12 @@ def compare_runs(baseline: pd.DataFrame, run: pd.DataFrame, *,
     if len(both) == 0:
         problems.append(f"no case of the new run pairs with the baseline (paired by {', '.join(keys)})")
 
+    if "pose_flip" in baseline.columns and "pose_flip" in run.columns and len(paired):
+        flips = [int(paired[f"pose_flip_{side}"].map(lambda v: v is True or str(v) == "True").sum())
+                 for side in ("base", "new")]
+        if flips[1] > flips[0]:
+            problems.append(f"pose_flip: {flips[1]} paired case(s) of the new run are flagged, "
+                            f"{flips[0]} of the baseline's: a reconstruction's pose turned around")
     for metric, direction in METRIC_DIRECTIONS.items():
         if metric not in baseline.columns:
             continue

@@ -1,7 +1,33 @@
-"""Scoring one reconstruction against its ground truth: align, cut the occlusal ROI, measure.
+"""Scoring one reconstruction against its ground truth: its pose, its registration error at the
+target, and the seed paper's metrics as placed, after a local alignment, and for the shape alone.
+
+Three scores of the same pair (the paper's five metrics each, `SurfaceMetrics`):
+
+- **as placed** (`placed`): in the given frames, no alignment (the calibrated-camera case). Beside
+  an aligned score, a prediction placed wholly below the ROI has its whole surface measured instead.
+- **aligned** (`metrics`, the paper's "similarity + ICP"): after `eval.alignment.refine_similarity`,
+  a LOCAL refinement from the prediction's own pose; it never turns the prediction around.
+- **shape** (`shape`): after `eval.alignment.align_similarity`, a GLOBAL search from any pose. When
+  its rotation is more than `FLIP_DEG` from the local one's, the prediction's own pose is in another
+  basin than its best fit (a half turn about the tooth axis, say): `pose_flip`.
+
+**Pose error** (`PoseError`): the similarity that the local refinement had to apply, read as the
+prediction's error: its rotation angle (deg), how far the prediction placed the crown's centroid
+(mm) and its scale ratio (prediction / truth).
+
+**Registration error at the target** (`Registration`), the clinical number: the prediction's
+occlusal part (its samples above z_th) is registered to the whole ground-truth tooth (the CBCT's
+stand-in) by a rigid trimmed ICP from the prediction's own pose, and the error of that registration
+is measured at points inside the tooth where a root-canal drill goes: the crown's volume centroid
+and, under each of the four highest cusp tips (the highest ground-truth point of each quadrant
+about the centroid, in the tooth frame: a molar's four main cusps; on a premolar the quadrants fall
+on its two cusps' slopes), a point 4 mm below the occlusal table (the tips' mean height) along the
+tooth axis. TRE at a target q is |T^-1 q - q| for the registration T (the truth is the identity: the
+prediction was given in the tooth frame). Also the angle between the registered and the true tooth
+axis (+Z), deg.
 
 The occlusal ROI (the seed paper's z_th, Table 2: the 70th top-surface height percentile). In the
-ground truth's tooth frame (+Z occlusal; DESIGN.md "Frames and units"), z_th is the `roi_percentile`
+ground truth's tooth frame (+Z occlusal; README "Frames and units"), z_th is the `roi_percentile`
 percentile of the Z coordinates of area-uniform samples of the ground-truth surface. After the
 prediction has been aligned into that frame, the ROI of each surface is its samples with z >= z_th.
 Distances are measured from the ROI samples of one surface to the WHOLE other surface, so a ROI
@@ -16,12 +42,76 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from eval.alignment import Alignment, Similarity, align_similarity
+from eval.alignment import (Alignment, Similarity, _icp, align_similarity, refine_similarity,
+                            rotation_between_deg)
 from eval.metrics import (DEFAULT_TAUS_MM, SurfaceMetrics, cloud_distances, metrics_from_distances,
                           surface_distances)
 from synth.errors import InputError
 
-__all__ = ["Evaluation", "occlusal_threshold", "evaluate"]
+__all__ = ["FLIP_DEG", "TARGET_DEPTH_MM", "PoseError", "Registration", "Evaluation",
+           "occlusal_threshold", "target_points", "evaluate"]
+
+#: A case whose global (shape) alignment is this far from its local one is flagged `pose_flip`.
+FLIP_DEG = 30.0
+#: Depth of the drill targets below the occlusal table, mm.
+TARGET_DEPTH_MM = 4.0
+
+
+@dataclass(frozen=True)
+class PoseError:
+    """The prediction's pose error in the given (calibrated) frame.
+
+    Attributes
+    ----------
+    rotation_deg : float
+        Angle of the rotation the local refinement applied.
+    translation_mm : float
+        Distance from where the prediction put the crown's centroid to where it is.
+    scale : float
+        Prediction size / ground-truth size (1 = right).
+    """
+
+    rotation_deg: float
+    translation_mm: float
+    scale: float
+
+
+@dataclass(frozen=True)
+class Registration:
+    """Rigid registration of the prediction's occlusal part to the ground-truth tooth, and its error
+    at the drill targets (module docstring).
+
+    Attributes
+    ----------
+    transform : Similarity
+        The rigid registration (scale 1), prediction frame -> ground-truth frame.
+    targets : (k, 3) float64
+        The targets in the ground-truth frame: the centroid first, then the cusp targets.
+    tre_mm : (k,) float64
+        Target registration error at each target, mm.
+    axis_error_deg : float
+        Angle between the registered and the true tooth axis.
+    n_points : int
+        Prediction samples registered.
+    """
+
+    transform: Similarity
+    targets: np.ndarray
+    tre_mm: np.ndarray
+    axis_error_deg: float
+    n_points: int
+
+    @property
+    def tre_centroid_mm(self) -> float:
+        return float(self.tre_mm[0])
+
+    @property
+    def tre_cusps_mm(self) -> float:
+        return float(self.tre_mm[1:].mean()) if len(self.tre_mm) > 1 else float("nan")
+
+    @property
+    def tre_max_mm(self) -> float:
+        return float(self.tre_mm.max())
 
 
 @dataclass(frozen=True)
@@ -46,6 +136,12 @@ class Evaluation:
         The ROI distance arrays, for error maps.
     pred_roi_points, gt_roi_points : ndarray
         The ROI samples, in the ground-truth frame.
+    placed : SurfaceMetrics
+        The metrics as placed (no alignment).
+    shape, shape_alignment : SurfaceMetrics, Alignment or None
+        The shape-only score after the global search (None with ``align=False``).
+    pose : PoseError
+    registration : Registration
     """
 
     metrics: SurfaceMetrics
@@ -59,6 +155,23 @@ class Evaluation:
     d_gt_to_pred: np.ndarray = field(repr=False)
     pred_roi_points: np.ndarray = field(repr=False)
     gt_roi_points: np.ndarray = field(repr=False)
+    placed: SurfaceMetrics | None = None
+    shape: SurfaceMetrics | None = None
+    shape_alignment: Alignment | None = None
+    pose: PoseError | None = None
+    registration: Registration | None = None
+
+    @property
+    def flip_deg(self) -> float | None:
+        """Rotation between the global (shape) and the local alignment, deg (None without them)."""
+        if self.shape_alignment is None or self.alignment is None:
+            return None
+        return rotation_between_deg(self.alignment.transform.rotation, self.shape_alignment.transform.rotation)
+
+    @property
+    def pose_flip(self) -> bool | None:
+        flip = self.flip_deg
+        return None if flip is None else bool(flip > FLIP_DEG)
 
     def as_json(self) -> dict[str, Any]:
         """The `toothbench evaluate --json` object (DESIGN.md "Metrics" fixes its first keys)."""
@@ -78,6 +191,20 @@ class Evaluation:
             "n_samples": self.n_samples,
             "seed": self.seed,
             "pred_is_point_cloud": self.pred_is_point_cloud,
+            "placed": self.placed.as_dict() if self.placed else None,
+            "shape": None if self.shape is None else {
+                **self.shape.as_dict(), "rotation_deg": self.shape_alignment.transform.rotation_deg,
+                "scale": self.shape_alignment.transform.scale, "start": self.shape_alignment.start},
+            "pose": None if self.pose is None else {
+                "rotation_deg": self.pose.rotation_deg, "translation_mm": self.pose.translation_mm,
+                "scale": self.pose.scale, "flip_deg": self.flip_deg, "pose_flip": self.pose_flip},
+            "registration": None if self.registration is None else {
+                "tre_centroid_mm": self.registration.tre_centroid_mm,
+                "tre_cusps_mm": self.registration.tre_cusps_mm, "tre_max_mm": self.registration.tre_max_mm,
+                "axis_error_deg": self.registration.axis_error_deg,
+                "targets_mm": self.registration.targets.tolist(), "tre_mm": self.registration.tre_mm.tolist(),
+                "matrix": self.registration.transform.matrix.tolist(),
+                "n_points": self.registration.n_points},
         })
         return out
 
@@ -171,25 +298,106 @@ def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: 
                          "the prediction, e.g. with --pred-units m")
 
     source = cloud if is_cloud else pred
-    alignment = align_similarity(source, gt, seed=seed) if align else None
-    transform = alignment.transform if alignment else Similarity.identity()
-
     gt_points = np.asarray(trimesh.sample.sample_surface(gt, n_samples, seed=seed)[0])
     z_th = occlusal_threshold(gt_points, percentile=roi_percentile)
     if is_cloud:
-        pred_points = transform.apply(cloud)
+        pred_points_placed = cloud
     else:
-        moved = pred.copy()
-        moved.vertices = transform.apply(pred.vertices)
-        pred_points = np.asarray(trimesh.sample.sample_surface(moved, n_samples, seed=seed + 1)[0])
-    gt_roi = gt_points[gt_points[:, 2] >= z_th]
-    pred_roi = pred_points[pred_points[:, 2] >= z_th]
-    if len(pred_roi) == 0:
-        raise InputError(f"no predicted point lies in the occlusal ROI (z >= {z_th:.3f} mm in the "
-                         "ground-truth frame): the prediction is below the crown's top, upside "
-                         "down, or in another frame" + ("" if align else "; try without --no-align"))
-    d_pred = surface_distances(pred_roi, gt)
-    d_gt = cloud_distances(gt_roi, pred_points) if is_cloud else surface_distances(gt_roi, moved)
-    metrics = metrics_from_distances(d_pred, d_gt, tau_mm=tau_mm, taus_mm=taus_mm)
+        pred_points_placed = np.asarray(trimesh.sample.sample_surface(pred, n_samples, seed=seed + 1)[0])
+
+    local = refine_similarity(source, gt, seed=seed)
+    pose = _pose_error(local.transform, gt)
+    registration = _registration(pred_points_placed, gt, z_th, seed=seed)
+
+    def score(transform: Similarity, what: str, *, whole_if_empty: bool = False):
+        pred_points = transform.apply(pred_points_placed)
+        gt_roi = gt_points[gt_points[:, 2] >= z_th]
+        pred_roi = pred_points[pred_points[:, 2] >= z_th]
+        if len(pred_roi) == 0 and whole_if_empty:
+            # placed wholly below the ROI (too deep, say): its whole surface is what the placement
+            # costs, rather than no score at all
+            pred_roi = pred_points
+        if len(pred_roi) == 0:
+            raise InputError(f"no predicted point lies in the occlusal ROI {what} (z >= {z_th:.3f} mm in "
+                             "the ground-truth frame): the prediction is below the crown's top, upside "
+                             "down, or in another frame" + ("" if align else "; try without --no-align"))
+        d_pred = surface_distances(pred_roi, gt)
+        if is_cloud:
+            d_gt = cloud_distances(gt_roi, pred_points)
+        else:
+            moved = pred.copy()
+            moved.vertices = transform.apply(pred.vertices)
+            d_gt = surface_distances(gt_roi, moved)
+        return metrics_from_distances(d_pred, d_gt, tau_mm=tau_mm, taus_mm=taus_mm), d_pred, d_gt, pred_roi, gt_roi
+
+    placed, *placed_arrays = score(Similarity.identity(), "as placed", whole_if_empty=align)
+    shape_alignment = shape = None
+    if align:
+        metrics, d_pred, d_gt, pred_roi, gt_roi = score(local.transform, "after the local alignment")
+        shape_alignment = align_similarity(source, gt, seed=seed)
+        shape = score(shape_alignment.transform, "after the global alignment")[0]
+        alignment = local
+    else:
+        metrics, (d_pred, d_gt, pred_roi, gt_roi), alignment = placed, placed_arrays, None
     return Evaluation(metrics, alignment, z_th, roi_percentile, n_samples, seed, is_cloud,
-                      d_pred, d_gt, pred_roi, gt_roi)
+                      d_pred, d_gt, pred_roi, gt_roi, placed=placed, shape=shape,
+                      shape_alignment=shape_alignment, pose=pose, registration=registration)
+
+
+def _pose_error(refinement: Similarity, gt: trimesh.Trimesh) -> PoseError:
+    """The prediction's pose error from the local refinement T (prediction -> truth): the
+    prediction is T^-1 of where it should be."""
+    centroid = _centroid(gt)
+    inverse = np.linalg.inv(refinement.matrix)
+    placed = inverse[:3, :3] @ centroid + inverse[:3, 3]
+    return PoseError(refinement.rotation_deg, float(np.linalg.norm(placed - centroid)), 1.0 / refinement.scale)
+
+
+def _centroid(gt: trimesh.Trimesh) -> np.ndarray:
+    if gt.is_watertight and gt.volume > 0:
+        return np.asarray(gt.center_mass, dtype=np.float64)
+    return np.asarray(gt.centroid, dtype=np.float64)
+
+
+def target_points(gt: trimesh.Trimesh, *, depth_mm: float = TARGET_DEPTH_MM, n_samples: int = 20000,
+                  seed: int = 0) -> np.ndarray:
+    """The drill targets of a crown in its tooth frame (+Z occlusal): its centroid, then one point
+    `depth_mm` below the occlusal table under each of the four quadrant cusp tips (module docstring).
+
+    Returns
+    -------
+    (5, 3) float64
+        mm, tooth frame.
+    """
+    centroid = _centroid(gt)
+    points = np.asarray(trimesh.sample.sample_surface(gt, n_samples, seed=seed)[0])
+    rel = points[:, :2] - centroid[:2]
+    tips = []
+    for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
+        quadrant = points[(np.sign(rel[:, 0]) == sx) & (np.sign(rel[:, 1]) == sy)]
+        if len(quadrant):
+            tips.append(quadrant[np.argmax(quadrant[:, 2])])
+    tips = np.asarray(tips)
+    table = float(tips[:, 2].mean())
+    below = np.c_[tips[:, :2], np.full(len(tips), table - depth_mm)]
+    return np.vstack([centroid, below])
+
+
+def _registration(pred_points: np.ndarray, gt: trimesh.Trimesh, z_th: float, *, seed: int,
+                  trim_fraction: float = 0.05, min_points: int = 50) -> Registration:
+    """Rigid trimmed ICP of the prediction's occlusal samples onto the ground truth, from the
+    prediction's own pose, and its error at the drill targets."""
+    from synth.surface import Surface
+
+    occlusal = pred_points[pred_points[:, 2] >= z_th]
+    if len(occlusal) < min_points:  # placed far off: register what there is
+        occlusal = pred_points
+    transform, _, _, _ = _icp(occlusal, Surface(gt.vertices, gt.faces), Similarity.identity(),
+                              iterations=200, trim_fraction=trim_fraction, tolerance_mm=1e-7, scale=False)
+    targets = target_points(gt, seed=seed)
+    inverse = np.linalg.inv(transform.matrix)
+    estimated = targets @ inverse[:3, :3].T + inverse[:3, 3]
+    tre = np.linalg.norm(estimated - targets, axis=1)
+    axis = transform.rotation @ np.array([0.0, 0.0, 1.0])
+    axis_error = float(np.degrees(np.arccos(np.clip(axis[2], -1.0, 1.0))))
+    return Registration(transform, targets, tre, axis_error, len(occlusal))

@@ -29,7 +29,7 @@ import pandas as pd
 
 from eval.compare import METRIC_DIRECTIONS
 
-__all__ = ["TABLE3_COLUMNS", "write_report", "table3_html", "table4_html", "box_plots_png",
+__all__ = ["TABLE3_COLUMNS", "write_report", "table3_html", "pose_html", "table4_html", "box_plots_png",
            "error_map_png", "overlay_png"]
 
 #: (column, header) of Table 3, in order.
@@ -83,6 +83,32 @@ def table3_html(summary: dict) -> str:
     return (f"<table><caption>Table 3: methods (mean ± std over the cases; best in bold; "
             f"{int(summary.get('confidence', .95) * 100)}% t-intervals in summary.json)</caption>"
             f"<tr><th>Method</th><th>ok/n</th>{head}</tr>" + "".join(rows) + "</table>")
+
+
+POSE_TABLE: tuple[tuple[str, str, str], ...] = (
+    ("pose_rotation_deg", "median", "rotation error (deg)"), ("pose_translation_mm", "median", "centroid error (mm)"),
+    ("tre_centroid_mm", "median", "TRE centroid (mm)"), ("tre_cusps_mm", "median", "TRE under cusps (mm)"),
+    ("axis_error_deg", "median", "axis error (deg)"), ("placed_rmsd_mm", "mean", "RMSD as placed (mm)"),
+    ("rmsd_mm", "mean", "RMSD aligned (mm)"), ("shape_rmsd_mm", "mean", "RMSD shape only (mm)"))
+
+
+def pose_html(summary: dict) -> str:
+    """Per method: the pose error, the registration error at the drill targets, pose flips, and
+    RMSD as placed / aligned locally / shape only (`eval.evaluate`)."""
+    groups = summary["groups"]
+    head = "".join(f"<th>{html.escape(h)}</th>" for _, _, h in POSE_TABLE)
+    rows = []
+    for g in groups:
+        cells = []
+        for column, stat, _ in POSE_TABLE:
+            value = (g["metrics"].get(column) or {}).get(stat)
+            cells.append("<td>–</td>" if value is None else f"<td>{value:.3f}</td>")
+        flips = g.get("n_pose_flip")
+        rows.append(f"<tr><td class=l>{html.escape(_label(g))}</td><td>{g['n_ok']}/{g['n']}</td>"
+                    f"<td>{'–' if flips is None else flips}</td>" + "".join(cells) + "</tr>")
+    return ("<table><caption>Pose and registration at the target (as placed in the calibrated frame; "
+            "pose flip: the best global fit is more than 30° from the prediction's own pose)</caption>"
+            f"<tr><th>Method</th><th>ok/n</th><th>pose flips</th>{head}</tr>" + "".join(rows) + "</table>")
 
 
 def table4_html(table: pd.DataFrame, *, factors: tuple[str, ...] = ("view", "individual", "tooth")) -> str:
@@ -308,7 +334,8 @@ def write_report(run: str | os.PathLike, *, table: pd.DataFrame | None = None,
              f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
              f"<p>{len(table)} cases, {n_failed} failed. Scoring: {html.escape(options)}. Predictions "
              "are in the camera frame, mapped into the tooth frame with inv(T_cam_world) before "
-             "scoring.</p>", "<h2>Methods</h2>", table3_html(summary), "<h2>Per view, individual "
+             "scoring.</p>", "<h2>Methods</h2>", table3_html(summary), "<h2>Pose and registration</h2>",
+             pose_html(summary), "<h2>Per view, individual "
              "and tooth</h2>", table4_html(table), "<h2>Distributions</h2>"]
     box = box_plots_png(table)
     parts.append(_img(box, "box plots") if box else "<p>No successful case.</p>")

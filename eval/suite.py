@@ -55,8 +55,12 @@ results.csv and results.parquet (one row per case of the current grid, rewritten
 summary.json (per method x ablation, `summarize`), report.html (`eval.report`), suite.json (the
 resolved suite). Columns: the parameters (scene, tooth, view, seed, individual, method, ablation,
 opt_<switch>..., align, n_samples, tau_mm, roi_percentile), status ('ok' | 'error'), error, the
-metrics (dsc_at flattened to dsc_at_0.3 ...), the alignment (scale, rotation_deg, translation_*_mm),
-timings (*_s) and the pred/sample_dir paths, so `eval.compare` pairs cases by the parameters alone.
+metrics (dsc_at flattened to dsc_at_0.3 ...; after the LOCAL alignment from the prediction's own
+pose), the pose and registration columns (`POSE_COLUMNS`: pose_rotation_deg, pose_translation_mm,
+pose_scale, flip_deg, pose_flip, tre_centroid_mm, tre_cusps_mm, tre_max_mm, axis_error_deg, and the
+five metrics as placed, placed_*, and for the shape alone, shape_*; `eval.evaluate`), the local
+alignment (scale, rotation_deg, translation_*_mm), timings (*_s) and the pred/sample_dir paths, so
+`eval.compare` pairs cases by the parameters alone.
 
 This module runs a suite (datasets, cases, outputs); the suite file's model and its grid are in
 `eval.suite_config`, the case log, results table and summary in `eval.suite_results`. Their public
@@ -84,12 +88,13 @@ import pandas as pd
 
 from eval.suite_config import (Case, MethodEntry, MetricOptions, SuiteConfig, expand_cases, load_suite,
                                suite_from_dict)
-from eval.suite_results import METRIC_COLUMNS, _append_line, read_cases, results_table, summarize
+from eval.suite_results import (METRIC_COLUMNS, POSE_COLUMNS, _append_line, pose_columns, read_cases,
+                                results_table, summarize)
 from synth.errors import InputError
 
 __all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
            "expand_cases", "SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "run_suite",
-           "summarize", "read_cases", "METRIC_COLUMNS"]
+           "summarize", "read_cases", "METRIC_COLUMNS", "POSE_COLUMNS"]
 
 
 # -- datasets -------------------------------------------------------------------------------------
@@ -374,6 +379,7 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
         out = ev.as_json()
         record["metrics"] = {k: out[k] for k in ("rmsd_mm", "assd_mm", "hd_mm", "cd_mm2", "dsc")}
         record["metrics"].update({f"dsc_at_{k}": v for k, v in out["dsc_at"].items()})
+        record["metrics"].update(pose_columns(ev))
         record["alignment"] = {"scale": out["scale"], "rotation_deg": out["rotation_deg"],
                                "translation_mm": out["translation_mm"],
                                "matrix": (out["alignment"] or {}).get("matrix")}

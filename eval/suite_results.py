@@ -18,11 +18,40 @@ import pandas as pd
 
 from synth.errors import InputError
 
-__all__ = ["METRIC_COLUMNS", "read_cases", "results_table", "summarize"]
+__all__ = ["METRIC_COLUMNS", "POSE_COLUMNS", "pose_columns", "read_cases", "results_table", "summarize"]
 
-#: Metric columns of the results table, in report order.
+#: Metric columns of the results table, in report order: the seed paper's, after the LOCAL
+#: alignment from the prediction's own pose (`eval.evaluate`).
 METRIC_COLUMNS: tuple[str, ...] = ("rmsd_mm", "assd_mm", "hd_mm", "cd_mm2", "dsc", "dsc_at_0.3",
                                    "dsc_at_0.5", "dsc_at_0.7")
+_FIVE = ("rmsd_mm", "assd_mm", "hd_mm", "cd_mm2", "dsc")
+#: Pose, registration, as-placed and shape-only columns (`eval.evaluate`'s module docstring):
+#: pose_* the prediction's pose error in the calibrated frame, flip_deg / pose_flip the global
+#: alignment's distance from the local one, tre_* the registration error at the drill targets and
+#: axis_error_deg the tooth axis's, placed_* the metrics without alignment, shape_* after the global one.
+POSE_COLUMNS: tuple[str, ...] = ("pose_rotation_deg", "pose_translation_mm", "pose_scale", "flip_deg",
+                                 "pose_flip", "tre_centroid_mm", "tre_cusps_mm", "tre_max_mm",
+                                 "axis_error_deg", *(f"placed_{m}" for m in _FIVE),
+                                 *(f"shape_{m}" for m in _FIVE))
+
+
+def pose_columns(evaluation) -> dict[str, Any]:
+    """The `POSE_COLUMNS` of one `eval.evaluate.Evaluation` (NaN / None where not computed)."""
+    out: dict[str, Any] = {name: math.nan for name in POSE_COLUMNS}
+    out["pose_flip"] = evaluation.pose_flip
+    if evaluation.pose is not None:
+        out.update(pose_rotation_deg=evaluation.pose.rotation_deg,
+                   pose_translation_mm=evaluation.pose.translation_mm, pose_scale=evaluation.pose.scale)
+    if evaluation.flip_deg is not None:
+        out["flip_deg"] = evaluation.flip_deg
+    r = evaluation.registration
+    if r is not None:
+        out.update(tre_centroid_mm=r.tre_centroid_mm, tre_cusps_mm=r.tre_cusps_mm, tre_max_mm=r.tre_max_mm,
+                   axis_error_deg=r.axis_error_deg)
+    for prefix, metrics in (("placed", evaluation.placed), ("shape", evaluation.shape)):
+        if metrics is not None:
+            out.update({f"{prefix}_{m}": getattr(metrics, m) for m in _FIVE})
+    return out
 
 
 def _append_line(path: Path, record: dict) -> None:
@@ -77,6 +106,8 @@ def _row(record: dict, run: Path) -> dict[str, Any]:
     row["status"], row["error"] = record["status"], record["error"]
     for name in METRIC_COLUMNS:
         row[name] = record["metrics"].get(name, math.nan)
+    for name in POSE_COLUMNS:
+        row[name] = record["metrics"].get(name, None if name == "pose_flip" else math.nan)
     a = record.get("alignment") or {}
     row["scale"] = a.get("scale", math.nan)
     row["rotation_deg"] = a.get("rotation_deg", math.nan)
@@ -117,8 +148,9 @@ def summarize(table: pd.DataFrame, *, confidence: float = 0.95) -> dict[str, Any
     Returns
     -------
     dict
-        ``{"confidence": .95, "groups": [{"method", "ablation", "n", "n_ok", "n_failed",
-        "metrics": {name: {"n", "mean", "std", "ci_low", "ci_high"}}, "timings": {name: mean}}]}``;
+        ``{"confidence": .95, "groups": [{"method", "ablation", "n", "n_ok", "n_failed", "n_pose_flip",
+        "metrics": {name: {"n", "mean", "median", "std", "ci_low", "ci_high"}},
+        "timings": {name: mean}}]}`` (metrics: `METRIC_COLUMNS` and `POSE_COLUMNS`);
         undefined values (fewer than 2 cases) are None.
     """
     groups = []
@@ -129,11 +161,15 @@ def summarize(table: pd.DataFrame, *, confidence: float = 0.95) -> dict[str, Any
         entry: dict[str, Any] = {"method": method, "ablation": ablation, "n": int(len(group)),
                                  "n_ok": int(len(ok)), "n_failed": int(len(group) - len(ok)),
                                  "metrics": {}, "timings": {}}
-        for name in [c for c in METRIC_COLUMNS if c in table.columns]:
+        if "pose_flip" in table.columns:
+            flips = ok["pose_flip"].map(lambda v: v is True or v == "True" or v == 1.0)
+            entry["n_pose_flip"] = int(flips.sum())
+        for name in [c for c in (*METRIC_COLUMNS, *POSE_COLUMNS) if c in table.columns and c != "pose_flip"]:
             values = pd.to_numeric(ok[name], errors="coerce").dropna().to_numpy(float)
             lo, hi = _t_ci(values, confidence)
             entry["metrics"][name] = {
                 "n": int(len(values)), "mean": float(values.mean()) if len(values) else None,
+                "median": float(np.median(values)) if len(values) else None,
                 "std": float(values.std(ddof=1)) if len(values) > 1 else None, "ci_low": lo, "ci_high": hi}
         for name in [c for c in table.columns if c.endswith("_s")]:
             values = pd.to_numeric(ok[name], errors="coerce").dropna()

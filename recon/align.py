@@ -7,7 +7,13 @@ tooth mask (the seed paper's "Image-template alignment", first stage).
    within `max_tilt_deg` (tilt and its azimuth, and the roll about the viewing ray, on a coarse
    grid), each placed so that its projection has the mask's centroid and area (which fixes the
    translation for a given scale); the IoU of the rasterised silhouette with the mask, on a reduced
-   image, ranks them; the best few are refined on a grid of half the step.
+   image, ranks them; the best few are refined on a grid of half the step. A molar's occlusal
+   outline is nearly the same under a half turn about the tooth axis, so the IoU cannot tell mesial
+   from distal: measured on the nightly suite's 18 cases, the unrestricted search placed the crown
+   147-161 degrees off in 15. The seed paper works in one coordinate system fixed by the stage
+   ("Experimental setup": fixed camera-to-stage extrinsics), so the orientation is known coarsely;
+   `mesial_prior` carries that knowledge: the roll is searched only within `prior_window_deg` of
+   the image direction the tooth's mesial axis (+Y) is known to point to.
 3. Gauss-Newton (Levenberg-Marquardt, `scipy.optimize.least_squares`) on
    E_align = sum_i D(Project(v_i))^2 over the template's boundary vertices V_edge (vertices on
    edges between front- and back-facing faces that project onto the silhouette's outline), D the
@@ -35,7 +41,8 @@ from synth.errors import InputError
 from synth.transform import Similarity
 
 __all__ = ["TemplateAlignment", "undistort_mask", "project", "render_silhouette",
-           "boundary_vertices", "outline_vertices", "bilinear", "edge_distance", "align_template"]
+           "boundary_vertices", "outline_vertices", "bilinear", "edge_distance", "align_template",
+           "mesial_quadrant"]
 
 
 @dataclass(frozen=True)
@@ -209,6 +216,37 @@ def _look_rotations(max_tilt_deg: float, tilt_step_deg: float, roll_step_deg: fl
     return out
 
 
+def _within_prior(rotations: list[np.ndarray], mesial_prior: np.ndarray, window_deg: float) -> list[np.ndarray]:
+    """The rotations whose template +Y axis, seen in the image (its camera x, y components), lies
+    within `window_deg` of `mesial_prior`; an axis nearly along the viewing ray is kept."""
+    prior = np.asarray(mesial_prior, dtype=np.float64)
+    prior = prior / np.linalg.norm(prior)
+    cos_window = np.cos(np.radians(window_deg))
+    kept = []
+    for rotation in rotations:
+        seen = rotation[:2, 1]  # camera x, y of the template's +Y axis
+        length = float(np.linalg.norm(seen))
+        if length < 0.2 or float(seen @ prior) / length >= cos_window:
+            kept.append(rotation)
+    return kept
+
+
+def mesial_quadrant(T_cam_world: np.ndarray) -> np.ndarray:
+    """The image direction of a tooth's mesial axis (+Y of its frame) for a camera at
+    `T_cam_world`, rounded to the nearest of right, down, left, up: the coarse orientation a setup
+    knows (which way mesial points in the endoscope image), not the pose.
+
+    Returns
+    -------
+    (2,) float64
+        A unit vector along image x or y.
+    """
+    seen = np.asarray(T_cam_world, dtype=np.float64)[:2, 1]
+    angle = np.arctan2(seen[1], seen[0])
+    quarter = np.round(angle / (np.pi / 2)) * (np.pi / 2)
+    return np.round(np.array([np.cos(quarter), np.sin(quarter)]), 12)
+
+
 def _projected_area(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, pose: Similarity) -> float:
     """Area in px of the template's silhouette: the summed projected area of its front-facing
     triangles (exact for a closed surface without self-occlusion, and free of raster effects)."""
@@ -247,7 +285,8 @@ def _coarse(template: trimesh.Trimesh, n_faces: int) -> tuple[np.ndarray, np.nda
 def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *,
                    max_tilt_deg: float = 60.0, tilt_step_deg: float = 15.0, roll_step_deg: float = 15.0,
                    raster_scale: float = 0.25, n_refine: int = 4, scale_prior_sigma: float = 0.05,
-                   rounds: int = 3, grid_faces: int = 1500) -> TemplateAlignment:
+                   rounds: int = 3, grid_faces: int = 1500, mesial_prior: np.ndarray | None = None,
+                   prior_window_deg: float = 90.0) -> TemplateAlignment:
     """Align `template` (tooth frame, mm) to an undistorted `mask` seen through the pinhole `K`.
 
     Parameters
@@ -269,6 +308,11 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
         Re-selections of the boundary vertices in the final least squares.
     grid_faces : int
         The coarse grid search uses the template decimated to about this many faces.
+    mesial_prior : (2,) float, optional
+        Image direction (x right, y down) the template's +Y (mesial) axis is known to point to,
+        coarsely; None searches the full circle of rolls.
+    prior_window_deg : float
+        Rotations whose projected +Y axis is more than this from `mesial_prior` are not searched.
 
     Returns
     -------
@@ -299,8 +343,11 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
             return _iou(render_silhouette(vertices, faces, K, pose, shape), mask)
         return _iou(render_silhouette(coarse_v, coarse_f, K, pose, shape, scale=raster_scale), small)
 
+    rotations = _look_rotations(max_tilt_deg, tilt_step_deg, roll_step_deg)
+    if mesial_prior is not None:
+        rotations = _within_prior(rotations, mesial_prior, prior_window_deg)
     candidates = []
-    for rotation in _look_rotations(max_tilt_deg, tilt_step_deg, roll_step_deg):
+    for rotation in rotations:
         pose = _place(coarse_v, rotation, 1.0, K, centroid, area, coarse_f, depth0)
         candidates.append((score(pose), pose))
     n_grid = len(candidates)

@@ -109,7 +109,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
     if args.out.suffix.lower() != ".npz" or args.out.is_dir():
         raise InputError(f"--out {args.out}: expected an .npz file path (e.g. ssm26.npz)")
     if not args.out.parent.is_dir():
-        raise InputError(f"--out {args.out}: {args.out.parent} is not an existing folder; create it first")
+        raise InputError(f"--out {args.out}: folder {args.out.parent} does not exist or is not a folder; "
+                         "create it first")
     bars: dict[str, tqdm] = {}
 
     def progress(stage: str, done: int, total: int) -> None:

@@ -61,8 +61,8 @@ import trimesh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.optimize import least_squares
 
-from recon.align import (align_template, bilinear, edge_distance, outline_vertices, project,
-                         render_silhouette, undistort_mask)
+from recon.align import (align_template, bilinear, edge_distance, mesial_quadrant, outline_vertices,
+                         project, render_silhouette, undistort_mask)
 from recon.heightfield import height_field
 from recon.highlight import remove_highlights
 from recon.segment import segment
@@ -106,6 +106,11 @@ class ReconOptions(BaseModel):
     inject: bool = True
     subdivide: int = Field(default=2, ge=0, le=3, description="Loop subdivisions of the fitted template "
                            "before the injection (every method, so outputs stay comparable)")
+    orientation_prior: str = Field(default="quadrant", pattern="^(quadrant|none)$",
+                                   description="'quadrant': the alignment searches rolls within 90 deg of "
+                                   "the image direction mesial is known to point to, rounded to one of "
+                                   "four (recon.align.mesial_quadrant; the paper's fixed stage frame); "
+                                   "'none': the full circle (a molar can land a half turn off)")
     detail: str = Field(default="relative", pattern="^(absolute|relative)$",
                         description="'absolute': Delta = H as given; 'relative': H less its weighted "
                         "mean over the gated vertices (detail only, no net offset)")
@@ -124,7 +129,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "dilated_6px": {"degrade_px": 6},
     # the choices beyond the paper, one at a time
     "symmetric_outline": {"occlusion": "symmetric"}, "no_subdivision": {"subdivide": 0},
-    "absolute_detail": {"detail": "absolute"},
+    "absolute_detail": {"detail": "absolute"}, "no_orientation_prior": {"orientation_prior": "none"},
 }
 
 
@@ -355,7 +360,8 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
 
     t = time.perf_counter()
     template = ssm.mesh()
-    alignment = align_template(template, mask, K)
+    prior = mesial_quadrant(camera.T_cam_world) if opts.orientation_prior == "quadrant" else None
+    alignment = align_template(template, mask, K, mesial_prior=prior)
     pose = alignment.pose
     timings["align"] = time.perf_counter() - t
 

@@ -83,3 +83,38 @@ def test_alignment_errors():
         align_template(trimesh.Trimesh(), np.ones((720, 1280), bool), OV9734_K)
     with pytest.raises(InputError, match="camera.json width/height"):
         undistort_mask(np.zeros((10, 10), bool), Camera.ov9734(np.eye(4)))
+
+
+def test_mesial_quadrant_is_the_image_direction_of_the_mesial_axis_rounded():
+    from recon.align import mesial_quadrant
+
+    # mesial (+Y of the tooth) seen pointing right, rolled 30 degrees: still "right"
+    for roll_deg, expected in ((0, (1, 0)), (30, (1, 0)), (80, (0, 1)), (-100, (0, -1)), (170, (-1, 0))):
+        a = np.radians(roll_deg)
+        R = np.array([[0, np.cos(a), 0], [0, np.sin(a), 0], [0, 0, 1.0]])
+        R[:, 0] = np.cross(R[:, 1], [0, 0, 1.0])  # any completion: only the mesial column matters
+        T = np.eye(4)
+        T[:3, :3] = R
+        assert np.allclose(mesial_quadrant(T), expected), roll_deg
+
+
+def test_the_orientation_prior_keeps_a_molar_from_landing_a_half_turn_off(sjtu_ssm_dir):
+    from recon.align import mesial_quadrant
+    from synth.teeth.ssm import load_real_ssm
+
+    ssm = load_real_ssm(sjtu_ssm_dir, 26)
+    template = trimesh.Trimesh(ssm.mean, ssm.faces, process=False)
+    true = _perturbed_view(2)
+    # the truth's silhouette, with the template turned half a turn about its own axis: the same
+    # outline up to the crown's asymmetry, so the IoU alone cannot tell the two apart
+    mask = render_silhouette(template.vertices, template.faces, OV9734_K, true, (720, 1280))
+    T = np.eye(4)
+    T[:3, :3] = true.rotation
+    found = align_template(template, mask, OV9734_K, mesial_prior=mesial_quadrant(T))
+    assert Rotation.from_matrix(found.pose.rotation @ true.rotation.T).magnitude() < np.radians(10)
+    half = Rotation.from_rotvec([0, 0, np.pi]).as_matrix()
+    turned = Similarity(1.0, true.rotation @ half, true.translation)
+    flipped_mask = render_silhouette(template.vertices, template.faces, OV9734_K, turned, (720, 1280))
+    found = align_template(template, flipped_mask, OV9734_K, mesial_prior=mesial_quadrant(T))
+    # the prior says mesial points the other way: the half-turned pose is not searched
+    assert Rotation.from_matrix(found.pose.rotation @ turned.rotation.T).magnitude() > np.radians(90)

@@ -126,7 +126,7 @@ def test_an_open_crown_is_refused_where_a_closed_one_is_required(tmp_path, capsy
     (["reconstruct", "{dataset}/samples/000000", "--ssm", "{file}", "--out", "{tmp}/p.ply"],
      "is not a toothbench SSM file"),
     (["ssm", "build", "--tooth", "26", "--library", "procedural:6", "--out", "{file}/x.npz"],
-     "is not an existing folder"),
+     "does not exist or is not a folder"),
     (["ssm", "info", "{file}"], "is not a toothbench SSM file"),
     (["suite", "{file}", "--out", "{tmp}/run"], "is not valid TOML"),
     (["generate", "{file}", "--out", "{tmp}/ds", "--n", "1"], "is not valid TOML"),
