@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 from trimesh.registration import procrustes
 
 from synth.errors import InputError
-from synth.surface import Surface
+from synth.surface import Surface, surface_of
 from synth.transform import Similarity
 
 __all__ = ["Similarity", "Alignment", "align_similarity", "refine_similarity", "rotation_between_deg"]
@@ -140,12 +140,12 @@ def _problem(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *, n
     if not np.isfinite(points).all() or not np.isfinite(target.vertices).all():
         raise InputError("non-finite coordinates (NaN or inf) in the prediction or ground truth")
     target_points = np.asarray(trimesh.sample.sample_surface(target, n_samples, seed=seed + 1)[0])
-    return _Problem(points, Surface(target.vertices, target.faces), target_points)
+    return _Problem(points, surface_of(target), target_points)
 
 
 def _best(problem: _Problem, starts: dict[str, Similarity], *, scale: bool, trim_fraction: float,
-          max_iterations: int, tolerance_mm: float, coarse_points: int = 1000,
-          coarse_iterations: int = 12) -> Alignment:
+          max_iterations: int, tolerance_mm: float, coarse_points: int = 500,
+          coarse_iterations: int = 10) -> Alignment:
     """A short ICP from each start on a subsample (`coarse_points`), then the best (symmetric
     score) on every sample to convergence."""
     rng = np.random.default_rng(0)
@@ -167,7 +167,7 @@ def _best(problem: _Problem, starts: dict[str, Similarity], *, scale: bool, trim
 def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,
                       n_samples: int = 5000, seed: int = 0, scale: bool = True,
                       trim_fraction: float = 0.05, max_iterations: int = 200,
-                      tolerance_mm: float = 1e-6) -> Alignment:
+                      tolerance_mm: float = 1e-5) -> Alignment:
     """The LOCAL similarity that takes `source` onto `target`: ICP from the prediction's own pose
     ('own pose'), or from its own rotation and scale with the centroids matched ('own rotation'),
     whichever scores better. Parameters as `align_similarity`.
@@ -191,7 +191,7 @@ def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trim
 def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,
                      n_samples: int = 5000, seed: int = 0, scale: bool = True,
                      trim_fraction: float = 0.05, max_iterations: int = 200,
-                     tolerance_mm: float = 1e-6) -> Alignment:
+                     tolerance_mm: float = 1e-6, also: dict[str, Similarity] | None = None) -> Alignment:
     """The GLOBAL similarity that takes `source` onto the surface of `target`, from any pose (the
     shape-only score; see the module docstring).
 
@@ -213,6 +213,9 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
         Iteration limit of the final ICP.
     tolerance_mm : float
         Convergence: change of the trimmed RMS between iterations.
+    also : dict of str to Similarity, optional
+        More starts (a local refinement already found, say: when it wins, the final ICP from it
+        converges at once).
 
     Returns
     -------
@@ -250,5 +253,16 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
             rotations[f"pca-{up}+{45 * eighth}"] = turn @ matched
     starts = {name: Similarity(ratio, rotation, tgt_c - ratio * rotation @ src_c)
               for name, rotation in rotations.items()}
-    return _best(problem, starts, scale=scale, trim_fraction=trim_fraction,
+    starts.update(also or {})
+    best = _best(problem, starts, scale=scale, trim_fraction=trim_fraction,
                  max_iterations=max_iterations, tolerance_mm=tolerance_mm)
+    # a converged alignment given in `also` is kept when the search's winner is no better on every
+    # sample (the coarse ranking uses a subsample)
+    score = problem.score(best.transform, trim_fraction)
+    for name, transform in (also or {}).items():
+        if problem.score(transform, trim_fraction) <= score:
+            refined, rmse, iterations, converged = _icp(problem.points, problem.surface, transform,
+                                                        iterations=max_iterations, trim_fraction=trim_fraction,
+                                                        tolerance_mm=tolerance_mm, scale=scale)
+            best, score = Alignment(refined, rmse, iterations, name, converged), problem.score(refined, trim_fraction)
+    return best

@@ -55,6 +55,9 @@ __all__ = ["FLIP_DEG", "TARGET_DEPTH_MM", "PoseError", "Registration", "Evaluati
 FLIP_DEG = 30.0
 #: Depth of the drill targets below the occlusal table, mm.
 TARGET_DEPTH_MM = 4.0
+# Samples each ICP uses: on exact copies 2000 recover a similarity to 1e-3 mm as 5000 do, in 40% of
+# the time (the closest-point queries are nearly all of an evaluation's time).
+_ICP_SAMPLES = 2000
 
 
 @dataclass(frozen=True)
@@ -305,7 +308,7 @@ def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: 
     else:
         pred_points_placed = np.asarray(trimesh.sample.sample_surface(pred, n_samples, seed=seed + 1)[0])
 
-    local = refine_similarity(source, gt, seed=seed)
+    local = refine_similarity(source, gt, seed=seed, n_samples=_ICP_SAMPLES)
     pose = _pose_error(local.transform, gt)
     registration = _registration(pred_points_placed, gt, z_th, seed=seed)
 
@@ -334,7 +337,8 @@ def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: 
     shape_alignment = shape = None
     if align:
         metrics, d_pred, d_gt, pred_roi, gt_roi = score(local.transform, "after the local alignment")
-        shape_alignment = align_similarity(source, gt, seed=seed)
+        shape_alignment = align_similarity(source, gt, seed=seed, n_samples=_ICP_SAMPLES,
+                                           also={"local": local.transform})
         shape = score(shape_alignment.transform, "after the global alignment")[0]
         alignment = local
     else:
@@ -387,13 +391,15 @@ def _registration(pred_points: np.ndarray, gt: trimesh.Trimesh, z_th: float, *, 
                   trim_fraction: float = 0.05, min_points: int = 50) -> Registration:
     """Rigid trimmed ICP of the prediction's occlusal samples onto the ground truth, from the
     prediction's own pose, and its error at the drill targets."""
-    from synth.surface import Surface
+    from synth.surface import surface_of
 
     occlusal = pred_points[pred_points[:, 2] >= z_th]
     if len(occlusal) < min_points:  # placed far off: register what there is
         occlusal = pred_points
-    transform, _, _, _ = _icp(occlusal, Surface(gt.vertices, gt.faces), Similarity.identity(),
-                              iterations=200, trim_fraction=trim_fraction, tolerance_mm=1e-7, scale=False)
+    if len(occlusal) > _ICP_SAMPLES:
+        occlusal = occlusal[np.random.default_rng(seed).choice(len(occlusal), _ICP_SAMPLES, replace=False)]
+    transform, _, _, _ = _icp(occlusal, surface_of(gt), Similarity.identity(),
+                              iterations=100, trim_fraction=trim_fraction, tolerance_mm=1e-5, scale=False)
     targets = target_points(gt, seed=seed)
     inverse = np.linalg.inv(transform.matrix)
     estimated = targets @ inverse[:3, :3].T + inverse[:3, 3]

@@ -27,7 +27,7 @@ import numpy as np
 import trimesh
 
 from synth.errors import InputError
-from synth.surface import Surface
+from synth.surface import surface_of
 
 __all__ = ["DEFAULT_TAUS_MM", "SurfaceMetrics", "surface_distances", "cloud_distances",
            "metrics_from_distances"]
@@ -108,7 +108,7 @@ def surface_distances(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
     points = _check_points(points, "query points")
     if len(mesh.faces) == 0:
         raise InputError("the surface to measure against has no faces")
-    return Surface(mesh.vertices, mesh.faces).distance(points)
+    return surface_of(mesh).distance(points)
 
 
 def cloud_distances(points: np.ndarray, cloud: np.ndarray) -> np.ndarray:

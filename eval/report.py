@@ -263,6 +263,7 @@ def overlay_png(sample: str | os.PathLike, *, max_width: int = 480) -> bytes:
 
 def _cases_section(run: Path, table: pd.DataFrame) -> str:
     from eval.suite import read_cases
+    from eval.suite_results import case_path
 
     ok = table[(table["status"] == "ok") & table["rmsd_mm"].notna()].sort_values("rmsd_mm")
     if ok.empty:
@@ -276,6 +277,9 @@ def _cases_section(run: Path, table: pd.DataFrame) -> str:
         seen.add(position)
         row = ok.iloc[position]
         record = records.get(Path(str(row["pred"])).parent.name) if row.get("pred") else None
+        if record is not None:  # its paths are relative to the run folder
+            record = {**record, "sample_dir": str(case_path(run, record["sample_dir"])),
+                      "pred": str(case_path(run, record["pred"])) if record.get("pred") else None}
         caption = (f"{name} by RMSD: {html.escape(_label(row))}, tooth {row['tooth']}, view {row['view']}, "
                    f"seed {row['seed']}, individual {row['individual']}: RMSD {row['rmsd_mm']:.3f} mm, "
                    f"HD {row['hd_mm']:.3f} mm")

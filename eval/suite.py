@@ -88,8 +88,8 @@ import pandas as pd
 
 from eval.suite_config import (Case, MethodEntry, MetricOptions, SuiteConfig, expand_cases, load_suite,
                                suite_from_dict)
-from eval.suite_results import (METRIC_COLUMNS, POSE_COLUMNS, _append_line, pose_columns, read_cases,
-                                results_table, summarize)
+from eval.suite_results import (METRIC_COLUMNS, POSE_COLUMNS, _append_line, case_path, pose_columns,
+                                read_cases, results_table, run_versions, summarize)
 from synth.errors import InputError
 
 __all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
@@ -341,14 +341,16 @@ def _prediction_in_world(pred_path: Path, camera_json: Path):
     return camera_to_world(pred, T)
 
 
-def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricOptions) -> dict:
+def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricOptions, *,
+              run: Path) -> dict:
     """Run one case; never raises for a failure of the method or the evaluation (status 'error')."""
     from eval.evaluate import evaluate
     from recon.methods import CONTRACT_FILES, SampleInputs
     from synth.teeth.files import load_mesh
 
     record: dict[str, Any] = {"case": case.id, "params": case.params,
-                              "sample_dir": str(sample), "status": "ok", "error": "",
+                              "sample_dir": _stored(sample, run),
+                              "status": "ok", "error": "",
                               "metrics": {}, "alignment": {}, "timings": {}, "info": {}}
     t_start = time.perf_counter()
     stage = "stage inputs"
@@ -368,7 +370,7 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
         record["info"] = result.info or {}
         if not pred_path.is_file():
             raise InputError(f"the method returned without writing its prediction {pred_path}")
-        record["pred"] = str(pred_path)
+        record["pred"] = _stored(pred_path, run)
         stage = "evaluate"
         t0 = time.perf_counter()
         pred = _prediction_in_world(pred_path, sample / "camera.json")
@@ -393,6 +395,18 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
     record["timings"]["total_s"] = time.perf_counter() - t_start
     record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     return record
+
+
+#: What a run folder holds (a folder with only these, e.g. datasets/ rendered beforehand, may be used).
+_RUN_ENTRIES = frozenset({"datasets", "cases", "cases.jsonl", "suite.json", "results.csv", "results.parquet",
+                          "summary.json", "report.html"})
+
+
+def _stored(path: Path, run: Path) -> str:
+    """A path as a case record keeps it: relative to the run folder when inside it (so the run can
+    be moved or copied whole), absolute otherwise (datasets kept elsewhere stay found)."""
+    real, root = path.resolve(), run.resolve()
+    return os.path.relpath(real, root) if root in real.parents else str(real)
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -475,7 +489,8 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
     if log.exists() and not resume:
         raise InputError(f"{run} already holds a suite run ({log}); pass --resume to continue it, "
                          "or choose another --out")
-    if run.is_dir() and not log.exists() and not (run / "suite.json").exists() and any(run.iterdir()):
+    foreign = [p.name for p in run.iterdir() if p.name not in _RUN_ENTRIES] if run.is_dir() else []
+    if not log.exists() and not (run / "suite.json").exists() and foreign:
         raise InputError(f"--out {run} is not empty and holds no suite run; choose an empty or new "
                          "folder")
     # everything that can be checked without rendering is checked before anything is written
@@ -484,7 +499,8 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
     created = _Created(run)
     try:
         run.mkdir(parents=True, exist_ok=True)
-        _atomic_write(run / "suite.json", json.dumps(suite.model_dump(mode="json"), indent=1).encode())
+        resolved = {**suite.model_dump(mode="json"), "produced_by": run_versions()}
+        _atomic_write(run / "suite.json", json.dumps(resolved, indent=1).encode())
         datasets = prepare_datasets(suite, root, base=base, workers=workers, progress=progress)
     except BaseException:
         created.undo()
@@ -500,7 +516,8 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
 
     def job(case: Case) -> dict:
         sample = datasets[case.dataset_key] / "samples" / f"{case.params['individual']:06d}"
-        return _run_case(case, methods[case.method.name], sample, run / "cases" / case.id, suite.metrics)
+        return _run_case(case, methods[case.method.name], sample, run / "cases" / case.id, suite.metrics,
+                         run=run)
 
     def finish(record: dict) -> None:
         _append_line(log, record)
@@ -531,7 +548,7 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
     table.to_parquet(run / ".results.parquet.tmp", index=False)
     os.replace(run / ".results.parquet.tmp", run / "results.parquet")
     summary = summarize(table)
-    summary.update({"suite": suite.name, "n_cases": len(cases)})
+    summary.update({"suite": suite.name, "n_cases": len(cases), "produced_by": run_versions()})
     _atomic_write(run / "summary.json", json.dumps(summary, indent=1, allow_nan=False).encode())
     result = SuiteResult(run, table, summary, len(cases), len(todo), len(cases) - len(todo),
                          0.0, datasets=datasets)

@@ -18,7 +18,8 @@ import pandas as pd
 
 from synth.errors import InputError
 
-__all__ = ["METRIC_COLUMNS", "POSE_COLUMNS", "pose_columns", "read_cases", "results_table", "summarize"]
+__all__ = ["METRIC_COLUMNS", "POSE_COLUMNS", "pose_columns", "case_path", "read_cases", "results_table",
+           "summarize", "run_versions"]
 
 #: Metric columns of the results table, in report order: the seed paper's, after the LOCAL
 #: alignment from the prediction's own pose (`eval.evaluate`).
@@ -115,9 +116,26 @@ def _row(record: dict, run: Path) -> dict[str, Any]:
     row.update({"translation_x_mm": t[0], "translation_y_mm": t[1], "translation_z_mm": t[2]})
     row.update(record.get("timings", {}))
     pred = record.get("pred")
-    row["pred"] = os.path.relpath(pred, run) if pred else ""
-    row["sample_dir"] = record["sample_dir"]
+    row["pred"] = _relative(pred, run) if pred else ""
+    row["sample_dir"] = _relative(record["sample_dir"], run)
     return row
+
+
+def _relative(value: str, run: Path) -> str:
+    """A path of a case record as stored: relative to the run folder (absolute in older runs)."""
+    return value if not os.path.isabs(value) else os.path.relpath(value, Path(run).resolve())
+
+
+def case_path(run: str | os.PathLike, value: str) -> Path:
+    """A path from a case record (`sample_dir`, `pred`), resolved: they are stored relative to the
+    run folder, so a run moved or copied with its datasets still finds them."""
+    path = Path(value)
+    if path.is_absolute():
+        return path
+    inside = Path(run) / path
+    if inside.exists() or not path.exists():
+        return inside
+    return path  # a run written before paths were relative to it: relative to where it ran
 
 
 def results_table(records: Iterable[dict], run: Path) -> pd.DataFrame:
@@ -176,3 +194,38 @@ def summarize(table: pd.DataFrame, *, confidence: float = 0.95) -> dict[str, Any
             entry["timings"][name] = float(values.mean()) if len(values) else None
         groups.append(entry)
     return {"confidence": confidence, "groups": groups}
+
+
+def run_versions() -> dict[str, Any]:
+    """What produced a run: toothbench's version and git commit (when run from a checkout), and
+    the versions of Python, Mitsuba and Dr.Jit and the Mitsuba variant this machine renders with."""
+    import platform
+    import subprocess
+    from importlib import metadata
+
+    from synth import __version__
+
+    out: dict[str, Any] = {"toothbench": __version__, "python": platform.python_version()}
+    for name in ("mitsuba", "drjit", "numpy", "open3d", "trimesh"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    try:
+        from synth.mitsuba_env import choose_variant
+
+        out["variant"] = choose_variant()
+    except Exception:  # noqa: BLE001 - a version report never fails a run
+        out["variant"] = None
+    try:
+        done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                              capture_output=True, text=True, timeout=10)
+        out["commit"] = done.stdout.strip() if done.returncode == 0 else None
+        if out["commit"]:
+            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                   cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
+                                   timeout=10)
+            out["commit_dirty"] = bool(dirty.stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        out["commit"] = None
+    return out

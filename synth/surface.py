@@ -16,7 +16,7 @@ import numpy as np
 
 from synth.errors import InputError
 
-__all__ = ["ClosestPoints", "Surface"]
+__all__ = ["ClosestPoints", "Surface", "surface_of"]
 
 
 @dataclass(frozen=True)
@@ -204,3 +204,27 @@ class Surface:
                              "direction per origin")
         rays = np.ascontiguousarray(np.c_[origins, directions], dtype=np.float32)
         return self._scene.cast_rays(self._o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+
+
+_SURFACES: dict[tuple[int, int], Surface] = {}
+_SURFACES_KEPT = 4
+
+
+def surface_of(mesh) -> Surface:
+    """The `Surface` of a trimesh mesh, built once per mesh state (Open3D's BVH takes about 0.8 s
+    for a 150,000-face crown; an evaluation queries the same ground truth many times). Keyed by the
+    mesh object and the hash of its data, so a changed mesh gets a new one; the last few are kept.
+
+    Raises
+    ------
+    InputError
+        As `Surface`.
+    """
+    key = (id(mesh), hash(mesh))
+    surface = _SURFACES.get(key)
+    if surface is None:
+        surface = Surface(mesh.vertices, mesh.faces)
+        if len(_SURFACES) >= _SURFACES_KEPT:
+            _SURFACES.pop(next(iter(_SURFACES)))
+        _SURFACES[key] = surface
+    return surface

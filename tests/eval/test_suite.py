@@ -207,3 +207,23 @@ def test_suite_command_runs_the_smoke_suite_shape(tmp_path, suite_data, capsys):
     table = pd.read_csv(tmp_path / "run" / "results.csv")
     assert list(table["status"]) == ["ok"] and table["rmsd_mm"].iloc[0] > 0
     assert "1 cases" in capsys.readouterr().out
+
+
+def test_a_run_moved_to_another_folder_resumes_reports_and_compares(tmp_path, capsys):
+    import shutil
+
+    from synth.cli import main
+
+    suite = suite_from_dict({**oracle_suite(tmp_path / "calls.txt"), "individuals": 1})
+    first = run_suite(suite, tmp_path / "a" / "run", base=DATA, report=False, progress=False)
+    record = next(iter(read_cases(first.run).values()))
+    assert not record["sample_dir"].startswith("/") and record["sample_dir"].startswith("datasets")
+    shutil.copytree(tmp_path / "a" / "run", tmp_path / "copy")
+    shutil.move(tmp_path / "a" / "run", tmp_path / "b" / "moved")
+    moved = run_suite(suite, tmp_path / "b" / "moved", base=DATA, resume=True, progress=False)
+    assert moved.n_run == 0 and moved.n_skipped == first.n_cases
+    html_text = moved.report.read_text()
+    assert "could not draw" not in html_text and "error map" in html_text
+    assert main(["compare", str(tmp_path / "copy"), str(tmp_path / "b" / "moved")]) == 0
+    info = json.loads((tmp_path / "b" / "moved" / "summary.json").read_text())["produced_by"]
+    assert info["toothbench"] and info["mitsuba"] and "variant" in info and "commit" in info
