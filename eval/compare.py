@@ -133,9 +133,11 @@ def read_results(run: str | os.PathLike) -> pd.DataFrame:
         if path.exists():
             try:
                 table = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+            except pd.errors.EmptyDataError:  # a run of no case writes an empty table
+                table = pd.DataFrame()
             except Exception as error:  # pandas/pyarrow raise many types for damaged files
                 raise InputError(f"{path} could not be read as a results table: {error}") from None
-            if not set(table.columns) & set(METRIC_DIRECTIONS) and len(table):
+            if len(table.columns) and not set(table.columns) & set(METRIC_DIRECTIONS):
                 raise InputError(f"{path} has no metric column; expected some of "
                                  f"{sorted(METRIC_DIRECTIONS)}")
             table.attrs["suite"] = _suite_name(path.parent)

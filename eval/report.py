@@ -169,8 +169,9 @@ def box_plots_png(table: pd.DataFrame) -> bytes | None:
     return buffer.getvalue()
 
 
-def _vertex_errors(record: dict) -> tuple[Any, np.ndarray, float]:
-    """(gt mesh, per-vertex distance to the scored prediction (NaN below the ROI), z_th)."""
+def _vertex_errors(record: dict, *, run: Path | None = None) -> tuple[Any, np.ndarray, float]:
+    """(gt mesh, per-vertex distance to the scored prediction (NaN below the ROI), z_th); the
+    record's paths are relative to `run` (the run folder) when given."""
     import trimesh
 
     from eval.alignment import Similarity
@@ -178,9 +179,12 @@ def _vertex_errors(record: dict) -> tuple[Any, np.ndarray, float]:
     from eval.suite import _prediction_in_world
     from synth.teeth.files import load_mesh
 
-    sample = Path(record["sample_dir"])
+    from eval.suite_results import case_path
+
+    sample = case_path(run, record["sample_dir"]) if run is not None else Path(record["sample_dir"])
+    pred_path = case_path(run, record["pred"]) if run is not None else Path(record["pred"])
     gt = load_mesh(sample / "tooth.ply", units="mm")
-    pred = _prediction_in_world(Path(record["pred"]), sample / "camera.json")
+    pred = _prediction_in_world(pred_path, sample / "camera.json")
     matrix = (record.get("alignment") or {}).get("matrix")
     transform = Similarity.from_matrix(np.asarray(matrix)) if matrix else Similarity.identity()
     if isinstance(pred, trimesh.Trimesh):

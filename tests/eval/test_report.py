@@ -35,7 +35,7 @@ def test_report_is_self_contained_with_the_tables_plots_and_maps(oracle_run, tmp
 def test_the_error_map_of_the_oracle_is_zero_inside_the_roi_and_grey_below(oracle_run):
     result, _ = oracle_run
     record = next(r for r in read_cases(result.run).values() if r["params"]["method"] == "gt")
-    gt, d, z_th = _vertex_errors(record)
+    gt, d, z_th = _vertex_errors(record, run=result.run)
     inside = np.asarray(gt.vertices)[:, 2] >= z_th
     assert inside.any() and (~inside).any()
     assert np.nanmax(d) < 1e-3 and np.isnan(d[~inside]).all()
