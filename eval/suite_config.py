@@ -233,6 +233,23 @@ def _expand(switches: dict[str, Any]) -> list[dict[str, Any]]:
     return [dict(zip(keys, combo)) for combo in itertools.product(*lists)]
 
 
+def _ssm_identity(value: Any, tooth: int) -> Any:
+    """How an ``ssm`` switch identifies a case: a model file by its name and the sha256 of its
+    bytes (so a run's cases do not depend on where the file lies, and a rebuilt model is a new case);
+    "sjtu" and paths that do not exist (refused later, by the method) as written."""
+    if not isinstance(value, str) or value == "sjtu":
+        return value
+    path = Path(value.replace("{tooth}", str(tooth))).expanduser()
+    if not path.is_file():
+        return value
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    return f"{path.name}@sha256:{digest[:16]}"
+
+
+def _identified(options: dict[str, Any], tooth: int) -> dict[str, Any]:
+    return {k: (_ssm_identity(v, tooth) if k == "ssm" else v) for k, v in options.items()}
+
+
 def _label(options: dict[str, Any]) -> str:
     if not options:
         return "default"
@@ -271,6 +288,8 @@ def expand_cases(suite: SuiteConfig) -> list[Case]:
     -------
     list of Case
         len = teeth x views x seeds x individuals x sum over methods of its switch combinations.
+        An ``ssm`` switch naming a model file appears in the parameters (and so in the case's id) as
+        the file's name and sha256 (`_ssm_identity`); the method still gets the path.
     """
     scene_name = Path(suite.scene).stem
     m = suite.metrics
@@ -279,10 +298,11 @@ def expand_cases(suite: SuiteConfig) -> list[Case]:
                                                            suite.individual_indices):
         for method in suite.methods:
             for options in _expand({**suite.ablations, **method.options}):
+                named = _identified(options, tooth)
                 params = {"scene": scene_name, "tooth": tooth, "view": view, "seed": seed,
-                          "individual": individual, "method": method.name, "ablation": _label(options),
+                          "individual": individual, "method": method.name, "ablation": _label(named),
                           **{f"opt_{k}": (json.dumps(v) if isinstance(v, list) else v)
-                             for k, v in options.items()},
+                             for k, v in named.items()},
                           "align": m.align, "n_samples": m.n_samples, "tau_mm": m.tau_mm,
                           "roi_percentile": m.roi_percentile}
                 digest = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:16]

@@ -227,3 +227,22 @@ def test_a_run_moved_to_another_folder_resumes_reports_and_compares(tmp_path, ca
     assert main(["compare", str(tmp_path / "copy"), str(tmp_path / "b" / "moved")]) == 0
     info = json.loads((tmp_path / "b" / "moved" / "summary.json").read_text())["produced_by"]
     assert info["toothbench"] and info["mitsuba"] and "variant" in info and "commit" in info
+
+
+def test_an_ssm_file_identifies_a_case_by_its_content_not_its_path(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "ssm26.npz").write_bytes(b"model one")
+    data = {"scene": "test_small", "teeth": [26], "methods": [{"name": "m", "command": "x {out}",
+                                                               "options": {"ssm": "a/ssm{tooth}.npz"}}]}
+    first = expand_cases(suite_from_dict(data))[0]
+    assert first.params["opt_ssm"].startswith("ssm26.npz@sha256:") and first.options["ssm"] == "a/ssm{tooth}.npz"
+    (tmp_path / "b").mkdir()
+    (tmp_path / "a" / "ssm26.npz").rename(tmp_path / "b" / "ssm26.npz")
+    moved = expand_cases(suite_from_dict({**data, "methods": [{**data["methods"][0],
+                                                               "options": {"ssm": "b/ssm{tooth}.npz"}}]}))[0]
+    assert moved.id == first.id  # the same model elsewhere: the same case
+    (tmp_path / "b" / "ssm26.npz").write_bytes(b"model two")
+    rebuilt = expand_cases(suite_from_dict({**data, "methods": [{**data["methods"][0],
+                                                                 "options": {"ssm": "b/ssm{tooth}.npz"}}]}))[0]
+    assert rebuilt.id != first.id  # another model at that path: another case
