@@ -293,8 +293,10 @@ def _method_for(entry: MethodEntry, base: Path):
     return method
 
 
-def _stage(sample: Path, folder: Path, names: Iterable[str]) -> None:
-    """Hard-link (or copy) the named files of `sample` into a fresh `folder`."""
+def _stage(sample: Path, folder: Path, names: Iterable[str], *, copy: bool = False) -> None:
+    """Hard-link (or, with `copy` or across file systems, copy) the named files of `sample` into a
+    fresh `folder`. External programs get copies: one that wrote into its input through a hard link
+    would change the dataset's own file."""
     if folder.exists():
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
@@ -302,6 +304,9 @@ def _stage(sample: Path, folder: Path, names: Iterable[str]) -> None:
         source = sample / name
         if not source.exists():
             raise InputError(f"{source} is missing: the dataset is incomplete (run toothbench verify)")
+        if copy:
+            shutil.copy2(source, folder / name)
+            continue
         try:
             os.link(source, folder / name)
         except OSError:
@@ -345,7 +350,7 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
               run: Path) -> dict:
     """Run one case; never raises for a failure of the method or the evaluation (status 'error')."""
     from eval.evaluate import evaluate
-    from recon.methods import CONTRACT_FILES, SampleInputs
+    from recon.methods import CONTRACT_FILES, CommandMethod, SampleInputs
     from synth.teeth.files import load_mesh
 
     record: dict[str, Any] = {"case": case.id, "params": case.params,
@@ -356,7 +361,8 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
     stage = "stage inputs"
     try:
         inputs_dir = case_dir / "input"
-        _stage(sample, inputs_dir, (*CONTRACT_FILES, *method.oracle_files))
+        _stage(sample, inputs_dir, (*CONTRACT_FILES, *method.oracle_files),
+               copy=isinstance(method, CommandMethod))
         pred_path = case_dir / "pred.ply"
         if pred_path.exists():
             pred_path.unlink()

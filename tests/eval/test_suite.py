@@ -246,3 +246,20 @@ def test_an_ssm_file_identifies_a_case_by_its_content_not_its_path(tmp_path, mon
     rebuilt = expand_cases(suite_from_dict({**data, "methods": [{**data["methods"][0],
                                                                  "options": {"ssm": "b/ssm{tooth}.npz"}}]}))[0]
     assert rebuilt.id != first.id  # another model at that path: another case
+
+
+def test_an_external_method_that_writes_into_its_inputs_cannot_change_the_dataset(tmp_path):
+    from synth.dataset import verify
+
+    script = tmp_path / "vandal.py"
+    script.write_text("import sys, shutil\nopen(sys.argv[1], 'wb').write(b'overwritten')\n"
+                      "shutil.copy(sys.argv[2], sys.argv[3])\n")
+    suite = suite_from_dict({
+        "name": "vandal", "scene": "test_small", "teeth": [26], "individuals": 1,
+        "metrics": {"align": False, "n_samples": 2000},
+        "methods": [{"name": "vandal", "command": f"{{python}} {script} {{image}} {{sample}}/tooth.ply {{out}}",
+                     "oracle_files": ["tooth.ply"]}]})
+    result = run_suite(suite, tmp_path / "run", base=DATA, report=False, progress=False)
+    assert result.n_run == 1
+    dataset = next(iter(result.datasets.values()))
+    assert verify(dataset).ok  # the program overwrote its copy of image.png, not the dataset's
