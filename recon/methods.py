@@ -6,8 +6,9 @@ prediction as a PLY in the CAMERA frame of that sample (OpenCV axes, mm):
     method(inputs, out, *, options) -> MethodResult
 
 `inputs` (`SampleInputs`) names `image.png`, `camera.json` and `mask.png` and nothing else: the suite
-runner hands every method a staging folder that holds only those files (hard links), so a method
-cannot read the ground truth (`tooth.ply`, `depth.exr`, `diffuse.png`, ...) by accident. A method that
+runner hands every method a staging folder that holds only those files (hard links; copies for
+external programs, which then cannot write into the dataset), so a method cannot read the ground
+truth (`tooth.ply`, `depth.exr`, `diffuse.png`, ...) by accident. A method that
 is explicitly an oracle (an ablation with the true highlight map, say) lists the extra files it may
 read in `oracle_files`; they are then staged too, and the case's `oracle_files` column records it.
 
