@@ -88,7 +88,7 @@ import pandas as pd
 
 from eval.suite_config import (Case, MethodEntry, MetricOptions, SuiteConfig, expand_cases, load_suite,
                                suite_from_dict)
-from eval.suite_results import (METRIC_COLUMNS, POSE_COLUMNS, _append_line, case_path, pose_columns,
+from eval.suite_results import (METRIC_COLUMNS, POSE_COLUMNS, _append_line, pose_columns,
                                 read_cases, results_table, run_versions, summarize)
 from synth.errors import InputError
 
