@@ -116,17 +116,22 @@ class Terminated(KeyboardInterrupt):
     interruption runs (partial samples removed, pools closed) runs for it too."""
 
 
-_MAIN_PID: list[int] = []
-
-
 def _on_sigterm(signum: int, frame: object) -> None:
-    if _MAIN_PID and os.getpid() != _MAIN_PID[-1]:
-        # a forked worker (multiprocessing's fork pools) inherits this handler; it must die as a
-        # worker does on SIGTERM (Pool.terminate sends it), not raise
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        os.kill(os.getpid(), signal.SIGTERM)
-        return
     raise Terminated()
+
+
+def _default_sigterm_in_child() -> None:
+    """A forked child (a multiprocessing fork pool's worker) must die on SIGTERM, as Pool.terminate
+    expects, not run this handler: a Python-level handler can miss a signal that arrives just before
+    the worker blocks on its queue, and the pool then waits for it forever."""
+    try:
+        if signal.getsignal(signal.SIGTERM) is _on_sigterm:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    except ValueError:  # not the main thread: nothing was installed here
+        pass
+
+
+os.register_at_fork(after_in_child=_default_sigterm_in_child)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -140,10 +145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"toothbench {command}: warning: {message}", file=sys.stderr)
 
     in_main_thread = threading.current_thread() is threading.main_thread()
-    previous = None
-    if in_main_thread:
-        _MAIN_PID.append(os.getpid())
-        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main_thread else None
     try:
         with warnings.catch_warnings():
             warnings.showwarning = show
@@ -164,7 +166,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if in_main_thread:
             signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
-            _MAIN_PID.pop()
 
 
 if __name__ == "__main__":  # pragma: no cover

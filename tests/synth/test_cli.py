@@ -143,3 +143,23 @@ def test_a_file_where_a_folder_or_format_is_expected_is_one_line_and_exit_2(tiny
     err = capsys.readouterr().err
     assert message.format(**values) in err and "Traceback" not in err
     assert err.strip().count("\n") == 0 or err.count("error:") == 1
+
+
+def test_fork_pool_workers_still_die_on_sigterm_under_the_command_lines_handler():
+    # Pool.terminate sends SIGTERM; a worker that inherited the command line's Python-level handler
+    # could miss it while blocking on its queue and hang the pool (seen in `ssm build`)
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent("""
+        import multiprocessing as mp, signal
+        from synth import cli
+        signal.signal(signal.SIGTERM, cli._on_sigterm)
+        for _ in range(20):
+            with mp.get_context("fork").Pool(2) as pool:
+                pool.map(abs, range(4))
+        print("ok")
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-1000:]
