@@ -261,8 +261,9 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
     score = problem.score(best.transform, trim_fraction)
     for name, transform in (also or {}).items():
         if problem.score(transform, trim_fraction) <= score:
-            refined, rmse, iterations, converged = _icp(problem.points, problem.surface, transform,
-                                                        iterations=max_iterations, trim_fraction=trim_fraction,
-                                                        tolerance_mm=tolerance_mm, scale=scale)
-            best, score = Alignment(refined, rmse, iterations, name, converged), problem.score(refined, trim_fraction)
+            refined, rmse, iterations, converged = _icp(
+                problem.points, problem.surface, transform, iterations=max_iterations,
+                trim_fraction=trim_fraction, tolerance_mm=tolerance_mm, scale=scale)
+            best = Alignment(refined, rmse, iterations, name, converged)
+            score = problem.score(refined, trim_fraction)
     return best

@@ -142,8 +142,8 @@ def _camera_for(args: argparse.Namespace) -> Path | None:
         return None
     beside = args.gt.parent / "camera.json"
     if beside.is_file():
-        print(f"toothbench evaluate: note: {args.pred.with_suffix('.json')} says the prediction is in the camera frame; mapping "
-              f"it into the tooth frame with {beside}", file=sys.stderr)
+        print(f"toothbench evaluate: note: {args.pred.with_suffix('.json')} says the prediction is in "
+              f"the camera frame; mapping it into the tooth frame with {beside}", file=sys.stderr)
         return beside
     raise InputError(f"{args.pred.with_suffix('.json')} says the prediction is in the {frame} frame, and "
                      f"no camera.json lies beside {args.gt}; pass --camera camera.json (the sample's) to "

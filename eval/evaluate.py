@@ -169,7 +169,8 @@ class Evaluation:
         """Rotation between the global (shape) and the local alignment, deg (None without them)."""
         if self.shape_alignment is None or self.alignment is None:
             return None
-        return rotation_between_deg(self.alignment.transform.rotation, self.shape_alignment.transform.rotation)
+        return rotation_between_deg(self.alignment.transform.rotation,
+                                    self.shape_alignment.transform.rotation)
 
     @property
     def pose_flip(self) -> bool | None:
@@ -331,7 +332,8 @@ def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: 
             moved = pred.copy()
             moved.vertices = transform.apply(pred.vertices)
             d_gt = surface_distances(gt_roi, moved)
-        return metrics_from_distances(d_pred, d_gt, tau_mm=tau_mm, taus_mm=taus_mm), d_pred, d_gt, pred_roi, gt_roi
+        metrics = metrics_from_distances(d_pred, d_gt, tau_mm=tau_mm, taus_mm=taus_mm)
+        return metrics, d_pred, d_gt, pred_roi, gt_roi
 
     placed, *placed_arrays = score(Similarity.identity(), "as placed", whole_if_empty=align)
     shape_alignment = shape = None
@@ -354,7 +356,8 @@ def _pose_error(refinement: Similarity, gt: trimesh.Trimesh) -> PoseError:
     centroid = _centroid(gt)
     inverse = np.linalg.inv(refinement.matrix)
     placed = inverse[:3, :3] @ centroid + inverse[:3, 3]
-    return PoseError(refinement.rotation_deg, float(np.linalg.norm(placed - centroid)), 1.0 / refinement.scale)
+    return PoseError(refinement.rotation_deg, float(np.linalg.norm(placed - centroid)),
+                     1.0 / refinement.scale)
 
 
 def _centroid(gt: trimesh.Trimesh) -> np.ndarray:

@@ -86,7 +86,8 @@ def table3_html(summary: dict) -> str:
 
 
 POSE_TABLE: tuple[tuple[str, str, str], ...] = (
-    ("pose_rotation_deg", "median", "rotation error (deg)"), ("pose_translation_mm", "median", "centroid error (mm)"),
+    ("pose_rotation_deg", "median", "rotation error (deg)"),
+    ("pose_translation_mm", "median", "centroid error (mm)"),
     ("tre_centroid_mm", "median", "TRE centroid (mm)"), ("tre_cusps_mm", "median", "TRE under cusps (mm)"),
     ("axis_error_deg", "median", "axis error (deg)"), ("placed_rmsd_mm", "mean", "RMSD as placed (mm)"),
     ("rmsd_mm", "mean", "RMSD aligned (mm)"), ("shape_rmsd_mm", "mean", "RMSD shape only (mm)"))

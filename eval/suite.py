@@ -105,7 +105,8 @@ def _scene_for(suite: SuiteConfig, base: Path, tooth: int, view: int):
     spec = suite.scene
     path = Path(spec) if Path(spec).is_absolute() else base / spec
     if not path.is_file() and not (SCENES_DIR / f"{spec}.toml").is_file():
-        raise InputError(f"suite scene {spec!r}: neither a file (looked at {str(path)!r}) nor a built-in scene")
+        raise InputError(f"suite scene {spec!r}: neither a file (looked at {str(path)!r}) nor a "
+                         "built-in scene")
     config = load_scene(path if path.is_file() else spec)
     data = config.model_dump(mode="json")
     data["tooth"]["fdi"] = tooth

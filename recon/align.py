@@ -216,7 +216,8 @@ def _look_rotations(max_tilt_deg: float, tilt_step_deg: float, roll_step_deg: fl
     return out
 
 
-def _within_prior(rotations: list[np.ndarray], mesial_prior: np.ndarray, window_deg: float) -> list[np.ndarray]:
+def _within_prior(rotations: list[np.ndarray], mesial_prior: np.ndarray,
+                  window_deg: float) -> list[np.ndarray]:
     """The rotations whose template +Y axis, seen in the image (its camera x, y components), lies
     within `window_deg` of `mesial_prior`; an axis nearly along the viewing ray is kept."""
     prior = np.asarray(mesial_prior, dtype=np.float64)

@@ -130,7 +130,8 @@ def decode(path: str | os.PathLike) -> Any:
     if not path.exists():
         raise InputError(f"{path} does not exist")
     if not path.is_file():
-        raise InputError(f"{path} is not a regular file (a folder?); expected a {path.suffix[1:].upper()} file")
+        raise InputError(f"{path} is not a regular file (a folder?); expected a "
+                         f"{path.suffix[1:].upper()} file")
     ext = path.suffix.lower()
     if ext in (".png", ".exr"):
         array = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -474,7 +475,8 @@ class DatasetWriter:
         for record in self.records:
             folder = self.samples / record["id"]
             if folder.is_symlink() or not folder.is_dir() or any(
-                    (folder / name).is_symlink() or not (folder / name).is_file() for name in record["files"]):
+                    (folder / name).is_symlink() or not (folder / name).is_file()
+                    for name in record["files"]):
                 damaged.append(record["id"])
         if damaged:
             warnings.warn(f"{len(damaged)} complete sample(s) of the manifest are damaged (a file or "
@@ -576,7 +578,8 @@ class DatasetWriter:
                 for name, (data, digest) in zip(names, pool.map(_encoded, names)):
                     (partial / name).write_bytes(data)
                     hashes[name] = digest
-            own = {"id": sample_id, **{k: v for k, v in record.items() if k not in ("id", "files", LINE_HASH)},
+            own = {"id": sample_id,
+                   **{k: v for k, v in record.items() if k not in ("id", "files", LINE_HASH)},
                    "files": hashes}
             (partial / SAMPLE_RECORD).write_bytes(encode(SAMPLE_RECORD, own))
             os.replace(partial, self.samples / sample_id)
