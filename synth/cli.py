@@ -39,26 +39,24 @@ def _int_at_least(text: str, minimum: int, words: str) -> int:
     return value
 
 
-def positive_float(text: str) -> float:
-    """argparse type: a finite number above 0."""
+def _float_where(text: str, ok, words: str) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"{text} should be a finite number above 0")
+    if not ok(value):
+        raise argparse.ArgumentTypeError(f"{text} should be {words}")
     return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number above 0."""
+    return _float_where(text, lambda v: math.isfinite(v) and v > 0, "a finite number above 0")
 
 
 def percentile(text: str) -> float:
     """argparse type: a percentile in [0, 100)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0 <= value < 100:
-        raise argparse.ArgumentTypeError(f"{text} should be a percentile in [0, 100)")
-    return value
+    return _float_where(text, lambda v: 0 <= v < 100, "a percentile in [0, 100)")
 
 
 def positive_int(text: str) -> int:
