@@ -340,7 +340,7 @@ class DatasetWriter:
     - a manifest damaged beyond a torn last line, or whose `line_sha256` chain is broken, stops
       the run (`InputError`);
     - `.<id>.partial` folders holding a `.sample.json` (or nothing) are removed: this writer made
-      them;
+      them; one that also holds files a sample does not have stops the run, naming them;
     - a sample folder that is not in the manifest but holds its own record is re-adopted (its line
       is appended) when every file matches that record, and removed (it is this writer's, and
       damaged) when not; one that holds other files too stops the run, naming them;
@@ -442,10 +442,22 @@ class DatasetWriter:
                 continue
             partial = _PARTIAL.fullmatch(name)
             if partial:
-                if (entry / SAMPLE_RECORD).is_file() or not any(entry.iterdir()):
-                    remove.append(entry)
-                else:
+                contents = {p.name for p in entry.iterdir()}
+                if not contents:
+                    remove.append(entry)  # killed right after its mkdir
+                    continue
+                own = _read_own_record(entry)
+                if own is None:
                     foreign.append(name)
+                    continue
+                listed = own.get("files") if isinstance(own.get("files"), dict) else {}
+                ours = {SAMPLE_RECORD, *SAMPLE_FILES, *listed}
+                extra = sorted(contents - ours)
+                if extra:
+                    raise InputError(f"{entry} is a sample this dataset's writer left unfinished, and it "
+                                     f"holds files toothbench did not write: {', '.join(extra)}; move "
+                                     "them out of the folder, then resume")
+                remove.append(entry)
                 continue
             own = _read_own_record(entry)
             if own is None:

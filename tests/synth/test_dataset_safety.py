@@ -188,3 +188,20 @@ def test_out_naming_a_file_or_a_damaged_dataset_json_is_refused(tmp_path):
     (tmp_path / "d" / "dataset.json").write_text("{garbage")
     with pytest.raises(InputError, match="dataset.json is not valid JSON"):
         DatasetWriter(tmp_path / "d", CONFIG, resume=True)
+
+
+def test_a_partial_folder_holding_a_users_file_stops_resume_and_keeps_it(tmp_path):
+    root = tmp_path / "d"
+    _dataset(root, 2)
+    lines = (root / "manifest.jsonl").read_bytes().splitlines(keepends=True)
+    (root / "manifest.jsonl").write_bytes(lines[0])
+    (root / "samples" / "000001").rename(root / "samples" / ".000001.partial")
+    (root / "samples" / ".000001.partial" / "NOTES.txt").write_text("mine")
+    before = _tree(root)
+    with pytest.raises(InputError, match=r"\.000001\.partial is a sample this dataset's writer left "
+                                         r"unfinished, and it holds files toothbench did not write: NOTES.txt"):
+        DatasetWriter(root, CONFIG, resume=True)
+    assert _tree(root) == before
+    (root / "samples" / ".000001.partial" / "NOTES.txt").unlink()
+    DatasetWriter(root, CONFIG, resume=True)  # now only its own files: removed, to be written again
+    assert not (root / "samples" / ".000001.partial").exists()
