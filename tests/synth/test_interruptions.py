@@ -107,15 +107,23 @@ def test_sigterm_and_sigint_stop_generate_with_a_message_and_keep_complete_sampl
     process = subprocess.Popen([sys.executable, "-c", driver, str(scene_file), "generate", "tiny", "--out",
                                 str(out), "--n", "40"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True)
+    manifest = out / "manifest.jsonl"
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (out / "manifest.jsonl").exists():
+    while time.monotonic() < deadline and not (manifest.exists() and manifest.read_bytes().endswith(b"\n")):
         time.sleep(0.05)
     process.send_signal(sig)
     _, err = process.communicate(timeout=120)
     assert process.returncode == status, err[-2000:]
     assert f"toothbench generate: {word}" in err and "Traceback" not in err
-    records = read_manifest(out)
-    assert 1 <= len(records) < 40
     assert not list((out / "samples").glob(".*.partial"))  # the sample being written was removed
+    complete = sorted(p.name for p in (out / "samples").iterdir())
+    assert 1 <= len(read_manifest(out)) <= len(complete) < 40
+    # a signal between a rename and its manifest line leaves that sample unrecorded: resume
+    # re-adopts it without rendering
+    from synth.generate import generate
+
+    result = generate(tiny_scene, out, n=len(complete), resume=True, scene_file="tiny")
+    assert result.written == 0
+    assert [r["id"] for r in read_manifest(out)] == complete
     assert verify(out).ok
     assert main(["verify", str(out)]) == 0
