@@ -33,7 +33,8 @@ from synth.errors import InputError
 from synth.surface import Surface, surface_of
 from synth.transform import Similarity
 
-__all__ = ["Similarity", "Alignment", "align_similarity", "refine_similarity", "rotation_between_deg"]
+__all__ = ["Similarity", "Alignment", "align_similarity", "refine_similarity", "icp",
+           "rotation_between_deg"]
 
 
 @dataclass(frozen=True)
@@ -67,8 +68,16 @@ def _principal_axes(points: np.ndarray) -> np.ndarray:
     return vectors[:, ::-1]  # columns: major to minor
 
 
-def _icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations: int,
+def icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations: int,
          trim_fraction: float, tolerance_mm: float, scale: bool) -> tuple[Similarity, float, int, bool]:
+    """Trimmed ICP of the (n, 3) `source` points onto `surface` from `start`, with or without scale.
+
+    Returns
+    -------
+    (Similarity, float, int, bool)
+        The transform, the trimmed RMS of the last iteration (mm), the iterations run, and whether
+        the RMS changed by less than `tolerance_mm` before `iterations` ran out.
+    """
     transform = start
     previous = np.inf
     keep = max(3, int(round(len(source) * (1.0 - trim_fraction))))
@@ -106,7 +115,6 @@ class _Problem:
     points: np.ndarray          # source samples
     surface: Surface            # the target surface
     target_points: np.ndarray   # target samples
-    tree: cKDTree | None = None
 
     def score(self, transform: Similarity, trim_fraction: float) -> float:
         """Symmetric trimmed RMS of `transform` (see the module docstring), mm."""
@@ -154,11 +162,11 @@ def _best(problem: _Problem, starts: dict[str, Similarity], *, scale: bool, trim
                       problem.target_points[rng.permutation(len(problem.target_points))[:coarse_points]])
     trials = []
     for name, start in starts.items():
-        transform, _, _, _ = _icp(coarse.points, coarse.surface, start, iterations=coarse_iterations,
+        transform, _, _, _ = icp(coarse.points, coarse.surface, start, iterations=coarse_iterations,
                                   trim_fraction=trim_fraction, tolerance_mm=tolerance_mm, scale=scale)
         trials.append((coarse.score(transform, trim_fraction), name, transform))
     _, name, transform = min(trials, key=lambda t: t[0])
-    transform, rmse, iterations, converged = _icp(problem.points, problem.surface, transform,
+    transform, rmse, iterations, converged = icp(problem.points, problem.surface, transform,
                                                   iterations=max_iterations, trim_fraction=trim_fraction,
                                                   tolerance_mm=tolerance_mm, scale=scale)
     return Alignment(transform, rmse, iterations, name, converged)
@@ -261,7 +269,7 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
     score = problem.score(best.transform, trim_fraction)
     for name, transform in (also or {}).items():
         if problem.score(transform, trim_fraction) <= score:
-            refined, rmse, iterations, converged = _icp(
+            refined, rmse, iterations, converged = icp(
                 problem.points, problem.surface, transform, iterations=max_iterations,
                 trim_fraction=trim_fraction, tolerance_mm=tolerance_mm, scale=scale)
             best = Alignment(refined, rmse, iterations, name, converged)

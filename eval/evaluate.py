@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from eval.alignment import (Alignment, Similarity, _icp, align_similarity, refine_similarity,
+from eval.alignment import (Alignment, Similarity, align_similarity, icp, refine_similarity,
                             rotation_between_deg)
 from eval.metrics import (DEFAULT_TAUS_MM, SurfaceMetrics, cloud_distances, metrics_from_distances,
                           surface_distances)
@@ -401,7 +401,7 @@ def _registration(pred_points: np.ndarray, gt: trimesh.Trimesh, z_th: float, *, 
         occlusal = pred_points
     if len(occlusal) > _ICP_SAMPLES:
         occlusal = occlusal[np.random.default_rng(seed).choice(len(occlusal), _ICP_SAMPLES, replace=False)]
-    transform, _, _, _ = _icp(occlusal, surface_of(gt), Similarity.identity(),
+    transform, _, _, _ = icp(occlusal, surface_of(gt), Similarity.identity(),
                               iterations=100, trim_fraction=trim_fraction, tolerance_mm=1e-5, scale=False)
     targets = target_points(gt, seed=seed)
     inverse = np.linalg.inv(transform.matrix)
