@@ -605,8 +605,17 @@ class DatasetWriter:
     def abandon(self) -> None:
         """After a failed run: remove the dataset folder if this writer created it and wrote no
         sample into it (only its own files; anything else keeps the folder). A folder with samples
-        stays, to be completed with resume."""
+        stays, to be completed with resume.
+
+        What is on disk decides, not the count of samples written: a signal that lands between a
+        sample's rename (or its manifest line) and the count's update must not make a recorded
+        sample's folder lose its dataset."""
         if self.written or self._root_existed or not self.root.is_dir():
+            return
+        manifest = self.root / MANIFEST
+        if manifest.is_symlink() or (manifest.exists() and (not manifest.is_file() or manifest.stat().st_size)):
+            return
+        if self.samples.is_dir() and any(not _PARTIAL.fullmatch(entry.name) for entry in self.samples.iterdir()):
             return
         for name in (MANIFEST, DATASET_JSON, f".{DATASET_JSON}{_TMP}"):
             path = self.root / name

@@ -177,6 +177,28 @@ def test_nothing_is_created_before_the_first_sample_and_a_failed_run_leaves_noth
     assert (tmp_path / "kept" / "samples" / "000000").is_dir()
 
 
+@pytest.mark.parametrize("stage", ["after-rename", "after-line"])
+def test_a_signal_before_the_count_is_updated_keeps_the_recorded_sample(tmp_path, monkeypatch, stage):
+    # SIGTERM arrives as an exception anywhere in the main thread; here it lands after the
+    # folder's rename (or after its manifest line was written) but before `written` counts it
+    root = tmp_path / "d"
+    writer = DatasetWriter(root, CONFIG)
+    append = DatasetWriter._append
+
+    def interrupted(self, record):
+        if stage == "after-line":
+            append(self, record)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(DatasetWriter, "_append", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        writer.write_sample("000000", _files(0), {})
+    writer.abandon()
+    assert (root / "samples" / "000000" / ".sample.json").is_file()
+    assert (root / "dataset.json").is_file()
+    assert len(read_manifest(root)) == (1 if stage == "after-line" else 0)
+
+
 def test_out_naming_a_file_or_a_damaged_dataset_json_is_refused(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(InputError, match="--out .*file is a file; give a folder"):
