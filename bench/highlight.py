@@ -24,7 +24,7 @@ def _image(dataset: str | None):
     import numpy as np
 
     if dataset:
-        from synth.dataset import decode, read_manifest, sample_folder
+        from synth.core.dataset import decode, read_manifest, sample_folder
 
         record = read_manifest(dataset)[0]
         folder = sample_folder(dataset, record)

@@ -117,7 +117,7 @@ def _real_crown(crowns_dir: Path, fdi: int):
 def run(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
-    from synth import fdi as fdi_mod
+    from synth.core import fdi as fdi_mod
     from synth.teeth import ssm as ssm_mod
     from synth.teeth import ssm_fit as fit_mod
     from synth.teeth.sources import source_from_spec
@@ -269,7 +269,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from synth.errors import InputError
+    from synth.core.errors import InputError
 
     args = _parse(argv)
     try:

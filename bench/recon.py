@@ -28,8 +28,8 @@ sys.path.insert(0, str(REPO))
 
 from recon.methods_builtin import resolve_ssm  # noqa: E402
 from recon.reconstruct import METHODS, reconstruct  # noqa: E402
-from synth.camera import Camera  # noqa: E402
-from synth.dataset import decode  # noqa: E402
+from synth.core.camera import Camera  # noqa: E402
+from synth.core.dataset import decode  # noqa: E402
 
 
 def _render(tooth: int, n: int, folder: Path) -> Path:

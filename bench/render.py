@@ -108,7 +108,7 @@ def main(argv=None) -> int:
                         "thread after the Mitsuba calls")
     args = parser.parse_args(argv)
 
-    from synth.dataset import DatasetWriter
+    from synth.core.dataset import DatasetWriter
     from synth.generate import dataset_info, pipelined_samples, render_sample
     from synth.mitsuba_env import choose_variant
     from synth.render import RenderWorker

@@ -37,7 +37,7 @@ from recon.nicp import global_icp, nicp
 from recon.ssm import BuildOptions, build_ssm, load_library
 from recon.ssm.build import pca
 from recon.ssm.quality import compactness, correspondence_error, generalisation, specificity
-from synth.surface import Surface
+from synth.core.surface import Surface
 
 _SSM_DIR = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "sjtu-teeth" / "ssm"
 

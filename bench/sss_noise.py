@@ -169,7 +169,7 @@ def _sample_for(sample, option: dict[str, dict[str, Any]], seed_offset: int = 0)
 
 def _render(config, sample, *, warm: bool = True):
     """(Passes, raw image_linear before denoising) of one option; warm-up render first."""
-    from synth.camera import remap
+    from synth.canvas import remap
     from synth.render import RenderWorker
 
     worker = RenderWorker(config)
@@ -245,7 +245,7 @@ def _reference(base, sample, boundary: str, spp: int, cache: Path | None = None,
     covers a few % of the canvas, so this gives ~20x the spp of a full-frame reference for the same
     time. `max_seconds` stops after the last complete pair of chunks past it. With `cache`, the
     halves are kept in (and read back from) an .npz named by scene, sample, size, model and spp."""
-    from synth.camera import mitsuba_sensor, remap
+    from synth.canvas import mitsuba_sensor, remap
 
     opt = {"render": {"sss_boundary": boundary, **_FULL, "spp": 1, "diffuse_spp": 1, "denoise": "none",
                       "sss_similarity": similarity},

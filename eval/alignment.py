@@ -29,9 +29,9 @@ import trimesh
 from scipy.spatial import cKDTree
 from trimesh.registration import procrustes
 
-from synth.errors import InputError
-from synth.surface import Surface, surface_of
-from synth.transform import Similarity
+from synth.core.errors import InputError
+from synth.core.surface import Surface, surface_of
+from synth.core.transform import Similarity
 
 __all__ = ["Similarity", "Alignment", "align_similarity", "refine_similarity", "icp",
            "rotation_between_deg"]

@@ -12,7 +12,7 @@ import numpy as np
 import trimesh
 
 from synth.cli import nonnegative_int, percentile, positive_float, positive_int
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["register", "load_prediction"]
 
@@ -105,7 +105,7 @@ def load_prediction(path: Path, *, units: str = "mm") -> trimesh.Trimesh | np.nd
     InputError
         If the file is missing or unreadable, or holds no points.
     """
-    from synth.teeth.files import load_mesh
+    from synth.core.meshio import load_mesh
 
     if not path.exists():
         raise InputError(f"prediction {path} does not exist")
@@ -151,7 +151,7 @@ def _camera_for(args: argparse.Namespace) -> Path | None:
 
 
 def _to_tooth_frame(pred, camera_path: Path):
-    from synth.camera import Camera
+    from synth.core.camera import Camera
 
     T = Camera.load(camera_path).T_cam_world
     inverse = np.linalg.inv(T)
@@ -177,7 +177,7 @@ def _overlap_warning(pred, gt: trimesh.Trimesh) -> str | None:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from eval.evaluate import evaluate
-    from synth.teeth.files import load_mesh
+    from synth.core.meshio import load_mesh
 
     pred = load_prediction(args.pred, units=args.pred_units)
     gt = load_mesh(args.gt, units=args.gt_units)

@@ -30,8 +30,8 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from synth.errors import InputError
-from synth.paths import read_toml
+from synth.core.errors import InputError
+from synth.core.paths import read_toml
 
 __all__ = ["METRIC_DIRECTIONS", "NON_KEY_COLUMNS", "Tolerance", "DEFAULT_TOLERANCES", "load_tolerances",
            "read_results", "MetricChange", "Comparison", "compare_runs"]

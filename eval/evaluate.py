@@ -46,7 +46,7 @@ from eval.alignment import (Alignment, Similarity, align_similarity, icp, refine
                             rotation_between_deg)
 from eval.metrics import (DEFAULT_TAUS_MM, SurfaceMetrics, cloud_distances, metrics_from_distances,
                           surface_distances)
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["FLIP_DEG", "TARGET_DEPTH_MM", "PoseError", "Registration", "Evaluation",
            "occlusal_threshold", "target_points", "evaluate"]
@@ -394,7 +394,7 @@ def _registration(pred_points: np.ndarray, gt: trimesh.Trimesh, z_th: float, *, 
                   trim_fraction: float = 0.05, min_points: int = 50) -> Registration:
     """Rigid trimmed ICP of the prediction's occlusal samples onto the ground truth, from the
     prediction's own pose, and its error at the drill targets."""
-    from synth.surface import surface_of
+    from synth.core.surface import surface_of
 
     occlusal = pred_points[pred_points[:, 2] >= z_th]
     if len(occlusal) < min_points:  # placed far off: register what there is

@@ -34,9 +34,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from eval.highlight_scores import score_highlight_removal
 from recon.highlight import remove_highlights
-from synth.dataset import decode, read_manifest, sample_folder
-from synth.errors import InputError
-from synth.paths import read_toml
+from synth.core.dataset import decode, read_manifest, sample_folder
+from synth.core.errors import InputError
+from synth.core.paths import read_toml
 
 __all__ = ["parse_method", "DatasetScores", "score_dataset", "SweepConfig", "load_sweep",
            "sweep_from_dict", "SweepResult", "run_sweep", "SCORE_COLUMNS"]
@@ -323,10 +323,9 @@ def run_sweep(config: SweepConfig, run: str | os.PathLike, *, base: str | os.Pat
     InputError
         On an unknown axis field, a value the scene rejects, or a failing method.
     """
+    from synth.core.paths import confined
     from synth.generate import generate
     from synth.scene import scene_from_dict
-
-    from synth.paths import confined
 
     run, base = Path(run), Path(base)
     if run.exists() and not run.is_dir():

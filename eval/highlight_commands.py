@@ -48,7 +48,7 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
 
 
 def _options(pairs: list[str]) -> dict:
-    from synth.errors import InputError
+    from synth.core.errors import InputError
 
     options = {}
     for pair in pairs:

@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["PSNR_CAP_DB", "HighlightScores", "psnr_in_mask", "ssim_in_mask", "ciede2000_in_mask",
            "detection_scores", "highlight_energy_left", "score_highlight_removal"]

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from synth.errors import InputError
-from synth.surface import surface_of
+from synth.core.errors import InputError
+from synth.core.surface import surface_of
 
 __all__ = ["DEFAULT_TAUS_MM", "SurfaceMetrics", "surface_distances", "cloud_distances",
            "metrics_from_distances"]
@@ -97,7 +97,7 @@ def surface_distances(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
     Returns
     -------
     (n,) float64
-        Distances, mm (`synth.surface.Surface.distance`: float32 about the mesh's centre, about
+        Distances, mm (`synth.core.surface.Surface.distance`: float32 about the mesh's centre, about
         1e-6 relative precision).
 
     Raises

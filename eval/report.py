@@ -28,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from eval.compare import METRIC_DIRECTIONS
+from synth.core.io import atomic_write
 
 __all__ = ["TABLE3_COLUMNS", "write_report", "table3_html", "pose_html", "table4_html", "box_plots_png",
            "error_map_png", "overlay_png"]
@@ -178,9 +179,8 @@ def _vertex_errors(record: dict, *, run: Path | None = None) -> tuple[Any, np.nd
     from eval.alignment import Similarity
     from eval.metrics import cloud_distances, surface_distances
     from eval.suite import _prediction_in_world
-    from synth.teeth.files import load_mesh
-
     from eval.suite_results import case_path
+    from synth.core.meshio import load_mesh
 
     sample = case_path(run, record["sample_dir"]) if run is not None else Path(record["sample_dir"])
     pred_path = case_path(run, record["pred"]) if run is not None else Path(record["pred"])
@@ -360,7 +360,5 @@ def write_report(run: str | os.PathLike, *, table: pd.DataFrame | None = None,
                      f"<th>Seed</th><th>Individual</th><th>Error</th></tr>{rows}</table>")
     parts.append("</body></html>")
     out = run / "report.html"
-    tmp = run / ".report.html.tmp"
-    tmp.write_text("\n".join(parts), encoding="utf-8")
-    os.replace(tmp, out)
+    atomic_write(out, "\n".join(parts))
     return out

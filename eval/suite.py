@@ -88,9 +88,10 @@ import pandas as pd
 
 from eval.suite_config import (Case, MethodEntry, MetricOptions, SuiteConfig, expand_cases, load_suite,
                                suite_from_dict)
-from eval.suite_results import (METRIC_COLUMNS, POSE_COLUMNS, _append_line, pose_columns,
-                                read_cases, results_table, run_versions, summarize)
-from synth.errors import InputError
+from eval.suite_results import (METRIC_COLUMNS, POSE_COLUMNS, _append_line, pose_columns, read_cases,
+                                results_table, run_versions, summarize)
+from synth.core.errors import InputError
+from synth.core.io import atomic_path, atomic_write
 
 __all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
            "expand_cases", "SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "run_suite",
@@ -142,7 +143,7 @@ def plan_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path) -> dict[tup
     InputError
         From the scene (a bad field, a missing or bad mesh or teeth source).
     """
-    from synth.paths import confined
+    from synth.core.paths import confined
     from synth.scene import check_scene_files
 
     plan = {}
@@ -170,7 +171,7 @@ def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers:
     InputError
         From the scene or the dataset writer (e.g. a folder holding a dataset of other settings).
     """
-    from synth.dataset import decode, read_manifest
+    from synth.core.dataset import decode, read_manifest
 
     n = max(suite.individual_indices) + 1
     folders = {}
@@ -352,7 +353,7 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
     """Run one case; never raises for a failure of the method or the evaluation (status 'error')."""
     from eval.evaluate import evaluate
     from recon.methods import CONTRACT_FILES, CommandMethod, SampleInputs
-    from synth.teeth.files import load_mesh
+    from synth.core.meshio import load_mesh
 
     record: dict[str, Any] = {"case": case.id, "params": case.params,
                               "sample_dir": _stored(sample, run),
@@ -414,12 +415,6 @@ def _stored(path: Path, run: Path) -> str:
     be moved or copied whole), absolute otherwise (datasets kept elsewhere stay found)."""
     real, root = path.resolve(), run.resolve()
     return os.path.relpath(real, root) if root in real.parents else str(real)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 @dataclass
@@ -507,7 +502,7 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
     try:
         run.mkdir(parents=True, exist_ok=True)
         resolved = {**suite.model_dump(mode="json"), "produced_by": run_versions()}
-        _atomic_write(run / "suite.json", json.dumps(resolved, indent=1).encode())
+        atomic_write(run / "suite.json", json.dumps(resolved, indent=1).encode())
         datasets = prepare_datasets(suite, root, base=base, workers=workers, progress=progress)
     except BaseException:
         created.undo()
@@ -550,13 +545,13 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
 
     records = [finished[c.id] for c in cases if c.id in finished]
     table = results_table(records, run)
-    table.to_csv(run / ".results.csv.tmp", index=False)
-    os.replace(run / ".results.csv.tmp", run / "results.csv")
-    table.to_parquet(run / ".results.parquet.tmp", index=False)
-    os.replace(run / ".results.parquet.tmp", run / "results.parquet")
+    with atomic_path(run / "results.csv") as tmp:
+        table.to_csv(tmp, index=False)
+    with atomic_path(run / "results.parquet") as tmp:
+        table.to_parquet(tmp, index=False)
     summary = summarize(table)
     summary.update({"suite": suite.name, "n_cases": len(cases), "produced_by": run_versions()})
-    _atomic_write(run / "summary.json", json.dumps(summary, indent=1, allow_nan=False).encode())
+    atomic_write(run / "summary.json", json.dumps(summary, indent=1, allow_nan=False).encode())
     result = SuiteResult(run, table, summary, len(cases), len(todo), len(cases) - len(todo),
                          0.0, datasets=datasets)
     if report:

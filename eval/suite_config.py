@@ -16,8 +16,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from synth.errors import InputError
-from synth.paths import read_toml
+from synth.core.errors import InputError
+from synth.core.paths import read_toml
 
 __all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
            "expand_cases"]
@@ -75,7 +75,7 @@ class MethodEntry(BaseModel):
     @field_validator("oracle_files")
     @classmethod
     def _oracle(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        from synth.dataset import SAMPLE_FILES
+        from synth.core.dataset import SAMPLE_FILES
 
         bad = sorted(set(v) - set(SAMPLE_FILES))
         if bad:
@@ -107,7 +107,7 @@ class SuiteConfig(BaseModel):
     @field_validator("teeth")
     @classmethod
     def _teeth(cls, v: list[int]) -> list[int]:
-        from synth.fdi import validate_fdi
+        from synth.core.fdi import validate_fdi
 
         for fdi in v:
             validate_fdi(fdi)

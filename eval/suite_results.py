@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from synth.errors import InputError
+from synth.core.errors import InputError
+from synth.core.io import append_line
 
 __all__ = ["METRIC_COLUMNS", "POSE_COLUMNS", "pose_columns", "case_path", "read_cases", "results_table",
            "summarize", "run_versions"]
@@ -57,13 +58,7 @@ def pose_columns(evaluation) -> dict[str, Any]:
 
 def _append_line(path: Path, record: dict) -> None:
     """Append one JSON line in a single write, flushed and fsynced (a torn line can only be the last)."""
-    line = (json.dumps(record, allow_nan=True, default=str) + "\n").encode()
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-    try:
-        os.write(fd, line)
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    append_line(path, json.dumps(record, allow_nan=True, default=str))
 
 
 def read_cases(run: str | os.PathLike, *, repair: bool = False) -> dict[str, dict]:

@@ -36,9 +36,9 @@ from scipy import ndimage
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from synth.camera import Camera
-from synth.errors import InputError
-from synth.transform import Similarity
+from synth.core.camera import Camera
+from synth.core.errors import InputError
+from synth.core.transform import Similarity
 
 __all__ = ["TemplateAlignment", "undistort_mask", "project", "render_silhouette",
            "boundary_vertices", "outline_vertices", "bilinear", "edge_distance", "align_template",

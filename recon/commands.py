@@ -104,7 +104,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from recon.ssm import BuildOptions, build_ssm, load_library, save_ssm
-    from synth.errors import InputError
+    from synth.core.errors import InputError
 
     if args.out.suffix.lower() != ".npz" or args.out.is_dir():
         raise InputError(f"--out {args.out}: expected an .npz file path (e.g. ssm26.npz)")
@@ -190,9 +190,9 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
 
     from recon.methods_builtin import resolve_ssm
     from recon.reconstruct import reconstruct
-    from synth.camera import Camera
-    from synth.dataset import decode
-    from synth.errors import InputError
+    from synth.core.camera import Camera
+    from synth.core.dataset import decode
+    from synth.core.errors import InputError
 
     if args.sample is not None:
         if args.image or args.camera:

@@ -33,7 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["ILLUMINATION_METHODS", "HeightField", "normalize_illumination", "fissure_map", "height_field"]
 

@@ -31,7 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["HighlightResult", "HIGHLIGHT_METHODS", "register_highlight_method", "available_highlight_methods",
            "detect_highlights", "remove_highlights"]

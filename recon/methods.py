@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["SampleInputs", "MethodResult", "Method", "MethodError", "register_method", "get_method",
            "available_methods", "CommandMethod", "PLACEHOLDERS", "CONTRACT_FILES"]

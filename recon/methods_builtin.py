@@ -27,7 +27,7 @@ from typing import Any
 from recon.methods import MethodResult, SampleInputs, register_method
 from recon.reconstruct import METHODS, parse_options, reconstruct
 from recon.ssm.model import SSM, load_ssm, ssm_from_real
-from synth.errors import InputError
+from synth.core.errors import InputError
 from synth.teeth.sources import shared_root
 
 __all__ = ["sjtu_ssm_dir", "resolve_ssm", "PaperMethod"]
@@ -90,8 +90,8 @@ class PaperMethod:
         parse_options(self.name, opts)
 
     def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
-        from synth.camera import Camera
-        from synth.dataset import decode
+        from synth.core.camera import Camera
+        from synth.core.dataset import decode
 
         opts = dict(options)
         spec = opts.pop("ssm", "sjtu")

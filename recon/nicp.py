@@ -51,8 +51,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import trimesh
 
-from synth.errors import InputError
-from synth.surface import Surface
+from synth.core.errors import InputError
+from synth.core.surface import Surface
 
 __all__ = ["DEFAULT_STIFFNESS", "NICPResult", "vertex_curvature", "signed_curvature", "edge_weights",
            "global_icp", "nicp"]

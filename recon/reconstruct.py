@@ -61,16 +61,16 @@ import trimesh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.optimize import least_squares
 
-from recon.align import (align_template, bilinear, edge_distance, mesial_quadrant, outline_vertices,
-                         project, render_silhouette, undistort_mask)
+from recon.align import (align_template, bilinear, edge_distance, mesial_quadrant, outline_vertices, project,
+                         render_silhouette, undistort_mask)
 from recon.heightfield import height_field
 from recon.highlight import remove_highlights
 from recon.segment import segment
 from recon.ssm.model import SSM
-from synth.camera import Camera
-from synth.errors import InputError
-from synth.transform import Similarity
-from synth.surface import Surface
+from synth.core.camera import Camera
+from synth.core.errors import InputError
+from synth.core.surface import Surface
+from synth.core.transform import Similarity
 
 __all__ = ["METHODS", "ABLATIONS", "ReconOptions", "Reconstruction", "parse_options", "reconstruct"]
 

@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from recon.segment import select_candidate
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["IMAGE_SIZE", "PIXEL_MEAN", "PIXEL_STD", "DECODER_INPUTS", "SamPrediction", "SamSegmenter",
            "resized_size", "to_model_frame", "preprocess", "load_segmenter"]

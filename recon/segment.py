@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 if TYPE_CHECKING:
     from recon.sam import SamSegmenter

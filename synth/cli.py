@@ -18,7 +18,7 @@ import warnings
 from collections.abc import Sequence
 
 from synth import __version__
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["main", "build_parser", "positive_int", "nonnegative_int", "positive_float", "percentile",
            "Terminated"]

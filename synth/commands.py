@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import platform
 import sys
 from pathlib import Path
@@ -17,9 +16,10 @@ from tqdm import tqdm
 
 from synth import __version__
 from synth.cli import nonnegative_int, positive_int
-from synth.dataset import json_default
-from synth.errors import InputError
-from synth.fdi import validate_fdi
+from synth.core.dataset import json_default
+from synth.core.errors import InputError
+from synth.core.fdi import validate_fdi
+from synth.core.io import atomic_write
 
 __all__ = ["register", "write_tooth", "read_tooth_record"]
 
@@ -115,19 +115,13 @@ def _fdi_list(text: str) -> list[int]:
 
 # ---------------------------------------------------------------------------------------------------
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def write_tooth(tooth, path: Path) -> dict[str, Any]:
     """Write `tooth.mesh` as binary PLY at `path` and its record as JSON beside it (same stem).
 
     The JSON is written last, so its presence marks a complete tooth. Returns the record.
     """
     ply = trimesh.exchange.ply.export_ply(tooth.mesh, encoding="binary")
-    _atomic_write(path, ply)
+    atomic_write(path, ply)
     record = {
         "fdi": tooth.fdi,
         "seed": tooth.seed,
@@ -145,7 +139,7 @@ def write_tooth(tooth, path: Path) -> dict[str, Any]:
         "toothbench": __version__,
     }
     text = json.dumps(record, indent=1, default=json_default, sort_keys=False)
-    _atomic_write(path.with_suffix(".json"), text.encode())
+    atomic_write(path.with_suffix(".json"), text.encode())
     return record
 
 
@@ -210,10 +204,10 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     if args.context:
         for fdi, mesh in tooth.neighbours.items():
             path = args.out.with_name(f"{args.out.stem}_neighbour_{fdi}.ply")
-            _atomic_write(path, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
+            atomic_write(path, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
         if tooth.gingiva is not None:
             path = args.out.with_name(f"{args.out.stem}_gingiva.ply")
-            _atomic_write(path, trimesh.exchange.ply.export_ply(tooth.gingiva, encoding="binary"))
+            atomic_write(path, trimesh.exchange.ply.export_ply(tooth.gingiva, encoding="binary"))
     ext = record["extents_mm"]
     print(f"tooth {args.fdi}: {record['n_faces']} faces, extents {ext[0]:.2f} x {ext[1]:.2f} x "
           f"{ext[2]:.2f} mm, watertight {record['watertight']}; neighbours "
@@ -222,7 +216,7 @@ def _cmd_extract(args: argparse.Namespace) -> int:
 
 
 def _cmd_sheet(args: argparse.Namespace) -> int:
-    from synth.teeth.files import load_mesh
+    from synth.core.meshio import load_mesh
     from synth.teeth.sheet import contact_sheet, write_contact_sheet
 
     if not args.folder.is_dir():

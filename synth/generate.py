@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 
 from synth import __version__
-from synth.dataset import DatasetWriter
-from synth.errors import InputError
+from synth.core.dataset import DatasetWriter
+from synth.core.errors import InputError
 from synth.scene import SceneConfig, check_scene_files, sample_scene
 
 __all__ = ["BackgroundSampler", "GenerateResult", "dataset_info", "generate", "pipelined_samples",

@@ -3,7 +3,7 @@ distortion resampling, with one Mitsuba scene kept loaded per worker and updated
 
 Passes
 ------
-- image: `path` integrator on the undistorted canvas (`synth.camera.undistorted_canvas`), then
+- image: `path` integrator on the undistorted canvas (`synth.canvas.undistorted_canvas`), then
   resampled bilinearly into the distorted OV9734 image (`distortion_maps`).
 - diffuse: the same scene, sampler seed and spp (unless render.diffuse_spp differs) with every
   principled `specular` and `clearcoat` weight set to 0 (see `synth.materials`): every path of
@@ -91,21 +91,12 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from synth.camera import Camera, distortion_maps, mitsuba_sensor, remap, undistorted_canvas
-from synth.materials import (
-    SPECULAR_KEYS,
-    gingiva_boundary_alpha,
-    gingiva_boundary_dict,
-    gingiva_medium_dict,
-    gingiva_medium_params,
-    principled_dict,
-    principled_params,
-    register_matched_boundary,
-    sss_boundary_alpha,
-    sss_boundary_dict,
-    sss_medium_dict,
-    sss_medium_params,
-)
+from synth.canvas import distortion_maps, mitsuba_sensor, remap, undistorted_canvas
+from synth.core.camera import Camera
+from synth.materials import (SPECULAR_KEYS, gingiva_boundary_alpha, gingiva_boundary_dict,
+                             gingiva_medium_dict, gingiva_medium_params, principled_dict, principled_params,
+                             register_matched_boundary, sss_boundary_alpha, sss_boundary_dict,
+                             sss_medium_dict, sss_medium_params)
 from synth.mitsuba_env import choose_variant
 from synth.scene import SampledScene, SceneConfig, gingiva_base
 from synth.sensor import apply_sensor, luminance

@@ -76,7 +76,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from synth.dataset import verify
+    from synth.core.dataset import verify
 
     report = verify(args.dataset)
     for sid, problems in report.problems.items():

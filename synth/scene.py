@@ -17,7 +17,7 @@ Schema (top level; see scenes/default.toml for every key with a comment):
 ``name, seed, preset, [render], [camera], [tooth], [neighbours], [gingiva], [light], [materials.NAME],
 [sensor], [wetness]``.
 
-Raises `synth.errors.InputError` naming the field path, the bad value and what is allowed.
+Raises `synth.core.errors.InputError` naming the field path, the bad value and what is allowed.
 """
 
 from __future__ import annotations
@@ -31,10 +31,10 @@ import numpy as np
 import trimesh
 from pydantic import BaseModel
 
-from synth.camera import Camera, paper_view, random_view
-from synth.errors import InputError
-from synth.fdi import neighbours as fdi_neighbours
-from synth.fdi import validate_fdi
+from synth.core.camera import Camera, paper_view, random_view
+from synth.core.errors import InputError
+from synth.core.fdi import neighbours as fdi_neighbours
+from synth.core.fdi import validate_fdi
 from synth.scene_config import (SCENES_DIR, CameraConfig, Choice, Gingiva, GingivaConfig, LightConfig,
                                 NeighboursConfig, Normal, RenderConfig, SceneConfig, SensorConfig,
                                 ToothConfig, Uniform, WetEnamel, WetnessConfig, builtin_scenes, draw,
@@ -273,7 +273,7 @@ def gingiva_base(surface: trimesh.Trimesh, *, depth_mm: float) -> trimesh.Trimes
 
 
 def load_tooth_mesh(path: str | Path, *, units: str = "auto") -> trimesh.Trimesh:
-    """A scene's `tooth.mesh` file in mm, checked (`synth.teeth.files.load_mesh`: a mesh, finite,
+    """A scene's `tooth.mesh` file in mm, checked (`synth.core.meshio.load_mesh`: a mesh, finite,
     in millimetres unless `units` says otherwise).
 
     Raises
@@ -281,7 +281,7 @@ def load_tooth_mesh(path: str | Path, *, units: str = "auto") -> trimesh.Trimesh
     InputError
         Naming the file (and the field tooth.mesh) and what was wrong with it.
     """
-    from synth.teeth.files import load_mesh
+    from synth.core.meshio import load_mesh
 
     try:
         return load_mesh(path, units=units)

@@ -4,7 +4,7 @@ reading a scene file. This module does not know Mitsuba; `synth.render` does.
 The format (constants or distributions per number) and how a sample draws from it are described in
 `synth.scene`'s module docstring; `synth.scene` re-exports every public name of this module.
 
-Raises `synth.errors.InputError` naming the field path, the bad value and what is allowed.
+Raises `synth.core.errors.InputError` naming the field path, the bad value and what is allowed.
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ import numpy as np
 from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator,
                       model_validator)
 
-from synth.camera import Camera, OV9734_DIST, OV9734_K, OV9734_SIZE
-from synth.errors import InputError
-from synth.fdi import validate_fdi
-from synth.paths import SAFE_NAME_RULE, is_safe_name, read_toml
+from synth.core.camera import OV9734_DIST, OV9734_K, OV9734_SIZE, Camera
+from synth.core.errors import InputError
+from synth.core.fdi import validate_fdi
+from synth.core.paths import SAFE_NAME_RULE, is_safe_name, read_toml
 
 __all__ = [
     "Uniform", "Normal", "Choice", "draw", "SceneConfig", "RenderConfig", "CameraConfig", "ToothConfig",
@@ -195,7 +195,7 @@ class ToothConfig(_Model):
     mesh: Path | None = Field(None, description="a mesh file instead of a source")
     mesh_units: Literal["auto", "mm", "cm", "m", "um"] = Field(
         "auto", description="units of the mesh file; 'auto' refuses files that look like metres or "
-        "micrometres (synth.teeth.files.load_mesh)")
+        "micrometres (synth.core.meshio.load_mesh)")
     resolution_mm: float = Field(0.08, ge=0.02, le=0.5, description="procedural marching-cubes step")
     material: str = "enamel"
 
@@ -219,7 +219,7 @@ class ToothConfig(_Model):
 
 
 class NeighboursConfig(_Model):
-    """The mesial and distal neighbours (`synth.fdi.neighbours`)."""
+    """The mesial and distal neighbours (`synth.core.fdi.neighbours`)."""
 
     enabled: bool = True
     kind: Literal["procedural", "jaw"] = Field("procedural", description="'procedural': sampled "

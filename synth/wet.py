@@ -68,7 +68,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["Droplets", "WetSurface", "droplet_profile", "Film", "saliva_film", "sample_droplets",
            "refine_near", "apply_droplets", "wet_surface", "wetness_enabled"]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from recon.highlight import HighlightResult, _check
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["srgb_to_linear", "linear_to_srgb", "Prepared", "prepare", "finish", "kmeans_labels",
            "check_positive"]

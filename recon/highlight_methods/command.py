@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from recon.highlight import HighlightResult, _check, register_highlight_method
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["command", "PLACEHOLDERS"]
 

@@ -31,7 +31,7 @@ import numpy as np
 from recon.highlight import HighlightResult, register_highlight_method
 from recon.highlight_methods._common import finish, kmeans_labels, prepare
 from recon.highlight_methods.shen2013 import pseudo_chromaticity
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["shen2008", "body_colours", "dichromatic_least_squares"]
 

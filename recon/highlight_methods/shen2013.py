@@ -32,7 +32,7 @@ import numpy as np
 
 from recon.highlight import HighlightResult, register_highlight_method
 from recon.highlight_methods._common import check_positive, finish, kmeans_labels, prepare
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["shen2013", "pseudo_chromaticity"]
 

@@ -35,7 +35,7 @@ import numpy as np
 
 from recon.highlight import HighlightResult, register_highlight_method
 from recon.highlight_methods._common import check_positive, finish, prepare
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["yang2010", "joint_bilateral"]
 

@@ -23,7 +23,7 @@ from recon.nicp import nicp
 from recon.ssm.library import MIN_MEMBERS, Library
 from recon.ssm.model import SSM, stability
 from recon.ssm.prepare import PreparedMember, prepare_member
-from synth.errors import InputError
+from synth.core.errors import InputError
 from synth.teeth.normalize import library_scale
 
 __all__ = ["BuildOptions", "BuildResult", "SSMBuildWarning", "build_ssm", "decimate", "pca"]

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from synth.errors import InputError
-from synth.surface import Surface
+from synth.core.errors import InputError
+from synth.core.surface import Surface
 
 __all__ = ["Library", "LibraryMember", "MIN_MEMBERS", "load_library", "remesh_marching_cubes",
            "check_library"]
@@ -206,7 +206,7 @@ def load_library(spec: str, *, fdi: int, n: int | None = None, seed: int = 0,
         For an unknown spec, a missing path, a tooth the source lacks, or a library `check_library`
         rejects.
     """
-    from synth import fdi as fdi_mod
+    from synth.core import fdi as fdi_mod
 
     fdi = fdi_mod.validate_fdi(fdi)
     tick = progress or (lambda: None)
@@ -247,7 +247,7 @@ def load_library(spec: str, *, fdi: int, n: int | None = None, seed: int = 0,
             members.append(LibraryMember(f"ssm#{s}", mesh, fdi, s, ssm_vertices=coarse - centre))
             tick()
     else:
-        from synth.teeth.files import load_mesh
+        from synth.core.meshio import load_mesh
 
         folder = Path(spec).expanduser()
         if not folder.is_dir():

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["SSM", "FORMAT", "stability", "load_ssm", "save_ssm", "ssm_from_real"]
 

@@ -15,8 +15,8 @@ import scipy.sparse as sp
 import trimesh
 
 from recon.ssm.build import BuildResult, pca
-from synth.errors import InputError
-from synth.surface import Surface
+from synth.core.errors import InputError
+from synth.core.surface import Surface
 
 __all__ = ["compactness", "generalisation", "specificity", "CorrespondenceError",
            "correspondence_error", "feature_vertices", "boundary_distance"]

@@ -67,7 +67,7 @@ def require_watertight(mesh: trimesh.Trimesh, *, what: str, why: str) -> None:
     """
     if mesh.is_watertight:
         return
-    from synth.errors import InputError
+    from synth.core.errors import InputError
 
     open_edges = int(len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)))
     raise InputError(f"{what} is not watertight ({open_edges} open edges); {why}. Close it first "
@@ -84,7 +84,7 @@ class Tooth:
     ----------
     mesh : trimesh.Trimesh
         The crown surface in the tooth's local frame (origin at `tooth_centroid`, +Z occlusal; see
-        `synth.fdi`), mm. Watertight where the source allows (`watertight` says).
+        `synth.core.fdi`), mm. Watertight where the source allows (`watertight` says).
     fdi : int
         FDI number.
     seed : int or None

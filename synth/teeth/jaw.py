@@ -28,9 +28,9 @@ from typing import Any, Mapping
 import numpy as np
 import trimesh
 
-from synth import fdi as _fdi
-from synth.errors import InputError
-from synth.teeth.files import _as_single_trimesh, _check_path, _read_geometry, _validated_arrays, units_scale
+from synth.core import fdi as _fdi
+from synth.core.errors import InputError
+from synth.core.meshio import as_single_trimesh, check_path, read_geometry, units_scale, validated_arrays
 from synth.teeth.jaw_frame import arch_frame, extract_tooth, tooth_centroids
 
 __all__ = [
@@ -283,11 +283,11 @@ def _read_vtp(path: Path, label_array: str | None) -> tuple[np.ndarray, np.ndarr
 
 def _read_teeth3ds(path: Path, labels_path: Path) -> tuple[np.ndarray, np.ndarray, Any, dict]:
     """vertices (n, 3), faces (m, 3), the raw per-vertex labels and the JSON object."""
-    geometry = _read_geometry(path, maintain_order=True, skip_materials=True)
+    geometry = read_geometry(path, maintain_order=True, skip_materials=True)
     if isinstance(geometry, trimesh.Scene) and len(geometry.geometry) > 1:
         raise InputError(f"{path}: holds {len(geometry.geometry)} objects; a Teeth3DS scan is one "
                          "mesh whose vertices match the JSON labels one to one")
-    vertices, faces = _validated_arrays(_as_single_trimesh(geometry, path), path)
+    vertices, faces = validated_arrays(as_single_trimesh(geometry, path), path)
     n_v_lines = sum(1 for line in path.read_bytes().splitlines() if line.startswith(b"v "))
     if n_v_lines != len(vertices):
         raise InputError(f"{path}: has {n_v_lines} 'v' lines but {len(vertices)} vertices were read "
@@ -328,7 +328,7 @@ def load_jaw_scan(path: str | Path, *, labels: str | Path | None = None, label_m
         then point data), else the only integer cell array. Point labels become face labels as in
         Teeth3DS.
     units : str
-        File units, as in `synth.teeth.files.load_mesh` ('auto' checks the size of the whole scan).
+        File units, as in `synth.core.meshio.load_mesh` ('auto' checks the size of the whole scan).
     jaw : str, optional
         'upper' or 'lower'; default: from the FDI numbers.
 
@@ -342,7 +342,7 @@ def load_jaw_scan(path: str | Path, *, labels: str | Path | None = None, label_m
         If a file is missing, damaged or of another format; the labels do not match the mesh or
         the label map; they mix upper and lower teeth or name none; `jaw` disagrees with them.
     """
-    p = _check_path(path, JAW_SCAN_EXTENSIONS, what="jaw scan")
+    p = check_path(path, JAW_SCAN_EXTENSIONS, what="jaw scan")
     if p.suffix.lower() == ".vtp":
         if labels is not None:
             raise InputError(f"labels={labels!r}: a .vtp carries its labels; labels= is for the "

@@ -11,8 +11,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import trimesh
 
-from synth import fdi as _fdi
-from synth.errors import InputError
+from synth.core import fdi as _fdi
+from synth.core.errors import InputError
 from synth.teeth.base import Tooth, tooth_centroid
 from synth.teeth.cap import cap_boundaries, largest_component
 
@@ -181,7 +181,7 @@ def extract_tooth(scan: JawScan, fdi: int, *, cap: bool = True, neighbours: bool
     cap : bool
         Close the open boundaries so the crown is watertight where its surface allows.
     neighbours : bool
-        Fill ``Tooth.neighbours`` with those of `synth.fdi.neighbours(fdi)` present in the scan.
+        Fill ``Tooth.neighbours`` with those of `synth.core.fdi.neighbours(fdi)` present in the scan.
     gingiva : bool
         Fill ``Tooth.gingiva`` with the gingiva faces (label 0).
     frame : (4, 4) float64, optional

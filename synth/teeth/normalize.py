@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 from synth.teeth.base import tooth_centroid
 
 __all__ = [

@@ -11,7 +11,8 @@ import numpy as np
 import trimesh
 from PIL import Image, ImageDraw, ImageFont
 
-from synth.errors import InputError
+from synth.core.errors import InputError
+from synth.core.io import atomic_path
 
 __all__ = ["VIEWS", "offscreen_pyvista", "render_views", "contact_sheet", "write_contact_sheet"]
 
@@ -171,7 +172,6 @@ def write_contact_sheet(image: np.ndarray, path: str | os.PathLike) -> Path:
         raise InputError(f"contact sheet path {path} should end in .png")
     if not path.parent.exists():
         raise InputError(f"folder {path.parent} does not exist; create it or choose another --out")
-    tmp = path.with_name(f".{path.name}.tmp")
-    Image.fromarray(image).save(tmp, format="PNG")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        Image.fromarray(image).save(tmp, format="PNG")
     return path

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 from synth.teeth.base import TeethSource
 
 __all__ = ["SOURCE_KINDS", "IOS_OPTIONS", "shared_root", "source_from_spec"]

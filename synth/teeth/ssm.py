@@ -4,7 +4,7 @@ mesh: `synth.teeth.ssm_fit`).
 The model (`../shared/data/sjtu-teeth/ssm`, see its SOURCE.md) holds, per FDI tooth, a mean shape of
 1500 corresponding surface points and 100 PCA modes. Its arch frame is x = the patient's left,
 y = the patient's up, z = anterior, with the upper teeth's occlusal faces towards -y and the lower
-teeth's towards +y. It is mapped to our tooth local frame (`synth.fdi`: +Z occlusal, +Y anterior,
+teeth's towards +y. It is mapped to our tooth local frame (`synth.core.fdi`: +Z occlusal, +Y anterior,
 +X = Y x Z) by the proper rotations
 
     upper teeth: (X, Y, Z) = ( x, z, -y)
@@ -38,8 +38,8 @@ import scipy.sparse as sp
 import trimesh
 from scipy.spatial import ConvexHull
 
-from synth import fdi as fdi_mod
-from synth.errors import InputError
+from synth.core import fdi as fdi_mod
+from synth.core.errors import InputError
 from synth.teeth.base import Tooth
 
 __all__ = [

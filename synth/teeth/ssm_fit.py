@@ -16,10 +16,9 @@ import numpy as np
 import trimesh
 from scipy.optimize import lsq_linear
 
-from synth.errors import InputError
-from synth.surface import Surface
+from synth.core.errors import InputError
+from synth.core.surface import Surface
 from synth.teeth.ssm import RealSSM, _check_modes, _check_sigma
-
 
 __all__ = ["SSMFit", "fit_ssm", "surface_distances"]
 
@@ -128,7 +127,7 @@ def surface_distances(a: trimesh.Trimesh, b: trimesh.Trimesh, *, n_samples: int 
     -------
     (2 * n_samples,) float64
         Distances of `a`'s samples to `b`'s surface, then of `b`'s samples to `a`'s surface, mm
-        (`synth.surface.Surface.distance`).
+        (`synth.core.surface.Surface.distance`).
 
     Raises
     ------

@@ -4,7 +4,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from eval.alignment import Similarity, align_similarity
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 
 def _asymmetric_shape():

@@ -4,7 +4,7 @@ import pytest
 
 from eval.compare import Tolerance, compare_runs, load_tolerances, read_results
 from synth.cli import main
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 
 def _table(n=20, seed=0, rmsd_shift=0.0, rmsd_noise=0.0, dsc_shift=0.0):

@@ -6,7 +6,7 @@ import trimesh
 
 from eval.evaluate import evaluate, occlusal_threshold
 from synth.cli import main
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 CONTRACT_KEYS = {"rmsd_mm", "assd_mm", "hd_mm", "cd_mm2", "dsc", "dsc_tau_mm", "dsc_at", "scale",
                  "rotation_deg", "translation_mm"}
@@ -109,8 +109,8 @@ def test_evaluate_maps_a_camera_frame_prediction_with_its_camera_and_warns_witho
                                                                                   capsys):
     import json as json_
 
-    from synth.camera import Camera
     from synth.cli import main
+    from synth.core.camera import Camera
 
     sample = tiny_dataset / "samples" / "000001"
     gt = trimesh.load(sample / "tooth.ply", process=False)

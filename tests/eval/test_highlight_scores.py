@@ -8,10 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from eval.highlight_scores import (PSNR_CAP_DB, ciede2000_in_mask, detection_scores,
-                                   highlight_energy_left, psnr_in_mask, score_highlight_removal,
-                                   ssim_in_mask)
-from synth.errors import InputError
+from eval.highlight_scores import (PSNR_CAP_DB, ciede2000_in_mask, detection_scores, highlight_energy_left,
+                                   psnr_in_mask, score_highlight_removal, ssim_in_mask)
+from synth.core.errors import InputError
 
 
 def _images(seed=0, h=40, w=50):

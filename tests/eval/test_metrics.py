@@ -3,7 +3,7 @@ import pytest
 import trimesh
 
 from eval.metrics import cloud_distances, metrics_from_distances, surface_distances
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 
 def test_metrics_match_a_hand_computation():

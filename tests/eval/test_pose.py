@@ -6,8 +6,8 @@ from scipy.spatial.transform import Rotation
 
 from eval.alignment import align_similarity, rotation_between_deg
 from eval.evaluate import evaluate, target_points
+from synth.core.transform import Similarity
 from synth.teeth.procedural import ProceduralSource
-from synth.transform import Similarity
 
 
 @pytest.fixture(scope="module")

@@ -11,9 +11,9 @@ import pytest
 from scipy import stats
 
 from eval.compare import compare_runs, read_results
-from eval.suite import (METRIC_COLUMNS, camera_to_world, expand_cases, load_suite, read_cases,
-                        run_suite, suite_from_dict, summarize)
-from synth.errors import InputError
+from eval.suite import (METRIC_COLUMNS, camera_to_world, expand_cases, load_suite, read_cases, run_suite,
+                        suite_from_dict, summarize)
+from synth.core.errors import InputError
 
 from .conftest import DATA, oracle_suite
 
@@ -249,7 +249,7 @@ def test_an_ssm_file_identifies_a_case_by_its_content_not_its_path(tmp_path, mon
 
 
 def test_an_external_method_that_writes_into_its_inputs_cannot_change_the_dataset(tmp_path):
-    from synth.dataset import verify
+    from synth.core.dataset import verify
 
     script = tmp_path / "vandal.py"
     script.write_text("import sys, shutil\nopen(sys.argv[1], 'wb').write(b'overwritten')\n"

@@ -4,9 +4,9 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from recon.align import align_template, render_silhouette, undistort_mask
-from synth.camera import OV9734_K, Camera, paper_view
-from synth.errors import InputError
-from synth.transform import Similarity
+from synth.core.camera import OV9734_K, Camera, paper_view
+from synth.core.errors import InputError
+from synth.core.transform import Similarity
 
 
 def _perturbed_view(seed=0):

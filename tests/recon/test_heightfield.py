@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from recon.heightfield import fissure_map, height_field, normalize_illumination
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 
 def _crown_image():

@@ -3,7 +3,7 @@ import pytest
 
 from recon.highlight import (available_highlight_methods, detect_highlights, register_highlight_method,
                              remove_highlights)
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 
 def _wet_tooth(seed=0):

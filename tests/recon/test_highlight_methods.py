@@ -10,7 +10,7 @@ import pytest
 
 from recon.highlight import available_highlight_methods, remove_highlights
 from recon.highlight_methods._common import linear_to_srgb, srgb_to_linear
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 PUBLISHED = ("yang2010", "shen2013", "shen2008")
 OPTIONS = {"yang2010": {}, "shen2013": {"n_clusters": 4}, "shen2008": {"n_colours": 4}}

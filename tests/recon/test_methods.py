@@ -9,7 +9,7 @@ import pytest
 from recon import methods
 from recon.methods import (CommandMethod, MethodError, MethodResult, SampleInputs, available_methods,
                            get_method, register_method)
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 
 @pytest.fixture

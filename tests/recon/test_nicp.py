@@ -3,7 +3,7 @@ import pytest
 import trimesh
 
 from recon.nicp import edge_weights, global_icp, nicp
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 
 def _grid(n, height):

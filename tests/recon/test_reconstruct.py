@@ -8,10 +8,10 @@ from recon.align import render_silhouette
 from recon.methods import SampleInputs, available_methods, get_method
 from recon.reconstruct import parse_options, reconstruct
 from recon.ssm.model import SSM, save_ssm, stability
-from synth.camera import Camera, paper_view
 from synth.cli import main
-from synth.errors import InputError
-from synth.transform import Similarity
+from synth.core.camera import Camera, paper_view
+from synth.core.errors import InputError
+from synth.core.transform import Similarity
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +164,7 @@ def test_registered_methods_write_a_camera_frame_prediction(toy_ssm, tmp_path):
     image, mask, camera, pose = _sample(toy_ssm)
     folder = tmp_path / "sample"
     folder.mkdir()
-    from synth.dataset import encode
+    from synth.core.dataset import encode
 
     (folder / "image.png").write_bytes(encode("image.png", image))
     (folder / "mask.png").write_bytes(encode("mask.png", (mask * 255).astype(np.uint8)))
@@ -184,7 +184,7 @@ def test_registered_methods_write_a_camera_frame_prediction(toy_ssm, tmp_path):
 
 def test_reconstruct_cli_writes_ply_and_json_and_names_bad_input(toy_ssm, tmp_path, capsys):
     image, mask, camera, _ = _sample(toy_ssm)
-    from synth.dataset import encode
+    from synth.core.dataset import encode
 
     folder = tmp_path / "s"
     folder.mkdir()

@@ -20,11 +20,11 @@ pytest.importorskip("onnxruntime", reason="the sam segmenter needs onnxruntime: 
 from onnx import TensorProto, helper, numpy_helper
 
 from recon.reconstruct import parse_options
-from recon.sam import (PIXEL_MEAN, PIXEL_STD, SamSegmenter, load_segmenter, preprocess,
-                       resized_size, to_model_frame)
+from recon.sam import (PIXEL_MEAN, PIXEL_STD, SamSegmenter, load_segmenter, preprocess, resized_size,
+                       to_model_frame)
 from recon.segment import segment
-from synth.errors import InputError
-from synth.transform import Similarity
+from synth.core.errors import InputError
+from synth.core.transform import Similarity
 
 F = TensorProto.FLOAT
 
@@ -334,8 +334,8 @@ def tooth_case(tmp_path_factory):
     (keeps the reconstruction fast), as a flat bright tooth on a dark background."""
     from recon.align import render_silhouette
     from recon.ssm.model import SSM, save_ssm, stability
-    from synth.camera import OV9734_K, Camera, paper_view
-    from synth.dataset import encode
+    from synth.core.camera import OV9734_K, Camera, paper_view
+    from synth.core.dataset import encode
     from synth.teeth.procedural import procedural_crown
 
     mesh = procedural_crown(26, seed=0, resolution_mm=0.5).mesh

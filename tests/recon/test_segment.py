@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from recon.segment import degrade_mask, mask_centroid_prompt, segment, select_candidate
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 
 def _scene():

@@ -13,7 +13,7 @@ from recon.ssm import BuildOptions, SSMBuildWarning, build_ssm, load_library, lo
 from recon.ssm.library import Library, LibraryMember
 from recon.ssm.quality import correspondence_error
 from synth.cli import main
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 # small and fast: 5 members, 600 points each, 4000 surface samples
 _FAST = dict(m=500, n_samples=3000, depth=7, stiffness=(100.0, 50.0, 20.0), workers=2, max_rms_mm=0.2)
@@ -140,7 +140,7 @@ def test_narrow_band_remesh_equals_marching_cubes_of_the_full_signed_distance():
     from skimage.measure import marching_cubes
 
     from recon.ssm.library import remesh_marching_cubes
-    from synth.surface import Surface
+    from synth.core.surface import Surface
 
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=3.0)
     sphere.apply_scale([1.0, 0.8, 0.6])

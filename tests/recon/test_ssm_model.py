@@ -8,7 +8,7 @@ import pytest
 from recon.ssm.build import pca
 from recon.ssm.model import SSM, load_ssm, save_ssm, ssm_from_real, stability
 from recon.ssm.quality import compactness, generalisation, specificity
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 
 def _one_mode_shapes(k: int = 8, n: int = 50, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -4,9 +4,9 @@ import cv2
 import numpy as np
 import pytest
 
-from synth.camera import (OV9734_K, Camera, distortion_maps, look_at, mitsuba_sensor, paper_view,
-                          random_view, remap, undistorted_canvas, view2_rotation)
-from synth.errors import InputError
+from synth.canvas import distortion_maps, mitsuba_sensor, remap, undistorted_canvas
+from synth.core.camera import OV9734_K, Camera, look_at, paper_view, random_view, view2_rotation
+from synth.core.errors import InputError
 
 # The paper's printed view-2 matrix ("Generalization validation"), minus signs lost in extraction.
 PRINTED_VIEW2 = np.array([[0.992403, 0.094089, 0.079256, 0.892194],

@@ -106,7 +106,7 @@ def test_an_open_crown_is_refused_where_a_closed_one_is_required(tmp_path, capsy
     folder = tmp_path / "teeth"
     folder.mkdir()
     dome.export(folder / "tooth26.ply")
-    from synth.errors import InputError
+    from synth.core.errors import InputError
     from synth.teeth.base import require_watertight
     from synth.teeth.files import IOSSource
 

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from synth.dataset import DatasetWriter, decode, encode, read_manifest, verify
-from synth.errors import InputError
+from synth.core.dataset import DatasetWriter, decode, encode, read_manifest, verify
+from synth.core.errors import InputError
 
 CONFIG = {"scene": {"name": "t"}, "seed": 3, "versions": {"toothbench": "0"}}
 

@@ -7,8 +7,8 @@ import os
 import numpy as np
 import pytest
 
-from synth.dataset import DatasetWarning, DatasetWriter, line_hash, read_manifest, verify
-from synth.errors import InputError
+from synth.core.dataset import DatasetWarning, DatasetWriter, line_hash, read_manifest, verify
+from synth.core.errors import InputError
 
 CONFIG = {"scene": {"name": "t"}, "seed": 3, "versions": {"toothbench": "0"}}
 NAMES = ("image.png", "mask.png", "scene.json")

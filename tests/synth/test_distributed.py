@@ -2,7 +2,7 @@
 
 import pytest
 
-from synth.dataset import read_manifest
+from synth.core.dataset import read_manifest
 from synth.scene import load_scene
 
 
@@ -46,7 +46,7 @@ def test_two_worker_processes_write_the_same_files_as_a_local_run(local_run, tmp
 def test_scheduler_refuses_workers_and_an_unreachable_address(tmp_path, monkeypatch):
     pytest.importorskip("distributed", reason="dask[distributed] is not installed")
     from synth import generate as generate_module
-    from synth.errors import InputError
+    from synth.core.errors import InputError
     from synth.generate import generate
 
     monkeypatch.setattr(generate_module, "_CONNECT_TIMEOUT", "1s")

@@ -1,7 +1,7 @@
 import pytest
 
-from synth import fdi
-from synth.errors import InputError
+from synth.core import fdi
+from synth.core.errors import InputError
 
 
 def test_permanent_teeth_are_the_32_fdi_numbers():

@@ -11,10 +11,11 @@ import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from synth.errors import InputError
+from synth.core.errors import InputError
+from synth.core.meshio import load_mesh, units_scale
 from synth.teeth.base import TeethSource, Tooth
 from synth.teeth.cap import cap_boundaries, largest_component
-from synth.teeth.files import IOSSource, fdi_from_filename, load_mesh, units_scale
+from synth.teeth.files import IOSSource, fdi_from_filename
 from synth.teeth.jaw import load_jaw_scan
 
 FORMATS = ("stl", "obj", "ply", "off")
@@ -159,9 +160,9 @@ def test_vertices_without_faces_raise(tmp_path):
 
 
 def test_scene_without_triangles_raises():
-    from synth.teeth.files import _as_single_trimesh
+    from synth.core.meshio import as_single_trimesh
     with pytest.raises(InputError, match=r"x\.obj: holds no triangles"):
-        _as_single_trimesh(trimesh.Scene(), Path("x.obj"))
+        as_single_trimesh(trimesh.Scene(), Path("x.obj"))
 
 
 def test_nan_vertices_raise(tmp_path):
@@ -205,9 +206,9 @@ def test_obj_split_by_material_is_concatenated(tmp_path):
 
 
 def test_scene_of_two_meshes_is_concatenated():
-    from synth.teeth.files import _as_single_trimesh
+    from synth.core.meshio import as_single_trimesh
     scene = trimesh.Scene([trimesh.creation.box(), trimesh.creation.icosphere()])
-    assert len(_as_single_trimesh(scene, Path("x.obj")).faces) == 12 + 1280
+    assert len(as_single_trimesh(scene, Path("x.obj")).faces) == 12 + 1280
 
 
 # --------------------------------------------------------------------------------------------------

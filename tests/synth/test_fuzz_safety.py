@@ -20,7 +20,7 @@ from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from synth.cli import main
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 REPO = Path(__file__).resolve().parents[2]
 NASTY = st.one_of(
@@ -70,8 +70,8 @@ SUITE = tomllib.loads((REPO / "scenes" / "suites" / "smoke.toml").read_text())
 @settings(max_examples=150, deadline=None)
 @given(st.data())
 def test_fuzzed_scenes_validate_or_fail_with_one_input_error(data):
+    from synth.core.paths import is_safe_name
     from synth.scene import check_scene_files, scene_from_dict
-    from synth.paths import is_safe_name
 
     scene = SCENE
     for _ in range(data.draw(st.integers(1, 3))):

@@ -7,7 +7,7 @@ import time
 import pytest
 
 from synth.cli import main
-from synth.dataset import SAMPLE_FILES, read_manifest
+from synth.core.dataset import SAMPLE_FILES, read_manifest
 from synth.scene import load_scene
 
 
@@ -65,7 +65,7 @@ def test_pipelined_generation_writes_the_same_bytes_as_the_serial_path(full_run,
 
 
 def test_thread_background_writes_the_same_bytes_and_a_bad_mode_is_refused(full_run, tmp_path):
-    from synth.dataset import DatasetWriter
+    from synth.core.dataset import DatasetWriter
     from synth.generate import dataset_info, pipelined_samples
     from synth.render import RenderWorker
 
@@ -84,7 +84,7 @@ def test_thread_background_writes_the_same_bytes_and_a_bad_mode_is_refused(full_
 
 def test_a_dead_background_sampler_falls_back_to_sampling_here(full_run, tmp_path, monkeypatch):
     import synth.generate as generate_module
-    from synth.dataset import DatasetWriter
+    from synth.core.dataset import DatasetWriter
     from synth.generate import dataset_info, pipelined_samples
     from synth.render import RenderWorker
 

@@ -10,14 +10,14 @@ import time
 import pytest
 
 from synth.cli import main
-from synth.dataset import read_manifest, verify
+from synth.core.dataset import read_manifest, verify
 
 # Runs generate in a fresh interpreter and ends it with os._exit(9) at one point of writing sample
 # 000001: no finally block, no exception handler, no atexit runs, as with SIGKILL.
 DRIVER = textwrap.dedent('''
     import os, sys
     from pathlib import Path
-    from synth import dataset, render
+    from synth.core import dataset, render
     from synth.generate import generate
     from synth.scene import SceneConfig
 

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 from synth.teeth.files import IOSSource
-from synth.teeth.jaw import (LABEL_MAPS, JawScan, arch_frame, extract_tooth, is_jaw_scan,
-                             load_jaw_scan, tooth_centroids)
+from synth.teeth.jaw import (LABEL_MAPS, JawScan, arch_frame, extract_tooth, is_jaw_scan, load_jaw_scan,
+                             tooth_centroids)
 
 # Tooth positions (x, y) in the arch frame, mm: +Y anterior, +X the patient's left (upper jaw).
 ARCH_UPPER = {11: (-4, 22), 21: (4, 22), 12: (-11, 19), 22: (11, 19), 13: (-17, 13), 23: (17, 13),

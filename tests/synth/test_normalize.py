@@ -7,17 +7,9 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from synth.errors import InputError
-from synth.teeth.normalize import (
-    aabb_diagonal,
-    farthest_point_sampling,
-    library_scale,
-    normalize,
-    occlusal_point_set,
-    occlusal_subset,
-    occlusal_threshold,
-    sample_surface,
-)
+from synth.core.errors import InputError
+from synth.teeth.normalize import (aabb_diagonal, farthest_point_sampling, library_scale, normalize,
+                                   occlusal_point_set, occlusal_subset, occlusal_threshold, sample_surface)
 
 
 def _cusped_block(top: float = 0.0) -> trimesh.Trimesh:

@@ -10,8 +10,8 @@ import pytest
 from scipy import ndimage
 from skimage.feature import peak_local_max
 
-from synth.errors import InputError
-from synth.fdi import buccal_sign, crown_dimensions
+from synth.core.errors import InputError
+from synth.core.fdi import buccal_sign, crown_dimensions
 from synth.teeth.base import TeethSource
 from synth.teeth.procedural import ProceduralSource, procedural_crown, sample_crown_params
 from synth.teeth.procedural.surface import crown_geometry

@@ -4,9 +4,9 @@ import tomllib
 import numpy as np
 import pytest
 
-from synth.errors import InputError
-from synth.scene import (SCENES_DIR, Choice, Normal, Uniform, builtin_scenes, draw, load_scene,
-                         sample_scene, scene_from_dict)
+from synth.core.errors import InputError
+from synth.scene import (SCENES_DIR, Choice, Normal, Uniform, builtin_scenes, draw, load_scene, sample_scene,
+                         scene_from_dict)
 
 
 def _small() -> dict:

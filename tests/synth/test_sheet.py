@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 from synth.teeth.sheet import contact_sheet, render_views, write_contact_sheet
 
 

@@ -14,7 +14,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 from synth.teeth import ssm as ssm_mod
 from synth.teeth import ssm_fit as fit_mod
 from synth.teeth.base import TeethSource

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 from synth.scene import SCENES_DIR, load_scene, sample_scene, scene_from_dict
 
 
@@ -336,12 +336,8 @@ def _backlit_slab(translucent: bool) -> np.ndarray:
     import drjit as dr
     import mitsuba as mi
 
-    from synth.materials import (
-        gingiva_boundary_dict,
-        gingiva_medium_dict,
-        principled_dict,
-        register_matched_boundary,
-    )
+    from synth.materials import (gingiva_boundary_dict, gingiva_medium_dict, principled_dict,
+                                 register_matched_boundary)
     from synth.scene import Gingiva, gingiva_base
 
     register_matched_boundary(mi, dr)

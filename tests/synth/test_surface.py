@@ -1,4 +1,4 @@
-"""synth.surface: closest points, distances and rays on a triangle mesh, against analytic shapes."""
+"""synth.core.surface: closest points, distances and rays on a triangle mesh, against analytic shapes."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from synth.errors import InputError
-from synth.surface import Surface
+from synth.core.errors import InputError
+from synth.core.surface import Surface
 
 FAR = np.array([1000.0, -700.0, 400.0])  # an offset where float32 alone resolves only ~6e-5 mm
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from synth.transform import Similarity
+from synth.core.transform import Similarity
 
 
 def test_perturbed_matches_its_definition_and_zero_is_the_identity_move():

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from synth.errors import InputError
-from synth.wet import (Droplets, apply_droplets, droplet_profile, refine_near, sample_droplets,
-                       saliva_film, wet_surface)
+from synth.core.errors import InputError
+from synth.wet import (Droplets, apply_droplets, droplet_profile, refine_near, saliva_film, sample_droplets,
+                       wet_surface)
 
 
 def _grid(n: int = 61, size_mm: float = 6.0, depth_mm: float = 0.0, half_mm: float = 1.0):

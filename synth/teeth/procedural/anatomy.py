@@ -2,7 +2,7 @@
 
 Everything here is in the *canonical crown frame*: x buccal, y mesial, z occlusal, mm, with z = 0 at
 the cemento-enamel junction (CEJ) on the buccal side. `surface` builds the mesh in that frame and
-`crown` mirrors it into the tooth's local frame (`synth.fdi`).
+`crown` mirrors it into the tooth's local frame (`synth.core.fdi`).
 
 Positions of cusp tips and groove landmarks are *normalised*: u in [-1, 1] across the crown
 buccolingually (+1 the buccal height of contour, -1 the lingual one) and v in [-1, 1] mesiodistally
@@ -13,7 +13,7 @@ References
 Nelson SJ. Wheeler's Dental Anatomy, Physiology and Occlusion, 10th ed. Elsevier, 2015: chapters 9
 ("The permanent maxillary premolars") to 11 ("The permanent mandibular molars") for the cusp counts,
 their relative sizes and heights, the groove patterns and the heights of contour; Table 1-1 (via
-`synth.fdi.crown_dimensions`) for the crown dimensions.
+`synth.core.fdi.crown_dimensions`) for the crown dimensions.
 Ash MM, Nelson SJ. Wheeler's Dental Anatomy, Physiology and Occlusion, 8th ed. Saunders, 2003
 (the same chapters; cusp of Carabelli in about 40% of upper first molars in European populations;
 3-cusp "Y" form of the lower second premolar about as common as the 2-cusp forms).
@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from synth import fdi as _fdi
-from synth.errors import InputError
+from synth.core import fdi as _fdi
+from synth.core.errors import InputError
 
 __all__ = ["TypeAnatomy", "ANATOMY", "SUPPORTED_TEETH", "anatomy_for", "sample_params",
            "GENERATOR_VERSION"]

@@ -7,8 +7,8 @@ import numbers
 import numpy as np
 import trimesh
 
-from synth import fdi as _fdi
-from synth.errors import InputError
+from synth.core import fdi as _fdi
+from synth.core.errors import InputError
 from synth.teeth.base import Tooth, tooth_centroid
 from synth.teeth.procedural.anatomy import SUPPORTED_TEETH, anatomy_for, sample_params
 from synth.teeth.procedural.surface import crown_mesh

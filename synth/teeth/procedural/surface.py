@@ -25,7 +25,7 @@ import numpy as np
 import trimesh
 from skimage import measure
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 from synth.teeth.base import volume_and_centroid
 from synth.teeth.procedural.anatomy import ANATOMY, TypeAnatomy
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = [
     "PERMANENT_TEETH",

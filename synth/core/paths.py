@@ -13,7 +13,7 @@ import os
 import re
 from pathlib import Path
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["SAFE_NAME", "SAFE_NAME_RULE", "is_safe_name", "safe_name", "confined"]
 

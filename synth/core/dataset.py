@@ -36,8 +36,9 @@ from typing import Any
 
 import numpy as np
 
-from synth.errors import InputError
-from synth.paths import SAFE_NAME_RULE, confined, is_safe_name, safe_name
+from synth.core.errors import InputError
+from synth.core.io import append_line, atomic_write, temporary_name
+from synth.core.paths import SAFE_NAME_RULE, confined, is_safe_name, safe_name
 
 __all__ = ["SAMPLE_FILES", "SAMPLE_RECORD", "LINE_HASH", "json_default", "encode", "decode", "line_hash",
            "DatasetWriter", "DatasetWarning", "read_manifest", "sample_folder", "VerifyReport", "verify"]
@@ -55,7 +56,6 @@ SAMPLE_RECORD = ".sample.json"
 LINE_HASH = "line_sha256"
 _PARTIAL_SUFFIX = ".partial"
 _PARTIAL = re.compile(r"\.([A-Za-z0-9][A-Za-z0-9._-]{0,127})\.partial")
-_TMP = ".tmp"
 _HEX64 = re.compile(r"[0-9a-f]{64}")
 
 
@@ -265,7 +265,7 @@ def _parse_manifest(root: Path) -> _Manifest:
 def read_manifest(root: str | os.PathLike, *, repair: bool = False) -> list[dict[str, Any]]:
     """The complete samples recorded in `root/manifest.jsonl`, in order.
 
-    Every record's id and file names are checked to be plain names (`synth.paths.SAFE_NAME`), so a
+    Every record's id and file names are checked to be plain names (`synth.core.paths.SAFE_NAME`), so a
     reader may join them onto the dataset folder (`sample_folder`). A torn last line (an
     interrupted append) is dropped; with `repair` it is also cut from the file. The `line_sha256`
     chain is checked by `verify` and by a resumed `DatasetWriter`, not here.
@@ -417,7 +417,7 @@ class DatasetWriter:
             read_manifest(self.root, repair=True)
         for leftover in remove:
             shutil.rmtree(leftover)
-        stale = self.root / f".{DATASET_JSON}{_TMP}"  # an interrupted atomic write of ours
+        stale = self.root / temporary_name(DATASET_JSON).name  # an interrupted atomic write of ours
         if stale.is_file() and not stale.is_symlink():
             stale.unlink()
         self.done = {r["id"] for r in self.records}
@@ -522,7 +522,7 @@ class DatasetWriter:
         if self._created:
             return
         self.samples.mkdir(parents=True, exist_ok=True)
-        _atomic(self.root / DATASET_JSON, encode(DATASET_JSON, self._dataset))
+        atomic_write(self.root / DATASET_JSON, encode(DATASET_JSON, self._dataset))
         self._created = True
 
     def _append(self, record: Mapping[str, Any]) -> dict[str, Any]:
@@ -531,10 +531,7 @@ class DatasetWriter:
             _sha256_file(self.root / DATASET_JSON)
         line = {**record, LINE_HASH: line_hash(previous, _plain(record))}
         text = json.dumps(line, default=json_default, allow_nan=False) + "\n"
-        with open(path, "a", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
+        append_line(path, text.removesuffix("\n"))
         line = _plain(line)
         self.done.add(line["id"])
         self.records.append(line)
@@ -617,7 +614,7 @@ class DatasetWriter:
             return
         if self.samples.is_dir() and any(not _PARTIAL.fullmatch(entry.name) for entry in self.samples.iterdir()):
             return
-        for name in (MANIFEST, DATASET_JSON, f".{DATASET_JSON}{_TMP}"):
+        for name in (MANIFEST, DATASET_JSON, temporary_name(DATASET_JSON).name):
             path = self.root / name
             if path.is_file() and not path.is_symlink():
                 path.unlink()
@@ -629,12 +626,6 @@ class DatasetWriter:
                 self.samples.rmdir()
         with contextlib.suppress(OSError):
             self.root.rmdir()
-
-
-def _atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}{_TMP}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 # -- verification ---------------------------------------------------------------------------------

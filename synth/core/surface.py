@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from synth.errors import InputError
+from synth.core.errors import InputError
 
 __all__ = ["ClosestPoints", "Surface", "surface_of"]
 
