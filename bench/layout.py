@@ -35,6 +35,7 @@ class Import:
     target: str
     line: int
     in_function: bool
+    implicit: bool = False  # a package above the named module, which the import initialises
 
 
 @dataclass
@@ -53,13 +54,15 @@ class Layout:
                 if len(group) > 1 or next(iter(group)) in graph[next(iter(group))]]
 
     def function_level(self) -> list[Import]:
-        return [imp for imp in self.imports if imp.in_function]
+        """Imports made inside functions (the named module, not the packages above it)."""
+        return [imp for imp in self.imports if imp.in_function and not imp.implicit]
 
     def synth_outside_core(self) -> list[Import]:
-        """Imports of `synth` modules by `recon` and `eval` other than `synth.core`."""
+        """Imports of `synth` modules by `recon` and `eval` other than `synth.core` (and the
+        package's own `__init__`, which holds only its version)."""
         return [imp for imp in self.imports
                 if imp.source.split(".")[0] in ("recon", "eval") and imp.target.split(".")[0] == "synth"
-                and not (imp.target == "synth" or imp.target.startswith("synth.core"))]
+                and not imp.implicit and imp.target != "synth" and not imp.target.startswith("synth.core")]
 
 
 def module_name(path: Path, root: Path = REPO) -> str:
@@ -80,9 +83,11 @@ def read_layout(root: Path = REPO, packages: tuple[str, ...] = PACKAGES) -> Layo
         layout.docstring_lines += _docstring_lines(tree)
         is_package = path.name == "__init__.py"
         for node, in_function in _imports(tree):
-            for target in _targets(node, source, is_package, layout.modules):
+            named, implicit = _targets(node, source, is_package, layout.modules)
+            for target in sorted(named | implicit):
                 if target != source:
-                    layout.imports.append(Import(source, target, node.lineno, in_function))
+                    layout.imports.append(Import(source, target, node.lineno, in_function,
+                                                 implicit=target in implicit and target not in named))
     return layout
 
 
@@ -98,9 +103,9 @@ def _imports(tree: ast.AST):
             stack.append((child, inner))
 
 
-def _targets(node, source: str, is_package: bool, modules: dict[str, Path]) -> set[str]:
-    """The project modules an import statement loads: the named module (or the submodules a
-    `from X import name` names), and the packages above it that are not the importer's own."""
+def _targets(node, source: str, is_package: bool, modules: dict[str, Path]) -> tuple[set[str], set[str]]:
+    """The project modules an import statement loads: the named modules (or the submodules a
+    `from X import name` names), and the packages above them that are not the importer's own."""
     if isinstance(node, ast.Import):
         names = [alias.name for alias in node.names]
     else:
@@ -111,14 +116,16 @@ def _targets(node, source: str, is_package: bool, modules: dict[str, Path]) -> s
             base = ".".join(package + ([base] if base else []))
         names = [f"{base}.{alias.name}" if f"{base}.{alias.name}" in modules else base for alias in node.names]
     own = {".".join(source.split(".")[:i]) for i in range(1, source.count(".") + 2)}
-    found = set()
+    named, implicit = set(), set()
     for name in names:
         parts = name.split(".")
-        for i in range(1, len(parts) + 1):
+        if name in modules:
+            named.add(name)
+        for i in range(1, len(parts)):
             prefix = ".".join(parts[:i])
-            if prefix in modules and (prefix not in own or prefix == name):
-                found.add(prefix)
-    return found
+            if prefix in modules and prefix not in own:
+                implicit.add(prefix)
+    return named, implicit
 
 
 def _docstring_lines(tree: ast.AST) -> int:
@@ -191,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         "docstring_share": round(layout.docstring_lines / max(layout.lines, 1), 3),
         "import_circles": layout.circles(),
         "function_level_imports": [f"{layout.modules[i.source].relative_to(REPO)}:{i.line} {i.target}"
-                                   for i in layout.function_level()],
+                                   for i in layout.function_level() if not i.source.startswith("bench")],
         "synth_imports_outside_core": sorted({f"{i.source} -> {i.target}" for i in layout.synth_outside_core()}),
     }
     text = json.dumps(report, indent=2)
