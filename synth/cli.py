@@ -23,8 +23,8 @@ from synth.core.errors import InputError
 __all__ = ["main", "build_parser", "positive_int", "nonnegative_int", "positive_float", "percentile",
            "Terminated"]
 
-# Modules that add subcommands, in the order they appear in --help. A module that is not there yet (a
-# package still to be written) is skipped.
+# Modules that add subcommands, in the order they appear in --help; each must import (a missing one is
+# an error, not a command left out).
 _COMMAND_MODULES = ("synth.commands", "synth.render_commands", "recon.commands", "eval.commands",
                     "eval.highlight_commands")
 
@@ -99,13 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"toothbench {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in _COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as error:
-            if error.name != name:
-                raise
-            continue
-        module.register(subparsers, formatter_class=_Formatter)
+        importlib.import_module(name).register(subparsers, formatter_class=_Formatter)
     return parser
 
 

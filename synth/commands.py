@@ -20,6 +20,13 @@ from synth.core.dataset import json_default
 from synth.core.errors import InputError
 from synth.core.fdi import validate_fdi
 from synth.core.io import atomic_write
+from synth.core.meshio import UNIT_SCALES, load_mesh
+from synth.mitsuba_env import find_llvm
+from synth.teeth.base import require_watertight
+from synth.teeth.jaw import load_jaw_scan
+from synth.teeth.jaw_frame import extract_tooth
+from synth.teeth.sheet import contact_sheet, write_contact_sheet
+from synth.teeth.sources import source_from_spec
 
 __all__ = ["register", "write_tooth", "read_tooth_record"]
 
@@ -77,7 +84,7 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                               "or 'fdi' (the default for Teeth3DS: labels are FDI numbers)")
     extract.add_argument("--label-array", default=None,
                          help="name of the per-cell label array of a .vtp scan (default: found)")
-    extract.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m", "um"],
+    extract.add_argument("--units", default="auto", choices=["auto", *UNIT_SCALES],
                          help="units of the scan ('auto' refuses files that look like metres)")
     extract.add_argument("--no-cap", action="store_true", help="leave the cervical opening open")
     extract.add_argument("--context", action="store_true",
@@ -155,8 +162,6 @@ def read_tooth_record(ply: Path) -> dict[str, Any] | None:
 
 
 def _cmd_sample(args: argparse.Namespace) -> int:
-    from synth.teeth.sources import source_from_spec
-
     source = source_from_spec(args.source)
     missing = [f for f in args.tooth if f not in source.available()]
     if missing:
@@ -180,8 +185,6 @@ def _cmd_sample(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"{fdi} seed {seed}")
             tooth = source.sample(fdi, seed)
             if args.require_watertight:
-                from synth.teeth.base import require_watertight
-
                 what = tooth.params.get("file") or f"tooth {fdi} seed {seed} of {args.source}"
                 require_watertight(tooth.mesh, what=str(what), why="--require-watertight was given")
             write_tooth(tooth, path)
@@ -191,8 +194,6 @@ def _cmd_sample(args: argparse.Namespace) -> int:
 
 
 def _cmd_extract(args: argparse.Namespace) -> int:
-    from synth.teeth.jaw import extract_tooth, load_jaw_scan
-
     if args.out.suffix.lower() != ".ply":
         raise InputError(f"--out {args.out} should end in .ply")
     if not args.out.parent.exists():
@@ -216,9 +217,6 @@ def _cmd_extract(args: argparse.Namespace) -> int:
 
 
 def _cmd_sheet(args: argparse.Namespace) -> int:
-    from synth.core.meshio import load_mesh
-    from synth.teeth.sheet import contact_sheet, write_contact_sheet
-
     if not args.folder.is_dir():
         raise InputError(f"{args.folder} is not a folder of .ply files")
     plys = sorted(p for p in args.folder.glob("*.ply") if "_neighbour_" not in p.stem
@@ -245,8 +243,6 @@ def _cmd_sheet(args: argparse.Namespace) -> int:
 
 def _cmd_info(args: argparse.Namespace) -> int:
     from importlib import metadata
-
-    from synth.mitsuba_env import find_llvm
 
     print(f"toothbench {__version__} on Python {platform.python_version()} ({platform.machine()})")
     for name in ("numpy", "scipy", "trimesh", "open3d", "opencv-python-headless", "scikit-image",

@@ -30,12 +30,21 @@ from typing import Any
 import numpy as np
 
 from synth import __version__
-from synth.core.dataset import DatasetWriter
+from synth.core.dataset import DatasetWriter, SampleFile
 from synth.core.errors import InputError
-from synth.scene import SceneConfig, check_scene_files, sample_scene
+from synth.mitsuba_env import choose_variant, find_llvm
+from synth.render import RenderWorker, release_memory
+from synth.scene import check_scene_files, sample_scene
+from synth.scene_config import SceneConfig
 
 __all__ = ["BackgroundSampler", "GenerateResult", "dataset_info", "generate", "pipelined_samples",
-           "render_sample"]
+           "render_sample", "render_variant"]
+
+
+def render_variant() -> str:
+    """The Mitsuba variant `generate` renders with on this machine (`synth.mitsuba_env.choose_variant`,
+    which also sets it)."""
+    return choose_variant()
 
 
 def dataset_info(config: SceneConfig, *, seed: int, spp: int | None, scene_file: str,
@@ -43,8 +52,6 @@ def dataset_info(config: SceneConfig, *, seed: int, spp: int | None, scene_file:
     """The `dataset.json` object: resolved config, seed, spp and tool versions."""
     import drjit
     import mitsuba
-
-    from synth.mitsuba_env import find_llvm
 
     llvm = find_llvm() if variant.startswith("llvm") else None
     import cv2
@@ -72,10 +79,10 @@ def _package(sample, passes, index: int, t_sample: float) -> tuple[str, dict, di
     params["nonfinite_pixels"] = passes.nonfinite_pixels
     params["index"] = index
     files = {
-        "image.png": passes.image, "diffuse.png": passes.diffuse, "highlight.png": passes.highlight,
-        "mask.png": passes.mask, "labels.png": passes.labels, "depth.exr": passes.depth,
-        "normals.exr": passes.normals, "camera.json": sample.camera.to_dict(), "tooth.ply": sample.tooth,
-        "scene.json": params,
+        SampleFile.IMAGE: passes.image, SampleFile.DIFFUSE: passes.diffuse, SampleFile.HIGHLIGHT: passes.highlight,
+        SampleFile.MASK: passes.mask, SampleFile.LABELS: passes.labels, SampleFile.DEPTH: passes.depth,
+        SampleFile.NORMALS: passes.normals, SampleFile.CAMERA: sample.camera.to_dict(), SampleFile.TOOTH: sample.tooth,
+        SampleFile.SCENE: params,
     }
     record = {"seed": sample.seed, "index": index, "tooth": sample.fdi,
               "view": params["camera"]["view"]}
@@ -87,8 +94,6 @@ def render_sample(worker, config: SceneConfig, index: int) -> tuple[str, dict, d
     """Sample, render and package sample `index`: (id, files, manifest record, timings).
 
     Starts by freeing the previous sample's memory (`synth.render.release_memory`)."""
-    from synth.render import release_memory
-
     t0 = time.perf_counter()
     release_memory()
     sample = sample_scene(config, index)
@@ -110,8 +115,6 @@ def _sampler_main(fd: int) -> None:
     (SampledScene, seconds) or the exception; None ends it."""
     import signal
     from multiprocessing.connection import Connection
-
-    from synth.render import release_memory
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's; its exit ends this one
     try:
@@ -145,8 +148,8 @@ class BackgroundSampler:
     script without an ``if __name__ == "__main__":`` guard works, and its top-level code does
     not run twice. The parent receives the pickled scene on its own thread (`result`), so the
     arrays are allocated where the render frees them (received by a pool's helper thread
-    instead, they went to another glibc arena and this process's RSS settled ~7 % higher,
-    bench/render.py --n 100).
+    instead, they go to another glibc arena and this process's RSS settles higher:
+    bench/FINDINGS.md, background sampling).
     """
 
     def __init__(self, config: SceneConfig):
@@ -245,29 +248,22 @@ def pipelined_samples(worker, config: SceneConfig, indices: list[int], *,
     render does not keep both cores busy all the time (tracing and launching the kernels, the
     film, the passes' parameter writes are single-threaded), and a nice-19 process gets the cores
     only when nothing of normal priority wants them, so the sampling runs on cycles the render
-    leaves idle instead of slowing it. Default scene, 1280x720, 32 spp, 8 samples each, one sitting
-    on a quiet 2-core machine (bench/render.py): per sample 4.89-4.95 s with the process, 5.28 s
-    serial, Mitsuba's own calls taking 4.23-4.29 and 4.27 s: the nice-19 process did not slow the
-    render measurably and hid all but 0.16 s of the 0.53 s of sampling (overhead 13.4-13.6 %
-    against 19.0 %). An earlier sitting with the thread: 5.72 s against 5.62-5.65 s with the
-    process and 5.92 s serial. The process holds about 310 MiB (the scene modules and one scene);
-    this one's peak RSS is 802-812 MiB (serial 770). See `BackgroundSampler`.
+    leaves idle instead of slowing it. The child holds the scene modules and one scene. See
+    `BackgroundSampler`.
 
     background='thread': a thread of this process samples scene i+1 only after scene i's Mitsuba
     calls (`RenderWorker.render`'s `after_mitsuba`), overlapped with the post-processing and the
-    writing. A low-priority thread was not tried: it shares the interpreter lock with the render's
-    Python side, which it could hold while it waits for a core. At normal priority, sharing the
-    cores with the render made the render slower by more than the sampling it hid (default scene,
-    1280x720, 16 spp, 2 cores: render 2.26 s and sampling 0.62 s one after the other took 2.83 s,
-    side by side 3.10 s).
+    writing. A low-priority thread would share the interpreter lock with the render's Python side,
+    which it could hold while it waits for a core; at normal priority, sharing the cores with the
+    render slows the render by more than the sampling it hides.
+
+    Measurements of both: bench/FINDINGS.md (background sampling).
 
     Timings as `render_sample`'s ('sample' is the background's own time), plus 'sample_wait':
     seconds the main path spent before this sample's render waiting for its scene and freeing the
     previous sample's memory.
     """
     from concurrent.futures import ThreadPoolExecutor
-
-    from synth.render import release_memory
 
     if background not in ("process", "thread"):
         raise ValueError(f"background={background!r}: expected 'process' or 'thread'")
@@ -310,8 +306,6 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(config_json: str, spp: int | None, threads: int) -> None:
-    from synth.render import RenderWorker
-
     config = SceneConfig.model_validate_json(config_json)
     _WORKER["config"] = config
     _WORKER["worker"] = RenderWorker(config, spp=spp, threads=threads)
@@ -327,8 +321,6 @@ _CONNECT_TIMEOUT = "20s"
 
 def _dask_render(config_json: str, spp: int | None, index: int) -> tuple[str, tuple]:
     """Render sample `index` on a dask worker, reusing this process's `RenderWorker` for the scene."""
-    from synth.render import RenderWorker
-
     key = (config_json, spp)
     if key not in _DASK_WORKERS:
         _DASK_WORKERS.clear()  # one loaded scene per process
@@ -437,8 +429,6 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
     if seed is not None:
         config = config.model_copy(update={"seed": int(seed)})
     check_scene_files(config)
-    from synth.mitsuba_env import choose_variant
-
     variant = choose_variant()
     info = dataset_info(config, seed=config.seed, spp=spp, scene_file=scene_file, variant=variant)
     writer = DatasetWriter(out, info, resume=resume)
@@ -456,8 +446,6 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
         if scheduler:
             yield from _dask_results(scheduler, config, spp, todo, variant)
         elif workers == 1 or len(todo) <= 1:
-            from synth.render import RenderWorker
-
             worker = RenderWorker(config, spp=spp)
             if pipeline:
                 yield from pipelined_samples(worker, config, todo)

@@ -29,14 +29,14 @@ The `sss` preset (volumetric subsurface scattering, `volpath` integrator)
   `register_matched_boundary`: index-matched for transport, with the interface's Fresnel kept as a
   GGX reflection lobe outside and a mirror inside, and the escaping radiance scaled by 1/n^2 as a
   refracting interface does; or 'dielectric', a `roughdielectric` wrapped in the `tooth_boundary`
-  BSDF of `synth.render`. Both: IOR `enamel_ior`, GGX alpha ``enamel_roughness ** 2`` (the
+  BSDF of `register_tooth_boundary`. Both: IOR `enamel_ior`, GGX alpha ``enamel_roughness ** 2`` (the
   principled preset's roughness-to-alpha mapping), and *external* reflection that can be switched
   off (see diffuse pass below);
 - enamel interior: a `homogeneous` medium, ``sigma_s = scattering_per_mm`` (6.6 /mm), ``sigma_a =
   absorption_per_mm`` per RGB channel, `hg` phase function with ``g = anisotropy`` (0.68), Zijp 1995;
   with render.sss_similarity (scenes/sss.toml) the similarity relation instead: ``sigma_s (1 - g)``
   (2.1 /mm) with an isotropic phase function and the same absorption (Wyman, Patterson and Wilson
-  1989), measured below;
+  1989);
 - dentin: an opaque `diffuse` core inside the medium: the tooth surface moved inwards along its
   vertex normals by `enamel_thickness_mm` (same faces), coloured with the tooth's vertex tones
   times ``dentin_color / enamel_color`` (so the dentin tone and the fissure staining of
@@ -89,117 +89,15 @@ The `sss` preset (volumetric subsurface scattering, `volpath` integrator)
   the enamel is removed whole, including what then lights a neighbour diffusely (inter-reflection of
   a highlight), which a "specular lobes off" renderer would also remove.
 
-Noise of `sss`, and the choice (bench/sss_noise.py, results in bench/results/sss_noise*.json; one
-sample of scenes/sss.toml; relative noise and bias of the linear image pass before the sensor
-model, inside the tooth mask, against the converged un-denoised image, as defined there; seconds
-on this 2-core machine, with the load average beside each, so compare within a run)
-
-- Where the noise came from: a refracting boundary blocks shadow rays, so no scattering event
-  inside the enamel can connect to the LED; light reaches the interior only at boundary vertices,
-  through the narrow GGX transmission lobe. The estimate is very heavy-tailed (raw relative noise
-  1.9 per pixel at 16 spp, 320x180). Rougher enamel (alpha 0.49) cut it to 0.6 but darkened the
-  tooth by 32 %; an area LED (1 mm disk, same on-axis intensity) did not help (1.8).
-- max_depth 16 (the earlier preset) truncated the random walks: the tooth came out 45 % too dark
-  (mean of the converged image 0.026 at depth 16, 0.047 at 64, 0.049 at 256). Russian roulette
-  (rr_depth 5 or 16) added more noise than it saved time; hence depth 256 without it.
-- The index-matched boundary ('matched') lets every scattering event sample the LED. Its model
-  error against the converged refracting boundary: +4 to +8 % mean brightness (1280x720 and
-  320x180 references), about 10 % rms over 9x9-pixel blocks (rays are not bent), against -45 %
-  for the earlier preset. Crossing it from outside with probability T_out rather than T_in
-  (see `register_matched_boundary`) halved the raw noise again (0.62 -> 0.33 at 16 spp, 320x180).
-- OIDN (HDR, 'high', albedo + normal guides from the 4-spp AOV pass) cut the noise 3-4x at
-  320x180 and 7-9x at 1280x720 (the image is smoother per pixel there, so exploring at 320x180
-  overstated the denoised noise ~2x). Guides at 16 spp with `clean_aux`, albedo-only or no guides,
-  or clamping fireflies first, changed it by under 10 % (clamping added bias). Ratio tracking of
-  the shadow rays (a 3x majorant through a heterogeneous medium; before the T_out change) left
-  the raw noise unchanged (0.60 vs 0.62) at 9x the time: the 0/1 shadow transmittance of a
-  homogeneous medium is not what is left.
-- At 1280x720 (image + diffuse + guide passes + denoising, per sample; an earlier run, against a
-  64-spp-per-half reference): earlier preset (dielectric, depth 16, 24 spp) noise 0.31, bias -51 %;
-  matched, depth 256: 8 spp 0.095, 16 spp 0.071, 24 spp 0.063.
-- That reference was itself too noisy to measure 0.05: its own per-pixel noise (0.26) was 93 % of
-  the measured spread, so the figure was a small difference of two large numbers. The benchmark now
-  renders the reference on the canvas crop under the tooth only (1024 spp per half: per-pixel noise
-  0.035, 17-25 % of the measured spread), renders every option twice with independent seeds, and
-  splits its noise into a reference-free Monte Carlo part and a structural part (denoiser blur,
-  model error); see bench/sss_noise.py. The error's top 1 % pixels hold 25-29 % of its variance
-  (about 3x a Gaussian's share): moderately heavy-tailed, not a handful of fireflies.
-- The similarity relation (render.sss_similarity; `sss_medium_params`): the enamel's medium becomes
-  ``sigma_s (1 - g)`` = 2.1 /mm with an isotropic phase function, about 3x fewer scattering events
-  per path. Same sample, 1280x720, against the exact medium's converged image (opaque gingiva):
-
-  ============================  =======  ======  ==========  ======  ========  ================
-  option                        noise    MC      structural  bias    9x9 rms   seconds
-  ============================  =======  ======  ==========  ======  ========  ================
-  exact, 16 spp (the old one)   0.077    0.056   0.053       -0.9 %  0.033     29.8 (53-111)
-  similarity, 24 spp            0.061    0.042   0.045       +7.1 %  0.047     28.0 (28-51)
-  ============================  =======  ======  ==========  ======  ========  ================
-
-  (noise = relative_noise, the target's figure; MC and structural its two parts; 9x9 rms: the pair
-  mean's error over 9x9-pixel block means after matching the global mean, i.e. structure rather
-  than brightness. Seconds: one sample, all passes, on a quiet machine (load average 1.1-1.6), in
-  brackets the same renders while other jobs loaded it (load 3.5-6.3).) At equal time the
-  similarity relation is 1.5x the spp and a quarter less noise. Its cost is bias: +7 % mean
-  brightness (isotropic scattering sends light back out before it reaches the dentin), mostly
-  removed by the sensor's auto exposure (the tooth's p95 diffuse luminance is mapped to a fixed
-  fraction of full scale, `synth.sensor`), and a structure error of about 0.03 at the 9x9-block
-  scale (sqrt(0.047^2 - 0.033^2)), a little less yellow where the dentin shows through. Time split
-  of the similarity row (seconds): image 12.0, diffuse 11.5, guide pass + OIDN 3.6, geometry 0.3.
-- The translucent gingiva (below) costs more than the enamel: without Russian roulette a walk in
-  its slab ends only by escaping or at max_depth, and it covers much of the frame. Quiet machine,
-  similarity, 24 spp: 80.0 s with rr_depth 256, 40.2-41.6 s with rr_depth 32 (load ~2), at an
-  unchanged Monte Carlo noise on the tooth (0.041 and 0.041; exact medium, 16 spp: 62.6 s without
-  roulette). Enamel walks with the similarity relation rarely reach 32 events, so the roulette
-  there adds no noise (it did at depth 5-16 with the exact medium, above).
-- The preset's choice (scenes/sss.toml): similarity relation, 32 spp for both passes, rr_depth 32,
-  translucent gingiva: 52.2-52.7 s per sample on a quiet machine (load 0.5-1.8; image pass 24-25,
-  diffuse 23, guide pass + OIDN 3.6, geometry 0.3), Monte Carlo noise 0.036 on the tooth (24 spp:
-  0.041 in 40-42 s). Against the exact medium's converged image with the same translucent gingiva
-  (1152 spp per half on the tooth crop, per-pixel noise 0.035, 24-27 % of the measured spread):
-  relative noise 0.057 (Monte Carlo 0.037, structural 0.044), bias +7.9 %; at 24 spp 0.062 (0.042,
-  0.046), +7.3 %. The structural part was as large as the Monte Carlo part.
-- Where the structural part came from. With the exact medium (no model error; the raw render's
-  structural part is 0), half of the denoised image's structural error sat in the brightest 5 % of
-  the tooth's pixels: the denoiser blurred the highlights, which it sees mixed into the noisy
-  subsurface light. On this preset the image and diffuse passes trace the same paths sample by
-  sample, so s = image - diffuse is the exact light of the paths with an external reflection
-  (>= 0 in every pixel), and the two parts can be denoised apart (render.denoise_split,
-  `synth.render`): image = D(diffuse) + D(s). OIDN's clean-guide mode (cleanAux; the guides are
-  first-hit AOVs) sharpens further but runs its larger model, about 2.3x slower per call, so it
-  is used on the specular part only (render.denoise_clean_aux = 'specular').
-- The noise figure has two references. The target's "relative noise against a high-spp
-  reference" is the render's deviation from the converged image of the same scene: the preset's
-  own model (similarity relation, translucent gingiva; 1792 spp per half on the tooth crop, 1134
-  s). Against the exact anisotropic medium's converged image (same gingiva, 1152 spp per half) the
-  figure also holds the similarity relation's model error (a raw render's structural part is
-  0.037 there, 0.019 against its own model, which is within the estimate's own spread). Quiet
-  machine (load 0.8-1.9), one sitting, sample 0, 1280x720, all passes, two seeds:
-
-  ===============================================  ======  ======  =====  =======  =======
-  option (similarity, translucent gingiva, rr 32)   own     MC      bias   exact    seconds
-  ===============================================  ======  ======  =====  =======  =======
-  32 spp, D(image) (the preset before)               0.0475  0.034   -0.5%  0.0570   51.9
-  32 spp, split                                      0.0426  0.032   -0.4%  0.0503   52.1
-  32 spp, split, clean guides on the specular part   0.0417  0.032   -0.2%  0.0491   56.1
-  32 spp, split, clean guides everywhere             0.0410  0.032   +0.2%  0.0486   68.4
-  24 spp, split, clean guides everywhere             0.0454  0.036   -0.2%  0.0521   53.5
-  ===============================================  ======  ======  =====  =======  =======
-
-  (own: relative_noise against the preset's own converged image, MC its Monte Carlo part, bias
-  against it; exact: relative_noise against the exact medium's converged image, where the bias is
-  +7.9 to +8.7 %.) The reference's own noise is heavy-tailed: 28 pixels (0.1 % of the mask) held
-  90 % of its variance; without them the figures are the same to 0.0002 (bench field
-  `without_reference_outliers`).
-- These rows drew half of the light samples from the ambient light (Mitsuba's uniform emitter
-  choice). With light.ambient_sampling = 0.02 (`synth.render`, "Light sampling") the same option
-  at 32 spp gives 0.0355 (Monte Carlo 0.025, bias -0.2 %) against its own converged image and
-  0.0437 against the exact medium's, in 51.8-51.9 s (image 22.8, diffuse 22.2, guide pass + OIDN
-  5.8, geometry 0.3); at 24 spp 0.0381 (0.028) and 0.0456 in 41.9-42.3 s. Same sitting, load
-  0.9-1.8.
-- The preset's choice (scenes/sss.toml): similarity relation, translucent gingiva, rr_depth 32,
-  32 spp, the split with clean guides on the specular part, 2 % of the light samples on the
-  ambient light: relative noise 0.036 against its own converged image and 0.044 against the exact
-  medium's, in 52 s per 1280x720 sample.
+The `sss` preset's light-transport settings (scenes/sss.toml) and why: a refracting boundary blocks
+shadow rays, so no scattering event inside the enamel could connect to the LED; the 'matched'
+boundary lets every one sample it. Walks are not truncated early (max_depth 256; a short max_depth
+darkens the tooth) and Russian roulette starts at rr_depth 32. The enamel uses the similarity
+relation, the gingiva is translucent, 32 spp. The image and diffuse passes trace the same paths, so
+``s = image - diffuse`` (>= 0) is denoised apart from the diffuse part (render.denoise_split,
+OIDN's clean-guide mode on `s` only: render.denoise_clean_aux = 'specular'), and 2 % of the light
+samples go to the ambient light (light.ambient_sampling). Relative noise 0.036 against the preset's
+own converged image, 52 s per 1280x720 sample. Measurements: bench/FINDINGS.md (sss preset).
 
 References
 ----------
@@ -217,6 +115,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from synth.scene_config import Gingiva, WetEnamel
+
 __all__ = [
     "SPECULAR_KEYS",
     "fresnel_f0",
@@ -227,6 +127,7 @@ __all__ = [
     "principled_dict",
     "principled_params",
     "register_matched_boundary",
+    "register_tooth_boundary",
     "sss_boundary_alpha",
     "sss_boundary_dict",
     "sss_medium_dict",
@@ -242,46 +143,46 @@ def fresnel_f0(ior: float) -> float:
     return ((ior - 1.0) / (ior + 1.0)) ** 2
 
 
-def principled_params(material: dict[str, Any]) -> dict[str, float]:
-    """Principled BSDF weights of a resolved `WetEnamel` or `Gingiva` material.
+def principled_params(material: WetEnamel | Gingiva) -> dict[str, float]:
+    """Principled BSDF weights of a resolved material (every parameter a number).
 
     Returns
     -------
     dict
         roughness, specular, clearcoat, clearcoat_gloss.
     """
-    if material["type"] == "wet_enamel":
-        ior, rough = material["enamel_ior"], material["enamel_roughness"]
+    if isinstance(material, WetEnamel):
+        ior, rough = material.enamel_ior, material.enamel_roughness
     else:
-        ior, rough = material["ior"], material["roughness"]
-    clearcoat = material["saliva_coverage"] * fresnel_f0(material["saliva_ior"]) / fresnel_f0(1.5)
-    gloss = (0.1 - material["saliva_roughness"]) / 0.099
+        ior, rough = material.ior, material.roughness
+    clearcoat = material.saliva_coverage * fresnel_f0(material.saliva_ior) / fresnel_f0(1.5)
+    gloss = (0.1 - material.saliva_roughness) / 0.099
     return {"roughness": float(rough), "specular": float(min(fresnel_f0(ior) / 0.08, 1.0)),
             "clearcoat": float(min(clearcoat, 1.0)), "clearcoat_gloss": float(min(max(gloss, 0.0), 1.0))}
 
 
-def principled_dict(material: dict[str, Any]) -> dict[str, Any]:
+def principled_dict(material: WetEnamel | Gingiva) -> dict[str, Any]:
     """The Mitsuba `load_dict` description of a material's BSDF (base colour from vertex colours)."""
     p = principled_params(material)
     return {"type": "principled", "base_color": {"type": "mesh_attribute", "name": "vertex_color"},
             "metallic": 0.0, "spec_tint": 0.0, "sheen": 0.0, "spec_trans": 0.0, **p}
 
 
-def sss_boundary_alpha(material: dict[str, Any]) -> float:
+def sss_boundary_alpha(material: WetEnamel) -> float:
     """GGX alpha of the enamel boundary in `sss`: ``enamel_roughness ** 2`` (at least 0.001)."""
-    return _ggx_alpha(material["enamel_roughness"])
+    return _ggx_alpha(material.enamel_roughness)
 
 
-def sss_boundary_dict(material: dict[str, Any], *, boundary: str = "dielectric") -> dict[str, Any]:
+def sss_boundary_dict(material: WetEnamel, *, boundary: str = "dielectric") -> dict[str, Any]:
     """`load_dict` description of the enamel boundary of `sss` (its albedo, the vertex tone, is only
     the denoiser's guide).
 
     Parameters
     ----------
-    material : dict
-        A resolved `WetEnamel`.
+    material : WetEnamel
+        Resolved (every parameter a number).
     boundary : {'dielectric', 'matched'}
-        'dielectric': a `tooth_boundary` (`synth.render`) around a `roughdielectric`;
+        'dielectric': a `tooth_boundary` (`register_tooth_boundary`) around a `roughdielectric`;
         'matched': a `matched_boundary` (`register_matched_boundary`) around the same GGX
         reflection lobe (a `roughconductor` of eta = enamel_ior, k = 0).
 
@@ -292,7 +193,7 @@ def sss_boundary_dict(material: dict[str, Any], *, boundary: str = "dielectric")
     """
     alpha = sss_boundary_alpha(material)
     albedo = {"type": "mesh_attribute", "name": "vertex_color"}
-    ior = float(material["enamel_ior"])
+    ior = float(material.enamel_ior)
     if boundary == "dielectric":
         return {"type": "tooth_boundary",
                 "inner": {"type": "roughdielectric", "int_ior": ior, "ext_ior": 1.0,
@@ -307,6 +208,64 @@ def sss_boundary_dict(material: dict[str, Any], *, boundary: str = "dielectric")
 
 
 _REGISTERED: set[str] = set()
+
+
+def register_tooth_boundary(mi, dr) -> None:
+    """Register the `tooth_boundary` BSDF of `sss` (once per process).
+
+    It wraps a BSDF (the enamel's rough dielectric) and multiplies the weight of every *external*
+    reflection (incident and outgoing directions both on the outside, cos_theta(wi) > 0 and
+    cos_theta(wo) > 0 in the shading frame) by its parameter `external_reflection` (1: unchanged,
+    0: the diffuse pass). Sampling and pdfs are the inner BSDF's, so the random decisions of a
+    path are identical in both passes. `eval_diffuse_reflectance` returns its `albedo` texture (the
+    denoiser's albedo guide; a dielectric has no diffuse albedo of its own).
+    """
+    if "tooth_boundary" in _REGISTERED:
+        return
+
+    class ToothBoundary(mi.BSDF):
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            self.inner = props["inner"]
+            self.albedo = props["albedo"]
+            self.external_reflection = mi.Float(props.get("external_reflection", 1.0))
+            self.m_components = [self.inner.flags(i) for i in range(self.inner.component_count())]
+            self.m_flags = self.inner.flags()
+
+        def _factor(self, si, wo):
+            outside = mi.Frame3f.cos_theta(si.wi) > 0
+            reflected = mi.Frame3f.cos_theta(si.wi) * mi.Frame3f.cos_theta(wo) > 0
+            return dr.select(outside & reflected, self.external_reflection, 1.0)
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            bs, weight = self.inner.sample(ctx, si, sample1, sample2, active)
+            return bs, weight * self._factor(si, bs.wo)
+
+        def eval(self, ctx, si, wo, active=True):
+            return self.inner.eval(ctx, si, wo, active) * self._factor(si, wo)
+
+        def pdf(self, ctx, si, wo, active=True):
+            return self.inner.pdf(ctx, si, wo, active)
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            value, pdf = self.inner.eval_pdf(ctx, si, wo, active)
+            return value * self._factor(si, wo), pdf
+
+        def eval_diffuse_reflectance(self, si, active=True):
+            return self.albedo.eval(si, active)
+
+        def traverse(self, callback):
+            callback.put("external_reflection", self.external_reflection,
+                         mi.ParamFlags.NonDifferentiable)
+
+        def parameters_changed(self, keys):
+            pass
+
+        def to_string(self):
+            return f"ToothBoundary[inner={self.inner}]"
+
+    mi.register_bsdf("tooth_boundary", lambda props: ToothBoundary(props))
+    _REGISTERED.add("tooth_boundary")
 
 
 def register_matched_boundary(mi, dr) -> None:
@@ -326,8 +285,8 @@ def register_matched_boundary(mi, dr) -> None:
       radiance field inside, ``L_out = (1 - F) L_in / n^2``, so the escaping flux, ``1 - r_i`` (r_i
       the internal diffuse reflectance, total internal reflection included), and the exitant
       angular profile match the refracting boundary's; what is lost is the bending of the rays
-      (entering light is not steered towards the normal). Its bias is measured in
-      bench/sss_noise.py.
+      (entering light is not steered towards the normal). Its bias: bench/FINDINGS.md
+      (sss preset).
 
     Camera paths sample the adjoint: outside, cross with probability T_out (weight T_in / T_out =
     1/n^2) or reflect with probability F; inside, mirror with probability 1 - T_in (weight 1) or
@@ -451,53 +410,53 @@ def _ggx_alpha(roughness: float) -> float:
     return float(max(roughness ** 2, 1e-3))
 
 
-def sss_medium_params(material: dict[str, Any], *, similarity: bool = False) -> dict[str, Any]:
+def sss_medium_params(material: WetEnamel, *, similarity: bool = False) -> dict[str, Any]:
     """sigma_t (RGB, /mm; also as `scale` times `sigma_t_rgb` in [0, 1]), single-scattering albedo
     (RGB) and hg g of the enamel medium.
 
     Parameters
     ----------
-    material : dict
-        A resolved `WetEnamel`.
+    material : WetEnamel
+        Resolved (every parameter a number).
     similarity : bool
         Use the similarity relation: reduced scattering ``sigma_s (1 - g)`` with an isotropic phase
-        function (g = 0), same absorption (Wyman, Patterson and Star 1989).
+        function (g = 0), same absorption (Wyman, Patterson and Wilson 1989).
     """
-    s = float(material["scattering_per_mm"])
-    g = float(material["anisotropy"])
+    s = float(material.scattering_per_mm)
+    g = float(material.anisotropy)
     if similarity:
         s, g = s * (1.0 - g), 0.0
-    return _homogeneous([s] * 3, material["absorption_per_mm"], g)
+    return _homogeneous([s] * 3, material.absorption_per_mm, g)
 
 
-def sss_medium_dict(material: dict[str, Any], *, similarity: bool = False) -> dict[str, Any]:
+def sss_medium_dict(material: WetEnamel, *, similarity: bool = False) -> dict[str, Any]:
     """`load_dict` description of the enamel's homogeneous medium (units: mm; `sss_medium_params`)."""
     p = sss_medium_params(material, similarity=similarity)
     return _homogeneous_dict(p, {"type": "hg", "g": p["g"]})
 
 
-def gingiva_boundary_alpha(material: dict[str, Any]) -> float:
+def gingiva_boundary_alpha(material: Gingiva) -> float:
     """GGX alpha of a translucent gingiva's boundary in `sss`: ``roughness ** 2`` (at least 0.001)."""
-    return _ggx_alpha(material["roughness"])
+    return _ggx_alpha(material.roughness)
 
 
-def gingiva_boundary_dict(material: dict[str, Any]) -> dict[str, Any]:
+def gingiva_boundary_dict(material: Gingiva) -> dict[str, Any]:
     """`load_dict` description of a translucent gingiva's boundary in `sss`: a `matched_boundary`
     (`register_matched_boundary`) of eta = `ior` around a GGX reflection lobe of alpha
     `gingiva_boundary_alpha`; its albedo, the gingiva colour, is the denoiser's guide."""
-    ior = float(material["ior"])
+    ior = float(material.ior)
     return {"type": "matched_boundary", "eta": ior,
             "inner": {"type": "roughconductor", "eta": ior, "k": 0.0, "distribution": "ggx",
                       "alpha": gingiva_boundary_alpha(material)},
             "albedo": {"type": "mesh_attribute", "name": "vertex_color"}}
 
 
-def gingiva_medium_params(material: dict[str, Any]) -> dict[str, Any]:
+def gingiva_medium_params(material: Gingiva) -> dict[str, Any]:
     """sigma_t (RGB, /mm; also as `scale` times `sigma_t_rgb` in [0, 1]), single-scattering albedo
     (RGB) and g (0: the coefficients are the reduced ones) of a translucent gingiva's medium."""
-    return _homogeneous(material["scattering_per_mm"], material["absorption_per_mm"], 0.0)
+    return _homogeneous(material.scattering_per_mm, material.absorption_per_mm, 0.0)
 
 
-def gingiva_medium_dict(material: dict[str, Any]) -> dict[str, Any]:
+def gingiva_medium_dict(material: Gingiva) -> dict[str, Any]:
     """`load_dict` description of a translucent gingiva's homogeneous medium (units: mm)."""
     return _homogeneous_dict(gingiva_medium_params(material), {"type": "isotropic"})

@@ -1,9 +1,10 @@
 """Choosing a Mitsuba variant that works on this machine, before Mitsuba is first imported.
 
 Dr.Jit's LLVM backend needs libLLVM 16 or newer; with Debian's LLVM 15 it aborts the whole process
-(DESIGN.md, "Verified facts"). So the LLVM library is chosen here, explicitly, and the `llvm_*`
-variants are used only when a known-good one is found; otherwise rendering falls back to
-`scalar_rgb` (2-3x slower) with one warning.
+("Cannot select ... fminimum"); Debian 12's `libllvm19` works (`DRJIT_LIBLLVM_PATH` pointing at
+``/usr/lib/x86_64-linux-gnu/libLLVM-19.so``). So the LLVM library is chosen here, explicitly, and
+the `llvm_*` variants are used only when a known-good one is found; otherwise rendering falls back
+to `scalar_rgb` (2-3x slower) with one warning.
 """
 
 from __future__ import annotations

@@ -25,30 +25,30 @@ Passes
 - preset 'sss' (see `synth.materials`): `volpath` (render.max_depth, render.rr_depth); the enamel
   slots get a boundary BSDF (render.sss_boundary: 'matched', the index-matched
   `matched_boundary`, or 'dielectric', a `tooth_boundary` rough dielectric) with a homogeneous
-  medium inside and a diffuse dentin core ('<slot>_core', the surface moved inwards by
-  enamel_thickness_mm); the diffuse pass sets the boundaries' `external_reflection` to 0 (and
-  the gingiva's principled lobes to 0). A translucent gingiva (materials.<gingiva>.translucent,
-  procedural kind) gets a `matched_boundary` and a homogeneous medium inside, and a second slot
-  'gingiva_base' (`synth.scene.gingiva_base`: walls and a bottom that close the open height field
-  into a slab) with the same boundary and medium; the diffuse pass sets both boundaries'
+  medium inside and a diffuse dentin core ('<slot>_core': the sample's `dentin_cores`, the surface
+  moved inwards by enamel_thickness_mm, `synth.scene.dentin_core`); the diffuse pass sets the
+  boundaries' `external_reflection` to 0 (and the gingiva's principled lobes to 0). A translucent
+  gingiva (materials.<gingiva>.translucent, procedural kind) gets a `matched_boundary` and a
+  homogeneous medium inside, and a second slot 'gingiva_base' (the sample's `gingiva_base`,
+  `synth.scene.gingiva_base`: walls and a bottom that close the open height field into a slab)
+  with the same boundary and medium; the diffuse pass sets both boundaries'
   `external_reflection` to 0. Where the ridge ends in view, the camera sees the slab's walls
   (under 1% of the default sss view's pixels): the geometry pass labels them gingiva, with their
   depth and normals, so every map describes the surface the image shows; elsewhere the maps are
   those of an opaque gingiva.
   render.denoise = 'oidn': the canvases are denoised with Intel Open Image Denoise (pyoidn, HDR,
-  quality 'high'; render.denoise_clean_aux says which calls get the guides as clean) before the distortion
-  resampling, guided by an `aov` pass (albedo, shading normal; render.aov_spp); the geometry maps
-  are never denoised. render.denoise_split (default): diffuse = D(diffuse) and image =
-  D(diffuse) + D(s+) + s-, s = image - diffuse, instead of D(image). On the 'sss' preset the two
-  passes trace the same paths sample by sample (same seed and spp; the boundaries' sampling does
-  not depend on `external_reflection`), so s is exactly the light of the paths with an external
-  reflection: it is >= 0 everywhere (s- = 0; measured: min 0.0 over a 1280x720 canvas), and image
-  >= diffuse holds pixel by pixel after denoising too. Where a principled surface (an opaque
-  gingiva) changes its lobe choices between the passes, s has a negative part, added back raw so
-  that nothing is clipped. Denoising the sharp specular light apart from the noisy subsurface
-  light keeps the denoiser from blurring the highlights (which held half of the denoised image's
-  structural error). Measured noise, bias and timings of the transport options:
-  bench/sss_noise.py (findings in `synth.materials`).
+  quality 'high'; render.denoise_clean_aux says which calls get the guides as clean) before the
+  distortion resampling, guided by an `aov` pass (albedo, shading normal; render.aov_spp); the
+  geometry maps are never denoised. render.denoise_split (default): diffuse = D(diffuse) and
+  image = D(diffuse) + D(s+) + s-, s = image - diffuse, instead of D(image). On the 'sss' preset
+  the two passes trace the same paths sample by sample (same seed and spp; the boundaries'
+  sampling does not depend on `external_reflection`), so s is exactly the light of the paths with
+  an external reflection: it is >= 0 everywhere (s- = 0), and image >= diffuse holds pixel by
+  pixel after denoising too. Where a principled surface (an opaque gingiva) changes its lobe
+  choices between the passes, s has a negative part, added back raw so that nothing is clipped.
+  Denoising the sharp specular light apart from the noisy subsurface light keeps the denoiser
+  from blurring the highlights. bench/sss_noise.py measures the noise,
+  bias and timings of the transport options.
 - highlight: on the distorted linear images, with Rec. 709 luminance Y smoothed within each surface
   (a Gaussian of sigma 1.5 px, normalised over the pixels of the same label, so surfaces do not
   bleed into each other; it suppresses the Monte Carlo noise of the two passes, whose difference
@@ -59,25 +59,29 @@ Passes
 Light sampling
 --------------
 Mitsuba's next-event estimation picks one emitter per light sample. Picked uniformly, half of the
-samples went to the ambient light, which gives a few % of the light: half of the samples of a lit
-pixel saw no LED (a 0 or 2x coin flip per sample), the largest part of the `fast` preset's noise.
-The emitters' `sampling_weight` now draws light.ambient_sampling (default 0.02) of the samples
-from the ambient light and the rest from the LED; the path tracer's BSDF samples still reach the
-ambient light (multiple importance sampling), so the estimate stays unbiased for any share.
-Default scene, 640x360, 32 spp, seed-to-seed relative noise of the canvas: 0.210 (uniform) ->
-0.105 (share 0.1) -> 0.093 (0.05) -> 0.086 (0.02) -> 0.084 (0.01), the mean unchanged to 0.2 %.
-The `sss` preset's raw noise, dominated by its heavy-tailed volumetric paths, fell by 8 % (4 spp).
+samples would go to the ambient light, which gives a few % of the light: half of the samples of a
+lit pixel would see no LED (a 0 or 2x coin flip per sample). The emitters' `sampling_weight`
+draws light.ambient_sampling (default 0.02) of the samples from the ambient light and the rest
+from the LED; the path tracer's BSDF samples still reach the ambient light (multiple importance
+sampling), so the estimate stays unbiased for any share.
 
 Parameter updates
 -----------------
-The scene (integrator, two emitters, one sensor, and mesh slots 'tooth', 'nb0', 'nb1', 'gingiva', plus
-'gingiva_base' for a translucent gingiva) is built once per worker. Each sample writes its meshes into the slots through `mi.traverse`
-(vertex_positions, vertex_normals, faces and the 'vertex_color' attribute; Mitsuba resizes a mesh
-whose buffers change size), its BSDF weights, sensor and LED poses and light intensities, then calls
-`params.update()`: no scene reload, and the kernels traced for the first sample are reused. An absent
-neighbour is a single degenerate triangle far behind the camera. Every triangle is written with its
-largest angle first (`largest_angle_first`): Mitsuba's float32 vertex-attribute interpolation
-returned NaN on needle triangles written tip first, the source of the non-finite pixels.
+The scene (integrator, two emitters, one sensor, and mesh slots 'tooth', 'nb0', 'nb1', 'gingiva',
+plus 'gingiva_base' for a translucent gingiva) is built once per worker. The renderer only
+converts: every mesh (the dentin cores and the gingiva's slab included) comes from scene sampling
+(`synth.scene.sample_scene`), and the sample's drawn parameters are validated back into their
+models (`LightConfig`, `WetEnamel`, `Gingiva`). Each slot's material kind is one class with build,
+update and specular-off (the diffuse pass): principled (`_PrincipledSlot`), the wet target's
+per-vertex film (`_FilmSlot`), the 'sss' enamel with its dentin core (`_EnamelSlot`) and the
+translucent gingiva (`_TranslucentGingivaSlot`). Each sample writes its meshes into the slots
+through `mi.traverse` (vertex_positions, vertex_normals, faces and the 'vertex_color' attribute;
+Mitsuba resizes a mesh whose buffers change size), its BSDF and medium parameters, sensor and LED
+poses and light intensities, then calls `params.update()`: no scene reload, and the kernels traced
+for the first sample are reused. An absent neighbour is a single degenerate triangle far behind
+the camera. Every triangle is written with its largest angle first (`largest_angle_first`):
+Mitsuba's float32 vertex-attribute interpolation returns NaN on needle triangles written tip
+first, the source of non-finite pixels.
 """
 
 from __future__ import annotations
@@ -95,78 +99,19 @@ from synth.canvas import distortion_maps, mitsuba_sensor, remap, undistorted_can
 from synth.core.camera import Camera
 from synth.materials import (SPECULAR_KEYS, gingiva_boundary_alpha, gingiva_boundary_dict,
                              gingiva_medium_dict, gingiva_medium_params, principled_dict, principled_params,
-                             register_matched_boundary, sss_boundary_alpha, sss_boundary_dict,
-                             sss_medium_dict, sss_medium_params)
+                             register_matched_boundary, register_tooth_boundary, sss_boundary_alpha,
+                             sss_boundary_dict, sss_medium_dict, sss_medium_params)
 from synth.mitsuba_env import choose_variant
-from synth.scene import SampledScene, SceneConfig, gingiva_base
+from synth.scene import SampledScene
+from synth.scene_config import Gingiva, LightConfig, SceneConfig, WetEnamel
 from synth.sensor import apply_sensor, luminance
 
-__all__ = ["Passes", "RenderWorker", "highlight_map", "largest_angle_first", "release_memory", "zero_nonfinite"]
+__all__ = ["Passes", "RenderWorker", "highlight_map", "largest_angle_first", "release_memory",
+           "zero_nonfinite"]
 
 _SLOTS = ("tooth", "nb0", "nb1", "gingiva")
 _ENAMEL_SLOTS = ("tooth", "nb0", "nb1")  # 'sss': a medium inside, a dentin core '<slot>_core'
 _GUM_SLOTS = ("gingiva", "gingiva_base")  # 'sss' translucent gingiva: surface, and walls + bottom
-
-
-def _register_boundary(mi, dr) -> None:
-    """Register the `tooth_boundary` BSDF (once per process).
-
-    It wraps a BSDF (the enamel's rough dielectric) and multiplies the weight of every *external*
-    reflection (incident and outgoing directions both on the outside, cos_theta(wi) > 0 and
-    cos_theta(wo) > 0 in the shading frame) by its parameter `external_reflection` (1: unchanged,
-    0: the diffuse pass). Sampling and pdfs are the inner BSDF's, so the random decisions of a
-    path are identical in both passes. `eval_diffuse_reflectance` returns its `albedo` texture (the
-    denoiser's albedo guide; a dielectric has no diffuse albedo of its own).
-    """
-    if "tooth_boundary" in _REGISTERED:
-        return
-
-    class ToothBoundary(mi.BSDF):
-        def __init__(self, props):
-            mi.BSDF.__init__(self, props)
-            self.inner = props["inner"]
-            self.albedo = props["albedo"]
-            self.external_reflection = mi.Float(props.get("external_reflection", 1.0))
-            self.m_components = [self.inner.flags(i) for i in range(self.inner.component_count())]
-            self.m_flags = self.inner.flags()
-
-        def _factor(self, si, wo):
-            outside = mi.Frame3f.cos_theta(si.wi) > 0
-            reflected = mi.Frame3f.cos_theta(si.wi) * mi.Frame3f.cos_theta(wo) > 0
-            return dr.select(outside & reflected, self.external_reflection, 1.0)
-
-        def sample(self, ctx, si, sample1, sample2, active=True):
-            bs, weight = self.inner.sample(ctx, si, sample1, sample2, active)
-            return bs, weight * self._factor(si, bs.wo)
-
-        def eval(self, ctx, si, wo, active=True):
-            return self.inner.eval(ctx, si, wo, active) * self._factor(si, wo)
-
-        def pdf(self, ctx, si, wo, active=True):
-            return self.inner.pdf(ctx, si, wo, active)
-
-        def eval_pdf(self, ctx, si, wo, active=True):
-            value, pdf = self.inner.eval_pdf(ctx, si, wo, active)
-            return value * self._factor(si, wo), pdf
-
-        def eval_diffuse_reflectance(self, si, active=True):
-            return self.albedo.eval(si, active)
-
-        def traverse(self, callback):
-            callback.put("external_reflection", self.external_reflection,
-                         mi.ParamFlags.NonDifferentiable)
-
-        def parameters_changed(self, keys):
-            pass
-
-        def to_string(self):
-            return f"ToothBoundary[inner={self.inner}]"
-
-    mi.register_bsdf("tooth_boundary", lambda props: ToothBoundary(props))
-    _REGISTERED.add("tooth_boundary")
-
-
-_REGISTERED: set[str] = set()
 
 
 def release_memory() -> None:
@@ -174,10 +119,9 @@ def release_memory() -> None:
     allocation cache, and glibc's free heap pages (`malloc_trim`).
 
     Why: trimesh meshes and the sampled scenes form reference cycles, which Python's cyclic
-    collector frees only after enough *object* allocations, however large the arrays they hold;
-    sampling alone grew RSS from 242 to 687 MiB over 10 default-scene samples. Dr.Jit keeps freed
-    buffers in a per-size cache, and meshes change size every sample. Measured with
-    bench/render.py (see its docstring).
+    collector frees only after enough *object* allocations, however large the arrays they hold, so
+    RSS grows from sample to sample. Dr.Jit keeps freed buffers in a per-size cache, and meshes
+    change size every sample. bench/render.py measures the memory per sample.
     """
     import ctypes
     import gc
@@ -200,9 +144,8 @@ def largest_angle_first(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     dividing by their Gram determinant ``|e1|^2 |e2|^2 - (e1 . e2)^2``. For a needle triangle whose
     first vertex is at its sharp tip (angle below ~3e-4 rad) that difference cancels to 0 or
     below, the texture returns NaN (or a huge value), and so does every path through the
-    triangle: the non-finite pixels `zero_nonfinite` counted. Marching cubes makes a few dozen
-    such needles per procedural crown (where the field is near zero at a grid node); the scanned
-    crown checked (sjtu patient0, 26) had none. From the largest angle (at least 60 degrees) the
+    triangle: the non-finite pixels `zero_nonfinite` counts. Marching cubes makes such needles
+    (where the field is near zero at a grid node). From the largest angle (at least 60 degrees) the
     determinant is well conditioned; only a cap whose three vertices are collinear to float32
     precision stays degenerate.
 
@@ -230,11 +173,11 @@ def _jit_input(values: np.ndarray, dtype: type = np.float32) -> np.ndarray:
 
     Why: Dr.Jit's LLVM backend reads a NumPy array given to `mi.Float` in place and compiles the
     kernel that loads it for that pointer's alignment (``align 64`` if it is 64-byte aligned, else
-    ``align 1``). NumPy only guarantees 16 bytes, so arrays built per sample gave a new kernel
+    ``align 1``). NumPy only guarantees 16 bytes, so arrays built per sample would give a new kernel
     whenever the alignments of a kernel's inputs changed (up to 2^6 variants of each geometry
     kernel for the six ray arrays), each compiled or read from the disk cache and kept in memory
-    for the life of the process: RSS grew ~0.17 MiB per 320x180 sample (bench/render.py). Arrays
-    from this helper always give the ``align 64`` kernel.
+    for the life of the process, so RSS would grow per sample. Arrays from this helper always give
+    the ``align 64`` kernel.
     """
     values = np.asarray(values, dtype)
     raw = np.empty(values.nbytes + _JIT_ALIGN, np.uint8)
@@ -247,9 +190,8 @@ def _jit_input(values: np.ndarray, dtype: type = np.float32) -> np.ndarray:
 def _rows_times(rows: np.ndarray, M: np.ndarray) -> np.ndarray:
     """``rows @ M`` for (n, 3) float64 `rows` and a 3x3 `M`, column by column without BLAS.
 
-    Why: OpenBLAS's threads compete with Dr.Jit's for the cores; a (921600, 3) @ (3, 3) product
-    took 0.35 s here between renders (0.01 s this way), and its result does not depend on BLAS's
-    build or thread count.
+    Why: OpenBLAS's threads compete with Dr.Jit's for the cores, which makes a (921600, 3) @ (3, 3)
+    product between renders slow; and this result does not depend on BLAS's build or thread count.
     """
     return np.stack([rows[:, 0] * M[0, j] + rows[:, 1] * M[1, j] + rows[:, 2] * M[2, j]
                      for j in range(3)], axis=1)
@@ -360,11 +302,9 @@ class Passes:
         (resampling, highlight map, sensor model), 'denoise', 'total'.
     nonfinite_pixels : int
         Canvas pixels of either pass whose Monte Carlo estimate was NaN or inf; they are set to 0
-        before resampling, and the count is recorded. The cause seen so far (1 pixel in each of 5
-        of 205 samples of earlier 1280x720 runs, in both passes; the two reproduced hit a needle
-        of a procedural crown, the target in one and a neighbour of a scanned target in the
-        other): needle triangles whose vertex-colour texture Mitsuba evaluated as NaN, removed
-        by `largest_angle_first`; the zeroing stays as a guard.
+        before resampling, and the count is recorded. The known cause, needle triangles whose
+        vertex-colour texture Mitsuba evaluates as NaN, is removed by `largest_angle_first`; the
+        zeroing stays as a guard.
     """
 
     image: np.ndarray
@@ -384,6 +324,238 @@ class Passes:
 def _placeholder() -> trimesh.Trimesh:
     return trimesh.Trimesh(np.array([[0, 0, -1e4], [1e-3, 0, -1e4], [0, 1e-3, -1e4]]),
                            np.array([[0, 1, 2]]), process=False)
+
+
+def _write_mesh(mi, p, prefix: str, mesh: trimesh.Trimesh, colors: np.ndarray) -> None:
+    """Write `mesh` (faces largest angle first) and its (n, 3) vertex colours into the parameters
+    of `p` named `prefix` + vertex_positions, vertex_normals, faces, vertex_color."""
+    p[prefix + "vertex_positions"] = mi.Float(np.asarray(mesh.vertices, np.float32).ravel())
+    p[prefix + "vertex_normals"] = mi.Float(np.asarray(mesh.vertex_normals, np.float32).ravel())
+    faces = largest_angle_first(mesh.vertices, mesh.faces)
+    p[prefix + "faces"] = mi.UInt32(faces.astype(np.uint32).ravel())
+    p[prefix + "vertex_color"] = mi.Float(np.asarray(colors, np.float32).ravel())
+
+
+def _mesh(mi, name: str, mesh: trimesh.Trimesh, colors: np.ndarray, bsdf: dict[str, Any], *,
+          film: bool = False, **media):
+    """A Mitsuba mesh `name` holding `mesh`, its 'vertex_color' attribute (and with `film` a
+    'vertex_clearcoat' one, 0 until written) and the BSDF `bsdf` describes; `media`: loaded media
+    by property ('interior', 'exterior')."""
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict(bsdf)
+    for key, medium in media.items():
+        props[key] = medium
+    m = mi.Mesh(name, len(mesh.vertices), len(mesh.faces), props, has_vertex_normals=True)
+    m.add_attribute("vertex_color", 3, np.zeros(3 * len(mesh.vertices), np.float32))
+    if film:
+        m.add_attribute("vertex_clearcoat", 1, np.zeros(len(mesh.vertices), np.float32))
+    p = mi.traverse(m)
+    _write_mesh(mi, p, "", mesh, colors)
+    p.update()
+    return m
+
+
+def _write_medium(mi, p, slot: str, medium: dict[str, Any]) -> None:
+    """The homogeneous medium inside `slot` (`synth.materials` params: sigma_t, albedo)."""
+    p[f"{slot}.interior_medium.sigma_t.value.value"] = mi.Color3f(*medium["sigma_t_rgb"])
+    p[f"{slot}.interior_medium.scale"] = medium["scale"]
+    p[f"{slot}.interior_medium.albedo.value.value"] = mi.Color3f(*medium["albedo"])
+
+
+@dataclass
+class _Content:
+    """What one sample puts into a mesh slot.
+
+    Attributes
+    ----------
+    mesh : trimesh.Trimesh
+        World frame, mm; a single triangle far behind the camera where the sample has nothing.
+    colors : (n, 3) float32
+        Linear vertex albedo.
+    material : WetEnamel or Gingiva
+        The resolved material.
+    label : int
+        The geometry pass's label of the slot's hits: FDI number, 1 gingiva, 0 none.
+    core : (trimesh.Trimesh, (k, 3) float32) or None
+        'sss' enamel: the dentin core inside it and its vertex albedo (`synth.scene.dentin_core`).
+    liquid : (n,) float or None
+        The wet target: liquid fraction per vertex (`synth.wet`); None: dry.
+    """
+
+    mesh: trimesh.Trimesh
+    colors: np.ndarray
+    material: WetEnamel | Gingiva
+    label: int
+    core: tuple[trimesh.Trimesh, np.ndarray] | None = None
+    liquid: np.ndarray | None = None
+
+
+def _absent(material: WetEnamel | Gingiva) -> _Content:
+    """The content of a slot the sample leaves empty (no neighbour, no gingiva)."""
+    mesh = _placeholder()
+    return _Content(mesh, np.ones((3, 3), np.float32), material, 0, core=(mesh, np.ones((3, 3), np.float32)))
+
+
+class _PrincipledSlot:
+    """A principled surface over the vertex colours (`synth.materials.principled_dict`): the
+    `fast` preset's teeth and gingiva, and an opaque gingiva in `sss`. Diffuse pass: its specular
+    and clearcoat weights at 0 (`synth.materials.SPECULAR_KEYS`)."""
+
+    film = False  # a 'vertex_clearcoat' attribute
+    specular_keys = SPECULAR_KEYS
+
+    def __init__(self, mi, name: str):
+        self.mi, self.name = mi, name
+
+    def _bsdf(self, material: WetEnamel | Gingiva) -> dict[str, Any]:
+        return principled_dict(material)
+
+    def build(self, content: _Content) -> dict[str, Any]:
+        """This slot's entries of the scene description: Mitsuba meshes by shape id."""
+        return {self.name: _mesh(self.mi, self.name, content.mesh, content.colors,
+                                 self._bsdf(content.material), film=self.film)}
+
+    def bind(self, scene) -> None:
+        """Keep what `update` needs of the loaded `scene`."""
+
+    def update(self, p, content: _Content) -> None:
+        """Write the sample's mesh and material into `p`, the scene's parameters."""
+        _write_mesh(self.mi, p, f"{self.name}.", content.mesh, content.colors)
+        self._write_weights(p, content.material)
+
+    def _write_weights(self, p, material: WetEnamel | Gingiva, *, skip: tuple[str, ...] = ()) -> None:
+        for key, value in principled_params(material).items():
+            if key in skip:
+                continue
+            p[f"{self.name}.bsdf.{key}" if key == "specular" else f"{self.name}.bsdf.{key}.value"] = value
+
+    def specular_off(self, p) -> dict[str, float]:
+        """Set what the diffuse pass drops to 0 in `p`; returns the values to restore after it."""
+        saved = {}
+        for key in self.specular_keys:
+            name = f"{self.name}.bsdf.{key}"
+            saved[name] = float(p[name][0]) if hasattr(p[name], "__getitem__") else float(p[name])
+            p[name] = 0.0
+        return saved
+
+
+class _FilmSlot(_PrincipledSlot):
+    """The wet target of `fast` (`synth.wet`): principled, with its film (clearcoat) weight per
+    vertex through a `mesh_attribute` texture, the material's weight for ``saliva_coverage +
+    (1 - saliva_coverage) * liquid`` (full coverage on drops and pools). Diffuse pass: that
+    texture's scale at 0."""
+
+    film = True
+    specular_keys = tuple("clearcoat.scale" if key == "clearcoat.value" else key for key in SPECULAR_KEYS)
+
+    def _bsdf(self, material: WetEnamel | Gingiva) -> dict[str, Any]:
+        bsdf = principled_dict(material)
+        bsdf["clearcoat"] = {"type": "mesh_attribute", "name": "vertex_clearcoat"}
+        return bsdf
+
+    def update(self, p, content: _Content) -> None:
+        _write_mesh(self.mi, p, f"{self.name}.", content.mesh, content.colors)
+        m = content.material
+        liquid = content.liquid if content.liquid is not None else np.zeros(len(content.mesh.vertices))
+        coverage = m.saliva_coverage + (1 - m.saliva_coverage) * liquid
+        weight = principled_params(m.model_copy(update={"saliva_coverage": 1.0}))["clearcoat"]
+        weights = np.minimum(coverage * weight, 1.0).astype(np.float32)
+        p[f"{self.name}.vertex_clearcoat"] = self.mi.Float(weights)
+        self._write_weights(p, m, skip=("clearcoat",))  # per vertex, above
+
+
+class _BoundarySlot:
+    """A boundary BSDF (`synth.materials`: an `external_reflection` parameter, a GGX `inner` lobe)
+    around a homogeneous medium. Diffuse pass: external reflection at 0."""
+
+    def __init__(self, mi, name: str):
+        self.mi, self.name = mi, name
+        self._inner = None
+
+    def bind(self, scene) -> None:
+        for shape in scene.shapes():
+            if shape.id() == self.name:
+                self._inner = self.mi.traverse(shape.bsdf().inner)
+
+    def _write_alpha(self, alpha: float) -> None:
+        self._inner["alpha.value"] = alpha
+        self._inner.update()
+
+    def specular_off(self, p) -> dict[str, float]:
+        name = f"{self.name}.bsdf.external_reflection"
+        p[name] = 0.0
+        return {name: 1.0}
+
+
+class _EnamelSlot(_BoundarySlot):
+    """'sss' enamel: the boundary render.sss_boundary names (`synth.materials.sss_boundary_dict`)
+    around the enamel's medium, and a diffuse dentin core inside it, shape '<slot>_core'."""
+
+    def __init__(self, mi, name: str, *, boundary: str, similarity: bool):
+        super().__init__(mi, name)
+        self.boundary, self.similarity = boundary, similarity
+
+    def _core(self, content: _Content) -> tuple[trimesh.Trimesh, np.ndarray]:
+        if content.core is None:
+            raise ValueError(f"mesh slot {self.name!r} has no dentin core: preset 'sss' renders samples "
+                             "of synth.scene.sample_scene, which makes one for every enamel surface")
+        return content.core
+
+    def build(self, content: _Content) -> dict[str, Any]:
+        mi, m = self.mi, content.material
+        core, core_colors = self._core(content)
+        medium = mi.load_dict(sss_medium_dict(m, similarity=self.similarity))
+        shapes = {self.name: _mesh(mi, self.name, content.mesh, content.colors,
+                                   sss_boundary_dict(m, boundary=self.boundary), interior=medium)}
+        shapes[self.name + "_core"] = _mesh(
+            mi, self.name + "_core", core, core_colors,
+            {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}},
+            exterior=medium)
+        return shapes
+
+    def update(self, p, content: _Content) -> None:
+        mi, m = self.mi, content.material
+        _write_mesh(mi, p, f"{self.name}.", content.mesh, content.colors)
+        _write_mesh(mi, p, f"{self.name}_core.", *self._core(content))
+        medium = sss_medium_params(m, similarity=self.similarity)
+        _write_medium(mi, p, self.name, medium)
+        p[f"{self.name}.interior_medium.phase_function.g"] = medium["g"]
+        self._write_alpha(sss_boundary_alpha(m))
+
+
+class _TranslucentGingivaSlot(_BoundarySlot):
+    """'sss' translucent gingiva, the open surface 'gingiva' and the walls and bottom
+    'gingiva_base' that close it: a `matched_boundary` (`synth.materials.gingiva_boundary_dict`)
+    around the tissue's medium. One medium per slot (same coefficients): a path's medium is the
+    interior of the last boundary it entered, and no path crosses from one slot's inside to the
+    other's."""
+
+    def build(self, content: _Content) -> dict[str, Any]:
+        mi, m = self.mi, content.material
+        bsdf = gingiva_boundary_dict(m)
+        medium = mi.load_dict(gingiva_medium_dict(m))
+        return {self.name: _mesh(mi, self.name, content.mesh, content.colors, bsdf, interior=medium)}
+
+    def update(self, p, content: _Content) -> None:
+        _write_mesh(self.mi, p, f"{self.name}.", content.mesh, content.colors)
+        _write_medium(self.mi, p, self.name, gingiva_medium_params(content.material))
+        self._write_alpha(gingiva_boundary_alpha(content.material))
+
+
+def _light(sample: SampledScene) -> LightConfig:
+    """The sample's light, its drawn values validated into `LightConfig`."""
+    return LightConfig.model_validate(sample.params["light"])
+
+
+def _led_to_world(camera: Camera, light: LightConfig) -> np.ndarray:
+    """(4, 4) world pose of the LED: `light.offset_mm` in the camera frame (OpenCV axes, +z
+    forward); an area LED's unit disk scaled to `light.radius_mm`."""
+    T = np.eye(4)
+    T[:3, 3] = light.offset_mm
+    M = np.linalg.inv(camera.T_cam_world) @ T
+    if light.kind == "area":
+        M = M @ np.diag([light.radius_mm, light.radius_mm, 1.0, 1.0])
+    return M
 
 
 class RenderWorker:
@@ -414,83 +586,61 @@ class RenderWorker:
         self.diffuse_spp = int(config.render.diffuse_spp or self.spp) if spp is None else int(spp)
         self._scene = None
         self._camera_key = None
-        # wet target (synth.wet): its film lobe's weight per vertex (full coverage on drops and
-        # pools) through a 'vertex_clearcoat' attribute; only where wetness can be on, so dry
-        # scenes keep the uniform weight and render exactly as before
-        self._film_slots = ("tooth",) if config.preset == "fast" and config.wetness.can_wet() else ()
         # 'sss' translucent gingiva: a medium inside the procedural surface closed by a
         # 'gingiva_base' slot (walls and bottom), labelled gingiva in the geometry pass
         gum = config.materials[config.gingiva.material]
-        self._gum_medium = (config.preset == "sss" and config.gingiva.enabled
-                            and bool(getattr(gum, "translucent", False)))
-        self._slots = _SLOTS + (("gingiva_base",) if self._gum_medium else ())
+        gum_medium = (config.preset == "sss" and config.gingiva.enabled
+                      and bool(getattr(gum, "translucent", False)))
+        self._slots = _SLOTS + (("gingiva_base",) if gum_medium else ())
+        self._kinds = {slot: self._slot_kind(slot, gum_medium) for slot in self._slots}
+
+    def _slot_kind(self, slot: str, gum_medium: bool):
+        """The material slot class that renders `slot`."""
+        mi, c = self._mi, self.config
+        if gum_medium and slot in _GUM_SLOTS:
+            return _TranslucentGingivaSlot(mi, slot)
+        if c.preset == "sss" and slot in _ENAMEL_SLOTS:
+            return _EnamelSlot(mi, slot, boundary=c.render.sss_boundary, similarity=c.render.sss_similarity)
+        # wet target (synth.wet): only where wetness can be on, so dry scenes keep the uniform weight
+        if slot == "tooth" and c.preset == "fast" and c.wetness.can_wet():
+            return _FilmSlot(mi, slot)
+        return _PrincipledSlot(mi, slot)
 
     # -- scene construction ----------------------------------------------------------------------
-    def _mesh(self, name: str, mesh: trimesh.Trimesh, colors: np.ndarray, bsdf: dict, **media):
-        mi = self._mi
-        props = mi.Properties()
-        props["bsdf"] = mi.load_dict(bsdf)
-        for key, medium in media.items():
-            props[key] = medium
-        m = mi.Mesh(name, len(mesh.vertices), len(mesh.faces), props, has_vertex_normals=True)
-        m.add_attribute("vertex_color", 3, np.zeros(3 * len(mesh.vertices), np.float32))
-        if name in self._film_slots:
-            m.add_attribute("vertex_clearcoat", 1, np.zeros(len(mesh.vertices), np.float32))
-        p = mi.traverse(m)
-        self._write_mesh(p, "", mesh, colors)
-        p.update()
-        return m
+    def _material(self, sample: SampledScene, name: str) -> WetEnamel | Gingiva:
+        """Material `name` of `sample`, its drawn values validated into the scene's model of it."""
+        return type(self.config.materials[name]).model_validate(sample.params["materials"][name])
 
-    def _write_mesh(self, p, prefix: str, mesh: trimesh.Trimesh, colors: np.ndarray) -> None:
-        mi = self._mi
-        p[prefix + "vertex_positions"] = mi.Float(np.asarray(mesh.vertices, np.float32).ravel())
-        p[prefix + "vertex_normals"] = mi.Float(np.asarray(mesh.vertex_normals, np.float32).ravel())
-        faces = largest_angle_first(mesh.vertices, mesh.faces)
-        p[prefix + "faces"] = mi.UInt32(faces.astype(np.uint32).ravel())
-        p[prefix + "vertex_color"] = mi.Float(np.asarray(colors, np.float32).ravel())
-
-    def _write_medium(self, p, slot: str, medium: dict) -> None:
-        """The homogeneous medium inside `slot` (`synth.materials` params: sigma_t, albedo)."""
-        mi = self._mi
-        p[f"{slot}.interior_medium.sigma_t.value.value"] = mi.Color3f(*medium["sigma_t_rgb"])
-        p[f"{slot}.interior_medium.scale"] = medium["scale"]
-        p[f"{slot}.interior_medium.albedo.value.value"] = mi.Color3f(*medium["albedo"])
-
-    def _film_weight(self, sample: SampledScene, material: dict) -> np.ndarray:
-        """(n,) float32 film (clearcoat) weight per vertex of the rendered target: the material's
-        weight for ``saliva_coverage + (1 - saliva_coverage) * liquid`` (`synth.wet`)."""
-        mesh, _ = sample.rendered_tooth()
-        liquid = sample.surface.liquid if sample.surface is not None else np.zeros(len(mesh.vertices))
-        coverage = material["saliva_coverage"] + (1 - material["saliva_coverage"]) * liquid
-        weight = principled_params({**material, "saliva_coverage": 1.0})["clearcoat"]
-        return np.minimum(coverage * weight, 1.0).astype(np.float32)
-
-    def _slot_content(self, sample: SampledScene) -> dict[str, tuple[trimesh.Trimesh, np.ndarray, dict, int]]:
-        """slot -> (mesh, colours, material, label)."""
-        mats = sample.params["materials"]
-        content = {"tooth": (*sample.rendered_tooth(), mats[sample.params["tooth"]["material"]],
-                             sample.fdi)}
+    def _slot_content(self, sample: SampledScene) -> dict[str, _Content]:
+        """slot -> what `sample` puts there."""
+        c = self.config
+        enamel, nb_material, gum = (self._material(sample, name) for name in
+                                    (c.tooth.material, c.neighbours.material, c.gingiva.material))
+        mesh, colors = sample.rendered_tooth()
+        content = {"tooth": _Content(mesh, colors, enamel, sample.fdi, sample.dentin_cores.get(sample.fdi),
+                                     sample.surface.liquid if sample.surface is not None else None)}
         nb_items = list(sample.neighbours.items())
         for k, slot in enumerate(("nb0", "nb1")):
             if k < len(nb_items):
-                fdi, mesh = nb_items[k]
-                content[slot] = (mesh, sample.neighbour_colors[fdi],
-                                 mats[sample.params["neighbours"]["material"]], fdi)
+                fdi, nb = nb_items[k]
+                content[slot] = _Content(nb, sample.neighbour_colors[fdi], nb_material, fdi,
+                                         sample.dentin_cores.get(fdi))
             else:
-                content[slot] = (_placeholder(), np.ones((3, 3), np.float32),
-                                 mats[sample.params["neighbours"]["material"]], 0)
+                content[slot] = _absent(nb_material)
         g = sample.gingiva
-        gmat = mats[sample.params["gingiva"]["material"]]
-        if g is None:
-            content["gingiva"] = (_placeholder(), np.ones((3, 3), np.float32), gmat, 0)
-        else:
-            col = np.tile(np.float32(gmat["color"]), (len(g.vertices), 1))
-            content["gingiva"] = (g, col, gmat, 1)
-        if self._gum_medium:
-            base = _placeholder() if g is None else gingiva_base(
-                g, depth_mm=sample.params["gingiva"]["slab_depth_mm"])
-            content["gingiva_base"] = (base, np.tile(np.float32(gmat["color"]), (len(base.vertices), 1)),
-                                       gmat, 0)
+        content["gingiva"] = _absent(gum) if g is None else _Content(
+            g, np.tile(np.float32(gum.color), (len(g.vertices), 1)), gum, 1)
+        if "gingiva_base" in self._kinds:
+            if g is None:
+                base = _placeholder()
+            elif sample.gingiva_base is None:
+                raise ValueError("a translucent gingiva needs the sample's gingiva_base (the walls and "
+                                 "bottom that close it), which synth.scene.sample_scene makes")
+            else:
+                base = sample.gingiva_base
+            # the slab's walls are seen where the ridge ends: they are gingiva
+            content["gingiva_base"] = _Content(base, np.tile(np.float32(gum.color), (len(base.vertices), 1)),
+                                               gum, content["gingiva"].label)
         return content
 
     def _build(self, sample: SampledScene) -> None:
@@ -504,7 +654,7 @@ class RenderWorker:
         self._dirs_cam = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float64)
         self._camera_key = (cam.width, cam.height, cam.K.tobytes(), cam.dist.tobytes())
         sensor = mitsuba_sensor(self._canvas, cam.T_cam_world)
-        light = sample.params["light"]
+        light = _light(sample)
         share = float(self.config.light.ambient_sampling)  # of the emitter samples (module docstring)
         content = self._slot_content(sample)
         desc: dict[str, Any] = {
@@ -522,47 +672,25 @@ class RenderWorker:
             "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0},
                         "sampling_weight": share},
         }
-        if light["kind"] == "spot":
-            desc["led"] = {"type": "spot", "to_world": mi.ScalarTransform4f(self._led_to_world(sample)),
+        led_to_world = mi.ScalarTransform4f(_led_to_world(cam, light))
+        if light.kind == "spot":
+            desc["led"] = {"type": "spot", "to_world": led_to_world,
                            "intensity": {"type": "rgb", "value": 1.0},
-                           "cutoff_angle": float(light["cutoff_deg"]),
-                           "beam_width": float(light["beam_width_deg"]), "sampling_weight": 1 - share}
+                           "cutoff_angle": float(light.cutoff_deg),
+                           "beam_width": float(light.beam_width_deg), "sampling_weight": 1 - share}
         else:
-            desc["led"] = {"type": "disk", "to_world": mi.ScalarTransform4f(self._led_to_world(sample)),
+            desc["led"] = {"type": "disk", "to_world": led_to_world,
                            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0},
                                        "sampling_weight": 1 - share}}
-        self._light_kind = light["kind"]
-        self._sss = self.config.preset == "sss"
-        if self._sss:
-            _register_boundary(mi, self._dr)
+        self._light_kind = light.kind
+        if self.config.preset == "sss":
+            register_tooth_boundary(mi, self._dr)
             register_matched_boundary(mi, self._dr)
         for slot in self._slots:
-            mesh, colors, material, _ = content[slot]
-            if self._gum_medium and slot in _GUM_SLOTS:
-                # one medium per slot (same coefficients): a path's medium is the interior of the
-                # last boundary it entered, and no path crosses from one slot's inside to the other's
-                desc[slot] = self._mesh(slot, mesh, colors, gingiva_boundary_dict(material),
-                                        interior=mi.load_dict(gingiva_medium_dict(material)))
-            elif self._sss and slot in _ENAMEL_SLOTS:
-                medium = mi.load_dict(sss_medium_dict(material, similarity=self.config.render.sss_similarity))
-                desc[slot] = self._mesh(slot, mesh, colors, sss_boundary_dict(
-                    material, boundary=self.config.render.sss_boundary), interior=medium)
-                core, core_colors = self._core(mesh, colors, material)
-                desc[slot + "_core"] = self._mesh(
-                    slot + "_core", core, core_colors,
-                    {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}},
-                    exterior=medium)
-            else:
-                bsdf = principled_dict(material)
-                if slot in self._film_slots:
-                    bsdf["clearcoat"] = {"type": "mesh_attribute", "name": "vertex_clearcoat"}
-                desc[slot] = self._mesh(slot, mesh, colors, bsdf)
+            desc.update(self._kinds[slot].build(content[slot]))
         self._scene = mi.load_dict(desc)
-        self._inner_params = {}
-        if self._sss:
-            for shape in self._scene.shapes():
-                if shape.id() in _ENAMEL_SLOTS or (self._gum_medium and shape.id() in _GUM_SLOTS):
-                    self._inner_params[shape.id()] = mi.traverse(shape.bsdf().inner)
+        for slot in self._slots:
+            self._kinds[slot].bind(self._scene)
         self._params = mi.traverse(self._scene)
         self._shape_ids = {}
         dr = self._dr
@@ -577,77 +705,29 @@ class RenderWorker:
                     "hide_emitters": True}
         return {"type": "path", "max_depth": r.max_depth, "hide_emitters": True}
 
-    def _core(self, mesh: trimesh.Trimesh, colors: np.ndarray,
-              material: dict) -> tuple[trimesh.Trimesh, np.ndarray]:
-        """The dentin core of an enamel mesh: its vertices moved `enamel_thickness_mm` inwards,
-        coloured with the surface tones times dentin_color / enamel_color (so the dentin tone and
-        fissure staining of `shade_tooth` show through the enamel)."""
-        if len(mesh.faces) == 1:  # an absent neighbour's placeholder
-            return mesh, np.ones((3, 3), np.float32)
-        t = float(material["enamel_thickness_mm"])
-        core = trimesh.Trimesh(np.asarray(mesh.vertices) - t * np.asarray(mesh.vertex_normals),
-                               mesh.faces, process=False)
-        ratio = np.asarray(material["dentin_color"]) / np.maximum(material["enamel_color"], 1e-3)
-        return core, np.clip(np.asarray(colors) * ratio, 0, 1).astype(np.float32)
-
-    def _led_to_world(self, sample: SampledScene) -> np.ndarray:
-        light = sample.params["light"]
-        T = np.eye(4)
-        T[:3, 3] = light["offset_mm"]
-        M = np.linalg.inv(sample.camera.T_cam_world) @ T  # OpenCV camera axes: +z forward
-        if light["kind"] == "area":
-            M = M @ np.diag([light["radius_mm"], light["radius_mm"], 1.0, 1.0])
-        return M
-
     # -- per-sample updates ----------------------------------------------------------------------
     def _update(self, sample: SampledScene) -> None:
         mi, p = self._mi, self._params
-        light = sample.params["light"]
-        if light["kind"] != self._light_kind:
+        light = _light(sample)
+        if light.kind != self._light_kind:
             raise ValueError("light.kind changed between samples; it must be a constant")
         content = self._slot_content(sample)
         for slot in self._slots:
-            mesh, colors, material, _ = content[slot]
-            self._write_mesh(p, f"{slot}.", mesh, colors)
-            if self._gum_medium and slot in _GUM_SLOTS:
-                self._write_medium(p, slot, gingiva_medium_params(material))
-                inner = self._inner_params[slot]
-                inner["alpha.value"] = gingiva_boundary_alpha(material)
-                inner.update()
-                continue
-            if self._sss and slot in _ENAMEL_SLOTS:
-                core, core_colors = self._core(mesh, colors, material)
-                self._write_mesh(p, f"{slot}_core.", core, core_colors)
-                medium = sss_medium_params(material, similarity=self.config.render.sss_similarity)
-                self._write_medium(p, slot, medium)
-                p[f"{slot}.interior_medium.phase_function.g"] = medium["g"]
-                inner = self._inner_params[slot]
-                inner["alpha.value"] = sss_boundary_alpha(material)
-                inner.update()
-                continue
-            if slot in self._film_slots:
-                p[f"{slot}.vertex_clearcoat"] = mi.Float(self._film_weight(sample, material))
-            for key, value in principled_params(material).items():
-                if key == "clearcoat" and slot in self._film_slots:
-                    continue  # per vertex, above
-                name = f"{slot}.bsdf.{key}" if key == "specular" else f"{slot}.bsdf.{key}.value"
-                p[name] = value
+            self._kinds[slot].update(p, content[slot])
         sensor = mitsuba_sensor(self._canvas, sample.camera.T_cam_world)
         p["sensor.to_world"] = mi.ScalarTransform4f(sensor["to_world"])
-        p["led.to_world"] = mi.ScalarTransform4f(self._led_to_world(sample))
-        p["ambient.radiance.value"] = mi.Color3f(float(light["ambient"]))
+        p["led.to_world"] = mi.ScalarTransform4f(_led_to_world(sample.camera, light))
+        p["ambient.radiance.value"] = mi.Color3f(float(light.ambient))
         if self._light_kind == "spot":
-            p["led.intensity.value"] = mi.Color3f(float(light["intensity"]))
+            p["led.intensity.value"] = mi.Color3f(float(light.intensity))
         else:
             # same radiant intensity on axis as a spot of `intensity`: I = L * pi r^2
-            r = float(light["radius_mm"])
-            p["led.emitter.radiance.value"] = mi.Color3f(float(light["intensity"]) / (np.pi * r * r))
+            r = float(light.radius_mm)
+            p["led.emitter.radiance.value"] = mi.Color3f(float(light.intensity) / (np.pi * r * r))
         ta = time.perf_counter()
         p.update()  # Mitsuba rebuilds the scene's BVH here (Embree, spatial splits)
         self._accel_s = time.perf_counter() - ta
-        self._labels_of = {self._shape_ids[slot]: content[slot][3] for slot in _SLOTS}
-        if self._gum_medium:  # the slab's walls are seen where the ridge ends: they are gingiva
-            self._labels_of[self._shape_ids["gingiva_base"]] = content["gingiva"][3]
+        self._labels_of = {self._shape_ids[slot]: content[slot].label for slot in self._slots}
 
     def _render(self, spp: int, seed: int) -> np.ndarray:
         img = self._mi.render(self._scene, spp=spp, seed=seed)
@@ -655,7 +735,8 @@ class RenderWorker:
 
     def _denoise(self, image: np.ndarray, diffuse: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """OIDN (HDR, 'high' quality) guided by albedo and normal AOVs rendered at render.aov_spp
-        (the enamel's albedo guide is its vertex tone, see `_register_boundary`): (image, diffuse).
+        (the enamel's albedo guide is its vertex tone, see `synth.materials.register_tooth_boundary`):
+        (image, diffuse).
 
         diffuse = D(diffuse). With render.denoise_split, image = D(diffuse) + D(s+) + s-, where
         s = image - diffuse and s+, s- its positive and negative parts; else image = D(image)."""
@@ -695,8 +776,8 @@ class RenderWorker:
                        mi.Vector3f(*(_jit_input(dirs_world[:, i]) for i in range(3))))
         si = self._scene.ray_intersect(ray)
         hit, shape, sh_n = si.is_valid(), dr.reinterpret_array(mi.UInt32, si.shape), si.sh_frame.n
-        # one kernel for all outputs: converting each lazy output alone re-traced every ray per
-        # output (six kernels; 1.0 s instead of 0.1 s per 1280x720 sample, bench/render.py)
+        # one kernel for all outputs: converting each lazy output alone would re-trace every ray
+        # per output (six kernels)
         dr.eval(hit, si.t, shape, sh_n)
         valid = np.array(hit, dtype=bool)
         t = np.array(si.t, dtype=np.float64)
@@ -739,16 +820,7 @@ class RenderWorker:
         p = self._params
         saved = {}
         for slot in self._slots:
-            if (self._sss and slot in _ENAMEL_SLOTS) or (self._gum_medium and slot in _GUM_SLOTS):
-                saved[f"{slot}.bsdf.external_reflection"] = 1.0
-                p[f"{slot}.bsdf.external_reflection"] = 0.0
-                continue
-            for key_ in SPECULAR_KEYS:
-                if key_ == "clearcoat.value" and slot in self._film_slots:
-                    key_ = "clearcoat.scale"  # the per-vertex weight's texture scale
-                name = f"{slot}.bsdf.{key_}"
-                saved[name] = float(p[name][0]) if hasattr(p[name], "__getitem__") else float(p[name])
-                p[name] = 0.0
+            saved.update(self._kinds[slot].specular_off(p))
         p.update()
         diffuse_c = self._render(self.diffuse_spp, seed)
         for name, value in saved.items():
@@ -775,7 +847,7 @@ class RenderWorker:
                            mask=tooth, surface=valid, params=sample.params["sensor"],
                            rng=np.random.default_rng(sample.params["seeds"]["sensor"]))
         # Dr.Jit keeps freed buffers in a per-size cache; meshes change size every sample, so the
-        # cache would grow without bound (measured: ~40 MiB per 1280x720 sample). Release it.
+        # cache would grow without bound. Release it.
         self._dr.flush_malloc_cache()
         t3 = time.perf_counter()
         return Passes(image=out.image, diffuse=out.diffuse,

@@ -9,6 +9,9 @@ from pathlib import Path
 from tqdm import tqdm
 
 from synth.cli import nonnegative_int, positive_int
+from synth.core.dataset import verify
+from synth.generate import generate
+from synth.scene_config import SCENES_DIR, builtin_scenes, load_scene
 
 __all__ = ["register"]
 
@@ -50,9 +53,6 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
-    from synth.generate import generate
-    from synth.scene import load_scene
-
     config = load_scene(args.scene)
     bars: list[tqdm] = []  # made at the first progress report: a refused run prints no bar
 
@@ -76,8 +76,6 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from synth.core.dataset import verify
-
     report = verify(args.dataset)
     for sid, problems in report.problems.items():
         for problem in problems:
@@ -92,8 +90,6 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenes(args: argparse.Namespace) -> int:
-    from synth.scene import SCENES_DIR, builtin_scenes
-
     for name in builtin_scenes():
         print(f"{name}\t{SCENES_DIR / (name + '.toml')}")
     return 0

@@ -1,6 +1,6 @@
 """Scene sampling: one resolved scene per sample (parameters and geometry) from a scene description.
-The description (the TOML schema, its distributions, reading a file) is `synth.scene_config`, whose
-public names are importable from here too. This module does not know Mitsuba; `synth.render` does.
+The description (the TOML schema, its distributions, reading a file) is `synth.scene_config`. This
+module does not know Mitsuba; `synth.render` does.
 
 A scene file holds every tunable number. A number may be a constant or a distribution::
 
@@ -35,20 +35,14 @@ from synth.core.camera import Camera, paper_view, random_view
 from synth.core.errors import InputError
 from synth.core.fdi import neighbours as fdi_neighbours
 from synth.core.fdi import validate_fdi
-from synth.scene_config import (SCENES_DIR, CameraConfig, Choice, Gingiva, GingivaConfig, LightConfig,
-                                NeighboursConfig, Normal, RenderConfig, SceneConfig, SensorConfig,
-                                ToothConfig, Uniform, WetEnamel, WetnessConfig, builtin_scenes, draw,
-                                load_scene, scene_from_dict)
+from synth.core.meshio import load_mesh
+from synth.scene_config import Choice, Normal, SceneConfig, Uniform, WetEnamel, draw
+from synth.teeth.base import require_watertight
+from synth.teeth.sources import source_from_spec
 from synth.wet import WetSurface, wet_surface
 
-__all__ = [
-    "Uniform", "Normal", "Choice", "draw", "SceneConfig", "RenderConfig", "CameraConfig", "ToothConfig",
-    "NeighboursConfig", "GingivaConfig", "LightConfig", "WetEnamel", "Gingiva", "SensorConfig",
-    "WetnessConfig",
-    "SCENES_DIR", "builtin_scenes", "load_scene", "scene_from_dict", "SampledScene", "sample_scene",
-    "load_tooth_mesh", "check_scene_files",
-    "gingiva_base", "procedural_gingiva", "shade_tooth",
-]
+__all__ = ["SampledScene", "sample_scene", "load_tooth_mesh", "check_scene_files", "gingiva_base",
+           "procedural_gingiva", "shade_tooth", "dentin_core"]
 
 
 # -- sampling -------------------------------------------------------------------------------------
@@ -93,6 +87,12 @@ class SampledScene:
         The rendered surface of the target tooth when `[wetness]` adds a film or droplets
         (`synth.wet`); None: the rendered surface is `tooth`. `tooth` stays the enamel surface
         (tooth.ply), the geometry passes see the rendered one.
+    dentin_cores : dict[int, (trimesh.Trimesh, (k, 3) float32)]
+        Preset 'sss': the opaque dentin inside each enamel surface and its vertex albedo, by FDI
+        number (the target's rendered surface and its enamel neighbours; `dentin_core`).
+    gingiva_base : trimesh.Trimesh or None
+        Preset 'sss' with a translucent gingiva: the walls and bottom that close `gingiva` into a
+        slab (`gingiva_base`).
     """
 
     index: int
@@ -106,6 +106,8 @@ class SampledScene:
     neighbour_colors: dict[int, np.ndarray] = field(default_factory=dict)
     gingiva: trimesh.Trimesh | None = None
     surface: WetSurface | None = None
+    dentin_cores: dict[int, tuple[trimesh.Trimesh, np.ndarray]] = field(default_factory=dict)
+    gingiva_base: trimesh.Trimesh | None = None
 
     def rendered_tooth(self) -> tuple[trimesh.Trimesh, np.ndarray]:
         """The target tooth's rendered mesh and its (n, 3) float32 vertex albedo."""
@@ -272,6 +274,34 @@ def gingiva_base(surface: trimesh.Trimesh, *, depth_mm: float) -> trimesh.Trimes
     return trimesh.Trimesh(tris.reshape(-1, 3), np.arange(3 * len(tris)).reshape(-1, 3), process=False)
 
 
+def dentin_core(mesh: trimesh.Trimesh, colors: np.ndarray,
+                material: dict[str, Any]) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """The dentin core of an enamel surface (preset 'sss'): its vertices moved
+    `enamel_thickness_mm` inwards along the vertex normals (same faces), coloured with the surface
+    tones times ``dentin_color / enamel_color`` (so the dentin tone and the fissure staining of
+    `shade_tooth` show through the enamel).
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        The enamel surface, mm.
+    colors : (n, 3) float
+        Its linear vertex albedo.
+    material : dict
+        Resolved `WetEnamel` parameters.
+
+    Returns
+    -------
+    (trimesh.Trimesh, (n, 3) float32)
+        The core, mm, and its vertex albedo in [0, 1].
+    """
+    t = float(material["enamel_thickness_mm"])
+    core = trimesh.Trimesh(np.asarray(mesh.vertices) - t * np.asarray(mesh.vertex_normals),
+                           mesh.faces, process=False)
+    ratio = np.asarray(material["dentin_color"]) / np.maximum(material["enamel_color"], 1e-3)
+    return core, np.clip(np.asarray(colors) * ratio, 0, 1).astype(np.float32)
+
+
 def load_tooth_mesh(path: str | Path, *, units: str = "auto") -> trimesh.Trimesh:
     """A scene's `tooth.mesh` file in mm, checked (`synth.core.meshio.load_mesh`: a mesh, finite,
     in millimetres unless `units` says otherwise).
@@ -281,8 +311,6 @@ def load_tooth_mesh(path: str | Path, *, units: str = "auto") -> trimesh.Trimesh
     InputError
         Naming the file (and the field tooth.mesh) and what was wrong with it.
     """
-    from synth.core.meshio import load_mesh
-
     try:
         return load_mesh(path, units=units)
     except InputError as error:
@@ -293,8 +321,6 @@ _SOURCES: dict[tuple[str, float], Any] = {}
 
 
 def _source(spec: str, resolution_mm: float):
-    from synth.teeth.sources import source_from_spec
-
     key = (spec, resolution_mm)
     if key not in _SOURCES:
         source = source_from_spec(spec)
@@ -322,7 +348,8 @@ def check_scene_files(config: SceneConfig) -> None:
 
 def sample_scene(config: SceneConfig, index: int, *, with_geometry: bool = True) -> SampledScene:
     """Draw sample `index` of a scene: parameters from ``default_rng([config.seed, index])``, then
-    the tooth, its neighbours, the gingiva and the camera pose.
+    the tooth, its neighbours, the gingiva and the camera pose, and with preset 'sss' the geometry
+    its media need (`dentin_core`, `gingiva_base`).
 
     Raises
     ------
@@ -376,8 +403,6 @@ def sample_scene(config: SceneConfig, index: int, *, with_geometry: bool = True)
                         "params": jaw_tooth.params}
     params["tooth"]["generated"] = tooth_record
     if config.preset == "sss":
-        from synth.teeth.base import require_watertight
-
         require_watertight(mesh, what=f"the target tooth ({tooth_cfg['mesh'] or tooth_cfg['source']})",
                            why="the sss preset fills the enamel with a scattering medium, which needs "
                                "a closed surface")
@@ -419,6 +444,13 @@ def sample_scene(config: SceneConfig, index: int, *, with_geometry: bool = True)
                 [mesh, *out.neighbours.values()], cover_mm=g["cover_mm"], papilla_mm=g["papilla_mm"],
                 width_mm=g["width_mm"], drop_per_mm2=g["drop_per_mm2"], bumps_mm=g["bumps_mm"],
                 grid_mm=g["grid_mm"], rng=np.random.default_rng(seeds["gingiva"]))
+        if config.preset == "sss" and config.materials[g["material"]].translucent:
+            out.gingiva_base = gingiva_base(out.gingiva, depth_mm=g["slab_depth_mm"])
+    if config.preset == "sss":  # the enamel is a medium around an opaque dentin core
+        out.dentin_cores[fdi] = dentin_core(*out.rendered_tooth(), materials[tooth_cfg["material"]])
+        if isinstance(config.materials[nb["material"]], WetEnamel):
+            for k, m in out.neighbours.items():
+                out.dentin_cores[k] = dentin_core(m, out.neighbour_colors[k], materials[nb["material"]])
     return out
 
 

@@ -2,7 +2,7 @@
 reading a scene file. This module does not know Mitsuba; `synth.render` does.
 
 The format (constants or distributions per number) and how a sample draws from it are described in
-`synth.scene`'s module docstring; `synth.scene` re-exports every public name of this module.
+the module docstring of `synth.scene`, which samples scenes from this description.
 
 Raises `synth.core.errors.InputError` naming the field path, the bad value and what is allowed.
 """
@@ -17,8 +17,9 @@ from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationEr
                       model_validator)
 
 from synth.core.camera import OV9734_DIST, OV9734_K, OV9734_SIZE, Camera
-from synth.core.errors import InputError
+from synth.core.errors import InputError, validation_message
 from synth.core.fdi import validate_fdi
+from synth.core.meshio import UNIT_SCALES
 from synth.core.paths import SAFE_NAME_RULE, is_safe_name, read_toml
 
 __all__ = [
@@ -28,6 +29,9 @@ __all__ = [
 ]
 
 SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
+
+# tooth.mesh_units: 'auto' or one of the units `synth.core.meshio` reads
+_MESH_UNITS = Literal[("auto", *UNIT_SCALES)]
 
 
 class _Model(BaseModel):
@@ -193,7 +197,7 @@ class ToothConfig(_Model):
     fdi: Union[int, Choice] = 26
     source: str | None = Field("procedural", description="'procedural', 'ssm:PATH' or 'ios:PATH'")
     mesh: Path | None = Field(None, description="a mesh file instead of a source")
-    mesh_units: Literal["auto", "mm", "cm", "m", "um"] = Field(
+    mesh_units: _MESH_UNITS = Field(
         "auto", description="units of the mesh file; 'auto' refuses files that look like metres or "
         "micrometres (synth.core.meshio.load_mesh)")
     resolution_mm: float = Field(0.08, ge=0.02, le=0.5, description="procedural marching-cubes step")
@@ -493,22 +497,19 @@ def _one_branch(errors: list[dict], data: Any) -> list[dict]:
     return kept or errors
 
 
+_UNION_TAGS = ("float", "int", "str", "Uniform", "Normal", "Choice",
+               "function-after[check(), union[float,Uniform,Normal,Choice]]")
+
+
 def _format_errors(error: ValidationError, source: str, data: Any = None) -> str:
-    lines = []
-    for item in _one_branch(error.errors(), data):
-        loc = tuple(p for p in item["loc"] if not (isinstance(p, str) and (p in (
-            "float", "int", "str", "Uniform", "Normal", "Choice", "function-after[check(), "
-            "union[float,Uniform,Normal,Choice]]") or _branch(p))))
-        path = ".".join(str(p) for p in loc) or "(top level)"
-        if item["type"] == "extra_forbidden":
-            allowed = _field_names(SceneConfig, loc[:-1])
-            hint = f"; allowed keys: {', '.join(allowed)}" if allowed else ""
-            lines.append(f"{path}: unknown key {loc[-1]!r}{hint}")
-            continue
-        msg = item["msg"].removeprefix("Value error, ")
-        lines.append(f"{path}: {msg} (got {item.get('input')!r})")
-    unique = list(dict.fromkeys(lines))
-    return f"{source}: " + "; ".join(unique[:6]) + (f"; and {len(unique) - 6} more" if len(unique) > 6 else "")
+    def keep(part: Any) -> bool:
+        return not (isinstance(part, str) and (part in _UNION_TAGS or _branch(part)))
+
+    def hint(loc: tuple) -> str:
+        allowed = _field_names(SceneConfig, loc[:-1])
+        return f"; allowed keys: {', '.join(allowed)}" if allowed else ""
+
+    return validation_message(_one_branch(error.errors(), data), source, keep=keep, unknown_hint=hint)
 
 
 def _absolutise(data: dict, base: Path) -> dict:

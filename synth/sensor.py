@@ -11,7 +11,7 @@ Steps, in order (every parameter in the scene's [sensor] table, seeded per sampl
    fall-off is not here: it is in the render (the spot light's beam profile, inverse-square law).
 3. Poisson-Gaussian noise (image.png only): per channel, ``e ~ Poisson(k * L * full_well_e)``,
    plus ``N(0, read_noise_e^2)``, divided by full_well_e; clipped to [0, 1].
-4. sRGB encoding (IEC 61966-2-1 piecewise curve) and rounding to 8 bits.
+4. sRGB encoding (IEC 61966-2-1 piecewise curve, `synth.core.color`) and rounding to 8 bits.
 5. Optional JPEG round trip at `jpeg_quality` (image.png only; 0 = none).
 
 diffuse.png gets steps 1, 2, 4 (no noise, no JPEG), so the two images differ only by the specular
@@ -26,7 +26,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-__all__ = ["LUMINANCE", "luminance", "srgb_encode", "srgb_encode8", "srgb_decode", "exposure_scale", "SensorOutput",
+from synth.core.color import srgb_decode_curve
+
+__all__ = ["LUMINANCE", "luminance", "srgb_encode8", "exposure_scale", "SensorOutput",
            "apply_sensor"]
 
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)  # Rec. 709 / sRGB primaries
@@ -35,17 +37,6 @@ LUMINANCE = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)  # Rec. 709 / s
 def luminance(rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) linear RGB -> (H, W) float32 Rec. 709 luminance."""
     return np.asarray(rgb, np.float32) @ LUMINANCE
-
-
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """Linear [0, 1] -> sRGB-encoded [0, 1] (IEC 61966-2-1), float32."""
-    x = np.clip(np.asarray(linear, np.float32), 0, 1)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
-
-
-def _decode_curve(x: np.ndarray) -> np.ndarray:
-    """The inverse sRGB curve (IEC 61966-2-1) in x's own precision."""
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
 _LUT_BINS = 1 << 16
@@ -59,7 +50,7 @@ def _srgb8_tables() -> tuple[np.ndarray, np.ndarray]:
     they lie at least 3e-4 apart, 20 bins, so no bin holds two."""
     global _LUT
     if _LUT is None:
-        thresholds = _decode_curve((np.arange(255) + 0.5) / 255).astype(np.float32)
+        thresholds = srgb_decode_curve((np.arange(255) + 0.5) / 255).astype(np.float32)
         start = np.arange(_LUT_BINS, dtype=np.float32) / np.float32(_LUT_BINS - 1)
         code = np.searchsorted(thresholds, start, side="right")  # also the next threshold's index
         end = np.r_[start[1:], np.float32(np.inf)]
@@ -77,13 +68,6 @@ def srgb_encode8(linear: np.ndarray) -> np.ndarray:
     x = np.clip(np.asarray(linear, np.float32), 0, 1)
     i = (x * np.float32(_LUT_BINS - 1)).astype(np.int32)
     return (code[i] + (x >= threshold[i])).astype(np.uint8)
-
-
-def srgb_decode(encoded: np.ndarray) -> np.ndarray:
-    """sRGB-encoded [0, 1] (or uint8) -> linear [0, 1], float32."""
-    x = np.asarray(encoded)
-    x = x.astype(np.float32) / 255.0 if x.dtype == np.uint8 else x.astype(np.float32)
-    return _decode_curve(x).astype(np.float32)
 
 
 def exposure_scale(diffuse: np.ndarray, mask: np.ndarray, surface: np.ndarray, *,

@@ -460,7 +460,7 @@ def wet_surface(tooth: trimesh.Trimesh, colors: np.ndarray, wetness: dict[str, A
     colors : (n, 3) float32
         Its vertex albedo.
     wetness : dict
-        Resolved `synth.scene.WetnessConfig` parameters.
+        Resolved `synth.scene_config.WetnessConfig` parameters.
     rng : numpy.random.Generator
         Draws the droplets.
     seed : int

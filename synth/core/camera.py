@@ -80,7 +80,7 @@ class Camera:
 
     # -- camera.json ------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """The `camera.json` object of DESIGN.md."""
+        """The `camera.json` object (its fields: README, "Datasets")."""
         return {"width": self.width, "height": self.height, "K": self.K.tolist(),
                 "dist": self.dist.tolist(), "T_cam_world": self.T_cam_world.tolist(),
                 "units": "mm", "model": "opencv"}

@@ -31,6 +31,7 @@ import warnings
 from collections.abc import Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -40,14 +41,28 @@ from synth.core.errors import InputError
 from synth.core.io import append_line, atomic_write, temporary_name
 from synth.core.paths import SAFE_NAME_RULE, confined, is_safe_name, safe_name
 
-__all__ = ["SAMPLE_FILES", "SAMPLE_RECORD", "LINE_HASH", "json_default", "encode", "decode", "line_hash",
+__all__ = ["SampleFile", "SAMPLE_FILES", "SAMPLE_RECORD", "LINE_HASH", "json_default", "encode", "decode", "line_hash",
            "DatasetWriter", "DatasetWarning", "read_manifest", "sample_folder", "VerifyReport", "verify"]
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # read when OpenCV first codes an EXR
 import cv2  # noqa: E402
 
-SAMPLE_FILES: tuple[str, ...] = ("image.png", "diffuse.png", "highlight.png", "mask.png", "labels.png",
-                                 "depth.exr", "normals.exr", "camera.json", "tooth.ply", "scene.json")
+class SampleFile(StrEnum):
+    """The files of a sample folder, by role (the README's 'Datasets' gives each one's content)."""
+
+    IMAGE = "image.png"
+    DIFFUSE = "diffuse.png"
+    HIGHLIGHT = "highlight.png"
+    MASK = "mask.png"
+    LABELS = "labels.png"
+    DEPTH = "depth.exr"
+    NORMALS = "normals.exr"
+    CAMERA = "camera.json"
+    TOOTH = "tooth.ply"
+    SCENE = "scene.json"
+
+
+SAMPLE_FILES: tuple[str, ...] = tuple(f.value for f in SampleFile)
 MANIFEST = "manifest.jsonl"
 DATASET_JSON = "dataset.json"
 #: A sample folder's own record: its manifest line without `LINE_HASH` (marks it as toothbench's).
@@ -564,6 +579,7 @@ class DatasetWriter:
             raise InputError(f"sample id {sample_id!r} must be a plain folder name: {SAFE_NAME_RULE}")
         if sample_id in self.done:
             raise InputError(f"sample {sample_id} is already in {self.root / MANIFEST}")
+        files = {str(n) if isinstance(n, str) else n: v for n, v in files.items()}  # SampleFile: plain names
         for name in files:
             if not is_safe_name(name) or name == SAMPLE_RECORD:
                 raise InputError(f"sample {sample_id}: file name {name!r} must be {SAFE_NAME_RULE}")

@@ -4,7 +4,7 @@ A permanent tooth is a two-digit number QP: quadrant Q in 1..4 (1 upper right, 2
 3 lower left, 4 lower right, the patient's sides) and position P in 1..8 counted from the midline
 (1 central incisor ... 8 third molar).
 
-Frames (see DESIGN.md, "Frames and units"). The *arch frame* of a jaw has its origin at the centroid
+Frames (README, "Frames and units"; millimetres). The *arch frame* of a jaw has its origin at the centroid
 of the teeth, +Z occlusal (from the jaw towards the opposing one: down for the upper jaw, up for the
 lower one), +Y anterior (towards the central incisors) and +X = Y x Z. A tooth's *local frame* has its
 origin at the tooth's centroid and the arch frame's axes. For the posterior teeth a tooth without an

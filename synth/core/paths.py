@@ -15,7 +15,7 @@ from pathlib import Path
 
 from synth.core.errors import InputError
 
-__all__ = ["SAFE_NAME", "SAFE_NAME_RULE", "is_safe_name", "safe_name", "confined"]
+__all__ = ["SAFE_NAME", "SAFE_NAME_RULE", "is_safe_name", "safe_name", "confined", "read_toml", "shared_root"]
 
 #: A plain file or folder name: starts with a letter or digit, then letters, digits, '.', '_', '-';
 #: at most 128 characters. No separators, no '..', no hidden names, no spaces.
@@ -104,3 +104,9 @@ def read_toml(path: str | os.PathLike, *, what: str = "file") -> dict:
         raise InputError(f"{path} is not UTF-8 text (byte {error.start}); expected a TOML {what}") from None
     except tomllib.TOMLDecodeError as error:
         raise InputError(f"{path} is not valid TOML: {error}") from None
+
+
+def shared_root() -> Path:
+    """The shared data folder: $TOOTHBENCH_SHARED, else ../shared beside the repository."""
+    root = os.environ.get("TOOTHBENCH_SHARED")
+    return Path(root) if root else Path(__file__).resolve().parents[3] / "shared"

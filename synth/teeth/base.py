@@ -8,6 +8,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import trimesh
 
+from synth.core.errors import InputError
+
 __all__ = ["Tooth", "TeethSource", "require_watertight", "tooth_centroid", "volume_and_centroid"]
 
 
@@ -67,8 +69,6 @@ def require_watertight(mesh: trimesh.Trimesh, *, what: str, why: str) -> None:
     """
     if mesh.is_watertight:
         return
-    from synth.core.errors import InputError
-
     open_edges = int(len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)))
     raise InputError(f"{what} is not watertight ({open_edges} open edges); {why}. Close it first "
                      "(an ios: source caps the cervical opening unless cap=False; a mesh from "

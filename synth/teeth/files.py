@@ -1,8 +1,8 @@
 """IOS mesh files: single-tooth meshes (STL/OBJ/PLY/OFF), their units, cervical capping, the `ios:` source.
 
-Jaw scans with per-face tooth labels (Teeth3DS OBJ + JSON, VTK PolyData) live in `synth.teeth.jaw`;
-`IOSSource` here fronts both: a single-tooth file, a folder of them, or one labelled jaw scan.
-Meshes are read by `synth.core.meshio` (millimetres, units checked).
+Jaw scans with per-face tooth labels (Teeth3DS OBJ + JSON, VTK PolyData) are read by `synth.teeth.jaw`
+and taken apart by `synth.teeth.jaw_frame`; `IOSSource` here fronts both: a single-tooth file, a folder
+of them, or one labelled jaw scan. Meshes are read by `synth.core.meshio` (millimetres, units checked).
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ from synth.core.errors import InputError
 from synth.core.meshio import MESH_EXTENSIONS, check_path, load_mesh
 from synth.teeth.base import Tooth, tooth_centroid
 from synth.teeth.cap import cap_boundaries, largest_component
+from synth.teeth.jaw import is_jaw_scan, load_jaw_scan
+from synth.teeth.jaw_frame import arch_frame, extract_tooth
 
 __all__ = [
     "fdi_from_filename",
@@ -155,8 +157,6 @@ class IOSSource:
                  anterior: Any = None, frame: str | None = None, units: str = "auto", labels: str | Path | None = None,
                  label_map: Any = None, label_array: str | None = None, jaw: str | None = None,
                  cap: bool = True, neighbours: bool = True, gingiva: bool = True) -> None:
-        from synth.teeth import jaw as _jaw  # jaw imports this module; import it when used
-
         self.path = Path(path)
         self.spec = f"ios:{self.path}"
         if frame not in (None, "arch"):
@@ -178,7 +178,7 @@ class IOSSource:
                              "single-tooth mesh file or a folder of them")
         jaw_options = [n for n, v in (("labels", labels), ("label_map", label_map),
                                       ("label_array", label_array), ("jaw", jaw)) if v is not None]
-        if jaw_options and not _jaw.is_jaw_scan(self.path, labels=labels):
+        if jaw_options and not is_jaw_scan(self.path, labels=labels):
             raise InputError(f"{self.spec}: {'=, '.join(jaw_options)}= apply to jaw scans (.vtp, or "
                              ".obj with labels JSON), not to single-tooth files or folders")
         if self.path.is_dir():
@@ -200,13 +200,13 @@ class IOSSource:
                                  f"files ({', '.join(MESH_EXTENSIONS)}) named like "
                                  "'..._FDI=26.obj' or 'tooth26.stl'")
             self.kind = "folder"
-        elif _jaw.is_jaw_scan(self.path, labels=labels):
+        elif is_jaw_scan(self.path, labels=labels):
             given = [n for n, v in (("fdi", fdi), ("up", up), ("anterior", anterior)) if v is not None]
             if given:
                 raise InputError(f"{self.spec}: {'=, '.join(given)}= apply to single-tooth files; "
                                  "a jaw scan has its teeth labelled and its arch frame")
-            self._scan = _jaw.load_jaw_scan(self.path, labels=labels, label_map=label_map,
-                                            label_array=label_array, units=units, jaw=jaw)
+            self._scan = load_jaw_scan(self.path, labels=labels, label_map=label_map,
+                                       label_array=label_array, units=units, jaw=jaw)
             self.kind = "jaw"
         else:
             number = fdi_from_filename(self.path) if fdi is None else _fdi.validate_fdi(fdi)
@@ -252,8 +252,6 @@ class IOSSource:
         InputError
             If `fdi` is not a tooth, not in this source, or `seed` is out of range.
         """
-        from synth.teeth import jaw as _jaw
-
         fdi = _fdi.validate_fdi(fdi)
         if fdi not in self.available():
             raise InputError(f"{self.spec}: has no tooth {fdi}; it has "
@@ -265,8 +263,8 @@ class IOSSource:
         seed = int(seed)
         if self._scan is not None:
             if self._frame is None:
-                self._frame = _jaw.arch_frame(self._scan)
-            tooth = _jaw.extract_tooth(self._scan, fdi, frame=self._frame, **self._options)
+                self._frame = arch_frame(self._scan)
+            tooth = extract_tooth(self._scan, fdi, frame=self._frame, **self._options)
             tooth.seed, tooth.source = seed, self.spec
             tooth.params["seed"] = seed
             return tooth

@@ -12,16 +12,13 @@ A jaw scan is one IOS surface (teeth and gums, open) with a tooth label per face
   lower jaw, 1-16 = 48, ..., 41, 31, ..., 38 (an assumption: no lower-jaw file was at hand).
 
 The jaw (upper/lower) follows from the FDI numbers found; a `jaw=` argument or the JSON's "jaw" must
-agree with them.
-
-The arch frame and tooth extraction are `synth.teeth.jaw_frame`; its public names are importable
-from here too.
+agree with them. The scan itself (`JawScan`), its arch frame and tooth extraction are
+`synth.teeth.jaw_frame`.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -31,18 +28,9 @@ import trimesh
 from synth.core import fdi as _fdi
 from synth.core.errors import InputError
 from synth.core.meshio import as_single_trimesh, check_path, read_geometry, units_scale, validated_arrays
-from synth.teeth.jaw_frame import arch_frame, extract_tooth, tooth_centroids
+from synth.teeth.jaw_frame import JawScan
 
-__all__ = [
-    "LABEL_MAPS",
-    "JAW_SCAN_EXTENSIONS",
-    "JawScan",
-    "is_jaw_scan",
-    "load_jaw_scan",
-    "tooth_centroids",
-    "arch_frame",
-    "extract_tooth",
-]
+__all__ = ["LABEL_MAPS", "JAW_SCAN_EXTENSIONS", "is_jaw_scan", "load_jaw_scan"]
 
 JAW_SCAN_EXTENSIONS: tuple[str, ...] = (".vtp", ".obj")
 
@@ -57,76 +45,6 @@ LABEL_MAPS: dict[str, dict[int, int]] = {
 }
 
 _LABEL_ARRAY_NAMES = ("Label", "label", "labels", "Labels")
-
-
-@dataclass
-class JawScan:
-    """One labelled jaw scan.
-
-    Attributes
-    ----------
-    mesh : trimesh.Trimesh
-        The whole surface (teeth and gingiva) in the scan's frame, mm; faces in file order.
-    face_fdi : (n_faces,) int64
-        FDI number of each face, 0 for gingiva.
-    jaw : str
-        'upper' or 'lower'.
-    path : Path
-        The mesh file.
-    labels_path : Path or None
-        The Teeth3DS JSON, None for a .vtp.
-    format : str
-        'vtp' or 'teeth3ds'.
-    label_map : str
-        The label map's name, or 'custom' for a dict.
-    units : str
-        The units given ('auto' resolved to 'mm').
-    scale_to_mm : float
-        Factor applied to the file's coordinates.
-    id_patient : str or None
-        Teeth3DS "id_patient".
-    """
-
-    mesh: trimesh.Trimesh
-    face_fdi: np.ndarray
-    jaw: str
-    path: Path
-    labels_path: Path | None = None
-    format: str = "vtp"
-    label_map: str = "mesh-labeler"
-    units: str = "mm"
-    scale_to_mm: float = 1.0
-    id_patient: str | None = None
-
-    @property
-    def teeth(self) -> tuple[int, ...]:
-        """FDI numbers present, sorted."""
-        return tuple(int(t) for t in np.unique(self.face_fdi) if t != 0)
-
-    def face_mask(self, fdi: int) -> np.ndarray:
-        """(n_faces,) bool: the faces of tooth `fdi` (0: the gingiva)."""
-        return self.face_fdi == int(fdi)
-
-    def submesh(self, fdi: int) -> trimesh.Trimesh:
-        """The faces of tooth `fdi` (0: the gingiva) as a mesh in the scan frame (may be empty)."""
-        part = trimesh.Trimesh(self.mesh.vertices, self.mesh.faces[self.face_mask(fdi)],
-                               process=False)
-        part.remove_unreferenced_vertices()
-        return part
-
-    def require_tooth(self, fdi: int) -> int:
-        """`fdi` validated and present.
-
-        Raises
-        ------
-        InputError
-            If `fdi` is not a permanent tooth or is not in the scan.
-        """
-        fdi = _fdi.validate_fdi(fdi)
-        if fdi not in self.teeth:
-            raise InputError(f"{self.path}: tooth {fdi} is not in this scan; the teeth present are "
-                             f"{', '.join(map(str, self.teeth)) or 'none'}")
-        return fdi
 
 
 # --------------------------------------------------------------------------------------------------

@@ -1,12 +1,11 @@
-"""Jaw scan geometry: the arch frame of a labelled jaw scan, and one tooth extracted into its local frame.
-
-Works on a `synth.teeth.jaw.JawScan` (reading one is there; `synth.teeth.jaw` re-exports every public
-name of this module).
+"""Jaw scan geometry: a labelled jaw scan (`JawScan`), its arch frame, and one tooth extracted into its
+local frame. Reading a scan from its files is `synth.teeth.jaw.load_jaw_scan`.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -16,10 +15,81 @@ from synth.core.errors import InputError
 from synth.teeth.base import Tooth, tooth_centroid
 from synth.teeth.cap import cap_boundaries, largest_component
 
-if TYPE_CHECKING:
-    from synth.teeth.jaw import JawScan
+__all__ = ["JawScan", "tooth_centroids", "arch_frame", "extract_tooth"]
 
-__all__ = ["tooth_centroids", "arch_frame", "extract_tooth"]
+
+# --------------------------------------------------------------------------------------------------
+# the scan
+
+
+@dataclass
+class JawScan:
+    """One labelled jaw scan.
+
+    Attributes
+    ----------
+    mesh : trimesh.Trimesh
+        The whole surface (teeth and gingiva) in the scan's frame, mm; faces in file order.
+    face_fdi : (n_faces,) int64
+        FDI number of each face, 0 for gingiva.
+    jaw : str
+        'upper' or 'lower'.
+    path : Path
+        The mesh file.
+    labels_path : Path or None
+        The Teeth3DS JSON, None for a .vtp.
+    format : str
+        'vtp' or 'teeth3ds'.
+    label_map : str
+        The label map's name, or 'custom' for a dict.
+    units : str
+        The units given ('auto' resolved to 'mm').
+    scale_to_mm : float
+        Factor applied to the file's coordinates.
+    id_patient : str or None
+        Teeth3DS "id_patient".
+    """
+
+    mesh: trimesh.Trimesh
+    face_fdi: np.ndarray
+    jaw: str
+    path: Path
+    labels_path: Path | None = None
+    format: str = "vtp"
+    label_map: str = "mesh-labeler"
+    units: str = "mm"
+    scale_to_mm: float = 1.0
+    id_patient: str | None = None
+
+    @property
+    def teeth(self) -> tuple[int, ...]:
+        """FDI numbers present, sorted."""
+        return tuple(int(t) for t in np.unique(self.face_fdi) if t != 0)
+
+    def face_mask(self, fdi: int) -> np.ndarray:
+        """(n_faces,) bool: the faces of tooth `fdi` (0: the gingiva)."""
+        return self.face_fdi == int(fdi)
+
+    def submesh(self, fdi: int) -> trimesh.Trimesh:
+        """The faces of tooth `fdi` (0: the gingiva) as a mesh in the scan frame (may be empty)."""
+        part = trimesh.Trimesh(self.mesh.vertices, self.mesh.faces[self.face_mask(fdi)],
+                               process=False)
+        part.remove_unreferenced_vertices()
+        return part
+
+    def require_tooth(self, fdi: int) -> int:
+        """`fdi` validated and present.
+
+        Raises
+        ------
+        InputError
+            If `fdi` is not a permanent tooth or is not in the scan.
+        """
+        fdi = _fdi.validate_fdi(fdi)
+        if fdi not in self.teeth:
+            raise InputError(f"{self.path}: tooth {fdi} is not in this scan; the teeth present are "
+                             f"{', '.join(map(str, self.teeth)) or 'none'}")
+        return fdi
 
 
 # --------------------------------------------------------------------------------------------------
@@ -83,8 +153,8 @@ def arch_frame(scan: JawScan) -> np.ndarray:
 
     The paper ("Template construction", after its reference 7) names these axes differently: its
     +Z is our +Y (O towards the incisor midpoint A); its horizontal plane (helped by the second
-    molars' centroids) is our XY plane, so its X/Y are our X/Z up to sign. We follow DESIGN.md:
-    +Z occlusal, +Y anterior.
+    molars' centroids) is our XY plane, so its X/Y are our X/Z up to sign. We follow the frames of
+    `synth.core.fdi`: +Z occlusal, +Y anterior.
 
     Parameters
     ----------

@@ -5,20 +5,17 @@ from __future__ import annotations
 from pathlib import Path
 
 from synth.core.errors import InputError
+from synth.core.paths import shared_root
 from synth.teeth.base import TeethSource
+from synth.teeth.files import IOSSource
+from synth.teeth.procedural import ProceduralSource
+from synth.teeth.ssm import SSMSource
 
-__all__ = ["SOURCE_KINDS", "IOS_OPTIONS", "shared_root", "source_from_spec"]
+__all__ = ["SOURCE_KINDS", "IOS_OPTIONS", "source_from_spec"]
 
 #: Options of 'ios:PATH?key=value&...' (passed to `synth.teeth.files.IOSSource`).
 IOS_OPTIONS = ("up", "anterior", "frame", "units", "cap")
 
-
-def shared_root() -> Path:
-    """The shared data folder: $TOOTHBENCH_SHARED, else ../shared beside the repository."""
-    import os
-
-    root = os.environ.get("TOOTHBENCH_SHARED")
-    return Path(root) if root else Path(__file__).resolve().parents[3] / "shared"
 
 SOURCE_KINDS = {
     "procedural": "our anatomical generator (no data needed)",
@@ -50,8 +47,6 @@ def source_from_spec(spec: str) -> TeethSource:
     """
     kind, _, rest = spec.partition(":")
     if kind == "procedural" and not rest:
-        from synth.teeth.procedural import ProceduralSource
-
         return ProceduralSource()
     if kind in ("ssm", "ios"):
         if not rest:
@@ -69,11 +64,7 @@ def source_from_spec(spec: str) -> TeethSource:
         if not path.exists():
             raise InputError(f"teeth source {spec!r}: {path} does not exist")
         if kind == "ssm":
-            from synth.teeth.ssm import SSMSource
-
             return SSMSource(path)
-        from synth.teeth.files import IOSSource
-
         return IOSSource(path, **options)
     choices = "; ".join(f"'{k}' ({v})" for k, v in SOURCE_KINDS.items())
     raise InputError(f"teeth source {spec!r} not understood; expected one of: {choices}")

@@ -1,5 +1,5 @@
 """Real-population tooth SSM: loading the sjtu-teeth model and sampling crowns from it (fitting it to a
-mesh: `synth.teeth.ssm_fit`).
+mesh: `recon.ssm.fit`).
 
 The model (`../shared/data/sjtu-teeth/ssm`, see its SOURCE.md) holds, per FDI tooth, a mean shape of
 1500 corresponding surface points and 100 PCA modes. Its arch frame is x = the patient's left,
@@ -21,8 +21,9 @@ outward-wound. (The folder's `Mu_normals.npy` is not used: measured, 41-53 % of 
 inwards, so they carry no orientation.) Render-quality meshes come from a fixed sparse Loop-subdivision matrix
 (`RealSSM.refine`): a sample's fine vertices are ``S @ coarse_vertices``.
 
-Measured (DESIGN.md): the crowns in ``sjtu-teeth/crowns/patient0`` fit this SSM's mean to 0.1-0.17 mm
-RMS, so they are probably in its training set. Scores against them are optimistic.
+The crowns in ``sjtu-teeth/crowns/patient0`` fit this SSM's mean to 0.1-0.17 mm RMS with the mean shape
+alone, so they are probably members of its training set: scores against them are optimistic, and
+procedural or other crowns are the unseen test teeth.
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ CASES = [
     ("NaN vertex", '[tooth]\nmesh = "nan.obj"\nsource = ""\n', "vertices are NaN or infinite"),
     ("mesh in metres", '[tooth]\nmesh = "metres.ply"\nsource = ""\n', "metres.ply: mesh looks like metres"),
     ("unknown mesh units", '[tooth]\nmesh = "good.ply"\nmesh_units = "inch"\nsource = ""\n',
-     "tooth.mesh_units: Input should be 'auto', 'mm', 'cm', 'm' or 'um'"),
+     "tooth.mesh_units: Input should be 'auto', 'mm', 'm', 'cm' or 'um'"),
     ("scene name escaping", 'name = "../../../escaped"\n', "name: Value error, scene name '../../../escaped'"
      .replace("Value error, ", "")),
     ("absolute scene name", 'name = "/tmp/escaped"\n', "scene name '/tmp/escaped' is not a plain name"),
@@ -63,7 +63,8 @@ def test_bad_scene_is_one_line_exit_2_and_creates_nothing(tmp_path, capsys, name
 
 
 def test_a_mesh_in_metres_renders_when_its_units_are_given(tmp_path):
-    from synth.scene import check_scene_files, load_scene
+    from synth.scene import check_scene_files
+    from synth.scene_config import load_scene
 
     _mesh_files(tmp_path)
     scene = tmp_path / "scene.toml"

@@ -15,6 +15,14 @@ def test_help_lists_the_teeth_commands(capsys):
     assert "teeth" in out and "info" in out
 
 
+def test_a_missing_command_module_is_an_error_not_a_missing_command(monkeypatch):
+    import synth.cli
+
+    monkeypatch.setattr(synth.cli, "_COMMAND_MODULES", (*synth.cli._COMMAND_MODULES, "synth.no_such_commands"))
+    with pytest.raises(ModuleNotFoundError, match="synth.no_such_commands"):
+        synth.cli.build_parser()
+
+
 @pytest.mark.parametrize("argv, message", [
     (["teeth", "sample", "--tooth", "99", "--out", "x"], "not a permanent tooth"),
     (["teeth", "sample", "--tooth", "26", "--n", "0", "--out", "x"], "at least 1"),

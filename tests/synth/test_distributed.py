@@ -3,7 +3,7 @@
 import pytest
 
 from synth.core.dataset import read_manifest
-from synth.scene import load_scene
+from synth.scene_config import load_scene
 
 
 def _hashes(root):

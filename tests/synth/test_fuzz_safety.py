@@ -71,7 +71,8 @@ SUITE = tomllib.loads((REPO / "scenes" / "suites" / "smoke.toml").read_text())
 @given(st.data())
 def test_fuzzed_scenes_validate_or_fail_with_one_input_error(data):
     from synth.core.paths import is_safe_name
-    from synth.scene import check_scene_files, scene_from_dict
+    from synth.scene import check_scene_files
+    from synth.scene_config import scene_from_dict
 
     scene = SCENE
     for _ in range(data.draw(st.integers(1, 3))):
@@ -91,7 +92,7 @@ def test_fuzzed_scenes_validate_or_fail_with_one_input_error(data):
 @settings(max_examples=150, deadline=None)
 @given(st.data())
 def test_fuzzed_scene_files_are_read_or_refused_with_one_line(data):
-    from synth.scene import load_scene
+    from synth.scene_config import load_scene
 
     text = bytearray((REPO / "scenes" / "test_small.toml").read_bytes())
     for _ in range(data.draw(st.integers(1, 4))):
@@ -116,7 +117,8 @@ def test_fuzzed_scene_files_are_read_or_refused_with_one_line(data):
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.data())
 def test_fuzzed_suites_are_checked_before_any_work_and_stay_inside_their_folders(data):
-    from eval.suite import check_suite, suite_from_dict
+    from eval.suite import check_suite
+    from eval.suite_config import suite_from_dict
 
     suite = SUITE
     for _ in range(data.draw(st.integers(1, 3))):
@@ -235,9 +237,9 @@ def _apply(draw, root: Path, outside: Path, foreign: dict[Path, bytes]) -> None:
 @given(data=st.data())
 def test_fuzzed_dataset_trees_never_pass_verify_and_resume_never_harms_them(data, tiny_dataset, tiny_scene,
                                                                           monkeypatch, capsys):
-    import synth.scene
+    import synth.render_commands
 
-    monkeypatch.setattr(synth.scene, "load_scene", lambda name: tiny_scene)
+    monkeypatch.setattr(synth.render_commands, "load_scene", lambda name: tiny_scene)
     with tempfile.TemporaryDirectory() as tmp:
         box = Path(tmp)
         root, outside = box / "ds", box / "outside"

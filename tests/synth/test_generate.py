@@ -8,7 +8,7 @@ import pytest
 
 from synth.cli import main
 from synth.core.dataset import SAMPLE_FILES, read_manifest
-from synth.scene import load_scene
+from synth.scene_config import load_scene
 
 
 def _hashes(root):

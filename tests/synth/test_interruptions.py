@@ -17,9 +17,10 @@ from synth.core.dataset import read_manifest, verify
 DRIVER = textwrap.dedent('''
     import os, sys
     from pathlib import Path
-    from synth.core import dataset, render
+    from synth import render
+    from synth.core import dataset
     from synth.generate import generate
-    from synth.scene import SceneConfig
+    from synth.scene_config import SceneConfig
 
     point, scene_file, out = sys.argv[1:]
     config = SceneConfig.model_validate_json(Path(scene_file).read_text())
@@ -92,6 +93,12 @@ def test_a_run_killed_at_any_point_resumes_to_the_uninterrupted_files(tiny_datas
     assert sorted(p.name for p in (out / "samples").iterdir()) == ["000000", "000001", "000002"]
 
 
+def _default_sigint() -> None:
+    # a test run started in the background (`cmd &` in a script) ignores SIGINT, and a child that
+    # inherits the ignore never sees Ctrl-C: give the command the terminal's default
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("sig, status, word", [(signal.SIGTERM, 143, "terminated"),
                                               (signal.SIGINT, 130, "interrupted")])
@@ -101,12 +108,13 @@ def test_sigterm_and_sigint_stop_generate_with_a_message_and_keep_complete_sampl
     scene_file.write_text(tiny_scene.model_dump_json())
     out = tmp_path / "ds"
     # the command line itself (its signal handling is under test), reading the tiny scene
-    driver = ("import sys; from pathlib import Path; import synth.scene as s; from synth.cli import main; "
-              "config = s.SceneConfig.model_validate_json(Path(sys.argv[1]).read_text()); "
-              "s.load_scene = lambda name: config; sys.exit(main(sys.argv[2:]))")
+    driver = ("import sys; from pathlib import Path; import synth.render_commands as rc; "
+              "from synth.cli import main; from synth.scene_config import SceneConfig; "
+              "config = SceneConfig.model_validate_json(Path(sys.argv[1]).read_text()); "
+              "rc.load_scene = lambda name: config; sys.exit(main(sys.argv[2:]))")
     process = subprocess.Popen([sys.executable, "-c", driver, str(scene_file), "generate", "tiny", "--out",
                                 str(out), "--n", "40"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               text=True)
+                               text=True, preexec_fn=_default_sigint)
     manifest = out / "manifest.jsonl"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not (manifest.exists() and manifest.read_bytes().endswith(b"\n")):

@@ -12,8 +12,8 @@ import trimesh
 
 from synth.core.errors import InputError
 from synth.teeth.files import IOSSource
-from synth.teeth.jaw import (LABEL_MAPS, JawScan, arch_frame, extract_tooth, is_jaw_scan, load_jaw_scan,
-                             tooth_centroids)
+from synth.teeth.jaw import LABEL_MAPS, is_jaw_scan, load_jaw_scan
+from synth.teeth.jaw_frame import JawScan, arch_frame, extract_tooth, tooth_centroids
 
 # Tooth positions (x, y) in the arch frame, mm: +Y anterior, +X the patient's left (upper jaw).
 ARCH_UPPER = {11: (-4, 22), 21: (4, 22), 12: (-11, 19), 22: (11, 19), 13: (-17, 13), 23: (17, 13),
@@ -239,7 +239,7 @@ def test_missing_labels_json_raises(tmp_path):
 
 def test_obj_with_several_objects_raises(tmp_path, monkeypatch):
     from synth.teeth import jaw
-    monkeypatch.setattr(jaw, "_read_geometry", lambda p, **k: trimesh.Scene(
+    monkeypatch.setattr(jaw, "read_geometry", lambda p, **k: trimesh.Scene(
         [trimesh.creation.box(), trimesh.creation.icosphere()]))
     obj = tmp_path / "scan.obj"
     obj.write_text("v 0 0 0\n")
@@ -249,7 +249,7 @@ def test_obj_with_several_objects_raises(tmp_path, monkeypatch):
 
 def test_obj_whose_vertices_were_reordered_raises(tmp_path, monkeypatch):
     from synth.teeth import jaw
-    monkeypatch.setattr(jaw, "_read_geometry", lambda p, **k: trimesh.Trimesh(
+    monkeypatch.setattr(jaw, "read_geometry", lambda p, **k: trimesh.Trimesh(
         [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], process=False))
     obj = tmp_path / "scan.obj"
     obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 5 5 5\nf 1 2 3\n")

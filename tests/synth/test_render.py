@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from synth.scene import SCENES_DIR, sample_scene, scene_from_dict
+from synth.scene import sample_scene
+from synth.scene_config import SCENES_DIR, scene_from_dict
 
 
 def _config(**changes):

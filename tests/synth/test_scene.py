@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from synth.core.errors import InputError
-from synth.scene import (SCENES_DIR, Choice, Normal, Uniform, builtin_scenes, draw, load_scene, sample_scene,
-                         scene_from_dict)
+from synth.scene import sample_scene
+from synth.scene_config import (SCENES_DIR, Choice, Normal, Uniform, builtin_scenes, draw, load_scene,
+                                scene_from_dict)
 
 
 def _small() -> dict:

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from synth.sensor import apply_sensor, exposure_scale, luminance, srgb_decode, srgb_encode, srgb_encode8
+from synth.core.color import srgb_decode, srgb_encode
+from synth.sensor import apply_sensor, exposure_scale, luminance, srgb_encode8
 
 PARAMS = {"exposure_target": 0.5, "exposure_ev": 0.0, "vignetting": 0.0, "full_well_e": 1000.0,
           "read_noise_e": 3.0, "jpeg_quality": 0}

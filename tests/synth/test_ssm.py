@@ -1,8 +1,5 @@
-"""Tests of synth.teeth.ssm: loading, triangulating, sampling and fitting the sjtu-teeth SSM.
-
-The patient0 crowns are probably in the SSM's training set (DESIGN.md): the small residuals of fits
-to them are a sanity check of the fitter, not a measure of how well the SSM generalises.
-"""
+"""Tests of synth.teeth.ssm: loading, triangulating and sampling the sjtu-teeth SSM (fitting it:
+tests/recon/test_ssm_fit.py)."""
 
 from __future__ import annotations
 
@@ -15,18 +12,12 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from synth.core.errors import InputError
+from synth.core.surface import Surface
 from synth.teeth import ssm as ssm_mod
-from synth.teeth import ssm_fit as fit_mod
 from synth.teeth.base import TeethSource
 from synth.teeth.ssm import SSMSource, load_real_ssm, sample_shape
-from synth.teeth.ssm_fit import fit_ssm
 
 pytestmark = pytest.mark.shared
-
-
-def _rotation(axis, degrees: float) -> np.ndarray:
-    axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
-    return fit_mod._rotvec_to_matrix(np.radians(degrees) * axis)
 
 
 def _crown_local(crowns_dir: Path, fdi: int) -> trimesh.Trimesh:
@@ -97,7 +88,11 @@ def test_refined_mesh_is_watertight_render_quality(sjtu_ssm_dir):
     assert len(fine.vertices) == 16 * (1500 - 2) + 2
     assert np.median(fine.edges_unique_length) < 0.15
     # subdivision smooths but stays on the coarse surface to a small fraction of a mm
-    d = fit_mod.surface_distances(fine, ssm.mesh(), n_samples=5000)
+    coarse = ssm.mesh()
+    on_fine = trimesh.sample.sample_surface(fine, 5000, seed=0)[0]
+    on_coarse = trimesh.sample.sample_surface(coarse, 5000, seed=1)[0]
+    d = np.concatenate([Surface(coarse.vertices, coarse.faces).distance(on_fine),
+                        Surface(fine.vertices, fine.faces).distance(on_coarse)])
     assert np.sqrt(np.mean(d ** 2)) < 0.05
 
 
@@ -197,62 +192,3 @@ def test_source_errors(sjtu_ssm_dir, tmp_path):
         src.sample(18, 0)
     with pytest.raises(InputError, match="seed"):
         src.sample(16, -1)
-
-
-# -- fitting ------------------------------------------------------------------------------------
-
-def test_fit_recovers_known_similarity_and_coefficients(sjtu_ssm_dir):
-    ssm = load_real_ssm(sjtu_ssm_dir, 36)
-    c_true = np.clip(np.random.default_rng(1).standard_normal(30), -2.5, 2.5)
-    rot = _rotation([1.0, 2.0, 3.0], 20.0)
-    shift = np.array([3.0, -2.0, 5.0])
-    target = trimesh.Trimesh(1.1 * ssm.shape(c_true * ssm.sigma[:30]) @ rot.T + shift, ssm.faces,
-                             process=False)
-    fit = fit_ssm(ssm, target, n_modes=30)
-    assert fit.converged
-    assert fit.rms_mm < 0.02 and fit.max_mm < 0.05          # tolerance: the prior's small bias
-    assert fit.scale == pytest.approx(1.1, abs=2e-3)
-    assert np.degrees(np.arccos((np.trace(fit.rotation.T @ rot) - 1) / 2)) < 0.1
-    np.testing.assert_allclose(fit.translation, shift, atol=0.01)
-    np.testing.assert_allclose(fit.coefficients_sigma, c_true, atol=0.2)
-    np.testing.assert_allclose(fit.coefficients, fit.coefficients_sigma * ssm.sigma[:30])
-    assert fit.vertices.shape == (1500, 3) and fit.mesh.is_watertight
-
-
-def test_fit_mean_to_real_crown_is_close(sjtu_ssm_dir, sjtu_crowns_dir):
-    # optimistic: patient0's crowns are probably in the SSM's training set (DESIGN.md)
-    ssm = load_real_ssm(sjtu_ssm_dir, 16)
-    crown = _crown_local(sjtu_crowns_dir, 16)
-    mean_only = fit_ssm(ssm, crown, n_modes=0)
-    assert mean_only.rms_mm < 0.2 and mean_only.coefficients.shape == (0,)
-    full = fit_ssm(ssm, crown, n_modes=30)
-    assert full.rms_mm < 0.08 < mean_only.rms_mm
-    assert np.abs(full.coefficients_sigma).max() <= 3.0 + 1e-9
-    assert full.rotation_deg < 20.0                           # same frame convention: small rotation
-
-
-def test_fit_recovers_arch_frame_crown_by_principal_axes(sjtu_ssm_dir, sjtu_crowns_dir):
-    # the crown left in the sjtu arch frame: 90 degrees from ours, found by the principal-axes starts
-    ssm = load_real_ssm(sjtu_ssm_dir, 16)
-    raw = trimesh.load(sjtu_crowns_dir / "Ref_Mesh_Tag=0_FDI=16.obj", process=False)
-    fit = fit_ssm(ssm, raw, n_modes=0)
-    assert fit.start.startswith("pca") and fit.rms_mm < 0.2
-
-
-def test_fit_errors(sjtu_ssm_dir):
-    ssm = load_real_ssm(sjtu_ssm_dir, 16)
-    box = trimesh.creation.box((8.0, 8.0, 6.0))
-    with pytest.raises(InputError, match="expected a trimesh.Trimesh"):
-        fit_ssm(ssm, box.vertices)
-    with pytest.raises(InputError, match="no faces"):
-        fit_ssm(ssm, trimesh.Trimesh())
-    with pytest.raises(InputError, match="n_modes=-1; expected an integer 0-100"):
-        fit_ssm(ssm, box, n_modes=-1)
-    with pytest.raises(InputError, match="n_modes=200"):
-        fit_ssm(ssm, box, n_modes=200)
-    with pytest.raises(InputError, match="max_sigma"):
-        fit_ssm(ssm, box, max_sigma=-1.0)
-    with pytest.raises(InputError, match="iterations"):
-        fit_ssm(ssm, box, iterations=0)
-    with pytest.raises(InputError, match="regularization"):
-        fit_ssm(ssm, box, regularization=np.nan)

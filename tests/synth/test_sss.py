@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from synth.core.errors import InputError
-from synth.scene import SCENES_DIR, load_scene, sample_scene, scene_from_dict
+from synth.scene import sample_scene
+from synth.scene_config import SCENES_DIR, load_scene, scene_from_dict
 
 
 def _config(**render):
@@ -58,9 +59,9 @@ def test_tooth_boundary_drops_only_external_reflection():
     import drjit as dr
     import mitsuba as mi
 
-    from synth.render import _register_boundary
+    from synth.materials import register_tooth_boundary
 
-    _register_boundary(mi, dr)
+    register_tooth_boundary(mi, dr)
     inner = {"type": "roughdielectric", "int_ior": 1.63, "alpha": 0.2}
 
     def f(ext, wi_z, wo_z):
@@ -87,7 +88,7 @@ def test_oidn_denoising_keeps_the_tooth_brightness():
     m = passes.mask > 0
     img = passes.image_linear[m]
     assert np.isfinite(img).all() and passes.timings["denoise"] > 0
-    # the raw volpath estimate is heavy-tailed (DESIGN.md): compare with a 16-spp raw render
+    # the raw volpath estimate is heavy-tailed (bench/FINDINGS.md): compare with a 16-spp raw render
     raw = RenderWorker(_config(spp=16, diffuse_spp=1)).render(sample).image_linear
     assert abs(img.mean() / raw[m].mean() - 1) < 0.35
     # and the 2-spp denoised image is smoother than the 16-spp raw one (neighbouring-pixel steps)
@@ -103,9 +104,11 @@ def _matched_bsdf(ext=1.0, alpha=0.2, eta=1.63):
     import mitsuba as mi
 
     from synth.materials import register_matched_boundary, sss_boundary_dict
+    from synth.scene_config import WetEnamel
 
     register_matched_boundary(mi, dr)
-    desc = sss_boundary_dict({"enamel_ior": eta, "enamel_roughness": alpha ** 0.5}, boundary="matched")
+    enamel = WetEnamel(type="wet_enamel", enamel_ior=eta, enamel_roughness=alpha ** 0.5)
+    desc = sss_boundary_dict(enamel, boundary="matched")
     desc["albedo"] = {"type": "rgb", "value": 0.5}
     desc["external_reflection"] = ext
     return mi, dr, mi.load_dict(desc)
@@ -172,9 +175,10 @@ def test_matched_boundary_diffuse_pass_drops_only_external_reflection():
 
 def test_sss_boundary_dict_names_the_choices():
     from synth.materials import sss_boundary_dict
+    from synth.scene_config import WetEnamel
 
     with pytest.raises(ValueError, match="'dielectric' or 'matched'"):
-        sss_boundary_dict({"enamel_ior": 1.63, "enamel_roughness": 0.3}, boundary="null")
+        sss_boundary_dict(WetEnamel(type="wet_enamel"), boundary="null")
 
 
 def test_matched_sss_diffuse_pass_is_no_brighter_than_the_image():
@@ -338,10 +342,11 @@ def _backlit_slab(translucent: bool) -> np.ndarray:
 
     from synth.materials import (gingiva_boundary_dict, gingiva_medium_dict, principled_dict,
                                  register_matched_boundary)
-    from synth.scene import Gingiva, gingiva_base
+    from synth.scene import gingiva_base
+    from synth.scene_config import Gingiva
 
     register_matched_boundary(mi, dr)
-    material = Gingiva(type="gingiva").model_dump()
+    material = Gingiva(type="gingiva")
     sheet = _sheet()
     base = gingiva_base(sheet, depth_mm=1.0)
 
@@ -351,7 +356,7 @@ def _backlit_slab(translucent: bool) -> np.ndarray:
         if medium:
             props["interior"] = mi.load_dict(gingiva_medium_dict(material))
         out = mi.Mesh(name, len(m.vertices), len(m.faces), props, has_vertex_normals=False)
-        out.add_attribute("vertex_color", 3, np.tile(np.float32(material["color"]), len(m.vertices)))
+        out.add_attribute("vertex_color", 3, np.tile(np.float32(material.color), len(m.vertices)))
         p = mi.traverse(out)
         p["vertex_positions"] = mi.Float(np.asarray(m.vertices, np.float32).ravel())
         p["faces"] = mi.UInt32(np.asarray(m.faces, np.uint32).ravel())
@@ -410,8 +415,10 @@ def test_translucent_gingiva_keeps_the_maps_and_labels_its_walls_gingiva():
 
 def test_similarity_relation_keeps_absorption_and_reduces_scattering_to_isotropic():
     from synth.materials import sss_medium_dict, sss_medium_params
+    from synth.scene_config import WetEnamel
 
-    enamel = {"scattering_per_mm": 6.6, "anisotropy": 0.68, "absorption_per_mm": [0.01, 0.02, 0.04]}
+    enamel = WetEnamel(type="wet_enamel", scattering_per_mm=6.6, anisotropy=0.68,
+                       absorption_per_mm=(0.01, 0.02, 0.04))
     exact = sss_medium_params(enamel)
     reduced = sss_medium_params(enamel, similarity=True)
     assert exact["g"] == 0.68 and reduced["g"] == 0.0
@@ -424,3 +431,41 @@ def test_similarity_relation_keeps_absorption_and_reduces_scattering_to_isotropi
     assert sss_medium_dict(enamel, similarity=True)["phase"] == {"type": "hg", "g": 0.0}
     with pytest.raises(InputError, match="render.sss_similarity"):
         _config(sss_similarity="maybe")
+
+
+def test_sss_samples_carry_their_dentin_cores_and_gingiva_slab():
+    from synth.scene import gingiva_base
+
+    sample = sample_scene(_translucent_config(), 0)
+    assert set(sample.dentin_cores) == {sample.fdi, *sample.neighbours} and len(sample.neighbours) == 2
+    # the target's core: its rendered surface moved enamel_thickness_mm inwards, tones times dentin / enamel
+    core, colors = sample.dentin_cores[sample.fdi]
+    mesh, tones = sample.rendered_tooth()
+    enamel = sample.params["materials"]["enamel"]
+    assert np.allclose(core.vertices, mesh.vertices - enamel["enamel_thickness_mm"] * mesh.vertex_normals)
+    assert np.array_equal(core.faces, mesh.faces) and colors.dtype == np.float32
+    ratio = np.asarray(enamel["dentin_color"]) / np.asarray(enamel["enamel_color"])
+    np.testing.assert_allclose(colors, np.clip(tones * ratio, 0, 1), rtol=1e-6)
+    base = gingiva_base(sample.gingiva, depth_mm=sample.params["gingiva"]["slab_depth_mm"])
+    assert np.array_equal(sample.gingiva_base.vertices, base.vertices)
+    # the fast preset needs neither, nor does an opaque gingiva
+    fast = sample_scene(scene_from_dict(tomllib.loads((SCENES_DIR / "test_small.toml").read_text())), 0)
+    assert fast.dentin_cores == {} and fast.gingiva_base is None
+    data = tomllib.loads((SCENES_DIR / "test_small.toml").read_text())
+    data["preset"] = "sss"
+    data["materials"]["gingiva"]["translucent"] = False
+    assert sample_scene(scene_from_dict(data), 0).gingiva_base is None
+
+
+def test_the_renderer_refuses_an_sss_sample_without_its_sampled_geometry():
+    from synth.render import RenderWorker
+
+    config = _translucent_config()
+    sample = sample_scene(config, 0)
+    del sample.dentin_cores[sample.fdi]
+    with pytest.raises(ValueError, match="'tooth' has no dentin core.*synth.scene.sample_scene"):
+        RenderWorker(config).render(sample)
+    sample = sample_scene(config, 0)
+    sample.gingiva_base = None
+    with pytest.raises(ValueError, match="needs the sample's gingiva_base.*synth.scene.sample_scene"):
+        RenderWorker(config).render(sample)
