@@ -4,11 +4,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
 
 import numpy as np
+
+from recon.methods_builtin import resolve_ssm
+from recon.reconstruct import reconstruct
+from recon.ssm import BuildOptions, build_ssm, load_library, load_ssm, save_ssm
+from recon.ssm.quality import compactness
+from synth.core.camera import Camera
+from synth.core.dataset import SampleFile, decode
+from synth.core.errors import InputError
 
 __all__ = ["register"]
 
@@ -103,9 +112,6 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
 def _cmd_build(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from recon.ssm import BuildOptions, build_ssm, load_library, save_ssm
-    from synth.core.errors import InputError
-
     if args.out.suffix.lower() != ".npz" or args.out.is_dir():
         raise InputError(f"--out {args.out}: expected an .npz file path (e.g. ssm26.npz)")
     if not args.out.parent.is_dir():
@@ -144,9 +150,6 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from recon.ssm import load_ssm
-    from recon.ssm.quality import compactness
-
     ssm = load_ssm(args.file)
     cum = compactness(ssm.variances)
     k95 = int(np.searchsorted(cum, 0.95) + 1) if len(cum) else 0
@@ -186,22 +189,14 @@ def _parse_value(text: str):
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
-    import os
-
-    from recon.methods_builtin import resolve_ssm
-    from recon.reconstruct import reconstruct
-    from synth.core.camera import Camera
-    from synth.core.dataset import decode
-    from synth.core.errors import InputError
-
     if args.sample is not None:
         if args.image or args.camera:
             raise InputError("give a sample folder or --image with --camera, not both")
         if not args.sample.is_dir():
             raise InputError(f"SAMPLE {args.sample} is not a folder; give a dataset sample folder "
                              "(DATASET/samples/<id>), or --image IMG --camera camera.json")
-        image_path, camera_path = args.sample / "image.png", args.sample / "camera.json"
-        mask_path = args.mask or args.sample / "mask.png"
+        image_path, camera_path = args.sample / SampleFile.IMAGE, args.sample / SampleFile.CAMERA
+        mask_path = args.mask or args.sample / SampleFile.MASK
     else:
         if not (args.image and args.camera):
             raise InputError("give a sample folder, or --image IMG --camera camera.json")

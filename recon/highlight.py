@@ -2,7 +2,7 @@
 
 Shared by the reconstruction (its "highlight removal" step) and the highlight stress tests. Each
 method takes an RGB uint8 image and an optional tooth mask and returns a `HighlightResult`; new
-methods register with `@register_highlight_method("name")`.
+methods register with `@register_highlight_method("name")` (both in `recon.highlight_methods.registry`).
 
 Built in:
 
@@ -11,9 +11,10 @@ Built in:
   inpainting (Telea's fast marching method, or Navier-Stokes).
 
 Detection does not rely on chromaticity (on enamel under a white LED, diffuse and specular colours
-nearly coincide; see DESIGN.md): a pixel is a highlight when its luminance exceeds `ratio` times the
-local background luminance (a median over `window_px`, taken inside the mask) and is among the
-brightest of the tooth; the detections are grown by `dilate_px` to cover the highlights' soft rims.
+nearly coincide; see `recon.highlight_methods`): a pixel is a highlight when its luminance exceeds
+`ratio` times the local background luminance (a median over `window_px`, taken inside the mask) and
+is among the brightest of the tooth; the detections are grown by `dilate_px` to cover the
+highlights' soft rims.
 
 References
 ----------
@@ -24,66 +25,15 @@ CVPR 2001.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
-
 import cv2
 import numpy as np
 
+import recon.highlight_methods  # noqa: F401  (registers the published methods and the external command)
+from recon.highlight_methods.registry import (HighlightResult, check_image_mask, highlight_method,
+                                              register_highlight_method)
 from synth.core.errors import InputError
 
-__all__ = ["HighlightResult", "HIGHLIGHT_METHODS", "register_highlight_method", "available_highlight_methods",
-           "detect_highlights", "remove_highlights"]
-
-
-@dataclass(frozen=True)
-class HighlightResult:
-    """A highlight-free estimate of an image.
-
-    Attributes
-    ----------
-    image : (H, W, 3) uint8
-        The estimate of the diffuse image.
-    detected : (H, W) bool
-        Pixels the method treated as highlights (all False for methods without a detection step).
-    method : str
-    params : dict
-    """
-
-    image: np.ndarray
-    detected: np.ndarray
-    method: str
-    params: dict[str, Any] = field(default_factory=dict)
-
-
-HIGHLIGHT_METHODS: dict[str, Callable[..., HighlightResult]] = {}
-
-
-def register_highlight_method(name: str) -> Callable:
-    """Decorator: register `fn(image, mask, **options) -> HighlightResult` under `name`."""
-    def wrap(fn: Callable[..., HighlightResult]) -> Callable[..., HighlightResult]:
-        if name in HIGHLIGHT_METHODS:
-            raise ValueError(f"highlight method {name!r} is already registered")
-        HIGHLIGHT_METHODS[name] = fn
-        return fn
-    return wrap
-
-
-def available_highlight_methods() -> list[str]:
-    return sorted(HIGHLIGHT_METHODS)
-
-
-def _check(image: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    image = np.asarray(image)
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise InputError(f"image is {image.shape} {image.dtype}; expected (H, W, 3) uint8 RGB")
-    if mask is None:
-        return image, np.ones(image.shape[:2], bool)
-    mask = np.asarray(mask) > 0
-    if mask.shape != image.shape[:2]:
-        raise InputError(f"mask is {mask.shape}, expected {image.shape[:2]} to match the image")
-    return image, mask
+__all__ = ["detect_highlights", "remove_highlights"]
 
 
 def _luminance(image: np.ndarray) -> np.ndarray:
@@ -118,7 +68,7 @@ def detect_highlights(image: np.ndarray, mask: np.ndarray | None = None, *, rati
     InputError
         On a bad image or mask, ratio <= 1 or an even window.
     """
-    image, mask = _check(image, mask)
+    image, mask = check_image_mask(image, mask)
     if ratio <= 1:
         raise InputError(f"ratio {ratio} should exceed 1 (a highlight is brighter than its surroundings)")
     if window_px < 3 or window_px % 2 == 0:
@@ -139,12 +89,12 @@ def detect_highlights(image: np.ndarray, mask: np.ndarray | None = None, *, rati
 
 @register_highlight_method("none")
 def _none(image: np.ndarray, mask: np.ndarray | None = None) -> HighlightResult:
-    image, mask = _check(image, mask)
+    image, mask = check_image_mask(image, mask)
     return HighlightResult(image.copy(), np.zeros(mask.shape, bool), "none")
 
 
 def _inpaint(image, mask, flag, name, *, radius_px: float = 5.0, **detect) -> HighlightResult:
-    image, mask = _check(image, mask)
+    image, mask = check_image_mask(image, mask)
     found = detect_highlights(image, mask, **detect)
     out = cv2.inpaint(image, found.astype(np.uint8), radius_px, flag) if found.any() else image.copy()
     return HighlightResult(out, found, name, {"radius_px": radius_px, **detect})
@@ -169,15 +119,8 @@ def remove_highlights(image: np.ndarray, mask: np.ndarray | None = None, *, meth
     InputError
         If the method is not registered, or as the method raises.
     """
-    if method not in HIGHLIGHT_METHODS:
-        raise InputError(f"highlight-removal method {method!r} not known; expected one of "
-                         f"{available_highlight_methods()}")
+    run = highlight_method(method)
     try:
-        return HIGHLIGHT_METHODS[method](image, mask, **options)
+        return run(image, mask, **options)
     except TypeError as error:
         raise InputError(f"highlight-removal method {method!r}: {error}") from None
-
-
-# the published methods register themselves into HIGHLIGHT_METHODS on import (circular import safe:
-# everything they use from this module is defined above)
-import recon.highlight_methods  # noqa: E402,F401

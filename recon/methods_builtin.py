@@ -24,11 +24,13 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from recon.methods import MethodResult, SampleInputs, register_method
+from recon.method_registry import MethodResult, SampleInputs, register_method
 from recon.reconstruct import METHODS, parse_options, reconstruct
 from recon.ssm.model import SSM, load_ssm, ssm_from_real
+from synth.core.camera import Camera
+from synth.core.dataset import decode
 from synth.core.errors import InputError
-from synth.teeth.sources import shared_root
+from synth.core.paths import shared_root
 
 __all__ = ["sjtu_ssm_dir", "resolve_ssm", "PaperMethod"]
 
@@ -90,9 +92,6 @@ class PaperMethod:
         parse_options(self.name, opts)
 
     def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
-        from synth.core.camera import Camera
-        from synth.core.dataset import decode
-
         opts = dict(options)
         spec = opts.pop("ssm", "sjtu")
         t0 = time.perf_counter()

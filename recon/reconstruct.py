@@ -28,10 +28,8 @@ Pipeline (`reconstruct`), every stage switchable for ablations (`ReconOptions`):
    around the fitted surface instead of also lowering the whole occlusal table by mean(H), an
    offset the alignment and shape fit have already settled ("absolute": H as given).
 
-Choices beyond the paper (robust outline, subdivision, relative detail) were measured on the seed-0
-datasets of `scenes/suites/paper_table3.toml` (12 images, teeth 26 and 45, oracle masks): RMSD
-of `proposed` 0.487/0.291 mm (26/45) with none of them, 0.410/0.284 with all three; each ablates
-by its option.
+Choices beyond the paper (robust outline, subdivision, relative detail) each ablate by their option
+(`ABLATIONS`). Measurements: bench/FINDINGS.md (reconstruction choices).
 
 Reading of E_total. The paper minimises E_total = E_proj + lambda1 E_height + lambda2 E_reg over
 (alpha, T). With the injection applied as given, E_height (the agreement of the injected relief with
@@ -65,10 +63,11 @@ from recon.align import (align_template, bilinear, edge_distance, mesial_quadran
                          render_silhouette, undistort_mask)
 from recon.heightfield import height_field
 from recon.highlight import remove_highlights
+from recon.sam import load_segmenter
 from recon.segment import segment
 from recon.ssm.model import SSM
 from synth.core.camera import Camera
-from synth.core.errors import InputError
+from synth.core.errors import InputError, validation_message
 from synth.core.surface import Surface
 from synth.core.transform import Similarity
 
@@ -167,11 +166,9 @@ def parse_options(method: str, options: dict[str, Any] | None = None) -> ReconOp
     try:
         return _check_sam(method, ReconOptions(**values))
     except ValidationError as error:
-        first = error.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
         allowed = sorted(ReconOptions.model_fields) + sorted(_SWITCHES) + ["ablate"]
-        hint = f"; switches are {allowed}" if first["type"] == "extra_forbidden" else ""
-        raise InputError(f"{method} option {where}: {first['msg']} (got {first.get('input')!r}){hint}") from None
+        raise InputError(validation_message(error.errors(), f"{method} option", unknown_hint=lambda loc: (
+            f"; switches are {allowed}"))) from None
 
 
 def _check_sam(method: str, opts: ReconOptions) -> ReconOptions:
@@ -334,8 +331,6 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
     opts = options if isinstance(options, ReconOptions) else parse_options(method, options)
     sam = None
     if opts.segmenter == "sam":
-        from recon.sam import load_segmenter
-
         _check_sam(method, opts)
         sam = load_segmenter(opts.sam_encoder, opts.sam_decoder)
     image = np.asarray(image)

@@ -22,7 +22,7 @@ a padding point (0, 0) labelled -1. The candidates are the decoder's multimask o
 (the default export) the last three, M = {m1, m2, m3} of the paper (output 0 is the single-mask
 token, which segment-anything's predictor also drops when asked for several masks); with any other k
 (1 for ``--return-single-mask``), all of them. Among the candidates whose binary mask holds the prompt
-pixel, the one of highest predicted IoU is taken (`recon.segment.select_candidate`; the paper gives
+pixel, the one of highest predicted IoU is taken (`select_candidate`; the paper gives
 no fallback, so no candidate holding the point is an error), and binarised as
 ``sigmoid(logit) > tau``. The paper leaves tau's value open; the default 0.5 is SAM's own threshold
 (logit 0).
@@ -47,11 +47,10 @@ from typing import Any
 
 import numpy as np
 
-from recon.segment import select_candidate
 from synth.core.errors import InputError
 
 __all__ = ["IMAGE_SIZE", "PIXEL_MEAN", "PIXEL_STD", "DECODER_INPUTS", "SamPrediction", "SamSegmenter",
-           "resized_size", "to_model_frame", "preprocess", "load_segmenter"]
+           "resized_size", "to_model_frame", "preprocess", "select_candidate", "load_segmenter"]
 
 #: The longest side of SAM's input frame, px.
 IMAGE_SIZE = 1024
@@ -381,6 +380,33 @@ class SamSegmenter:
         chosen = int(candidates[select_candidate(binary, scores[candidates], (x, y))])
         mask = binary[list(candidates).index(chosen)]
         return SamPrediction(mask, chosen, candidates, scores, logits, coords, labels, (x, y), tau, cached)
+
+
+def select_candidate(masks: np.ndarray, scores: np.ndarray, prompt: tuple[float, float]) -> int:
+    """The seed paper's rule: argmax of predicted IoU over the candidates that contain the prompt.
+
+    Parameters
+    ----------
+    masks : (k, H, W) bool
+    scores : (k,) float
+    prompt : (x, y)
+
+    Returns
+    -------
+    int
+        Index of the chosen candidate.
+
+    Raises
+    ------
+    InputError
+        If no candidate contains the prompt point.
+    """
+    x, y = int(round(prompt[0])), int(round(prompt[1]))
+    contains = np.array([bool(m[y, x]) for m in masks])
+    if not contains.any():
+        raise InputError(f"no candidate mask contains the prompt point ({x}, {y}); move the prompt "
+                         "inside the target crown")
+    return int(np.argmax(np.where(contains, scores, -np.inf)))
 
 
 def _check_tau(tau: float) -> None:

@@ -10,25 +10,21 @@ Backends:
   its holes filled.
 - ``sam``: the paper's Segment Anything, through onnxruntime from the user's ONNX exports
   (`recon.sam`): among SAM's candidate masks that contain the prompt point, the one of highest
-  predicted IoU (`select_candidate`), binarised at sigmoid(logit) > tau.
+  predicted IoU (`recon.sam.select_candidate`), binarised at sigmoid(logit) > tau.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 from scipy import ndimage
 
+from recon.sam import SamSegmenter
 from synth.core.errors import InputError
 
-if TYPE_CHECKING:
-    from recon.sam import SamSegmenter
-
-__all__ = ["SEGMENTERS", "Segmentation", "mask_centroid_prompt", "degrade_mask", "select_candidate",
-           "segment"]
+__all__ = ["SEGMENTERS", "Segmentation", "mask_centroid_prompt", "degrade_mask", "segment"]
 
 SEGMENTERS = ("classical", "oracle", "sam")
 
@@ -89,33 +85,6 @@ def degrade_mask(mask: np.ndarray, px: int) -> np.ndarray:
     disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(px) + 1, 2 * abs(px) + 1))
     op = cv2.dilate if px > 0 else cv2.erode
     return op(mask.astype(np.uint8), disk).astype(bool)
-
-
-def select_candidate(masks: np.ndarray, scores: np.ndarray, prompt: tuple[float, float]) -> int:
-    """The seed paper's rule: argmax of predicted IoU over the candidates that contain the prompt.
-
-    Parameters
-    ----------
-    masks : (k, H, W) bool
-    scores : (k,) float
-    prompt : (x, y)
-
-    Returns
-    -------
-    int
-        Index of the chosen candidate.
-
-    Raises
-    ------
-    InputError
-        If no candidate contains the prompt point.
-    """
-    x, y = int(round(prompt[0])), int(round(prompt[1]))
-    contains = np.array([bool(m[y, x]) for m in masks])
-    if not contains.any():
-        raise InputError(f"no candidate mask contains the prompt point ({x}, {y}); move the prompt "
-                         "inside the target crown")
-    return int(np.argmax(np.where(contains, scores, -np.inf)))
 
 
 def _classical(image: np.ndarray, prompt: tuple[float, float], *, window_px: int,

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from recon.highlight import HighlightResult, _check
+from recon.highlight_methods.registry import HighlightResult, check_image_mask
+from synth.core.color import srgb_decode_curve, srgb_encode
 from synth.core.errors import InputError
 
 __all__ = ["srgb_to_linear", "linear_to_srgb", "Prepared", "prepare", "finish", "kmeans_labels",
@@ -21,14 +22,12 @@ __all__ = ["srgb_to_linear", "linear_to_srgb", "Prepared", "prepare", "finish", 
 def srgb_to_linear(image: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 sRGB -> (H, W, 3) float32 linear RGB in [0, 1] (IEC 61966-2-1)."""
     c = np.asarray(image, np.float32) / 255.0
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    return srgb_decode_curve(c).astype(np.float32)
 
 
 def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
     """(H, W, 3) float linear RGB -> (H, W, 3) uint8 sRGB (clipped to [0, 1] first)."""
-    c = np.clip(np.asarray(linear, np.float32), 0.0, 1.0)
-    s = np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
-    return np.clip(np.rint(s * 255.0), 0, 255).astype(np.uint8)
+    return np.clip(np.rint(srgb_encode(linear) * 255.0), 0, 255).astype(np.uint8)
 
 
 class Prepared:
@@ -59,9 +58,9 @@ def prepare(image: np.ndarray, mask: np.ndarray | None, *, linear: bool) -> Prep
     Raises
     ------
     InputError
-        On a bad image or mask (`recon.highlight._check`).
+        On a bad image or mask (`recon.highlight_methods.registry.check_image_mask`).
     """
-    image, mask = _check(image, mask)
+    image, mask = check_image_mask(image, mask)
     if mask.any():
         rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
         box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))

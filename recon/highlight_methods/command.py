@@ -4,15 +4,14 @@
 image (and the mask) as PNG files into a temporary folder, runs the command, and reads the output
 PNG back. Placeholders: ``{in}`` the input image (RGB PNG, the dataset's sRGB), ``{out}`` where the
 program must write its (H, W, 3) result PNG, ``{mask}`` the tooth mask (uint8 0/255), ``{python}``
-this interpreter. The command line is split like a shell would (`shlex`), but no shell runs it.
+this interpreter. The command line is split like a shell would, but no shell runs it
+(`recon.command_runner`, which also runs the external reconstruction methods).
 On the command line of ``toothbench highlight``, ``--method "command:python my.py {in} {out}"`` is the
 same.
 """
 
 from __future__ import annotations
 
-import shlex
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -20,12 +19,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from recon.highlight import HighlightResult, _check, register_highlight_method
+from recon.command_runner import CommandError, fill_template, parse_template, run_command
+from recon.highlight_methods.registry import HighlightResult, check_image_mask, register_highlight_method
+from synth.core.dataset import SampleFile
 from synth.core.errors import InputError
 
 __all__ = ["command", "PLACEHOLDERS"]
 
 PLACEHOLDERS = ("in", "out", "mask", "python")
+
+_WHAT = "highlight method 'command'"
 
 
 @register_highlight_method("command")
@@ -49,42 +52,33 @@ def command(image: np.ndarray, mask: np.ndarray | None = None, *, template: str 
     Raises
     ------
     InputError
-        If the template lacks ``{in}``/``{out}`` or names an unknown placeholder, the program fails
-        or times out, or its output is missing or of the wrong size.
+        If the template lacks ``{in}``/``{out}`` or names an unknown placeholder
+        (`recon.command_runner.parse_template`), the program fails, cannot be started or times out
+        (`recon.command_runner.CommandError`, in the message), or its output is missing or of the
+        wrong size.
     """
-    image, mask = _check(image, mask)
+    image, mask = check_image_mask(image, mask)
     if "{in}" not in template or "{out}" not in template:
-        raise InputError(f"highlight method 'command': template {template!r} must contain {{in}} and "
+        raise InputError(f"{_WHAT}: template {template!r} must contain {{in}} and "
                          "{out}, e.g. 'python my_method.py {in} {out}'")
+    args = parse_template(template, PLACEHOLDERS, what=_WHAT)
     with tempfile.TemporaryDirectory(prefix="toothbench-hl-") as folder:
         folder = Path(folder)
-        paths = {"in": folder / "image.png", "out": folder / "out.png", "mask": folder / "mask.png",
+        paths = {"in": folder / SampleFile.IMAGE, "out": folder / "out.png", "mask": folder / SampleFile.MASK,
                  "python": sys.executable}
         cv2.imwrite(str(paths["in"]), image[..., ::-1])
         cv2.imwrite(str(paths["mask"]), mask.astype(np.uint8) * 255)
         try:
-            argv = [part.format(**{k: str(v) for k, v in paths.items()})
-                    for part in shlex.split(template)]
-        except (KeyError, IndexError, ValueError) as error:
-            raise InputError(f"highlight method 'command': template {template!r}: bad placeholder "
-                             f"{error}; known: {', '.join('{' + p + '}' for p in PLACEHOLDERS)}") from None
-        try:
-            done = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s)
-        except FileNotFoundError:
-            raise InputError(f"highlight method 'command': program {argv[0]!r} not found") from None
-        except subprocess.TimeoutExpired:
-            raise InputError(f"highlight method 'command': {template!r} ran past timeout_s="
-                             f"{timeout_s}") from None
-        if done.returncode != 0:
-            raise InputError(f"highlight method 'command': {template!r} exited with status "
-                             f"{done.returncode}: {done.stderr.strip()[-500:]}")
+            run_command(fill_template(args, paths), timeout_s=timeout_s)
+        except CommandError as error:
+            raise InputError(f"{_WHAT}: {error}") from None
         out = cv2.imread(str(paths["out"]), cv2.IMREAD_COLOR)
         if out is None:
-            raise InputError(f"highlight method 'command': {template!r} wrote no readable image at "
+            raise InputError(f"{_WHAT}: {template!r} wrote no readable image at "
                              "{out}; it must write an RGB PNG there")
         out = np.ascontiguousarray(out[..., ::-1])
         if out.shape != image.shape:
-            raise InputError(f"highlight method 'command': output is {out.shape}, expected "
+            raise InputError(f"{_WHAT}: output is {out.shape}, expected "
                              f"{image.shape} (the input's size)")
     return HighlightResult(out, np.zeros(mask.shape, bool), "command", {"template": template,
                                                                       "timeout_s": timeout_s})

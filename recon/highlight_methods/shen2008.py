@@ -16,7 +16,7 @@ at or above the cluster's `saturated_percentile`), which are the least specular 
 candidate-selection procedure is iterative; this is not a port of it.
 
 Limits: where the body colour is near white (enamel) ``Lambda`` and ``Gamma`` are nearly parallel, the
-2x2 system is ill-conditioned and ``m_s`` is poorly determined (DESIGN.md, "Verified facts").
+2x2 system is ill-conditioned and ``m_s`` is poorly determined (see `recon.highlight_methods`).
 
 References
 ----------
@@ -28,8 +28,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from recon.highlight import HighlightResult, register_highlight_method
 from recon.highlight_methods._common import finish, kmeans_labels, prepare
+from recon.highlight_methods.registry import HighlightResult, register_highlight_method
 from recon.highlight_methods.shen2013 import pseudo_chromaticity
 from synth.core.errors import InputError
 

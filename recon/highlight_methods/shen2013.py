@@ -30,8 +30,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from recon.highlight import HighlightResult, register_highlight_method
 from recon.highlight_methods._common import check_positive, finish, kmeans_labels, prepare
+from recon.highlight_methods.registry import HighlightResult, register_highlight_method
 from synth.core.errors import InputError
 
 __all__ = ["shen2013", "pseudo_chromaticity"]

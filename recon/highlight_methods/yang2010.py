@@ -17,7 +17,7 @@ O(1) filter of Yang, Tan & Ahuja (2009) that the paper uses: Gaussian-blurred ra
 
 Limits (measured in tests/recon/test_highlight_methods.py): where the body colour is near white
 (enamel), ``3 Lambda_max - 1`` is small, so small chromaticity errors (noise, 8-bit coding) become
-large errors in ``s``: the method is ill-posed there (DESIGN.md, "Verified facts").
+large errors in ``s``: the method is ill-posed there (see `recon.highlight_methods`).
 
 References
 ----------
@@ -33,8 +33,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from recon.highlight import HighlightResult, register_highlight_method
 from recon.highlight_methods._common import check_positive, finish, prepare
+from recon.highlight_methods.registry import HighlightResult, register_highlight_method
 from synth.core.errors import InputError
 
 __all__ = ["yang2010", "joint_bilateral"]

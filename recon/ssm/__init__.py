@@ -1,8 +1,10 @@
 """recon.ssm: the statistical shape model stage (library, preparation, NICP + PCA build, quality).
 
-Stages: `library` (homologous teeth of one type), `prepare` (normalise, occlusal subset, FPS,
-Poisson), `build` (reference, NICP, PCA, vertex stability), `model` (the SSM and its file),
-`quality` (compactness, generalisation, specificity, correspondence error against known truth).
+Stages: `library` (homologous teeth of one type), `normalize` (the seed paper's template-construction
+pose, scale and occlusal point set), `prepare` (normalise, occlusal subset, FPS, Poisson), `build`
+(reference, NICP, PCA, vertex stability), `model` (the SSM and its file), `quality` (compactness,
+generalisation, specificity, correspondence error against known truth), `fit` (the real-population
+SSM fitted to a mesh by a similarity and bounded modes).
 """
 
 from recon.ssm.build import BuildOptions, BuildResult, SSMBuildWarning, build_ssm

@@ -22,9 +22,10 @@ import trimesh
 from recon.nicp import nicp
 from recon.ssm.library import MIN_MEMBERS, Library
 from recon.ssm.model import SSM, stability
+from recon.ssm.normalize import library_scale
 from recon.ssm.prepare import PreparedMember, prepare_member
+from synth import __version__
 from synth.core.errors import InputError
-from synth.teeth.normalize import library_scale
 
 __all__ = ["BuildOptions", "BuildResult", "SSMBuildWarning", "build_ssm", "decimate", "pca"]
 
@@ -57,14 +58,11 @@ class BuildOptions:
     beta : float
     stiffness : tuple of float
         NICP gamma levels, stiff to soft. Stiffer and fewer than `recon.nicp.DEFAULT_STIFFNESS`,
-        with at most 3 solves per level: measured on re-meshed real-SSM members this keeps the
-        surface residual under 0.05 mm RMS at a third of the time, and softer levels or more
-        solves did not lower the correspondence error (bench/ssm.py).
+        with at most 3 solves per level (measurements: bench/FINDINGS.md, SSM build).
     max_iterations_per_level : int
     prealign : str
         Global ICP before the non-rigid levels ('affine', 'rigid', 'none'; `recon.nicp.nicp`).
-        Default 'affine' with feature weight 0.6 mm: on 50 re-meshed real-SSM members these lowered
-        the mean correspondence error from 0.34 mm (plain NICP) to 0.25 mm (bench/ssm.py).
+        Default 'affine' with feature weight 0.6 mm (bench/FINDINGS.md, SSM build).
     feature_weight_mm, feature_radius_mm : float
         Feature-aware (signed-curvature) correspondences of `recon.nicp.nicp`; weight 0 turns them
         off.
@@ -371,8 +369,6 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
 def _versions() -> dict[str, str]:
     import open3d
     import scipy
-
-    from synth import __version__
 
     return {"toothbench": __version__, "numpy": np.__version__, "scipy": scipy.__version__,
             "trimesh": trimesh.__version__, "open3d": open3d.__version__}

@@ -24,8 +24,12 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from synth.core import fdi as fdi_mod
 from synth.core.errors import InputError
+from synth.core.meshio import load_mesh
 from synth.core.surface import Surface
+from synth.teeth.procedural import SUPPORTED_TEETH, ProceduralSource
+from synth.teeth.ssm import load_real_ssm, sample_shape
 
 __all__ = ["Library", "LibraryMember", "MIN_MEMBERS", "load_library", "remesh_marching_cubes",
            "check_library"]
@@ -206,8 +210,6 @@ def load_library(spec: str, *, fdi: int, n: int | None = None, seed: int = 0,
         For an unknown spec, a missing path, a tooth the source lacks, or a library `check_library`
         rejects.
     """
-    from synth.core import fdi as fdi_mod
-
     fdi = fdi_mod.validate_fdi(fdi)
     tick = progress or (lambda: None)
     members: list[LibraryMember] = []
@@ -215,8 +217,6 @@ def load_library(spec: str, *, fdi: int, n: int | None = None, seed: int = 0,
     kind, _, rest = spec.partition(":")
     params: dict[str, Any] = {"spec": spec, "seed": int(seed)}
     if kind == "procedural":
-        from synth.teeth.procedural import SUPPORTED_TEETH, ProceduralSource
-
         count = n or (_count(rest, spec) if rest else 50)
         if fdi not in SUPPORTED_TEETH:
             raise InputError(f"library {spec!r}: the procedural source has no tooth {fdi}; expected "
@@ -226,8 +226,6 @@ def load_library(spec: str, *, fdi: int, n: int | None = None, seed: int = 0,
             members.append(LibraryMember(f"procedural#{s}", src.sample(fdi, s).mesh, fdi, s))
             tick()
     elif kind == "ssm":
-        from synth.teeth.ssm import load_real_ssm, sample_shape
-
         path, _, tail = rest.rpartition(":")
         if not tail.isdigit():
             path, tail = rest, ""
@@ -247,8 +245,6 @@ def load_library(spec: str, *, fdi: int, n: int | None = None, seed: int = 0,
             members.append(LibraryMember(f"ssm#{s}", mesh, fdi, s, ssm_vertices=coarse - centre))
             tick()
     else:
-        from synth.core.meshio import load_mesh
-
         folder = Path(spec).expanduser()
         if not folder.is_dir():
             raise InputError(f"library spec {spec!r} is neither a folder nor 'procedural[:N]' / "

@@ -18,6 +18,7 @@ import numpy as np
 import trimesh
 
 from synth.core.errors import InputError
+from synth.teeth.ssm import load_real_ssm
 
 __all__ = ["SSM", "FORMAT", "stability", "load_ssm", "save_ssm", "ssm_from_real"]
 
@@ -225,8 +226,6 @@ def ssm_from_real(folder: str | os.PathLike, fdi: int, *, n_modes: int | None = 
     InputError
         As `synth.teeth.ssm.load_real_ssm` raises.
     """
-    from synth.teeth.ssm import load_real_ssm
-
     real = load_real_ssm(folder, fdi)
     k = real.n_modes if n_modes is None else int(n_modes)
     modes = np.array(real.modes[:, :k])

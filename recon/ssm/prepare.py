@@ -22,8 +22,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from recon.ssm.normalize import Normalized, occlusal_point_set
 from synth.core.errors import InputError
-from synth.teeth.normalize import Normalized, occlusal_point_set
 
 __all__ = ["PreparedMember", "prepare_member", "poisson_surface"]
 

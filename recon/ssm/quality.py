@@ -14,6 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 import trimesh
 
+from recon.nicp import vertex_curvature
 from recon.ssm.build import BuildResult, pca
 from synth.core.errors import InputError
 from synth.core.surface import Surface
@@ -127,8 +128,6 @@ def boundary_distance(mesh: trimesh.Trimesh) -> np.ndarray:
 def feature_vertices(mesh: trimesh.Trimesh, *, quantile: float = 0.9) -> np.ndarray:
     """(n,) bool: the high-curvature vertices (fissures, cusps, ridges): absolute mean curvature at or
     above its `quantile`."""
-    from recon.nicp import vertex_curvature
-
     k = vertex_curvature(mesh)
     return k >= np.quantile(k, quantile)
 

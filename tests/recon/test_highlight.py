@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from recon.highlight import (available_highlight_methods, detect_highlights, register_highlight_method,
-                             remove_highlights)
+from recon.highlight import detect_highlights, remove_highlights
+from recon.highlight_methods.registry import available_highlight_methods, register_highlight_method
 from synth.core.errors import InputError
 
 

@@ -8,7 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from recon.highlight import available_highlight_methods, remove_highlights
+from recon.highlight import remove_highlights
+from recon.highlight_methods.registry import available_highlight_methods
 from recon.highlight_methods._common import linear_to_srgb, srgb_to_linear
 from synth.core.errors import InputError
 
@@ -88,7 +89,8 @@ def test_method_detects_the_specular_lobes(method):
 
 @pytest.mark.parametrize("method", PUBLISHED)
 def test_method_on_near_white_enamel_is_measured_not_trusted(method, capsys):
-    """Documents the ill-posedness (DESIGN.md): diffuse and specular chromaticities nearly coincide.
+    """Documents the ill-posedness (`recon.highlight_methods`): diffuse and specular chromaticities nearly
+    coincide.
 
     Measured here (mean abs error in the highlights, /255; input 17.4; noise-free / with 0.3% linear
     Gaussian noise): yang2010 4.6 / 5.7, shen2013 4.6 / 5.6, shen2008 5.5 / 11.8, against < 1 on the
@@ -150,10 +152,12 @@ def test_command_method_errors_name_the_problem(tmp_path):
     image, _, _ = dichromatic(COLOURS, h=24, w=32)
     with pytest.raises(InputError, match="must contain \\{in\\} and"):
         remove_highlights(image, None, method="command", template="cp {in} x.png")
-    with pytest.raises(InputError, match="exited with status 3"):
+    with pytest.raises(InputError, match="exit status 3"):
         remove_highlights(image, None, method="command",
                           template=f"{sys.executable} -c 'import sys; sys.exit(3)' {{in}} {{out}}")
     with pytest.raises(InputError, match="wrote no readable image"):
         remove_highlights(image, None, method="command", template="true {in} {out}")
-    with pytest.raises(InputError, match="bad placeholder"):
+    with pytest.raises(InputError, match=r"unknown placeholder\(s\) \['nope'\]"):
         remove_highlights(image, None, method="command", template="true {in} {out} {nope}")
+    with pytest.raises(InputError, match="highlight method 'command': could not start '/no/such/program'"):
+        remove_highlights(image, None, method="command", template="/no/such/program {in} {out}")

@@ -6,9 +6,9 @@ import sys
 
 import pytest
 
-from recon import methods
-from recon.methods import (CommandMethod, MethodError, MethodResult, SampleInputs, available_methods,
-                           get_method, register_method)
+from recon import method_registry
+from recon.method_registry import MethodError, MethodResult, SampleInputs, register_method
+from recon.methods import CommandMethod, available_methods, get_method
 from synth.core.errors import InputError
 
 
@@ -33,11 +33,11 @@ def test_a_registered_method_is_found_by_name_and_listed():
     try:
         assert "test-echo" in available_methods()
         method = get_method("test-echo")
-        assert isinstance(method, methods.Method) and method.oracle_files == ()
+        assert isinstance(method, method_registry.Method) and method.oracle_files == ()
         with pytest.raises(InputError, match="registered twice"):
             register_method("test-echo")(lambda: None)
     finally:
-        methods._REGISTRY.pop("test-echo")
+        method_registry.METHOD_FACTORIES.pop("test-echo")
 
 
 def test_an_unknown_method_name_says_how_to_plug_one_in():

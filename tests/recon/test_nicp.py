@@ -81,6 +81,7 @@ def _cusps(x, y):
     return _groove(x, y) + 0.8 * np.exp(-((x - 2) ** 2 + (y - 2) ** 2) / (2 * 0.5**2))
 
 
+@pytest.mark.slow
 def test_feature_term_recovers_a_known_tangential_shift_better_than_closest_points():
     # the truth: every point moves by (0.4, 0.3) mm along the surface's flat parts, and the cusp
     # and fissure move with it; closest points see no reason to slide on the flat

@@ -5,7 +5,8 @@ import pytest
 import trimesh
 
 from recon.align import render_silhouette
-from recon.methods import SampleInputs, available_methods, get_method
+from recon.method_registry import SampleInputs
+from recon.methods import available_methods, get_method
 from recon.reconstruct import parse_options, reconstruct
 from recon.ssm.model import SSM, save_ssm, stability
 from synth.cli import main
@@ -62,6 +63,7 @@ def test_mean_shape_recovers_the_template_from_its_own_silhouette(toy_ssm):
     assert result.n_injected == 0 and len(result.coefficients) == 0
 
 
+@pytest.mark.slow
 def test_proposed_moves_vertices_inwards_where_the_image_shows_a_fissure(toy_ssm):
     image, mask, camera, pose = _sample(toy_ssm, line=True)
     opts = {"segmenter": "oracle", "fit_shape": False, "subdivide": 0, "detail": "absolute"}
@@ -94,6 +96,7 @@ def test_relative_detail_adds_relief_without_a_net_offset(toy_ssm):
     assert abs(np.average(along[changed] / w, weights=w)) < 1e-6
 
 
+@pytest.mark.slow
 def test_subdivided_output_keeps_the_template_surface(toy_ssm):
     image, mask, camera, pose = _sample(toy_ssm)
     coarse = reconstruct(image, camera, toy_ssm, method="mean-shape",
@@ -118,6 +121,7 @@ def test_outline_residuals_are_square_inside_and_robust_beyond_the_mask():
     assert np.array_equal(_outline_residuals(s, robust_px=None), s)
 
 
+@pytest.mark.slow
 def test_robust_outline_resists_an_occluded_mask(toy_ssm):
     """A neighbour hides one side of the crown: the robust fit stays closer to the true pose (the
     IoU alignment alone moves the template 3.7 mm away to shrink it onto the visible part)."""
@@ -159,6 +163,7 @@ def test_switches_map_to_options_and_bad_ones_are_named():
         parse_options("proposed", {"ablate": "no_everything"})
 
 
+@pytest.mark.slow
 def test_registered_methods_write_a_camera_frame_prediction(toy_ssm, tmp_path):
     assert {"proposed", "contour-ssm", "mean-shape"} <= set(available_methods())
     image, mask, camera, pose = _sample(toy_ssm)
@@ -182,6 +187,7 @@ def test_registered_methods_write_a_camera_frame_prediction(toy_ssm, tmp_path):
                options={"ssm": str(tmp_path / "ssm26.npz")})
 
 
+@pytest.mark.slow
 def test_reconstruct_cli_writes_ply_and_json_and_names_bad_input(toy_ssm, tmp_path, capsys):
     image, mask, camera, _ = _sample(toy_ssm)
     from synth.core.dataset import encode

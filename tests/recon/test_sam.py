@@ -368,7 +368,8 @@ def tooth_case(tmp_path_factory):
 
 
 def test_registered_method_reconstructs_with_sam_options_from_a_suite_case(tooth_case, tmp_path):
-    from recon.methods import SampleInputs, get_method
+    from recon.method_registry import SampleInputs
+    from recon.methods import get_method
 
     options = {"ssm": str(tooth_case["ssm"]), "segmenter": "sam", "sam_encoder": str(tooth_case["encoder"]),
                "sam_decoder": str(tooth_case["decoder"])}
@@ -381,6 +382,7 @@ def test_registered_method_reconstructs_with_sam_options_from_a_suite_case(tooth
 
 
 def test_reconstruct_cli_passes_the_sam_files(tooth_case, tmp_path, monkeypatch, capsys):
+    import recon.commands
     import recon.reconstruct
     from synth.cli import main
 
@@ -390,7 +392,7 @@ def test_reconstruct_cli_passes_the_sam_files(tooth_case, tmp_path, monkeypatch,
         seen.update(options)
         return recon.reconstruct.parse_options(method, options)  # stop here: the options are what counts
 
-    monkeypatch.setattr(recon.reconstruct, "reconstruct", fake)
+    monkeypatch.setattr(recon.commands, "reconstruct", fake)
     args = ["reconstruct", str(tooth_case["sample"]), "--ssm", str(tooth_case["ssm"]),
             "--out", str(tmp_path / "p.ply")]
     with pytest.raises(AttributeError):  # the fake returns options, not a Reconstruction

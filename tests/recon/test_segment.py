@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from recon.segment import degrade_mask, mask_centroid_prompt, segment, select_candidate
+from recon.sam import select_candidate
+from recon.segment import degrade_mask, mask_centroid_prompt, segment
 from synth.core.errors import InputError
 
 

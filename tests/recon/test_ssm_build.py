@@ -19,6 +19,7 @@ from synth.core.errors import InputError
 _FAST = dict(m=500, n_samples=3000, depth=7, stiffness=(100.0, 50.0, 20.0), workers=2, max_rms_mm=0.2)
 
 
+@pytest.mark.slow
 def test_build_on_resampled_real_ssm_recovers_the_surface_and_beats_no_registration(sjtu_ssm_dir):
     library = load_library(f"ssm:{sjtu_ssm_dir}:5", fdi=26, seed=3)
     assert len({len(m.mesh.vertices) for m in library.members}) == 5  # independently re-meshed
@@ -52,6 +53,7 @@ def test_build_on_resampled_real_ssm_recovers_the_surface_and_beats_no_registrat
         build_ssm(library, options=BuildOptions(**_FAST), prepared=result.prepared[:4])
 
 
+@pytest.mark.slow
 def test_nicp_that_does_not_converge_warns_or_fails_naming_the_member():
     library = load_library("procedural:5", fdi=26)
     opts = {**_FAST, "max_rms_mm": 1e-9, "stiffness": (100.0,)}
@@ -61,6 +63,7 @@ def test_nicp_that_does_not_converge_warns_or_fails_naming_the_member():
         build_ssm(library, options=BuildOptions(strict=True, **opts))
 
 
+@pytest.mark.slow
 def test_contour_threshold_falls_back_to_percentile_with_a_warning():
     library = load_library("procedural:5", fdi=26, seed=2)  # seeds 2-6: most have no single contour
     with pytest.warns(SSMBuildWarning, match="using 'percentile'"):
@@ -108,6 +111,7 @@ def test_degenerate_member_is_named():
         build_ssm(lib, options=BuildOptions(**_FAST))
 
 
+@pytest.mark.slow
 def test_cli_builds_and_describes_an_ssm(tmp_path, capsys):
     out = tmp_path / "ssm26.npz"
     with warnings.catch_warnings():
