@@ -33,8 +33,7 @@ from synth.core.errors import InputError
 from synth.core.surface import Surface, surface_of
 from synth.core.transform import Similarity
 
-__all__ = ["Similarity", "Alignment", "align_similarity", "refine_similarity", "icp",
-           "rotation_between_deg"]
+__all__ = ["Alignment", "align_similarity", "refine_similarity", "icp", "rotation_between_deg"]
 
 
 @dataclass(frozen=True)

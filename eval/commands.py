@@ -6,17 +6,24 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from eval.compare import compare_runs, load_tolerances, read_results
+from eval.evaluate import evaluate
+from eval.prediction import load_prediction
+from eval.suite import run_suite
+from eval.suite_config import load_suite
 from synth.cli import nonnegative_int, percentile, positive_float, positive_int
+from synth.core.camera import Camera
+from synth.core.dataset import SampleFile
 from synth.core.errors import InputError
+from synth.core.meshio import UNIT_SCALES, load_mesh
 
-__all__ = ["register", "load_prediction"]
-
-_UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "um": 1e-3}
+__all__ = ["register"]
 
 
 def _at_least_100(text: str) -> int:
@@ -50,9 +57,9 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     p.add_argument("--roi-percentile", type=percentile, default=70.0,
                    help="occlusal ROI: keep z >= this percentile of GT heights")
     p.add_argument("--tau", type=positive_float, default=0.5, help="DSC tolerance, mm")
-    p.add_argument("--pred-units", default="mm", choices=sorted(_UNITS_MM),
+    p.add_argument("--pred-units", default="mm", choices=sorted(UNIT_SCALES),
                    help="units of PRED (converted to mm)")
-    p.add_argument("--gt-units", default="auto", choices=["auto", *sorted(_UNITS_MM)],
+    p.add_argument("--gt-units", default="auto", choices=["auto", *sorted(UNIT_SCALES)],
                    help="units of GT ('auto': mm, and a mesh that looks like metres or micrometres "
                    "is refused)")
     p.set_defaults(func=_cmd_evaluate)
@@ -97,30 +104,6 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     s.set_defaults(func=_cmd_suite)
 
 
-def load_prediction(path: Path, *, units: str = "mm") -> trimesh.Trimesh | np.ndarray:
-    """A predicted surface as a mesh, or as (n, 3) points when the file has no faces; mm.
-
-    Raises
-    ------
-    InputError
-        If the file is missing or unreadable, or holds no points.
-    """
-    from synth.core.meshio import load_mesh
-
-    if not path.exists():
-        raise InputError(f"prediction {path} does not exist")
-    try:
-        loaded = trimesh.load(path, process=False)
-    except Exception as error:  # trimesh raises many types for bad files
-        raise InputError(f"prediction {path} could not be read as a mesh or point cloud: {error}") from None
-    if isinstance(loaded, trimesh.PointCloud):
-        points = np.asarray(loaded.vertices, dtype=np.float64) * _UNITS_MM[units]
-        if len(points) == 0:
-            raise InputError(f"prediction {path} holds no points")
-        return points
-    return load_mesh(path, units=units)
-
-
 def _prediction_frame(pred_path: Path) -> str | None:
     """The frame PRED's .json (written beside it by `toothbench reconstruct`) says it is in."""
     meta = pred_path.with_suffix(".json")
@@ -140,7 +123,7 @@ def _camera_for(args: argparse.Namespace) -> Path | None:
     frame = _prediction_frame(args.pred)
     if frame is None or not frame.startswith("camera"):
         return None
-    beside = args.gt.parent / "camera.json"
+    beside = args.gt.parent / SampleFile.CAMERA
     if beside.is_file():
         print(f"toothbench evaluate: note: {args.pred.with_suffix('.json')} says the prediction is in "
               f"the camera frame; mapping it into the tooth frame with {beside}", file=sys.stderr)
@@ -151,8 +134,6 @@ def _camera_for(args: argparse.Namespace) -> Path | None:
 
 
 def _to_tooth_frame(pred, camera_path: Path):
-    from synth.core.camera import Camera
-
     T = Camera.load(camera_path).T_cam_world
     inverse = np.linalg.inv(T)
     if isinstance(pred, trimesh.Trimesh):
@@ -176,9 +157,6 @@ def _overlap_warning(pred, gt: trimesh.Trimesh) -> str | None:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from eval.evaluate import evaluate
-    from synth.core.meshio import load_mesh
-
     pred = load_prediction(args.pred, units=args.pred_units)
     gt = load_mesh(args.gt, units=args.gt_units)
     camera = _camera_for(args)
@@ -210,10 +188,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from dataclasses import asdict
-
-    from eval.compare import compare_runs, load_tolerances, read_results
-
     tolerances, noise_k = (load_tolerances(args.tolerances) if args.tolerances else (None, 2.0))
     result = compare_runs(read_results(args.baseline), read_results(args.run), tolerances=tolerances,
                           noise_k=noise_k, allow_missing=args.allow_missing)
@@ -247,8 +221,6 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _cmd_suite(args: argparse.Namespace) -> int:
-    from eval.suite import load_suite, run_suite
-
     suite = load_suite(args.suite)
     result = run_suite(suite, args.out, base=args.suite.resolve().parent, resume=args.resume,
                        workers=args.workers, data_dir=args.data_dir, retry_errors=args.retry_errors,

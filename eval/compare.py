@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from synth.core.errors import InputError
+from synth.core.errors import InputError, validation_message
 from synth.core.paths import read_toml
 
 __all__ = ["METRIC_DIRECTIONS", "NON_KEY_COLUMNS", "Tolerance", "DEFAULT_TOLERANCES", "load_tolerances",
@@ -93,9 +93,7 @@ def load_tolerances(path: str | os.PathLike) -> tuple[dict[str, Tolerance], floa
     try:
         parsed = _TolerancesFile.model_validate(raw)
     except ValidationError as error:
-        first = error.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        raise InputError(f"{path}: {where}: {first['msg']} (got {first.get('input')!r})") from None
+        raise InputError(validation_message(error.errors(), str(path))) from None
     unknown = sorted(set(parsed.metrics) - set(METRIC_DIRECTIONS))
     if unknown:
         raise InputError(f"{path}: unknown metric(s) {unknown}; known: {sorted(METRIC_DIRECTIONS)}")

@@ -42,11 +42,12 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from eval.alignment import (Alignment, Similarity, align_similarity, icp, refine_similarity,
-                            rotation_between_deg)
+from eval.alignment import Alignment, align_similarity, icp, refine_similarity, rotation_between_deg
 from eval.metrics import (DEFAULT_TAUS_MM, SurfaceMetrics, cloud_distances, metrics_from_distances,
                           surface_distances)
 from synth.core.errors import InputError
+from synth.core.surface import surface_of
+from synth.core.transform import Similarity
 
 __all__ = ["FLIP_DEG", "TARGET_DEPTH_MM", "PoseError", "Registration", "Evaluation",
            "occlusal_threshold", "target_points", "evaluate"]
@@ -178,7 +179,7 @@ class Evaluation:
         return None if flip is None else bool(flip > FLIP_DEG)
 
     def as_json(self) -> dict[str, Any]:
-        """The `toothbench evaluate --json` object (DESIGN.md "Metrics" fixes its first keys)."""
+        """The `toothbench evaluate --json` object (its first keys are a contract: README, "Evaluation")."""
         transform = self.alignment.transform if self.alignment else Similarity.identity()
         out: dict[str, Any] = self.metrics.as_dict()
         out.update({
@@ -394,8 +395,6 @@ def _registration(pred_points: np.ndarray, gt: trimesh.Trimesh, z_th: float, *, 
                   trim_fraction: float = 0.05, min_points: int = 50) -> Registration:
     """Rigid trimmed ICP of the prediction's occlusal samples onto the ground truth, from the
     prediction's own pose, and its error at the drill targets."""
-    from synth.core.surface import surface_of
-
     occlusal = pred_points[pred_points[:, 2] >= z_th]
     if len(occlusal) < min_points:  # placed far off: register what there is
         occlusal = pred_points

@@ -33,10 +33,13 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from eval.highlight_scores import score_highlight_removal
+from eval.suite_config import set_scene_field
 from recon.highlight import remove_highlights
-from synth.core.dataset import decode, read_manifest, sample_folder
-from synth.core.errors import InputError
-from synth.core.paths import read_toml
+from synth.core.dataset import SampleFile, decode, read_manifest, sample_folder
+from synth.core.errors import InputError, validation_message
+from synth.core.paths import confined, read_toml
+from synth.generate import generate
+from synth.scene_config import load_scene, scene_from_dict
 
 __all__ = ["parse_method", "DatasetScores", "score_dataset", "SweepConfig", "load_sweep",
            "sweep_from_dict", "SweepResult", "run_sweep", "SCORE_COLUMNS"]
@@ -129,7 +132,7 @@ def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | No
     Parameters
     ----------
     dataset : path
-        A dataset folder (DESIGN.md, "A dataset").
+        A dataset folder (its layout: README, "Datasets").
     method : str
         A registered highlight method (`recon.highlight.available_highlight_methods`).
     options : dict, optional
@@ -175,12 +178,12 @@ def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | No
     for i, record in enumerate(records):
         folder = sample_folder(root, record)
         try:
-            image, truth = decode(folder / "image.png"), decode(folder / "diffuse.png")
-            mask, highlight = decode(folder / "mask.png") > 0, decode(folder / "highlight.png") > 0
+            image, truth = decode(folder / SampleFile.IMAGE), decode(folder / SampleFile.DIFFUSE)
+            mask, highlight = decode(folder / SampleFile.MASK) > 0, decode(folder / SampleFile.HIGHLIGHT) > 0
         except (FileNotFoundError, OSError) as error:
             raise InputError(f"{folder}: {error}; the sample is incomplete (verify the dataset with "
                              "'toothbench verify')") from None
-        scene = decode(folder / "scene.json") if (folder / "scene.json").is_file() else {}
+        scene = decode(folder / SampleFile.SCENE) if (folder / SampleFile.SCENE).is_file() else {}
         start = time.perf_counter()
         result = remove_highlights(image, mask, method=method, **options)
         seconds = time.perf_counter() - start
@@ -242,9 +245,7 @@ def sweep_from_dict(data: dict, *, source: str = "sweep") -> SweepConfig:
     try:
         return SweepConfig.model_validate(data)
     except ValidationError as error:
-        lines = [f"{source}: {'.'.join(map(str, e['loc']))}: {e['msg']} (got {e.get('input')!r})"
-                 for e in error.errors()]
-        raise InputError("; ".join(lines)) from None
+        raise InputError(validation_message(error.errors(), source)) from None
 
 
 def load_sweep(path: str | os.PathLike) -> tuple[SweepConfig, Path]:
@@ -262,23 +263,7 @@ def load_sweep(path: str | os.PathLike) -> tuple[SweepConfig, Path]:
     return sweep_from_dict(data, source=str(path)), path.parent
 
 
-def _override(scene: dict, dotted: str, value: Any) -> dict:
-    parts = dotted.split(".")
-    node = scene
-    for part in parts[:-1]:
-        if not isinstance(node, dict) or part not in node:
-            raise InputError(f"sweep axis {dotted!r}: the scene has no field {part!r}; expected a "
-                             "dotted scene field such as 'materials.enamel.saliva_coverage'")
-        node = node[part]
-    if not isinstance(node, dict) or parts[-1] not in node:
-        raise InputError(f"sweep axis {dotted!r}: the scene has no field {parts[-1]!r}")
-    node[parts[-1]] = value
-    return scene
-
-
 def _base_scene(config: SweepConfig, base: Path) -> dict:
-    from synth.scene import load_scene
-
     candidate = base / config.scene
     scene = load_scene(candidate if candidate.is_file() else config.scene).model_dump(mode="json")
     if config.spp is not None:
@@ -323,10 +308,6 @@ def run_sweep(config: SweepConfig, run: str | os.PathLike, *, base: str | os.Pat
     InputError
         On an unknown axis field, a value the scene rejects, or a failing method.
     """
-    from synth.core.paths import confined
-    from synth.generate import generate
-    from synth.scene import scene_from_dict
-
     run, base = Path(run), Path(base)
     if run.exists() and not run.is_dir():
         raise InputError(f"--out {run} is a file; give a folder for the sweep")
@@ -338,9 +319,9 @@ def run_sweep(config: SweepConfig, run: str | os.PathLike, *, base: str | os.Pat
     for axis, value in points:
         scene = _base_scene(config, base)
         if value is not None:
-            scene = _override(scene, axis, value)
+            set_scene_field(scene, axis, value, what="sweep axis")
             for field_, fixed in config.axis_overrides.get(axis, {}).items():
-                scene = _override(scene, field_, fixed)
+                set_scene_field(scene, field_, fixed, what=f"axis_overrides.{axis!r}")
         scene_config = scene_from_dict(scene, source=f"sweep axis {axis}={value}")
         scenes.append((axis, value, scene_config, confined(run / "datasets", _point_folder(axis, value),
                                                            what=f"sweep point {axis}={value}")))
@@ -424,8 +405,8 @@ def _write_report(config: SweepConfig, table: pd.DataFrame, examples: dict, run:
         folder = run / "datasets" / _point_folder(axis, value)
         for sample_id, outputs in samples.items():
             sample = folder / "samples" / sample_id
-            image, truth = decode(sample / "image.png"), decode(sample / "diffuse.png")
-            mask = decode(sample / "mask.png") > 0
+            image, truth = decode(sample / SampleFile.IMAGE), decode(sample / SampleFile.DIFFUSE)
+            mask = decode(sample / SampleFile.MASK) > 0
             rows_ = len(outputs)
             fig, axes = plt.subplots(rows_, 4, figsize=(14, 2.4 * rows_), squeeze=False)
             for row, (method, output) in zip(axes, outputs.items()):

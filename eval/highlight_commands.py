@@ -7,6 +7,9 @@ import json
 import math
 from pathlib import Path
 
+from eval.highlight import load_sweep, parse_method, run_sweep, score_dataset
+from synth.core.errors import InputError
+
 __all__ = ["register"]
 
 _TABLE = ("psnr_db", "ssim", "ciede2000", "precision", "recall", "f1", "energy_left", "seconds")
@@ -48,8 +51,6 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
 
 
 def _options(pairs: list[str]) -> dict:
-    from synth.core.errors import InputError
-
     options = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
@@ -67,8 +68,6 @@ def _fmt(value) -> str:
 
 
 def _cmd_score(args: argparse.Namespace) -> int:
-    from eval.highlight import parse_method, score_dataset
-
     name, options = parse_method(args.method)
     scored = score_dataset(args.dataset, method=name, options={**options, **_options(args.option)},
                            out=args.out, reconstruct=args.reconstruct, limit=args.limit)
@@ -83,8 +82,6 @@ def _cmd_score(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from eval.highlight import load_sweep, run_sweep
-
     config, base = load_sweep(args.suite)
     result = run_sweep(config, args.out, base=base, report=not args.no_report)
     print(f"wrote {result.run / 'sweep.csv'}" + (f" and {result.report}" if result.report else ""))

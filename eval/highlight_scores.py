@@ -1,7 +1,7 @@
 """Highlight-removal scores: image fidelity against diffuse.png, detection against highlight.png.
 
 All fidelity scores are taken inside the tooth mask (mask.png), against the exact highlight-free
-ground truth diffuse.png (DESIGN.md, "A dataset"):
+ground truth diffuse.png (README, "Datasets"):
 
 - PSNR (dB) of the 8-bit RGB values of the mask's pixels (MSE over pixels and channels, peak 255),
   capped at `PSNR_CAP_DB` (identical images give the cap, not infinity, so means stay finite).
@@ -31,6 +31,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from synth.core.color import srgb_decode_curve
+from synth.core.dataset import SampleFile
 from synth.core.errors import InputError
 
 __all__ = ["PSNR_CAP_DB", "HighlightScores", "psnr_in_mask", "ssim_in_mask", "ciede2000_in_mask",
@@ -181,7 +183,7 @@ def detection_scores(detected: np.ndarray, truth: np.ndarray, mask: np.ndarray |
 
 def _linear_luminance(image: np.ndarray) -> np.ndarray:
     c = image.astype(np.float64) / 255.0
-    linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    linear = srgb_decode_curve(c)
     return linear @ _LUMA
 
 
@@ -247,9 +249,9 @@ def score_highlight_removal(output: np.ndarray, truth: np.ndarray, mask: np.ndar
     InputError
         On mismatched shapes or types.
     """
-    truth = _rgb("diffuse.png", truth)
-    m = _mask("mask.png", mask, truth.shape[:2])
-    hl = _mask("highlight.png", highlight, truth.shape[:2])
+    truth = _rgb(SampleFile.DIFFUSE, truth)
+    m = _mask(SampleFile.MASK, mask, truth.shape[:2])
+    hl = _mask(SampleFile.HIGHLIGHT, highlight, truth.shape[:2])
     if detected is None:
         p = r = f = float("nan")
         n_det = 0

@@ -26,9 +26,17 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import trimesh
 
-from eval.compare import METRIC_DIRECTIONS
+from eval.compare import METRIC_DIRECTIONS, read_results
+from eval.metrics import cloud_distances, surface_distances
+from eval.prediction import prediction_in_world
+from eval.suite_results import case_path, read_cases, summarize
+from synth.core.dataset import SampleFile
 from synth.core.io import atomic_write
+from synth.core.meshio import load_mesh
+from synth.core.transform import Similarity
+from synth.teeth.sheet import offscreen_pyvista
 
 __all__ = ["TABLE3_COLUMNS", "write_report", "table3_html", "pose_html", "table4_html", "box_plots_png",
            "error_map_png", "overlay_png"]
@@ -174,18 +182,10 @@ def box_plots_png(table: pd.DataFrame) -> bytes | None:
 def _vertex_errors(record: dict, *, run: Path | None = None) -> tuple[Any, np.ndarray, float]:
     """(gt mesh, per-vertex distance to the scored prediction (NaN below the ROI), z_th); the
     record's paths are relative to `run` (the run folder) when given."""
-    import trimesh
-
-    from eval.alignment import Similarity
-    from eval.metrics import cloud_distances, surface_distances
-    from eval.suite import _prediction_in_world
-    from eval.suite_results import case_path
-    from synth.core.meshio import load_mesh
-
     sample = case_path(run, record["sample_dir"]) if run is not None else Path(record["sample_dir"])
     pred_path = case_path(run, record["pred"]) if run is not None else Path(record["pred"])
-    gt = load_mesh(sample / "tooth.ply", units="mm")
-    pred = _prediction_in_world(pred_path, sample / "camera.json")
+    gt = load_mesh(sample / SampleFile.TOOTH, units="mm")
+    pred = prediction_in_world(pred_path, sample / SampleFile.CAMERA)
     matrix = (record.get("alignment") or {}).get("matrix")
     transform = Similarity.from_matrix(np.asarray(matrix)) if matrix else Similarity.identity()
     if isinstance(pred, trimesh.Trimesh):
@@ -210,8 +210,6 @@ def error_map_png(record: dict, *, clim_mm: float | None = None, size: int = 420
     clim_mm : float, optional
         Top of the colour scale (default: the 95th percentile of the distances, at least 0.1 mm).
     """
-    from synth.teeth.sheet import offscreen_pyvista
-
     pv = offscreen_pyvista()
 
     gt, d, _ = _vertex_errors(record)
@@ -247,9 +245,9 @@ def overlay_png(sample: str | os.PathLike, *, max_width: int = 480) -> bytes:
     import cv2
 
     sample = Path(sample)
-    image = cv2.imread(str(sample / "image.png"), cv2.IMREAD_COLOR)[..., ::-1].copy()
-    mask = cv2.imread(str(sample / "mask.png"), cv2.IMREAD_GRAYSCALE)
-    highlight = cv2.imread(str(sample / "highlight.png"), cv2.IMREAD_GRAYSCALE)
+    image = cv2.imread(str(sample / SampleFile.IMAGE), cv2.IMREAD_COLOR)[..., ::-1].copy()
+    mask = cv2.imread(str(sample / SampleFile.MASK), cv2.IMREAD_GRAYSCALE)
+    highlight = cv2.imread(str(sample / SampleFile.HIGHLIGHT), cv2.IMREAD_GRAYSCALE)
     if highlight is not None:
         on = highlight > 0
         image[on] = (0.4 * image[on] + 0.6 * np.array([255, 0, 255])).astype(np.uint8)
@@ -267,9 +265,6 @@ def overlay_png(sample: str | os.PathLike, *, max_width: int = 480) -> bytes:
 
 
 def _cases_section(run: Path, table: pd.DataFrame) -> str:
-    from eval.suite import read_cases
-    from eval.suite_results import case_path
-
     ok = table[(table["status"] == "ok") & table["rmsd_mm"].notna()].sort_values("rmsd_mm")
     if ok.empty:
         return "<p>No successful case to map.</p>"
@@ -326,9 +321,6 @@ def write_report(run: str | os.PathLike, *, table: pd.DataFrame | None = None,
     InputError
         If the run has no results table.
     """
-    from eval.compare import read_results
-    from eval.suite import summarize
-
     run = Path(run)
     table = read_results(run) if table is None else table
     if summary is None:

@@ -52,19 +52,19 @@ frame; with `align = false` this mapping is what is scored.)
 
 Outputs in RUN: cases.jsonl (one JSON line per finished case, appended atomically: the resume log),
 results.csv and results.parquet (one row per case of the current grid, rewritten from the log),
-summary.json (per method x ablation, `summarize`), report.html (`eval.report`), suite.json (the
-resolved suite). Columns: the parameters (scene, tooth, view, seed, individual, method, ablation,
-opt_<switch>..., align, n_samples, tau_mm, roi_percentile), status ('ok' | 'error'), error, the
-metrics (dsc_at flattened to dsc_at_0.3 ...; after the LOCAL alignment from the prediction's own
-pose), the pose and registration columns (`POSE_COLUMNS`: pose_rotation_deg, pose_translation_mm,
-pose_scale, flip_deg, pose_flip, tre_centroid_mm, tre_cusps_mm, tre_max_mm, axis_error_deg, and the
-five metrics as placed, placed_*, and for the shape alone, shape_*; `eval.evaluate`), the local
-alignment (scale, rotation_deg, translation_*_mm), timings (*_s) and the pred/sample_dir paths, so
-`eval.compare` pairs cases by the parameters alone.
+summary.json (per method x ablation, `eval.suite_results.summarize`), report.html (`eval.report`),
+suite.json (the resolved suite). Columns: the parameters (scene, tooth, view, seed, individual,
+method, ablation, opt_<switch>..., align, n_samples, tau_mm, roi_percentile), status ('ok' |
+'error'), error, the metrics (dsc_at flattened to dsc_at_0.3 ...; after the LOCAL alignment from the
+prediction's own pose), the pose and registration columns (`eval.suite_results.POSE_COLUMNS`:
+pose_rotation_deg, pose_translation_mm, pose_scale, flip_deg, pose_flip, tre_centroid_mm,
+tre_cusps_mm, tre_max_mm, axis_error_deg, and the five metrics as placed, placed_*, and for the shape
+alone, shape_*; `eval.evaluate`), the local alignment (scale, rotation_deg, translation_*_mm),
+timings (*_s) and the pred/sample_dir paths, so `eval.compare` pairs cases by the parameters alone.
 
 This module runs a suite (datasets, cases, outputs); the suite file's model and its grid are in
-`eval.suite_config`, the case log, results table and summary in `eval.suite_results`. Their public
-names are importable from here too.
+`eval.suite_config`, the case log, results table and summary in `eval.suite_results`, reading a
+prediction and mapping it out of the camera frame in `eval.prediction`.
 """
 
 from __future__ import annotations
@@ -74,35 +74,43 @@ import hashlib
 import itertools
 import json
 import os
+import platform
 import shutil
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 
-from eval.suite_config import (Case, MethodEntry, MetricOptions, SuiteConfig, expand_cases, load_suite,
-                               suite_from_dict)
-from eval.suite_results import (METRIC_COLUMNS, POSE_COLUMNS, _append_line, pose_columns, read_cases,
-                                results_table, run_versions, summarize)
+from eval.evaluate import evaluate
+from eval.prediction import prediction_in_world
+from eval.report import write_report
+from eval.suite_config import Case, MethodEntry, MetricOptions, SuiteConfig, expand_cases, set_scene_field
+from eval.suite_results import append_case, pose_columns, read_cases, results_table, summarize
+from recon.method_registry import CONTRACT_FILES, MethodError, SampleInputs
+from recon.methods import CommandMethod, get_method
+from synth import __version__
+from synth.core.dataset import SampleFile, decode, read_manifest
 from synth.core.errors import InputError
 from synth.core.io import atomic_path, atomic_write
+from synth.core.meshio import load_mesh
+from synth.core.paths import confined
+from synth.generate import generate, render_variant
+from synth.scene import check_scene_files
+from synth.scene_config import SCENES_DIR, load_scene, scene_from_dict
 
-__all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
-           "expand_cases", "SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "run_suite",
-           "summarize", "read_cases", "METRIC_COLUMNS", "POSE_COLUMNS"]
+__all__ = ["SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "run_suite", "run_versions"]
 
 
 # -- datasets -------------------------------------------------------------------------------------
 
 def _scene_for(suite: SuiteConfig, base: Path, tooth: int, view: int):
-    from synth.scene import SCENES_DIR, load_scene, scene_from_dict
-
     spec = suite.scene
     path = Path(spec) if Path(spec).is_absolute() else base / spec
     if not path.is_file() and not (SCENES_DIR / f"{spec}.toml").is_file():
@@ -117,14 +125,7 @@ def _scene_for(suite: SuiteConfig, base: Path, tooth: int, view: int):
     if suite.scale is not None:
         data["render"]["scale"] = suite.scale
     for key, value in suite.scene_overrides.items():
-        *parents, last = key.split(".")
-        table = data
-        for part in parents:
-            if not isinstance(table.get(part), dict):
-                raise InputError(f"suite scene_overrides: {key!r}: the scene has no table {part!r}; "
-                                 f"expected a dotted path into the scene such as 'tooth.source'")
-            table = table[part]
-        table[last] = value
+        set_scene_field(data, key, value, what="suite scene_overrides")
     return scene_from_dict(data, source=f"suite scene {spec} (tooth {tooth}, view {view})", base=base)
 
 
@@ -143,9 +144,6 @@ def plan_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path) -> dict[tup
     InputError
         From the scene (a bad field, a missing or bad mesh or teeth source).
     """
-    from synth.core.paths import confined
-    from synth.scene import check_scene_files
-
     plan = {}
     for tooth, view, seed in itertools.product(suite.teeth, suite.views, suite.seeds):
         config = _scene_for(suite, base, tooth, view)
@@ -171,8 +169,6 @@ def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers:
     InputError
         From the scene or the dataset writer (e.g. a folder holding a dataset of other settings).
     """
-    from synth.core.dataset import decode, read_manifest
-
     n = max(suite.individual_indices) + 1
     folders = {}
     for (tooth, view, seed), (config, root) in plan_datasets(suite, data_dir, base=base).items():
@@ -189,8 +185,6 @@ def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers:
                 info.get("spp") == config.render.spp
             if same and all(f"{i:06d}" in done for i in suite.individual_indices):
                 continue
-        from synth.generate import generate
-
         bar = _bar(n, f"render t{tooth} v{view} s{seed}", "sample") if progress else None
 
         def report(done: int, total: int) -> None:
@@ -284,8 +278,6 @@ def _bar(total: int, desc: str, unit: str):
 # -- running a case -------------------------------------------------------------------------------
 
 def _method_for(entry: MethodEntry, base: Path):
-    from recon.methods import CommandMethod, get_method
-
     if entry.command is not None:
         return CommandMethod(entry.name, entry.command, cwd=base, timeout_s=entry.timeout_s,
                              env=dict(entry.env), oracle_files=tuple(entry.oracle_files))
@@ -315,46 +307,9 @@ def _stage(sample: Path, folder: Path, names: Iterable[str], *, copy: bool = Fal
             shutil.copy2(source, folder / name)
 
 
-def camera_to_world(points: np.ndarray, T_cam_world: np.ndarray) -> np.ndarray:
-    """Map camera-frame points into the world (tooth) frame: inv(T_cam_world).
-
-    Parameters
-    ----------
-    points : (n, 3) float
-        Camera frame (OpenCV axes), mm.
-    T_cam_world : (4, 4) float
-        camera.json's world-to-camera transform.
-
-    Returns
-    -------
-    (n, 3) float64
-        World frame, mm.
-    """
-    T = np.linalg.inv(np.asarray(T_cam_world, dtype=np.float64))
-    return np.asarray(points, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
-
-
-def _prediction_in_world(pred_path: Path, camera_json: Path):
-    import trimesh
-
-    from eval.commands import load_prediction
-
-    pred = load_prediction(pred_path)
-    T = np.asarray(json.loads(camera_json.read_text())["T_cam_world"], dtype=np.float64)
-    if isinstance(pred, trimesh.Trimesh):
-        moved = pred.copy()
-        moved.vertices = camera_to_world(pred.vertices, T)
-        return moved
-    return camera_to_world(pred, T)
-
-
 def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricOptions, *,
               run: Path) -> dict:
     """Run one case; never raises for a failure of the method or the evaluation (status 'error')."""
-    from eval.evaluate import evaluate
-    from recon.methods import CONTRACT_FILES, CommandMethod, SampleInputs
-    from synth.core.meshio import load_mesh
-
     record: dict[str, Any] = {"case": case.id, "params": case.params,
                               "sample_dir": _stored(sample, run),
                               "status": "ok", "error": "",
@@ -381,8 +336,8 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
         record["pred"] = _stored(pred_path, run)
         stage = "evaluate"
         t0 = time.perf_counter()
-        pred = _prediction_in_world(pred_path, sample / "camera.json")
-        gt = load_mesh(sample / "tooth.ply", units="mm")
+        pred = prediction_in_world(pred_path, sample / SampleFile.CAMERA)
+        gt = load_mesh(sample / SampleFile.TOOTH, units="mm")
         ev = evaluate(pred, gt, align=metrics.align, n_samples=metrics.n_samples, seed=metrics.seed,
                       roi_percentile=metrics.roi_percentile, tau_mm=metrics.tau_mm)
         record["timings"]["evaluate_s"] = time.perf_counter() - t0
@@ -395,8 +350,6 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
                                "matrix": (out["alignment"] or {}).get("matrix")}
         record["info"].update({"roi": out["roi"], "pred_is_point_cloud": out["pred_is_point_cloud"]})
     except Exception as error:  # a method's failure or bug must not stop the suite: record it
-        from recon.methods import MethodError
-
         kind = "" if isinstance(error, (InputError, MethodError)) else f"{type(error).__name__}: "
         record["status"] = "error"
         record["error"] = f"{stage}: {kind}{error}"
@@ -522,7 +475,7 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
                          run=run)
 
     def finish(record: dict) -> None:
-        _append_line(log, record)
+        append_case(log, record)
         finished[record["case"]] = record
         if bar is not None:
             bar.update(1)
@@ -555,8 +508,33 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
     result = SuiteResult(run, table, summary, len(cases), len(todo), len(cases) - len(todo),
                          0.0, datasets=datasets)
     if report:
-        from eval.report import write_report
-
         result.report = write_report(run, table=table, summary=summary, title=f"suite {suite.name}")
     result.seconds = time.perf_counter() - t_start
     return result
+
+
+def run_versions() -> dict[str, Any]:
+    """What produced a run: toothbench's version and git commit (when run from a checkout), and
+    the versions of Python, Mitsuba and Dr.Jit and the Mitsuba variant this machine renders with."""
+    out: dict[str, Any] = {"toothbench": __version__, "python": platform.python_version()}
+    for name in ("mitsuba", "drjit", "numpy", "open3d", "trimesh"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    try:
+        out["variant"] = render_variant()
+    except Exception:  # noqa: BLE001 - a version report never fails a run
+        out["variant"] = None
+    try:
+        done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                              capture_output=True, text=True, timeout=10)
+        out["commit"] = done.stdout.strip() if done.returncode == 0 else None
+        if out["commit"]:
+            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                   cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
+                                   timeout=10)
+            out["commit_dirty"] = bool(dirty.stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        out["commit"] = None
+    return out

@@ -1,7 +1,7 @@
 """Suite files: the suite's model (pydantic), reading a suite file, and the case grid it expands to.
 
-The file format, key by key, is in `eval.suite`'s module docstring; `eval.suite` re-exports every
-public name of this module.
+The file format, key by key, is in `eval.suite`'s module docstring. `set_scene_field` applies a
+dotted-path scene override (a suite's `scene_overrides`, a highlight sweep's axes).
 """
 
 from __future__ import annotations
@@ -16,11 +16,13 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from synth.core.errors import InputError
+from synth.core.dataset import SAMPLE_FILES
+from synth.core.errors import InputError, validation_message
+from synth.core.fdi import validate_fdi
 from synth.core.paths import read_toml
 
 __all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
-           "expand_cases"]
+           "expand_cases", "set_scene_field"]
 
 _SCALAR = (bool, int, float, str)
 
@@ -75,8 +77,6 @@ class MethodEntry(BaseModel):
     @field_validator("oracle_files")
     @classmethod
     def _oracle(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        from synth.core.dataset import SAMPLE_FILES
-
         bad = sorted(set(v) - set(SAMPLE_FILES))
         if bad:
             raise ValueError(f"unknown sample file(s) {bad}; a sample holds {', '.join(SAMPLE_FILES)}")
@@ -107,8 +107,6 @@ class SuiteConfig(BaseModel):
     @field_validator("teeth")
     @classmethod
     def _teeth(cls, v: list[int]) -> list[int]:
-        from synth.core.fdi import validate_fdi
-
         for fdi in v:
             validate_fdi(fdi)
         return v
@@ -175,18 +173,12 @@ class SuiteConfig(BaseModel):
 
 
 def _format_errors(error: ValidationError, source: str) -> str:
-    lines = []
-    for item in error.errors():
-        loc = ".".join(str(p) for p in item["loc"] if not (isinstance(p, str) and (
-            p.startswith(("function-", "list[", "int", "str")) and p not in ("individuals",)))) \
-            or "(top level)"
-        if item["type"] == "extra_forbidden":
-            lines.append(f"{loc}: unknown key (see eval.suite's docstring or scenes/suites/example.toml "
-                         "for the allowed keys)")
-            continue
-        msg = item["msg"].removeprefix("Value error, ")
-        lines.append(f"{loc}: {msg} (got {item.get('input')!r})")
-    return f"{source}: " + "; ".join(dict.fromkeys(lines))
+    def keep(part: Any) -> bool:
+        return not (isinstance(part, str) and part.startswith(("function-", "list[", "int", "str"))
+                    and part != "individuals")
+
+    return validation_message(error.errors(), source, keep=keep, unknown_hint=lambda loc: (
+        " (see eval.suite's docstring or scenes/suites/example.toml for the allowed keys)"), limit=20)
 
 
 def suite_from_dict(data: dict, *, source: str = "suite") -> SuiteConfig:
@@ -216,6 +208,38 @@ def load_suite(path: str | os.PathLike) -> SuiteConfig:
         raise InputError(f"suite file {path} does not exist; see scenes/suites/ for examples")
     data = read_toml(path, what="suite file")
     return suite_from_dict(data, source=str(path))
+
+
+def set_scene_field(scene: dict, dotted: str, value: Any, *, what: str) -> None:
+    """Set the field at a dotted path (``"tooth.source"``) of a scene given as a dict, in place.
+
+    Every part but the last must name a table of the scene; the last may be new (the scene's own
+    validation, `synth.scene_config.scene_from_dict`, then names an unknown field and its allowed keys).
+
+    Parameters
+    ----------
+    scene : dict
+        A scene as `SceneConfig.model_dump(mode="json")` gives it.
+    dotted : str
+        The field's path, parts joined by '.'.
+    value
+        Its new value.
+    what : str
+        Where the path comes from, for messages ("suite scene_overrides", "sweep axis").
+
+    Raises
+    ------
+    InputError
+        If a part before the last is not a table of the scene.
+    """
+    *parents, last = dotted.split(".")
+    table = scene
+    for part in parents:
+        if not isinstance(table.get(part), dict):
+            raise InputError(f"{what}: {dotted!r}: the scene has no table {part!r}; expected a dotted "
+                             "path into the scene such as 'tooth.source'")
+        table = table[part]
+    table[last] = value
 
 
 # -- the grid -------------------------------------------------------------------------------------

@@ -1,7 +1,6 @@
 """Suite results: the run's case log (cases.jsonl), the results table and its per-group summary.
 
-The columns are listed in `eval.suite`'s module docstring; `eval.suite` re-exports every public name
-of this module.
+The columns are listed in `eval.suite`'s module docstring.
 """
 
 from __future__ import annotations
@@ -19,8 +18,8 @@ import pandas as pd
 from synth.core.errors import InputError
 from synth.core.io import append_line
 
-__all__ = ["METRIC_COLUMNS", "POSE_COLUMNS", "pose_columns", "case_path", "read_cases", "results_table",
-           "summarize", "run_versions"]
+__all__ = ["METRIC_COLUMNS", "POSE_COLUMNS", "pose_columns", "append_case", "case_path", "read_cases",
+           "results_table", "summarize"]
 
 #: Metric columns of the results table, in report order: the seed paper's, after the LOCAL
 #: alignment from the prediction's own pose (`eval.evaluate`).
@@ -56,8 +55,9 @@ def pose_columns(evaluation) -> dict[str, Any]:
     return out
 
 
-def _append_line(path: Path, record: dict) -> None:
-    """Append one JSON line in a single write, flushed and fsynced (a torn line can only be the last)."""
+def append_case(path: Path, record: dict) -> None:
+    """Append one case record to a case log (cases.jsonl) as one JSON line in a single write, flushed
+    and fsynced (a torn line can only be the last)."""
     append_line(path, json.dumps(record, allow_nan=True, default=str))
 
 
@@ -190,37 +190,3 @@ def summarize(table: pd.DataFrame, *, confidence: float = 0.95) -> dict[str, Any
         groups.append(entry)
     return {"confidence": confidence, "groups": groups}
 
-
-def run_versions() -> dict[str, Any]:
-    """What produced a run: toothbench's version and git commit (when run from a checkout), and
-    the versions of Python, Mitsuba and Dr.Jit and the Mitsuba variant this machine renders with."""
-    import platform
-    import subprocess
-    from importlib import metadata
-
-    from synth import __version__
-
-    out: dict[str, Any] = {"toothbench": __version__, "python": platform.python_version()}
-    for name in ("mitsuba", "drjit", "numpy", "open3d", "trimesh"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    try:
-        from synth.mitsuba_env import choose_variant
-
-        out["variant"] = choose_variant()
-    except Exception:  # noqa: BLE001 - a version report never fails a run
-        out["variant"] = None
-    try:
-        done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-                              capture_output=True, text=True, timeout=10)
-        out["commit"] = done.stdout.strip() if done.returncode == 0 else None
-        if out["commit"]:
-            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                                   cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
-                                   timeout=10)
-            out["commit_dirty"] = bool(dirty.stdout.strip())
-    except (OSError, subprocess.SubprocessError):
-        out["commit"] = None
-    return out

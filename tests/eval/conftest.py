@@ -35,7 +35,8 @@ def suite_data(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def oracle_run(tmp_path_factory, suite_data):
     """(SuiteResult, counter file) of the oracle suite, without the report."""
-    from eval.suite import run_suite, suite_from_dict
+    from eval.suite import run_suite
+    from eval.suite_config import suite_from_dict
 
     root = tmp_path_factory.mktemp("oracle_run")
     counter = root / "calls.txt"

@@ -3,8 +3,9 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from eval.alignment import Similarity, align_similarity
+from eval.alignment import align_similarity
 from synth.core.errors import InputError
+from synth.core.transform import Similarity
 
 
 def _asymmetric_shape():

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from eval.report import TABLE3_COLUMNS, _vertex_errors, table3_html, write_report
-from eval.suite import read_cases, summarize
+from eval.suite_results import read_cases, summarize
 
 
 def test_report_is_self_contained_with_the_tables_plots_and_maps(oracle_run, tmp_path):

@@ -11,8 +11,10 @@ import pytest
 from scipy import stats
 
 from eval.compare import compare_runs, read_results
-from eval.suite import (METRIC_COLUMNS, camera_to_world, expand_cases, load_suite, read_cases, run_suite,
-                        suite_from_dict, summarize)
+from eval.prediction import camera_to_world
+from eval.suite import run_suite
+from eval.suite_config import expand_cases, load_suite, suite_from_dict
+from eval.suite_results import METRIC_COLUMNS, read_cases, summarize
 from synth.core.errors import InputError
 
 from .conftest import DATA, oracle_suite
