@@ -24,11 +24,11 @@ def _image(dataset: str | None):
     import numpy as np
 
     if dataset:
-        from synth.core.dataset import decode, read_manifest, sample_folder
+        from synth.core.dataset import SampleFile, decode, read_manifest, sample_folder
 
         record = read_manifest(dataset)[0]
         folder = sample_folder(dataset, record)
-        image, mask = decode(folder / "image.png"), decode(folder / "mask.png") > 0
+        image, mask = decode(folder / SampleFile.IMAGE), decode(folder / SampleFile.MASK) > 0
         if image.shape[:2] != (720, 1280):
             raise SystemExit(f"{folder}/image.png is {image.shape[:2]}; the benchmark needs 1280x720")
         return image, mask, str(folder)
@@ -62,7 +62,8 @@ def main(argv=None) -> int:
     import cv2
 
     cv2.setNumThreads(args.threads)
-    from recon.highlight import available_highlight_methods, remove_highlights
+    from recon.highlight import remove_highlights
+    from recon.highlight_methods.registry import available_highlight_methods
 
     image, mask, source = _image(args.dataset)
     methods = args.methods or [m for m in available_highlight_methods() if m != "command"]

@@ -2,8 +2,8 @@
 
 For each tooth type that both the teeth source (default: the procedural generator) and the sjtu-teeth
 SSM have, generate crowns (seeds 0..n-1), fit the real SSM of the same FDI to each (similarity plus at
-most 30 modes within 3 sigma, `synth.teeth.ssm_fit.fit_ssm`) and record the residual surface distance and
-how far the coefficients had to go. A generated crown the real SSM fits to <= 0.35 mm RMS within
+most 30 modes within 3 sigma, `recon.ssm.fit.fit_ssm`) and record the residual surface distance and how
+far the coefficients had to go. A generated crown the real SSM fits to <= 0.35 mm RMS within
 3 sigma is taken as "looks like a real tooth of that type". Also compared: crown dimensions of the
 generated crowns against one real patient's crowns and the SSM mean, and, as a control, the same fit on
 the real patient0 crowns (probably in the SSM's training set, so expected to be very small).
@@ -41,7 +41,7 @@ if str(REPO) not in sys.path:
 
 DEFAULT_TEETH = (26, 16, 36, 46, 25, 27, 45, 44)
 TARGET = {"rms_mm": 0.35, "sigma": 3.0}
-TRAINING_SET_NOTE = ("The patient0 crowns fit this SSM's mean to about 0.1-0.17 mm RMS (DESIGN.md) and "
+TRAINING_SET_NOTE = ("The patient0 crowns fit this SSM's mean to about 0.1-0.17 mm RMS and "
                      "are probably members of its training set: the control's residuals are optimistic "
                      "and show the fitter's floor, not how well the SSM generalises.")
 
@@ -117,9 +117,9 @@ def _real_crown(crowns_dir: Path, fdi: int):
 def run(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
+    from recon.ssm import fit as fit_mod
     from synth.core import fdi as fdi_mod
     from synth.teeth import ssm as ssm_mod
-    from synth.teeth import ssm_fit as fit_mod
     from synth.teeth.sources import source_from_spec
 
     shared = Path(args.shared) if args.shared else _shared_root()

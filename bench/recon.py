@@ -29,12 +29,12 @@ sys.path.insert(0, str(REPO))
 from recon.methods_builtin import resolve_ssm  # noqa: E402
 from recon.reconstruct import METHODS, reconstruct  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
-from synth.core.dataset import decode  # noqa: E402
+from synth.core.dataset import SampleFile, decode  # noqa: E402
 
 
 def _render(tooth: int, n: int, folder: Path) -> Path:
     from synth.generate import generate
-    from synth.scene import load_scene
+    from synth.scene_config import load_scene
 
     config = load_scene("default")
     config = config.model_copy(update={"tooth": config.tooth.model_copy(update={"fdi": tooth})})
@@ -56,15 +56,15 @@ def main(argv: list[str] | None = None) -> int:
 
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset or _render(args.tooth, args.n, Path(tmp) / "data")
-        samples = sorted(p for p in (dataset / "samples").iterdir() if (p / "image.png").is_file())
+        samples = sorted(p for p in (dataset / "samples").iterdir() if (p / SampleFile.IMAGE).is_file())
         if not samples:
             parser.error(f"{dataset}/samples holds no sample with an image.png")
         ssm = resolve_ssm(args.ssm, args.tooth)
         runs: dict[str, list[dict]] = {m: [] for m in METHODS}
         for sample in samples:
-            camera = Camera.load(sample / "camera.json")
-            image = decode(sample / "image.png")
-            mask = decode(sample / "mask.png") > 0
+            camera = Camera.load(sample / SampleFile.CAMERA)
+            image = decode(sample / SampleFile.IMAGE)
+            mask = decode(sample / SampleFile.MASK) > 0
             reconstruct(image, camera, ssm, method="mean-shape", options={"segmenter": "oracle"},
                         oracle_mask=mask)  # warm-up: imports, first kernels
             for method in METHODS:

@@ -112,7 +112,7 @@ def main(argv=None) -> int:
     from synth.generate import dataset_info, pipelined_samples, render_sample
     from synth.mitsuba_env import choose_variant
     from synth.render import RenderWorker
-    from synth.scene import load_scene
+    from synth.scene_config import load_scene
 
     config = load_scene(args.scene)
     if args.scale is not None:

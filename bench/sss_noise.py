@@ -362,7 +362,8 @@ def main(argv=None) -> int:
         parser.error(f"unknown option(s) {unknown}; known: {sorted(opts)}")
 
     from synth.mitsuba_env import choose_variant
-    from synth.scene import load_scene, sample_scene
+    from synth.scene import sample_scene
+    from synth.scene_config import load_scene
 
     variant = choose_variant()
     base = load_scene(args.scene)

@@ -45,7 +45,7 @@ def vtp_scan() -> Path:
 @pytest.fixture(scope="session")
 def tiny_scene():
     """test_small at 128x72 and 2 spp: a real rendered dataset in about a second per sample."""
-    from synth.scene import load_scene, scene_from_dict
+    from synth.scene_config import load_scene, scene_from_dict
 
     data = load_scene("test_small").model_dump(mode="json")
     data["name"] = "tiny"
