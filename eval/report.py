@@ -241,13 +241,15 @@ def _encode_png(rgb: np.ndarray) -> bytes:
 
 
 def overlay_png(sample: str | os.PathLike, *, max_width: int = 480) -> bytes:
-    """image.png with the mask outline (green) and highlight pixels (magenta); PNG bytes."""
+    """image.png with the mask outline (green) and highlight pixels (magenta, where the sample has
+    highlight.png); PNG bytes."""
     import cv2
 
     sample = Path(sample)
     image = cv2.imread(str(sample / SampleFile.IMAGE), cv2.IMREAD_COLOR)[..., ::-1].copy()
     mask = cv2.imread(str(sample / SampleFile.MASK), cv2.IMREAD_GRAYSCALE)
-    highlight = cv2.imread(str(sample / SampleFile.HIGHLIGHT), cv2.IMREAD_GRAYSCALE)
+    highlight_file = sample / SampleFile.HIGHLIGHT  # a real photograph has none
+    highlight = cv2.imread(str(highlight_file), cv2.IMREAD_GRAYSCALE) if highlight_file.is_file() else None
     if highlight is not None:
         on = highlight > 0
         image[on] = (0.4 * image[on] + 0.6 * np.array([255, 0, 255])).astype(np.uint8)

@@ -12,6 +12,15 @@ A suite file (TOML, `SuiteConfig`; examples in scenes/suites/)::
     individuals = 2             # samples per dataset (individual i = sample i); or a list [0, 3]
     max_cases = 100000          # optional: a larger grid is refused (a guard against typos)
     data_dir = "datasets"       # optional: where datasets live (relative to this file); default RUN/datasets
+    # dataset = "real0"         # instead of rendering: score an existing dataset's samples of `teeth`
+    #                           # (scene, spp, scale, views, seeds, individuals, data_dir, scene_overrides
+    #                           # then do not apply; '{shared}' = the shared data folder)
+
+    # [photos]                  # instead of rendering: import real photographs (synth.photos) into
+    # folder = "{shared}/data/sjtu-teeth/photos/patient0"   # DATA_DIR/photos-<hash>, then score them
+    # crowns = "{shared}/data/sjtu-teeth/crowns/patient0"
+    # photos = [0, 1]           # photo_<i>.png, boundary_<i>.png; fit = "..." (default: the one .h5)
+    # min_iou = 0.5             # refine = true: the fit's camera refined to the crowns' outlines
 
     [scene_overrides]           # optional: scene fields by dotted path, for every dataset
     "tooth.source" = "ios:{shared}/data/sjtu-teeth/crowns/patient0?frame=arch"
@@ -43,6 +52,9 @@ Datasets: one per (tooth, view, seed), with max(individuals) + 1 samples, render
 `synth.generate.generate` into DATA_DIR/<scene>-t<tooth>-v<view>-s<seed>-<hash of the resolved
 scene>, and reused when its manifest already holds every sample needed and its dataset.json records
 the same scene, seed and spp (otherwise it is completed with resume).
+
+With `dataset` or `[photos]` the cases are that dataset's samples of `teeth` (in manifest order;
+'view' is the manifest's view, for photos the photo index; 'sample' names the sample folder).
 
 Each case: the method sees a staging folder with only image.png, camera.json and mask.png (plus its
 `oracle_files`), writes RUN/cases/<case>/pred.ply in the CAMERA frame (mm); the prediction is mapped
@@ -91,7 +103,8 @@ import pandas as pd
 from eval.evaluate import evaluate
 from eval.prediction import prediction_in_world
 from eval.report import write_report
-from eval.suite_config import Case, MethodEntry, MetricOptions, SuiteConfig, expand_cases, set_scene_field
+from eval.suite_config import (Case, DatasetSample, MethodEntry, MetricOptions, PhotoSource, SuiteConfig,
+                               expand_cases, set_scene_field)
 from eval.suite_results import append_case, pose_columns, read_cases, results_table, summarize
 from recon.method_registry import CONTRACT_FILES, MethodError, SampleInputs
 from recon.methods import CommandMethod, get_method
@@ -100,12 +113,14 @@ from synth.core.dataset import SampleFile, decode, read_manifest
 from synth.core.errors import InputError
 from synth.core.io import atomic_path, atomic_write
 from synth.core.meshio import load_mesh
-from synth.core.paths import confined
+from synth.core.paths import confined, shared_root
 from synth.generate import generate, render_variant
+from synth.photos import import_photos
 from synth.scene import check_scene_files
 from synth.scene_config import SCENES_DIR, load_scene, scene_from_dict
 
-__all__ = ["SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "run_suite", "run_versions"]
+__all__ = ["SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "dataset_samples", "photo_inputs",
+           "photo_dataset", "run_suite", "run_versions"]
 
 
 # -- datasets -------------------------------------------------------------------------------------
@@ -201,6 +216,90 @@ def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers:
     return folders
 
 
+def _user_path(text: str, base: Path) -> Path:
+    path = Path(text.replace("{shared}", str(shared_root()))).expanduser()
+    return path if path.is_absolute() else base / path
+
+
+def photo_inputs(photos: PhotoSource, base: Path) -> tuple[Path, Path, list[tuple[int, Path, Path]]]:
+    """(fit file, crowns folder, [(index, photo, boundary)]) of a suite's `[photos]`, paths resolved.
+
+    Raises
+    ------
+    InputError
+        If the folder, a photo, its boundary image or the fit is missing.
+    """
+    folder, crowns = _user_path(photos.folder, base), _user_path(photos.crowns, base)
+    if not folder.is_dir():
+        raise InputError(f"suite photos.folder {photos.folder!r}: {folder} is not a folder")
+    if not crowns.is_dir():
+        raise InputError(f"suite photos.crowns {photos.crowns!r}: {crowns} is not a folder")
+    if photos.fit is not None:
+        fit = _user_path(photos.fit, base)
+    else:
+        found = sorted(folder.glob("*.h5"))
+        if len(found) != 1:
+            raise InputError(f"suite photos.folder {folder} holds {len(found)} .h5 files; name the fit "
+                             "with photos.fit")
+        fit = found[0]
+    if not fit.is_file():
+        raise InputError(f"suite photos.fit: {fit} is not a file")
+    items = []
+    for i in photos.photos:
+        photo, boundary = folder / f"photo_{i}.png", folder / f"boundary_{i}.png"
+        for path in (photo, boundary):
+            if not path.is_file():
+                raise InputError(f"suite photos: {path} does not exist (photos = {photos.photos})")
+        items.append((i, photo, boundary))
+    return fit, crowns, items
+
+
+def photo_dataset(suite: SuiteConfig, data_dir: Path, *, base: Path, progress: bool = True) -> Path:
+    """Import a suite's `[photos]` into DATA_DIR/photos-<hash> (`synth.photos.import_photos`), or
+    reuse the folder when it already holds that import.
+
+    Raises
+    ------
+    InputError
+        From the import (a bad photo, fit or crown; no tooth of the suite matched).
+    """
+    fit, crowns, items = photo_inputs(suite.photos, base)
+    key = {"photos": suite.photos.model_dump(mode="json"), "teeth": suite.teeth,
+           "files": [[i, str(p), str(b)] for i, p, b in items], "fit": str(fit), "crowns": str(crowns)}
+    digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:8]
+    root = confined(data_dir, f"photos-{digest}", what="dataset folder")
+    if (root / "dataset.json").is_file():
+        return root
+    if progress:
+        print(f"importing photos {suite.photos.photos} into {root}", file=sys.stderr)
+    import_photos(items, fit, crowns, root, teeth=suite.teeth, min_iou=suite.photos.min_iou,
+                  refine=suite.photos.refine)
+    return root
+
+
+def dataset_samples(suite: SuiteConfig, base: Path, root: Path | None = None) -> tuple[Path, list[DatasetSample]]:
+    """The folder of a suite's existing dataset (`dataset`, or the `[photos]` import at `root`) and
+    its samples of the suite's teeth, in manifest order.
+
+    Raises
+    ------
+    InputError
+        If the folder is not a dataset, its manifest is damaged, or it has no sample of the teeth.
+    """
+    if root is None:
+        root = _user_path(suite.dataset, base)
+    if not (root / "dataset.json").is_file():
+        raise InputError(f"suite dataset {suite.dataset!r}: {root} is not a dataset (no dataset.json); "
+                         "make one with 'toothbench generate' or 'toothbench photo import'")
+    records = read_manifest(root)
+    samples = [DatasetSample(r["id"], int(r["tooth"]), int(r.get("view", 0))) for r in records
+               if isinstance(r.get("tooth"), int) and r["tooth"] in suite.teeth]
+    if not samples:
+        have = sorted({r.get("tooth") for r in records if isinstance(r.get("tooth"), int)})
+        raise InputError(f"suite dataset {root} has no sample of the teeth {suite.teeth}; it has teeth {have}")
+    return root, samples
+
+
 def check_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.PathLike = ".",
                 data_dir: str | os.PathLike | None = None) -> tuple[dict, list[Case], Path]:
     """Everything about a suite that can be checked without rendering: its methods exist, every
@@ -219,6 +318,16 @@ def check_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Pa
     """
     run, base = Path(run), Path(base)
     methods = {m.name: _method_for(m, base) for m in suite.methods}
+    if suite.dataset is not None:
+        root, samples = dataset_samples(suite, base)
+        cases = expand_cases(suite, samples)
+        _check_case_options(suite, cases, methods)
+        return methods, cases, root
+    root = Path(data_dir) if data_dir is not None else (
+        base / suite.data_dir if suite.data_dir is not None else run / "datasets")
+    if suite.photos is not None:
+        photo_inputs(suite.photos, base)  # the cases are known once the photos are imported
+        return methods, [], root
     cases = expand_cases(suite)
     _check_case_options(suite, cases, methods)
     root = Path(data_dir) if data_dir is not None else (
@@ -456,7 +565,16 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
         run.mkdir(parents=True, exist_ok=True)
         resolved = {**suite.model_dump(mode="json"), "produced_by": run_versions()}
         atomic_write(run / "suite.json", json.dumps(resolved, indent=1).encode())
-        datasets = prepare_datasets(suite, root, base=base, workers=workers, progress=progress)
+        if suite.photos is not None:
+            photo_root = photo_dataset(suite, root, base=base, progress=progress)
+            _, samples = dataset_samples(suite, base, photo_root)
+            cases = expand_cases(suite, samples)
+            _check_case_options(suite, cases, methods)
+            datasets = {"dataset": photo_root}
+        elif suite.dataset is not None:
+            datasets = {"dataset": root}
+        else:
+            datasets = prepare_datasets(suite, root, base=base, workers=workers, progress=progress)
     except BaseException:
         created.undo()
         raise
@@ -470,7 +588,8 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
         bar.update(len(cases) - len(todo))
 
     def job(case: Case) -> dict:
-        sample = datasets[case.dataset_key] / "samples" / f"{case.params['individual']:06d}"
+        folder = datasets["dataset"] if "dataset" in datasets else datasets[case.dataset_key]
+        sample = folder / "samples" / case.sample_id
         return _run_case(case, methods[case.method.name], sample, run / "cases" / case.id, suite.metrics,
                          run=run)
 

@@ -22,7 +22,7 @@ from synth.core.fdi import validate_fdi
 from synth.core.paths import read_toml
 
 __all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
-           "expand_cases", "set_scene_field"]
+           "DatasetSample", "PhotoSource", "expand_cases", "set_scene_field"]
 
 _SCALAR = (bool, int, float, str)
 
@@ -83,6 +83,31 @@ class MethodEntry(BaseModel):
         return v
 
 
+class PhotoSource(BaseModel):
+    """Real photographs a suite imports into its datasets folder and scores (`synth.photos`)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    folder: str = Field(min_length=1, description="photo_<i>.png, boundary_<i>.png and the fit; "
+                        "'{shared}' stands for the shared data folder")
+    crowns: str = Field(min_length=1, description="the patient's crowns, arch frame, one file per tooth")
+    photos: list[int] = Field(default=[0, 1], min_length=1, description="photo indices")
+    fit: str | None = Field(default=None, description="the saved fit (default: the one .h5 in folder)")
+    min_iou: float = Field(default=0.5, gt=0, le=1, description="least IoU of a crown-region match")
+    refine: bool = Field(default=True, description="refine the fit's camera to the crowns' outlines")
+
+    @field_validator("photos")
+    @classmethod
+    def _photos(cls, v: list[int]) -> list[int]:
+        if any(i < 0 for i in v) or len(set(v)) != len(v):
+            raise ValueError(f"photos {v}: expected distinct non-negative photo indices")
+        return v
+
+
+#: Suite keys that describe rendering datasets (refused beside `dataset` or `photos`).
+_RENDER_KEYS = frozenset({"scene", "spp", "scale", "views", "seeds", "individuals", "data_dir",
+                          "scene_overrides"})
+
+
 class SuiteConfig(BaseModel):
     """A suite file (see the module docstring for every key)."""
 
@@ -98,6 +123,11 @@ class SuiteConfig(BaseModel):
     max_cases: int = Field(default=100_000, ge=1, description="refuse a grid of more cases than this "
                            "(a typo such as individuals = 100000 would otherwise run for months)")
     data_dir: str | None = Field(default=None, description="dataset folder (default RUN/datasets)")
+    dataset: str | None = Field(default=None, description="an existing dataset (e.g. real photographs, "
+                                "toothbench photo import): its samples of `teeth` are the cases' "
+                                "images, nothing is rendered")
+    photos: PhotoSource | None = Field(default=None, description="real photographs to import and "
+                                       "score (instead of rendering)")
     scene_overrides: dict[str, Any] = Field(default_factory=dict,
                                             description="scene fields by dotted path ('tooth.source')")
     metrics: MetricOptions = Field(default_factory=MetricOptions)
@@ -155,7 +185,23 @@ class SuiteConfig(BaseModel):
         return self
 
     @model_validator(mode="after")
+    def _dataset_alone(self) -> SuiteConfig:
+        rendering = sorted(self.model_fields_set & (_RENDER_KEYS - {"data_dir"}))
+        if self.dataset is not None and self.photos is not None:
+            raise ValueError("give either dataset (an existing dataset) or [photos] (photographs to "
+                             "import), not both")
+        if self.dataset is not None and "data_dir" in self.model_fields_set:
+            rendering.append("data_dir")
+        source = "dataset" if self.dataset is not None else "[photos]" if self.photos is not None else None
+        if source and rendering:
+            raise ValueError(f"{source} scores real or existing samples, so {rendering} (which say how "
+                             "to render a dataset) do not apply; drop them")
+        return self
+
+    @model_validator(mode="after")
     def _grid_size(self) -> SuiteConfig:
+        if self.dataset is not None or self.photos is not None:
+            return self  # counted when the dataset's samples are known (expand_cases)
         n_individuals = self.individuals if isinstance(self.individuals, int) else len(self.individuals)
         per_sample = sum(_n_combinations({**self.ablations, **m.options}) for m in self.methods)
         n = len(self.teeth) * len(self.views) * len(self.seeds) * n_individuals * per_sample
@@ -304,31 +350,69 @@ class Case:
     def dataset_key(self) -> tuple[int, int, int]:
         return self.params["tooth"], self.params["view"], self.params["seed"]
 
+    @property
+    def sample_id(self) -> str:
+        """The sample folder's name in its dataset."""
+        return self.params.get("sample") or f"{self.params['individual']:06d}"
 
-def expand_cases(suite: SuiteConfig) -> list[Case]:
+
+@dataclass(frozen=True)
+class DatasetSample:
+    """A sample of an existing dataset a suite scores (`SuiteConfig.dataset`)."""
+
+    id: str
+    tooth: int
+    view: int
+
+
+def expand_cases(suite: SuiteConfig, samples: list[DatasetSample] | None = None) -> list[Case]:
     """Every case of the grid, in a fixed order (teeth, views, seeds, individuals, methods, switches).
+
+    Parameters
+    ----------
+    suite : SuiteConfig
+    samples : list of DatasetSample, optional
+        With `suite.dataset` or `suite.photos`: the samples of the suite's teeth
+        (`eval.suite.dataset_samples`), each
+        one case per method and switch combination (in their order), 'individual' their position.
 
     Returns
     -------
     list of Case
-        len = teeth x views x seeds x individuals x sum over methods of its switch combinations.
-        An ``ssm`` switch naming a model file appears in the parameters (and so in the case's id) as
-        the file's name and sha256 (`_ssm_identity`); the method still gets the path.
+        len = teeth x views x seeds x individuals (or samples) x sum over methods of its switch
+        combinations. An ``ssm`` switch naming a model file appears in the parameters (and so in
+        the case's id) as the file's name and sha256 (`_ssm_identity`); the method still gets the path.
+
+    Raises
+    ------
+    InputError
+        With `suite.dataset` or `suite.photos` and no `samples`, or more cases than `max_cases`.
     """
-    scene_name = Path(suite.scene).stem
     m = suite.metrics
+    if suite.dataset is not None or suite.photos is not None:
+        if samples is None:
+            raise InputError(f"suite {suite.name!r} scores existing samples: they are needed "
+                             "(eval.suite.dataset_samples)")
+        scene_name = Path(suite.dataset).name if suite.dataset is not None else "photos"
+        cells = [(s.tooth, s.view, 0, i, {"sample": s.id}) for i, s in enumerate(samples)]
+    else:
+        scene_name = Path(suite.scene).stem
+        cells = [(tooth, view, seed, individual, {}) for tooth, view, seed, individual in itertools.product(
+            suite.teeth, suite.views, suite.seeds, suite.individual_indices)]
     cases = []
-    for tooth, view, seed, individual in itertools.product(suite.teeth, suite.views, suite.seeds,
-                                                           suite.individual_indices):
+    for tooth, view, seed, individual, extra in cells:
         for method in suite.methods:
             for options in _expand({**suite.ablations, **method.options}):
                 named = _identified(options, tooth)
                 params = {"scene": scene_name, "tooth": tooth, "view": view, "seed": seed,
-                          "individual": individual, "method": method.name, "ablation": _label(named),
+                          "individual": individual, **extra, "method": method.name, "ablation": _label(named),
                           **{f"opt_{k}": (json.dumps(v) if isinstance(v, list) else v)
                              for k, v in named.items()},
                           "align": m.align, "n_samples": m.n_samples, "tau_mm": m.tau_mm,
                           "roi_percentile": m.roi_percentile}
                 digest = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:16]
                 cases.append(Case(digest, params, method, options))
+    if len(cases) > suite.max_cases:
+        raise InputError(f"suite {suite.name!r}: {len(cases)} cases, more than max_cases = "
+                         f"{suite.max_cases}; shrink the grid, or raise max_cases if you mean it")
     return cases

@@ -25,8 +25,8 @@ __all__ = ["main", "build_parser", "positive_int", "nonnegative_int", "positive_
 
 # Modules that add subcommands, in the order they appear in --help; each must import (a missing one is
 # an error, not a command left out).
-_COMMAND_MODULES = ("synth.commands", "synth.render_commands", "recon.commands", "eval.commands",
-                    "eval.highlight_commands")
+_COMMAND_MODULES = ("synth.commands", "synth.render_commands", "synth.photo_commands", "recon.commands",
+                    "eval.commands", "eval.highlight_commands")
 
 
 def _int_at_least(text: str, minimum: int, words: str) -> int:

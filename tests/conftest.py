@@ -61,3 +61,10 @@ def tiny_dataset(tmp_path_factory, tiny_scene) -> Path:
     root = tmp_path_factory.mktemp("tiny") / "ds"
     generate(tiny_scene, root, n=3, seed=3, scene_file="tiny")
     return root
+
+
+@pytest.fixture(scope="session")
+def sjtu_photos_dir() -> Path:
+    """Real photographs of the patient whose crowns are `sjtu_crowns_dir`, with their boundary lines
+    and reference 7's saved fit (`sjtu-teeth/photos/patient0`), or skip."""
+    return _require(SHARED_DATA / "sjtu-teeth" / "photos" / "patient0")

@@ -42,7 +42,8 @@ from synth.core.io import append_line, atomic_write, temporary_name
 from synth.core.paths import SAFE_NAME_RULE, confined, is_safe_name, safe_name
 
 __all__ = ["SampleFile", "SAMPLE_FILES", "SAMPLE_RECORD", "LINE_HASH", "json_default", "encode", "decode", "line_hash",
-           "DatasetWriter", "DatasetWarning", "read_manifest", "sample_folder", "VerifyReport", "verify"]
+           "DatasetWriter", "DatasetWarning", "read_manifest", "sample_folder", "VerifyReport", "verify",
+           "dataset_sample_files"]
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # read when OpenCV first codes an EXR
 import cv2  # noqa: E402
@@ -72,6 +73,15 @@ LINE_HASH = "line_sha256"
 _PARTIAL_SUFFIX = ".partial"
 _PARTIAL = re.compile(r"\.([A-Za-z0-9][A-Za-z0-9._-]{0,127})\.partial")
 _HEX64 = re.compile(r"[0-9a-f]{64}")
+
+
+def dataset_sample_files(info: Mapping[str, Any]) -> tuple[str, ...]:
+    """The files every sample of a dataset holds: its dataset.json's ``sample_files`` (a dataset of
+    real photographs lists the few a photo can have), else all of `SAMPLE_FILES` (a render)."""
+    listed = info.get("sample_files")
+    if isinstance(listed, list) and listed and all(isinstance(n, str) and n in SAMPLE_FILES for n in listed):
+        return tuple(listed)
+    return SAMPLE_FILES
 
 
 def json_default(value: Any) -> Any:
@@ -702,7 +712,7 @@ def _check_sample(folder: Path, record: Mapping[str, Any], required: tuple[str, 
     return problems
 
 
-def verify(root: str | os.PathLike, *, required: Iterable[str] = SAMPLE_FILES) -> VerifyReport:
+def verify(root: str | os.PathLike, *, required: Iterable[str] | None = None) -> VerifyReport:
     """Check a dataset against everything it promises.
 
     - dataset.json: a regular file holding a JSON object, covered by the manifest's first
@@ -713,7 +723,8 @@ def verify(root: str | os.PathLike, *, required: Iterable[str] = SAMPLE_FILES) -
       under), no torn last line;
     - each sample: a real folder holding exactly its record's files plus its own record
       (`.sample.json`, equal to the manifest line), every file a regular file whose sha256
-      matches, every `required` file listed;
+      matches, every `required` file listed (default: the dataset.json's ``sample_files`` when it
+      lists them, as a dataset of real photographs does, else `SAMPLE_FILES`);
     - nothing else: extra files or folders at the top level or in ``samples/`` are reported.
 
     Never follows a symbolic link and never reads outside `root`.
@@ -734,9 +745,9 @@ def verify(root: str | os.PathLike, *, required: Iterable[str] = SAMPLE_FILES) -
         raise InputError(f"{root} is not a folder; expected a dataset folder (with {DATASET_JSON})")
     if not info.exists() and not info.is_symlink():
         raise InputError(f"{root} is not a dataset: it has no {DATASET_JSON}")
-    required = tuple(required)
     parsed = _parse_manifest(root)
     report = VerifyReport(n_samples=len(parsed.records))
+    content = None
     if info.is_symlink() or not info.is_file():
         report.add("dataset", f"{DATASET_JSON} is not a regular file")
     else:
@@ -746,6 +757,12 @@ def verify(root: str | os.PathLike, *, required: Iterable[str] = SAMPLE_FILES) -
                 report.add("dataset", f"{DATASET_JSON} holds a {type(content).__name__}, expected an object")
         except (ValueError, UnicodeDecodeError):
             report.add("dataset", f"{DATASET_JSON} is not valid JSON")
+    if required is None:
+        required = dataset_sample_files(content) if isinstance(content, dict) else SAMPLE_FILES
+        if isinstance(content, dict) and "sample_files" in content and required == SAMPLE_FILES:
+            report.add("dataset", f"{DATASET_JSON}: 'sample_files' should list sample file names "
+                                  f"({', '.join(SAMPLE_FILES)}); checked against all of them")
+    required = tuple(required)
     for problem in parsed.problems + parsed.chain_problems:
         report.add("dataset", problem)
     if parsed.torn:

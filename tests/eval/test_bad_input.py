@@ -41,8 +41,8 @@ def test_an_unknown_switch_stops_the_suite_before_any_rendering(tmp_path, capsys
     t0 = time.perf_counter()
     status, err, out = _run(tmp_path, suite, capsys)
     assert status == 2 and time.perf_counter() - t0 < 20
-    assert "method 'mean-shape' (switches no_gatting=true, tooth 26): mean-shape option no_gatting: " \
-           "Extra inputs are not permitted" in err
+    assert "method 'mean-shape' (switches no_gatting=true, tooth 26): mean-shape option: no_gatting: " \
+           "unknown key 'no_gatting'; switches are [" in err
     assert err.count("\n") == 1
     assert not (tmp_path / "runs").exists()
 

@@ -77,6 +77,9 @@ def test_shipped_suites_validate():
               "paper_table4": 2 * 2 * 3 * 3, "nightly": 2 * 3 * 3, "paper_table3_real": 2 * 2 * 3 * 3}
     for name, n in counts.items():
         assert len(expand_cases(load_suite(DATA.parents[2] / "scenes" / "suites" / f"{name}.toml"))) == n
+    real = load_suite(DATA.parents[2] / "scenes" / "suites" / "real_photos.toml")
+    assert real.photos is not None and real.photos.photos == [0, 1] and len(real.teeth) == 16
+    assert {m.name for m in real.methods} == {"proposed", "contour-ssm", "mean-shape", "ref7-saved-fit"}
 
 
 def test_scene_overrides_reach_every_dataset_scene_and_bad_paths_are_named(tmp_path):
