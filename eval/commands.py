@@ -12,9 +12,11 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from eval.appearance import APPEARANCE_KEYS, dataset_appearance, summarize_appearance
 from eval.compare import compare_runs, load_tolerances, read_results
 from eval.evaluate import evaluate
 from eval.prediction import load_prediction
+from eval.sim_to_real import format_sim_to_real, sim_to_real
 from eval.suite import run_suite
 from eval.suite_config import load_suite
 from synth.cli import nonnegative_int, percentile, positive_float, positive_int
@@ -83,6 +85,32 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                    help="baseline cases missing from RUN are listed but do not fail it")
     c.set_defaults(func=_cmd_compare)
 
+    a = subparsers.add_parser(
+        "appearance", help="colour, highlight, fissure and gingiva statistics of datasets",
+        formatter_class=formatter_class,
+        description="Measure every sample of each DATASET inside its tooth mask the same way for photos "
+                    "and renders (eval.appearance): enamel CIELAB mean and spread, highlight share and "
+                    "blob sizes, fissure valley response and contrast, gingiva CIELAB; print the mean "
+                    "per dataset side by side.",
+        epilog="example:\n  toothbench appearance runs/real/datasets/photos-* runs/twins/datasets/twins-*")
+    a.add_argument("datasets", type=Path, nargs="+", metavar="DATASET")
+    a.add_argument("--json", action="store_true", help="print JSON (per sample and the means) instead")
+    a.set_defaults(func=_cmd_appearance)
+
+    r = subparsers.add_parser(
+        "sim2real", help="a run on real photographs against the run on their digital twins",
+        formatter_class=formatter_class,
+        description="Pair the cases of REAL_RUN (a suite over [photos]) and TWIN_RUN (the same suite "
+                    "with photos.twin_scene) by sample, method and ablation; print per method the "
+                    "mean metric on real and on twins and their difference, and whether the twins "
+                    "rank the methods and the cases as the photos do (Kendall's tau).",
+        epilog="example:\n  toothbench sim2real runs/real_photos runs/real_photos_twins")
+    r.add_argument("real", type=Path, metavar="REAL_RUN", help="run folder (or results file)")
+    r.add_argument("twin", type=Path, metavar="TWIN_RUN", help="run folder (or results file)")
+    r.add_argument("--metric", default="rmsd_mm", help="the metric column compared")
+    r.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    r.set_defaults(func=_cmd_sim2real)
+
     s = subparsers.add_parser(
         "suite", help="run a benchmark suite: teeth x seeds x individuals x views x methods x ablations",
         formatter_class=formatter_class,
@@ -102,6 +130,26 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                    help="dataset folder (default: the suite's data_dir, else RUN/datasets)")
     s.add_argument("--no-report", action="store_true", help="skip report.html")
     s.set_defaults(func=_cmd_suite)
+
+
+def _cmd_appearance(args: argparse.Namespace) -> int:
+    per = {str(d): dataset_appearance(d) for d in args.datasets}
+    means = {d: summarize_appearance(v.values()) for d, v in per.items()}
+    if args.json:
+        print(json.dumps({"per_sample": per, "mean": means}, indent=1))
+        return 0
+    names = list(means)
+    print("| statistic | " + " | ".join(Path(n).name for n in names) + " |")
+    print("|---|" + "---|" * len(names))
+    for key in APPEARANCE_KEYS:
+        print(f"| {key} | " + " | ".join(f"{means[n][key]:.4g}" for n in names) + " |")
+    return 0
+
+
+def _cmd_sim2real(args: argparse.Namespace) -> int:
+    result = sim_to_real(args.real, args.twin, metric=args.metric)
+    print(json.dumps(result, indent=1) if args.json else format_sim_to_real(result))
+    return 0
 
 
 def _prediction_frame(pred_path: Path) -> str | None:

@@ -21,6 +21,7 @@ A suite file (TOML, `SuiteConfig`; examples in scenes/suites/)::
     # crowns = "{shared}/data/sjtu-teeth/crowns/patient0"
     # photos = [0, 1]           # photo_<i>.png, boundary_<i>.png; fit = "..." (default: the one .h5)
     # min_iou = 0.5             # refine = true: the fit's camera refined to the crowns' outlines
+    # twin_scene = "default"    # score the photos' digital twins (synth.twins) rendered with this scene
 
     [scene_overrides]           # optional: scene fields by dotted path, for every dataset
     "tooth.source" = "ios:{shared}/data/sjtu-teeth/crowns/patient0?frame=arch"
@@ -116,11 +117,12 @@ from synth.core.meshio import load_mesh
 from synth.core.paths import confined, shared_root
 from synth.generate import generate, render_variant
 from synth.photos import import_photos
+from synth.twins import render_twins
 from synth.scene import check_scene_files
 from synth.scene_config import SCENES_DIR, load_scene, scene_from_dict
 
 __all__ = ["SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "dataset_samples", "photo_inputs",
-           "photo_dataset", "run_suite", "run_versions"]
+           "photo_dataset", "twin_dataset", "run_suite", "run_versions"]
 
 
 # -- datasets -------------------------------------------------------------------------------------
@@ -277,6 +279,45 @@ def photo_dataset(suite: SuiteConfig, data_dir: Path, *, base: Path, progress: b
     return root
 
 
+def _twin_config(photos: PhotoSource, base: Path):
+    spec = photos.twin_scene
+    path = Path(spec) if Path(spec).is_absolute() else base / spec
+    return load_scene(path if path.is_file() else spec), (str(path) if path.is_file() else spec)
+
+
+def twin_dataset(suite: SuiteConfig, photo_root: Path, data_dir: Path, *, base: Path,
+                 progress: bool = True) -> Path:
+    """Render (or complete, or reuse) the digital twins of a suite's imported photos
+    (`synth.twins.render_twins`) into DATA_DIR/twins-<hash of the photos and the scene>.
+
+    Raises
+    ------
+    InputError
+        From the twin scene or the render.
+    """
+    config, scene_file = _twin_config(suite.photos, base)
+    key = {"photos": photo_root.name, "scene": config.model_dump(mode="json"), "spp": suite.photos.twin_spp}
+    digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:8]
+    root = confined(data_dir, f"twins-{photo_root.name.removeprefix('photos-')}-{digest}", what="dataset folder")
+    n = len(read_manifest(photo_root))
+    if (root / "dataset.json").is_file() and len(read_manifest(root)) == n:
+        return root
+    bar = _bar(n, "render twins", "sample") if progress else None
+
+    def report(done: int, total: int) -> None:
+        if bar is not None:
+            bar.n = done
+            bar.refresh()
+
+    try:
+        render_twins(photo_root, config, root, spp=suite.photos.twin_spp, scene_file=scene_file,
+                     resume=(root / "dataset.json").is_file(), progress=report)
+    finally:
+        if bar is not None:
+            bar.close()
+    return root
+
+
 def dataset_samples(suite: SuiteConfig, base: Path, root: Path | None = None) -> tuple[Path, list[DatasetSample]]:
     """The folder of a suite's existing dataset (`dataset`, or the `[photos]` import at `root`) and
     its samples of the suite's teeth, in manifest order.
@@ -327,6 +368,11 @@ def check_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Pa
         base / suite.data_dir if suite.data_dir is not None else run / "datasets")
     if suite.photos is not None:
         photo_inputs(suite.photos, base)  # the cases are known once the photos are imported
+        if suite.photos.twin_scene:
+            config, _ = _twin_config(suite.photos, base)
+            if config.preset != "fast":
+                raise InputError(f"suite photos.twin_scene {suite.photos.twin_scene!r}: twins render with "
+                                 f"the 'fast' preset, the scene has {config.preset!r}")
         return methods, [], root
     cases = expand_cases(suite)
     _check_case_options(suite, cases, methods)
@@ -567,6 +613,8 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
         atomic_write(run / "suite.json", json.dumps(resolved, indent=1).encode())
         if suite.photos is not None:
             photo_root = photo_dataset(suite, root, base=base, progress=progress)
+            if suite.photos.twin_scene:
+                photo_root = twin_dataset(suite, photo_root, root, base=base, progress=progress)
             _, samples = dataset_samples(suite, base, photo_root)
             cases = expand_cases(suite, samples)
             _check_case_options(suite, cases, methods)

@@ -94,6 +94,9 @@ class PhotoSource(BaseModel):
     fit: str | None = Field(default=None, description="the saved fit (default: the one .h5 in folder)")
     min_iou: float = Field(default=0.5, gt=0, le=1, description="least IoU of a crown-region match")
     refine: bool = Field(default=True, description="refine the fit's camera to the crowns' outlines")
+    twin_scene: str | None = Field(default=None, description="score the photos' digital twins rendered "
+                                   "with this scene (built-in name or file; synth.twins) instead of the photos")
+    twin_spp: int | None = Field(default=None, ge=1, description="override the twin scene's render.spp")
 
     @field_validator("photos")
     @classmethod
@@ -393,7 +396,8 @@ def expand_cases(suite: SuiteConfig, samples: list[DatasetSample] | None = None)
         if samples is None:
             raise InputError(f"suite {suite.name!r} scores existing samples: they are needed "
                              "(eval.suite.dataset_samples)")
-        scene_name = Path(suite.dataset).name if suite.dataset is not None else "photos"
+        scene_name = (Path(suite.dataset).name if suite.dataset is not None else
+                      "twins" if suite.photos.twin_scene else "photos")
         cells = [(s.tooth, s.view, 0, i, {"sample": s.id}) for i, s in enumerate(samples)]
     else:
         scene_name = Path(suite.scene).stem

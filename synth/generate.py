@@ -38,7 +38,7 @@ from synth.scene import check_scene_files, sample_scene
 from synth.scene_config import SceneConfig
 
 __all__ = ["BackgroundSampler", "GenerateResult", "dataset_info", "generate", "pipelined_samples",
-           "render_sample", "render_variant"]
+           "render_sample", "render_variant", "package_sample"]
 
 
 def render_variant() -> str:
@@ -72,7 +72,7 @@ def dataset_info(config: SceneConfig, *, seed: int, spp: int | None, scene_file:
     }
 
 
-def _package(sample, passes, index: int, t_sample: float) -> tuple[str, dict, dict, dict]:
+def package_sample(sample, passes, index: int, t_sample: float) -> tuple[str, dict, dict, dict]:
     """(id, files, manifest record, timings) of one rendered sample."""
     params = dict(sample.params)
     params["exposure"] = passes.exposure
@@ -99,7 +99,7 @@ def render_sample(worker, config: SceneConfig, index: int) -> tuple[str, dict, d
     sample = sample_scene(config, index)
     t1 = time.perf_counter()
     passes = worker.render(sample)
-    return _package(sample, passes, index, t1 - t0)
+    return package_sample(sample, passes, index, t1 - t0)
 
 
 def _timed_sample(config: SceneConfig, index: int):
@@ -271,7 +271,7 @@ def pipelined_samples(worker, config: SceneConfig, indices: list[int], *,
         return
     def rendered(sample, index, t_sample, t_wait, after=None):
         passes = worker.render(sample, after_mitsuba=after)
-        sid, files, record, timings = _package(sample, passes, index, t_sample)
+        sid, files, record, timings = package_sample(sample, passes, index, t_sample)
         timings["sample_wait"] = t_wait
         return sid, files, record, timings
 

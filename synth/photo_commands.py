@@ -1,4 +1,5 @@
-"""`toothbench photo import` and `toothbench photo check`: real photographs as dataset samples."""
+"""`toothbench photo import`, `photo check` and `photo twins`: real photographs as dataset samples,
+and their digital twins."""
 
 from __future__ import annotations
 
@@ -8,11 +9,13 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from synth.cli import positive_float
+from synth.cli import positive_float, positive_int
 from synth.core import fdi as fdi_mod
 from synth.core.errors import InputError
 from synth.photos import (POSTERIOR, analyse_photo, check_json, crowns_in_local_frames, import_photos,
                           read_fit, summary_lines)
+from synth.scene_config import load_scene
+from synth.twins import render_twins
 
 __all__ = ["register"]
 
@@ -40,7 +43,7 @@ def _teeth(text: str) -> list[int] | None:
 
 
 def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -> None:
-    """Add `photo import` and `photo check` to the top-level parser."""
+    """Add `photo import`, `photo check` and `photo twins` to the top-level parser."""
     photo = subparsers.add_parser(
         "photo", help="real photographs with real crowns as dataset samples",
         formatter_class=formatter_class,
@@ -77,6 +80,19 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     imp.add_argument("--teeth", type=_teeth, default=list(POSTERIOR), metavar="posterior|all|FDI,...",
                      help="which matched teeth become samples (default: posterior, premolars and molars)")
     imp.set_defaults(func=_cmd_import)
+
+    tw = sub.add_parser(
+        "twins", help="render the digital twin of every real sample", formatter_class=formatter_class,
+        description="Render each sample of PHOTOS (a dataset of 'photo import') again: the same crown "
+                    "through the same camera, with its real neighbours, a procedural gingiva and "
+                    "SCENE's materials, light and sensor (synth.twins). The twins keep the samples' ids.",
+        epilog="example:\n  toothbench photo twins real0 --out real0-twins --scene default")
+    tw.add_argument("photos", type=Path, metavar="PHOTOS", help="a dataset written by 'photo import'")
+    tw.add_argument("--out", required=True, type=Path, help="the twin dataset folder")
+    tw.add_argument("--scene", default="default", help="scene file or built-in name ('fast' preset)")
+    tw.add_argument("--spp", type=positive_int, default=None, help="samples per pixel (default: the scene's)")
+    tw.add_argument("--resume", action="store_true", help="complete an interrupted run in --out")
+    tw.set_defaults(func=_cmd_twins)
 
     chk = sub.add_parser(
         "check", help="the camera check only (writes nothing)", formatter_class=formatter_class,
@@ -120,6 +136,26 @@ def _cmd_import(args: argparse.Namespace) -> int:
     print("\n".join(summary_lines(analyses)))
     n = sum(1 for a in analyses for t in a.teeth if args.teeth is None or t in args.teeth)
     print(f"{n} samples written in {args.out}", file=sys.stderr)
+    return 0
+
+
+def _cmd_twins(args: argparse.Namespace) -> int:
+    config = load_scene(args.scene)
+    bar: list[tqdm] = []
+
+    def progress(done: int, total: int) -> None:
+        if not bar:
+            bar.append(tqdm(total=total, unit="sample", file=sys.stderr, dynamic_ncols=True, desc="twins"))
+        bar[0].n = done
+        bar[0].refresh()
+
+    try:
+        written = render_twins(args.photos, config, args.out, spp=args.spp, scene_file=str(args.scene),
+                               resume=args.resume, progress=progress)
+    finally:
+        for b in bar:
+            b.close()
+    print(f"{written} twins written in {args.out}", file=sys.stderr)
     return 0
 
 
