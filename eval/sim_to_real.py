@@ -21,7 +21,6 @@ import os
 from typing import Any
 
 import numpy as np
-import pandas as pd
 from scipy import stats
 
 from eval.compare import read_results

@@ -13,7 +13,7 @@ from synth.cli import positive_float, positive_int
 from synth.core import fdi as fdi_mod
 from synth.core.errors import InputError
 from synth.photos import (POSTERIOR, analyse_photo, check_json, crowns_in_local_frames, import_photos,
-                          read_fit, summary_lines)
+                          read_fit, read_fit_relation, summary_lines)
 from synth.scene_config import load_scene
 from synth.twins import render_twins
 
@@ -162,12 +162,13 @@ def _cmd_twins(args: argparse.Namespace) -> int:
 def _cmd_check(args: argparse.Namespace) -> int:
     fit, photos = _inputs(args)
     fits = read_fit(fit)
+    relation = read_fit_relation(fit)
     crowns = crowns_in_local_frames(args.crowns)
     analyses = []
     for index, photo, boundary in photos:
         if not 0 <= index < len(fits):
             raise InputError(f"photo index {index}: the fit {fit} holds {len(fits)} photos (0-{len(fits) - 1})")
         analyses.append(analyse_photo(index, photo, boundary, fits[index], crowns, min_iou=args.min_iou,
-                                      refine=not args.no_refine))
+                                      refine=not args.no_refine, relation=relation))
     print(check_json(analyses) if args.json else "\n".join(summary_lines(analyses)))
     return 0

@@ -69,7 +69,8 @@ from synth.core.dataset import DatasetWriter, SampleFile
 from synth.core.errors import InputError
 from synth.teeth.files import IOSSource
 
-__all__ = ["PhotoCamera", "read_fit", "read_fit_teeth", "FIT_PREDICTIONS", "boundary_regions", "silhouette", "match_regions", "refine_camera",
+__all__ = ["PhotoCamera", "read_fit", "read_fit_teeth", "read_fit_relation", "FIT_PREDICTIONS",
+           "boundary_regions", "silhouette", "match_regions", "refine_camera", "ArchView",
            "outline_distances", "PhotoTooth", "PhotoImport", "analyse_photo", "import_photos",
            "PHOTO_SAMPLE_FILES", "POSTERIOR", "summary_lines", "check_json",
            "crowns_in_local_frames"]
@@ -215,6 +216,32 @@ def read_fit_teeth(path: str | os.PathLike) -> dict[int, np.ndarray]:
     if not out:
         raise InputError(f"{path}: EMOPT holds neither {' nor '.join(FIT_PREDICTIONS)}")
     return out
+
+
+def read_fit_relation(path: str | os.PathLike) -> np.ndarray | None:
+    """(4, 4) the fit's lower-to-upper arch transform (``RELA_R``, ``RELA_T``): a lower-arch point p
+    is seen by a photo's camera of the upper arch at ``T_cam_arch @ relation @ p``; None if absent.
+
+    Raises
+    ------
+    InputError
+        If the file cannot be read or the arrays have the wrong shape.
+    """
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as h5:
+            group = h5.get("EMOPT")
+            if group is None or "RELA_R" not in group or "RELA_T" not in group:
+                return None
+            R, t = np.asarray(group["RELA_R"], np.float64), np.asarray(group["RELA_T"], np.float64)
+    except OSError as error:
+        raise InputError(f"{path} cannot be read as HDF5 ({error})") from None
+    if R.shape != (3, 3) or t.shape != (3,) or not np.isfinite(R).all() or not np.isfinite(t).all():
+        raise InputError(f"{path}: EMOPT/RELA_R and RELA_T should be finite (3, 3) and (3,)")
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
 
 
 def _read_image(path: Path, what: str, *, unchanged: bool = False) -> np.ndarray:
@@ -444,20 +471,42 @@ class PhotoTooth:
 
 
 @dataclass
+class ArchView:
+    """How one photo sees one arch: the fit's camera and the refined one (world = arch frame).
+
+    Attributes
+    ----------
+    fit_camera, camera : Camera
+    relative : bool
+        The fit's camera of the lower arch composed with the fit's lower-to-upper relation (photos
+        that show both arches) rather than the photo's own extrinsics.
+    refine_history : list of float
+        `refine_camera`'s mean paired distance per round, px (empty without refinement).
+    """
+
+    fit_camera: Camera
+    camera: Camera
+    relative: bool = False
+    refine_history: list[float] = field(default_factory=list)
+
+
+@dataclass
 class PhotoImport:
-    """What `analyse_photo` found on one photo."""
+    """What `analyse_photo` found on one photo: its regions, the arches it shows and the matches."""
 
     index: int
     photo: Path
     boundary: Path
     size: tuple[int, int]
-    arch: str
     regions: np.ndarray
-    fit_camera: Camera
-    camera: Camera
-    refine_history: list[float] = field(default_factory=list)
+    arches: dict[str, ArchView] = field(default_factory=dict)
     teeth: dict[int, PhotoTooth] = field(default_factory=dict)
     unmatched_regions: list[int] = field(default_factory=list)
+
+    @property
+    def arch(self) -> str:
+        """'upper', 'lower' or 'upper+lower'."""
+        return "+".join(sorted(self.arches, key=("upper", "lower").index))
 
     @property
     def median_outline_px(self) -> float:
@@ -495,8 +544,12 @@ def crowns_in_local_frames(crowns: str | os.PathLike) -> dict[int, tuple[trimesh
 
 def analyse_photo(index: int, photo: str | os.PathLike, boundary: str | os.PathLike,
                   fit: PhotoCamera, crowns: dict[int, tuple[trimesh.Trimesh, np.ndarray]], *,
-                  min_iou: float = 0.5, min_region_px: int = 2000, refine: bool = True) -> PhotoImport:
+                  min_iou: float = 0.5, min_region_px: int = 2000, refine: bool = True,
+                  relation: np.ndarray | None = None) -> PhotoImport:
     """Regions of one photo matched to the crowns through its fit's camera (module docstring).
+
+    `relation` is the fit's (4, 4) lower-to-upper arch transform (`read_fit_relation`): with it, the
+    lower arch may also be seen through ``T_cam_arch @ relation`` (photos of both arches).
 
     Raises
     ------
@@ -515,46 +568,58 @@ def analyse_photo(index: int, photo: str | os.PathLike, boundary: str | os.PathL
     elif lines.ndim == 3:
         lines = lines[..., :3]
     regions = boundary_regions(lines, min_region_px=min_region_px)
-    best: tuple[float, str, dict, dict] | None = None
-    for arch, upper in (("upper", True), ("lower", False)):
-        camera = fit.camera(size)
+    # the views an arch may be seen in: the photo's own extrinsics, and for the lower arch also
+    # the fit's lower-to-upper relation on top of them (a photo of both arches)
+    views: dict[tuple[str, bool], tuple[Camera, dict[int, np.ndarray]]] = {}
+    arch_meshes = {n: mesh.copy().apply_transform(np.linalg.inv(T)) for n, (mesh, T) in crowns.items()}
+    candidates = [("upper", False, fit.T_cam_arch()), ("lower", False, fit.T_cam_arch())]
+    if relation is not None:
+        candidates.append(("lower", True, fit.T_cam_arch() @ relation))
+    for arch, relative, T in candidates:
+        camera = fit.camera(size, T)
         shapes = {}
-        for number, (mesh, T_local) in crowns.items():
-            if fdi_mod.is_upper(number) != upper:
+        for number, mesh in arch_meshes.items():
+            if fdi_mod.is_upper(number) != (arch == "upper"):
                 continue
-            arch_mesh = mesh.copy()
-            arch_mesh.apply_transform(np.linalg.inv(T_local))
-            if (camera.world_to_camera(arch_mesh.vertices)[:, 2] <= 0).any():
+            if (camera.world_to_camera(mesh.vertices)[:, 2] <= 0).any():
                 continue
-            shapes[number] = silhouette(arch_mesh, camera)
+            shapes[number] = silhouette(mesh, camera)
+        views[(arch, relative)] = (camera, shapes)
+    options = [[k] for k in views] + [[("upper", False), k] for k in views if k[0] == "lower"]
+    best: tuple[float, list, dict] | None = None
+    for option in options:
+        shapes = {n: m for key in option for n, m in views[key][1].items()}
         matched = match_regions(regions, shapes, min_iou=min_iou)
+        # every arch of the option must explain some region; an arch adds little unless it matches
+        if any(not any(fdi_mod.is_upper(n) == (key[0] == "upper") for n in matched) for key in option):
+            continue
         score = sum(iou for _, iou in matched.values())
-        if best is None or score > best[0]:
-            best = (score, arch, matched, shapes)
-    assert best is not None
-    score, arch, matched, shapes = best
-    if not matched:
+        if best is None or score > best[0] + 1e-9:
+            best = (score, option, matched)
+    if best is None or not best[2]:
         raise InputError(f"photo {photo}: no crown's projection overlaps a boundary region by IoU >= "
                          f"{min_iou}; check that the fit, the photo index and the crowns belong together")
-    fit_camera = fit.camera(size)
-    arch_meshes = {}
-    for number in matched:
-        mesh, T_local = crowns[number]
-        arch_meshes[number] = mesh.copy().apply_transform(np.linalg.inv(T_local))
-    camera, history = fit_camera, []
-    if refine:
-        camera, history = refine_camera(fit_camera, [arch_meshes[n] for n in sorted(matched)],
-                                        [regions == matched[n][0] for n in sorted(matched)])
-    result = PhotoImport(index, photo, boundary, size, arch, regions, fit_camera=fit_camera,
-                         camera=camera, refine_history=history)
+    _, option, matched = best
+    result = PhotoImport(index, photo, boundary, size, regions)
+    for arch, relative in option:
+        fit_camera, _ = views[(arch, relative)]
+        numbers = sorted(n for n in matched if fdi_mod.is_upper(n) == (arch == "upper"))
+        camera, history = fit_camera, []
+        if refine and len(numbers) >= 2:
+            camera, history = refine_camera(fit_camera, [arch_meshes[n] for n in numbers],
+                                            [regions == matched[n][0] for n in numbers])
+        result.arches[arch] = ArchView(fit_camera, camera, relative, history)
     for number, (label, iou) in sorted(matched.items()):
         mesh, T_local = crowns[number]
+        arch = "upper" if fdi_mod.is_upper(number) else "lower"
+        view = result.arches[arch]
         region = regions == label
-        placed = silhouette(arch_meshes[number], camera) if refine else shapes[number]
+        fit_shape = views[(arch, view.relative)][1][number]
+        placed = silhouette(arch_meshes[number], view.camera) if view.refine_history else fit_shape
         inter = np.count_nonzero(placed & region)
         result.teeth[number] = PhotoTooth(
             number, label, iou, outline_distances(placed, region), T_local, mesh,
-            fit_outline=outline_distances(shapes[number], region),
+            fit_outline=outline_distances(fit_shape, region),
             placed_iou=inter / max(np.count_nonzero(placed | region), 1))
     used = {t.region for t in result.teeth.values()}
     result.unmatched_regions = [int(r) for r in np.unique(regions) if r > 0 and r not in used]
@@ -602,6 +667,7 @@ def import_photos(photos: Sequence[tuple[int, str | os.PathLike, str | os.PathLi
     if not photos:
         raise InputError("no photo given")
     fits = read_fit(fit_path, fit_size=fit_size)
+    relation = read_fit_relation(fit_path)
     fit_path = Path(fit_path)
     source, meshes = _crowns(crowns)
     wanted = None if teeth is None else {fdi_mod.validate_fdi(t) for t in teeth}
@@ -611,7 +677,7 @@ def import_photos(photos: Sequence[tuple[int, str | os.PathLike, str | os.PathLi
             raise InputError(f"fit index {index} for {photo}: the fit {fit_path} holds {len(fits)} "
                              f"photos (0-{len(fits) - 1})")
         analyses.append(analyse_photo(index, photo, boundary, fits[index], meshes, min_iou=min_iou,
-                                      refine=refine))
+                                      refine=refine, relation=relation))
     info = {"toothbench": __version__, "kind": "photo", "sample_files": list(PHOTO_SAMPLE_FILES),
             "fit": {"file": str(fit_path.resolve()), "sha256": _sha256(fit_path), "fit_size": list(fit_size)},
             "crowns": source.spec, "min_iou": min_iou, "refine": refine,
@@ -633,16 +699,16 @@ def import_photos(photos: Sequence[tuple[int, str | os.PathLike, str | os.PathLi
             labels = np.zeros(analysis.regions.shape, np.uint16)
             for other in analysis.teeth.values():
                 labels[analysis.regions == other.region] = other.fdi
-            T_cam_world = analysis.camera.T_cam_world @ np.linalg.inv(tooth.T_local_from_arch)
-            camera = Camera(analysis.camera.width, analysis.camera.height, analysis.camera.K,
-                            analysis.camera.dist, T_cam_world)
+            view = analysis.arches["upper" if fdi_mod.is_upper(tooth.fdi) else "lower"]
+            T_cam_world = view.camera.T_cam_world @ np.linalg.inv(tooth.T_local_from_arch)
+            camera = Camera(view.camera.width, view.camera.height, view.camera.K, view.camera.dist, T_cam_world)
             scene = {"kind": "photo", "photo_index": analysis.index, "photo": str(analysis.photo),
                      "boundary": str(analysis.boundary), "fit": str(fit_path), "arch": analysis.arch,
                      "tooth": tooth.fdi, "region": tooth.region, "iou": tooth.iou,
-                     "camera_check": {"camera": "refined" if refine else "fit", **tooth.outline,
+                     "camera_check": {"camera": "refined" if view.refine_history else "fit", **tooth.outline,
                                       "iou": tooth.placed_iou, "fit_camera": tooth.fit_outline},
-                     "T_cam_arch_fit": analysis.fit_camera.T_cam_world, "T_cam_arch": analysis.camera.T_cam_world,
-                     "refine_mean_px": analysis.refine_history,
+                     "T_cam_arch_fit": view.fit_camera.T_cam_world, "T_cam_arch": view.camera.T_cam_world,
+                     "lower_relative": view.relative, "refine_mean_px": view.refine_history,
                      "T_local_from_arch": tooth.T_local_from_arch,
                      "scale_from_fit": analysis.size[0] / fit_size[0]}
             files = {SampleFile.IMAGE: image,
@@ -679,7 +745,9 @@ def summary_lines(analyses: Sequence[PhotoImport]) -> list[str]:
 def check_json(analyses: Sequence[PhotoImport]) -> str:
     """The camera check as JSON (per photo, per tooth)."""
     return json.dumps([{"photo": a.index, "arch": a.arch, "median_outline_px": a.median_outline_px,
-                        "fit_median_outline_px": a.fit_median_outline_px, "refine_mean_px": a.refine_history,
+                        "fit_median_outline_px": a.fit_median_outline_px,
+                        "refine_mean_px": {k: v.refine_history for k, v in a.arches.items()},
+                        "lower_relative": bool(a.arches.get("lower") and a.arches["lower"].relative),
                         "teeth": {str(t.fdi): {"iou": t.placed_iou, **t.outline, "fit_iou": t.iou,
                                                "fit_camera": t.fit_outline} for t in a.teeth.values()}}
                        for a in analyses], indent=1)

@@ -203,3 +203,15 @@ def test_the_photo_commands_check_and_refuse_with_one_line(tmp_path, capsys, sjt
                  "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "holds 0 .h5 files; name the fit with --fit" in err and "Traceback" not in err
+
+
+def test_a_frontal_photo_shows_both_arches_the_lower_through_the_fits_relation(sjtu_photos_dir, sjtu_crowns_dir):
+    from synth.photos import analyse_photo, crowns_in_local_frames, read_fit_relation
+
+    fit = sjtu_photos_dir / "fit-tag0.h5"
+    analysis = analyse_photo(4, sjtu_photos_dir / "photo_4.png", sjtu_photos_dir / "boundary_4.png",
+                             read_fit(fit)[4], crowns_in_local_frames(sjtu_crowns_dir),
+                             relation=read_fit_relation(fit))
+    assert analysis.arch == "upper+lower" and analysis.arches["lower"].relative
+    assert any(t < 30 for t in analysis.teeth) and any(t > 30 for t in analysis.teeth)
+    assert analysis.median_outline_px < analysis.fit_median_outline_px
