@@ -70,7 +70,8 @@ def appearance(sample: str | os.PathLike, *, highlight_value: float = 0.92,
         values = lab[..., i][enamel]
         out[f"enamel_{name}"] = float(values.mean())
         out[f"enamel_{name}_std"] = float(values.std())
-    n_blobs, blobs, blob_stats, _ = cv2.connectedComponentsWithStats(highlight.astype(np.uint8), connectivity=8)
+    n_blobs, blobs, blob_stats, _ = cv2.connectedComponentsWithStats(highlight.astype(np.uint8),
+                                                                     connectivity=8)
     areas = blob_stats[1:, cv2.CC_STAT_AREA].astype(float) / n_mask
     out["highlight_share"] = float(highlight.sum() / n_mask)
     out["highlight_blobs_per_10k"] = float((n_blobs - 1) * 1e4 / n_mask)

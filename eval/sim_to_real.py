@@ -98,10 +98,11 @@ def format_sim_to_real(result: dict) -> str:
     lines = [f"| method | ablation | n | {m} real | {m} twin | twin - real | tau over cases |",
              "|---|---|---|---|---|---|---|"]
     for v in result["variants"]:
-        lines.append(f"| {v['method']} | {v['ablation']} | {v['n']} | {_fmt(v['real'])} | {_fmt(v['twin'])} | "
-                     f"{v['difference']:+.3f} | {_fmt(v['tau_cases'], 2)} |")
+        lines.append(f"| {v['method']} | {v['ablation']} | {v['n']} | {_fmt(v['real'])} | "
+                     f"{_fmt(v['twin'])} | {v['difference']:+.3f} | {_fmt(v['tau_cases'], 2)} |")
     lines.append("")
-    lines.append(f"ranking of the methods, overall (Kendall tau of the means): {_fmt(result['tau_overall'], 2)}")
+    lines.append(f"ranking of the methods, overall (Kendall tau of the means): "
+                 f"{_fmt(result['tau_overall'], 2)}")
     lines.append(f"per case (mean Kendall tau over the methods): {_fmt(result['tau_methods_mean'], 2)}; "
                  f"same best method in {result['same_best_share']:.0%} of {len(result['cases'])} cases")
     return "\n".join(lines)

@@ -121,8 +121,8 @@ from synth.twins import render_twins
 from synth.scene import check_scene_files
 from synth.scene_config import SCENES_DIR, load_scene, scene_from_dict
 
-__all__ = ["SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "dataset_samples", "photo_inputs",
-           "photo_dataset", "twin_dataset", "run_suite", "run_versions"]
+__all__ = ["SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "dataset_samples",
+           "photo_inputs", "photo_dataset", "twin_dataset", "run_suite", "run_versions"]
 
 
 # -- datasets -------------------------------------------------------------------------------------
@@ -298,7 +298,8 @@ def twin_dataset(suite: SuiteConfig, photo_root: Path, data_dir: Path, *, base: 
     config, scene_file = _twin_config(suite.photos, base)
     key = {"photos": photo_root.name, "scene": config.model_dump(mode="json"), "spp": suite.photos.twin_spp}
     digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:8]
-    root = confined(data_dir, f"twins-{photo_root.name.removeprefix('photos-')}-{digest}", what="dataset folder")
+    root = confined(data_dir, f"twins-{photo_root.name.removeprefix('photos-')}-{digest}",
+                    what="dataset folder")
     n = len(read_manifest(photo_root))
     if (root / "dataset.json").is_file() and len(read_manifest(root)) == n:
         return root
@@ -318,7 +319,8 @@ def twin_dataset(suite: SuiteConfig, photo_root: Path, data_dir: Path, *, base: 
     return root
 
 
-def dataset_samples(suite: SuiteConfig, base: Path, root: Path | None = None) -> tuple[Path, list[DatasetSample]]:
+def dataset_samples(suite: SuiteConfig, base: Path,
+                    root: Path | None = None) -> tuple[Path, list[DatasetSample]]:
     """The folder of a suite's existing dataset (`dataset`, or the `[photos]` import at `root`) and
     its samples of the suite's teeth, in manifest order.
 
@@ -337,7 +339,8 @@ def dataset_samples(suite: SuiteConfig, base: Path, root: Path | None = None) ->
                if isinstance(r.get("tooth"), int) and r["tooth"] in suite.teeth]
     if not samples:
         have = sorted({r.get("tooth") for r in records if isinstance(r.get("tooth"), int)})
-        raise InputError(f"suite dataset {root} has no sample of the teeth {suite.teeth}; it has teeth {have}")
+        raise InputError(f"suite dataset {root} has no sample of the teeth {suite.teeth}; "
+                         f"it has teeth {have}")
     return root, samples
 
 

@@ -95,7 +95,8 @@ class PhotoSource(BaseModel):
     min_iou: float = Field(default=0.5, gt=0, le=1, description="least IoU of a crown-region match")
     refine: bool = Field(default=True, description="refine the fit's camera to the crowns' outlines")
     twin_scene: str | None = Field(default=None, description="score the photos' digital twins rendered "
-                                   "with this scene (built-in name or file; synth.twins) instead of the photos")
+                                   "with this scene (built-in name or file; synth.twins) "
+                                   "instead of the photos")
     twin_spp: int | None = Field(default=None, ge=1, description="override the twin scene's render.spp")
 
     @field_validator("photos")
@@ -326,7 +327,8 @@ def _identified(options: dict[str, Any], tooth: int) -> dict[str, Any]:
 def _label(options: dict[str, Any]) -> str:
     if not options:
         return "default"
-    return ",".join(f"{k}={json.dumps(v) if not isinstance(v, str) else v}" for k, v in sorted(options.items()))
+    return ",".join(f"{k}={json.dumps(v) if not isinstance(v, str) else v}"
+                    for k, v in sorted(options.items()))
 
 
 @dataclass(frozen=True)

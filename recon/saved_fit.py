@@ -53,7 +53,8 @@ class SavedFitMethod:
         """Raises InputError unless the options are exactly ``fit = PATH`` naming a file."""
         unknown = sorted(set(options) - {"fit"})
         if unknown:
-            raise InputError(f"ref7-saved-fit: unknown option(s) {unknown}; it takes fit = PATH (the saved fit)")
+            raise InputError(f"ref7-saved-fit: unknown option(s) {unknown}; "
+                             "it takes fit = PATH (the saved fit)")
         if "fit" not in options:
             raise InputError("ref7-saved-fit needs fit = PATH: the saved fit (.h5) of the photos")
         if not _fit_path(options["fit"]).is_file():

@@ -167,7 +167,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
     analyses = []
     for index, photo, boundary in photos:
         if not 0 <= index < len(fits):
-            raise InputError(f"photo index {index}: the fit {fit} holds {len(fits)} photos (0-{len(fits) - 1})")
+            raise InputError(f"photo index {index}: the fit {fit} holds {len(fits)} photos "
+                             f"(0-{len(fits) - 1})")
         analyses.append(analyse_photo(index, photo, boundary, fits[index], crowns, min_iou=args.min_iou,
                                       refine=not args.no_refine, relation=relation))
     print(check_json(analyses) if args.json else "\n".join(summary_lines(analyses)))

@@ -207,7 +207,8 @@ def read_fit_teeth(path: str | os.PathLike) -> dict[int, np.ndarray]:
                 if key not in group:
                     continue
                 data = np.asarray(group[key], np.float64)
-                if data.ndim != 3 or data.shape[0] != len(teeth) or data.shape[2] != 3 or not np.isfinite(data).all():
+                if (data.ndim != 3 or data.shape[0] != len(teeth) or data.shape[2] != 3
+                        or not np.isfinite(data).all()):
                     raise InputError(f"{path}: EMOPT/{key} has shape {data.shape}, expected finite "
                                      f"({len(teeth)}, n, 3)")
                 out.update({fdi: data[i] for i, fdi in enumerate(teeth)})
@@ -701,7 +702,8 @@ def import_photos(photos: Sequence[tuple[int, str | os.PathLike, str | os.PathLi
                 labels[analysis.regions == other.region] = other.fdi
             view = analysis.arches["upper" if fdi_mod.is_upper(tooth.fdi) else "lower"]
             T_cam_world = view.camera.T_cam_world @ np.linalg.inv(tooth.T_local_from_arch)
-            camera = Camera(view.camera.width, view.camera.height, view.camera.K, view.camera.dist, T_cam_world)
+            camera = Camera(view.camera.width, view.camera.height, view.camera.K, view.camera.dist,
+                            T_cam_world)
             scene = {"kind": "photo", "photo_index": analysis.index, "photo": str(analysis.photo),
                      "boundary": str(analysis.boundary), "fit": str(fit_path), "arch": analysis.arch,
                      "tooth": tooth.fdi, "region": tooth.region, "iou": tooth.iou,
@@ -736,7 +738,8 @@ def summary_lines(analyses: Sequence[PhotoImport]) -> list[str]:
                      f"{len(a.unmatched_regions)} regions unmatched; outline distance median "
                      f"{a.median_outline_px:.2f} px (fit's camera: {a.fit_median_outline_px:.2f} px)")
         for t in a.teeth.values():
-            lines.append(f"  {t.fdi}: IoU {t.placed_iou:.3f}, outline median {t.outline['median_px']:.2f} px, "
+            lines.append(f"  {t.fdi}: IoU {t.placed_iou:.3f}, "
+                         f"outline median {t.outline['median_px']:.2f} px, "
                          f"p90 {t.outline['p90_px']:.2f} px (fit's camera: median "
                          f"{t.fit_outline['median_px']:.2f} px, IoU {t.iou:.3f})")
     return lines

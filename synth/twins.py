@@ -38,7 +38,8 @@ __all__ = ["twin_neighbours", "twin_scene", "render_twins"]
 def twin_neighbours(fdi: int, available: set[int]) -> list[int]:
     """The mesial and distal neighbours of tooth `fdi` in its quadrant that `available` holds."""
     quadrant, number = divmod(fdi, 10)
-    return [quadrant * 10 + n for n in (number - 1, number + 1) if 1 <= n <= 8 and quadrant * 10 + n in available]
+    return [quadrant * 10 + n for n in (number - 1, number + 1)
+            if 1 <= n <= 8 and quadrant * 10 + n in available]
 
 
 def _photo_config(config: SceneConfig, tooth_ply: Path, fdi: int) -> SceneConfig:
@@ -96,7 +97,8 @@ def twin_scene(config: SceneConfig, sample: str | os.PathLike, crowns: dict, *, 
         placed = mesh.copy().apply_transform(T_target @ np.linalg.inv(T_nb))
         scene.neighbours[number] = placed
         scene.neighbour_colors[number] = shade_tooth(placed, nb_material)
-    params["neighbours"]["placed"] = {str(k): np.round(m.bounds, 4).tolist() for k, m in scene.neighbours.items()}
+    params["neighbours"]["placed"] = {str(k): np.round(m.bounds, 4).tolist()
+                                      for k, m in scene.neighbours.items()}
     g = params["gingiva"]
     scene.gingiva = procedural_gingiva(
         [scene.tooth, *scene.neighbours.values()], cover_mm=g["cover_mm"], papilla_mm=g["papilla_mm"],
@@ -128,7 +130,8 @@ def render_twins(photos: str | os.PathLike, config: SceneConfig, out: str | os.P
     info_path = photos / "dataset.json"
     photo_info = decode(info_path) if info_path.is_file() else None
     if not isinstance(photo_info, dict) or photo_info.get("kind") != "photo":
-        raise InputError(f"{photos} is not a dataset of real photographs (no dataset.json with kind = 'photo'); "
+        raise InputError(f"{photos} is not a dataset of real photographs "
+                         "(no dataset.json with kind = 'photo'); "
                          "make one with 'toothbench photo import'")
     crowns_spec = str(photo_info.get("crowns", ""))
     crowns = crowns_in_local_frames(crowns_spec.removeprefix("ios:").split("?")[0])

@@ -41,9 +41,9 @@ from synth.core.errors import InputError
 from synth.core.io import append_line, atomic_write, temporary_name
 from synth.core.paths import SAFE_NAME_RULE, confined, is_safe_name, safe_name
 
-__all__ = ["SampleFile", "SAMPLE_FILES", "SAMPLE_RECORD", "LINE_HASH", "json_default", "encode", "decode", "line_hash",
-           "DatasetWriter", "DatasetWarning", "read_manifest", "sample_folder", "VerifyReport", "verify",
-           "dataset_sample_files"]
+__all__ = ["SampleFile", "SAMPLE_FILES", "SAMPLE_RECORD", "LINE_HASH", "json_default", "encode", "decode",
+           "line_hash", "DatasetWriter", "DatasetWarning", "read_manifest", "sample_folder", "VerifyReport",
+           "verify", "dataset_sample_files"]
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # read when OpenCV first codes an EXR
 import cv2  # noqa: E402
@@ -132,7 +132,8 @@ def encode(name: str, value: Any) -> bytes:
         # RLE: lossless like the default ZIP and 3-4x faster to write (1280x720 normals 0.024 s
         # instead of 0.086 s), files 8-16 % larger (mostly runs of background zeros)
         ok, buffer = cv2.imencode(".exr", array, [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_FLOAT,
-                                                  cv2.IMWRITE_EXR_COMPRESSION, cv2.IMWRITE_EXR_COMPRESSION_RLE])
+                                                  cv2.IMWRITE_EXR_COMPRESSION,
+                                                  cv2.IMWRITE_EXR_COMPRESSION_RLE])
         return buffer.tobytes()
     if ext == ".json":
         return (json.dumps(value, indent=1, default=json_default, allow_nan=False) + "\n").encode()
@@ -636,9 +637,11 @@ class DatasetWriter:
         if self.written or self._root_existed or not self.root.is_dir():
             return
         manifest = self.root / MANIFEST
-        if manifest.is_symlink() or (manifest.exists() and (not manifest.is_file() or manifest.stat().st_size)):
+        if manifest.is_symlink() or (manifest.exists()
+                                     and (not manifest.is_file() or manifest.stat().st_size)):
             return
-        if self.samples.is_dir() and any(not _PARTIAL.fullmatch(entry.name) for entry in self.samples.iterdir()):
+        if self.samples.is_dir() and any(not _PARTIAL.fullmatch(entry.name)
+                                         for entry in self.samples.iterdir()):
             return
         for name in (MANIFEST, DATASET_JSON, temporary_name(DATASET_JSON).name):
             path = self.root / name

@@ -42,7 +42,8 @@ def test_colour_and_highlights_of_a_painted_tooth(tmp_path):
     labels = np.where(mask, 26, 0)
     stats_ = appearance(_sample(tmp_path / "s", image, mask, labels))
     n_mask = mask.sum()
-    spot_area = sum(np.count_nonzero(cv2.circle(np.zeros((h, w), np.uint8), (x, y), r, 1, -1)) for x, y, r in spots)
+    spot_area = sum(np.count_nonzero(cv2.circle(np.zeros((h, w), np.uint8), (x, y), r, 1, -1))
+                    for x, y, r in spots)
     assert stats_["highlight_share"] == pytest.approx(spot_area / n_mask)
     assert stats_["highlight_blobs_per_10k"] == pytest.approx(3 * 1e4 / n_mask)
     assert stats_["enamel_L"] == pytest.approx(enamel_lab[0], abs=0.5)
@@ -73,7 +74,8 @@ def test_sim_to_real_pairs_cases_and_ranks_methods(tmp_path):
             base = {"sample": sample, "method": method, "ablation": "default", "status": "ok"}
             real_rows.append({**base, "rmsd_mm": values[method][i]})
             twin_rows.append({**base, "rmsd_mm": twin_values[method][i]})
-    twin_rows.append({"sample": "p9-99", "method": "a", "ablation": "default", "status": "ok", "rmsd_mm": 1.0})
+    twin_rows.append({"sample": "p9-99", "method": "a", "ablation": "default", "status": "ok",
+                      "rmsd_mm": 1.0})
     result = sim_to_real(_results(tmp_path / "real", real_rows), _results(tmp_path / "twin", twin_rows))
     assert result["n_pairs"] == 9
     by = {v["method"]: v for v in result["variants"]}

@@ -23,7 +23,8 @@ def real_dataset(tmp_path_factory, sjtu_photos_dir, sjtu_crowns_dir, sjtu_ssm_di
     return out
 
 
-def test_a_suite_scores_an_existing_dataset_and_reference_7s_saved_result(real_dataset, sjtu_photos_dir, tmp_path):
+def test_a_suite_scores_an_existing_dataset_and_reference_7s_saved_result(real_dataset, sjtu_photos_dir,
+                                                                          tmp_path):
     suite = suite_from_dict({"name": "real", "dataset": str(real_dataset), "teeth": [46],
                              "methods": [{"name": "mean-shape", "options": {"segmenter": "oracle"}},
                                          {"name": "ref7-saved-fit",
@@ -42,7 +43,8 @@ def test_a_suite_scores_an_existing_dataset_and_reference_7s_saved_result(real_d
     assert (tmp_path / "run" / "report.html").stat().st_size > 10_000
 
 
-def test_reference_7s_method_refuses_a_sample_that_is_not_one_of_its_photos(real_dataset, sjtu_photos_dir, tmp_path):
+def test_reference_7s_method_refuses_a_sample_that_is_not_one_of_its_photos(real_dataset, sjtu_photos_dir,
+                                                                            tmp_path):
     sample = real_dataset / "samples" / "photo1-46"
     camera = (sample / "camera.json").read_text().replace('"K": [\n  [\n   ', '"K": [\n  [\n   1')
     staged = tmp_path / "in"
@@ -74,7 +76,8 @@ def test_real_sources_refuse_the_keys_of_rendering(extra, match):
 
 
 def test_a_dataset_without_the_suites_teeth_is_named(real_dataset, tmp_path):
-    suite = suite_from_dict({"dataset": str(real_dataset), "teeth": [16], "methods": [{"name": "mean-shape"}]})
+    suite = suite_from_dict({"dataset": str(real_dataset), "teeth": [16],
+                             "methods": [{"name": "mean-shape"}]})
     with pytest.raises(InputError, match=r"has no sample of the teeth \[16\]; it has teeth \[46\]"):
         run_suite(suite, tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()

@@ -100,9 +100,11 @@ def test_refinement_recovers_a_perturbed_camera_from_outlines():
     start = truth.copy()
     start[:3, :3] = cv2.Rodrigues(np.array([0.12, -0.03, 0.0]))[0]
     start[:3, 3] = [1.5, 0.4, 67.0]
-    before = np.mean([outline_distances(silhouette(m, _camera(start)), r)["median_px"] for m, r in zip(meshes, regions)])
+    before = np.mean([outline_distances(silhouette(m, _camera(start)), r)["median_px"]
+                      for m, r in zip(meshes, regions)])
     refined, history = refine_camera(_camera(start), meshes, regions)
-    after = np.mean([outline_distances(silhouette(m, refined), r)["median_px"] for m, r in zip(meshes, regions)])
+    after = np.mean([outline_distances(silhouette(m, refined), r)["median_px"]
+                     for m, r in zip(meshes, regions)])
     assert before > 8 and after < 1.0
     assert history[-1] < history[0]
     assert np.abs(refined.T_cam_world[:3, 3] - truth[:3, 3]).max() < 0.5
@@ -110,8 +112,8 @@ def test_refinement_recovers_a_perturbed_camera_from_outlines():
 
 def _fit_file(path, **changes):
     data = {"FOCLTH": np.array([90.0, 100.0]), "DPIX": np.array([0.1, 0.1]), "U0": np.array([400.0, 390.0]),
-            "V0": np.array([300.0, 310.0]), "EX_RXYZ": np.zeros((2, 3)), "EX_TXYZ": np.array([[0, 0, 70.0]] * 2),
-            "UPPER_PRED": np.zeros((14, 10, 3))}
+            "V0": np.array([300.0, 310.0]), "EX_RXYZ": np.zeros((2, 3)),
+            "EX_TXYZ": np.array([[0, 0, 70.0]] * 2), "UPPER_PRED": np.zeros((14, 10, 3))}
     data.update(changes)
     with h5py.File(path, "w") as h5:
         group = h5.create_group("EMOPT")
@@ -192,7 +194,8 @@ def test_an_import_refuses_a_fit_index_it_does_not_hold(tmp_path, sjtu_photos_di
     assert not (tmp_path / "x").exists()
 
 
-def test_the_photo_commands_check_and_refuse_with_one_line(tmp_path, capsys, sjtu_photos_dir, sjtu_crowns_dir):
+def test_the_photo_commands_check_and_refuse_with_one_line(tmp_path, capsys, sjtu_photos_dir,
+                                                           sjtu_crowns_dir):
     from synth.cli import main
 
     assert main(["photo", "check", str(sjtu_photos_dir), "--crowns", str(sjtu_crowns_dir), "--photos", "1",
@@ -205,7 +208,8 @@ def test_the_photo_commands_check_and_refuse_with_one_line(tmp_path, capsys, sjt
     assert "holds 0 .h5 files; name the fit with --fit" in err and "Traceback" not in err
 
 
-def test_a_frontal_photo_shows_both_arches_the_lower_through_the_fits_relation(sjtu_photos_dir, sjtu_crowns_dir):
+def test_a_frontal_photo_shows_both_arches_the_lower_through_the_fits_relation(sjtu_photos_dir,
+                                                                               sjtu_crowns_dir):
     from synth.photos import analyse_photo, crowns_in_local_frames, read_fit_relation
 
     fit = sjtu_photos_dir / "fit-tag0.h5"

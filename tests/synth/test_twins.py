@@ -31,7 +31,8 @@ def test_a_twin_scene_has_the_photos_camera_and_the_real_neighbours_along_the_ar
     sample = photo_46 / "samples" / "photo1-46"
     scene = twin_scene(load_scene("default"), sample, crowns_in_local_frames(sjtu_crowns_dir), index=0)
     camera = Camera.load(sample / "camera.json")
-    assert np.array_equal(scene.camera.K, camera.K) and np.array_equal(scene.camera.T_cam_world, camera.T_cam_world)
+    assert (np.array_equal(scene.camera.K, camera.K)
+            and np.array_equal(scene.camera.T_cam_world, camera.T_cam_world))
     assert (scene.camera.width, scene.camera.height) == (1440, 1080)
     assert sorted(scene.neighbours) == [45, 47] and scene.fdi == 46
     # in the target's local frame +Y is mesial: the premolar 45 lies mesial, the molar 47 distal,
