@@ -219,3 +219,18 @@ def test_a_frontal_photo_shows_both_arches_the_lower_through_the_fits_relation(s
     assert analysis.arch == "upper+lower" and analysis.arches["lower"].relative
     assert any(t < 30 for t in analysis.teeth) and any(t > 30 for t in analysis.teeth)
     assert analysis.median_outline_px < analysis.fit_median_outline_px
+
+
+def test_a_crop_of_a_real_boundary_gives_the_same_tooth_region(lower_photo, sjtu_photos_dir):
+    out, _ = lower_photo
+    mask = cv2.imread(str(out / "samples" / "photo1-46" / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    ys, xs = np.nonzero(mask)
+    y0, y1, x0, x1 = ys.min() - 40, ys.max() + 40, xs.min() - 40, xs.max() + 40
+    lines = cv2.imread(str(sjtu_photos_dir / "boundary_1.png"), cv2.IMREAD_UNCHANGED)[y0:y1, x0:x1, :3]
+    regions = boundary_regions(lines)
+    # the tooth's whole outline lies inside the crop: its region is the one from the full image, up to
+    # the shared lines, which it no longer splits with the neighbours the crop cuts off
+    label = np.bincount(regions[mask[y0:y1, x0:x1]]).argmax()
+    crop = regions == label
+    iou = np.count_nonzero(crop & mask[y0:y1, x0:x1]) / np.count_nonzero(crop | mask[y0:y1, x0:x1])
+    assert label > 0 and iou > 0.97
