@@ -127,6 +127,8 @@ def _cmd_import(args: argparse.Namespace) -> int:
         bar[0].n = done
         bar[0].refresh()
 
+    print(f"matching the crowns to {len(photos)} photo(s) and refining their cameras (about 5 s each)",
+          file=sys.stderr)
     try:
         analyses = import_photos(photos, fit, args.crowns, args.out, teeth=args.teeth, min_iou=args.min_iou,
                                  refine=not args.no_refine, progress=progress)
