@@ -8,6 +8,7 @@ line and exits with status 2; anything else is a bug and keeps its traceback).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import math
 import os
@@ -128,7 +129,7 @@ os.register_at_fork(after_in_child=_default_sigterm_in_child)
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 a check failed, 2 bad input, 130
-    interrupted, 143 terminated)."""
+    interrupted, 141 its output pipe was closed, 143 terminated)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     command = args.command
@@ -141,7 +142,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         with warnings.catch_warnings():
             warnings.showwarning = show
-            return int(args.func(args) or 0)
+            status = int(args.func(args) or 0)
+            sys.stdout.flush()  # a closed pipe shows here, inside the error policy
+            return status
+    except BrokenPipeError:
+        # the reader of our output went away (`toothbench ... | head`): stop quietly, as `cat` does;
+        # what is left in the buffer must not raise again when the interpreter exits
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except InputError as error:
         # one line, whatever a file name or value in the message holds
         text = str(error).strip().replace("\r", "\\r").replace("\n", "\\n")

@@ -171,3 +171,16 @@ def test_fork_pool_workers_still_die_on_sigterm_under_the_command_lines_handler(
     """)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-1000:]
+
+
+def test_a_closed_output_pipe_ends_quietly_without_a_traceback():
+    import subprocess
+    import sys
+
+    # the reader is gone before the command writes (as `toothbench ... | head` once head exits)
+    process = subprocess.Popen([sys.executable, "-c", "import sys; from synth.cli import main; "
+                                "sys.exit(main(['scenes']))"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    process.stdout.close()
+    err = process.stderr.read().decode()
+    assert process.wait(timeout=60) == 141, err
+    assert "Traceback" not in err and "BrokenPipeError" not in err
