@@ -116,10 +116,10 @@ from synth.core.io import atomic_path, atomic_write
 from synth.core.meshio import load_mesh
 from synth.core.paths import confined, shared_root
 from synth.generate import generate, render_variant
-from synth.photos import import_photos
+from synth.photos import import_photos, photo_files
 from synth.twins import render_twins
 from synth.scene import check_scene_files
-from synth.scene_config import SCENES_DIR, load_scene, scene_from_dict
+from synth.scene_config import SCENES_DIR, SceneConfig, load_scene, scene_from_dict
 
 __all__ = ["SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "dataset_samples",
            "photo_inputs", "photo_dataset", "twin_dataset", "run_suite", "run_versions"]
@@ -127,13 +127,19 @@ __all__ = ["SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "d
 
 # -- datasets -------------------------------------------------------------------------------------
 
-def _scene_for(suite: SuiteConfig, base: Path, tooth: int, view: int):
-    spec = suite.scene
+def _suite_scene(spec: str, base: Path, *, what: str = "suite scene") -> tuple[SceneConfig, str]:
+    """A scene a suite names (a file relative to the suite's folder, or a built-in name) and how to
+    record it (the file's path, or the name)."""
     path = Path(spec) if Path(spec).is_absolute() else base / spec
     if not path.is_file() and not (SCENES_DIR / f"{spec}.toml").is_file():
-        raise InputError(f"suite scene {spec!r}: neither a file (looked at {str(path)!r}) nor a "
+        raise InputError(f"{what} {spec!r}: neither a file (looked at {str(path)!r}) nor a "
                          "built-in scene")
-    config = load_scene(path if path.is_file() else spec)
+    return (load_scene(path), str(path)) if path.is_file() else (load_scene(spec), spec)
+
+
+def _scene_for(suite: SuiteConfig, base: Path, tooth: int, view: int):
+    spec = suite.scene
+    config, _ = _suite_scene(spec, base)
     data = config.model_dump(mode="json")
     data["tooth"]["fdi"] = tooth
     data["camera"]["view"] = view
@@ -236,23 +242,11 @@ def photo_inputs(photos: PhotoSource, base: Path) -> tuple[Path, Path, list[tupl
         raise InputError(f"suite photos.folder {photos.folder!r}: {folder} is not a folder")
     if not crowns.is_dir():
         raise InputError(f"suite photos.crowns {photos.crowns!r}: {crowns} is not a folder")
-    if photos.fit is not None:
-        fit = _user_path(photos.fit, base)
-    else:
-        found = sorted(folder.glob("*.h5"))
-        if len(found) != 1:
-            raise InputError(f"suite photos.folder {folder} holds {len(found)} .h5 files; name the fit "
-                             "with photos.fit")
-        fit = found[0]
-    if not fit.is_file():
-        raise InputError(f"suite photos.fit: {fit} is not a file")
-    items = []
-    for i in photos.photos:
-        photo, boundary = folder / f"photo_{i}.png", folder / f"boundary_{i}.png"
-        for path in (photo, boundary):
-            if not path.is_file():
-                raise InputError(f"suite photos: {path} does not exist (photos = {photos.photos})")
-        items.append((i, photo, boundary))
+    fit = None if photos.fit is None else _user_path(photos.fit, base)
+    try:
+        fit, items = photo_files(folder, photos.photos, fit=fit, fit_option="photos.fit")
+    except InputError as error:
+        raise InputError(f"suite photos: {error}") from None
     return fit, crowns, items
 
 
@@ -280,9 +274,7 @@ def photo_dataset(suite: SuiteConfig, data_dir: Path, *, base: Path, progress: b
 
 
 def _twin_config(photos: PhotoSource, base: Path):
-    spec = photos.twin_scene
-    path = Path(spec) if Path(spec).is_absolute() else base / spec
-    return load_scene(path if path.is_file() else spec), (str(path) if path.is_file() else spec)
+    return _suite_scene(photos.twin_scene, base, what="suite photos.twin_scene")
 
 
 def twin_dataset(suite: SuiteConfig, photo_root: Path, data_dir: Path, *, base: Path,

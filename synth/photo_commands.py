@@ -13,7 +13,7 @@ from synth.cli import positive_float, positive_int
 from synth.core import fdi as fdi_mod
 from synth.core.errors import InputError
 from synth.photos import (POSTERIOR, analyse_photo, check_json, crowns_in_local_frames, import_photos,
-                          read_fit, read_fit_relation, summary_lines)
+                          photo_files, read_fit, read_fit_relation, summary_lines)
 from synth.scene_config import load_scene
 from synth.twins import render_twins
 
@@ -104,17 +104,7 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
 
 
 def _inputs(args: argparse.Namespace) -> tuple[Path, list[tuple[int, Path, Path]]]:
-    folder = args.folder
-    if not folder.is_dir():
-        raise InputError(f"{folder} is not a folder; expected one holding photo_<i>.png and boundary_<i>.png")
-    fit = args.fit
-    if fit is None:
-        found = sorted(folder.glob("*.h5"))
-        if len(found) != 1:
-            raise InputError(f"{folder} holds {len(found)} .h5 files; name the fit with --fit")
-        fit = found[0]
-    photos = [(i, folder / f"photo_{i}.png", folder / f"boundary_{i}.png") for i in args.photos]
-    return fit, photos
+    return photo_files(args.folder, args.photos, fit=args.fit)
 
 
 def _cmd_import(args: argparse.Namespace) -> int:

@@ -47,7 +47,6 @@ error of convention (pixel-centre shift, axis flip, wrong scale) shows as tens o
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import platform
@@ -65,7 +64,7 @@ from skimage.segmentation import expand_labels
 from synth import __version__
 from synth.core import fdi as fdi_mod
 from synth.core.camera import Camera
-from synth.core.dataset import DatasetWriter, SampleFile
+from synth.core.dataset import DatasetWriter, SampleFile, sha256_file
 from synth.core.errors import InputError
 from synth.teeth.files import IOSSource
 
@@ -73,7 +72,7 @@ __all__ = ["PhotoCamera", "read_fit", "read_fit_teeth", "read_fit_relation", "FI
            "boundary_regions", "silhouette", "match_regions", "refine_camera", "ArchView",
            "outline_distances", "PhotoTooth", "PhotoImport", "analyse_photo", "import_photos",
            "PHOTO_SAMPLE_FILES", "POSTERIOR", "summary_lines", "check_json",
-           "crowns_in_local_frames"]
+           "crowns_in_local_frames", "photo_files"]
 
 #: The files of a photo sample (a photo has no diffuse, highlight, depth or normals ground truth).
 PHOTO_SAMPLE_FILES: tuple[str, ...] = tuple(str(f) for f in (
@@ -243,6 +242,45 @@ def read_fit_relation(path: str | os.PathLike) -> np.ndarray | None:
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
     return T
+
+
+def photo_files(folder: str | os.PathLike, indices: Iterable[int], *, fit: str | os.PathLike | None = None,
+                fit_option: str = "--fit") -> tuple[Path, list[tuple[int, Path, Path]]]:
+    """The fit and the (index, photo_<i>.png, boundary_<i>.png) of a photo folder, checked.
+
+    Parameters
+    ----------
+    folder : path
+    indices : iterable of int
+    fit : path, optional
+        The saved fit; default: the one .h5 file in `folder`.
+    fit_option : str
+        How the caller names `fit`, for the message when the folder holds no or several .h5 files.
+
+    Raises
+    ------
+    InputError
+        If the folder, the fit, a photo or its boundary image is missing.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder} is not a folder; expected one holding photo_<i>.png and boundary_<i>.png")
+    if fit is None:
+        found = sorted(folder.glob("*.h5"))
+        if len(found) != 1:
+            raise InputError(f"{folder} holds {len(found)} .h5 files; name the fit with {fit_option}")
+        fit = found[0]
+    fit = Path(fit)
+    if not fit.is_file():
+        raise InputError(f"fit file {fit} does not exist or is not a file")
+    items = []
+    for i in indices:
+        photo, boundary = folder / f"photo_{i}.png", folder / f"boundary_{i}.png"
+        for path in (photo, boundary):
+            if not path.is_file():
+                raise InputError(f"{path} does not exist (photo index {i})")
+        items.append((i, photo, boundary))
+    return fit, items
 
 
 def _read_image(path: Path, what: str, *, unchanged: bool = False) -> np.ndarray:
@@ -627,10 +665,6 @@ def analyse_photo(index: int, photo: str | os.PathLike, boundary: str | os.PathL
     return result
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def import_photos(photos: Sequence[tuple[int, str | os.PathLike, str | os.PathLike]],
                   fit_path: str | os.PathLike, crowns: str | os.PathLike, out: str | os.PathLike, *,
                   teeth: Iterable[int] | None = POSTERIOR, min_iou: float = 0.5,
@@ -680,11 +714,13 @@ def import_photos(photos: Sequence[tuple[int, str | os.PathLike, str | os.PathLi
         analyses.append(analyse_photo(index, photo, boundary, fits[index], meshes, min_iou=min_iou,
                                       refine=refine, relation=relation))
     info = {"toothbench": __version__, "kind": "photo", "sample_files": list(PHOTO_SAMPLE_FILES),
-            "fit": {"file": str(fit_path.resolve()), "sha256": _sha256(fit_path), "fit_size": list(fit_size)},
+            "fit": {"file": str(fit_path.resolve()), "sha256": sha256_file(fit_path),
+                    "fit_size": list(fit_size)},
             "crowns": source.spec, "min_iou": min_iou, "refine": refine,
             "teeth": None if wanted is None else sorted(wanted),
-            "photos": [{"index": a.index, "photo": str(a.photo.resolve()), "photo_sha256": _sha256(a.photo),
-                        "boundary": str(a.boundary.resolve()), "boundary_sha256": _sha256(a.boundary)}
+            "photos": [{"index": a.index, "photo": str(a.photo.resolve()),
+                        "photo_sha256": sha256_file(a.photo),
+                        "boundary": str(a.boundary.resolve()), "boundary_sha256": sha256_file(a.boundary)}
                        for a in analyses],
             "versions": {"numpy": np.__version__, "opencv": cv2.__version__, "trimesh": trimesh.__version__,
                          "python": platform.python_version()},
@@ -694,9 +730,13 @@ def import_photos(photos: Sequence[tuple[int, str | os.PathLike, str | os.PathLi
         raise InputError(f"none of the teeth {sorted(wanted or [])} was matched in the photos; "
                          "matched: " + ", ".join(f"photo {a.index}: {sorted(a.teeth)}" for a in analyses))
     writer = DatasetWriter(out, info)
+    images: dict[int, np.ndarray] = {}
     try:
         for n, (analysis, tooth) in enumerate(todo):
-            image = cv2.cvtColor(_read_image(analysis.photo, "photo"), cv2.COLOR_BGR2RGB)
+            if analysis.index not in images:  # each photo decoded once, not once per tooth
+                photo = _read_image(analysis.photo, "photo")
+                images = {analysis.index: cv2.cvtColor(photo, cv2.COLOR_BGR2RGB)}
+            image = images[analysis.index]
             labels = np.zeros(analysis.regions.shape, np.uint16)
             for other in analysis.teeth.values():
                 labels[analysis.regions == other.region] = other.fdi

@@ -15,7 +15,6 @@ photo's) with the photo sample's id; its manifest line adds ``"twin_of"``.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from collections.abc import Callable
@@ -24,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from synth.core.camera import Camera
-from synth.core.dataset import DatasetWriter, SampleFile, decode, read_manifest
+from synth.core.dataset import DatasetWriter, SampleFile, decode, read_manifest, sha256_file
 from synth.core.errors import InputError
 from synth.generate import dataset_info, package_sample, render_variant
 from synth.photos import crowns_in_local_frames
@@ -138,7 +137,7 @@ def render_twins(photos: str | os.PathLike, config: SceneConfig, out: str | os.P
     variant = render_variant()
     info = dataset_info(config, seed=config.seed, spp=spp, scene_file=scene_file, variant=variant)
     info.update({"kind": "twin", "twin_of": str(photos.resolve()),
-                 "photos_manifest_sha256": _file_sha256(photos / "manifest.jsonl")})
+                 "photos_manifest_sha256": sha256_file(photos / "manifest.jsonl")})
     writer = DatasetWriter(out, info, resume=resume)
     records = read_manifest(photos)
     todo = [(i, r) for i, r in enumerate(records) if r["id"] not in writer.done]
@@ -161,7 +160,3 @@ def render_twins(photos: str | os.PathLike, config: SceneConfig, out: str | os.P
         writer.abandon()
         raise
     return written
-
-
-def _file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()

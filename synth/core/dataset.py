@@ -43,7 +43,7 @@ from synth.core.paths import SAFE_NAME_RULE, confined, is_safe_name, safe_name
 
 __all__ = ["SampleFile", "SAMPLE_FILES", "SAMPLE_RECORD", "LINE_HASH", "json_default", "encode", "decode",
            "line_hash", "DatasetWriter", "DatasetWarning", "read_manifest", "sample_folder", "VerifyReport",
-           "verify", "dataset_sample_files"]
+           "verify", "dataset_sample_files", "sha256_file"]
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # read when OpenCV first codes an EXR
 import cv2  # noqa: E402
@@ -193,7 +193,8 @@ def line_hash(previous: str, record: Mapping[str, Any]) -> str:
     return hashlib.sha256(previous.encode() + b"\n" + text.encode()).hexdigest()
 
 
-def _sha256_file(path: Path) -> str:
+def sha256_file(path: str | os.PathLike) -> str:
+    """The sha256 of a file's bytes (hex), read in 1 MiB blocks."""
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
         for block in iter(lambda: handle.read(1 << 20), b""):
@@ -245,7 +246,7 @@ def _parse_manifest(root: Path) -> _Manifest:
     lines = raw.split(b"\n")
     last = len(lines) - (1 if not lines[-1] else 0)  # the number of the last line with content
     info = root / DATASET_JSON
-    previous = _sha256_file(info) if info.is_file() and not info.is_symlink() else ""
+    previous = sha256_file(info) if info.is_file() and not info.is_symlink() else ""
     seen: set[str] = set()
     for number, line in enumerate(lines, start=1):
         if not line.strip():
@@ -342,7 +343,7 @@ def _read_own_record(folder: Path) -> dict[str, Any] | None:
 def _files_match(folder: Path, files: Mapping[str, str]) -> bool:
     for name, digest in files.items():
         path = folder / name
-        if path.is_symlink() or not path.is_file() or _sha256_file(path) != digest:
+        if path.is_symlink() or not path.is_file() or sha256_file(path) != digest:
             return False
     return True
 
@@ -554,7 +555,7 @@ class DatasetWriter:
     def _append(self, record: Mapping[str, Any]) -> dict[str, Any]:
         path = self.root / MANIFEST
         previous = (self.records[-1].get(LINE_HASH) if self.records else None) or \
-            _sha256_file(self.root / DATASET_JSON)
+            sha256_file(self.root / DATASET_JSON)
         line = {**record, LINE_HASH: line_hash(previous, _plain(record))}
         text = json.dumps(line, default=json_default, allow_nan=False) + "\n"
         append_line(path, text.removesuffix("\n"))
@@ -695,7 +696,7 @@ def _check_sample(folder: Path, record: Mapping[str, Any], required: tuple[str, 
                 problems.append(f"{name} missing")
             elif not path.is_file():
                 problems.append(f"{name} is not a regular file")
-            elif _sha256_file(path) != digest:
+            elif sha256_file(path) != digest:
                 problems.append(f"{name} changed (sha256 differs from the manifest)")
         except OSError as error:
             problems.append(f"{name} cannot be read ({error.strerror or error})")
