@@ -50,7 +50,9 @@ def sim_to_real(real_run: str | os.PathLike, twin_run: str | os.PathLike, *, met
     dict
         ``variants`` (list of per-variant dicts: method, ablation, n, real, twin, difference,
         tau_cases), ``cases`` (per sample: tau_methods, same_best), ``tau_methods_mean``,
-        ``same_best_share``, ``tau_overall``, ``metric``, ``n_pairs``.
+        ``same_best_share``, ``tau_overall``, ``metric``, ``n_pairs``, and what was left out:
+        ``failed`` (per side, the cases not 'ok' or without the metric) and ``unpaired`` (per side,
+        the cases the other run lacks), as 'sample/method/ablation'.
 
     Raises
     ------
@@ -63,7 +65,14 @@ def sim_to_real(real_run: str | os.PathLike, twin_run: str | os.PathLike, *, met
         if missing:
             raise InputError(f"the {name} run lacks the column(s) {missing}; expected the results of a suite "
                              "over real photographs (`[photos]`) or their twins")
-    real, twin = (t[t["status"] == "ok"][[*_KEY, metric]] for t in (real, twin))
+    # what is not compared is counted, so that a failed or missing case cannot pass unseen
+    keys = [set(map(tuple, t[list(_KEY)].astype(str).values)) for t in (real, twin)]
+    failed = {name: sorted("/".join(k) for k in map(tuple, t.loc[(t["status"] != "ok") | t[metric].isna(),
+                                                                  list(_KEY)].astype(str).values))
+              for name, t in (("real", real), ("twin", twin))}
+    unpaired = {"real": sorted("/".join(k) for k in keys[0] - keys[1]),
+                "twin": sorted("/".join(k) for k in keys[1] - keys[0])}
+    real, twin = (t[(t["status"] == "ok") & t[metric].notna()][[*_KEY, metric]] for t in (real, twin))
     pairs = real.merge(twin, on=list(_KEY), suffixes=("_real", "_twin"))
     if pairs.empty:
         raise InputError("no case of the real run pairs with one of the twin run by (sample, method, "
@@ -82,7 +91,8 @@ def sim_to_real(real_run: str | os.PathLike, twin_run: str | os.PathLike, *, met
         cases.append({"sample": sample, "n": int(len(g)), "tau_methods": _clean(_tau(g[a], g[b])),
                       "same_best": best_real == best_twin})
     taus = [c["tau_methods"] for c in cases if c["tau_methods"] is not None]
-    return {"metric": metric, "n_pairs": int(len(pairs)), "variants": variants, "cases": cases,
+    return {"metric": metric, "n_pairs": int(len(pairs)), "failed": failed, "unpaired": unpaired,
+            "variants": variants, "cases": cases,
             "tau_methods_mean": _clean(float(np.mean(taus))) if taus else None,
             "same_best_share": float(np.mean([c["same_best"] for c in cases])),
             "tau_overall": _clean(_tau([v["real"] for v in variants], [v["twin"] for v in variants]))}
@@ -105,4 +115,10 @@ def format_sim_to_real(result: dict) -> str:
                  f"{_fmt(result['tau_overall'], 2)}")
     lines.append(f"per case (mean Kendall tau over the methods): {_fmt(result['tau_methods_mean'], 2)}; "
                  f"same best method in {result['same_best_share']:.0%} of {len(result['cases'])} cases")
+    for side in ("real", "twin"):
+        for what, names in (("failed or without the metric", result["failed"][side]),
+                            ("without a partner in the other run", result["unpaired"][side])):
+            if names:
+                lines.append(f"not compared: {len(names)} {side} case(s) {what}: " + ", ".join(names[:5])
+                             + (" ..." if len(names) > 5 else ""))
     return "\n".join(lines)

@@ -100,3 +100,18 @@ def test_sim_to_real_names_what_does_not_pair(tmp_path):
     other = _results(tmp_path / "other", [{"method": "a", "status": "ok", "rmsd_mm": 0.2}])
     with pytest.raises(InputError, match=r"lacks the column\(s\) \['sample', 'ablation'\]"):
         sim_to_real(real, other)
+
+
+def test_sim_to_real_counts_the_cases_it_could_not_compare(tmp_path):
+    base = {"method": "a", "ablation": "default"}
+    real = _results(tmp_path / "real", [{**base, "sample": "x", "status": "ok", "rmsd_mm": 0.2},
+                                        {**base, "sample": "y", "status": "error", "rmsd_mm": float("nan")},
+                                        {**base, "sample": "z", "status": "ok", "rmsd_mm": 0.3}])
+    twin = _results(tmp_path / "twin", [{**base, "sample": "x", "status": "ok", "rmsd_mm": 0.1},
+                                        {**base, "sample": "y", "status": "ok", "rmsd_mm": 0.2}])
+    result = sim_to_real(real, twin)
+    assert result["n_pairs"] == 1
+    assert result["failed"] == {"real": ["y/a/default"], "twin": []}
+    assert result["unpaired"] == {"real": ["z/a/default"], "twin": []}
+    text = format_sim_to_real(result)
+    assert "not compared: 1 real case(s) failed" in text and "z/a/default" in text
