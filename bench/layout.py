@@ -92,15 +92,26 @@ def read_layout(root: Path = REPO, packages: tuple[str, ...] = PACKAGES) -> Layo
 
 
 def _imports(tree: ast.AST):
-    """(import node, inside a function?) for every import statement of a module."""
+    """(import node, inside a function?) for every import statement of a module that runs: imports
+    under ``if TYPE_CHECKING:`` (for static checkers only; the package faces use them) are left out."""
     stack = [(tree, False)]
     while stack:
         node, in_function = stack.pop()
         for child in ast.iter_child_nodes(node):
+            if _type_checking_only(child):
+                continue
             if isinstance(child, (ast.Import, ast.ImportFrom)):
                 yield child, in_function
             inner = in_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
             stack.append((child, inner))
+
+
+def _type_checking_only(node: ast.AST) -> bool:
+    if not isinstance(node, ast.If) or node.orelse:
+        return False
+    test = node.test
+    return ((isinstance(test, ast.Name) and test.id == "TYPE_CHECKING")
+            or (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"))
 
 
 def _targets(node, source: str, is_package: bool, modules: dict[str, Path]) -> tuple[set[str], set[str]]:

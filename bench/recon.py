@@ -3,7 +3,7 @@
 
 Reads the samples of a dataset (`--dataset DIR`, e.g. one of a suite's RUN/datasets/*), or renders
 `--n` samples of the default scene for `--tooth` into a temporary folder first. Every method of
-`recon.reconstruct.METHODS` runs `--repeats` times on every sample with the oracle mask (the
+`recon.reconstruction.METHODS` runs `--repeats` times on every sample with the oracle mask (the
 segmentation is then a copy; pass `--segmenter classical` to time GrabCut too); the JSON holds the
 median and maximum seconds per method and the median of each stage's time.
 
@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from recon.methods_builtin import resolve_ssm  # noqa: E402
-from recon.reconstruct import METHODS, reconstruct  # noqa: E402
+from recon.reconstruction import METHODS, reconstruct  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
 

@@ -3,7 +3,7 @@ similarity transformation and ICP" in the seed paper's "Geometric error evaluati
 
 - `refine_similarity`, LOCAL: from the prediction's own pose (and from its own rotation with the
   centroids matched, whichever fits better). This is the aligned score's transform: it cannot turn
-  a prediction around, so a pose error stays visible (`eval.evaluate` reports it).
+  a prediction around, so a pose error stays visible (`eval.evaluation` reports it).
 - `align_similarity`, GLOBAL (shape only): centroids and scale (ratio of RMS radii) matched first,
   then rotations tried: the prediction's own and its quarter turns about its Z, and the rotations
   that map its height (minor principal) axis onto the ground truth's, either way up, each turned

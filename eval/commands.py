@@ -14,7 +14,7 @@ import trimesh
 
 from eval.appearance import APPEARANCE_KEYS, dataset_appearance, summarize_appearance
 from eval.compare import compare_runs, load_tolerances, read_results
-from eval.evaluate import evaluate
+from eval.evaluation import evaluate
 from eval.prediction import load_prediction
 from eval.sim_to_real import format_sim_to_real, sim_to_real
 from eval.suite import run_suite

@@ -104,7 +104,7 @@ POSE_TABLE: tuple[tuple[str, str, str], ...] = (
 
 def pose_html(summary: dict) -> str:
     """Per method: the pose error, the registration error at the drill targets, pose flips, and
-    RMSD as placed / aligned locally / shape only (`eval.evaluate`)."""
+    RMSD as placed / aligned locally / shape only (`eval.evaluation`)."""
     groups = summary["groups"]
     head = "".join(f"<th>{html.escape(h)}</th>" for _, _, h in POSE_TABLE)
     rows = []

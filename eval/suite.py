@@ -26,7 +26,7 @@ A suite file (TOML, `SuiteConfig`; examples in scenes/suites/)::
     [scene_overrides]           # optional: scene fields by dotted path, for every dataset
     "tooth.source" = "ios:{shared}/data/sjtu-teeth/crowns/patient0?frame=arch"
 
-    [metrics]                   # eval.evaluate options
+    [metrics]                   # eval.evaluation options
     align = true                # false: score in the calibrated camera's frame (scale errors count)
     n_samples = 20000
     tau_mm = 0.5
@@ -60,7 +60,7 @@ With `dataset` or `[photos]` the cases are that dataset's samples of `teeth` (in
 Each case: the method sees a staging folder with only image.png, camera.json and mask.png (plus its
 `oracle_files`), writes RUN/cases/<case>/pred.ply in the CAMERA frame (mm); the prediction is mapped
 into the ground truth's tooth frame with inv(T_cam_world) from camera.json and scored by
-`eval.evaluate.evaluate` against tooth.ply. (With `align = true` the similarity ICP would hide a wrong
+`eval.evaluation.evaluate` against tooth.ply. (With `align = true` the similarity ICP would hide a wrong
 frame; with `align = false` this mapping is what is scored.)
 
 Outputs in RUN: cases.jsonl (one JSON line per finished case, appended atomically: the resume log),
@@ -72,7 +72,7 @@ method, ablation, opt_<switch>..., align, n_samples, tau_mm, roi_percentile), st
 prediction's own pose), the pose and registration columns (`eval.suite_results.POSE_COLUMNS`:
 pose_rotation_deg, pose_translation_mm, pose_scale, flip_deg, pose_flip, tre_centroid_mm,
 tre_cusps_mm, tre_max_mm, axis_error_deg, and the five metrics as placed, placed_*, and for the shape
-alone, shape_*; `eval.evaluate`), the local alignment (scale, rotation_deg, translation_*_mm),
+alone, shape_*; `eval.evaluation`), the local alignment (scale, rotation_deg, translation_*_mm),
 timings (*_s) and the pred/sample_dir paths, so `eval.compare` pairs cases by the parameters alone.
 
 This module runs a suite (datasets, cases, outputs); the suite file's model and its grid are in
@@ -101,7 +101,7 @@ from typing import Any
 
 import pandas as pd
 
-from eval.evaluate import evaluate
+from eval.evaluation import evaluate
 from eval.prediction import prediction_in_world
 from eval.report import write_report
 from eval.suite_config import (Case, DatasetSample, MethodEntry, MetricOptions, PhotoSource, SuiteConfig,

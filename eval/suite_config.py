@@ -28,7 +28,7 @@ _SCALAR = (bool, int, float, str)
 
 
 class MetricOptions(BaseModel):
-    """How each case is scored (`eval.evaluate.evaluate`)."""
+    """How each case is scored (`eval.evaluation.evaluate`)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     align: bool = Field(default=True, description="similarity + ICP first; false: calibrated frames")

@@ -22,11 +22,11 @@ __all__ = ["METRIC_COLUMNS", "POSE_COLUMNS", "pose_columns", "append_case", "cas
            "results_table", "summarize"]
 
 #: Metric columns of the results table, in report order: the seed paper's, after the LOCAL
-#: alignment from the prediction's own pose (`eval.evaluate`).
+#: alignment from the prediction's own pose (`eval.evaluation`).
 METRIC_COLUMNS: tuple[str, ...] = ("rmsd_mm", "assd_mm", "hd_mm", "cd_mm2", "dsc", "dsc_at_0.3",
                                    "dsc_at_0.5", "dsc_at_0.7")
 _FIVE = ("rmsd_mm", "assd_mm", "hd_mm", "cd_mm2", "dsc")
-#: Pose, registration, as-placed and shape-only columns (`eval.evaluate`'s module docstring):
+#: Pose, registration, as-placed and shape-only columns (`eval.evaluation`'s module docstring):
 #: pose_* the prediction's pose error in the calibrated frame, flip_deg / pose_flip the global
 #: alignment's distance from the local one, tre_* the registration error at the drill targets and
 #: axis_error_deg the tooth axis's, placed_* the metrics without alignment, shape_* after the global one.
@@ -37,7 +37,7 @@ POSE_COLUMNS: tuple[str, ...] = ("pose_rotation_deg", "pose_translation_mm", "po
 
 
 def pose_columns(evaluation) -> dict[str, Any]:
-    """The `POSE_COLUMNS` of one `eval.evaluate.Evaluation` (NaN / None where not computed)."""
+    """The `POSE_COLUMNS` of one `eval.evaluation.Evaluation` (NaN / None where not computed)."""
     out: dict[str, Any] = {name: math.nan for name in POSE_COLUMNS}
     out["pose_flip"] = evaluation.pose_flip
     if evaluation.pose is not None:

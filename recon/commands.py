@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from recon.methods_builtin import resolve_ssm
-from recon.reconstruct import reconstruct
+from recon.reconstruction import reconstruct
 from recon.ssm import BuildOptions, build_ssm, load_library, load_ssm, save_ssm
 from recon.ssm.quality import compactness
 from synth.core.camera import Camera

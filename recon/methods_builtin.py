@@ -1,14 +1,14 @@
 """The seed paper's method and its baselines as registered methods: ``proposed``, ``contour-ssm`` and
-``mean-shape`` (see `recon.reconstruct`).
+``mean-shape`` (see `recon.reconstruction`).
 
-Every method takes, besides the reconstruction switches (`recon.reconstruct.parse_options`), the
+Every method takes, besides the reconstruction switches (`recon.reconstruction.parse_options`), the
 option ``ssm``: the shape model to use, either a path to an SSM file (``toothbench ssm build``), in
 which ``{tooth}`` is replaced by the case's FDI number, or ``"sjtu"`` (the default) for the real
 sjtu-teeth SSM of the tooth found under ``$TOOTHBENCH_SHARED/data/sjtu-teeth/ssm`` or
 ``../shared/data/sjtu-teeth/ssm`` beside the checkout. Scored on the sjtu patient0 crowns, results
 with the sjtu SSM are optimistic (those crowns are probably in its training set).
 
-The benchmark prompt is the mask's centroid (`recon.segment.mask_centroid_prompt`): the methods read
+The benchmark prompt is the mask's centroid (`recon.segmentation.mask_centroid_prompt`): the methods read
 mask.png for the prompt point and, with ``segmenter = "oracle"``, as the segmentation. With
 ``segmenter = "sam"`` the options ``sam_encoder`` and ``sam_decoder`` name SAM's ONNX files
 (`recon.sam`), and ``sam_tau`` its mask threshold.
@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from recon.method_registry import MethodResult, SampleInputs, register_method
-from recon.reconstruct import METHODS, parse_options, reconstruct
+from recon.reconstruction import METHODS, parse_options, reconstruct
 from recon.ssm.model import SSM, load_ssm, ssm_from_real
 from synth.core.camera import Camera
 from synth.core.dataset import decode
@@ -71,7 +71,7 @@ def resolve_ssm(spec: str, tooth: int | None) -> SSM:
 
 
 class PaperMethod:
-    """One of `recon.reconstruct.METHODS`, as the suite runner calls it."""
+    """One of `recon.reconstruction.METHODS`, as the suite runner calls it."""
 
     oracle_files: tuple[str, ...] = ()
 

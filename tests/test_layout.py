@@ -40,8 +40,12 @@ def test_the_reader_finds_a_circle_and_an_import_inside_a_function(tmp_path):
     (tmp_path / "synth" / "a.py").write_text("from synth import b\n")
     (tmp_path / "synth" / "b.py").write_text("def f():\n    from synth.a import x\n")
     (tmp_path / "synth" / "c.py").write_text("from .a import y\n")
+    # an import for static checkers only does not run, so it closes no circle
+    (tmp_path / "synth" / "d.py").write_text("from synth import c\n")
+    (tmp_path / "synth" / "e.py").write_text("import typing\nif typing.TYPE_CHECKING:\n    from synth import d\n")
     found = read_layout(tmp_path, ("synth",))
     assert found.circles() == [["synth.a", "synth.b"]]
+    assert ("synth.e", "synth.d") not in {(i.source, i.target) for i in found.imports}
     assert [(i.source, i.target) for i in found.function_level()] == [("synth.b", "synth.a")]
     assert ("synth.c", "synth.a") in {(i.source, i.target) for i in found.imports}
 

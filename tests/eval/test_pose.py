@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from eval.alignment import align_similarity, rotation_between_deg
-from eval.evaluate import evaluate, target_points
+from eval.evaluation import evaluate, target_points
 from synth.core.transform import Similarity
 from synth.teeth.procedural import ProceduralSource
 

@@ -19,10 +19,10 @@ pytest.importorskip("onnxruntime", reason="the sam segmenter needs onnxruntime: 
 
 from onnx import TensorProto, helper, numpy_helper
 
-from recon.reconstruct import parse_options
+from recon.reconstruction import parse_options
 from recon.sam import (PIXEL_MEAN, PIXEL_STD, SamSegmenter, load_segmenter, preprocess, resized_size,
                        to_model_frame)
-from recon.segment import segment
+from recon.segmentation import segment
 from synth.core.errors import InputError
 from synth.core.transform import Similarity
 
@@ -383,14 +383,14 @@ def test_registered_method_reconstructs_with_sam_options_from_a_suite_case(tooth
 
 def test_reconstruct_cli_passes_the_sam_files(tooth_case, tmp_path, monkeypatch, capsys):
     import recon.commands
-    import recon.reconstruct
+    import recon.reconstruction
     from synth.cli import main
 
     seen = {}
 
     def fake(image, camera, ssm, *, method, options, oracle_mask, prompt):
         seen.update(options)
-        return recon.reconstruct.parse_options(method, options)  # stop here: the options are what counts
+        return recon.reconstruction.parse_options(method, options)  # stop here: the options are what counts
 
     monkeypatch.setattr(recon.commands, "reconstruct", fake)
     args = ["reconstruct", str(tooth_case["sample"]), "--ssm", str(tooth_case["ssm"]),

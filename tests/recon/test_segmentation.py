@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from recon.sam import select_candidate
-from recon.segment import degrade_mask, mask_centroid_prompt, segment
+from recon.segmentation import degrade_mask, mask_centroid_prompt, segment
 from synth.core.errors import InputError
 
 

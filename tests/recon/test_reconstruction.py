@@ -7,7 +7,7 @@ import trimesh
 from recon.align import render_silhouette
 from recon.method_registry import SampleInputs
 from recon.methods import available_methods, get_method
-from recon.reconstruct import parse_options, reconstruct
+from recon.reconstruction import parse_options, reconstruct
 from recon.ssm.model import SSM, save_ssm, stability
 from synth.cli import main
 from synth.core.camera import Camera, paper_view
@@ -110,7 +110,7 @@ def test_subdivided_output_keeps_the_template_surface(toy_ssm):
 
 
 def test_outline_residuals_are_square_inside_and_robust_beyond_the_mask():
-    from recon.reconstruct import _outline_residuals
+    from recon.reconstruction import _outline_residuals
 
     s = np.array([-5.0, -0.5, 0.0, 0.01, 2.0, 20.0])
     r = _outline_residuals(s, robust_px=2.0)

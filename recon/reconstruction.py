@@ -3,7 +3,7 @@
 Pipeline (`reconstruct`), every stage switchable for ablations (`ReconOptions`):
 
 1. Undistort the image with camera.json (everything after works in the pinhole geometry of K).
-2. Segment the target tooth (`recon.segment`: classical or SAM from a prompt point, or the oracle
+2. Segment the target tooth (`recon.segmentation`: classical or SAM from a prompt point, or the oracle
    mask, optionally degraded by N px).
 3. Remove highlights (`recon.highlight`) and build the pseudo-height field H
    (`recon.heightfield`: illumination normalisation, valley map, H = d_max tanh(alpha I_norm)).
@@ -64,7 +64,7 @@ from recon.align import (align_template, bilinear, edge_distance, mesial_quadran
 from recon.heightfield import height_field
 from recon.highlight import remove_highlights
 from recon.sam import load_segmenter
-from recon.segment import segment
+from recon.segmentation import segment
 from recon.ssm.model import SSM
 from synth.core.camera import Camera
 from synth.core.errors import InputError, validation_message

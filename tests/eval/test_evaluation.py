@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from eval.evaluate import evaluate, occlusal_threshold
+from eval.evaluation import evaluate, occlusal_threshold
 from synth.cli import main
 from synth.core.errors import InputError
 
