@@ -3,7 +3,7 @@
 Runs each method on one 1280x720 image (a rendered sample from --dataset when given, else a
 synthetic dichromatic tooth-like image with a disk mask covering ~45% of the frame), with OpenCV
 and the BLAS limited to --threads threads (default 2, the target machine), and writes JSON:
-``{"image": ..., "threads": 2, "methods": {name: {"seconds": median, "runs": [...],
+``{"image": ..., "threads": 2, "methods": {name: {"median_s": median, "runs": [...],
 "target_s": 1.0, "meets_target": bool, "note": ...}}}``. The target is 1 s per image for the
 classical methods; none is slow by design here.
 
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
             remove_highlights(image, mask, method=name)
             runs.append(time.perf_counter() - start)
         median = sorted(runs)[len(runs) // 2]
-        results[name] = {"seconds": median, "runs": runs, "target_s": 1.0,
+        results[name] = {"median_s": median, "runs": runs, "target_s": 1.0,
                          "meets_target": median <= 1.0, "note": ""}
         print(f"{name:10s} {median:7.3f} s", flush=True)
     out = Path(args.out)

@@ -102,7 +102,8 @@ class DatasetScores:
     Attributes
     ----------
     table : pandas.DataFrame
-        One row per sample: id, method, seconds, the `SCORE_COLUMNS`, pixel counts, scene fields.
+        One row per sample: id, method, method_s (seconds the method took), the `SCORE_COLUMNS`, pixel
+        counts, scene fields.
     method : str
     options : dict
     dataset : Path
@@ -118,7 +119,7 @@ class DatasetScores:
 
     def summary(self) -> dict[str, Any]:
         """Mean of each score and of the seconds per image (NaNs skipped)."""
-        means = {c: float(self.table[c].mean()) for c in (*SCORE_COLUMNS, "seconds")
+        means = {c: float(self.table[c].mean()) for c in (*SCORE_COLUMNS, "method_s")
                  if c in self.table}
         return _json_safe({"method": self.method, "options": self.options, "n": len(self.table),
                            **means})
@@ -190,7 +191,7 @@ def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | No
         detected = None if method in ("none", "command") else result.detected
         scores = score_highlight_removal(result.image, truth, mask, image=image, highlight=highlight,
                                          detected=detected)
-        rows.append({"id": record["id"], "method": method, "seconds": seconds, **scores.as_dict(),
+        rows.append({"id": record["id"], "method": method, "method_s": seconds, **scores.as_dict(),
                      **_scene_fields(scene)})
         if i < keep_outputs:
             outputs[record["id"]] = result.image

@@ -12,7 +12,7 @@ from synth.core.errors import InputError
 
 __all__ = ["register"]
 
-_TABLE = ("psnr_db", "ssim", "ciede2000", "precision", "recall", "f1", "energy_left", "seconds")
+_TABLE = ("psnr_db", "ssim", "ciede2000", "precision", "recall", "f1", "energy_left", "method_s")
 
 
 def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -> None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import warnings
 from pathlib import Path
@@ -18,6 +17,8 @@ from recon.ssm.quality import compactness
 from synth.core.camera import Camera
 from synth.core.dataset import SampleFile, decode
 from synth.core.errors import InputError
+from synth.core.io import atomic_write
+from synth.core.paths import output_file
 
 __all__ = ["register"]
 
@@ -112,11 +113,7 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
 def _cmd_build(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    if args.out.suffix.lower() != ".npz" or args.out.is_dir():
-        raise InputError(f"--out {args.out}: expected an .npz file path (e.g. ssm26.npz)")
-    if not args.out.parent.is_dir():
-        raise InputError(f"--out {args.out}: folder {args.out.parent} does not exist or is not a folder; "
-                         "create it first")
+    output_file(args.out, suffixes=(".npz",))
     bars: dict[str, tqdm] = {}
 
     def progress(stage: str, done: int, total: int) -> None:
@@ -155,8 +152,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
     k95 = int(np.searchsorted(cum, 0.95) + 1) if len(cum) else 0
     info = {"file": str(args.file), "fdi": ssm.fdi, "n_points": ssm.n_points,
             "n_faces": int(len(ssm.faces)), "n_modes": ssm.n_modes, "z_th": ssm.z_th,
-            "l0_mm": ssm.l0_mm, "variances_mm2": [float(v) for v in ssm.variances[:10]],
-            "cumulative_variance": [float(c) for c in cum[:10]], "modes_for_95pct": k95,
+            "l0_mm": ssm.l0_mm, "variances_mm2": [float(v) for v in ssm.variances],
+            "cumulative_variance": [float(c) for c in cum], "modes_for_95pct": k95,
             "sigma_mm": {"min": float(ssm.sigma.min()), "median": float(np.median(ssm.sigma)),
                          "max": float(ssm.sigma.max())},
             "provenance": ssm.provenance}
@@ -201,8 +198,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         if not (args.image and args.camera):
             raise InputError("give a sample folder, or --image IMG --camera camera.json")
         image_path, camera_path, mask_path = args.image, args.camera, args.mask
-    if args.out.suffix.lower() != ".ply":
-        raise InputError(f"--out {args.out} should end in .ply")
+    output_file(args.out, suffixes=(".ply",))
     options = {}
     for item in args.set:
         key, sep, value = item.partition("=")
@@ -233,14 +229,11 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     ssm = resolve_ssm(args.ssm, args.tooth)
     result = reconstruct(image, camera, ssm, method=args.method, options=options, oracle_mask=mask,
                          prompt=prompt)
-    data = result.mesh.export(file_type="ply", encoding="binary")
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, args.out)
+    atomic_write(args.out, result.mesh.export(file_type="ply", encoding="binary"))
     info = result.info()
     info.update({"method": args.method, "ssm": args.ssm, "image": str(image_path),
                  "frame": "camera (OpenCV axes), mm"})
-    args.out.with_suffix(".json").write_text(json.dumps(info, indent=1))
+    atomic_write(args.out.with_suffix(".json"), json.dumps(info, indent=1))
     total = sum(result.timings.values())
     print(f"{args.method}: silhouette IoU {result.iou:.3f}, {result.n_injected} vertices injected, "
           f"{total:.1f} s -> {args.out}")

@@ -7,6 +7,7 @@ import hashlib
 import json
 import platform
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +22,8 @@ from synth.core.errors import InputError
 from synth.core.fdi import validate_fdi
 from synth.core.io import atomic_write
 from synth.core.meshio import UNIT_SCALES, load_mesh
-from synth.mitsuba_env import find_llvm
+from synth.core.paths import output_file
+from synth.mitsuba_env import choose_variant, find_llvm
 from synth.teeth.base import require_watertight
 from synth.teeth.jaw import load_jaw_scan
 from synth.teeth.jaw_frame import extract_tooth
@@ -194,10 +196,7 @@ def _cmd_sample(args: argparse.Namespace) -> int:
 
 
 def _cmd_extract(args: argparse.Namespace) -> int:
-    if args.out.suffix.lower() != ".ply":
-        raise InputError(f"--out {args.out} should end in .ply")
-    if not args.out.parent.exists():
-        raise InputError(f"folder {args.out.parent} does not exist; create it first")
+    output_file(args.out, suffixes=(".ply",))
     scan = load_jaw_scan(args.scan, labels=args.labels, label_map=args.label_map,
                          label_array=args.label_array, units=args.units)
     tooth = extract_tooth(scan, args.fdi, cap=not args.no_cap)
@@ -246,7 +245,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
     print(f"toothbench {__version__} on Python {platform.python_version()} ({platform.machine()})")
     for name in ("numpy", "scipy", "trimesh", "open3d", "opencv-python-headless", "scikit-image",
-                 "mitsuba", "drjit", "pydantic", "pyvista"):
+                 "mitsuba", "drjit", "pydantic", "pyvista", "dask", "distributed", "pyoidn", "onnxruntime"):
         try:
             version = metadata.version(name)
         except metadata.PackageNotFoundError:
@@ -254,4 +253,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
         print(f"  {name:24s} {version}")
     llvm = find_llvm()
     print(f"  libLLVM for Dr.Jit       {llvm or 'none found: rendering falls back to scalar_rgb'}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the missing-LLVM warning is the line above
+        variant = choose_variant()
+    print(f"  Mitsuba variant          {variant} (what generate and suites render with here)")
     return 0

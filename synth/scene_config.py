@@ -480,20 +480,40 @@ def _intended(data: Any, loc: tuple) -> str | None:
     return "float" if isinstance(value, (int, float)) else None
 
 
+_ANY_NUMBER = ("expected a number or a distribution: {uniform = [low, high]}, "
+               "{normal = [mean, sd], clip = [low, high]} or {choice = [v1, v2, ...]}")
+
+
 def _one_branch(errors: list[dict], data: Any) -> list[dict]:
     """A value that fits no member of a union gets an error per member; keep those of the member
-    the input meant (``{uniform = ...}`` -> Uniform), so the message says what is wrong with it."""
-    kept = []
+    the input meant (``{uniform = ...}`` -> Uniform), so the message says what is wrong with it. A
+    value that names no member (a string, a list, ``{uniforn = ...}``) gets one error saying what a
+    number parameter accepts."""
+    kept, unnamed = [], {}
     for item in errors:
         loc = tuple(item["loc"])
+        if len(loc) > 2 and loc[0] == "materials" and loc[2] in ("wet_enamel", "gingiva"):
+            loc = loc[:2] + loc[3:]  # the discriminator's tag, not a key of the file
+            item = {**item, "loc": loc}
         at = next((i for i, part in enumerate(loc) if _branch(part)), None)
         if at is None:
             kept.append(item)
             continue
         field = tuple(p for p in loc[:at] if not (isinstance(p, str) and p.startswith("function-")))
         intended = _intended(data, field)
-        if intended is None or _branch(loc[at]) == intended:
+        if intended is None:
+            if field not in unnamed:
+                unnamed[field] = {"loc": field, "msg": _ANY_NUMBER, "type": "number_or_distribution",
+                                  "input": item.get("input")}
+                kept.append(unnamed[field])
+        elif _branch(loc[at]) == intended:
             kept.append(item)
+    for item in kept:  # a material table without `type`, or with an unknown one
+        if item["type"] == "union_tag_not_found":
+            item.update(msg="a material needs type = 'wet_enamel' or 'gingiva' (see scenes/default.toml)")
+        elif item["type"] == "union_tag_invalid":
+            tag = (item.get("ctx") or {}).get("tag")
+            item.update(msg=f"type {tag!r} is not a material type; write type = 'wet_enamel' or 'gingiva'")
     return kept or errors
 
 

@@ -33,13 +33,16 @@ def validation_message(errors: Iterable[dict[str, Any]], source: str, *,
     source : str
         What was validated (a file name), the message's prefix.
     keep : callable(part) -> bool
-        Which parts of a ``loc`` name fields (pydantic adds union and validator tags to it).
+        Which parts of a ``loc`` name fields (pydantic adds union and validator tags to it; those
+        with brackets are always left out).
     unknown_hint : callable(loc) -> str
         Text after an unknown key's name, given the key's cleaned ``loc``.
     """
     lines = []
     for item in errors:
-        loc = tuple(p for p in item["loc"] if keep(p))
+        # pydantic names union members and validators in the path too ('function-after[...]',
+        # 'literal[1,2]', 'union[...]'); a field or table key never holds brackets
+        loc = tuple(p for p in item["loc"] if keep(p) and not (isinstance(p, str) and ("[" in p or "(" in p)))
         path = ".".join(str(p) for p in loc) or "(top level)"
         if item["type"] == "extra_forbidden" and loc:
             lines.append(f"{path}: unknown key {loc[-1]!r}{unknown_hint(loc)}")

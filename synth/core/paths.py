@@ -15,7 +15,8 @@ from pathlib import Path
 
 from synth.core.errors import InputError
 
-__all__ = ["SAFE_NAME", "SAFE_NAME_RULE", "is_safe_name", "safe_name", "confined", "read_toml", "shared_root"]
+__all__ = ["SAFE_NAME", "SAFE_NAME_RULE", "is_safe_name", "safe_name", "confined", "read_toml", "shared_root",
+           "output_file"]
 
 #: A plain file or folder name: starts with a letter or digit, then letters, digits, '.', '_', '-';
 #: at most 128 characters. No separators, no '..', no hidden names, no spaces.
@@ -110,3 +111,37 @@ def shared_root() -> Path:
     """The shared data folder: $TOOTHBENCH_SHARED, else ../shared beside the repository."""
     root = os.environ.get("TOOTHBENCH_SHARED")
     return Path(root) if root else Path(__file__).resolve().parents[3] / "shared"
+
+
+def output_file(path: str | os.PathLike, *, suffixes: tuple[str, ...], what: str = "--out") -> Path:
+    """An output file's path, its folder created as every command creates its output folders.
+
+    Parameters
+    ----------
+    path : path
+        Where the command will write.
+    suffixes : tuple of str
+        Accepted endings, lower case with the dot (``(".npz",)``).
+    what : str
+        The option or field it came from, for the message.
+
+    Returns
+    -------
+    Path
+        `path`; its parent folders exist.
+
+    Raises
+    ------
+    InputError
+        If `path` is a folder, has another suffix, or a part of its folder is a file.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{what} {path} is a folder; give a file path ending in {' or '.join(suffixes)}")
+    if path.suffix.lower() not in suffixes:
+        raise InputError(f"{what} {path} should end in {' or '.join(suffixes)}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise InputError(f"{what} {path}: {path.parent} cannot be a folder, a part of it is a file") from None
+    return path

@@ -13,6 +13,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from synth.core.errors import InputError
 from synth.core.io import atomic_path
+from synth.core.paths import output_file
 
 __all__ = ["VIEWS", "offscreen_pyvista", "render_views", "contact_sheet", "write_contact_sheet"]
 
@@ -165,13 +166,9 @@ def write_contact_sheet(image: np.ndarray, path: str | os.PathLike) -> Path:
     Raises
     ------
     InputError
-        If `path` does not end in .png or its folder does not exist.
+        If `path` does not end in .png, or its folder cannot be made (`synth.core.paths.output_file`).
     """
-    path = Path(path)
-    if path.suffix.lower() != ".png":
-        raise InputError(f"contact sheet path {path} should end in .png")
-    if not path.parent.exists():
-        raise InputError(f"folder {path.parent} does not exist; create it or choose another --out")
+    path = output_file(path, suffixes=(".png",), what="contact sheet path")
     with atomic_path(path) as tmp:
         Image.fromarray(image).save(tmp, format="PNG")
     return path

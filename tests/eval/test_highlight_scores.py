@@ -117,7 +117,7 @@ def test_highlight_score_cli_writes_json_and_csv(tiny_dataset, tmp_path, capsys)
                  str(tmp_path / "none")]) == 0
     summary = json.loads((tmp_path / "none" / "scores.json").read_text())["summary"]
     assert summary["energy_left"] == pytest.approx(1.0) and summary["n"] == 1
-    assert (tmp_path / "none" / "scores.csv").read_text().startswith("id,method,seconds,psnr_db")
+    assert (tmp_path / "none" / "scores.csv").read_text().startswith("id,method,method_s,psnr_db")
     assert main(["highlight", "score", str(tiny_dataset), "--method", "shen2013",
                  "--option", "n_clusters=2"]) == 0
     assert "mean" in capsys.readouterr().out

@@ -134,10 +134,11 @@ def test_cli_builds_and_describes_an_ssm(tmp_path, capsys):
 
 def test_cli_refuses_an_out_that_is_not_an_npz_file(tmp_path, capsys):
     assert main(["ssm", "build", "--tooth", "26", "--library", "procedural:5", "--out", str(tmp_path)]) == 2
-    assert "expected an .npz file path" in capsys.readouterr().err
+    assert "is a folder; give a file path ending in .npz" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("")
     assert main(["ssm", "build", "--tooth", "26", "--library", "procedural:5",
-                 "--out", str(tmp_path / "nope" / "m.npz")]) == 2
-    assert "does not exist" in capsys.readouterr().err
+                 "--out", str(tmp_path / "afile" / "m.npz")]) == 2
+    assert "cannot be a folder, a part of it is a file" in capsys.readouterr().err
 
 
 def test_narrow_band_remesh_equals_marching_cubes_of_the_full_signed_distance():

@@ -1,10 +1,12 @@
 import hashlib
 import json
+import re
 
 import pytest
 import trimesh
 
 from synth.cli import main
+from synth.generate import render_variant
 
 
 def test_help_lists_the_teeth_commands(capsys):
@@ -87,12 +89,12 @@ def test_sheet_of_an_empty_folder_says_how_to_fill_it(tmp_path, capsys):
 
 
 def test_extract_from_the_real_scan_writes_tooth_and_context(vtp_scan, tmp_path, capsys):
-    out = tmp_path / "t26.ply"
+    out = tmp_path / "new" / "t26.ply"  # its folder is made, as generate and teeth sample make theirs
     assert main(["teeth", "extract", str(vtp_scan), "--fdi", "26", "--out", str(out), "--context"]) == 0
     record = json.loads(out.with_suffix(".json").read_text())
     assert record["fdi"] == 26
-    assert (tmp_path / "t26_gingiva.ply").exists()
-    assert list(tmp_path.glob("t26_neighbour_*.ply"))
+    assert (out.parent / "t26_gingiva.ply").exists()
+    assert list(out.parent.glob("t26_neighbour_*.ply"))
 
 
 def test_extract_of_an_absent_tooth_lists_the_present_ones(vtp_scan, tmp_path, capsys):
@@ -104,6 +106,8 @@ def test_info_reports_versions(capsys):
     assert main(["info"]) == 0
     out = capsys.readouterr().out
     assert "mitsuba" in out and "libLLVM" in out
+    # the variant it names is the one rendering uses here
+    assert re.search(rf"Mitsuba variant +{re.escape(render_variant())} ", out)
 
 
 def test_an_open_crown_is_refused_where_a_closed_one_is_required(tmp_path, capsys):
@@ -134,7 +138,7 @@ def test_an_open_crown_is_refused_where_a_closed_one_is_required(tmp_path, capsy
     (["reconstruct", "{dataset}/samples/000000", "--ssm", "{file}", "--out", "{tmp}/p.ply"],
      "is not a toothbench SSM file"),
     (["ssm", "build", "--tooth", "26", "--library", "procedural:6", "--out", "{file}/x.npz"],
-     "does not exist or is not a folder"),
+     "cannot be a folder, a part of it is a file"),
     (["ssm", "info", "{file}"], "is not a toothbench SSM file"),
     (["suite", "{file}", "--out", "{tmp}/run"], "is not valid TOML"),
     (["generate", "{file}", "--out", "{tmp}/ds", "--n", "1"], "is not valid TOML"),

@@ -118,7 +118,7 @@ def test_the_sss_preset_refuses_an_open_target_mesh(tmp_path):
     (lambda d: d["tooth"].update(material="chalk"),
      r"tooth.material: unknown material 'chalk'; defined materials: \['enamel', 'gingiva'\]"),
     (lambda d: d["materials"]["enamel"].update(enamel_roughness=-0.1),
-     r"materials.enamel.wet_enamel.enamel_roughness: value -0.1 is outside the allowed range \[0, 1\]"),
+     r"materials.enamel.enamel_roughness: value -0.1 is outside the allowed range \[0, 1\]"),
     (lambda d: d["materials"]["enamel"].update(enamel_roughness={"uniform": [-0.2, 0.3]}),
      r"enamel_roughness: value -0.2 is outside the allowed range \[0, 1\]"),
     (lambda d: d["tooth"].update(mesh="/nonexistent/tooth.ply"),
@@ -127,7 +127,17 @@ def test_the_sss_preset_refuses_an_open_target_mesh(tmp_path):
      r"light.colour: unknown key 'colour'; allowed keys: ambient, ambient_sampling, beam_width_deg"),
     (lambda d: d.update(lights={}), r"lights: unknown key 'lights'; allowed keys: camera, gingiva"),
     (lambda d: d["materials"]["enamel"].update(type="porcelain"),
-     r"materials.enamel: .*'porcelain'.*'wet_enamel', 'gingiva'"),
+     r"materials.enamel: type 'porcelain' is not a material type; write type = 'wet_enamel' or 'gingiva'"),
+    (lambda d: d["materials"].update(enamel={"enamel_color": [0.5, 0.5, 0.5]}),
+     r"materials.enamel: a material needs type = 'wet_enamel' or 'gingiva'"),
+    # a value that is no number and names no distribution: one error saying what is accepted
+    (lambda d: d["light"].update(intensity={"uniforn": [1.0, 2.0]}),
+     r"^bad.toml: light.intensity: expected a number or a distribution: \{uniform = \[low, high\]\}, "
+     r"\{normal = \[mean, sd\], clip = \[low, high\]\} or \{choice = \[v1, v2, ...\]\} "
+     r"\(got \{'uniforn': \[1.0, 2.0\]\}\)$"),
+    (lambda d: d["materials"]["enamel"].update(enamel_color=["red", 0.5, 0.5]),
+     r"materials.enamel.enamel_color.0: expected a number or a distribution: .* \(got 'red'\)$"),
+    (lambda d: d["camera"].update(view={"uniform": [1, 2]}), r"camera.view: Input should be 1 or 2 \(got"),
     (lambda d: d["light"].update(intensity={"normal": [10.0, 1.0]}),
      r"light.intensity: a normal distribution can leave the allowed range \[0, inf\]; add clip"),
     (lambda d: d["camera"].update(view=3), r"camera.view"),

@@ -48,5 +48,8 @@ def test_contact_sheet_errors_name_the_problem(tmp_path):
         render_views([trimesh.Trimesh()], views=("occlusal",))
     with pytest.raises(InputError, match="should end in .png"):
         write_contact_sheet(np.zeros((4, 4, 3), np.uint8), tmp_path / "s.jpg")
-    with pytest.raises(InputError, match="does not exist"):
-        write_contact_sheet(np.zeros((4, 4, 3), np.uint8), tmp_path / "nope" / "s.png")
+    with pytest.raises(InputError, match="is a folder"):
+        write_contact_sheet(np.zeros((4, 4, 3), np.uint8), tmp_path)
+    # a missing folder is made, as every command makes its output folders
+    written = write_contact_sheet(np.zeros((4, 4, 3), np.uint8), tmp_path / "new" / "deeper" / "s.png")
+    assert written.is_file() and written.parent.name == "deeper"

@@ -323,7 +323,7 @@ def test_translucent_gingiva_config_is_validated():
     scene_from_dict(data)  # an opaque jaw gingiva is fine
     data["gingiva"]["kind"] = "procedural"
     data["materials"]["gingiva"]["absorption_per_mm"] = [0.04, -0.1, 0.5]
-    with pytest.raises(InputError, match=r"materials.gingiva.gingiva.absorption_per_mm.1: value -0.1 "
+    with pytest.raises(InputError, match=r"materials.gingiva.absorption_per_mm.1: value -0.1 "
                                          r"is outside the allowed range \[0, 100\]"):
         scene_from_dict(data)
     data["materials"]["gingiva"]["absorption_per_mm"] = [0.04, 0.37, 0.5]
