@@ -14,13 +14,14 @@ import numpy as np
 import trimesh
 
 from synth.core.errors import InputError
-from synth.core.meshio import UNIT_SCALES, load_mesh
+from synth.core.meshio import UNIT_SCALES, VTK_EXTENSIONS, load_mesh, read_geometry
 
 __all__ = ["load_prediction", "camera_to_world", "prediction_in_world"]
 
 
 def load_prediction(path: Path, *, units: str = "mm") -> trimesh.Trimesh | np.ndarray:
-    """A predicted surface as a mesh, or as (n, 3) points when the file has no faces; mm.
+    """A predicted surface as a mesh, or as (n, 3) points when the file has no faces; mm. Any file
+    trimesh reads (PLY, OBJ, STL, OFF, ...) or VTK PolyData (.vtp, .vtk).
 
     Raises
     ------
@@ -29,10 +30,13 @@ def load_prediction(path: Path, *, units: str = "mm") -> trimesh.Trimesh | np.nd
     """
     if not path.exists():
         raise InputError(f"prediction {path} does not exist")
-    try:
-        loaded = trimesh.load(path, process=False)
-    except Exception as error:  # trimesh raises many types for bad files
-        raise InputError(f"prediction {path} could not be read as a mesh or point cloud: {error}") from None
+    if path.suffix.lower() in VTK_EXTENSIONS:
+        loaded = read_geometry(path)  # its errors name the file
+    else:
+        try:
+            loaded = trimesh.load(path, process=False)
+        except Exception as error:  # trimesh raises many types for bad files
+            raise InputError(f"prediction {path} could not be read as a mesh or point cloud: {error}") from None
     if isinstance(loaded, trimesh.PointCloud):
         points = np.asarray(loaded.vertices, dtype=np.float64) * UNIT_SCALES[units]
         if len(points) == 0:

@@ -1,4 +1,5 @@
-"""Reading mesh files (STL, OBJ, PLY, OFF) in millimetres: the one reader every package uses.
+"""Reading mesh files (STL, OBJ, PLY, OFF; VTK's .vtp and .vtk) in millimetres: the one reader every
+package uses.
 
 Units. Every mesh leaves this module in millimetres. A file states no units, so the caller says which
 (`units='mm'|'m'|'cm'|'um'`); with `units='auto'` the file is taken as millimetres unless its size
@@ -20,11 +21,15 @@ import trimesh
 
 from synth.core.errors import InputError
 
-__all__ = ["MESH_EXTENSIONS", "UNIT_SCALES", "load_mesh", "units_scale", "check_path", "read_geometry",
+__all__ = ["MESH_EXTENSIONS", "VTK_EXTENSIONS", "SURFACE_EXTENSIONS", "UNIT_SCALES", "load_mesh", "units_scale", "check_path", "read_geometry",
            "as_single_trimesh", "validated_arrays"]
 
-#: File extensions `load_mesh` reads (trimesh's readers).
+#: File extensions of single meshes (trimesh's readers; folder sources look for these).
 MESH_EXTENSIONS: tuple[str, ...] = (".stl", ".obj", ".ply", ".off")
+#: VTK PolyData files (XML .vtp, legacy .vtk), read through pyvista; jaw scans come as .vtp.
+VTK_EXTENSIONS: tuple[str, ...] = (".vtp", ".vtk")
+#: Every file `load_mesh` reads.
+SURFACE_EXTENSIONS: tuple[str, ...] = MESH_EXTENSIONS + VTK_EXTENSIONS
 
 #: Millimetres per file unit.
 UNIT_SCALES: dict[str, float] = {"mm": 1.0, "m": 1000.0, "cm": 10.0, "um": 1e-3}
@@ -102,9 +107,35 @@ def check_path(path: str | Path, extensions: Sequence[str], *, what: str) -> Pat
     return p
 
 
+def _read_vtk(path: Path) -> trimesh.Trimesh | trimesh.PointCloud:
+    """A .vtp/.vtk file as a triangle mesh (polygons fan-triangulated), or as points when it has
+    no polygons."""
+    import pyvista
+
+    try:
+        data = pyvista.read(str(path))
+    except Exception as exc:  # VTK's readers raise several types on damaged files
+        raise InputError(f"{path}: could not be read as VTK data ({type(exc).__name__}: "
+                         f"{str(exc)[:200]}); expected a VTK PolyData file (.vtp or legacy .vtk)") from None
+    if isinstance(data, pyvista.MultiBlock):
+        data = data.combine()
+    if data is None or data.n_points == 0:
+        raise InputError(f"{path}: holds no points; expected a surface mesh or a point cloud")
+    surface = data if isinstance(data, pyvista.PolyData) else data.extract_surface()
+    vertices = np.asarray(surface.points, dtype=np.float64)
+    if surface.faces.size:  # polygons (lines and vertex cells are kept apart by VTK)
+        tri = surface.triangulate()
+        return trimesh.Trimesh(np.asarray(tri.points, dtype=np.float64),
+                               np.asarray(tri.regular_faces, dtype=np.int64), process=False)
+    return trimesh.PointCloud(vertices)
+
+
 def read_geometry(path: Path, **kwargs: Any) -> Any:
-    """trimesh's reader on `path`, every failure turned into an InputError naming the file."""
+    """trimesh's reader on `path` (pyvista's for .vtp/.vtk), every failure turned into an InputError
+    naming the file."""
     ext = path.suffix.lower()[1:]
+    if f".{ext}" in VTK_EXTENSIONS:
+        return _read_vtk(path)
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -179,8 +210,9 @@ def load_mesh(path: str | Path, *, units: str = "auto") -> trimesh.Trimesh:
     Parameters
     ----------
     path : str or Path
-        An STL (binary or ASCII), OBJ, PLY or OFF file. An OBJ that trimesh splits into several
-        parts (per material or group) is concatenated into one mesh, transforms applied.
+        An STL (binary or ASCII), OBJ, PLY or OFF file, or VTK PolyData (.vtp, .vtk; polygons
+        fan-triangulated). An OBJ that trimesh splits into several parts (per material or group)
+        is concatenated into one mesh, transforms applied.
     units : str
         The file's units: 'mm', 'm', 'cm', 'um', or 'auto' (see the module docstring).
 
@@ -197,7 +229,7 @@ def load_mesh(path: str | Path, *, units: str = "auto") -> trimesh.Trimesh:
         has NaN/infinite vertices or faces indexing missing vertices, or `units` is invalid or
         'auto' finds metres/micrometres.
     """
-    p = check_path(path, MESH_EXTENSIONS, what="mesh file")
+    p = check_path(path, SURFACE_EXTENSIONS, what="mesh file")
     mesh = as_single_trimesh(read_geometry(p), p)
     vertices, faces = validated_arrays(mesh, p)
     diagonal = float(np.linalg.norm(np.ptp(vertices[np.unique(faces)], axis=0)))

@@ -105,6 +105,34 @@ def test_cli_json_carries_the_contract_keys(tmp_path, capsys):
     assert np.linalg.norm(out["translation_mm"]) == pytest.approx(0.5, abs=0.01)
 
 
+def test_vtk_predictions_score_as_their_ply_twins(tmp_path, capsys):
+    # a .vtp mesh (quads, fan-triangulated on reading) and a legacy .vtk point cloud, written by
+    # pyvista, against the same geometry as PLY
+    import pyvista
+
+    gt = _crown_like()
+    gt.export(tmp_path / "gt.ply")
+    pred = gt.copy()
+    pred.apply_translation((0.3, 0, 0))
+    pred.export(tmp_path / "pred.ply")
+    faces = np.column_stack([np.full(len(pred.faces), 3), pred.faces]).ravel()
+    pyvista.PolyData(pred.vertices, faces).save(tmp_path / "pred.vtp")
+    pyvista.PolyData(pred.vertices).save(tmp_path / "points.vtk")
+    scores = {}
+    for name in ("pred.ply", "pred.vtp", "points.vtk"):
+        assert main(["evaluate", str(tmp_path / name), str(tmp_path / "gt.ply"), "--json",
+                     "--n-samples", "4000"]) == 0
+        scores[name] = json.loads(capsys.readouterr().out)
+    # the same surface: equal up to the alignment's residual (a few um)
+    assert scores["pred.vtp"]["rmsd_mm"] == pytest.approx(scores["pred.ply"]["rmsd_mm"], abs=1e-4)
+    assert scores["pred.vtp"]["translation_mm"] == pytest.approx(scores["pred.ply"]["translation_mm"], abs=1e-3)
+    assert np.linalg.norm(scores["pred.vtp"]["translation_mm"]) == pytest.approx(0.3, abs=0.01)
+    assert scores["points.vtk"]["pred_is_point_cloud"] and not scores["pred.vtp"]["pred_is_point_cloud"]
+    (tmp_path / "broken.vtp").write_text("<VTKFile type='PolyData'>")
+    assert main(["evaluate", str(tmp_path / "broken.vtp"), str(tmp_path / "gt.ply")]) == 2
+    assert "broken.vtp" in capsys.readouterr().err
+
+
 def test_evaluate_maps_a_camera_frame_prediction_with_its_camera_and_warns_without(tiny_dataset, tmp_path,
                                                                                   capsys):
     import json as json_
