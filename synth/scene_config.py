@@ -112,6 +112,7 @@ def _ranged(lo: float | None, hi: float | None):
             if (lo is not None and v < lo) or (hi is not None and v > hi):
                 raise ValueError(f"value {v} is outside the allowed range {allowed}")
         return value
+    check.allowed_range = (lo, hi)  # read by synth.scene_reference
     return AfterValidator(check)
 
 
