@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -19,8 +19,11 @@ from synth.core.dataset import SampleFile, decode
 from synth.core.errors import InputError
 from synth.core.io import atomic_write
 from synth.core.paths import output_file
+from synth.core.progress import logger, progress_bar
 
 __all__ = ["register"]
+
+_LOG = logger(__name__)
 
 
 def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -> None:
@@ -111,18 +114,16 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     output_file(args.out, suffixes=(".npz",))
-    bars: dict[str, tqdm] = {}
+    bars: dict[str, Any] = {}
 
     def progress(stage: str, done: int, total: int) -> None:
         bar = bars.get(stage)
         if bar is None:
-            bar = bars[stage] = tqdm(total=total, desc=stage, unit="tooth", file=sys.stderr)
+            bar = bars[stage] = progress_bar(total=total, desc=stage, unit="tooth")
         bar.update(done - bar.n)
 
-    lib_bar = tqdm(desc="library", unit="tooth", file=sys.stderr)
+    lib_bar = progress_bar(desc="library", unit="tooth")
     library = load_library(args.library, fdi=args.tooth, n=args.n, seed=args.seed,
                            progress=lib_bar.update)
     lib_bar.close()
@@ -137,7 +138,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
     for bar in bars.values():
         bar.close()
     for w in caught:
-        print(f"warning: {w.message}", file=sys.stderr)
+        _LOG.warning("%s", w.message)
     path = save_ssm(result.ssm, args.out)
     ssm = result.ssm
     print(f"wrote {path}: tooth {ssm.fdi}, {len(library.members)} members, {ssm.n_points} vertices, "

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import logging
 import math
 import os
 import signal
@@ -20,6 +21,7 @@ from collections.abc import Sequence
 
 from synth import __version__
 from synth.core.errors import InputError
+from synth.core.progress import LOGGER
 
 __all__ = ["main", "build_parser", "positive_int", "nonnegative_int", "positive_float", "percentile",
            "Terminated"]
@@ -27,7 +29,7 @@ __all__ = ["main", "build_parser", "positive_int", "nonnegative_int", "positive_
 # Modules that add subcommands, in the order they appear in --help; each must import (a missing one is
 # an error, not a command left out).
 _COMMAND_MODULES = ("synth.commands", "synth.render_commands", "synth.photo_commands", "recon.commands",
-                    "eval.commands", "eval.highlight_commands")
+                    "eval.commands", "eval.highlight_commands", "synth.export_commands")
 
 
 def _int_at_least(text: str, minimum: int, words: str) -> int:
@@ -89,6 +91,51 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
+def _add_verbosity(parser: argparse.ArgumentParser, *, top: bool) -> None:
+    """-q / -v on `parser` and, below the top level, on every subcommand (so both
+    ``toothbench -q generate ...`` and ``toothbench generate -q ...`` work)."""
+    group = parser.add_argument_group("output")
+    default = {} if top else {"default": argparse.SUPPRESS}  # a subcommand's absence keeps the top's
+    group.add_argument("-q", "--quiet", action="store_true", **default,
+                       help="errors only: no progress bars, warnings or notes on stderr")
+    group.add_argument("-v", "--verbose", action="count", **({"default": 0} if top else default),
+                       help="also say what each step does, with its timings, on stderr")
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):
+                _add_verbosity(sub, top=False)
+
+
+class _StderrFormatter(logging.Formatter):
+    def __init__(self, command: str):
+        super().__init__()
+        self.command = command
+
+    def format(self, record: logging.LogRecord) -> str:
+        level = {"WARNING": "warning", "ERROR": "error", "CRITICAL": "error", "INFO": "note",
+                 "DEBUG": "debug"}[record.levelname]
+        return f"toothbench {self.command}: {level}: {record.getMessage()}"
+
+
+@contextlib.contextmanager
+def _logging_for(command: str, *, quiet: bool, verbose: int):
+    """The ``toothbench`` logger's level and stderr handler for one run of `main` (restored after, so
+    that `main` can be called again, as the tests do)."""
+    level = logging.ERROR if quiet else logging.INFO if not verbose else logging.DEBUG
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_StderrFormatter(command))
+    previous = (LOGGER.level, LOGGER.propagate)
+    LOGGER.setLevel(level)
+    LOGGER.propagate = False
+    LOGGER.addHandler(handler)
+    try:
+        yield
+    finally:
+        LOGGER.removeHandler(handler)
+        LOGGER.setLevel(previous[0])
+        LOGGER.propagate = previous[1]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="toothbench",
@@ -101,6 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in _COMMAND_MODULES:
         importlib.import_module(name).register(subparsers, formatter_class=_Formatter)
+    _add_verbosity(parser, top=True)
     return parser
 
 
@@ -134,13 +182,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     command = args.command
 
+    log = LOGGER.getChild("cli")
+
     def show(message, category, filename, lineno, file=None, line=None) -> None:
-        print(f"toothbench {command}: warning: {message}", file=sys.stderr)
+        log.warning("%s", message)
 
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main_thread else None
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _logging_for(command, quiet=bool(getattr(args, "quiet", False)),
+                                                     verbose=int(getattr(args, "verbose", 0) or 0)):
             warnings.showwarning = show
             status = int(args.func(args) or 0)
             sys.stdout.flush()  # a closed pipe shows here, inside the error policy

@@ -6,14 +6,13 @@ import argparse
 import hashlib
 import json
 import platform
-import sys
+import time
 import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import trimesh
-from tqdm import tqdm
 
 from synth import __version__
 from synth.cli import nonnegative_int, positive_int
@@ -23,6 +22,7 @@ from synth.core.fdi import validate_fdi
 from synth.core.io import atomic_write
 from synth.core.meshio import UNIT_SCALES, load_mesh
 from synth.core.paths import output_file
+from synth.core.progress import logger, progress_bar
 from synth.mitsuba_env import choose_variant, find_llvm
 from synth.teeth.base import require_watertight
 from synth.teeth.jaw import load_jaw_scan
@@ -31,6 +31,8 @@ from synth.teeth.sheet import contact_sheet, write_contact_sheet
 from synth.teeth.sources import source_from_spec
 
 __all__ = ["register", "write_tooth", "read_tooth_record"]
+
+_LOG = logger(__name__)
 
 
 def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -> None:
@@ -178,14 +180,17 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(fdi, args.seed + i) for fdi in args.tooth for i in range(args.n)]
     done = skipped = 0
-    with tqdm(jobs, desc=f"teeth ({args.source})", unit="tooth", file=sys.stderr) as bar:
+    with progress_bar(jobs, desc=f"teeth ({args.source})", unit="tooth") as bar:
         for fdi, seed in bar:
             path = out / f"{fdi}_{seed:04d}.ply"
             if args.resume and path.with_suffix(".json").exists() and path.exists():
                 skipped += 1
                 continue
             bar.set_postfix_str(f"{fdi} seed {seed}")
+            t0 = time.perf_counter()
             tooth = source.sample(fdi, seed)
+            _LOG.debug("tooth %d seed %d: %d vertices, %d faces in %.2f s -> %s", fdi, seed,
+                       len(tooth.mesh.vertices), len(tooth.mesh.faces), time.perf_counter() - t0, path)
             if args.require_watertight:
                 what = tooth.params.get("file") or f"tooth {fdi} seed {seed} of {args.source}"
                 require_watertight(tooth.mesh, what=str(what), why="--require-watertight was given")
@@ -232,7 +237,7 @@ def _cmd_sheet(args: argparse.Namespace) -> int:
         if record:
             label = f"{record.get('fdi')} seed {record.get('seed')}  {record.get('source', '')}"[:60]
         labels.append(label)
-    with tqdm(total=len(meshes), desc="rendering", unit="tooth", file=sys.stderr) as bar:
+    with progress_bar(total=len(meshes), desc="rendering", unit="tooth") as bar:
         image = contact_sheet(meshes, labels, views=views, tile_px=args.tile, columns=args.columns,
                               progress=bar.update)
     write_contact_sheet(image, args.out)

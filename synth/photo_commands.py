@@ -4,20 +4,29 @@ and their digital twins."""
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
-
-from tqdm import tqdm
 
 from synth.cli import positive_float, positive_int
 from synth.core import fdi as fdi_mod
 from synth.core.errors import InputError
-from synth.photos import (POSTERIOR, analyse_photo, check_json, crowns_in_local_frames, import_photos,
-                          photo_files, read_fit, read_fit_relation, summary_lines)
+from synth.core.progress import logger, progress_bar
+from synth.photos import (
+    POSTERIOR,
+    analyse_photo,
+    check_json,
+    crowns_in_local_frames,
+    import_photos,
+    photo_files,
+    read_fit,
+    read_fit_relation,
+    summary_lines,
+)
 from synth.scene_config import load_scene
 from synth.twins import render_twins
 
 __all__ = ["register"]
+
+_LOG = logger(__name__)
 
 
 def _photo_list(text: str) -> list[int]:
@@ -109,16 +118,15 @@ def _inputs(args: argparse.Namespace) -> tuple[Path, list[tuple[int, Path, Path]
 
 def _cmd_import(args: argparse.Namespace) -> int:
     fit, photos = _inputs(args)
-    bar: list[tqdm] = []
+    bar: list = []
 
     def progress(done: int, total: int) -> None:
         if not bar:
-            bar.append(tqdm(total=total, unit="sample", file=sys.stderr, dynamic_ncols=True, desc="import"))
+            bar.append(progress_bar(total=total, unit="sample", desc="import"))
         bar[0].n = done
         bar[0].refresh()
 
-    print(f"matching the crowns to {len(photos)} photo(s) and refining their cameras (about 5 s each)",
-          file=sys.stderr)
+    _LOG.info("matching the crowns to %d photo(s) and refining their cameras (about 5 s each)", len(photos))
     try:
         analyses = import_photos(photos, fit, args.crowns, args.out, teeth=args.teeth, min_iou=args.min_iou,
                                  refine=not args.no_refine, progress=progress)
@@ -127,17 +135,17 @@ def _cmd_import(args: argparse.Namespace) -> int:
             b.close()
     print("\n".join(summary_lines(analyses)))
     n = sum(1 for a in analyses for t in a.teeth if args.teeth is None or t in args.teeth)
-    print(f"{n} samples written in {args.out}", file=sys.stderr)
+    _LOG.info("%d samples written in %s", n, args.out)
     return 0
 
 
 def _cmd_twins(args: argparse.Namespace) -> int:
     config = load_scene(args.scene)
-    bar: list[tqdm] = []
+    bar: list = []
 
     def progress(done: int, total: int) -> None:
         if not bar:
-            bar.append(tqdm(total=total, unit="sample", file=sys.stderr, dynamic_ncols=True, desc="twins"))
+            bar.append(progress_bar(total=total, unit="sample", desc="twins"))
         bar[0].n = done
         bar[0].refresh()
 
@@ -147,7 +155,7 @@ def _cmd_twins(args: argparse.Namespace) -> int:
     finally:
         for b in bar:
             b.close()
-    print(f"{written} twins written in {args.out}", file=sys.stderr)
+    _LOG.info("%d twins written in %s", written, args.out)
     return 0
 
 

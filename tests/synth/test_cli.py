@@ -1,5 +1,6 @@
 import hashlib
 import json
+import logging
 import re
 
 import pytest
@@ -188,3 +189,35 @@ def test_a_closed_output_pipe_ends_quietly_without_a_traceback():
     err = process.stderr.read().decode()
     assert process.wait(timeout=60) == 141, err
     assert "Traceback" not in err and "BrokenPipeError" not in err
+
+
+def test_quiet_hides_bars_and_notes_and_verbose_adds_step_detail_in_either_place(tmp_path, capsys):
+    base = ["teeth", "sample", "--tooth", "26", "--n", "1", "--seed", "3"]
+    assert main([*base, "--out", str(tmp_path / "a")]) == 0
+    plain = capsys.readouterr()
+    assert "teeth (procedural)" in plain.err and "debug" not in plain.err  # the bar, no detail
+    assert main(["-q", *base, "--out", str(tmp_path / "b")]) == 0
+    quiet = capsys.readouterr()
+    assert quiet.err == "" and "wrote 1 teeth" in quiet.out  # results stay on stdout
+    for argv in (["-v", *base, "--out", str(tmp_path / "c")], [*base, "--out", str(tmp_path / "d"), "-v"]):
+        assert main(argv) == 0
+        err = capsys.readouterr().err
+        assert re.search(r"toothbench teeth: debug: tooth 26 seed 3: \d+ vertices, \d+ faces in [\d.]+ s",
+                         err)
+    # the level is restored after each run: library use sees Python's default again
+    assert logging.getLogger("toothbench").level == logging.NOTSET
+    assert (tmp_path / "a" / "26_0003.ply").read_bytes() == (tmp_path / "b" / "26_0003.ply").read_bytes()
+
+
+def test_quiet_silences_warnings_but_never_errors(tmp_path, capsys):
+    # two meshes far apart scored without alignment: evaluate warns that they do not overlap
+    trimesh.creation.icosphere(radius=5.0).export(tmp_path / "gt.ply")
+    trimesh.creation.icosphere(radius=5.0).apply_translation((100, 0, 0)).export(tmp_path / "pred.ply")
+    argv = ["evaluate", str(tmp_path / "pred.ply"), str(tmp_path / "gt.ply"), "--no-align", "--json",
+            "--n-samples", "2000"]
+    assert main(argv) == 0
+    assert re.search(r"^toothbench evaluate: warning: .*overlap", capsys.readouterr().err, re.M)
+    assert main(["-q", *argv]) == 0
+    assert capsys.readouterr().err == ""
+    assert main(["-q", "teeth", "sample", "--tooth", "26", "--source", "cad", "--out", str(tmp_path)]) == 2
+    assert "'cad' not understood" in capsys.readouterr().err
