@@ -6,9 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from tqdm import tqdm
-
 from synth.cli import positive_float, positive_int
+from synth.core.progress import progress_bar
 from synth.export import FORMATS, export
 
 __all__ = ["register"]
@@ -38,7 +37,8 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     exp.add_argument("--depth-scale", type=positive_float, default=0.01, metavar="MM",
                      help="bop: mm per unit of the 16-bit depth PNGs (at most 65535 units)")
     exp.add_argument("--split", default=None,
-                     help="bop: the split folder (default: train_pbr for renders, train_real for photographs)")
+                     help="bop: the split folder (default: train_pbr for renders, train_real for "
+                     "photographs)")
     exp.add_argument("--gingiva", action="store_true", help="coco: also annotate the gingiva (category 1)")
     exp.add_argument("--rows-per-shard", type=positive_int, default=32, metavar="N",
                      help="hf: samples per Parquet file")
@@ -49,11 +49,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
     options = {"bop": {"depth_scale_mm": args.depth_scale, "split": args.split},
                "coco": {"gingiva": args.gingiva},
                "hf": {"rows_per_shard": args.rows_per_shard}}[args.format]
-    bars: list[tqdm] = []  # made at the first progress report: a refused export prints no bar
+    bars: list = []  # made at the first progress report: a refused export prints no bar
 
     def progress(done: int, total: int) -> None:
         if not bars:
-            bars.append(tqdm(total=total, unit="sample", file=sys.stderr, dynamic_ncols=True,
+            bars.append(progress_bar(total=total, unit="sample",
                              desc=f"export {args.format}"))
         bars[0].n = done
         bars[0].refresh()

@@ -744,7 +744,7 @@ class RenderWorker:
             import pyoidn
         except ImportError as error:
             raise ImportError("render.denoise = 'oidn' needs the pyoidn package (Intel Open Image "
-                              "Denoise): pip install 'pyoidn>=2.5,<3'") from error
+                              "Denoise), the sss extra: pip install 'toothbench[sss]'") from error
         mi, r = self._mi, self.config.render
         if getattr(self, "_aov", None) is None:
             self._aov = mi.load_dict({"type": "aov", "aovs": "albedo:albedo,nn:sh_normal"})

@@ -139,7 +139,7 @@ class RenderConfig(_Model):
                           "starts ('sss' only)")
     denoise: Literal["none", "oidn"] = Field("none", description="'oidn': Intel Open Image Denoise "
                                              "(pyoidn) on image and diffuse, guided by albedo and "
-                                             "normal AOVs ('sss' only; pip install pyoidn)")
+                                             "normal AOVs ('sss' only; the sss extra: pip install 'toothbench[sss]')")
     aov_spp: int = Field(4, ge=1, le=256, description="spp of the albedo/normal guide pass of the "
                          "denoiser")
     denoise_split: bool = Field(True, description="denoise='oidn': image.png = D(diffuse) + "
