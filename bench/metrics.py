@@ -68,9 +68,23 @@ def main(argv: list[str] | None = None) -> int:
 
     gt = _crown(26)
     pred = _crown(16, mirror=True)
-    t_align, _, alignment = _best_of(1, lambda: align_similarity(pred, gt))
-    pred.vertices = alignment.transform.apply(pred.vertices)
     n = args.n_samples
+    align_similarity(pred, gt)  # first use: Open3D's start-up, not the alignment's cost
+    # the global alignment as it runs (screened starts, accelerated final ICP) and, in the same
+    # sitting, the exhaustive plain search it replaced; the metrics after each
+    t_align, t_align_median, alignment = _best_of(args.repeats, lambda: align_similarity(pred, gt))
+    t_plain, t_plain_median, plain = _best_of(
+        args.repeats, lambda: align_similarity(pred, gt, accelerate=False, screen_keep=None))
+
+    def aligned_metrics(transform):
+        moved = pred.copy()
+        moved.vertices = transform.apply(pred.vertices)
+        s = trimesh.sample.sample_surface(moved, n, seed=1)[0]
+        t = trimesh.sample.sample_surface(gt, n, seed=0)[0]
+        return metrics_from_distances(surface_distances(s, gt), surface_distances(t, moved))
+
+    fast_metrics, plain_metrics = aligned_metrics(alignment.transform), aligned_metrics(plain.transform)
+    pred.vertices = alignment.transform.apply(pred.vertices)
 
     def point_to_surface():
         s = trimesh.sample.sample_surface(pred, n, seed=1)[0]
@@ -94,8 +108,18 @@ def main(argv: list[str] | None = None) -> int:
         "target_s": 0.5,
         "point_to_surface": {"best_s": best, "median_s": median, "metrics": p2s.as_dict()},
         "alignment_s": t_align,
+        "alignment_median_s": t_align_median,
+        "alignment_target_s": 0.5,
         "alignment": {"scale": alignment.transform.scale, "rotation_deg": alignment.transform.rotation_deg,
-                      "rmse_mm": alignment.rmse_mm},
+                      "rmse_mm": alignment.rmse_mm, "iterations": alignment.iterations,
+                      "start": alignment.start},
+        "alignment_exhaustive_plain": {"best_s": t_plain, "median_s": t_plain_median,
+                                       "iterations": plain.iterations, "start": plain.start,
+                                       "rmse_mm": plain.rmse_mm},
+        "alignment_ratio": t_align / t_plain,
+        "aligned_metrics_minus_exhaustive_plain": {
+            k: getattr(fast_metrics, k) - getattr(plain_metrics, k) for k in ("rmsd_mm", "assd_mm", "hd_mm",
+                                                                               "cd_mm2", "dsc")},
         "vertex_to_vertex": {"n_vertices": [len(pred.vertices), len(gt.vertices)], "best_s": v_best,
                              "median_s": v_median, "metrics": v2v.as_dict()},
         "vertex_minus_surface": {k: getattr(v2v, k) - getattr(p2s, k) for k in keys},
@@ -103,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
     print(f"metrics on {n} x {n} samples: best {best:.3f} s, median {median:.3f} s (target 0.5 s); "
-          f"alignment {t_align:.2f} s")
+          f"alignment {t_align:.2f} s (target 0.5 s; the exhaustive plain search {t_plain:.2f} s, "
+          f"ratio {t_align / t_plain:.2f}; RMSD after each {fast_metrics.rmsd_mm:.4f} / "
+          f"{plain_metrics.rmsd_mm:.4f} mm)")
     print(f"{'':8s} {'surface':>10s} {'vertex':>10s}")
     for k in keys:
         print(f"{k:8s} {getattr(p2s, k):10.4f} {getattr(v2v, k):10.4f}")

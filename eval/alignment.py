@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 from trimesh.registration import procrustes
 
 from synth.core.errors import InputError
@@ -67,31 +68,102 @@ def _principal_axes(points: np.ndarray) -> np.ndarray:
     return vectors[:, ::-1]  # columns: major to minor
 
 
+def _to_params(transform: Similarity, centre: np.ndarray) -> np.ndarray:
+    """(7,) parameters of a similarity about `centre`: rotation vector, the centre's displacement,
+    log scale (coordinates in which averaging iterates, as Anderson mixing does, is well posed)."""
+    moved_centre = transform.scale * transform.rotation @ centre + transform.translation
+    return np.r_[Rotation.from_matrix(transform.rotation).as_rotvec(), moved_centre - centre,
+                 np.log(transform.scale)]
+
+
+def _from_params(x: np.ndarray, centre: np.ndarray) -> Similarity:
+    rotation = Rotation.from_rotvec(x[:3]).as_matrix()
+    scale = float(np.exp(x[6]))
+    return Similarity(scale, rotation, centre + x[3:6] - scale * rotation @ centre)
+
+
 def icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations: int,
-         trim_fraction: float, tolerance_mm: float, scale: bool) -> tuple[Similarity, float, int, bool]:
+        trim_fraction: float, tolerance_mm: float, scale: bool, accelerate: bool = False,
+        memory: int = 5, step_tolerance_mm: float = 1e-3) -> tuple[Similarity, float, int, bool]:
     """Trimmed ICP of the (n, 3) `source` points onto `surface` from `start`, with or without scale.
+
+    Each iteration pairs the moved points with their closest surface points, leaves out the worst
+    `trim_fraction`, and solves the similarity (Procrustes). With `accelerate`, the iterates are
+    Anderson-mixed (AA-ICP): the next transform extrapolates the last `memory` fixed-point steps,
+    and is kept only when it lowers the trimmed RMS (else the plain step is taken and the memory
+    cleared). The fixed point is plain ICP's, reached in far fewer iterations (point-to-point ICP
+    converges linearly, slowly in its tail); as accelerated iterates do not lower the RMS smoothly,
+    convergence is then a plain step that moves the points by less than `step_tolerance_mm` (RMS)
+    with the RMS changing by less than `tolerance_mm`. Plain ICP (the default) stops on the RMS
+    change alone.
 
     Returns
     -------
     (Similarity, float, int, bool)
         The transform, the trimmed RMS of the last iteration (mm), the iterations run, and whether
         the RMS changed by less than `tolerance_mm` before `iterations` ran out.
+
+    References
+    ----------
+    Pavlov, Ovchinnikov, Derbyshev, Tsetserukou, Oseledets, "AA-ICP: iterative closest point with
+    Anderson acceleration", ICRA 2018.
     """
     transform = start
     previous = np.inf
     keep = max(3, int(round(len(source) * (1.0 - trim_fraction))))
+    centre = source.mean(axis=0)
+    xs: list[np.ndarray] = []      # iterates x_k
+    fs: list[np.ndarray] = []      # their residuals g(x_k) - x_k
+    plain: tuple[Similarity, float] | None = None  # the last plain step and the RMS it came from
     for iteration in range(1, iterations + 1):
         moved = transform.apply(source)
         found = surface.closest(moved)
         targets, distances = found.points, found.distances
         kept = np.argpartition(distances, keep - 1)[:keep] if keep < len(source) else slice(None)
         rmse = float(np.sqrt(np.mean(distances[kept] ** 2)))
+        if plain is not None and rmse > plain[1]:
+            # the extrapolated transform fits worse than the one it came from: take the plain step
+            # from there instead, and start the memory afresh
+            transform, rmse = plain[0], plain[1]
+            xs, fs = [], []
+            moved = transform.apply(source)
+            found = surface.closest(moved)
+            targets, distances = found.points, found.distances
+            kept = np.argpartition(distances, keep - 1)[:keep] if keep < len(source) else slice(None)
+            rmse = float(np.sqrt(np.mean(distances[kept] ** 2)))
         matrix, _, _ = procrustes(source[kept], targets[kept], reflection=False, scale=scale,
                                   return_cost=True)
-        transform = Similarity.from_matrix(matrix)
-        if abs(previous - rmse) < tolerance_mm:
-            return transform, rmse, iteration, True
+        stepped = Similarity.from_matrix(matrix)
+        if not accelerate:
+            if abs(previous - rmse) < tolerance_mm:
+                return stepped, rmse, iteration, True
+            previous = rmse
+            transform = stepped
+            continue
+        step = float(np.sqrt(np.mean(np.sum((stepped.apply(source) - moved) ** 2, axis=1))))
+        if step < step_tolerance_mm and abs(previous - rmse) < tolerance_mm:
+            return stepped, rmse, iteration, True
         previous = rmse
+        x, g = _to_params(transform, centre), _to_params(stepped, centre)
+        xs.append(x)
+        fs.append(g - x)
+        xs, fs = xs[-(memory + 1):], fs[-(memory + 1):]
+        plain = (stepped, rmse)
+        if len(fs) < 2:
+            transform = stepped
+            continue
+        # Anderson (type II): the combination of the last steps with the smallest residual
+        d_f = np.diff(np.asarray(fs), axis=0).T           # (7, m)
+        d_g = np.diff(np.asarray(xs) + np.asarray(fs), axis=0).T
+        gamma = np.linalg.lstsq(d_f, fs[-1], rcond=None)[0]
+        mixed = g - d_g @ gamma
+        if not np.isfinite(mixed).all():
+            transform = stepped
+            xs, fs = [], []
+            continue
+        transform = _from_params(mixed, centre)
+        if not scale:
+            transform = Similarity(1.0, transform.rotation, transform.translation)
     return transform, previous, iterations, False
 
 
@@ -150,24 +222,41 @@ def _problem(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *, n
     return _Problem(points, surface_of(target), target_points)
 
 
+def _subproblem(problem: _Problem, n: int, rng: np.random.Generator) -> _Problem:
+    return _Problem(problem.points[rng.permutation(len(problem.points))[:n]], problem.surface,
+                    problem.target_points[rng.permutation(len(problem.target_points))[:n]])
+
+
 def _best(problem: _Problem, starts: dict[str, Similarity], *, scale: bool, trim_fraction: float,
           max_iterations: int, tolerance_mm: float, coarse_points: int = 500,
-          coarse_iterations: int = 10) -> Alignment:
-    """A short ICP from each start on a subsample (`coarse_points`), then the best (symmetric
-    score) on every sample to convergence."""
+          coarse_iterations: int = 10, screen_points: int = 200, screen_iterations: int = 3,
+          screen_keep: int = 4, accelerate: bool = False) -> Alignment:
+    """From many starts, a screening (`screen_iterations` of ICP on `screen_points` samples,
+    ranked by the symmetric score) keeps the `screen_keep` best; each of those gets a short ICP on
+    `coarse_points` samples, and the best of them (symmetric score) runs on every sample to
+    convergence (`icp`, Anderson-accelerated with `accelerate`)."""
     rng = np.random.default_rng(0)
-    pick = rng.permutation(len(problem.points))[:coarse_points]
-    coarse = _Problem(problem.points[pick], problem.surface,
-                      problem.target_points[rng.permutation(len(problem.target_points))[:coarse_points]])
+    coarse = _subproblem(problem, coarse_points, rng)
+    if len(starts) > screen_keep:
+        screen = _subproblem(problem, screen_points, rng)
+        screened = []
+        for name, start in starts.items():
+            transform, _, _, _ = icp(screen.points, screen.surface, start, iterations=screen_iterations,
+                                      trim_fraction=trim_fraction, tolerance_mm=tolerance_mm, scale=scale,
+                                      accelerate=False)
+            screened.append((screen.score(transform, trim_fraction), name))
+        starts = {name: starts[name] for _, name in sorted(screened)[:screen_keep]}
     trials = []
     for name, start in starts.items():
         transform, _, _, _ = icp(coarse.points, coarse.surface, start, iterations=coarse_iterations,
-                                  trim_fraction=trim_fraction, tolerance_mm=tolerance_mm, scale=scale)
+                                  trim_fraction=trim_fraction, tolerance_mm=tolerance_mm, scale=scale,
+                                  accelerate=False)
         trials.append((coarse.score(transform, trim_fraction), name, transform))
     _, name, transform = min(trials, key=lambda t: t[0])
     transform, rmse, iterations, converged = icp(problem.points, problem.surface, transform,
                                                   iterations=max_iterations, trim_fraction=trim_fraction,
-                                                  tolerance_mm=tolerance_mm, scale=scale)
+                                                  tolerance_mm=tolerance_mm, scale=scale,
+                                                  accelerate=accelerate)
     return Alignment(transform, rmse, iterations, name, converged)
 
 
@@ -191,6 +280,8 @@ def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trim
     problem = _problem(source, target, n_samples=n_samples, seed=seed, trim_fraction=trim_fraction)
     shift = problem.target_points.mean(axis=0) - problem.points.mean(axis=0)
     starts = {"own pose": Similarity.identity(), "own rotation": Similarity(1.0, np.eye(3), shift)}
+    # plain ICP: the aligned score and the pose error are defined by its stopping rule (a badly
+    # fitting prediction has a flat trimmed objective, where any other iteration stops elsewhere)
     return _best(problem, starts, scale=scale, trim_fraction=trim_fraction,
                  max_iterations=max_iterations, tolerance_mm=tolerance_mm)
 
@@ -198,7 +289,8 @@ def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trim
 def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,
                      n_samples: int = 5000, seed: int = 0, scale: bool = True,
                      trim_fraction: float = 0.05, max_iterations: int = 200,
-                     tolerance_mm: float = 1e-6, also: dict[str, Similarity] | None = None) -> Alignment:
+                     tolerance_mm: float = 1e-6, also: dict[str, Similarity] | None = None,
+                     accelerate: bool = True, screen_keep: int | None = 4) -> Alignment:
     """The GLOBAL similarity that takes `source` onto the surface of `target`, from any pose (the
     shape-only score; see the module docstring).
 
@@ -223,6 +315,11 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
     also : dict of str to Similarity, optional
         More starts (a local refinement already found, say: when it wins, the final ICP from it
         converges at once).
+    accelerate : bool
+        Anderson-accelerated final ICP (`icp`); False: plain ICP.
+    screen_keep : int or None
+        Starts kept after the cheap screening for the coarse ICP; None: every start gets it (the
+        exhaustive search, about 5x the coarse work).
 
     Returns
     -------
@@ -262,7 +359,8 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
               for name, rotation in rotations.items()}
     starts.update(also or {})
     best = _best(problem, starts, scale=scale, trim_fraction=trim_fraction,
-                 max_iterations=max_iterations, tolerance_mm=tolerance_mm)
+                 max_iterations=max_iterations, tolerance_mm=tolerance_mm, accelerate=accelerate,
+                 screen_keep=screen_keep if screen_keep is not None else len(starts))
     # a converged alignment given in `also` is kept when the search's winner is no better on every
     # sample (the coarse ranking uses a subsample)
     score = problem.score(best.transform, trim_fraction)
@@ -270,7 +368,7 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
         if problem.score(transform, trim_fraction) <= score:
             refined, rmse, iterations, converged = icp(
                 problem.points, problem.surface, transform, iterations=max_iterations,
-                trim_fraction=trim_fraction, tolerance_mm=tolerance_mm, scale=scale)
+                trim_fraction=trim_fraction, tolerance_mm=tolerance_mm, scale=scale, accelerate=accelerate)
             best = Alignment(refined, rmse, iterations, name, converged)
             score = problem.score(refined, trim_fraction)
     return best

@@ -3,8 +3,9 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from eval.alignment import align_similarity
+from eval.alignment import align_similarity, icp
 from synth.core.errors import InputError
+from synth.core.surface import surface_of
 from synth.core.transform import Similarity
 
 
@@ -79,3 +80,34 @@ def test_alignment_input_errors():
         align_similarity(np.zeros((2, 3)), box)
     with pytest.raises(InputError, match="non-finite"):
         align_similarity(np.full((5, 3), np.nan), box)
+
+
+def test_accelerated_icp_reaches_plain_icps_fixed_point_in_fewer_iterations():
+    # a small known similarity (ICP's basin) of the analytic shape, from the identity
+    target = _asymmetric_shape()
+    true = Similarity(1.05, Rotation.from_euler("xyz", (6, -4, 8), degrees=True).as_matrix(),
+                      np.array([0.3, -0.2, 0.1]))
+    points = true.apply(trimesh.sample.sample_surface(target, 3000, seed=0)[0])
+    surface = surface_of(target)
+    runs = {acc: icp(points, surface, Similarity.identity(), iterations=500, trim_fraction=0.05,
+                     tolerance_mm=1e-9, scale=True, accelerate=acc) for acc in (False, True)}
+    (plain, _, n_plain, ok_plain), (fast, _, n_fast, ok_fast) = runs[False], runs[True]
+    assert ok_plain and ok_fast
+    # both undo the known similarity, and agree with each other to well under a micrometre
+    inverse = np.linalg.inv(true.matrix)
+    for found in (plain, fast):
+        assert np.abs(found.matrix - inverse).max() < 1e-3
+    assert np.abs(fast.apply(points) - plain.apply(points)).max() < 1e-3
+    assert n_fast < n_plain / 2, (n_fast, n_plain)
+
+
+def test_the_screened_search_keeps_the_exhaustive_searchs_answer(euler_deg=(160, 20, -30)):
+    target = _asymmetric_shape()
+    source = target.copy()
+    source.vertices = Similarity(0.9, Rotation.from_euler("xyz", euler_deg, degrees=True).as_matrix(),
+                                 np.array([1.0, 2.0, -1.0])).apply(target.vertices)
+    fast = align_similarity(source, target, n_samples=3000)
+    exhaustive = align_similarity(source, target, n_samples=3000, accelerate=False, screen_keep=None)
+    assert fast.start == exhaustive.start
+    moved = fast.transform.apply(source.vertices), exhaustive.transform.apply(source.vertices)
+    assert np.abs(moved[0] - moved[1]).max() < 2e-3
