@@ -117,8 +117,7 @@ def icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations: 
     plain: tuple[Similarity, float] | None = None  # the last plain step and the RMS it came from
     for iteration in range(1, iterations + 1):
         moved = transform.apply(source)
-        found = surface.closest(moved)
-        targets, distances = found.points, found.distances
+        targets, distances = surface.nearest(moved)
         kept = np.argpartition(distances, keep - 1)[:keep] if keep < len(source) else slice(None)
         rmse = float(np.sqrt(np.mean(distances[kept] ** 2)))
         if plain is not None and rmse > plain[1]:
@@ -127,8 +126,7 @@ def icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations: 
             transform, rmse = plain[0], plain[1]
             xs, fs = [], []
             moved = transform.apply(source)
-            found = surface.closest(moved)
-            targets, distances = found.points, found.distances
+            targets, distances = surface.nearest(moved)
             kept = np.argpartition(distances, keep - 1)[:keep] if keep < len(source) else slice(None)
             rmse = float(np.sqrt(np.mean(distances[kept] ** 2)))
         matrix, _, _ = procrustes(source[kept], targets[kept], reflection=False, scale=scale,
@@ -190,7 +188,7 @@ class _Problem:
     def score(self, transform: Similarity, trim_fraction: float) -> float:
         """Symmetric trimmed RMS of `transform` (see the module docstring), mm."""
         moved = transform.apply(self.points)
-        d1 = self.surface.closest(moved).distances
+        d1 = self.surface.nearest(moved)[1]
         keep = max(3, int(round(len(d1) * (1.0 - trim_fraction))))
         d1 = np.partition(d1, keep - 1)[:keep]
         d2, _ = cKDTree(moved).query(self.target_points)

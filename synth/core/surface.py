@@ -102,6 +102,25 @@ class Surface:
         local = _as_points(points, what) - self.origin
         return self._o3d.core.Tensor(np.ascontiguousarray(local, dtype=np.float32))
 
+    def nearest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The closest surface point to each query and its distance: `closest`'s ``points`` and
+        ``distances`` (the same values) without the triangle data, for loops such as ICP.
+
+        Returns
+        -------
+        points : (m, 3) float64
+        distances : (m,) float64
+
+        Raises
+        ------
+        InputError
+            If `points` is not (m, 3).
+        """
+        points = _as_points(points, "query points")
+        found = self._scene.compute_closest_points(self._query(points))
+        closest = found["points"].numpy().astype(np.float64) + self.origin
+        return closest, np.linalg.norm(points - closest, axis=1)
+
     def closest(self, points: np.ndarray) -> ClosestPoints:
         """The closest point of the surface to each query point.
 
