@@ -1,11 +1,19 @@
 """Benchmark: seconds per 1280x720 image for each registered highlight-removal method.
 
 Runs each method on one 1280x720 image (a rendered sample from --dataset when given, else a
-synthetic dichromatic tooth-like image with a disk mask covering ~45% of the frame), with OpenCV
-and the BLAS limited to --threads threads (default 2, the target machine), and writes JSON:
-``{"image": ..., "threads": 2, "methods": {name: {"median_s": median, "runs": [...],
-"target_s": 1.0, "meets_target": bool, "note": ...}}}``. The target is 1 s per image for the
-classical methods; none is slow by design here.
+synthetic dichromatic tooth-like image with a disk mask covering ~45% of the frame), in two ways:
+``crop``, with the tooth mask (the methods of `recon.highlight_methods` work on the mask's bounding
+box: the lab's path), and ``frame``, without a mask (the whole 1280x720 frame). OpenCV and the BLAS
+are limited to --threads threads (default 2, the target machine). Writes JSON::
+
+    {"image": ..., "threads": 2, "methods": {name: {"crop": {"median_s": ..., "cpu_s": ...,
+     "runs": [...], "target_s": 1.0, "meets_target": bool, "note": ...}, "frame": {...}}}}
+
+``median_s`` is wall-clock, ``cpu_s`` the process CPU time of the median run (the machine may be
+shared: wall time then exceeds CPU time). The target is 1 s per image for the classical methods.
+``akashi2016`` needs thousands of matrix-factorisation updates over every pixel; on the frame it is
+timed over --akashi-updates updates and the full run estimated from the updates the crop needed
+(``estimated: true``). A method that fails is recorded with its error in ``note``.
 
     python bench/highlight.py --out bench/results/highlight.json [--dataset DATASET] [--repeat 3]
 """
@@ -18,6 +26,14 @@ import os
 import sys
 import time
 from pathlib import Path
+
+NOT_CLASSICAL = ("command", "onnx", "toothbench-cnn")   # need a program or a model file
+
+if not __package__:
+    # run as `python bench/highlight.py`: bench/ leads sys.path and its recon.py would shadow the
+    # recon package; put the repository there instead
+    _here = Path(__file__).resolve().parent
+    sys.path[:] = [str(_here.parent)] + [p for p in sys.path if Path(p or ".").resolve() != _here]
 
 
 def _image(dataset: str | None):
@@ -49,13 +65,32 @@ def _image(dataset: str | None):
     return image, mask, "synthetic 1280x720 enamel-like image, 40 white lobes"
 
 
+def _time(run, repeat: int) -> tuple[list[float], list[float], object]:
+    walls, cpus, result = [], [], None
+    for _ in range(repeat):
+        wall, cpu = time.perf_counter(), time.process_time()
+        result = run()
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+    return walls, cpus, result
+
+
+def _entry(walls: list[float], cpus: list[float], note: str = "", **extra) -> dict:
+    order = sorted(range(len(walls)), key=walls.__getitem__)
+    median = order[len(order) // 2]
+    return {"median_s": walls[median], "cpu_s": cpus[median], "runs": walls, "target_s": 1.0,
+            "meets_target": walls[median] <= 1.0, "note": note, **extra}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="bench/results/highlight.json")
     parser.add_argument("--dataset", help="use the first sample of this 1280x720 dataset")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--methods", nargs="*", help="default: every registered method but command")
+    parser.add_argument("--methods", nargs="*", help="default: every registered classical method")
+    parser.add_argument("--akashi-updates", type=int, default=20,
+                        help="updates timed for akashi2016 on the frame (default 20)")
     args = parser.parse_args(argv)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(args.threads)
@@ -66,23 +101,42 @@ def main(argv=None) -> int:
     from recon.highlight_methods.registry import available_highlight_methods
 
     image, mask, source = _image(args.dataset)
-    methods = args.methods or [m for m in available_highlight_methods() if m != "command"]
+    methods = args.methods or [m for m in available_highlight_methods() if m not in NOT_CLASSICAL]
     results = {}
     for name in methods:
-        remove_highlights(image, mask, method=name)          # warm-up (imports, caches)
-        runs = []
-        for _ in range(args.repeat):
-            start = time.perf_counter()
-            remove_highlights(image, mask, method=name)
-            runs.append(time.perf_counter() - start)
-        median = sorted(runs)[len(runs) // 2]
-        results[name] = {"median_s": median, "runs": runs, "target_s": 1.0,
-                         "meets_target": median <= 1.0, "note": ""}
-        print(f"{name:10s} {median:7.3f} s", flush=True)
+        results[name] = {}
+        try:
+            remove_highlights(image[:64, :64], mask[:64, :64], method=name)   # warm-up (imports)
+        except Exception as error:  # noqa: BLE001  (recorded, the other methods still run)
+            results[name] = {"error": f"{type(error).__name__}: {error}"}
+            print(f"{name:16s} failed: {error}", flush=True)
+            continue
+        crop_updates = None
+        for path, region in (("crop", mask), ("frame", None)):
+            slow = name in ("akashi2016", "yamamoto2019")
+            if name == "akashi2016" and path == "frame" and crop_updates:
+                updates = args.akashi_updates
+                walls, cpus, result = _time(lambda: remove_highlights(image, None, method=name,
+                                                                      max_iter=updates - 1), 1)
+                scale = crop_updates / updates
+                entry = _entry([w * scale for w in walls], [c * scale for c in cpus],
+                               f"timed over {updates} updates, scaled to the {crop_updates} the crop needed",
+                               estimated=True, timed_s=walls[0])
+            else:
+                walls, cpus, result = _time(lambda: remove_highlights(image, region, method=name),
+                                            1 if slow else args.repeat)
+                entry = _entry(walls, cpus)
+                if name == "akashi2016":
+                    crop_updates = int(result.params.get("iterations", 0)) + 1
+                    entry["note"] = f"{crop_updates} updates"
+            results[name][path] = entry
+            print(f"{name:16s} {path:5s} {entry['median_s']:8.3f} s wall {entry['cpu_s']:8.3f} s cpu"
+                  f"{'  (estimated)' if entry.get('estimated') else ''}", flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    box = [int(v) for v in (mask.any(1).sum(), mask.any(0).sum())]
     out.write_text(json.dumps({"image": source, "shape": list(image.shape), "mask_px": int(mask.sum()),
-                               "threads": args.threads, "cpu_count": os.cpu_count(),
+                               "crop_hw": box, "threads": args.threads, "cpu_count": os.cpu_count(),
                                "python": sys.version.split()[0], "methods": results}, indent=2))
     print(f"wrote {out}")
     return 0
