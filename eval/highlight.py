@@ -2,6 +2,14 @@
 
 - `score_dataset`: run one registered highlight method (`recon.highlight`) on every sample of a
   dataset and score it against diffuse.png / highlight.png (`eval.highlight_scores`).
+
+Fair scoring: every method, built-in, external (``command:``) or learned (``onnx:``), gets the same
+input: the tooth's crop (mask.png's bounding box grown by `margin_px`, default 16 px, clamped to the
+frame) with the mask cut alike, as (h, w, 3) uint8 sRGB, the dataset's own 8-bit values (no method
+gets linear or rescaled values from the lab; a method that wants them converts itself, as the
+dichromatic ones and the onnx method's ``linear``/``range`` options do). ``frame="full"`` gives
+every method the whole frame instead, and its output is cut to the same crop. Either way the scores
+are taken on that crop, inside the mask, so the two frames give comparable numbers.
 - `run_sweep`: a sweep file (`SweepConfig`, e.g. scenes/suites/highlight_stress.toml) varies one scene
   field at a time (saliva coverage, roughness and film thickness, droplets, LED intensity, size and
   position, exposure, sensor noise); each sweep point
@@ -26,15 +34,16 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+import cv2
 import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from eval.highlight_scores import score_highlight_removal
+from eval.highlight_scores import crop_box, score_highlight_removal
 from eval.suite_config import set_scene_field
-from recon.highlight import remove_highlights
+from recon.highlight import parse_highlight_method, remove_highlights
 from synth.core.dataset import SampleFile, decode, read_manifest, sample_folder
 from synth.core.errors import InputError, validation_message
 from synth.core.paths import confined, read_toml
@@ -42,20 +51,21 @@ from synth.generate import generate
 from synth.scene_config import load_scene, scene_from_dict
 
 __all__ = ["parse_method", "DatasetScores", "score_dataset", "SweepConfig", "load_sweep",
-           "sweep_from_dict", "SweepResult", "run_sweep", "SCORE_COLUMNS"]
+           "sweep_from_dict", "SweepResult", "run_sweep", "SCORE_COLUMNS", "FRAMES"]
 
-SCORE_COLUMNS = ("psnr_db", "ssim", "ciede2000", "precision", "recall", "f1", "energy_left")
+SCORE_COLUMNS = ("psnr_db", "ssim", "ciede2000", "precision", "recall", "f1", "energy_left",
+                 "psnr_highlight_db", "psnr_gain_db")
+FRAMES = ("crop", "full")
 
 
 def parse_method(spec: str) -> tuple[str, dict[str, Any]]:
     """A method given on the command line -> (registered name, options).
 
-    ``"command:python my.py {in} {out}"`` is the external-command method with that template; any
-    other text is a registered method's name.
+    ``"command:python my.py {in} {out}"`` is the external-command method with that template;
+    ``"onnx:MODEL.onnx [KEY=VALUE ...]"`` the onnx method on that model with those options; any
+    other text is a registered method's name (`recon.highlight.parse_highlight_method`).
     """
-    if spec.startswith("command:"):
-        return "command", {"template": spec[len("command:"):].strip()}
-    return spec, {}
+    return parse_highlight_method(spec)
 
 
 def _json_safe(value: Any) -> Any:
@@ -102,13 +112,17 @@ class DatasetScores:
     Attributes
     ----------
     table : pandas.DataFrame
-        One row per sample: id, method, method_s (seconds the method took), the `SCORE_COLUMNS`, pixel
-        counts, scene fields.
+        One row per sample: id, method, method_s (seconds the method took), the `SCORE_COLUMNS`, the
+        gain of the exposure-invariant PSNR, pixel counts, the frame and the crop scored
+        (crop_y0, crop_x0, crop_h, crop_w in the full frame), scene fields.
     method : str
     options : dict
     dataset : Path
     outputs : dict
-        Sample id -> (H, W, 3) uint8 output, for the samples asked for with `keep_outputs`.
+        Sample id -> (h, w, 3) uint8 output on the scored crop, for the samples asked for with
+        `keep_outputs`.
+    frame : str
+        What the method was given: "crop" or "full" (module docstring).
     """
 
     table: pd.DataFrame
@@ -116,17 +130,19 @@ class DatasetScores:
     options: dict
     dataset: Path
     outputs: dict = field(default_factory=dict)
+    frame: str = "crop"
 
     def summary(self) -> dict[str, Any]:
         """Mean of each score and of the seconds per image (NaNs skipped)."""
         means = {c: float(self.table[c].mean()) for c in (*SCORE_COLUMNS, "method_s")
                  if c in self.table}
-        return _json_safe({"method": self.method, "options": self.options, "n": len(self.table),
-                           **means})
+        return _json_safe({"method": self.method, "options": self.options, "frame": self.frame,
+                           "n": len(self.table), **means})
 
 
 def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | None = None,
                   out: str | os.PathLike | None = None, keep_outputs: int = 0,
+                  save_outputs: bool = False, frame: str = "crop", margin_px: int = 16,
                   reconstruct: str | None = None, limit: int | None = None) -> DatasetScores:
     """Run `method` on every sample of `dataset` and score it.
 
@@ -135,13 +151,22 @@ def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | No
     dataset : path
         A dataset folder (its layout: README, "Datasets").
     method : str
-        A registered highlight method (`recon.highlight.available_highlight_methods`).
+        A registered highlight method (`recon.highlight.available_highlight_methods`), or
+        ``command:...`` / ``onnx:...`` (`parse_method`).
     options : dict, optional
         Its options.
     out : path, optional
         Writes scores.json (summary + rows) and scores.csv there.
     keep_outputs : int
-        Keep the outputs of the first this many samples in the result (for report panels).
+        Keep the outputs (on the scored crop) of the first this many samples in the result (for
+        report panels).
+    save_outputs : bool
+        Write every output as it came from the method (the crop, or the full frame with
+        ``frame="full"``) to ``out/outputs/<id>.png``; needs `out`.
+    frame : {"crop", "full"}
+        What every method is given (module docstring, "Fair scoring").
+    margin_px : int
+        Margin of the crop around the mask's bounding box.
     reconstruct : str, optional
         Score downstream geometry with this reconstruction method: not available yet (see the module
         docstring); giving it raises.
@@ -156,8 +181,15 @@ def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | No
     ------
     InputError
         If the dataset has no complete samples, a file is missing or malformed, the method is unknown
-        or fails, or `reconstruct` is given.
+        or fails, its output is not the size of its input, `frame` or `margin_px` is bad,
+        `save_outputs` is asked for without `out`, or `reconstruct` is given.
     """
+    if frame not in FRAMES:
+        raise InputError(f"frame {frame!r} not known; expected one of {list(FRAMES)} (--frame crop|full)")
+    if not isinstance(margin_px, int) or margin_px < 0:
+        raise InputError(f"margin_px {margin_px!r}: expected a whole number of pixels, 0 or more")
+    if save_outputs and out is None:
+        raise InputError("--keep-outputs writes the outputs under --out; give --out DIR")
     if reconstruct is not None:
         raise InputError(f"--reconstruct {reconstruct!r}: the geometry per highlight-removal method is "
                          "scored by a suite: run 'toothbench suite scenes/suites/highlight_geometry.toml "
@@ -174,7 +206,12 @@ def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | No
         raise InputError(f"{root}/manifest.jsonl lists no complete sample; render some with "
                          "'toothbench generate'")
     records = records[:limit] if limit else records
-    options = dict(options or {})
+    name, spec_options = parse_method(method)
+    options = {**spec_options, **(options or {})}
+    saved = None
+    if save_outputs:
+        saved = Path(out) / "outputs"
+        saved.mkdir(parents=True, exist_ok=True)
     rows, outputs = [], {}
     for i, record in enumerate(records):
         folder = sample_folder(root, record)
@@ -185,22 +222,34 @@ def score_dataset(dataset: str | os.PathLike, *, method: str, options: dict | No
             raise InputError(f"{folder}: {error}; the sample is incomplete (verify the dataset with "
                              "'toothbench verify')") from None
         scene = decode(folder / SampleFile.SCENE) if (folder / SampleFile.SCENE).is_file() else {}
+        box = crop_box(mask, margin_px=margin_px)
+        given = (image[box], mask[box]) if frame == "crop" else (image, mask)
         start = time.perf_counter()
-        result = remove_highlights(image, mask, method=method, **options)
+        result = remove_highlights(*given, method=name, **options)
         seconds = time.perf_counter() - start
-        detected = None if method in ("none", "command") else result.detected
-        scores = score_highlight_removal(result.image, truth, mask, image=image, highlight=highlight,
-                                         detected=detected)
+        if result.image.shape != given[0].shape:
+            raise InputError(f"highlight method {method!r} returned a {result.image.shape} image for a "
+                             f"{given[0].shape} input ({folder}); it must keep the input's size")
+        if saved is not None:
+            cv2.imwrite(str(saved / f"{record['id']}.png"), result.image[..., ::-1])
+        output = result.image[box] if frame == "full" else result.image
+        detected = None if name in ("none", "command") else result.detected
+        if detected is not None and frame == "full":
+            detected = detected[box]
+        scores = score_highlight_removal(output, truth[box], mask[box], image=image[box],
+                                         highlight=highlight[box], detected=detected)
         rows.append({"id": record["id"], "method": method, "method_s": seconds, **scores.as_dict(),
+                     "frame": frame, "crop_y0": box[0].start, "crop_x0": box[1].start,
+                     "crop_h": box[0].stop - box[0].start, "crop_w": box[1].stop - box[1].start,
                      **_scene_fields(scene)})
         if i < keep_outputs:
-            outputs[record["id"]] = result.image
-    scored = DatasetScores(pd.DataFrame(rows), method, options, root, outputs)
+            outputs[record["id"]] = output
+    scored = DatasetScores(pd.DataFrame(rows), method, options, root, outputs, frame)
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         scored.table.to_csv(out / "scores.csv", index=False)
-        payload = {"dataset": str(root), "summary": scored.summary(),
+        payload = {"dataset": str(root), "summary": scored.summary(), "margin_px": margin_px,
                    "samples": _json_safe(scored.table.to_dict(orient="records"))}
         (out / "scores.json").write_text(json.dumps(payload, indent=2))
     return scored
@@ -228,7 +277,11 @@ class SweepConfig(BaseModel):
     seed: int = Field(0, ge=0)
     spp: int | None = Field(None, ge=1, description="override render.spp (and diffuse_spp)")
     scale: float | None = Field(None, gt=0, le=1, description="override render.scale")
-    methods: list[str] = Field(default_factory=lambda: ["none", "telea"], min_length=1)
+    methods: list[str] = Field(default_factory=lambda: ["none", "telea"], min_length=1,
+                               description="registered names, 'command:...' or 'onnx:MODEL [KEY=VALUE ...]'")
+    frame: Literal["crop", "full"] = Field("crop", description="what every method is given: the "
+                                           "tooth's crop or the full frame (eval.highlight, fair scoring)")
+    margin_px: int = Field(16, ge=0, le=512, description="margin of the crop around the mask's box")
     axes: dict[str, list[float | list[float]]] = Field(default_factory=dict)
     axis_overrides: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="axis -> {dotted field: value} set at each of its points")
@@ -332,8 +385,8 @@ def run_sweep(config: SweepConfig, run: str | os.PathLike, *, base: str | os.Pat
         generate(scene_config, folder, n=config.n, seed=config.seed, resume=True,
                  scene_file=f"{config.scene} [{axis}={value}]")
         for spec in config.methods:
-            name, options = parse_method(spec)
-            scored = score_dataset(folder, method=name, options=options, keep_outputs=config.panels)
+            scored = score_dataset(folder, method=spec, keep_outputs=config.panels, frame=config.frame,
+                                   margin_px=config.margin_px)
             table = scored.table.assign(axis=axis, value=_value_label(value), method=spec)
             rows.append(table)
             for sample_id, image in scored.outputs.items():
@@ -382,7 +435,8 @@ def _write_report(config: SweepConfig, table: pd.DataFrame, examples: dict, run:
 
     parts = [f"<h1>Highlight stress sweep: {html.escape(config.name)}</h1>",
              f"<p>Scene {html.escape(config.scene)}, {config.n} sample(s) per point, seed "
-             f"{config.seed}. Scores inside the tooth mask against diffuse.png (eval.highlight_scores)."
+             f"{config.seed}. Every method given the {config.frame} frame; scores on the tooth's crop, "
+             "inside the mask, against diffuse.png (eval.highlight_scores)."
              "</p>"]
     for axis in table["axis"].unique():
         sub = table[table["axis"] == axis]
@@ -408,6 +462,8 @@ def _write_report(config: SweepConfig, table: pd.DataFrame, examples: dict, run:
             sample = folder / "samples" / sample_id
             image, truth = decode(sample / SampleFile.IMAGE), decode(sample / SampleFile.DIFFUSE)
             mask = decode(sample / SampleFile.MASK) > 0
+            box = crop_box(mask, margin_px=config.margin_px)   # the outputs are on the scored crop
+            image, truth, mask = image[box], truth[box], mask[box]
             rows_ = len(outputs)
             fig, axes = plt.subplots(rows_, 4, figsize=(14, 2.4 * rows_), squeeze=False)
             for row, (method, output) in zip(axes, outputs.items()):

@@ -9,6 +9,9 @@ Built in:
 - ``none``: the image unchanged (the ablation).
 - ``telea``, ``ns``: detect highlights (`detect_highlights`), then fill them with OpenCV's
   inpainting (Telea's fast marching method, or Navier-Stokes).
+- ``onnx`` (``method="onnx:MODEL.onnx"``) and ``toothbench-cnn``: learned removers run by
+  onnxruntime (`recon.highlight_methods.onnx_method`).
+- ``command`` (``method="command:python my.py {in} {out}"``): an external program.
 
 Detection does not rely on chromaticity (on enamel under a white LED, diffuse and specular colours
 nearly coincide; see `recon.highlight_methods`): a pixel is a highlight when its luminance exceeds
@@ -29,11 +32,16 @@ import cv2
 import numpy as np
 
 import recon.highlight_methods  # noqa: F401  (registers the published methods and the external command)
-from recon.highlight_methods.registry import (HighlightResult, check_image_mask, highlight_method,
-                                              register_highlight_method)
+import recon.highlight_methods.onnx_method  # noqa: F401  (registers onnx and toothbench-cnn)
+from recon.highlight_methods.registry import (
+    HighlightResult,
+    check_image_mask,
+    highlight_method,
+    register_highlight_method,
+)
 from synth.core.errors import InputError
 
-__all__ = ["detect_highlights", "remove_highlights"]
+__all__ = ["detect_highlights", "remove_highlights", "parse_highlight_method"]
 
 
 def _luminance(image: np.ndarray) -> np.ndarray:
@@ -110,17 +118,43 @@ def _ns(image: np.ndarray, mask: np.ndarray | None = None, **options) -> Highlig
     return _inpaint(image, mask, cv2.INPAINT_NS, "ns", **options)
 
 
+def parse_highlight_method(spec: str) -> tuple[str, dict]:
+    """A method written as text -> (registered name, options).
+
+    ``"command:TEMPLATE"`` is the external-command method with that template; ``"onnx:MODEL.onnx
+    [KEY=VALUE ...]"`` the onnx method on that model, with options split like a shell would (values
+    read as JSON where they parse, else as text: ``onnx:m.onnx layout=nhwc range=0-255``); any
+    other text is a registered method's name, without options.
+
+    Raises
+    ------
+    InputError
+        On an ``onnx:`` spec without a model or with an option not written KEY=VALUE.
+    """
+    if spec.startswith("command:"):
+        return "command", {"template": spec[len("command:"):].strip()}
+    if spec.startswith("onnx:"):
+        from recon.highlight_methods.onnx_method import parse_onnx_spec
+
+        return "onnx", parse_onnx_spec(spec[len("onnx:"):])
+    return spec, {}
+
+
 def remove_highlights(image: np.ndarray, mask: np.ndarray | None = None, *, method: str = "telea",
                       **options) -> HighlightResult:
-    """Run the registered highlight-removal `method` on `image`.
+    """Run the highlight-removal `method` on `image`.
+
+    `method` is a registered name or a spec that `parse_highlight_method` reads
+    (``"onnx:model.onnx"``, ``"command:python my.py {in} {out}"``); `options` override the spec's.
 
     Raises
     ------
     InputError
         If the method is not registered, or as the method raises.
     """
-    run = highlight_method(method)
+    name, spec_options = parse_highlight_method(method)
+    run = highlight_method(name)
     try:
-        return run(image, mask, **options)
+        return run(image, mask, **{**spec_options, **options})
     except TypeError as error:
         raise InputError(f"highlight-removal method {method!r}: {error}") from None

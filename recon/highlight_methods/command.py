@@ -7,7 +7,8 @@ program must write its (H, W, 3) result PNG, ``{mask}`` the tooth mask (uint8 0/
 this interpreter. The command line is split like a shell would, but no shell runs it
 (`recon.command_runner`, which also runs the external reconstruction methods).
 On the command line of ``toothbench highlight``, ``--method "command:python my.py {in} {out}"`` is the
-same.
+same; there, like every other method, the program is given the tooth's crop (``--frame full``: the
+whole frame) and its mask, 8-bit sRGB (`eval.highlight`, "Fair scoring").
 """
 
 from __future__ import annotations
