@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 import recon.highlight_methods  # noqa: F401  (registers the published methods and the external command)
-import recon.highlight_methods.onnx_method  # noqa: F401  (registers onnx and toothbench-cnn)
+from recon.highlight_methods.onnx_method import parse_onnx_spec  # (also registers onnx, toothbench-cnn)
 from recon.highlight_methods.registry import (
     HighlightResult,
     check_image_mask,
@@ -134,8 +134,6 @@ def parse_highlight_method(spec: str) -> tuple[str, dict]:
     if spec.startswith("command:"):
         return "command", {"template": spec[len("command:"):].strip()}
     if spec.startswith("onnx:"):
-        from recon.highlight_methods.onnx_method import parse_onnx_spec
-
         return "onnx", parse_onnx_spec(spec[len("onnx:"):])
     return spec, {}
 
