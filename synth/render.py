@@ -15,6 +15,10 @@ Passes
   'vertex_clearcoat' attribute read by a `mesh_attribute` clearcoat texture, full coverage on drops
   and pools), and the diffuse pass sets that texture's scale to 0. Scenes that cannot wet keep the
   uniform weight.
+- one pass (`RenderWorker(one_pass=True)`, 'fast' only, off by default): image and diffuse from one
+  render with the `synth.one_pass` integrator, which traces each path once with the full BSDFs and
+  reweights it with a specular-off copy of each slot's BSDF (f_diffuse / pdf); both outputs unbiased.
+  bench/one_pass.py compares it with the two passes at equal noise.
 - geometry (depth, normals, labels, mask): instead of an `aov` render on the canvas (box filter,
   1 spp, jittered inside each pixel) followed by a nearest-neighbour remap (up to half a canvas pixel
   off), one ray is cast per *distorted output pixel centre*, along the exact direction
@@ -102,6 +106,7 @@ from synth.materials import (SPECULAR_KEYS, gingiva_boundary_alpha, gingiva_boun
                              register_matched_boundary, register_tooth_boundary, sss_boundary_alpha,
                              sss_boundary_dict, sss_medium_dict, sss_medium_params)
 from synth.mitsuba_env import choose_variant
+from synth.one_pass import diffuse_copy_dict, register_one_pass, render_one_pass, sync_diffuse_copy
 from synth.scene import SampledScene
 from synth.scene_config import Gingiva, LightConfig, SceneConfig, WetEnamel
 from synth.sensor import apply_sensor, luminance
@@ -570,10 +575,19 @@ class RenderWorker:
         Preferred Mitsuba variant (`synth.mitsuba_env.choose_variant`).
     threads : int or None
         Dr.Jit worker threads (None: all cores).
+    one_pass : bool
+        Render image and diffuse in one path-traced pass (`synth.one_pass`: each path traced once,
+        two unbiased estimates) instead of two; 'fast' preset only, diffuse_spp = spp. Off by
+        default: bench/one_pass.py measures it against the two passes.
+
+    Raises
+    ------
+    ValueError
+        If `one_pass` is set with a preset other than 'fast' or a diffuse_spp other than spp.
     """
 
     def __init__(self, config: SceneConfig, *, spp: int | None = None, variant: str = "llvm_ad_rgb",
-                 threads: int | None = None):
+                 threads: int | None = None, one_pass: bool = False):
         self.variant = choose_variant(variant)
         import drjit as dr
         import mitsuba as mi
@@ -586,6 +600,11 @@ class RenderWorker:
         self.diffuse_spp = int(config.render.diffuse_spp or self.spp) if spp is None else int(spp)
         self._scene = None
         self._camera_key = None
+        self.one_pass = bool(one_pass)
+        if self.one_pass and (config.preset != "fast" or self.diffuse_spp != self.spp):
+            raise ValueError(f"one_pass renders preset 'fast' with diffuse_spp = spp, got preset "
+                             f"{config.preset!r}, spp {self.spp}, diffuse_spp {self.diffuse_spp}: render "
+                             "two passes (one_pass=False), or give spp= to set both")
         # 'sss' translucent gingiva: a medium inside the procedural surface closed by a
         # 'gingiva_base' slot (walls and bottom), labelled gingiva in the geometry pass
         gum = config.materials[config.gingiva.material]
@@ -697,6 +716,18 @@ class RenderWorker:
         for shape in self._scene.shapes():
             sid = int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0])
             self._shape_ids[shape.id()] = sid
+        if self.one_pass:
+            self._build_one_pass(content)
+
+    def _build_one_pass(self, content: dict[str, _Content]) -> None:
+        """The `one_pass` integrator and a diffuse-only copy of each slot's principled BSDF."""
+        mi, r = self._mi, self.config.render
+        register_one_pass(mi, self._dr)
+        self._one_pass = mi.load_dict({"type": "one_pass", "max_depth": r.max_depth, "hide_emitters": True})
+        self._copies = {slot: mi.load_dict(diffuse_copy_dict(self._kinds[slot]._bsdf(content[slot].material)))
+                        for slot in self._slots}
+        shapes = {shape.id(): shape for shape in self._scene.shapes()}
+        self._one_pass.set_diffuse([(shapes[slot], bsdf) for slot, bsdf in self._copies.items()])
 
     def _integrator_dict(self) -> dict[str, Any]:
         r = self.config.render
@@ -816,16 +847,22 @@ class RenderWorker:
         self._update(sample)
         t1 = time.perf_counter()
         seed = int(sample.params["seeds"]["render"]) % (2 ** 32)
-        image_c = self._render(self.spp, seed)
-        p = self._params
-        saved = {}
-        for slot in self._slots:
-            saved.update(self._kinds[slot].specular_off(p))
-        p.update()
-        diffuse_c = self._render(self.diffuse_spp, seed)
-        for name, value in saved.items():
-            p[name] = value
-        p.update()
+        if self.one_pass:
+            for slot, bsdf in self._copies.items():
+                sync_diffuse_copy(self._params, f"{slot}.bsdf.", self._mi.traverse(bsdf))
+            image_c, diffuse_c = render_one_pass(self._mi, self._scene, self._one_pass, spp=self.spp,
+                                                 seed=seed)
+        else:
+            image_c = self._render(self.spp, seed)
+            p = self._params
+            saved = {}
+            for slot in self._slots:
+                saved.update(self._kinds[slot].specular_off(p))
+            p.update()
+            diffuse_c = self._render(self.diffuse_spp, seed)
+            for name, value in saved.items():
+                p[name] = value
+            p.update()
         depth, normals, labels, valid = self._geometry(cam)
         t_mitsuba = time.perf_counter() - t1
         if after_mitsuba is not None:
