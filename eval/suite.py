@@ -75,6 +75,12 @@ tre_cusps_mm, tre_max_mm, axis_error_deg, and the five metrics as placed, placed
 alone, shape_*; `eval.evaluation`), the local alignment (scale, rotation_deg, translation_*_mm),
 timings (*_s) and the pred/sample_dir paths, so `eval.compare` pairs cases by the parameters alone.
 
+With ``scheduler="tcp://HOST:PORT"`` (``toothbench suite --scheduler``) the datasets render and the
+cases run on the workers of a dask.distributed cluster, which must share the file system with this
+process at the same paths (checked before a case runs); this process alone writes the datasets,
+cases.jsonl and the outputs, as a local run does, and an interrupted run resumes with ``--resume``
+(`eval.suite_cluster`).
+
 This module runs a suite (datasets, cases, outputs); the suite file's model and its grid are in
 `eval.suite_config`, the case log, results table and summary in `eval.suite_results`, reading a
 prediction and mapping it out of the camera frame in `eval.prediction`.
@@ -104,6 +110,7 @@ import pandas as pd
 from eval.evaluation import evaluate
 from eval.prediction import prediction_in_world
 from eval.report import write_report
+from eval.suite_cluster import CaseTasks, check_workers_share, require_visible
 from eval.suite_config import (Case, DatasetSample, MethodEntry, MetricOptions, PhotoSource, SuiteConfig,
                                expand_cases, set_scene_field)
 from eval.suite_results import append_case, pose_columns, read_cases, results_table, summarize
@@ -115,7 +122,7 @@ from synth.core.errors import InputError
 from synth.core.io import atomic_path, atomic_write
 from synth.core.meshio import load_mesh
 from synth.core.paths import confined, shared_root
-from synth.generate import generate, render_variant
+from synth.generate import connect_scheduler, generate, render_variant
 from synth.photos import import_photos, photo_files
 from synth.twins import render_twins
 from synth.scene import check_scene_files
@@ -178,6 +185,44 @@ def plan_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path) -> dict[tup
     return plan
 
 
+def _dataset_complete(suite: SuiteConfig, config: SceneConfig, root: Path, seed: int) -> bool:
+    """Whether `root` holds every sample the suite needs, made with `config`, `seed` and its spp."""
+    info_path = root / "dataset.json"
+    if not info_path.exists():
+        return False
+    info = decode(info_path)
+    if not isinstance(info, dict):
+        raise InputError(f"{info_path} is not a dataset.json (a JSON object); the dataset "
+                         "folder is damaged: remove it to render it again")
+    done = {r["id"] for r in read_manifest(root)}
+    same = info.get("scene") == config.model_dump(mode="json") and info.get("seed") == seed and \
+        info.get("spp") == config.render.spp
+    return same and all(f"{i:06d}" in done for i in suite.individual_indices)
+
+
+def _render_dataset(suite: SuiteConfig, config: SceneConfig, root: Path, key: tuple[int, int, int], *,
+                    workers: int = 1, scheduler=None, progress: bool = True,
+                    after_sample: Callable[[], None] | None = None) -> None:
+    """Generate or complete (resume) the dataset `key` = (tooth, view, seed) of the suite in `root`."""
+    tooth, view, seed = key
+    n = max(suite.individual_indices) + 1
+    bar = _bar(n, f"render t{tooth} v{view} s{seed}", "sample") if progress else None
+
+    def report(done: int, total: int) -> None:
+        if bar is not None:
+            bar.n = done
+            bar.refresh()
+        if after_sample is not None:
+            after_sample()
+
+    try:
+        generate(config, root, n=n, seed=seed, workers=workers, scheduler=scheduler,
+                 resume=(root / "dataset.json").exists(), scene_file=suite.scene, progress=report)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
 def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers: int = 1,
                      progress: bool = True) -> dict[tuple[int, int, int], Path]:
     """Generate, complete or reuse the dataset of every (tooth, view, seed) of the suite.
@@ -192,35 +237,11 @@ def prepare_datasets(suite: SuiteConfig, data_dir: Path, *, base: Path, workers:
     InputError
         From the scene or the dataset writer (e.g. a folder holding a dataset of other settings).
     """
-    n = max(suite.individual_indices) + 1
     folders = {}
-    for (tooth, view, seed), (config, root) in plan_datasets(suite, data_dir, base=base).items():
-        scene_json = config.model_dump(mode="json")
-        folders[(tooth, view, seed)] = root
-        info_path = root / "dataset.json"
-        if info_path.exists():
-            info = decode(info_path)
-            if not isinstance(info, dict):
-                raise InputError(f"{info_path} is not a dataset.json (a JSON object); the dataset "
-                                 "folder is damaged: remove it to render it again")
-            done = {r["id"] for r in read_manifest(root)}
-            same = info.get("scene") == scene_json and info.get("seed") == seed and \
-                info.get("spp") == config.render.spp
-            if same and all(f"{i:06d}" in done for i in suite.individual_indices):
-                continue
-        bar = _bar(n, f"render t{tooth} v{view} s{seed}", "sample") if progress else None
-
-        def report(done: int, total: int) -> None:
-            if bar is not None:
-                bar.n = done
-                bar.refresh()
-
-        try:
-            generate(config, root, n=n, seed=seed, workers=workers, resume=info_path.exists(),
-                     scene_file=suite.scene, progress=report)
-        finally:
-            if bar is not None:
-                bar.close()
+    for key, (config, root) in plan_datasets(suite, data_dir, base=base).items():
+        folders[key] = root
+        if not _dataset_complete(suite, config, root, key[2]):
+            _render_dataset(suite, config, root, key, workers=workers, progress=progress)
     return folders
 
 
@@ -457,13 +478,23 @@ def _stage(sample: Path, folder: Path, names: Iterable[str], *, copy: bool = Fal
             shutil.copy2(source, folder / name)
 
 
+def _case_record(case: Case, sample: Path, run: Path) -> dict[str, Any]:
+    """A case's record before it runs (status 'ok' until something fails)."""
+    return {"case": case.id, "params": case.params, "sample_dir": _stored(sample, run),
+            "status": "ok", "error": "", "metrics": {}, "alignment": {}, "timings": {}, "info": {}}
+
+
+def _failed_record(case: Case, sample: Path, run: Path, error: str) -> dict[str, Any]:
+    """The record of a case that could not run at all (its dask worker died, say)."""
+    record = _case_record(case, sample, run)
+    record.update(status="error", error=error, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    return record
+
+
 def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricOptions, *,
               run: Path) -> dict:
     """Run one case; never raises for a failure of the method or the evaluation (status 'error')."""
-    record: dict[str, Any] = {"case": case.id, "params": case.params,
-                              "sample_dir": _stored(sample, run),
-                              "status": "ok", "error": "",
-                              "metrics": {}, "alignment": {}, "timings": {}, "info": {}}
+    record = _case_record(case, sample, run)
     t_start = time.perf_counter()
     stage = "stage inputs"
     try:
@@ -508,6 +539,60 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
     return record
 
 
+_WORKER_METHODS: dict[tuple[str, str], Any] = {}
+
+
+def _dask_case(case: Case, base: str, sample: str, case_dir: str, metrics: MetricOptions, run: str) -> dict:
+    """`_run_case` on a dask worker (`eval.suite_cluster`): the method is rebuilt from the case's suite
+    entry (`_method_for`) and kept in this process for the next case of that entry.
+
+    Raises
+    ------
+    InputError
+        If this worker cannot see the sample folder (`require_visible`).
+    """
+    require_visible(Path(sample))
+    key = (case.method.model_dump_json(), base)
+    if key not in _WORKER_METHODS:
+        if len(_WORKER_METHODS) >= 32:  # a long-lived worker that ran many suites
+            _WORKER_METHODS.clear()
+        _WORKER_METHODS[key] = _method_for(case.method, Path(base))
+    return _run_case(case, _WORKER_METHODS[key], Path(sample), Path(case_dir), metrics, run=Path(run))
+
+
+def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict, plan: dict | None, *,
+                   run: Path, base: Path, finish: Callable[[dict], None], progress: bool) -> None:
+    """Render the datasets of `plan` (None: they exist) through `client`, one after the other, and
+    run the `todo` cases of each on the cluster once it is complete; `finish` each record here."""
+    run_abs, base_abs = Path(os.path.abspath(run)), Path(os.path.abspath(base))
+
+    def sample_of(case: Case) -> Path:
+        folder = datasets["dataset"] if "dataset" in datasets else datasets[case.dataset_key]
+        return Path(os.path.abspath(folder / "samples" / case.sample_id))
+
+    tasks = CaseTasks(client, finish=finish,
+                      failed=lambda case, error: _failed_record(case, sample_of(case), run, error))
+
+    def submit(cases: Iterable[Case]) -> None:
+        for case in cases:
+            tasks.submit(case, _dask_case, case, str(base_abs), str(sample_of(case)),
+                         str(run_abs / "cases" / case.id), suite.metrics, str(run_abs))
+
+    try:
+        if plan is None:
+            submit(todo)
+        else:
+            for key, (config, root) in plan.items():
+                if not _dataset_complete(suite, config, root, key[2]):
+                    _render_dataset(suite, config, root, key, scheduler=client, progress=progress,
+                                    after_sample=tasks.collect)
+                submit(c for c in todo if c.dataset_key == key)
+                tasks.collect()
+        tasks.collect(wait=True)
+    finally:
+        tasks.cancel()
+
+
 #: What a run folder holds (a folder with only these, e.g. datasets/ rendered beforehand, may be used).
 _RUN_ENTRIES = frozenset({"datasets", "cases", "cases.jsonl", "suite.json", "results.csv", "results.parquet",
                           "summary.json", "report.html"})
@@ -549,7 +634,8 @@ class SuiteResult:
 
 
 def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.PathLike = ".",
-              resume: bool = False, workers: int = 1, data_dir: str | os.PathLike | None = None,
+              resume: bool = False, workers: int = 1, scheduler: str | None = None,
+              data_dir: str | os.PathLike | None = None,
               retry_errors: bool = False, report: bool = True, progress: bool = True,
               on_case: Callable[[dict], None] | None = None) -> SuiteResult:
     """Run every case of `suite` into the run folder `run`.
@@ -566,6 +652,10 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
         Continue a run in `run`: cases in its cases.jsonl are not redone.
     workers : int
         Cases run at once (threads; external commands are processes) and render processes.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a dask.distributed scheduler: render the datasets and run the cases
+        on its workers (`eval.suite_cluster`), which must share this machine's file system at the
+        same paths; `workers` must then be 1.
     data_dir : path, optional
         Overrides the suite's `data_dir`.
     retry_errors : bool
@@ -582,11 +672,18 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
     Raises
     ------
     InputError
-        If `run` holds a run and `resume` is False, `workers` < 1, or a method or scene is unknown.
+        If `run` holds a run and `resume` is False, `workers` < 1, `workers` > 1 with `scheduler`,
+        a method or scene is unknown, the scheduler cannot be reached, or a dask worker cannot see
+        the run folder, the suite's folder or a sample (`eval.suite_cluster`).
+    ImportError
+        If `scheduler` is given and dask.distributed is not installed.
     """
     t_start = time.perf_counter()
     if workers < 1:
         raise InputError(f"--workers {workers}: expected at least 1")
+    if scheduler is not None and workers != 1:
+        raise InputError(f"--workers {workers} with --scheduler {scheduler}: the cluster's workers run "
+                         "the cases; drop --workers (start more dask workers instead)")
     run, base = Path(run), Path(base)
     log = run / "cases.jsonl"
     if run.exists() and not run.is_dir():
@@ -600,12 +697,30 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
                          "folder")
     # everything that can be checked without rendering is checked before anything is written
     methods, cases, root = check_suite(suite, run, base=base, data_dir=data_dir)
+    client = connect_scheduler(scheduler) if scheduler is not None else None
+    try:
+        return _run_suite(suite, run, base, methods, cases, root, client=client, resume=resume,
+                          workers=workers, retry_errors=retry_errors, report=report, progress=progress,
+                          on_case=on_case, t_start=t_start)
+    finally:
+        if client is not None:
+            client.close()
 
+
+def _run_suite(suite: SuiteConfig, run: Path, base: Path, methods: dict, cases: list[Case], root: Path, *,
+               client, resume: bool, workers: int, retry_errors: bool, report: bool, progress: bool,
+               on_case: Callable[[dict], None] | None, t_start: float) -> SuiteResult:
+    """`run_suite` after its checks: datasets, cases, outputs (`client`: on a cluster)."""
+    log = run / "cases.jsonl"
+    plan = None
     created = _Created(run)
     try:
         run.mkdir(parents=True, exist_ok=True)
         resolved = {**suite.model_dump(mode="json"), "produced_by": run_versions()}
         atomic_write(run / "suite.json", json.dumps(resolved, indent=1).encode())
+        if client is not None:
+            check_workers_share(client, Path(os.path.abspath(run)), Path(os.path.abspath(base)),
+                                progress=progress)
         if suite.photos is not None:
             photo_root = photo_dataset(suite, root, base=base, progress=progress)
             if suite.photos.twin_scene:
@@ -616,8 +731,11 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
             datasets = {"dataset": photo_root}
         elif suite.dataset is not None:
             datasets = {"dataset": root}
-        else:
+        elif client is None:
             datasets = prepare_datasets(suite, root, base=base, workers=workers, progress=progress)
+        else:  # rendered on the cluster, each one's cases started as soon as it is complete
+            plan = plan_datasets(suite, root, base=base)
+            datasets = {key: folder for key, (_, folder) in plan.items()}
     except BaseException:
         created.undo()
         raise
@@ -647,7 +765,10 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
             on_case(record)
 
     try:
-        if workers == 1:
+        if client is not None:
+            _cluster_cases(client, suite, todo, datasets, plan, run=run, base=base, finish=finish,
+                           progress=progress)
+        elif workers == 1:
             for case in todo:
                 finish(job(case))
         else:

@@ -12,7 +12,14 @@ process-global cache, so its Mitsuba scene is built once and updated between sam
 (this process) collects the results in sample order and writes them exactly as the local path does,
 so resume and determinism hold (on workers of the same machine type and Mitsuba variant; a result
 rendered with another variant than the client's is refused). Run dask workers with one thread each
-(``dask worker tcp://HOST:PORT --nthreads 1``): Dr.Jit uses every core of the process.
+(``dask worker tcp://HOST:PORT --nthreads 1``): Dr.Jit uses every core of the process. The workers
+need no access to the dataset folder (the client writes it); a suite run on a cluster does need a
+shared file system (`eval.suite`).
+
+With ``shard=(I, N)`` (``--shard I/N``, I from 1 to N) the run writes only the samples i with
+i % N == I - 1 into its own dataset folder, each byte for byte what the unsharded run writes, and
+records the shard in dataset.json; `synth.shards.merge_shards` (``toothbench merge``) joins the N
+shards into the dataset the unsharded run would have written.
 """
 
 from __future__ import annotations
@@ -25,7 +32,7 @@ import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -36,9 +43,13 @@ from synth.mitsuba_env import choose_variant, find_llvm
 from synth.render import RenderWorker, release_memory
 from synth.scene import check_scene_files, sample_scene
 from synth.scene_config import SceneConfig
+from synth.shards import check_shard, shard_indices
 
-__all__ = ["BackgroundSampler", "GenerateResult", "dataset_info", "generate", "pipelined_samples",
-           "render_sample", "render_variant", "package_sample"]
+if TYPE_CHECKING:
+    import distributed
+
+__all__ = ["BackgroundSampler", "GenerateResult", "connect_scheduler", "dataset_info", "generate",
+           "package_sample", "pipelined_samples", "render_sample", "render_variant"]
 
 
 def render_variant() -> str:
@@ -330,19 +341,47 @@ def _dask_render(config_json: str, spp: int | None, index: int) -> tuple[str, tu
     return worker.variant, render_sample(worker, config, index)
 
 
-def _dask_results(scheduler: str, config: SceneConfig, spp: int | None, todo: list[int],
-                  variant: str) -> Iterator:
+def connect_scheduler(scheduler: str):
+    """A dask.distributed ``Client`` connected to the scheduler at `scheduler`.
+
+    Parameters
+    ----------
+    scheduler : str
+        ``tcp://HOST:PORT`` of a running ``dask scheduler``.
+
+    Returns
+    -------
+    distributed.Client
+        The caller closes it.
+
+    Raises
+    ------
+    InputError
+        If no scheduler answers at `scheduler` within 20 s, saying how to start one.
+    ImportError
+        If dask.distributed is not installed.
+    """
     try:
         from distributed import Client
     except ImportError as error:
-        raise ImportError("--scheduler needs dask.distributed: pip install "
-                          "'dask[distributed]>=2024.1,<2027'") from error
+        raise ImportError("--scheduler needs dask.distributed: pip install 'toothbench[cluster]' "
+                          "(or 'dask[distributed]>=2024.1,<2027')") from error
     try:
-        client = Client(scheduler, timeout=_CONNECT_TIMEOUT)
+        return Client(scheduler, timeout=_CONNECT_TIMEOUT)
     except (OSError, TimeoutError, ValueError) as error:
         raise InputError(f"--scheduler {scheduler}: could not connect to a dask scheduler ({error}); "
                          "start one with `dask scheduler` and workers with `dask worker "
                          f"{scheduler} --nthreads 1`, or run without --scheduler") from None
+
+
+def _dask_results(scheduler: str | distributed.Client, config: SceneConfig, spp: int | None, todo: list[int],
+                  variant: str) -> Iterator:
+    """The results of `todo` rendered on the cluster, in sample order. `scheduler` is an address
+    (a client is opened and closed here) or a connected Client (left open; what it has not
+    delivered is cancelled when this ends early)."""
+    owned = isinstance(scheduler, str)
+    client = connect_scheduler(scheduler) if owned else scheduler
+    futures = []
     try:
         config_json = config.model_dump_json()
         futures = [client.submit(_dask_render, config_json, spp, i, pure=False) for i in todo]
@@ -355,7 +394,12 @@ def _dask_results(scheduler: str, config: SceneConfig, spp: int | None, todo: li
                                  "local run; give the workers the same backend (libLLVM 16+ or CUDA)")
             yield result
     finally:
-        client.close()
+        if owned:
+            client.close()
+        else:
+            left = [f for f in futures if f.status == "pending"]
+            if left:
+                client.cancel(left)
 
 
 @dataclass
@@ -380,11 +424,12 @@ class GenerateResult:
 
 
 def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int | None = None,
-             spp: int | None = None, workers: int = 1, scheduler: str | None = None,
-             resume: bool = False, scene_file: str = "",
+             spp: int | None = None, workers: int = 1,
+             scheduler: str | distributed.Client | None = None,
+             shard: tuple[int, int] | None = None, resume: bool = False, scene_file: str = "",
              progress: Callable[[int, int], None] | None = None,
              stop_after: int | None = None, pipeline: bool = True) -> GenerateResult:
-    """Write samples 0..n-1 of `config` into the dataset folder `out`.
+    """Write samples 0..n-1 of `config` (or those of one `shard`) into the dataset folder `out`.
 
     Parameters
     ----------
@@ -398,13 +443,16 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
         Overrides render.spp.
     workers : int
         Render processes (1: render in this process).
-    scheduler : str, optional
-        ``tcp://HOST:PORT`` of a dask.distributed scheduler: render on its workers (module
-        docstring); `workers` must then be 1.
+    scheduler : str or distributed.Client, optional
+        ``tcp://HOST:PORT`` of a dask.distributed scheduler, or a Client connected to one (used and
+        left open): render on its workers (module docstring); `workers` must then be 1.
+    shard : (int, int), optional
+        (I, N), 1 <= I <= N <= n: write only the samples i with i % N == I - 1 (module docstring);
+        dataset.json records ``"shard": {"index": I, "count": N, "n": n}``.
     resume : bool
         Complete a dataset already in `out`.
     progress : callable(done, total), optional
-        Called after each sample.
+        Called after each sample (total: the samples of this run, or of its shard).
     stop_after : int, optional
         Stop after writing this many samples (tests of resume).
     pipeline : bool
@@ -414,8 +462,9 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
     Raises
     ------
     InputError
-        If `n` or `workers` is below 1, `workers` > 1 with `scheduler`, the scheduler cannot be
-        reached, or `out` holds another dataset (see `DatasetWriter`).
+        If `n` or `workers` is below 1, `workers` > 1 with `scheduler`, `shard` is not 1 <= I <= N
+        <= n, the scheduler cannot be reached, or `out` holds another dataset (see `DatasetWriter`;
+        a shard's folder holds another shard, say).
     ImportError
         If `scheduler` is given and dask.distributed is not installed.
     """
@@ -426,21 +475,27 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
     if scheduler and workers != 1:
         raise InputError(f"--workers {workers} with --scheduler {scheduler}: the cluster's workers "
                          "render; drop --workers (start more dask workers instead)")
+    if shard is not None:
+        shard = check_shard(shard, n=n)
     if seed is not None:
         config = config.model_copy(update={"seed": int(seed)})
     check_scene_files(config)
     variant = choose_variant()
     info = dataset_info(config, seed=config.seed, spp=spp, scene_file=scene_file, variant=variant)
+    if shard is not None:
+        info["shard"] = {"index": shard[0], "count": shard[1], "n": int(n)}
+    indices = shard_indices(n, shard)
     writer = DatasetWriter(out, info, resume=resume)
-    todo = [i for i in range(n) if f"{i:06d}" not in writer.done]
+    todo = [i for i in indices if f"{i:06d}" not in writer.done]
     writer.reserve(f"{i:06d}" for i in todo)
-    skipped = n - len(todo)
+    total = len(indices)
+    skipped = total - len(todo)
     if stop_after is not None:
         todo = todo[:stop_after]
     timings: list[dict] = []
     done = skipped
     if progress:
-        progress(done, n)
+        progress(done, total)
 
     def results() -> Iterator:
         if scheduler:
@@ -467,7 +522,7 @@ def generate(config: SceneConfig, out: str | os.PathLike, *, n: int, seed: int |
             timings.append(t)
             done += 1
             if progress:
-                progress(done, n)
+                progress(done, total)
     except BaseException:
         writer.abandon()  # a run that wrote nothing leaves no folder behind
         raise

@@ -1,4 +1,4 @@
-"""synth's rendering commands: `toothbench generate`, `toothbench verify`, `toothbench scenes`."""
+"""synth's rendering commands: `toothbench generate`, `merge`, `verify`, `scenes`."""
 
 from __future__ import annotations
 
@@ -10,20 +10,25 @@ from tqdm import tqdm
 
 from synth.cli import nonnegative_int, positive_int
 from synth.core.dataset import verify
+from synth.core.errors import InputError
 from synth.generate import generate
 from synth.scene_config import SCENES_DIR, builtin_scenes, load_scene
+from synth.shards import merge_shards, parse_shard
 
 __all__ = ["register"]
 
 
 def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -> None:
-    """Add `generate`, `verify` and `scenes` to the top-level parser."""
+    """Add `generate`, `merge`, `verify` and `scenes` to the top-level parser."""
     gen = subparsers.add_parser(
         "generate", help="render a ground-truth dataset of a scene", formatter_class=formatter_class,
         description="Render N samples of SCENE (a TOML file or a built-in scene name) into --out in the "
                     "dataset layout of the README ('Datasets'). Sample i depends only on the scene, --seed and i.",
         epilog="example:\n  toothbench generate default --out data26 --n 100 --seed 0\n"
-               "  toothbench generate default --out data26 --n 100 --seed 0 --resume")
+               "  toothbench generate default --out data26 --n 100 --seed 0 --resume\n"
+               "  # one task of a Slurm job array (sbatch --array=1-8), then `toothbench merge`:\n"
+               "  toothbench generate default --out shards/$SLURM_ARRAY_TASK_ID --n 100 --seed 0 "
+               "--shard $SLURM_ARRAY_TASK_ID/8")
     gen.add_argument("scene", metavar="SCENE", help="scene file or built-in name (toothbench scenes)")
     gen.add_argument("--out", required=True, type=Path, help="dataset folder")
     gen.add_argument("--n", required=True, type=positive_int, help="number of samples")
@@ -35,7 +40,24 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     gen.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                      help="render on the workers of this dask.distributed scheduler (start them "
                      "with `dask worker tcp://HOST:PORT --nthreads 1`; needs dask[distributed])")
+    gen.add_argument("--shard", type=_shard, default=None, metavar="I/N",
+                     help="render only shard I of N (I from 1 to N: the samples i with i %% N == I-1) "
+                     "into --out, its own dataset folder; join the N shards with `toothbench merge`")
     gen.set_defaults(func=_cmd_generate)
+
+    merge = subparsers.add_parser(
+        "merge", help="join the shards of a `generate --shard I/N` run into one dataset",
+        formatter_class=formatter_class,
+        description="Check that the SHARD folders are the N shards of one `generate --shard I/N` run "
+                    "(the same scene, seed, spp, Mitsuba variant and versions; shards 1..N once each, "
+                    "each complete), verify each, and write a new dataset into --out: the dataset "
+                    "the unsharded run writes (sample folders byte for byte, manifest in sample "
+                    "order and chained afresh, dataset.json without the shard record). The shards are "
+                    "only read; --out must be new or empty.",
+        epilog="example:\n  toothbench merge shards/* --out data26\n  toothbench verify data26")
+    merge.add_argument("shards", type=Path, nargs="+", metavar="SHARD", help="shard dataset folders")
+    merge.add_argument("--out", required=True, type=Path, help="new or empty folder for the dataset")
+    merge.set_defaults(func=_cmd_merge)
 
     ver = subparsers.add_parser(
         "verify", help="check every file of a dataset against its manifest",
@@ -52,21 +74,47 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     sc.set_defaults(func=_cmd_scenes)
 
 
-def _cmd_generate(args: argparse.Namespace) -> int:
-    config = load_scene(args.scene)
-    bars: list[tqdm] = []  # made at the first progress report: a refused run prints no bar
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        return parse_shard(text)
+    except InputError as error:
+        raise argparse.ArgumentTypeError(str(error).removeprefix(f"--shard {text!r}: ")) from None
+
+
+def _progress_bar(desc: str):
+    """A progress callback that makes its tqdm bar at the first report (a refused run prints no
+    bar), and the list that holds it, to close."""
+    bars: list[tqdm] = []
 
     def progress(done: int, total: int) -> None:
         if not bars:
-            bars.append(tqdm(total=total, unit="sample", file=sys.stderr, dynamic_ncols=True,
-                             desc="generate"))
+            bars.append(tqdm(total=total, unit="sample", file=sys.stderr, dynamic_ncols=True, desc=desc))
         bars[0].n = done
         bars[0].refresh()
 
+    return progress, bars
+
+
+def _cmd_merge(args: argparse.Namespace) -> int:
+    progress, bars = _progress_bar("merge")
+    try:
+        result = merge_shards(args.shards, args.out, progress=progress)
+    finally:
+        for bar in bars:
+            bar.close()
+    print(f"merged {len(result.shards)} shards ({result.n_samples} samples) into {result.root}",
+          file=sys.stderr)
+    return 0
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    config = load_scene(args.scene)
+    progress, bars = _progress_bar("generate" if args.shard is None else
+                                   f"generate shard {args.shard[0]}/{args.shard[1]}")
     try:
         result = generate(config, args.out, n=args.n, seed=args.seed, spp=args.spp,
-                          workers=args.workers, scheduler=args.scheduler, resume=args.resume,
-                          scene_file=str(args.scene), progress=progress)
+                          workers=args.workers, scheduler=args.scheduler, shard=args.shard,
+                          resume=args.resume, scene_file=str(args.scene), progress=progress)
     finally:
         for bar in bars:
             bar.close()

@@ -1,0 +1,172 @@
+"""`suite --scheduler`: a suite on a dask.distributed LocalCluster equals the local run; what is refused."""
+
+from __future__ import annotations
+
+import types
+
+import pandas as pd
+import pytest
+
+from eval import suite as suite_module
+from eval.suite import _dask_case, _failed_record, run_suite
+from eval.suite_cluster import CaseTasks, _sees_run, check_workers_share
+from eval.suite_config import expand_cases, suite_from_dict
+from eval.suite_results import METRIC_COLUMNS, read_cases
+from synth.core.dataset import read_manifest
+from synth.core.errors import InputError
+
+from .conftest import DATA, oracle_suite
+
+
+def _tiny(counter, **extra):
+    """The oracle suite (a ground-truth command and a failing one) on 128x72, 2-spp renders."""
+    return suite_from_dict({**oracle_suite(counter), "name": "cluster", "scale": 0.1, "spp": 2, **extra})
+
+
+def _comparable(table: pd.DataFrame, run) -> pd.DataFrame:
+    keep = [c for c in table.columns if not c.endswith("_s")]  # timings differ; all else must not
+    out = table[keep].copy()
+    out["error"] = out["error"].str.replace(str(run), "RUN", regex=False)
+    return out.reset_index(drop=True)
+
+
+def _hashes(root):
+    return {r["id"]: r["files"] for r in read_manifest(root)}
+
+
+@pytest.mark.slow
+def test_a_suite_on_a_local_cluster_equals_the_local_run_and_resumes_after_an_interruption(tmp_path):
+    distributed = pytest.importorskip("distributed", reason="dask[distributed] is not installed")
+    suite = _tiny(tmp_path / "calls.txt")
+    local = run_suite(suite, tmp_path / "local", base=DATA, report=False, progress=False)
+    finished = []
+
+    def interrupt(record):
+        finished.append(record["case"])
+        raise KeyboardInterrupt  # Ctrl-C after the first case
+
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        with pytest.raises(KeyboardInterrupt):
+            run_suite(suite, tmp_path / "dask", base=DATA, scheduler=cluster.scheduler_address,
+                      report=False, progress=False, on_case=interrupt)
+        assert list(read_cases(tmp_path / "dask")) == finished  # the log keeps what was finished
+        result = run_suite(suite, tmp_path / "dask", base=DATA, scheduler=cluster.scheduler_address,
+                           resume=True, report=False, progress=False)
+    assert (result.n_run, result.n_skipped) == (3, 1)
+    for name in ("results.csv", "results.parquet", "summary.json", "suite.json"):
+        assert (tmp_path / "dask" / name).is_file(), name
+    # the same cases with the same results: metrics equal, the same failures
+    assert set(read_cases(tmp_path / "dask")) == set(read_cases(tmp_path / "local")) == \
+        {c.id for c in expand_cases(suite)}
+    pd.testing.assert_frame_equal(_comparable(result.table, tmp_path / "dask"),
+                                  _comparable(local.table, tmp_path / "local"))
+    assert set(METRIC_COLUMNS) <= set(result.table.columns)
+    assert (result.table["status"] == ["ok", "error", "ok", "error"]).all()
+    # the dataset the client wrote from the workers' renders is the local one, byte for byte
+    (key, folder), = result.datasets.items()
+    assert _hashes(folder) == _hashes(local.datasets[key])
+
+
+def test_the_cluster_refuses_workers_and_an_unreachable_scheduler_writing_nothing(tmp_path, monkeypatch):
+    pytest.importorskip("distributed", reason="dask[distributed] is not installed")
+    from synth import generate as generate_module
+
+    monkeypatch.setattr(generate_module, "_CONNECT_TIMEOUT", "1s")
+    suite = _tiny(tmp_path / "calls.txt")
+    with pytest.raises(InputError, match=r"--workers 2 with --scheduler tcp://127.0.0.1:1: .*drop --workers"):
+        run_suite(suite, tmp_path / "run", base=DATA, workers=2, scheduler="tcp://127.0.0.1:1",
+                  progress=False)
+    with pytest.raises(InputError, match=r"--scheduler tcp://127.0.0.1:1: could not connect to a dask "
+                                         r"scheduler.*dask worker tcp://127.0.0.1:1 --nthreads 1"):
+        run_suite(suite, tmp_path / "run", base=DATA, scheduler="tcp://127.0.0.1:1", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+class _ElsewhereClient:
+    """A client whose one worker sees another file system: the run folder is not there."""
+
+    def scheduler_info(self):
+        return {"address": "tcp://10.0.0.1:8786", "workers": {"tcp://10.0.0.2:40000": {}}}
+
+    def run(self, function, run, digest, base):
+        return {"tcp://10.0.0.2:40000": function(run.replace("/", "/elsewhere/", 1), digest, base)}
+
+    def close(self):
+        pass
+
+
+def test_a_worker_that_cannot_see_the_run_folder_stops_the_suite_before_a_case(tmp_path, monkeypatch):
+    monkeypatch.setattr(suite_module, "connect_scheduler", lambda address: _ElsewhereClient())
+    suite = _tiny(tmp_path / "calls.txt")
+    with pytest.raises(InputError, match=r"dask worker tcp://10.0.0.2:40000: it cannot see the run folder "
+                                         r"/elsewhere/.*run; the workers .* same paths"):
+        run_suite(suite, tmp_path / "run", base=DATA, scheduler="tcp://10.0.0.1:8786", progress=False)
+    assert not (tmp_path / "run").exists()  # the run folder it had created is removed again
+    assert not (tmp_path / "calls.txt").exists()
+
+
+def test_what_a_worker_checks_in_the_run_folder(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    assert "cannot read" in _sees_run(str(run), "0" * 64, str(tmp_path))
+    (run / "suite.json").write_text("{}")
+    assert "not the one this client wrote" in _sees_run(str(run), "0" * 64, str(tmp_path))
+    import hashlib
+
+    digest = hashlib.sha256(b"{}").hexdigest()
+    assert "cannot see the suite's folder" in _sees_run(str(run), digest, str(tmp_path / "nowhere"))
+    assert _sees_run(str(run), digest, str(tmp_path)) is None
+
+
+def test_a_case_whose_sample_the_worker_cannot_see_raises_naming_it(tmp_path):
+    suite = _tiny(tmp_path / "calls.txt")
+    case = expand_cases(suite)[0]
+    with pytest.raises(InputError, match=r"dask worker .* cannot see the sample folder .*nowhere.*000000, "
+                                         r"which the client sees complete"):
+        _dask_case(case, str(DATA), str(tmp_path / "nowhere" / "000000"), str(tmp_path / "case"),
+                   suite.metrics, str(tmp_path))
+
+
+def test_a_worker_that_died_running_a_case_makes_it_an_error_case(tmp_path):
+    from distributed.scheduler import KilledWorker
+
+    class Future:
+        def done(self):
+            return True
+
+        def result(self):
+            raise KilledWorker("case-x", types.SimpleNamespace(address="tcp://10.0.0.2:40000"), 3)
+
+        def release(self):
+            pass
+
+    client = types.SimpleNamespace(submit=lambda *args, **kwargs: Future(), cancel=lambda futures: None)
+    case = expand_cases(_tiny(tmp_path / "calls.txt"))[0]
+    records = []
+    tasks = CaseTasks(client, finish=records.append,
+                      failed=lambda c, error: _failed_record(c, tmp_path / "s" / c.sample_id, tmp_path, error))
+    tasks.submit(case, print)
+    tasks.collect()
+    (record,) = records
+    assert record["case"] == case.id and record["status"] == "error"
+    assert "the dask worker running it died" in record["error"] and "tcp://10.0.0.2:40000" in record["error"]
+    assert record["sample_dir"] == "s/000000" and record["metrics"] == {}
+
+
+def test_check_workers_share_names_the_worker(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "suite.json").write_text("{}")
+    with pytest.raises(InputError, match=r"dask worker tcp://10.0.0.2:40000: it cannot see the run folder"):
+        check_workers_share(_ElsewhereClient(), run, tmp_path, progress=False)
+
+
+def test_without_dask_distributed_the_scheduler_names_the_extra(monkeypatch):
+    import sys
+
+    from synth.generate import connect_scheduler
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # as if it were not installed
+    with pytest.raises(ImportError, match=r"--scheduler needs dask.distributed: pip install 'toothbench\[cluster\]'"):
+        connect_scheduler("tcp://127.0.0.1:1")
