@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -120,12 +121,23 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                     "frame with inv(T_cam_world) before scoring. Schema: eval.suite's docstring; "
                     "examples: scenes/suites/.",
         epilog="example:\n  toothbench suite scenes/suites/smoke.toml --out runs/smoke\n"
-               "  toothbench suite scenes/suites/smoke.toml --out runs/smoke --resume")
+               "  toothbench suite scenes/suites/smoke.toml --out runs/smoke --resume\n"
+               "  # on a cluster (workers on machines that mount this file system at the same paths):\n"
+               "  dask scheduler &    # prints tcp://HOST:8786\n"
+               "  dask worker tcp://HOST:8786 --nthreads 1 &    # one per core group, on each machine\n"
+               "  toothbench suite scenes/suites/nightly.toml --out runs/nightly --scheduler tcp://HOST:8786")
     s.add_argument("suite", type=Path, metavar="SUITE.toml", help="suite file")
     s.add_argument("--out", required=True, type=Path, metavar="RUN", help="run folder")
     s.add_argument("--resume", action="store_true", help="continue a run: finished cases are kept")
     s.add_argument("--retry-errors", action="store_true", help="with --resume, redo failed cases")
     s.add_argument("--workers", type=positive_int, default=1, help="cases at once (and render processes)")
+    s.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="render the datasets and run the cases on the workers of this dask.distributed "
+                   "scheduler; they must see this machine's file system at the same paths (the run "
+                   "folder, the datasets, the suite's folder: checked before a case runs). This "
+                   "process alone writes the datasets, cases.jsonl and the tables; Ctrl-C keeps the "
+                   "finished cases for --resume. Start workers with `dask worker tcp://HOST:PORT "
+                   "--nthreads 1`; needs dask[distributed]")
     s.add_argument("--data-dir", type=Path, default=None,
                    help="dataset folder (default: the suite's data_dir, else RUN/datasets)")
     s.add_argument("--no-report", action="store_true", help="skip report.html")
@@ -212,7 +224,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         pred = _to_tooth_frame(pred, camera)
     warning = _overlap_warning(pred, gt) if args.no_align else None
     if warning:
-        print(f"toothbench evaluate: warning: {warning}", file=sys.stderr)
+        warnings.warn(warning, stacklevel=1)
     result = evaluate(pred, gt, align=not args.no_align, n_samples=args.n_samples, seed=args.seed,
                       roi_percentile=args.roi_percentile, tau_mm=args.tau)
     out = result.as_json()
@@ -271,7 +283,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _cmd_suite(args: argparse.Namespace) -> int:
     suite = load_suite(args.suite)
     result = run_suite(suite, args.out, base=args.suite.resolve().parent, resume=args.resume,
-                       workers=args.workers, data_dir=args.data_dir, retry_errors=args.retry_errors,
+                       workers=args.workers, scheduler=args.scheduler, data_dir=args.data_dir,
+                       retry_errors=args.retry_errors,
                        report=not args.no_report)
     failed = int((result.table["status"] != "ok").sum()) if len(result.table) else 0
     print(f"{result.n_cases} cases ({result.n_run} run now, {result.n_skipped} already done, {failed} "
