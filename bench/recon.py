@@ -33,7 +33,7 @@ from synth.core.dataset import SampleFile, decode  # noqa: E402
 
 
 def _render(tooth: int, n: int, folder: Path) -> Path:
-    from synth.generate import generate
+    from synth.generation import generate
     from synth.scene_config import load_scene
 
     config = load_scene("default")

@@ -17,7 +17,7 @@ samples does not).
 'mitsuba' time = the two path-traced renders, the parameter writes for the diffuse pass and the
 geometry ray casts (`Passes.timings['mitsuba']`; zeroing non-finite pixels counts as 'post' since
 the geometry pass evaluates its outputs in one kernel, before that as 'mitsuba'). Samples go through
-`synth.generate.pipelined_samples` as `toothbench generate` runs them: the next scene is sampled in
+`synth.generation.pipelined_samples` as `toothbench generate` runs them: the next scene is sampled in
 the background, by default (`--background process`) in a nice-19 process while this sample renders,
 or (`--background thread`) in a thread while this sample is post-processed and written; `--serial`
 samples each scene on the main path instead (`render_sample`). Compare the 'mitsuba' seconds of the
@@ -103,13 +103,13 @@ def main(argv=None) -> int:
     parser.add_argument("--serial", action="store_true",
                         help="sample each scene on the main path (no background sampling)")
     parser.add_argument("--background", choices=("process", "thread"), default="process",
-                        help="where the next scene is sampled when pipelined (synth.generate."
+                        help="where the next scene is sampled when pipelined (synth.generation."
                         "pipelined_samples): a nice-19 process during the render (default), or a "
                         "thread after the Mitsuba calls")
     args = parser.parse_args(argv)
 
     from synth.core.dataset import DatasetWriter
-    from synth.generate import dataset_info, pipelined_samples, render_sample
+    from synth.generation import dataset_info, pipelined_samples, render_sample
     from synth.mitsuba_env import choose_variant
     from synth.render import RenderWorker
     from synth.scene_config import load_scene

@@ -13,7 +13,7 @@ are taken on that crop, inside the mask, so the two frames give comparable numbe
 - `run_sweep`: a sweep file (`SweepConfig`, e.g. scenes/suites/highlight_stress.toml) varies one scene
   field at a time (saliva coverage, roughness and film thickness, droplets, LED intensity, size and
   position, exposure, sensor noise); each sweep point
-  is its own dataset, rendered by `synth.generate.generate` with that field overridden, then every
+  is its own dataset, rendered by `synth.generation.generate` with that field overridden, then every
   method is scored on it. Writes sweep.csv / sweep.json and report.html (score against each axis
   per method, as PNG plots, and example panels: input, output, ground truth, error).
 
@@ -47,7 +47,7 @@ from recon.highlight import parse_highlight_method, remove_highlights
 from synth.core.dataset import SampleFile, decode, read_manifest, sample_folder
 from synth.core.errors import InputError, validation_message
 from synth.core.paths import confined, read_toml
-from synth.generate import generate
+from synth.generation import generate
 from synth.scene_config import load_scene, scene_from_dict
 
 __all__ = ["parse_method", "DatasetScores", "score_dataset", "SweepConfig", "load_sweep",

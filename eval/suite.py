@@ -50,7 +50,7 @@ A suite file (TOML, `SuiteConfig`; examples in scenes/suites/)::
 A list always expands (every combination is a case); to pass a list as ONE value, nest it: [[1, 2]].
 
 Datasets: one per (tooth, view, seed), with max(individuals) + 1 samples, rendered by
-`synth.generate.generate` into DATA_DIR/<scene>-t<tooth>-v<view>-s<seed>-<hash of the resolved
+`synth.generation.generate` into DATA_DIR/<scene>-t<tooth>-v<view>-s<seed>-<hash of the resolved
 scene>, and reused when its manifest already holds every sample needed and its dataset.json records
 the same scene, seed and spp (otherwise it is completed with resume).
 
@@ -96,7 +96,6 @@ import os
 import platform
 import shutil
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -111,8 +110,16 @@ from eval.evaluation import evaluate
 from eval.prediction import prediction_in_world
 from eval.report import write_report
 from eval.suite_cluster import CaseTasks, check_workers_share, require_visible
-from eval.suite_config import (Case, DatasetSample, MethodEntry, MetricOptions, PhotoSource, SuiteConfig,
-                               expand_cases, set_scene_field)
+from eval.suite_config import (
+    Case,
+    DatasetSample,
+    MethodEntry,
+    MetricOptions,
+    PhotoSource,
+    SuiteConfig,
+    expand_cases,
+    set_scene_field,
+)
 from eval.suite_results import append_case, pose_columns, read_cases, results_table, summarize
 from recon.method_registry import CONTRACT_FILES, MethodError, SampleInputs
 from recon.methods import CommandMethod, get_method
@@ -122,14 +129,17 @@ from synth.core.errors import InputError
 from synth.core.io import atomic_path, atomic_write
 from synth.core.meshio import load_mesh
 from synth.core.paths import confined, shared_root
-from synth.generate import connect_scheduler, generate, render_variant
+from synth.core.progress import logger, progress_bar
+from synth.generation import connect_scheduler, generate, render_variant
 from synth.photos import import_photos, photo_files
-from synth.twins import render_twins
 from synth.scene import check_scene_files
 from synth.scene_config import SCENES_DIR, SceneConfig, load_scene, scene_from_dict
+from synth.twins import render_twins
 
 __all__ = ["SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "dataset_samples",
            "photo_inputs", "photo_dataset", "twin_dataset", "run_suite", "run_versions"]
+
+_LOG = logger(__name__)
 
 
 # -- datasets -------------------------------------------------------------------------------------
@@ -288,7 +298,7 @@ def photo_dataset(suite: SuiteConfig, data_dir: Path, *, base: Path, progress: b
     if (root / "dataset.json").is_file():
         return root
     if progress:
-        print(f"importing photos {suite.photos.photos} into {root}", file=sys.stderr)
+        _LOG.info("importing photos %s into %s", suite.photos.photos, root)
     import_photos(items, fit, crowns, root, teeth=suite.teeth, min_iou=suite.photos.min_iou,
                   refine=suite.photos.refine)
     return root
@@ -441,9 +451,7 @@ class _Created:
 
 
 def _bar(total: int, desc: str, unit: str):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True)
+    return progress_bar(total=total, desc=desc, unit=unit)
 
 
 # -- running a case -------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """Suites on a dask.distributed cluster: the workers' view of the file system, and cases as tasks.
 
 `eval.suite.run_suite` with ``scheduler="tcp://HOST:PORT"`` (``toothbench suite --scheduler``)
-renders each dataset's samples on the cluster's workers (`synth.generate.generate` given the client:
+renders each dataset's samples on the cluster's workers (`synth.generation.generate` given the client:
 this process writes the dataset in sample order, so resume and determinism hold as for
 ``generate --scheduler``) and runs each case as a task on a worker, submitted as soon as its
 dataset is complete, so the cases of one dataset run while the next one renders. A worker rebuilds

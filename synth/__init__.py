@@ -24,7 +24,7 @@ _FACE = {
     "synth.core.dataset": ("SampleFile", "VerifyReport", "verify"),
     "synth.scene_config": ("SceneConfig", "builtin_scenes", "load_scene", "scene_from_dict"),
     "synth.scene": ("SampledScene", "sample_scene"),
-    "synth.generate": ("GenerateResult", "generate"),
+    "synth.generation": ("GenerateResult", "generate"),
 }
 
 _MODULE_OF = {name: module for module, names in _FACE.items() for name in names}
@@ -38,6 +38,6 @@ if TYPE_CHECKING:  # pragma: no cover
     from synth.core.dataset import SampleFile, VerifyReport, verify
     from synth.core.errors import InputError
     from synth.core.reader import Dataset, Sample
-    from synth.generate import GenerateResult, generate
+    from synth.generation import GenerateResult, generate
     from synth.scene import SampledScene, sample_scene
     from synth.scene_config import SceneConfig, builtin_scenes, load_scene, scene_from_dict

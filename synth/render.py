@@ -101,10 +101,21 @@ import trimesh
 
 from synth.canvas import distortion_maps, mitsuba_sensor, remap, undistorted_canvas
 from synth.core.camera import Camera
-from synth.materials import (SPECULAR_KEYS, gingiva_boundary_alpha, gingiva_boundary_dict,
-                             gingiva_medium_dict, gingiva_medium_params, principled_dict, principled_params,
-                             register_matched_boundary, register_tooth_boundary, sss_boundary_alpha,
-                             sss_boundary_dict, sss_medium_dict, sss_medium_params)
+from synth.materials import (
+    SPECULAR_KEYS,
+    gingiva_boundary_alpha,
+    gingiva_boundary_dict,
+    gingiva_medium_dict,
+    gingiva_medium_params,
+    principled_dict,
+    principled_params,
+    register_matched_boundary,
+    register_tooth_boundary,
+    sss_boundary_alpha,
+    sss_boundary_dict,
+    sss_medium_dict,
+    sss_medium_params,
+)
 from synth.mitsuba_env import choose_variant
 from synth.one_pass import diffuse_copy_dict, register_one_pass, render_one_pass, sync_diffuse_copy
 from synth.scene import SampledScene
@@ -833,7 +844,7 @@ class RenderWorker:
             From `synth.scene.sample_scene` with geometry.
         after_mitsuba : callable, optional
             Called once the Mitsuba calls of this sample are done, before the post-processing
-            (`synth.generate` starts sampling the next scene there).
+            (`synth.generation` starts sampling the next scene there).
 
         Returns
         -------

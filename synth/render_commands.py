@@ -6,12 +6,11 @@ import argparse
 import sys
 from pathlib import Path
 
-from tqdm import tqdm
-
 from synth.cli import nonnegative_int, positive_int
 from synth.core.dataset import verify
 from synth.core.errors import InputError
-from synth.generate import generate
+from synth.core.progress import progress_bar
+from synth.generation import generate
 from synth.scene_config import SCENES_DIR, builtin_scenes, load_scene
 from synth.shards import merge_shards, parse_shard
 
@@ -84,11 +83,11 @@ def _shard(text: str) -> tuple[int, int]:
 def _progress_bar(desc: str):
     """A progress callback that makes its tqdm bar at the first report (a refused run prints no
     bar), and the list that holds it, to close."""
-    bars: list[tqdm] = []
+    bars: list = []
 
     def progress(done: int, total: int) -> None:
         if not bars:
-            bars.append(tqdm(total=total, unit="sample", file=sys.stderr, dynamic_ncols=True, desc=desc))
+            bars.append(progress_bar(total=total, unit="sample", desc=desc))
         bars[0].n = done
         bars[0].refresh()
 

@@ -25,7 +25,7 @@ import numpy as np
 from synth.core.camera import Camera
 from synth.core.dataset import DatasetWriter, SampleFile, decode, read_manifest, sha256_file
 from synth.core.errors import InputError
-from synth.generate import dataset_info, package_sample, render_variant
+from synth.generation import dataset_info, package_sample, render_variant
 from synth.photos import crowns_in_local_frames
 from synth.render import RenderWorker, release_memory
 from synth.scene import SampledScene, procedural_gingiva, sample_scene, shade_tooth

@@ -56,7 +56,7 @@ def tiny_scene():
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory, tiny_scene) -> Path:
     """A real 3-sample dataset of `tiny_scene` (seed 3). Read only: copy it before changing it."""
-    from synth.generate import generate
+    from synth.generation import generate
 
     root = tmp_path_factory.mktemp("tiny") / "ds"
     generate(tiny_scene, root, n=3, seed=3, scene_file="tiny")

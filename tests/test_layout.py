@@ -19,8 +19,8 @@ LAYERS = {"synth": 0, "recon": 1, "eval": 2, "bench": 3}
 
 # (importer prefix, imported prefix): the named exceptions of the README's layout section
 ALLOWED_OUTSIDE_CORE = (
-    ("eval.suite", "synth.generate"), ("eval.suite", "synth.scene"), ("eval.suite", "synth.photos"), ("eval.suite", "synth.twins"),
-    ("eval.highlight", "synth.generate"), ("eval.highlight", "synth.scene"),
+    ("eval.suite", "synth.generation"), ("eval.suite", "synth.scene"), ("eval.suite", "synth.photos"), ("eval.suite", "synth.twins"),
+    ("eval.highlight", "synth.generation"), ("eval.highlight", "synth.scene"),
     ("recon.ssm", "synth.teeth"),
     ("recon.saved_fit", "synth.photos"), ("recon.saved_fit", "synth.teeth.ssm"),
     ("eval.report", "synth.teeth.sheet"),

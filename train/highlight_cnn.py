@@ -69,7 +69,7 @@ def dataset_name(seed: int, wet: bool) -> str:
 def generate_split(split: str, out: Path, *, n: int) -> list[Path]:
     """Render the datasets of `split` (`SPLITS`) into out/<split>/seed<S>-<dry|wet>/ (resumable)."""
     from eval.suite_config import set_scene_field
-    from synth.generate import generate
+    from synth.generation import generate
     from synth.scene_config import load_scene, scene_from_dict
 
     folders = []

@@ -21,7 +21,7 @@ LOGGER = logging.getLogger("toothbench")
 
 
 def logger(module: str) -> logging.Logger:
-    """The logger of a module (``logger(__name__)`` -> ``toothbench.synth.generate``)."""
+    """The logger of a module (``logger(__name__)`` -> ``toothbench.synth.generation``)."""
     return LOGGER.getChild(module)
 
 

@@ -70,7 +70,7 @@ def test_a_suite_on_a_local_cluster_equals_the_local_run_and_resumes_after_an_in
 
 def test_the_cluster_refuses_workers_and_an_unreachable_scheduler_writing_nothing(tmp_path, monkeypatch):
     pytest.importorskip("distributed", reason="dask[distributed] is not installed")
-    from synth import generate as generate_module
+    from synth import generation as generate_module
 
     monkeypatch.setattr(generate_module, "_CONNECT_TIMEOUT", "1s")
     suite = _tiny(tmp_path / "calls.txt")
@@ -165,7 +165,7 @@ def test_check_workers_share_names_the_worker(tmp_path):
 def test_without_dask_distributed_the_scheduler_names_the_extra(monkeypatch):
     import sys
 
-    from synth.generate import connect_scheduler
+    from synth.generation import connect_scheduler
 
     monkeypatch.setitem(sys.modules, "distributed", None)  # as if it were not installed
     with pytest.raises(ImportError, match=r"--scheduler needs dask.distributed: pip install 'toothbench\[cluster\]'"):

@@ -74,7 +74,7 @@ def test_a_mesh_in_metres_renders_when_its_units_are_given(tmp_path):
 
 
 def test_out_naming_a_file_and_an_unreachable_scheduler_leave_nothing(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("synth.generate._CONNECT_TIMEOUT", "1s")
+    monkeypatch.setattr("synth.generation._CONNECT_TIMEOUT", "1s")
     (tmp_path / "file").write_text("mine")
     assert main(["generate", "test_small", "--out", str(tmp_path / "file"), "--n", "1"]) == 2
     assert "is a file; give a folder" in capsys.readouterr().err

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from synth.cli import main
-from synth.generate import render_variant
+from synth.generation import render_variant
 
 
 def test_help_lists_the_teeth_commands(capsys):

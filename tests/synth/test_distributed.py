@@ -12,7 +12,7 @@ def _hashes(root):
 
 @pytest.fixture(scope="module")
 def local_run(tmp_path_factory):
-    from synth.generate import generate
+    from synth.generation import generate
 
     root = tmp_path_factory.mktemp("local") / "ds"
     generate(load_scene("test_small"), root, n=2, seed=3, scene_file="test_small")
@@ -22,7 +22,7 @@ def local_run(tmp_path_factory):
 @pytest.mark.slow
 def test_dask_cluster_writes_the_same_files_as_a_local_run(local_run, tmp_path):
     distributed = pytest.importorskip("distributed", reason="dask[distributed] is not installed")
-    from synth.generate import generate
+    from synth.generation import generate
 
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster:
@@ -36,7 +36,7 @@ def test_dask_cluster_writes_the_same_files_as_a_local_run(local_run, tmp_path):
 
 @pytest.mark.slow
 def test_two_worker_processes_write_the_same_files_as_a_local_run(local_run, tmp_path):
-    from synth.generate import generate
+    from synth.generation import generate
 
     root = tmp_path / "two"
     generate(load_scene("test_small"), root, n=2, seed=3, scene_file="test_small", workers=2)
@@ -45,9 +45,9 @@ def test_two_worker_processes_write_the_same_files_as_a_local_run(local_run, tmp
 
 def test_scheduler_refuses_workers_and_an_unreachable_address(tmp_path, monkeypatch):
     pytest.importorskip("distributed", reason="dask[distributed] is not installed")
-    from synth import generate as generate_module
+    from synth import generation as generate_module
     from synth.core.errors import InputError
-    from synth.generate import generate
+    from synth.generation import generate
 
     monkeypatch.setattr(generate_module, "_CONNECT_TIMEOUT", "1s")
     config = load_scene("test_small")

@@ -35,7 +35,7 @@ def test_generate_writes_the_dataset_layout(full_run):
 
 
 def test_a_killed_run_resumed_equals_an_uninterrupted_one_byte_for_byte(full_run, tmp_path):
-    from synth.generate import generate
+    from synth.generation import generate
 
     config = load_scene("test_small")
     root = tmp_path / "resumed"
@@ -55,7 +55,7 @@ def test_a_killed_run_resumed_equals_an_uninterrupted_one_byte_for_byte(full_run
 
 
 def test_pipelined_generation_writes_the_same_bytes_as_the_serial_path(full_run, tmp_path):
-    from synth.generate import generate
+    from synth.generation import generate
 
     root = tmp_path / "serial"
     result = generate(load_scene("test_small"), root, n=2, seed=5, scene_file="test_small",
@@ -66,7 +66,7 @@ def test_pipelined_generation_writes_the_same_bytes_as_the_serial_path(full_run,
 
 def test_thread_background_writes_the_same_bytes_and_a_bad_mode_is_refused(full_run, tmp_path):
     from synth.core.dataset import DatasetWriter
-    from synth.generate import dataset_info, pipelined_samples
+    from synth.generation import dataset_info, pipelined_samples
     from synth.render import RenderWorker
 
     config = load_scene("test_small").model_copy(update={"seed": 5})
@@ -83,9 +83,9 @@ def test_thread_background_writes_the_same_bytes_and_a_bad_mode_is_refused(full_
 
 
 def test_a_dead_background_sampler_falls_back_to_sampling_here(full_run, tmp_path, monkeypatch):
-    import synth.generate as generate_module
+    import synth.generation as generate_module
     from synth.core.dataset import DatasetWriter
-    from synth.generate import dataset_info, pipelined_samples
+    from synth.generation import dataset_info, pipelined_samples
     from synth.render import RenderWorker
 
     class Dying(generate_module.BackgroundSampler):
@@ -108,7 +108,7 @@ def test_a_dead_background_sampler_falls_back_to_sampling_here(full_run, tmp_pat
 def test_background_sampler_runs_at_the_lowest_priority_and_passes_errors_on():
     import os
 
-    from synth.generate import BackgroundSampler
+    from synth.generation import BackgroundSampler
     from synth.scene import sample_scene
 
     config = load_scene("test_small").model_copy(update={"seed": 5})

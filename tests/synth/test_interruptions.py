@@ -19,7 +19,7 @@ DRIVER = textwrap.dedent('''
     from pathlib import Path
     from synth import render
     from synth.core import dataset
-    from synth.generate import generate
+    from synth.generation import generate
     from synth.scene_config import SceneConfig
 
     point, scene_file, out = sys.argv[1:]
@@ -82,7 +82,7 @@ def test_a_run_killed_at_any_point_resumes_to_the_uninterrupted_files(tiny_datas
     done = subprocess.run([sys.executable, "-c", DRIVER, point, str(scene_file), str(out)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 9, done.stderr[-2000:]
-    from synth.generate import generate
+    from synth.generation import generate
 
     result = generate(tiny_scene, out, n=3, seed=3, resume=True, scene_file="tiny")
     # re-adopted where the folder was renamed into place, rendered again where it was not
@@ -128,7 +128,7 @@ def test_sigterm_and_sigint_stop_generate_with_a_message_and_keep_complete_sampl
     assert 1 <= len(read_manifest(out)) <= len(complete) < 40
     # a signal between a rename and its manifest line leaves that sample unrecorded: resume
     # re-adopts it without rendering
-    from synth.generate import generate
+    from synth.generation import generate
 
     result = generate(tiny_scene, out, n=len(complete), resume=True, scene_file="tiny")
     assert result.written == 0

@@ -183,7 +183,7 @@ def test_a_failed_or_interrupted_merge_leaves_nothing_behind(fake_shards, tmp_pa
 
 @pytest.mark.slow
 def test_rendered_shards_merge_into_the_unsharded_run_byte_for_byte(tiny_scene, tiny_dataset, tmp_path, capsys):
-    from synth.generate import generate
+    from synth.generation import generate
 
     shards = []
     for index in (1, 2):

@@ -173,7 +173,7 @@ class BackgroundSampler:
         mine, theirs = socket.socketpair()
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
         self._process = subprocess.Popen(
-            [sys.executable, "-c", "import sys; from synth.generate import _sampler_main; "
+            [sys.executable, "-c", "import sys; from synth.generation import _sampler_main; "
              "_sampler_main(int(sys.argv[1]))", str(theirs.fileno())],
             pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)
         theirs.close()
