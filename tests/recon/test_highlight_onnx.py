@@ -1,5 +1,6 @@
 """The onnx highlight method (recon.highlight_methods.onnx_method) on tiny graphs built with
-onnx.helper, whose outputs are known exactly, and the shipped toothbench-cnn model."""
+onnx.helper, whose outputs are known exactly, and the shipped toothbench-cnn model (its contract, and
+its verdict against `none` and Telea inpainting on renders it was not trained on)."""
 
 from __future__ import annotations
 
@@ -10,9 +11,14 @@ pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
+from eval.highlight import score_dataset  # noqa: E402
+from eval.suite_config import set_scene_field  # noqa: E402
 from recon.highlight import parse_highlight_method, remove_highlights  # noqa: E402
 from recon.highlight_methods.onnx_method import SHIPPED_MODELS, parse_onnx_spec  # noqa: E402
 from synth.core.errors import InputError  # noqa: E402
+from synth.core.paths import read_toml  # noqa: E402
+from synth.generation import generate  # noqa: E402
+from synth.scene_config import SCENES_DIR, scene_from_dict  # noqa: E402
 
 
 def _save(tmp_path, nodes, *, name="m", in_shape=(1, 3, "h", "w"), out_shape=None, inits=(),
@@ -178,3 +184,19 @@ def test_the_shipped_cnn_is_small_declares_its_layout_and_keeps_the_size():
     result = remove_highlights(image, mask, method="toothbench-cnn")
     assert result.image.shape == image.shape and result.method == "toothbench-cnn"
     assert np.array_equal(result.image[~mask], image[~mask])
+
+
+@pytest.mark.slow
+def test_the_shipped_cnn_beats_none_and_telea_on_renders_it_was_not_trained_on(tmp_path):
+    # seed 300 of the training scene (test_small at 640x360; trained on seeds 100-103, scored in the
+    # README on 200-201): the verdict the README gives, on two more samples
+    data = read_toml(SCENES_DIR / "test_small.toml")
+    set_scene_field(data, "render.scale", 0.5, what="test")
+    generate(scene_from_dict(data, source="test_small"), tmp_path / "ds", n=2, seed=300)
+    scores = {m: score_dataset(tmp_path / "ds", method=m).summary()
+              for m in ("none", "telea", "toothbench-cnn")}
+    cnn, none, telea = scores["toothbench-cnn"], scores["none"], scores["telea"]
+    assert cnn["psnr_db"] > none["psnr_db"] + 2.0, scores
+    assert cnn["psnr_highlight_db"] > none["psnr_highlight_db"] + 3.0, scores
+    assert cnn["ciede2000"] < none["ciede2000"], scores
+    assert cnn["psnr_db"] > telea["psnr_db"] + 0.5, scores
