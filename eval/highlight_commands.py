@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
 from eval.highlight import FRAMES, load_sweep, run_sweep, score_dataset
 from synth.core.errors import InputError
+from synth.core.options import option_value
 
 __all__ = ["register"]
 
@@ -71,10 +71,7 @@ def _options(pairs: list[str]) -> dict:
         key, sep, value = pair.partition("=")
         if not sep or not key:
             raise InputError(f"--option {pair!r}: expected KEY=VALUE, e.g. --option tol=0.001")
-        try:
-            options[key] = json.loads(value)
-        except json.JSONDecodeError:
-            options[key] = value
+        options[key] = option_value(value)
     return options
 
 

@@ -18,6 +18,7 @@ from synth.core.camera import Camera
 from synth.core.dataset import SampleFile, decode
 from synth.core.errors import InputError
 from synth.core.io import atomic_write
+from synth.core.options import option_value
 from synth.core.paths import output_file
 from synth.core.progress import logger, progress_bar
 
@@ -179,13 +180,6 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_value(text: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
     if args.sample is not None:
         if args.image or args.camera:
@@ -205,7 +199,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         key, sep, value = item.partition("=")
         if not sep:
             raise InputError(f"--set {item!r}: expected KEY=VALUE")
-        options[key.strip()] = _parse_value(value.strip())
+        options[key.strip()] = option_value(value.strip())
     if args.segmenter:
         options["segmenter"] = args.segmenter
     for key in ("sam_encoder", "sam_decoder"):

@@ -55,7 +55,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -70,6 +69,7 @@ from synth.core.camera import Camera
 from synth.core.dataset import DATASET_JSON, SampleFile, encode, sha256_file
 from synth.core.errors import InputError
 from synth.core.fdi import PERMANENT_TEETH
+from synth.core.io import staged_folder
 from synth.core.paths import SAFE_NAME_RULE, is_safe_name
 from synth.core.reader import Dataset, Sample
 
@@ -140,21 +140,10 @@ def _staging(out: str | os.PathLike, source: Path) -> Iterator[Path]:
     src, dst = source.resolve(), out.resolve()
     if dst == src or src in dst.parents:
         raise InputError(f"--out {out} is inside the dataset {source}; write the export outside it")
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", suffix=".export-partial", dir=dst.parent))
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        tmp.chmod(0o777 & ~umask)  # mkdtemp's 0700 would outlive the rename
+    with staged_folder(dst, tag="export-partial",
+                       taken=lambda error: f"--out {out} could not be replaced by the export "
+                       f"({error.strerror}); did something write into it meanwhile?") as tmp:
         yield tmp
-        try:
-            os.replace(tmp, dst)  # onto a missing or still-empty folder
-        except OSError as error:
-            raise InputError(f"--out {out} could not be replaced by the export ({error.strerror}); "
-                             "did something write into it meanwhile?") from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def _counts(root: Path) -> dict[str, int]:

@@ -13,7 +13,7 @@ holds exactly its samples, then writes a new dataset in sample order: the unshar
 dataset.json (without 'shard', 'created' now), its sample folders copied byte for byte, and a
 manifest with the unsharded run's lines, chained afresh (their ``line_sha256`` differ because
 'created' does). The merge is built in a hidden folder beside DIR and renamed onto DIR when complete;
-a failed or interrupted merge removes it (a merge killed outright leaves ``.DIR.merging-*``
+a failed or interrupted merge removes it (a merge killed outright leaves ``.DIR.*.merging``
 beside DIR, to delete). The shards are only read.
 """
 
@@ -22,8 +22,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import secrets
-import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -43,6 +41,7 @@ from synth.core.dataset import (
     verify,
 )
 from synth.core.errors import InputError
+from synth.core.io import staged_folder
 
 __all__ = ["MergeResult", "check_shard", "merge_shards", "parse_shard", "shard_indices"]
 
@@ -242,10 +241,11 @@ def merge_shards(shards: Sequence[str | os.PathLike], out: str | os.PathLike, *,
                              f"{index - 1}; render it again")
         where.update((r["id"], (path, r)) for r in records)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    building = out.parent / f".{out.name}.merging-{secrets.token_hex(4)}"
-    building.mkdir()
-    try:
+    def taken(error: OSError) -> str:
+        return (f"--out {out} could not take the merged dataset ({error.strerror or error}): "
+                "something was written into it during the merge; give a new folder")
+
+    with staged_folder(out, tag="merging", taken=taken) as building:
         merged = {k: v for k, v in info.items() if k != "shard"}
         merged["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         data = encode(DATASET_JSON, merged)
@@ -271,12 +271,4 @@ def merge_shards(shards: Sequence[str | os.PathLike], out: str | os.PathLike, *,
             handle.write(("\n".join(lines) + "\n").encode())
             handle.flush()
             os.fsync(handle.fileno())
-        try:
-            os.rename(building, out)  # onto an empty folder, or a new name
-        except OSError as error:
-            raise InputError(f"--out {out} could not take the merged dataset ({error.strerror or error}): "
-                             "something was written into it during the merge; give a new folder") from None
-    except BaseException:
-        shutil.rmtree(building, ignore_errors=True)
-        raise
     return MergeResult(out, n, ordered)

@@ -36,7 +36,6 @@ image/diffuse pairs (seeds 100-103; models/toothbench_cnn.json holds its trainin
 
 from __future__ import annotations
 
-import json
 import shlex
 from functools import lru_cache
 from pathlib import Path
@@ -47,6 +46,7 @@ import numpy as np
 from recon.highlight_methods.registry import HighlightResult, check_image_mask, register_highlight_method
 from synth.core.color import srgb_decode_curve, srgb_encode
 from synth.core.errors import InputError
+from synth.core.options import option_value
 
 __all__ = ["onnx", "toothbench_cnn", "parse_onnx_spec", "MODELS_DIR", "SHIPPED_MODELS", "LAYOUTS",
            "RANGES", "PAD_MODES"]
@@ -85,10 +85,7 @@ def parse_onnx_spec(text: str) -> dict[str, Any]:
         key, sep, value = part.partition("=")
         if not sep or not key:
             raise InputError(f"onnx:{text}: option {part!r} is not KEY=VALUE, e.g. layout=nhwc")
-        try:
-            options[key] = json.loads(value)
-        except json.JSONDecodeError:
-            options[key] = value
+        options[key] = option_value(value)
     return options
 
 

@@ -1,15 +1,20 @@
 """Writing files so that a reader never sees half of one: a temporary sibling ``.<name>.tmp``,
-renamed into place in one `os.replace`; appended lines flushed to disk before the call returns.
+renamed into place in one `os.replace`; appended lines flushed to disk before the call returns; and
+whole folders built in a hidden sibling and renamed into place (`staged_folder`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
-__all__ = ["TMP_SUFFIX", "temporary_name", "atomic_write", "atomic_path", "append_line"]
+from synth.core.errors import InputError
+
+__all__ = ["TMP_SUFFIX", "temporary_name", "atomic_write", "atomic_path", "append_line", "staged_folder"]
 
 TMP_SUFFIX = ".tmp"
 
@@ -49,3 +54,40 @@ def append_line(path: str | os.PathLike, line: str) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+@contextlib.contextmanager
+def staged_folder(out: str | os.PathLike, *, tag: str, taken: Callable[[OSError], str]) -> Iterator[Path]:
+    """A new hidden sibling of `out` (``.<name>.<random>.<tag>``) to build a folder in: renamed onto
+    `out` (missing, or still empty) when the block succeeds, removed when it raises (Ctrl-C
+    included). A process killed outright leaves the sibling, never a half-built `out`.
+
+    Parameters
+    ----------
+    out : path
+        The folder to make; its parent is created.
+    tag : str
+        The sibling's last suffix (what is being built: ``export-partial``, ``merging``).
+    taken : callable(OSError) -> str
+        The message when the rename fails (something wrote into `out` meanwhile).
+
+    Raises
+    ------
+    InputError
+        With `taken`'s message, if `out` cannot be replaced.
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=f".{tag}", dir=out.parent))
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        tmp.chmod(0o777 & ~umask)  # mkdtemp's 0700 would outlive the rename
+        yield tmp
+        try:
+            os.replace(tmp, out)  # onto a missing or still-empty folder
+        except OSError as error:
+            raise InputError(taken(error)) from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

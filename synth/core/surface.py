@@ -116,10 +116,14 @@ class Surface:
         InputError
             If `points` is not (m, 3).
         """
+        points, closest, _ = self._closest(points)
+        return closest, np.linalg.norm(points - closest, axis=1)
+
+    def _closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+        """The queries as float64, their closest points (float64, shifted back) and Open3D's answer."""
         points = _as_points(points, "query points")
         found = self._scene.compute_closest_points(self._query(points))
-        closest = found["points"].numpy().astype(np.float64) + self.origin
-        return closest, np.linalg.norm(points - closest, axis=1)
+        return points, found["points"].numpy().astype(np.float64) + self.origin, found
 
     def closest(self, points: np.ndarray) -> ClosestPoints:
         """The closest point of the surface to each query point.
@@ -138,9 +142,7 @@ class Surface:
         InputError
             If `points` is not (m, 3).
         """
-        points = _as_points(points, "query points")
-        found = self._scene.compute_closest_points(self._query(points))
-        closest = found["points"].numpy().astype(np.float64) + self.origin
+        points, closest, found = self._closest(points)
         ids = found["primitive_ids"].numpy().astype(np.int64)
         uv = found["primitive_uvs"].numpy().astype(np.float64)
         corners = self.vertices[self.faces[ids]]                       # (m, 3, 3)
