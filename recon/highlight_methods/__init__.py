@@ -11,6 +11,10 @@ Named for a paper only where they reproduce its reference implementation (the SI
 - ``akashi2016``: sparse non-negative matrix factorisation (Akashi & Okatani, CVIU 2016).
 - ``yamamoto2019``: high-emphasis filter and similarity function, over another method (Yamamoto &
   Nakazawa, ITE Trans MTA 2019).
+- ``tan2005``: specular-free image, logarithmic differentiation and the specular-to-diffuse mechanism
+  (Tan & Ikeuchi, TPAMI 2005).
+- ``yoon2006``: ratios of neighbours in the specularity-invariant two-band image (Yoon, Choi &
+  Kweon, ICIP 2006; SIHR's column-end skip corrected, its module docstring says how).
 
 Tuned for enamel, each docstring saying what changed versus the paper: ``yang2010-enamel``,
 ``shen2013-enamel``, ``dichromatic-lsq`` (per-pixel least squares over k-means body colours; listed
@@ -37,9 +41,11 @@ from recon.highlight_methods import (  # noqa: F401  (register)
     shen2008,
     shen2009,
     shen2013,
+    tan2005,
     yamamoto2019,
     yang2010,
+    yoon2006,
 )
 
 __all__ = ["registry", "yang2010", "shen2013", "shen2008", "command", "shen2009", "akashi2016",
-           "yamamoto2019", "dichromatic_lsq"]
+           "yamamoto2019", "dichromatic_lsq", "tan2005", "yoon2006"]

@@ -19,13 +19,16 @@ from recon.highlight_methods.registry import available_highlight_methods
 from recon.highlight_methods.shen2008 import shen2008_separate
 from recon.highlight_methods.shen2009 import largest_region, shen2009_separate
 from recon.highlight_methods.shen2013 import shen2013_separate
+from recon.highlight_methods.tan2005 import raster_levels, tan2005_separate
 from recon.highlight_methods.yamamoto2019 import otsu_level, yamamoto2019_refine
 from recon.highlight_methods.yang2010 import yang2010_separate
+from recon.highlight_methods.yoon2006 import yoon2006_separate
 from synth.core.errors import InputError
 
 SIHR = Path(__file__).parent / "data" / "sihr"
 IMAGES = ("tooth_a", "tooth_b", "chromatic")
-FAITHFUL = ("yang2010", "shen2013", "shen2009", "shen2008", "akashi2016", "yamamoto2019")
+FAITHFUL = ("yang2010", "shen2013", "shen2009", "shen2008", "akashi2016", "yamamoto2019", "tan2005",
+            "yoon2006")
 ENAMEL_VARIANTS = ("yang2010-enamel", "shen2013-enamel", "dichromatic-lsq")
 OPTIONS = {"yang2010-enamel": {}, "shen2013-enamel": {"n_clusters": 4}, "dichromatic-lsq": {"n_colours": 4}}
 MIN_PSNR_DB = 40.0          # ours against the reference, on the whole small image
@@ -63,13 +66,15 @@ def ours(method: str, rgb: np.ndarray) -> np.ndarray:
     if method == "yamamoto2019":
         return yamamoto2019_refine(rgb, shen2013_separate(rgb).diffuse).diffuse
     return {"yang2010": yang2010_separate, "shen2013": shen2013_separate, "shen2009": shen2009_separate,
-            "shen2008": shen2008_separate}[method](rgb).diffuse
+            "shen2008": shen2008_separate, "tan2005": tan2005_separate,
+            "yoon2006": yoon2006_separate}[method](rgb).diffuse
 
 
 # the reference output each method is held to: SIHR's, with Shen2013.m line 158 corrected where
-# shen2013 is involved (recon.highlight_methods.shen2013 documents the bug)
+# shen2013 is involved and Yoon2006.m line 58 for yoon2006 (their modules document the bugs)
 REFERENCE = {"yang2010": "yang2010", "shen2013": "shen2013fixed", "shen2009": "shen2009",
-             "shen2008": "shen2008", "akashi2016": "akashi2016", "yamamoto2019": "yamamoto2019fixed"}
+             "shen2008": "shen2008", "akashi2016": "akashi2016", "yamamoto2019": "yamamoto2019fixed",
+             "tan2005": "tan2005", "yoon2006": "yoon2006fixed"}
 
 
 @pytest.mark.parametrize("image", IMAGES)
@@ -106,6 +111,57 @@ def test_shen2013_differs_from_sihr_by_its_line_158_only():
     assert psnr_db(out, read_png16(SIHR / "outputs" / "tooth_b_shen2013.png")) < 38
 
 
+@pytest.mark.parametrize("image", IMAGES)
+def test_yoon2006_differs_from_sihr_by_its_line_58_only(image):
+    """SIHR's Yoon2006.m skips the pairs at the row ends of the image read row by row while its pairs
+    run down the columns: ours skips the column ends and matches SIHR with that line corrected (not
+    SIHR as it stands: 36 dB on the teeth, 51 dB on chromatic), and SIHR's indices with
+    ``column_ends=False`` (75-107 dB)."""
+    rgb = read_png16(SIHR / "inputs" / f"{image}.png")
+    fixed = read_png16(SIHR / "outputs" / f"{image}_yoon2006fixed.png")
+    as_is = read_png16(SIHR / "outputs" / f"{image}_yoon2006.png")
+    out = yoon2006_separate(rgb).diffuse
+    assert psnr_db(out, fixed) > 60 and psnr_db(out, as_is) < 55
+    assert psnr_db(yoon2006_separate(rgb, column_ends=False).diffuse, as_is) > 60
+
+
+def test_tan2005_pass_levels_follow_the_raster_dependencies():
+    """Known answers of `raster_levels`: a row along x is one chain (each waits for its left), a column
+    along y likewise, pixels along y side by side are independent, and a pixel along x waits for the
+    one above right if that one is along y."""
+    along_x, along_y = np.zeros((4, 6), bool), np.zeros((4, 6), bool)
+    along_x[0, :4] = True
+    assert raster_levels(along_x, along_y)[0, :4].tolist() == [0, 1, 2, 3]
+    along_x[:], along_y[:3, 1:3] = False, True
+    levels = raster_levels(along_x, along_y)
+    assert levels[:3, 1].tolist() == [0, 1, 2] and levels[:3, 2].tolist() == [0, 1, 2]
+    along_x[1, 0] = True                                   # waits for (0, 1), along y
+    levels = raster_levels(along_x, along_y)
+    assert levels[1, 0] == 1 and levels[0, 0] == -1
+    along_y[:] = False
+    along_y[0, 1], along_y[0, 2] = False, True              # (1, 1) along x waits for (0, 2) along y
+    along_x[:] = False
+    along_x[1, 1] = True
+    assert raster_levels(along_x, along_y)[1, 1] == 1
+
+
+def test_tan2005_delta_of_the_paper_cancels_the_specular_free_scale_and_the_reference_does_not():
+    """On one diffuse colour (maximum chromaticity c = 0.56) the specular-free image is the input
+    scaled by a = (3c - 1) / (3 * 0.6 - 1) = 0.85. The paper's Delta (difference of logarithms) is 0:
+    no pixel is labelled specular, one pass for each of the 51 epsilons. The reference's (logarithm
+    of differences) is |log a| = 0.16: below that epsilon (0.16 ... 0.01, 16 values) every pixel is
+    labelled and a second pass finds them all noise. Both leave the image unchanged; both remove most
+    of a white lobe."""
+    image, _, _ = _disk(lobe=False)
+    paper, reference = tan2005_separate(image, log_difference=False), tan2005_separate(image)
+    assert paper.info["passes"] == 51 and reference.info["passes"] == 51 + 16
+    assert np.abs(paper.diffuse - image).max() < 1e-8
+    image, diffuse, lobe = _disk()
+    before = np.abs(image - diffuse)[lobe].mean()
+    out = tan2005_separate(image, log_difference=False).diffuse
+    assert np.abs(out - diffuse)[lobe].mean() < 0.25 * before
+
+
 def _patch(*, lobe: bool = True, h: int = 32, w: int = 40) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One body colour (0.7, 0.35, 0.2) under smooth shading, plus (`lobe`) a white Gaussian lobe.
 
@@ -129,25 +185,30 @@ def _disk(*, lobe: bool = True, h: int = 32, w: int = 40) -> tuple[np.ndarray, n
     return np.clip(diffuse + spec[..., None], 0, 1), diffuse, spec > 1e-3
 
 
-@pytest.mark.parametrize("method", ["yang2010", "shen2013", "shen2008", "yamamoto2019"])
+@pytest.mark.parametrize("method", ["yang2010", "shen2013", "shen2008", "yamamoto2019", "tan2005",
+                                    "yoon2006"])
 def test_method_returns_a_diffuse_only_image_unchanged(method):
     """One body colour, no specular part: Yang's maximum chromaticity is already the body colour's,
     Shen 2013's intensity ratio is the same at every pixel, Shen 2008's pixels are multiples of the
-    body colour, and Yamamoto's correction finds no specular pixel. (Shen 2009 and Akashi 2016 change
-    such an image: the first takes its brightest pixels as specular, the second approximates.)"""
+    body colour, Yamamoto's correction finds no specular pixel, Tan's neighbours share their maximum
+    chromaticity (noise, not moved) and Yoon's ratios equal those of the two-band image. (Shen 2009
+    and Akashi 2016 change such an image: the first takes its brightest pixels as specular, the
+    second approximates.)"""
     image, _, _ = _patch(lobe=False)
     assert np.abs(ours(method, image) - image).max() < 1e-8
 
 
 # (image, bound): the mean abs error in the lobe must fall below `bound` x the input's (0.115 or 0.060)
 LOBE_CASES = {"yang2010": (_patch, 0.35), "shen2013": (_disk, 0.01), "shen2009": (_patch, 0.25),
-              "shen2008": (_disk, 0.2), "akashi2016": (_patch, 0.2), "yamamoto2019": (_disk, 0.02)}
+              "shen2008": (_disk, 0.2), "akashi2016": (_patch, 0.2), "yamamoto2019": (_disk, 0.02),
+              "tan2005": (_disk, 0.3), "yoon2006": (_patch, 0.01)}
 
 
 @pytest.mark.parametrize("method", FAITHFUL)
 def test_method_removes_a_white_lobe_from_a_single_colour_patch(method):
     """Measured: yang2010 0.27 (it stops at the paper's threshold 0.03), shen2013 0.004, shen2009 0.19,
-    shen2008 0.15, akashi2016 0.12, yamamoto2019 0.013 of the input's error."""
+    shen2008 0.15, akashi2016 0.12, yamamoto2019 0.013, tan2005 0.23, yoon2006 0.0006 of the input's
+    error."""
     make, bound = LOBE_CASES[method]
     image, diffuse, lobe = make()
     out = akashi2016_separate(image).diffuse if method == "akashi2016" else ours(method, image)
@@ -161,7 +222,7 @@ def test_registered_methods_run_the_float_functions_on_the_mask_box_in_linear_rg
     mask[6:30, 8:40] = True
     mask[6, 8] = False                                  # a pixel of the box outside the mask
     crop = srgb_to_linear(image[6:30, 8:40]).astype(np.float64)
-    for method in ("yang2010", "shen2013", "shen2009", "shen2008", "yamamoto2019"):
+    for method in ("yang2010", "shen2013", "shen2009", "shen2008", "yamamoto2019", "tan2005", "yoon2006"):
         result = remove_highlights(image, mask, method=method)
         expected = linear_to_srgb(np.clip(ours(method, crop), 0, 1))
         assert np.array_equal(result.image[6:30, 8:40][mask[6:30, 8:40]], expected[mask[6:30, 8:40]]), method
@@ -295,6 +356,12 @@ def test_method_leaves_pixels_outside_the_mask_unchanged(method):
     ("yamamoto2019", "omega", 1.5, r"omega=1.5; expected a weight in \[0, 1\]"),
     ("yamamoto2019", "max_iter", 0, "max_iter=0; expected at least 1"),
     ("yamamoto2019", "k", 0.0, "k=0.0; expected a number above 0"),
+    ("tan2005", "lambda_", 0.3, r"lambda_=0.3; expected a maximum chromaticity in \(1/3, 1\)"),
+    ("tan2005", "epsilon_step", 0.0, "epsilon_step=0.0; expected a number above 0"),
+    ("tan2005", "noise", -0.1, "noise=-0.1; expected a number >= 0"),
+    ("yoon2006", "threshold_r", -0.1, "threshold_r=-0.1; expected a number >= 0"),
+    ("yoon2006", "min_step", 0.0, "min_step=0.0; expected a number above 0"),
+    ("yoon2006", "max_passes", 0, "max_passes=0; expected at least 1"),
     ("yang2010-enamel", "sigma_r", 0.0, "sigma_r=0.0"),
     ("yang2010-enamel", "max_iter", 0, "max_iter=0"),
     ("shen2013-enamel", "n_clusters", 0, "n_clusters=0"),
@@ -316,7 +383,8 @@ def test_bad_image_raises_input_error(method):
 
 SEPARATE = {"yang2010": yang2010_separate, "shen2013": shen2013_separate, "shen2009": shen2009_separate,
             "shen2008": shen2008_separate, "akashi2016": akashi2016_separate,
-            "yamamoto2019": lambda rgb: yamamoto2019_refine(rgb, rgb)}
+            "yamamoto2019": lambda rgb: yamamoto2019_refine(rgb, rgb), "tan2005": tan2005_separate,
+            "yoon2006": yoon2006_separate}
 
 
 @pytest.mark.parametrize("method", FAITHFUL)

@@ -8,7 +8,10 @@
 % (round(65535 * value)). Methods: Yang2010, Shen2013, Shen2009, Shen2008, Akashi2016 (its rand
 % replaced by weyl/rand.m, a deterministic sequence the tests rebuild), Yamamoto2019 over Shen2013,
 % and 'shen2013fixed' / 'yamamoto2019fixed': the same with Shen2013.m line 158 corrected (the
-% nearest-mean reassignment starts from cluster 1's mean, not cluster 2's).
+% nearest-mean reassignment starts from cluster 1's mean, not cluster 2's); Tan2005 (its waitbar
+% replaced by a stand-in that draws nothing: there is no display), Yoon2006, and 'yoon2006fixed':
+% Yoon2006 with Yoon2006.m line 58 corrected (the pairs skipped at the ends of the columns, the order
+% in which it reads the pixels, not at the ends of the rows).
 args = argv();
 sihr = args{1};
 here = pwd();
@@ -27,6 +30,22 @@ src = strrep(src, 'function I_d = Shen2013(I)', 'function I_d = Shen2013fixed(I)
 fid = fopen(fullfile(fixdir, 'Shen2013fixed.m'), 'w');
 fputs(fid, src);
 fclose(fid);
+
+% the patched Yoon2006 (function Yoon2006fixed)
+src = fileread(fullfile(sihr, 'Yoon2006', 'Yoon2006.m'));
+bad = 'skip((1:n_row-1)*n_col) = true;';
+good = 'skip((1:n_col-1)*n_row) = true;';
+assert(numel(strfind(src, bad)) == 1, 'Yoon2006.m line 58 not as expected');
+src = strrep(src, bad, good);
+src = strrep(src, 'function I_d = Yoon2006(I)', 'function I_d = Yoon2006fixed(I)');
+fid = fopen(fullfile(fixdir, 'Yoon2006fixed.m'), 'w');
+fputs(fid, src);
+fclose(fid);
+
+% Tan2005's progress bar, without a display
+fid = fopen(fullfile(fixdir, 'waitbar.m'), 'w');
+fputs(fid, "function h = waitbar(varargin)\nif nargout > 0\n    h = [];\nend\nend\n");
+fclose(fid);
 addpath(fixdir);
 
 mkdir('outputs');
@@ -42,7 +61,10 @@ for i = 1:numel(names)
                'shen2008', @() Shen2008(I); ...
                'akashi2016', []; ...
                'yamamoto2019', @() Yamamoto2019(I, @Shen2013); ...
-               'yamamoto2019fixed', @() Yamamoto2019(I, @Shen2013fixed)};
+               'yamamoto2019fixed', @() Yamamoto2019(I, @Shen2013fixed); ...
+               'tan2005', @() Tan2005(I); ...
+               'yoon2006', @() Yoon2006(I); ...
+               'yoon2006fixed', @() Yoon2006fixed(I)};
     for m = 1:rows(methods)
         tic;
         if strcmp(methods{m, 1}, 'akashi2016')
