@@ -44,13 +44,21 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                     "every member by curvature-adaptive NICP and run PCA.",
         epilog="library specs:\n  FOLDER            meshes of one tooth type (local frame, mm)\n"
                "  procedural[:N]    N procedural individuals\n"
-               "  ssm:PATH[:N]      N re-meshed samples of the sjtu-teeth SSM in PATH\n\n"
-               "example:\n  toothbench ssm build --tooth 26 --library procedural:50 --out ssm26.npz")
+               "  ssm:PATH[:N]      N re-meshed samples of the sjtu-teeth SSM in PATH\n"
+               "  ios:FOLDER[?OPT]  real IOS crowns (scanner frame; ?frame=arch or ?up=-z) and "
+               "labelled jaw scans\n\n"
+               "examples:\n  toothbench ssm build --tooth 26 --library procedural:50 --out ssm26.npz\n"
+               "  toothbench ssm build --tooth 26 --library 'ios:scans26?frame=arch' "
+               "--mirror-contralateral --out ssm26.npz")
     b.add_argument("--tooth", type=int, required=True, help="FDI number of the tooth type")
     b.add_argument("--library", required=True, help="library spec (see below)")
     b.add_argument("--out", type=Path, required=True, help="SSM file to write (.npz)")
     b.add_argument("--seed", type=int, default=0, help="seed of the reference choice and sampling")
     b.add_argument("--n", type=int, default=None, help="members (overrides the spec's :N)")
+    b.add_argument("--mirror-contralateral", action="store_true",
+                   help="ios: libraries: also take the same tooth of the other side (16 for 26), "
+                        "mirrored left-right; one patient's two sides are not independent, so "
+                        "off by default")
     b.add_argument("--m", type=int, default=2000, help="farthest-point samples per member")
     b.add_argument("--constant-stiffness", action="store_true",
                    help="conventional NICP (w_ij = 1) instead of curvature-adaptive stiffness")
@@ -125,9 +133,14 @@ def _cmd_build(args: argparse.Namespace) -> int:
         bar.update(done - bar.n)
 
     lib_bar = progress_bar(desc="library", unit="tooth")
-    library = load_library(args.library, fdi=args.tooth, n=args.n, seed=args.seed,
-                           progress=lib_bar.update)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        library = load_library(args.library, fdi=args.tooth, n=args.n, seed=args.seed,
+                               mirror_contralateral=args.mirror_contralateral,
+                               progress=lib_bar.update)
     lib_bar.close()
+    for w in caught:
+        _LOG.warning("%s", w.message)
     options = BuildOptions(seed=args.seed, m=args.m, adaptive=not args.constant_stiffness,
                            z_method=args.z_method, percentile=args.z_percentile,
                            mean_rerun=args.mean_rerun, prealign=args.prealign,
@@ -145,6 +158,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
     print(f"wrote {path}: tooth {ssm.fdi}, {len(library.members)} members, {ssm.n_points} vertices, "
           f"{ssm.n_modes} modes; NICP residual median {np.median(result.rms_mm):.4f} mm; "
           f"{result.seconds['total']:.1f} s")
+    for name, rms in result.outliers:
+        print(f"  registered badly: {name}: NICP residual {rms:.4f} mm RMS")
     return 0
 
 
@@ -173,8 +188,11 @@ def _cmd_info(args: argparse.Namespace) -> int:
         print(f"  library: {prov['library'].get('spec')} ({prov['library'].get('n')} members), "
               f"reference {prov['reference']['name']}, seed {prov['options']['seed']}, "
               f"adaptive {prov['options']['adaptive']}")
-        for w in prov.get("warnings", []):
+        for w in prov["library"].get("warnings", []) + prov.get("warnings", []):
             print(f"  warning: {w}")
+        for item in prov.get("outliers", {}).get("members", []):
+            print(f"  registered badly: {item['name']}: NICP residual {item['rms_mm']:.4f} mm RMS "
+                  f"(limit {prov['outliers']['limit_mm']:.4f})")
     else:
         print(f"  provenance: {json.dumps(prov)}")
     return 0

@@ -27,7 +27,8 @@ from recon.ssm.prepare import PreparedMember, prepare_member
 from synth import __version__
 from synth.core.errors import InputError
 
-__all__ = ["BuildOptions", "BuildResult", "SSMBuildWarning", "build_ssm", "decimate", "pca"]
+__all__ = ["BuildOptions", "BuildResult", "SSMBuildWarning", "build_ssm", "decimate", "pca",
+           "residual_outliers"]
 
 
 class SSMBuildWarning(UserWarning):
@@ -74,6 +75,12 @@ class BuildOptions:
         A member whose NICP residual exceeds this, or whose inlier fraction is below
         `min_inlier_fraction`, counts as not converged (a warning; an error with `strict`).
     min_inlier_fraction : float
+    outlier_mads : float
+        A member whose NICP residual exceeds the library's median by more than this many robust
+        standard deviations (1.4826 MAD) and `outlier_floor_mm` registered badly: it is reported
+        (`residual_outliers`; a warning and ``provenance['outliers']``), not removed.
+    outlier_floor_mm : float
+        Residuals up to this are never reported (a tight library has a tiny MAD).
     strict : bool
     workers : int
         Processes (default: min(2, cpu count)).
@@ -97,6 +104,8 @@ class BuildOptions:
     mean_rerun: bool = False
     max_rms_mm: float = 0.1
     min_inlier_fraction: float = 0.7
+    outlier_mads: float = 3.0
+    outlier_floor_mm: float = 0.03
     strict: bool = False
     workers: int | None = None
 
@@ -122,6 +131,8 @@ class BuildResult:
         Wall time of each stage.
     warnings : list of str
     options : BuildOptions
+    outliers : list of (str, float)
+        Members that registered badly (`residual_outliers`): name and NICP residual, mm RMS.
     """
 
     ssm: SSM
@@ -134,6 +145,45 @@ class BuildResult:
     seconds: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     options: BuildOptions = field(default_factory=BuildOptions)
+    outliers: list[tuple[str, float]] = field(default_factory=list)
+
+
+def residual_outliers(rms_mm: np.ndarray, *, mads: float = 3.0, floor_mm: float = 0.03
+                      ) -> tuple[np.ndarray, float]:
+    """The members whose registration residual is an outlier of the library's.
+
+    A residual counts when it exceeds both ``median + mads * 1.4826 * MAD`` (1.4826 MAD estimates
+    the standard deviation of normal residuals robustly, so one bad member does not hide itself)
+    and `floor_mm`.
+
+    Parameters
+    ----------
+    rms_mm : (K,) float
+        NICP residual per member, mm RMS.
+    mads : float, keyword-only
+    floor_mm : float, keyword-only
+
+    Returns
+    -------
+    indices : (k,) int64
+        The outliers, in member order.
+    limit_mm : float
+        The residual above which a member counts.
+
+    Raises
+    ------
+    InputError
+        If `rms_mm` is empty or not finite, or `mads` or `floor_mm` is negative.
+    """
+    r = np.asarray(rms_mm, dtype=np.float64).ravel()
+    if len(r) == 0 or not np.isfinite(r).all():
+        raise InputError(f"rms_mm has {len(r)} values{'' if np.isfinite(r).all() else ', not all finite'}; "
+                         "expected one finite residual per member")
+    if not (mads >= 0 and floor_mm >= 0):
+        raise InputError(f"mads={mads!r}, floor_mm={floor_mm!r}; expected both >= 0")
+    median = float(np.median(r))
+    limit = max(median + mads * 1.4826 * float(np.median(np.abs(r - median))), float(floor_mm))
+    return np.flatnonzero(r > limit), limit
 
 
 def decimate(mesh: trimesh.Trimesh, n_vertices: int) -> trimesh.Trimesh:
@@ -257,20 +307,23 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
     Raises
     ------
     InputError
-        If the library has fewer than 5 members, a member cannot be prepared (the message names
+        If the library has fewer members than it needs (``library.min_members``: 5, or 3 for an
+        'ios:' library), a member cannot be prepared (the message names
         it), `prepared` does not match the library, or with ``strict`` a member's NICP does not
         converge.
 
     Warns
     -----
     SSMBuildWarning
-        A member's NICP did not converge (named), or Z_th fell back from 'contour' to 'percentile'.
+        A member's NICP did not converge (named), members registered badly (named with their
+        residuals, `residual_outliers`), or Z_th fell back from 'contour' to 'percentile'.
     """
     opts = options or BuildOptions()
     members = library.members
-    if len(members) < MIN_MEMBERS:
+    minimum = getattr(library, "min_members", MIN_MEMBERS)
+    if len(members) < minimum:
         raise InputError(f"library {library.spec!r} has {len(members)} members; expected at least "
-                         f"{MIN_MEMBERS} for an SSM")
+                         f"{minimum} for an SSM")
     if opts.z_method not in ("contour", "percentile"):
         raise InputError(f"z_method={opts.z_method!r}; expected 'contour' or 'percentile'")
     workers = opts.workers or min(2, os.cpu_count() or 1)
@@ -340,6 +393,15 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
             if opts.strict:
                 raise InputError(text)
             _warn(messages, text)
+    bad, limit = residual_outliers(rms, mads=opts.outlier_mads, floor_mm=opts.outlier_floor_mm)
+    outliers = [(prepared[i].name, float(rms[i])) for i in bad]
+    if outliers:
+        listed = ", ".join(f"{name} ({r:.3f} mm)" for name, r in outliers)
+        _warn(messages, f"{len(outliers)} of {len(members)} members registered badly (NICP "
+                        f"residual above {limit:.3f} mm RMS: the median {np.median(rms):.3f} + "
+                        f"{opts.outlier_mads:g} x 1.4826 MAD, at least {opts.outlier_floor_mm:g}): "
+                        f"{listed}; look at them (wrong tooth, frame or scan defects) and remove "
+                        "them or rebuild")
 
     mean, modes, variances = pca(registered)
     sigma = np.sqrt(np.mean(np.sum((registered - mean) ** 2, axis=2), axis=0))
@@ -353,6 +415,8 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
                       "vertices": int(len(reference.vertices)), "mean_rerun": opts.mean_rerun},
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in opts.__dict__.items()},
         "nicp_rms_mm": [float(r) for r in rms],
+        "outliers": {"limit_mm": round(float(limit), 5),
+                     "members": [{"name": name, "rms_mm": r} for name, r in outliers]},
         "z_th_members": [float(p.z_th) for p in prepared],
         "warnings": messages,
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
@@ -363,7 +427,7 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
               weights=weights, z_th=z_th, l0_mm=l0, provenance=provenance)
     return BuildResult(ssm=ssm, registered=registered, prepared=prepared, reference_index=ref_index,
                        reference=reference, rms_mm=rms, inlier_fraction=inliers, seconds=seconds,
-                       warnings=messages, options=opts)
+                       warnings=messages, options=opts, outliers=outliers)
 
 
 def _versions() -> dict[str, str]:

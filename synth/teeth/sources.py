@@ -11,7 +11,7 @@ from synth.teeth.files import IOSSource
 from synth.teeth.procedural import ProceduralSource
 from synth.teeth.ssm import SSMSource
 
-__all__ = ["SOURCE_KINDS", "IOS_OPTIONS", "source_from_spec"]
+__all__ = ["SOURCE_KINDS", "IOS_OPTIONS", "ios_options", "source_from_spec"]
 
 #: Options of 'ios:PATH?key=value&...' (passed to `synth.teeth.files.IOSSource`).
 IOS_OPTIONS = ("up", "anterior", "frame", "units", "cap")
@@ -25,6 +25,40 @@ SOURCE_KINDS = {
                 "labelled jaw scan (Teeth3DS OBJ + JSON, or VTK .vtp); options as "
                 "'ios:PATH?frame=arch' or '?up=-y&anterior=+z&units=mm'",
 }
+
+
+def ios_options(text: str, *, spec: str | None = None) -> tuple[str, dict[str, object]]:
+    """Split 'PATH?key=value&...' (the part of an 'ios:' spec after the colon) into PATH and options.
+
+    Parameters
+    ----------
+    text : str
+        'PATH' or 'PATH?key=value&...' with keys `IOS_OPTIONS`.
+    spec : str, keyword-only
+        The whole spec, for messages (default 'ios:' + `text`).
+
+    Returns
+    -------
+    path : str
+        PATH as written.
+    options : dict
+        Keyword arguments of `synth.teeth.files.IOSSource` ('cap' as a bool, the rest as strings).
+
+    Raises
+    ------
+    InputError
+        If an option is not KEY=VALUE with a known KEY.
+    """
+    spec = f"ios:{text}" if spec is None else spec
+    path, _, query = text.partition("?")
+    options: dict[str, object] = {}
+    for item in filter(None, query.split("&")):
+        key, eq, value = item.partition("=")
+        if key not in IOS_OPTIONS or not eq or not value:
+            raise InputError(f"teeth source {spec!r}: option {item!r} not understood; expected "
+                             f"KEY=VALUE with KEY one of {list(IOS_OPTIONS)}")
+        options[key] = value if key != "cap" else value.lower() in ("1", "true", "yes")
+    return path, options
 
 
 def source_from_spec(spec: str) -> TeethSource:
@@ -52,14 +86,8 @@ def source_from_spec(spec: str) -> TeethSource:
         if not rest:
             raise InputError(f"teeth source {spec!r} needs a path: '{kind}:PATH'")
         options: dict[str, object] = {}
-        if kind == "ios" and "?" in rest:
-            rest, _, query = rest.partition("?")
-            for item in filter(None, query.split("&")):
-                key, eq, value = item.partition("=")
-                if key not in IOS_OPTIONS or not eq or not value:
-                    raise InputError(f"teeth source {spec!r}: option {item!r} not understood; expected "
-                                     f"KEY=VALUE with KEY one of {list(IOS_OPTIONS)}")
-                options[key] = value if key != "cap" else value.lower() in ("1", "true", "yes")
+        if kind == "ios":
+            rest, options = ios_options(rest, spec=spec)
         path = Path(rest.replace("{shared}", str(shared_root()))).expanduser()
         if not path.exists():
             raise InputError(f"teeth source {spec!r}: {path} does not exist")
