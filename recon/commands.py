@@ -160,6 +160,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
           f"{result.seconds['total']:.1f} s")
     for name, rms in result.outliers:
         print(f"  registered badly: {name}: NICP residual {rms:.4f} mm RMS")
+    for name, distance in result.shape_outliers:
+        print(f"  far from the others: {name}: {distance:.4f} mm from the median of the other members")
     return 0
 
 
@@ -193,6 +195,9 @@ def _cmd_info(args: argparse.Namespace) -> int:
         for item in prov.get("outliers", {}).get("members", []):
             print(f"  registered badly: {item['name']}: NICP residual {item['rms_mm']:.4f} mm RMS "
                   f"(limit {prov['outliers']['limit_mm']:.4f})")
+        for item in prov.get("shape_outliers", {}).get("members", []):
+            print(f"  far from the others: {item['name']}: {item['distance_mm']:.4f} mm from the median "
+                  f"of the other members (limit {prov['shape_outliers']['limit_mm']:.4f})")
     else:
         print(f"  provenance: {json.dumps(prov)}")
     return 0

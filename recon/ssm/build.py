@@ -28,7 +28,7 @@ from synth import __version__
 from synth.core.errors import InputError
 
 __all__ = ["BuildOptions", "BuildResult", "SSMBuildWarning", "build_ssm", "decimate", "pca",
-           "residual_outliers"]
+           "residual_outliers", "shape_outliers"]
 
 
 class SSMBuildWarning(UserWarning):
@@ -81,6 +81,11 @@ class BuildOptions:
         (`residual_outliers`; a warning and ``provenance['outliers']``), not removed.
     outlier_floor_mm : float
         Residuals up to this are never reported (a tight library has a tiny MAD).
+    shape_outlier_floor_mm : float
+        A member whose registered shape lies farther from the median of the others than the
+        library's median by `outlier_mads` robust standard deviations and at least this is reported
+        too (`shape_outliers`): NICP follows a wrong shape (another tooth type, a crown upside
+        down) closely, so a low residual alone does not clear a member.
     strict : bool
     workers : int
         Processes (default: min(2, cpu count)).
@@ -106,6 +111,7 @@ class BuildOptions:
     min_inlier_fraction: float = 0.7
     outlier_mads: float = 3.0
     outlier_floor_mm: float = 0.03
+    shape_outlier_floor_mm: float = 0.1
     strict: bool = False
     workers: int | None = None
 
@@ -133,6 +139,9 @@ class BuildResult:
     options : BuildOptions
     outliers : list of (str, float)
         Members that registered badly (`residual_outliers`): name and NICP residual, mm RMS.
+    shape_outliers : list of (str, float)
+        Members whose registered shape is far from the others' (`shape_outliers`): name and mean
+        vertex distance to the median of the other members, mm.
     """
 
     ssm: SSM
@@ -146,6 +155,52 @@ class BuildResult:
     warnings: list[str] = field(default_factory=list)
     options: BuildOptions = field(default_factory=BuildOptions)
     outliers: list[tuple[str, float]] = field(default_factory=list)
+    shape_outliers: list[tuple[str, float]] = field(default_factory=list)
+
+
+def _robust_limit(values: np.ndarray, mads: float, floor: float) -> float:
+    median = float(np.median(values))
+    return max(median + mads * 1.4826 * float(np.median(np.abs(values - median))), float(floor))
+
+
+def shape_outliers(registered: np.ndarray, *, mads: float = 3.0, floor_mm: float = 0.1
+                   ) -> tuple[np.ndarray, np.ndarray, float]:
+    """The members whose registered shape lies far from the rest of the library.
+
+    Each member's distance is the mean vertex distance of its registration to the per-coordinate
+    median of the OTHER members' registrations (so an outlier pulls neither its own reference nor,
+    much, the others'); it counts when it exceeds both ``median + mads * 1.4826 * MAD`` of these
+    distances and `floor_mm`.
+
+    Parameters
+    ----------
+    registered : (K, n, 3) float
+        The template registered onto every member (corresponding vertices), K >= 3.
+    mads, floor_mm : float, keyword-only
+
+    Returns
+    -------
+    indices : (k,) int64
+        The outliers, in member order.
+    distances_mm : (K,) float64
+        Every member's distance to the median of the others.
+    limit_mm : float
+
+    Raises
+    ------
+    InputError
+        If `registered` is not (K, n, 3) with K >= 3 and finite, or `mads` or `floor_mm` is
+        negative.
+    """
+    x = np.asarray(registered, dtype=np.float64)
+    if x.ndim != 3 or x.shape[2] != 3 or len(x) < 3 or not np.isfinite(x).all():
+        raise InputError(f"registered has shape {x.shape}; expected finite (K, n, 3) with K >= 3")
+    if not (mads >= 0 and floor_mm >= 0):
+        raise InputError(f"mads={mads!r}, floor_mm={floor_mm!r}; expected both >= 0")
+    distances = np.array([np.linalg.norm(x[k] - np.median(np.delete(x, k, axis=0), axis=0),
+                                         axis=1).mean() for k in range(len(x))])
+    limit = _robust_limit(distances, mads, floor_mm)
+    return np.flatnonzero(distances > limit), distances, limit
 
 
 def residual_outliers(rms_mm: np.ndarray, *, mads: float = 3.0, floor_mm: float = 0.03
@@ -181,8 +236,7 @@ def residual_outliers(rms_mm: np.ndarray, *, mads: float = 3.0, floor_mm: float 
                          "expected one finite residual per member")
     if not (mads >= 0 and floor_mm >= 0):
         raise InputError(f"mads={mads!r}, floor_mm={floor_mm!r}; expected both >= 0")
-    median = float(np.median(r))
-    limit = max(median + mads * 1.4826 * float(np.median(np.abs(r - median))), float(floor_mm))
+    limit = _robust_limit(r, mads, floor_mm)
     return np.flatnonzero(r > limit), limit
 
 
@@ -402,6 +456,17 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
                         f"{opts.outlier_mads:g} x 1.4826 MAD, at least {opts.outlier_floor_mm:g}): "
                         f"{listed}; look at them (wrong tooth, frame or scan defects) and remove "
                         "them or rebuild")
+    far, shape_distance, shape_limit = shape_outliers(
+        registered, mads=opts.outlier_mads, floor_mm=opts.shape_outlier_floor_mm)
+    far_members = [(prepared[i].name, float(shape_distance[i])) for i in far]
+    if far_members:
+        listed = ", ".join(f"{name} ({d:.3f} mm)" for name, d in far_members)
+        _warn(messages, f"{len(far_members)} of {len(members)} members registered far from the "
+                        f"others' shapes (mean vertex distance to the median of the others above "
+                        f"{shape_limit:.3f} mm: the median {np.median(shape_distance):.3f} + "
+                        f"{opts.outlier_mads:g} x 1.4826 MAD, at least "
+                        f"{opts.shape_outlier_floor_mm:g}): {listed}; look at them (another tooth "
+                        "type, upside down, another frame) and remove them or rebuild")
 
     mean, modes, variances = pca(registered)
     sigma = np.sqrt(np.mean(np.sum((registered - mean) ** 2, axis=2), axis=0))
@@ -417,6 +482,9 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
         "nicp_rms_mm": [float(r) for r in rms],
         "outliers": {"limit_mm": round(float(limit), 5),
                      "members": [{"name": name, "rms_mm": r} for name, r in outliers]},
+        "shape_outliers": {"limit_mm": round(float(shape_limit), 5),
+                           "distance_mm": [round(float(d), 5) for d in shape_distance],
+                           "members": [{"name": name, "distance_mm": d} for name, d in far_members]},
         "z_th_members": [float(p.z_th) for p in prepared],
         "warnings": messages,
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
@@ -427,7 +495,8 @@ def build_ssm(library: Library, *, options: BuildOptions | None = None,
               weights=weights, z_th=z_th, l0_mm=l0, provenance=provenance)
     return BuildResult(ssm=ssm, registered=registered, prepared=prepared, reference_index=ref_index,
                        reference=reference, rms_mm=rms, inlier_fraction=inliers, seconds=seconds,
-                       warnings=messages, options=opts, outliers=outliers)
+                       warnings=messages, options=opts, outliers=outliers,
+                       shape_outliers=far_members)
 
 
 def _versions() -> dict[str, str]:

@@ -12,7 +12,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from recon.ssm import BuildOptions, SSMBuildWarning, build_ssm, load_library, save_ssm
-from recon.ssm.build import residual_outliers
+from recon.ssm.build import residual_outliers, shape_outliers
 from recon.ssm.library import (
     MIN_IOS_MEMBERS,
     Library,
@@ -279,3 +279,45 @@ def test_cli_help_lists_the_ios_spec_and_the_mirror_flag(capsys):
         main(["ssm", "build", "--help"])
     out = capsys.readouterr().out
     assert "ios:FOLDER" in out and "--mirror-contralateral" in out
+
+
+def test_shape_outlier_rule_on_given_registrations():
+    # five members: four are the same shape up to 0.02 mm noise, one is shifted 1 mm on every vertex
+    rng = np.random.default_rng(3)
+    base = rng.normal(0, 3, (200, 3))
+    x = np.stack([base + rng.normal(0, 0.02, base.shape) for _ in range(5)])
+    x[3] += [1.0, 0.0, 0.0]
+    bad, distances, limit = shape_outliers(x)
+    assert bad.tolist() == [3]
+    # the median of the others ignores the shifted one: each near-copy is its noise away from it
+    # (0.02 mm per coordinate: about 0.04 mm), the shifted one 1 mm
+    assert distances[3] == pytest.approx(1.0, abs=0.05)
+    assert np.all(distances[[0, 1, 2, 4]] < 0.06), distances
+    assert distances[[0, 1, 2, 4]].max() < limit < distances[3]
+    # the floor keeps a tight library quiet, however small its spread
+    assert shape_outliers(x[[0, 1, 2, 4]], floor_mm=0.1)[0].tolist() == []
+    with pytest.raises(InputError, match="expected finite"):
+        shape_outliers(x[:2])
+    with pytest.raises(InputError, match=">= 0"):
+        shape_outliers(x, mads=-1.0)
+
+
+@pytest.mark.slow
+def test_build_reports_an_upside_down_member_that_registered_closely(sjtu_crowns_dir):
+    # NICP follows a crown turned upside down closely (a low residual), but its registered shape
+    # lies far from the other members': the shape rule names it
+    base = IOSSource(sjtu_crowns_dir / _CROWN.format(26), frame="arch").sample(26, 0).mesh
+    scales = [(1.0, 1.0, 1.0), (1.04, 0.97, 1.0), (0.97, 1.03, 1.02), (1.02, 1.02, 0.96)]
+    members = [LibraryMember(f"crown{i}.stl", trimesh.Trimesh(base.vertices * s, base.faces), 26)
+               for i, s in enumerate(scales)]
+    flipped = base.copy()
+    flipped.apply_transform(trimesh.transformations.rotation_matrix(np.pi, [1, 0, 0]))
+    members.append(LibraryMember("upside_down26.stl", flipped, 26))
+    lib = Library("ios:synthetic", 26, members, min_members=3)
+    with pytest.warns(SSMBuildWarning, match=r"far from the others' shapes .*upside_down26\.stl"):
+        result = build_ssm(lib, options=BuildOptions(seed=1, **{**_FAST, "m": 300}))
+    assert result.reference_index != 4
+    assert [name for name, _ in result.shape_outliers] == ["upside_down26.stl"]
+    prov = result.ssm.provenance["shape_outliers"]
+    assert prov["members"][0]["name"] == "upside_down26.stl"
+    assert max(prov["distance_mm"][:4]) < prov["limit_mm"] < prov["distance_mm"][4]
