@@ -144,8 +144,9 @@ def _landmark_definition(library) -> tuple:
     table = landmarks.table()
     counts = {kind: int(landmarks.of_kind(kind).sum()) for kind in KINDS}
     info = {"counts": counts, "n_ill_defined": int(landmarks.ill_defined.sum()),
-            "ill_defined": [{"name": r["name"], "spread_mm": r["spread_mm"],
-                             "flat_radius_mm": r["flat_radius_mm"]} for r in table if r["ill_defined"]],
+            "ill_defined": [{k: r[k] for k in ("name", "spread_mm", "spread_median_mm",
+                                               "found_fraction", "flat_radius_mm")}
+                            for r in table if r["ill_defined"]],
             "table": table, "seconds": round(time.perf_counter() - t, 2)}
     return landmarks, info
 
@@ -181,17 +182,20 @@ def _real_ssm_entry(args, fdi: int) -> dict:
     for name in args.variants:
         result = default if name == "default" else build_ssm(
             library, options=replace(BuildOptions(), **VARIANTS[name]), prepared=default.prepared)
+        lm = landmark_error(result, library, landmarks)
         row = {"truth": _round(correspondence_error(result, library).summary()),
-               "landmarks": _landmark_summary(result, library, landmarks), **_registration(result)}
+               "landmarks": _round(lm.summary()),
+               "landmarks_per_name_mm": _round(lm.per_landmark()), **_registration(result)}
         if name in ("default", "default_constant_stiffness", "paper_nicp") and not args.no_quality:
             row.update(_quality(result))
         entry["variants"][name] = row
         print("ssm", fdi, name, json.dumps(row), flush=True)
     pairs = [("default", "default_constant_stiffness"), ("paper_nicp", "paper_nicp_constant_stiffness")]
     entry["adaptive_minus_constant_landmarks_mm"] = {
-        f"{a} - {b}": {f"{kind}_mean_mm": round(entry["variants"][a]["landmarks"][f"{kind}_mean_mm"]
-                                                - entry["variants"][b]["landmarks"][f"{kind}_mean_mm"], 4)
-                       for kind in (*KINDS, "fissure_across")}
+        f"{a} - {b}": {key: round(entry["variants"][a]["landmarks"][key]
+                                  - entry["variants"][b]["landmarks"][key], 4)
+                       for kind in (*KINDS, "fissure_across")
+                       for key in (f"{kind}_mean_mm", f"all_{kind}_mean_mm")}
         for a, b in pairs if a in entry["variants"] and b in entry["variants"]}
     if entry["adaptive_minus_constant_landmarks_mm"]:
         print("adaptive - constant", json.dumps(entry["adaptive_minus_constant_landmarks_mm"]),

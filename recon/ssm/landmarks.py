@@ -120,9 +120,13 @@ class LandmarkSet:
         As in `OcclusalLandmarks`.
     spread_mm : (L,) float64
         Mean distance between where a landmark is carried and where it is found again on the
-        members (`landmark_spread`; across the line for fissure points); NaN until measured.
+        members where its kind is found (`landmark_spread`; across the line for fissure points);
+        empty until measured.
     ill_defined : (L,) bool
-        Spread above the limit or top too flat; left out of the error means.
+        Spread above the limit, found on too few members, or top too flat; left out of the error
+        means.
+    spread_median_mm, found_fraction : (L,) float64
+        The median of the same distances, and the share of members on which the kind was found.
     """
 
     fdi: int | None
@@ -135,6 +139,8 @@ class LandmarkSet:
     prominence_mm: np.ndarray
     spread_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
     ill_defined: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    spread_median_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    found_fraction: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def carry(self, coarse: np.ndarray) -> np.ndarray:
         """(L, 3) float64 the landmarks on the shape with coarse vertices `coarse` (n, 3)."""
@@ -150,13 +156,18 @@ class LandmarkSet:
 
     def table(self) -> list[dict]:
         """One dict per landmark: name, kind, point, spread, flat radius, prominence, ill-defined."""
-        spread = self.spread_mm if self.spread_mm.size else np.full(len(self.names), np.nan)
+        empty = np.full(len(self.names), np.nan)
+        spread = self.spread_mm if self.spread_mm.size else empty
+        median = self.spread_median_mm if self.spread_median_mm.size else empty
+        found = self.found_fraction if self.found_fraction.size else empty
         bad = self.ill_defined if self.ill_defined.size else np.zeros(len(self.names), bool)
         return [{"name": n, "kind": k, "point_mm": [round(float(c), 3) for c in p],
-                 "spread_mm": _rounded(s), "flat_radius_mm": _rounded(f),
+                 "spread_mm": _rounded(s), "spread_median_mm": _rounded(m),
+                 "found_fraction": _rounded(f_), "flat_radius_mm": _rounded(f),
                  "prominence_mm": _rounded(q), "ill_defined": bool(b)}
-                for n, k, p, s, f, q, b in zip(self.names, self.kinds, self.points, spread,
-                                               self.flat_radius_mm, self.prominence_mm, bad)]
+                for n, k, p, s, m, f_, f, q, b in zip(self.names, self.kinds, self.points, spread,
+                                                      median, found, self.flat_radius_mm,
+                                                      self.prominence_mm, bad)]
 
 
 def _rounded(x: float) -> float | None:
@@ -525,13 +536,13 @@ def ssm_landmarks(real, *, vertices: np.ndarray | None = None, **detect_options)
 
 def landmark_spread(landmarks: LandmarkSet, real, members: Sequence[np.ndarray], *,
                     max_spread_mm: float = 0.15, max_flat_radius_mm: float = 0.6,
-                    **detect_options) -> LandmarkSet:
+                    min_found_fraction: float = 0.9, **detect_options) -> LandmarkSet:
     """How well each landmark is defined: found again on every member's own surface.
 
     On member k's true fine mesh (``real.refine @ members[k]``) the landmarks are detected afresh
     (`detect_landmarks`, same options); each carried landmark is compared with the nearest
     detected landmark of its kind (fissure points: the distance to the detected fissure line).
-    The spread is the mean of that distance over the members.
+    The spread is the mean of that distance over the members on which the kind is found.
 
     Parameters
     ----------
@@ -544,6 +555,8 @@ def landmark_spread(landmarks: LandmarkSet, real, members: Sequence[np.ndarray],
     max_flat_radius_mm : float, keyword-only
         A cusp or fossa whose top (bottom) within the flat tolerance is wider than this (equivalent
         radius) is ill-defined.
+    min_found_fraction : float, keyword-only
+        A landmark whose kind is found on fewer of the members than this share is ill-defined.
     **detect_options
         Passed to `detect_landmarks`.
 
@@ -571,7 +584,7 @@ def landmark_spread(landmarks: LandmarkSet, real, members: Sequence[np.ndarray],
         try:
             found = detect_landmarks(fine, fdi=landmarks.fdi, **detect_options)
         except InputError:
-            distance[k] = np.inf
+            distance[k] = np.nan
             continue
         carried = landmarks.carry(coarse)
         for kind in KINDS:
@@ -581,14 +594,22 @@ def landmark_spread(landmarks: LandmarkSet, real, members: Sequence[np.ndarray],
             if kind == "fissure":
                 line = fine.vertices[found.fissure_path]
                 distance[k, mine] = (polyline_distance(carried[mine], line) if len(line)
-                                     else np.inf)
+                                     else np.nan)
                 continue
             theirs = found.points[found.of_kind(kind)]
             distance[k, mine] = (cKDTree(theirs).query(carried[mine])[0] if len(theirs)
-                                 else np.inf)
-    spread = distance.mean(axis=0)
+                                 else np.nan)
+    found = np.isfinite(distance)
+    fraction = found.mean(axis=0)
+    with np.errstate(invalid="ignore"):
+        spread = np.where(fraction > 0, np.nansum(distance, axis=0) / np.maximum(found.sum(axis=0), 1),
+                          np.inf)
+        median = np.array([np.median(d[np.isfinite(d)]) if np.isfinite(d).any() else np.inf
+                           for d in distance.T])
     flat = np.nan_to_num(landmarks.flat_radius_mm, nan=0.0) > max_flat_radius_mm
-    return replace(landmarks, spread_mm=spread, ill_defined=(spread > max_spread_mm) | flat)
+    bad = (spread > max_spread_mm) | flat | (fraction < min_found_fraction)
+    return replace(landmarks, spread_mm=spread, ill_defined=bad, spread_median_mm=median,
+                   found_fraction=fraction)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -622,10 +643,16 @@ class LandmarkError:
     anchor_off_mm: np.ndarray
     reference_index: int
 
+    def per_landmark(self) -> dict[str, float]:
+        """Mean error of each landmark over the members (the reference left out), mm."""
+        rows = np.arange(self.per_landmark_mm.shape[0]) != self.reference_index
+        return {n: float(e) for n, e in zip(self.landmarks.names, self.per_landmark_mm[rows].mean(axis=0))}
+
     def summary(self, *, members: Sequence[int] | None = None) -> dict[str, float]:
         """Mean error per kind over the well-defined landmarks and the members (the reference
-        left out): ``cusp_mean_mm`` ..., ``fissure_across_mean_mm``, ``ill_defined_mean_mm`` (the
-        ill-defined ones, reported apart), counts, and ``anchor_off_mean_mm``."""
+        left out): ``cusp_mean_mm`` ..., ``fissure_across_mean_mm``; the same over every landmark
+        of the kind (``all_cusp_mean_mm`` ...); ``ill_defined_mean_mm`` (the ill-defined ones
+        together), counts, and ``anchor_off_mean_mm``."""
         rows = np.arange(self.per_landmark_mm.shape[0]) if members is None else np.asarray(members)
         rows = rows[rows != self.reference_index]
         kinds = np.array(self.landmarks.kinds)
@@ -633,16 +660,22 @@ class LandmarkError:
                else np.zeros(len(kinds), bool))
         err = self.per_landmark_mm[rows]
         out: dict[str, float] = {}
+        def mean(values, use):
+            return float(values[:, use].mean()) if use.any() and len(rows) else float("nan")
+
         for kind in KINDS:
             use = (kinds == kind) & ~bad
             out[f"n_{kind}"] = int(use.sum())
-            out[f"{kind}_mean_mm"] = float(err[:, use].mean()) if use.any() and len(rows) else np.nan
+            out[f"{kind}_mean_mm"] = mean(err, use)
             if kind == "fissure":
-                out["fissure_across_mean_mm"] = (float(self.across_mm[rows][:, use].mean())
-                                                 if use.any() and len(rows) else np.nan)
+                out["fissure_across_mean_mm"] = mean(self.across_mm[rows], use)
+        for kind in KINDS:
+            # every landmark of the kind, ill-defined ones included
+            out[f"all_{kind}_mean_mm"] = mean(err, kinds == kind)
+        out["all_fissure_across_mean_mm"] = mean(self.across_mm[rows], kinds == "fissure")
         out["n_ill_defined"] = int(bad.sum())
-        out["ill_defined_mean_mm"] = float(err[:, bad].mean()) if bad.any() and len(rows) else np.nan
-        out["anchor_off_mean_mm"] = float(self.anchor_off_mm[~bad].mean()) if (~bad).any() else np.nan
+        out["ill_defined_mean_mm"] = mean(err, bad)
+        out["anchor_off_mean_mm"] = float(self.anchor_off_mm.mean())
         return out
 
 
