@@ -126,7 +126,7 @@ class LandmarkSet:
         Spread above the limit, found on too few members, or top too flat; left out of the error
         means.
     spread_median_mm, found_fraction : (L,) float64
-        The median of the same distances, and the share of members on which the kind was found.
+        The median of the same distances, and the share of members on which it was found.
     """
 
     fdi: int | None
@@ -541,8 +541,9 @@ def landmark_spread(landmarks: LandmarkSet, real, members: Sequence[np.ndarray],
 
     On member k's true fine mesh (``real.refine @ members[k]``) the landmarks are detected afresh
     (`detect_landmarks`, same options); each carried landmark is compared with the nearest
-    detected landmark of its kind (fissure points: the distance to the detected fissure line).
-    The spread is the mean of that distance over the members on which the kind is found.
+    detected landmark of its kind (a ridge: with the ridge of the same name; fissure points: the
+    distance to the detected fissure line). The spread is the mean of that distance over the
+    members on which it is found.
 
     Parameters
     ----------
@@ -595,6 +596,13 @@ def landmark_spread(landmarks: LandmarkSet, real, members: Sequence[np.ndarray],
                 line = fine.vertices[found.fissure_path]
                 distance[k, mine] = (polyline_distance(carried[mine], line) if len(line)
                                      else np.nan)
+                continue
+            if kind == "ridge":
+                # a ridge is its pair's: the mesial one is not found again in the distal one
+                for i in np.flatnonzero(mine):
+                    name = landmarks.names[i]
+                    distance[k, i] = (np.linalg.norm(carried[i] - found.points[found.names.index(name)])
+                                      if name in found.names else np.nan)
                 continue
             theirs = found.points[found.of_kind(kind)]
             distance[k, mine] = (cKDTree(theirs).query(carried[mine])[0] if len(theirs)

@@ -37,12 +37,13 @@ def _gauss(x, y, cx, cy, sigma):
     return np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * sigma**2))
 
 
-def _crown(shift=(0.0, 0.0), flat_top: bool = False) -> trimesh.Trimesh:
+def _crown(shift=(0.0, 0.0), flat_top: bool = False, distal_ridge: bool = True) -> trimesh.Trimesh:
     """Four cusps (sigma 0.8 mm, 1 mm high) at (+-2, +-2), marginal-ridge crests along y = +-2, a
     valley along x = 0 between them and two pits at (0, +-0.6): by symmetry the marginal ridges'
     saddles are at (0, +-2), the fossae at (0, +-0.6) and the fissure on x = 0, while the groove
     notches at (+-2, 0) are saddles too. `shift` moves the cusp B1 at (2, 2); `flat_top` cuts every
-    cusp flat at 1 mm (and leaves the ridges out)."""
+    cusp flat at 1 mm (and leaves the ridges out); without `distal_ridge` the distal cusps meet in a
+    concave saddle (no crest)."""
     x, y, faces = _grid()
     centres = [(2.0 + shift[0], 2.0 + shift[1]), (2.0, -2.0), (-2.0, 2.0), (-2.0, -2.0)]
     if flat_top:
@@ -51,7 +52,7 @@ def _crown(shift=(0.0, 0.0), flat_top: bool = False) -> trimesh.Trimesh:
         z = sum(_gauss(x, y, cx, cy, 0.8) for cx, cy in centres)
     flat_in_x = np.exp(-((x / 3.0) ** 16))          # 1 between the cusps, 0 beyond them
     z = z + (0.0 if flat_top else 0.4) * flat_in_x * (np.exp(-((y - 2) ** 2) / (2 * 0.25**2))
-                               + np.exp(-((y + 2) ** 2) / (2 * 0.25**2)))
+                               + float(distal_ridge) * np.exp(-((y + 2) ** 2) / (2 * 0.25**2)))
     valley = np.exp(-x**2 / (2 * 0.3**2)) * np.exp(-((y / 1.3) ** 4))
     z = z - 0.3 * valley - 0.3 * (_gauss(x, y, 0, 0.6, 0.25) + _gauss(x, y, 0, -0.6, 0.25))
     return trimesh.Trimesh(np.c_[x, y, z], faces, process=False)
@@ -193,6 +194,13 @@ def test_moved_or_flat_topped_cusps_are_ill_defined():
     assert not spread.ill_defined[landmarks.names.index("cusp_L2")]
     strict = landmark_spread(landmarks, real, [mesh.vertices, moved], max_spread_mm=0.1)
     assert strict.ill_defined[b1]
+    # a member without a distal marginal ridge: that ridge is found on half the members only
+    assert "ridge_distal" not in detect_landmarks(_crown(distal_ridge=False)).names
+    half = landmark_spread(landmarks, real, [mesh.vertices, _crown(distal_ridge=False).vertices])
+    mesial, distal = landmarks.names.index("ridge_mesial"), landmarks.names.index("ridge_distal")
+    assert half.found_fraction[distal] == 0.5 and half.ill_defined[distal]
+    assert half.found_fraction[mesial] == 1.0 and half.spread_mm[mesial] < 0.01
+    assert not half.ill_defined[mesial]
     # flat tops: the area within 0.05 mm of the tip is a disc of radius ~0.8 sqrt(2 ln 1.5) mm
     flat = _crown(flat_top=True)
     found = detect_landmarks(flat)
