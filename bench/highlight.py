@@ -10,7 +10,10 @@ are limited to --threads threads (default 2, the target machine). Writes JSON::
      "runs": [...], "target_s": 1.0, "meets_target": bool, "note": ...}, "frame": {...}}}}
 
 ``median_s`` is wall-clock, ``cpu_s`` the process CPU time of the median run (the machine may be
-shared: wall time then exceeds CPU time). The target is 1 s per image for the classical methods.
+shared: wall time then exceeds CPU time), ``load`` the 1-minute load average when the runs ended
+(``os.getloadavg``; compare timings only at similar load, or old and new code in the same run). The
+target is 1 s per image for the classical methods. The slow ones (``akashi2016``, ``yamamoto2019``,
+``tan2005``, ``yoon2006``) are run once per path.
 ``akashi2016`` needs thousands of matrix-factorisation updates over every pixel; on the frame it is
 timed over --akashi-updates updates and the full run estimated from the updates the crop needed
 (``estimated: true``). A method that fails is recorded with its error in ``note``.
@@ -79,7 +82,8 @@ def _entry(walls: list[float], cpus: list[float], note: str = "", **extra) -> di
     order = sorted(range(len(walls)), key=walls.__getitem__)
     median = order[len(order) // 2]
     return {"median_s": walls[median], "cpu_s": cpus[median], "runs": walls, "target_s": 1.0,
-            "meets_target": walls[median] <= 1.0, "note": note, **extra}
+            "meets_target": walls[median] <= 1.0, "load": round(os.getloadavg()[0], 2), "note": note,
+            **extra}
 
 
 def main(argv=None) -> int:
@@ -113,7 +117,7 @@ def main(argv=None) -> int:
             continue
         crop_updates = None
         for path, region in (("crop", mask), ("frame", None)):
-            slow = name in ("akashi2016", "yamamoto2019")
+            slow = name in ("akashi2016", "yamamoto2019", "tan2005", "yoon2006")
             if name == "akashi2016" and path == "frame" and crop_updates:
                 updates = args.akashi_updates
                 walls, cpus, result = _time(lambda: remove_highlights(image, None, method=name,
@@ -131,7 +135,8 @@ def main(argv=None) -> int:
                     entry["note"] = f"{crop_updates} updates"
             results[name][path] = entry
             print(f"{name:16s} {path:5s} {entry['median_s']:8.3f} s wall {entry['cpu_s']:8.3f} s cpu"
-                  f"{'  (estimated)' if entry.get('estimated') else ''}", flush=True)
+                  f"  load {entry['load']:5.2f}{'  (estimated)' if entry.get('estimated') else ''}",
+                  flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     box = [int(v) for v in (mask.any(1).sum(), mask.any(0).sum())]

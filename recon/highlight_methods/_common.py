@@ -34,8 +34,14 @@ _LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 def srgb_to_linear(image: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 sRGB -> (H, W, 3) float32 linear RGB in [0, 1] (IEC 61966-2-1)."""
+    image = np.asarray(image)
+    if image.dtype == np.uint8:
+        return _DECODE_UINT8[image]                   # the same values, from the 256 possible ones
     c = np.asarray(image, np.float32) / 255.0
     return srgb_decode_curve(c).astype(np.float32)
+
+
+_DECODE_UINT8 = srgb_decode_curve(np.arange(256, dtype=np.float32) / 255.0).astype(np.float32)
 
 
 def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
@@ -108,10 +114,10 @@ def finish(prep: Prepared, diffuse: np.ndarray, specular: np.ndarray, name: str,
     out = prep.image.copy()
     detected = np.zeros(prep.mask.shape, bool)
     if prep.inside.any():
-        coded = linear_to_srgb(diffuse) if prep.linear else np.clip(
-            np.rint(diffuse * 255.0), 0, 255).astype(np.uint8)
+        inside = diffuse[prep.inside]                 # only the mask's pixels are coded
         crop = out[prep.box]
-        crop[prep.inside] = coded[prep.inside]
+        crop[prep.inside] = linear_to_srgb(inside) if prep.linear else np.clip(
+            np.rint(inside * 255.0), 0, 255).astype(np.uint8)
         luminance = prep.rgb @ np.array([0.2126, 0.7152, 0.0722], np.float32)
         share = np.asarray(specular, np.float32) / np.maximum(luminance, 1e-6)
         detected[prep.box] = prep.inside & (share > detect_share)

@@ -121,21 +121,35 @@ def akashi2016_separate(rgb: np.ndarray, *, n_colours: int = 6, lam: float = 3.0
     v = 255 * column_pixels(rgb).T                                      # (3, N)
     i_s = np.full((3, 1), 1 / np.sqrt(3))
     ones = np.ones((3, 3))
-    hh = h0.copy()
+    hh = np.ascontiguousarray(h0, np.float64)
     basis = np.hstack([i_s, _unit_columns(w_d)])
+    v_norm = float(np.einsum("ij,ij->", v, v))
+    # work arrays reused by every update (allocating arrays of every pixel each time costs more
+    # than the arithmetic)
+    numerator, denominator, v_l = np.empty_like(hh), np.empty_like(hh), np.empty_like(v)
     previous, objective, iterations = np.inf, np.inf, 0
     while True:
         unit = _unit_columns(basis)
-        hh = hh * (unit.T @ v) / ((unit.T @ unit) @ hh + lam)
+        np.matmul(unit.T, v, out=numerator)
+        np.matmul(unit.T @ unit, hh, out=denominator)
+        denominator += lam
+        np.multiply(hh, numerator, out=numerator)
+        np.divide(numerator, denominator, out=hh)
+        np.subtract(v, i_s * hh[0], out=v_l)                           # V - i_s H_0
+        np.maximum(v_l, 0.0, out=v_l)
+        # H H' (its lower block is H_d H_d') and V H' give the W update's sums and, with ||V||^2,
+        # the residual ||V - W H||^2 = ||V||^2 - 2 <W, V H'> + <W'W, H H'> without forming V - W H
+        hh_hh = hh @ hh.T
+        v_hh = v @ hh.T
         h_d = hh[1:]
-        v_l = np.maximum(0.0, v - i_s @ hh[:1])
         w_bar = unit[:, 1:]
-        gram = h_d @ h_d.T
+        gram = hh_hh[1:, 1:]
         v_l_h = v_l @ h_d.T
         w_d = w_bar * (v_l_h + w_bar * (ones @ w_bar @ gram)) / (w_bar @ gram + w_bar * (ones @ v_l_h))
         basis = np.hstack([i_s, w_d])
-        residual = np.sqrt(((v - basis @ hh) ** 2).sum())
-        objective = 0.5 * (residual ** 2 if squared_norm else residual) + lam * hh.sum()
+        squared = v_norm - 2 * float((basis * v_hh).sum()) + float(((basis.T @ basis) * hh_hh).sum())
+        squared = max(squared, 0.0)
+        objective = 0.5 * (squared if squared_norm else np.sqrt(squared)) + lam * float(hh.sum())
         if abs(objective - previous) < tol * abs(objective) or iterations >= int(max_iter):
             break
         previous = objective

@@ -51,6 +51,9 @@ import numpy as np
 
 from recon.highlight_methods._common import (
     Separation,
+    channel_max,
+    channel_min,
+    channel_sum,
     check_positive,
     check_rgb,
     column_pixels,
@@ -141,7 +144,7 @@ def shen2013_separate(rgb: np.ndarray, *, th_chroma: float = 0.3, th_percent: fl
         raise InputError(f"highlight method 'shen2013': th_percent={th_percent!r}; expected a share in "
                          "[0, 1), e.g. 0.5 (the median)")
     pixels = column_pixels(rgb)
-    i_min, i_max = pixels.min(1), pixels.max(1)
+    i_min, i_max = channel_min(pixels), channel_max(pixels)
     i_range = i_max - i_min
     u = i_min.mean()
     candidate = i_min > u
@@ -150,8 +153,8 @@ def shen2013_separate(rgb: np.ndarray, *, th_chroma: float = 0.3, th_percent: fl
     n_clusters = 0
     if candidate.any():
         msf = pixels[candidate] - i_min[candidate, None] + u
-        chroma = msf / msf.sum(1, keepdims=True)
-        labels = cluster_pseudo_chromaticity(np.stack([chroma.min(1), chroma.max(1)], 1),
+        chroma = msf / channel_sum(msf)[:, None]
+        labels = cluster_pseudo_chromaticity(np.stack([channel_min(chroma), channel_max(chroma)], 1),
                                              th_chroma=th_chroma, max_clusters=int(max_clusters))
         n_clusters = int(labels.max()) + 1
         ratio = i_max[candidate] / (i_range[candidate] + 1e-10)
@@ -224,8 +227,8 @@ def pseudo_chromaticity(rgb: np.ndarray) -> np.ndarray:
     (..., 3) float32
         ``(I - I_min) / sum(I - I_min)``; 0 where the pixel is achromatic.
     """
-    free = rgb - rgb.min(-1, keepdims=True)
-    total = free.sum(-1, keepdims=True)
+    free = rgb - channel_min(rgb)[..., None]
+    total = channel_sum(free)[..., None]
     return np.where(total > 1e-6, free / np.maximum(total, 1e-6), 0.0).astype(np.float32)
 
 
@@ -280,7 +283,7 @@ def shen2013_enamel(image: np.ndarray, mask: np.ndarray | None = None, *, n_clus
     params = {"n_clusters": n_clusters, "ratio_percentile": ratio_percentile, "min_range": min_range,
               "seed": seed}
     rgb = prep.rgb
-    i_max, i_min = rgb.max(-1), rgb.min(-1)
+    i_max, i_min = channel_max(rgb), channel_min(rgb)
     i_range = i_max - i_min
     use = prep.inside & (i_range > min_range)
     spec = np.zeros(rgb.shape[:2], np.float32)

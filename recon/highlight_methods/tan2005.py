@@ -31,9 +31,13 @@ that factor (about 0.1 for near-white enamel), so most pixels are labelled specu
 alone as noise). ``log_difference=False`` runs the paper's.
 
 The pass is sequential (a pixel moved by its left or upper neighbour is read again); it runs here in
-dependency levels: a specular-labelled pixel waits only for the labelled pixels whose pairs share a
-pixel with its own and come before it in raster order (left, above, above right), so the pixels of
-one level are moved at once and the result is that of the raster scan.
+dependency levels with the result of the raster scan. Whether a labelled pixel's pair is a boundary,
+noise or a move follows from the chromaticities of the pass's start, and boundaries and noise change
+only their own label, so a moving pixel waits only for the moving pixels before it in raster order
+whose pairs share a pixel with its own (left, above, above right); the pixels of one level move at
+once. After a pass the totals, chromaticities and ``Delta`` are computed again only where it moved
+pixels. Cost: a few hundred passes over the labelled pixels, each with a few operations over the
+whole image (on the 1280x720 benchmark frame, 760 passes: README, highlight table).
 
 References
 ----------
@@ -123,24 +127,52 @@ def raster_levels(along_x: np.ndarray, along_y: np.ndarray) -> np.ndarray:
         -1 where neither.
     """
     h, w = along_x.shape
-    cells = np.flatnonzero((along_x | along_y).ravel())
+    active = along_x | along_y
+    cells = np.flatnonzero(active)
+    if len(cells) < active.size // 64:
+        return _sparse_levels(along_x, along_y, cells)
+    levels = np.where(active, 0, -1).astype(np.int64)
+    # links: (y, x) after its left neighbour, after the one above, after the one above right
+    after_left = np.zeros((h, w), bool)
+    after_left[:, 1:] = active[:, 1:] & along_x[:, :-1]
+    after_above = np.zeros((h, w), bool)
+    after_above[1:] = active[1:] & along_y[:-1]
+    after_diagonal = np.zeros((h, w), bool)
+    after_diagonal[1:, :-1] = along_x[1:, :-1] & along_y[:-1, 1:]
+    # longest paths by closures: along each run of left links (rows) and of above links (columns)
+    # the level is a running maximum of (level - position) + position; repeated with the diagonal
+    # links until nothing changes (as many rounds as a path changes direction)
+    while True:
+        before = levels.copy()
+        levels = _chain_closure(levels, after_left)
+        levels = _chain_closure(levels.T, after_above.T).T
+        step = np.full((h, w), -1, np.int64)
+        step[1:, :-1] = levels[:-1, 1:] + 1
+        levels = np.where(after_diagonal, np.maximum(levels, step), levels)
+        if np.array_equal(levels, before):
+            return np.ascontiguousarray(levels)
+
+
+def _sparse_levels(along_x: np.ndarray, along_y: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """`raster_levels` for few labelled pixels (flat indices `cells`): the recurrence relaxed over
+    them alone, as many rounds as the longest path."""
+    h, w = along_x.shape
     n = len(cells)
     levels = np.full(h * w, -1, np.int64)
     if not n:
         return levels.reshape(h, w)
     # position of each pixel among the labelled ones; n (level -1) for the others and off the image
-    pos = np.full(h * w + w + 1, n, np.int64)
-    pos[cells] = np.arange(n)
+    pos = np.full(h * w + 2 * w + 2, n, np.int64)
+    pos[cells + w + 1] = np.arange(n)                 # pos[p + w + 1]: pixel p, p >= -w - 1
     x_cell = np.append(along_x.ravel()[cells], False)
     y_cell = np.append(along_y.ravel()[cells], False)
-    shifted = cells + w + 1                            # pos[shifted + d]: pixel cell + d, d >= -w - 1
-    pos = np.concatenate([np.full(w + 1, n, np.int64), pos])
-    first_col = cells % w == 0
-    left = np.where(first_col, n, pos[shifted - 1])
+    at = cells + w + 1
+    column = cells % w
+    left = np.where(column == 0, n, pos[at - 1])
     left = np.where(x_cell[left], left, n)
-    up = pos[shifted - w]
+    up = pos[at - w]
     up = np.where(y_cell[up], up, n)
-    up_right = np.where(cells % w == w - 1, n, pos[shifted - w + 1])
+    up_right = np.where(column == w - 1, n, pos[at - w + 1])
     up_right = np.where(x_cell[:n] & y_cell[up_right], up_right, n)
     level = np.zeros(n + 1, np.int64)
     level[n] = -1
@@ -153,13 +185,23 @@ def raster_levels(along_x: np.ndarray, along_y: np.ndarray) -> np.ndarray:
     return levels.reshape(h, w)
 
 
-def _label(labels: np.ndarray, total: np.ndarray, sf_dlog: tuple, epsilon: float,
-           log_difference: bool) -> int:
+def _chain_closure(levels: np.ndarray, linked: np.ndarray) -> np.ndarray:
+    """``level(x) = max(level(x), level(x - 1) + 1)`` along each row where `linked` (x after x - 1)."""
+    shape = levels.shape
+    flat = np.ascontiguousarray(levels).ravel()
+    start = ~np.ascontiguousarray(linked).ravel()
+    segment = np.cumsum(start)
+    position = np.arange(flat.size)
+    big = 4 * (flat.size + 2)
+    value = flat - position + segment * big
+    return (np.maximum.accumulate(value) - segment * big + position).reshape(shape)
+
+
+def _label(labels: np.ndarray, deltas: tuple, epsilon: float) -> int:
     """Relabel the free pixels specular in x, in y or diffuse; return how many are specular."""
-    dx, dy = _log_differences(total, log_difference)
     with np.errstate(invalid="ignore"):
-        ex = np.abs(dx - sf_dlog[0]) > epsilon
-        ey = np.abs(dy - sf_dlog[1]) > epsilon
+        ex = deltas[0] > epsilon
+        ey = deltas[1] > epsilon
     inner = labels[:-1, :-1]
     free = (inner != _BOUNDARY) & (inner != _NOISE) & (inner != _DARK)
     spec_x = free & ex
@@ -167,7 +209,7 @@ def _label(labels: np.ndarray, total: np.ndarray, sf_dlog: tuple, epsilon: float
     inner[free] = _DIFFUSE
     inner[spec_x] = _SPECULAR_X
     inner[spec_y] = _SPECULAR_Y
-    return int(spec_x.sum() + spec_y.sum())
+    return int(np.count_nonzero(spec_x) + np.count_nonzero(spec_y))
 
 
 def _to_diffuse(pixels: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -179,47 +221,107 @@ def _to_diffuse(pixels: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.where((moved <= 0).any(1, keepdims=True), pixels, moved)
 
 
-def _pass(rgb: np.ndarray, labels: np.ndarray, threshold_r: float, threshold_g: float,
-          noise: float) -> None:
-    """One raster pass of the mechanism over the specular-labelled pixels, in place."""
+_MOVE, _EDGE, _FLAT = 0, 1, 2          # what a labelled pixel's pair does (`_Pairs`)
+
+
+class _Pairs:
+    """What the labelling and a pass read of each pixel's pairs with its right and lower neighbours,
+    (h - 1, w - 1) each: ``|Delta|`` (`deltas`) and whether the pair is a colour boundary (both
+    chromaticity steps above the thresholds), noise (maximum chromaticities within `noise`) or a
+    move (`classes`); with the per-pixel totals, chromaticities and maximum chromaticities, (h, w).
+    After a pass they are computed again at the moved pixels and the pairs that hold them."""
+
+    def __init__(self, rgb: np.ndarray, sf_dlog: tuple, *, log_difference: bool, threshold_r: float,
+                 threshold_g: float, noise: float):
+        self.sf_dlog, self.log_difference = sf_dlog, log_difference
+        self.thresholds = (threshold_r, threshold_g, noise)
+        self.total = channel_sum(rgb)
+        self.chroma, self.max_chroma = self._chromaticities(rgb, self.total)
+        h, w = self.total.shape
+        ys, xs = np.mgrid[:h - 1, :w - 1]
+        self.deltas = [np.empty((h - 1, w - 1)), np.empty((h - 1, w - 1))]
+        self.classes = [np.empty((h - 1, w - 1), np.uint8), np.empty((h - 1, w - 1), np.uint8)]
+        self._pairs(ys.ravel(), xs.ravel())
+
+    @staticmethod
+    def _chromaticities(pixels: np.ndarray, total: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            chroma = np.where(total[..., None] != 0, pixels[..., :2] / total[..., None], 0.0)
+            return chroma, np.where(total != 0, channel_max(pixels) / total, 0.0)
+
+    def _pairs(self, ys: np.ndarray, xs: np.ndarray) -> None:
+        threshold_r, threshold_g, noise = self.thresholds
+        for axis, (py, px) in enumerate(((ys, xs + 1), (ys + 1, xs))):
+            here_t, there_t = self.total[ys, xs], self.total[py, px]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step = (np.log(np.abs(there_t - here_t)) if self.log_difference
+                        else np.log(there_t) - np.log(here_t))
+                self.deltas[axis][ys, xs] = np.abs(step - self.sf_dlog[axis][ys, xs])
+            chroma_step = np.abs(self.chroma[py, px] - self.chroma[ys, xs])
+            edge = (chroma_step[:, 0] > threshold_r) & (chroma_step[:, 1] > threshold_g)
+            flat = ~edge & (np.abs(self.max_chroma[ys, xs] - self.max_chroma[py, px]) < noise)
+            self.classes[axis][ys, xs] = np.where(edge, _EDGE, np.where(flat, _FLAT, _MOVE))
+
+    def update(self, rgb: np.ndarray, moved: np.ndarray) -> None:
+        """Recompute at the moved pixels (flat indices into (h, w)) and the pairs holding them."""
+        h, w = self.total.shape
+        moved = np.unique(moved)
+        ys, xs = np.divmod(moved, w)
+        pixels = rgb[ys, xs]
+        total = channel_sum(pixels)
+        self.total[ys, xs] = total
+        self.chroma[ys, xs], self.max_chroma[ys, xs] = self._chromaticities(pixels, total)
+        # pairs holding a moved pixel: its own, its left neighbour's (along x), the upper one's (y)
+        cy, cx = np.concatenate([ys, ys, ys - 1]), np.concatenate([xs, xs - 1, xs])
+        keep = (cy >= 0) & (cx >= 0) & (cy < h - 1) & (cx < w - 1)
+        cells = np.unique(cy[keep] * w + cx[keep])
+        self._pairs(*np.divmod(cells, w))
+
+
+def _pass(rgb: np.ndarray, labels: np.ndarray, pairs: _Pairs) -> np.ndarray:
+    """One raster pass of the mechanism over the specular-labelled pixels, in place; the flat indices
+    of the pixels it moved.
+
+    What a labelled pixel does (boundary, noise or move) follows from the chromaticities of the
+    pass's start (`pairs`); boundaries and noise change only their own label,
+    so only the moving pixels wait for each other (`raster_levels`); the others are labelled after,
+    unless a moving pixel before them made them diffuse.
+    """
+    (class_x, class_y), max_chroma = pairs.classes, pairs.max_chroma
     inner = labels[:-1, :-1]
     along_x, along_y = inner == _SPECULAR_X, inner == _SPECULAR_Y
-    if not (along_x.any() or along_y.any()):
-        return
-    width = labels.shape[1]
-    flat_rgb, flat_labels = rgb.reshape(-1, 3), labels.reshape(-1)
-    total = channel_sum(flat_rgb)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        chroma = np.where(total[:, None] != 0, flat_rgb[:, :2] / total[:, None], 0.0)
-        max_chroma = np.where(total != 0, channel_max(flat_rgb) / total, 0.0)
-    levels = raster_levels(along_x, along_y)
-    ys, xs = np.nonzero(levels >= 0)
-    level = levels[ys, xs]
-    order = np.argsort(level, kind="stable")
-    cells = (ys * width + xs)[order]
-    bounds = np.flatnonzero(np.diff(level[order])) + 1
-    for cell in np.split(cells, bounds):
-        label = flat_labels[cell]
-        x_step = label == _SPECULAR_X
-        keep = x_step | (label == _SPECULAR_Y)
-        if not keep.all():                                # turned diffuse by an earlier pair
-            cell, x_step = cell[keep], x_step[keep]
-            if not len(cell):
-                continue
-        other = cell + np.where(x_step, 1, width)
-        step = np.abs(chroma[other] - chroma[cell])
-        boundary = (step[:, 0] > threshold_r) & (step[:, 1] > threshold_g)
-        here, there = max_chroma[cell], max_chroma[other]
-        flat = ~boundary & (np.abs(here - there) < noise)
-        flat_labels[cell[boundary]] = _BOUNDARY
-        flat_labels[cell[flat]] = _NOISE
-        move = ~(boundary | flat)
-        cell, other, here, there = cell[move], other[move], here[move], there[move]
-        lower = here < there
-        target = np.where(lower, cell, other)
-        flat_rgb[target] = _to_diffuse(flat_rgb[target], np.where(lower, there, here))
-        flat_labels[cell] = _DIFFUSE
-        flat_labels[other] = _DIFFUSE
+    moving_x, moving_y = along_x & (class_x == _MOVE), along_y & (class_y == _MOVE)
+    moved = []
+    if moving_x.any() or moving_y.any():
+        width = labels.shape[1]
+        flat_rgb, flat_labels, flat_chroma = rgb.reshape(-1, 3), labels.reshape(-1), max_chroma.reshape(-1)
+        levels = raster_levels(moving_x, moving_y)
+        ys, xs = np.nonzero(levels >= 0)
+        level = levels[ys, xs]
+        order = np.argsort(level, kind="stable")
+        cells = (ys * width + xs)[order]
+        bounds = np.flatnonzero(np.diff(level[order])) + 1
+        for group in np.split(cells, bounds):
+            label = flat_labels[group]
+            along = label == _SPECULAR_X
+            keep = along | (label == _SPECULAR_Y)
+            if not keep.all():                            # turned diffuse by an earlier pair
+                group, along = group[keep], along[keep]
+                if not len(group):
+                    continue
+            partner = group + np.where(along, 1, width)
+            here, there = flat_chroma[group], flat_chroma[partner]
+            lower = here < there
+            target = np.where(lower, group, partner)
+            flat_rgb[target] = _to_diffuse(flat_rgb[target], np.where(lower, there, here))
+            moved.append(target)
+            flat_labels[group] = _DIFFUSE
+            flat_labels[partner] = _DIFFUSE
+    # the boundaries and noise that no moving pixel before them made diffuse
+    kind = np.where(inner == _SPECULAR_X, class_x, np.where(inner == _SPECULAR_Y, class_y, _MOVE))
+    inner[kind == _EDGE] = _BOUNDARY
+    inner[kind == _FLAT] = _NOISE
+    return np.concatenate(moved) if moved else np.zeros(0, np.int64)
 
 
 def tan2005_separate(rgb: np.ndarray, *, lambda_: float = 0.6, dark: float = 20 / 255,
@@ -282,12 +384,16 @@ def tan2005_separate(rgb: np.ndarray, *, lambda_: float = 0.6, dark: float = 20 
         epsilons.append(epsilon)
         epsilon = epsilon - epsilon_step
     passes = 0
+    pairs = _Pairs(work, sf_dlog, log_difference=log_difference, threshold_r=threshold_r,
+                   threshold_g=threshold_g, noise=noise)
     for epsilon in epsilons:
-        count = _label(labels, channel_sum(work), sf_dlog, epsilon, log_difference)
+        count = _label(labels, pairs.deltas, epsilon)
         while True:
-            _pass(work, labels, threshold_r, threshold_g, noise)
+            moved = _pass(work, labels, pairs)
+            if moved.size:
+                pairs.update(work, moved)
             passes += 1
-            previous, count = count, _label(labels, channel_sum(work), sf_dlog, epsilon, log_difference)
+            previous, count = count, _label(labels, pairs.deltas, epsilon)
             if previous <= count:
                 break
         labels[labels != _DARK] = 0

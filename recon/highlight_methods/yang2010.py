@@ -250,6 +250,65 @@ def yang2010(image: np.ndarray, mask: np.ndarray | None = None, *, sigma_s_share
                           detect_share=detect_share)
 
 
+class _JointBilateral:
+    """The layers of `joint_bilateral` for one guide and weight: what does not depend on the values
+    (the range weights, their blurred sums, the interpolation weights), computed once."""
+
+    def __init__(self, guide: np.ndarray, *, sigma_s_px: float, sigma_r: float,
+                 weight: np.ndarray | None = None):
+        guide = guide.astype(np.float32)
+        weight = np.ones(guide.shape, np.float32) if weight is None else weight.astype(np.float32)
+        self.sigma_s_px = sigma_s_px
+        self.layers: list[tuple[tuple[slice, slice], tuple[slice, slice], np.ndarray, np.ndarray,
+                                np.ndarray, np.ndarray]] = []
+        used = guide[weight > 0]
+        self.empty = used.size == 0
+        if self.empty:
+            return
+        # the layers span the guide's 0.5-99.5th percentiles (noise makes a few outliers that would
+        # double the layer count); the pixels beyond use the end layers
+        lo, hi = (float(v) for v in np.percentile(used, [0.5, 99.5]))
+        n = max(2, int(np.ceil((hi - lo) / sigma_r)) + 1)
+        levels = np.linspace(lo, hi if hi > lo else lo + sigma_r, n).astype(np.float32)
+        step = levels[1] - levels[0]
+        position = np.clip((guide - lo) / step, 0, n - 1)
+        # a layer is read only where the guide lies next to its level; the blur is computed on that
+        # region's bounding box grown by the kernel's radius (OpenCV's: 4 sigma), which gives the
+        # same sums there as over the whole image
+        h, w = guide.shape
+        radius = int(np.ceil(4 * sigma_s_px)) + 1
+        for k, level in enumerate(levels):
+            near = np.abs(position - k) < 1
+            if not near.any():
+                continue
+            rows, cols = np.flatnonzero(near.any(1)), np.flatnonzero(near.any(0))
+            r0, r1 = rows[0], rows[-1] + 1
+            c0, c1 = cols[0], cols[-1] + 1
+            outer = (slice(max(0, r0 - radius), min(h, r1 + radius)),
+                     slice(max(0, c0 - radius), min(w, c1 + radius)))
+            inner = (slice(r0 - outer[0].start, r1 - outer[0].start),
+                     slice(c0 - outer[1].start, c1 - outer[1].start))
+            region = (slice(r0, r1), slice(c0, c1))
+            g = guide[outer]
+            wk = weight[outer] * np.exp(-0.5 * ((g - level) / sigma_r) ** 2)
+            den = cv2.GaussianBlur(wk, (0, 0), sigma_s_px, borderType=cv2.BORDER_REFLECT)[inner]
+            alpha = 1.0 - np.abs(position[region] - k)
+            coefficient = np.where(near[region], alpha, 0.0).astype(np.float32)
+            self.layers.append((outer, (region, inner), wk, den, den > 1e-8, coefficient))
+
+    def filter(self, values: np.ndarray) -> np.ndarray:
+        values = values.astype(np.float32)
+        if self.empty:
+            return values.copy()
+        out = np.zeros_like(values)
+        for outer, (region, inner), wk, den, solid, coefficient in self.layers:
+            num = cv2.GaussianBlur(wk * values[outer], (0, 0), self.sigma_s_px,
+                                   borderType=cv2.BORDER_REFLECT)[inner]
+            layer = np.where(solid, num / np.maximum(den, 1e-8), values[region])
+            out[region] += coefficient * layer
+        return out
+
+
 def joint_bilateral(values: np.ndarray, guide: np.ndarray, *, sigma_s_px: float, sigma_r: float,
                     weight: np.ndarray | None = None) -> np.ndarray:
     """Joint bilateral filter of `values` with range weights from `guide` (piecewise-linear).
@@ -268,32 +327,7 @@ def joint_bilateral(values: np.ndarray, guide: np.ndarray, *, sigma_s_px: float,
     -------
     (h, w) float32
     """
-    values = values.astype(np.float32)
-    guide = guide.astype(np.float32)
-    weight = np.ones_like(values) if weight is None else weight.astype(np.float32)
-    used = guide[weight > 0]
-    if used.size == 0:
-        return values.copy()
-    # the layers span the guide's 0.5-99.5th percentiles (noise makes a few outliers that would
-    # double the layer count); the pixels beyond use the end layers
-    lo, hi = (float(v) for v in np.percentile(used, [0.5, 99.5]))
-    n = max(2, int(np.ceil((hi - lo) / sigma_r)) + 1)
-    levels = np.linspace(lo, hi if hi > lo else lo + sigma_r, n).astype(np.float32)
-    step = levels[1] - levels[0]
-    out = np.zeros_like(values)
-    position = np.clip((guide - lo) / step, 0, n - 1)
-    for k, level in enumerate(levels):
-        # only pixels whose guide lies next to this level use it: skip layers nobody interpolates
-        near = np.abs(position - k) < 1
-        if not near.any():
-            continue
-        w = weight * np.exp(-0.5 * ((guide - level) / sigma_r) ** 2)
-        num = cv2.GaussianBlur(w * values, (0, 0), sigma_s_px, borderType=cv2.BORDER_REFLECT)
-        den = cv2.GaussianBlur(w, (0, 0), sigma_s_px, borderType=cv2.BORDER_REFLECT)
-        layer = np.where(den > 1e-8, num / np.maximum(den, 1e-8), values)
-        alpha = 1.0 - np.abs(position - k)
-        out += np.where(near, alpha, 0.0).astype(np.float32) * layer
-    return out
+    return _JointBilateral(guide, sigma_s_px=sigma_s_px, sigma_r=sigma_r, weight=weight).filter(values)
 
 
 @register_highlight_method("yang2010-enamel")
@@ -347,18 +381,19 @@ def yang2010_enamel(image: np.ndarray, mask: np.ndarray | None = None, *, sigma_
     if not inside.any():
         return finish(prep, rgb, np.zeros(rgb.shape[:2]), "yang2010-enamel", {**params, "iterations": 0},
                       detect_share=detect_share)
-    total = rgb.sum(-1)
+    total = channel_sum(rgb)
     valid = inside & (total > 3 * _EPS)
     sigma = rgb / np.maximum(total, _EPS)[..., None]
-    s_min, s_max = sigma.min(-1), sigma.max(-1)
+    s_min, s_max = channel_min(sigma), channel_max(sigma)
     # lambda_max: specular-invariant approximation of the diffuse maximum chromaticity
     lam = np.where(1 - 3 * s_min > _EPS, (s_max - s_min) / np.maximum(1 - 3 * s_min, _EPS), 0.0)
     lam = lam.astype(np.float32)
     weight = valid.astype(np.float32)
     s_max = np.where(valid, s_max, 1 / 3).astype(np.float32)
     iterations = 0
+    bilateral = _JointBilateral(lam, sigma_s_px=sigma_s_px, sigma_r=sigma_r, weight=weight)
     for iterations in range(1, int(max_iter) + 1):
-        filtered = joint_bilateral(s_max, lam, sigma_s_px=sigma_s_px, sigma_r=sigma_r, weight=weight)
+        filtered = bilateral.filter(s_max)
         raised = np.where(valid, np.maximum(s_max, filtered), s_max)
         change = float((raised - s_max).max())
         s_max = raised
@@ -366,8 +401,8 @@ def yang2010_enamel(image: np.ndarray, mask: np.ndarray | None = None, *, sigma_
             break
     denom = 3 * s_max - 1          # > 0: Lambda_max lies in [1/3, 1]
     spec = np.where(valid & (denom > 1e-3),
-                    (s_max * total - rgb.max(-1)) / np.maximum(denom, 1e-3), 0.0)
-    spec = np.clip(spec, 0.0, rgb.min(-1))   # D >= 0: never remove more than the smallest channel
+                    (s_max * total - channel_max(rgb)) / np.maximum(denom, 1e-3), 0.0)
+    spec = np.clip(spec, 0.0, channel_min(rgb))   # D >= 0: never remove more than the smallest channel
     diffuse = rgb - spec[..., None]
     return finish(prep, diffuse, spec, "yang2010-enamel", {**params, "iterations": iterations},
                   detect_share=detect_share)

@@ -31,6 +31,10 @@ Differences from the reference:
   smaller of its total and the one passed on, also where the reference skips a decrease below
   ``1e-3``. Matches SIHR on tests/recon/data/sihr to >= 40 dB (README, highlight table).
 
+The pixels' totals carry the passes (each lowering spreads evenly over the channels), and a pass
+computes only the runs of consecutive pairs (a column between skipped pairs) in which the last pass
+changed a pixel: the others would do what they did then, nothing.
+
 References
 ----------
 Yoon KJ, Choi Y, Kweon IS. Fast separation of reflection components using a specularity-invariant
@@ -128,43 +132,55 @@ def yoon2006_separate(rgb: np.ndarray, *, threshold_r: float = 0.05, threshold_g
     first, second = pairs, pairs + 1
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = free_sum[first] / free_sum[second]
+    log_ratio = np.log(ratio)
     live = np.ones(len(pairs), bool)
+    # runs of consecutive pairs share pixels, different runs none: a run none of whose pixels changed
+    # in a pass changes nothing in the next, so only the runs that changed are computed again
+    run = np.cumsum(np.concatenate(([True], np.diff(first) != 1))) - 1
+    changed = np.ones(int(run[-1]) + 1 if len(run) else 0, bool)
+    start = channel_sum(pixels)
+    total = start.copy()
     passes = 0
     for passes in range(1, int(max_passes) + 1):
-        total = channel_sum(pixels)
-        s1, s2 = total[first], total[second]
-        live &= (s1 != 0) & (s2 != 0)
+        sel = np.flatnonzero(changed[run])
+        f, g, r, log_r = first[sel], second[sel], ratio[sel], log_ratio[sel]
+        s1, s2 = total[f], total[g]
+        live[sel] &= (s1 != 0) & (s2 != 0)
+        on = live[sel]
         with np.errstate(invalid="ignore", divide="ignore"):
             observed = s1 / s2
-        lower_first = live & (observed > ratio)
-        lower_second = live & (observed < ratio)
+        lower_first = on & (observed > r)
+        lower_second = on & (observed < r)
         # a pixel lowered by the pair before it enters its own pair lowered: along consecutive
         # pairs that lower the second pixel, total(x2) = min(total(x2), total(x1) / r_d)
-        entering = total.copy()
-        if lower_second.any():
-            index = np.flatnonzero(lower_second)
-            chain_start = np.ones(len(index), bool)
-            chain_start[1:] = np.diff(first[index]) != 1
-            # in logarithms, f = log total(x2) + sum of log r_d: a running minimum along the chain
-            offset = np.cumsum(np.log(ratio[index]))
-            own = np.log(total[second[index]]) + offset
-            head = np.log(total[first[index]]) + offset - np.log(ratio[index])
+        entering = s1.copy()
+        index = np.flatnonzero(lower_second)
+        if index.size:
+            chain_start = np.ones(index.size, bool)
+            chain_start[1:] = np.diff(f[index]) != 1
+            # in logarithms, log total(x2) + sum of log r_d: a running minimum along the chain
+            offset = np.cumsum(log_r[index])
+            own = np.log(s2[index]) + offset
+            head = np.log(s1[index]) + offset - log_r[index]
             best = _segmented_cummin(np.where(chain_start, np.minimum(own, head), own), chain_start)
             lowered = np.exp(best - offset)
-            drop = total[second[index]] - lowered
-            made = drop >= min_step
-            entering[second[index[made]]] = lowered[made]
-            count = int(made.sum())
-        else:
-            count = 0
-        m = entering[first] - ratio * total[second]
-        made_first = lower_first & (m >= min_step)
-        final = entering.copy()
-        final[first[made_first]] = ratio[made_first] * total[second[made_first]]
-        count += int(made_first.sum())
-        pixels = pixels - ((total - final) / 3)[:, None]
-        if count == 0:
+            made = s2[index] - lowered >= min_step
+            index, lowered = index[made], lowered[made]
+            following = index + 1                         # the pair whose first pixel was lowered
+            inside = following < len(sel)
+            following, moved = following[inside], lowered[inside]
+            joined = f[following] == g[index[inside]]
+            entering[following[joined]] = moved[joined]
+        m = entering - r * s2
+        made_first = np.flatnonzero(lower_first & (m >= min_step))
+        total[g[index]] = lowered
+        total[f[made_first]] = r[made_first] * s2[made_first]
+        changed[:] = False
+        changed[run[sel[index]]] = True
+        changed[run[sel[made_first]]] = True
+        if index.size + made_first.size == 0:
             break
+    pixels = pixels - ((start - total) / 3)[:, None]
     return Separation(from_columns(pixels, (h, w)), {"passes": passes})
 
 

@@ -19,7 +19,7 @@ from recon.highlight_methods.registry import available_highlight_methods
 from recon.highlight_methods.shen2008 import shen2008_separate
 from recon.highlight_methods.shen2009 import largest_region, shen2009_separate
 from recon.highlight_methods.shen2013 import shen2013_separate
-from recon.highlight_methods.tan2005 import raster_levels, tan2005_separate
+from recon.highlight_methods.tan2005 import _sparse_levels, raster_levels, tan2005_separate
 from recon.highlight_methods.yamamoto2019 import otsu_level, yamamoto2019_refine
 from recon.highlight_methods.yang2010 import yang2010_separate
 from recon.highlight_methods.yoon2006 import yoon2006_separate
@@ -143,6 +143,14 @@ def test_tan2005_pass_levels_follow_the_raster_dependencies():
     along_x[:] = False
     along_x[1, 1] = True
     assert raster_levels(along_x, along_y)[1, 1] == 1
+    # the two ways of computing them agree: closures along rows and columns (many labelled pixels)
+    # and the recurrence relaxed over the labelled pixels (few)
+    rng = np.random.default_rng(0)
+    kind = rng.choice(3, size=(30, 40), p=[0.5, 0.3, 0.2])
+    along_x, along_y = kind == 1, kind == 2
+    cells = np.flatnonzero(along_x | along_y)
+    dense = raster_levels(along_x, along_y)
+    assert dense.max() > 5 and np.array_equal(dense, _sparse_levels(along_x, along_y, cells))
 
 
 def test_tan2005_delta_of_the_paper_cancels_the_specular_free_scale_and_the_reference_does_not():
