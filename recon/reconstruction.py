@@ -237,11 +237,31 @@ def _outline_residuals(signed: np.ndarray, *, robust_px: float | None) -> np.nda
 
 
 def _fit_shape(ssm: SSM, pose: Similarity, mask: np.ndarray, K: np.ndarray, *, n_modes: int, lambda2: float,
-               robust_px: float | None = None, rounds: int = 3) -> tuple[Similarity, np.ndarray]:
-    """Coarse-to-fine fit of pose and the first modes to the silhouette (step 5)."""
+               robust_px: float | None = None, rounds: int = 3, scale: float | None = None,
+               depth_mm: float | None = None) -> tuple[Similarity, np.ndarray]:
+    """Coarse-to-fine fit of pose and the first modes to the silhouette (step 5).
+
+    `scale` and `depth_mm` (both None by default: free) hold the pose's scale, and the camera z of
+    the fitted shape's vertex centroid (mm), at the given values throughout, the start included:
+    the one-view scale/depth ambiguity taken away (bench/fit_causes.py).
+    """
     distance = np.where(mask, -1.0, 1.0).astype(np.float32) * edge_distance(mask)
     b = np.zeros(0)
     faces = ssm.faces
+    k_all = min(n_modes, ssm.n_modes)
+    centroid_basis = ssm.modes[:, :k_all].reshape(-1, 3, k_all).mean(axis=0)  # (3, k): centroid per b
+
+    def held(p: Similarity, coef: np.ndarray) -> Similarity:
+        if scale is None and depth_mm is None:
+            return p
+        if scale is not None:
+            p = Similarity(float(scale), p.rotation, p.translation)
+        if depth_mm is not None:
+            centre = p.apply((ssm.mean.mean(axis=0) + centroid_basis[:, :len(coef)] @ coef)[None])[0]
+            p = Similarity(p.scale, p.rotation, p.translation + np.array([0.0, 0.0, depth_mm - centre[2]]))
+        return p
+
+    pose = held(pose, b)
     schedule = sorted({min(n_modes, k) for k in (min(3, n_modes), n_modes)})
     for k in schedule:
         b = np.r_[b, np.zeros(k - len(b))]
@@ -257,8 +277,8 @@ def _fit_shape(ssm: SSM, pose: Similarity, mask: np.ndarray, K: np.ndarray, *, n
             m = len(ids)
 
             def residuals(x: np.ndarray) -> np.ndarray:
-                p = start.perturbed(x[:7])
                 coef = x[7:]
+                p = held(start.perturbed(x[:7]), coef)
                 pts = mean_ids + (basis @ coef if k else 0.0)
                 cam = p.apply(pts)
                 d = _outline_residuals(bilinear(distance, project(cam, K)), robust_px=robust_px) \
@@ -270,8 +290,8 @@ def _fit_shape(ssm: SSM, pose: Similarity, mask: np.ndarray, K: np.ndarray, *, n
             fit = least_squares(residuals, x0, method="trf",
                                 x_scale=np.r_[[0.01] * 3, [0.1] * 3, [0.01], sd])
             x = fit.x
-            pose = start.perturbed(x[:7])
             b = x[7:]
+            pose = held(start.perturbed(x[:7]), b)
     return pose, b
 
 
