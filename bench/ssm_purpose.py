@@ -1,9 +1,11 @@
-"""Benchmark: is an SSM built by toothbench fit for purpose? Its generalisation against the SSM of the
-true correspondence, and the nightly suite's reconstructions with it against the sjtu SSM. Writes one
-JSON file.
+"""Benchmark: is an SSM built by toothbench fit for purpose? Writes one JSON file.
+
+Two comparisons: the built SSM's generalisation against the SSM of the true correspondence, and the
+nightly suite's reconstructions with it against the sjtu SSM.
 
 Run:  nice .venv/bin/python -m bench.ssm_purpose --work /tmp/purpose --out /tmp/purpose/purpose.json
-      [--n 50] [--tooth 26] [--ssm-file F.npz] [--max-modes 15] [--skip-suites]
+      [--n 50] [--tooth 26] [--z-percentile 70] [--ssm-file F.npz] [--max-modes 15]
+      [--skip-suites] [--no-truth-arm]
 
 The SSM is built as ``toothbench ssm build --tooth 26 --library ssm:SHARED/data/sjtu-teeth/ssm:50``
 does (`recon.ssm.build_ssm` with the default `BuildOptions`, library seed 0), once: the model is
@@ -28,7 +30,12 @@ uses F instead of building (the generalisation then needs F's ``.build.npz`` bes
    WORK/run_built (resumed when present). Per method, the RMSD of the two runs paired by case
    (tooth, view, seed, individual, method; the case ids differ, as the ``ssm`` option is part of
    them): the mean difference built - sjtu, its 95 % Student-t interval, the cases each way
-   (target: |mean difference| <= 0.01 mm).
+   (target: |mean difference| <= 0.01 mm). A third run (WORK/run_truth; ``--no-truth-arm`` skips
+   it) uses the SSM of the true correspondence (WORK/ssm<tooth>_n<n>_truth.npz: the same members,
+   template, crop and normalisation), which tells what the correspondence costs from what the
+   rest of the build does. The same paired comparison of ``shape_rmsd_mm``, ``placed_rmsd_mm``
+   and ``pose_scale`` says where the runs differ. ``--z-percentile P`` builds with the occlusal
+   crop of ``ssm build --z-percentile P`` (default 70, the build's own default).
 
 Caveat: the library's members are samples of the sjtu SSM, so the comparison measures what the
 build loses (the correspondence, the occlusal crop, the size normalisation, the modes of 50 members)
@@ -44,7 +51,7 @@ import os
 import time
 import tomllib
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -281,7 +288,8 @@ def paired_difference(base: pd.DataFrame, new: pd.DataFrame, *, metric: str = "r
 
 # -- the build and its cache ----------------------------------------------------------------------
 
-def _build(ssm_dir: Path, tooth: int, n: int, ssm_path: Path, side_path: Path) -> dict:
+def _build(ssm_dir: Path, tooth: int, n: int, ssm_path: Path, side_path: Path, *,
+           z_percentile: float = 70.0) -> dict:
     """Build the SSM as `toothbench ssm build` does; save it and the truth needed to score it."""
     from recon.ssm import BuildOptions, build_ssm, load_library, save_ssm
     from recon.ssm.quality import correspondence_error
@@ -290,7 +298,7 @@ def _build(ssm_dir: Path, tooth: int, n: int, ssm_path: Path, side_path: Path) -
     t = time.perf_counter()
     library = load_library(spec, fdi=tooth)
     library_s = time.perf_counter() - t
-    result = build_ssm(library, options=BuildOptions())
+    result = build_ssm(library, options=BuildOptions(percentile=z_percentile))
     err = correspondence_error(result, library)
     ssm_path.parent.mkdir(parents=True, exist_ok=True)
     save_ssm(result.ssm, ssm_path)
@@ -299,8 +307,10 @@ def _build(ssm_dir: Path, tooth: int, n: int, ssm_path: Path, side_path: Path) -
         member_ssm_vertices=np.stack([m.ssm_vertices for m in library.members]),
         transforms=np.stack([p.normalized.transform for p in result.prepared]),
         interior=err.interior, reference_index=result.reference_index)
-    info = {"library_spec": spec, "command": f"toothbench ssm build --tooth {tooth} --library {spec} "
-            f"--out {ssm_path}", "library_seconds": round(library_s, 1),
+    option = "" if z_percentile == 70.0 else f" --z-percentile {z_percentile:g}"
+    info = {"library_spec": spec, "command": f"toothbench ssm build --tooth {tooth} --library {spec}"
+            f"{option} --out {ssm_path}", "z_percentile": z_percentile,
+            "library_seconds": round(library_s, 1),
             "build_seconds": {k: round(v, 1) for k, v in result.seconds.items()},
             "n_warnings": len(result.warnings),
             "nicp_rms_mm_median": float(np.median(result.rms_mm)),
@@ -369,7 +379,26 @@ def _describe(ssm, n_modes_used: int) -> dict:
 
 # -- the suites -----------------------------------------------------------------------------------
 
-def _built_suite(nightly: Path, ssm_path: Path, out: Path) -> Path:
+def _truth_ssm(ssm_path: Path, side_path: Path, out: Path) -> Path:
+    """The built SSM with its registrations replaced by the true correspondence (the same members,
+    template, crop and normalisation): PCA, sigma and stability weights as `build_ssm` makes them."""
+    from recon.ssm import load_ssm, save_ssm
+    from recon.ssm.model import stability
+
+    ssm = load_ssm(ssm_path)
+    with np.load(side_path) as data:
+        truth = np.asarray(data["truth"])
+    mean, modes, variances = pca(truth)
+    sigma = np.sqrt(np.mean(np.sum((truth - mean) ** 2, axis=2), axis=0))
+    sigma_norm, weights = stability(sigma)
+    provenance = {**ssm.provenance, "correspondence": f"the true positions of {ssm_path.name}'s "
+                  "template vertices on every member (bench/ssm_purpose.py)"}
+    save_ssm(replace(ssm, mean=mean, modes=modes, variances=variances, sigma=sigma,
+                     sigma_norm=sigma_norm, weights=weights, provenance=provenance), out)
+    return out.resolve()
+
+
+def _ssm_suite(nightly: Path, ssm_path: Path, out: Path, label: str) -> Path:
     """The nightly suite with every method's ``ssm`` set to `ssm_path` (a copy of its text, so that
     everything else stays as written)."""
     from eval.suite_config import load_suite
@@ -381,9 +410,8 @@ def _built_suite(nightly: Path, ssm_path: Path, out: Path) -> Path:
         raise InputError(f"{nightly}: expected one line {old!r} per method ({n_methods}), found "
                          f"{text.count(old)}; update bench/ssm_purpose.py to the suite's new form")
     text = text.replace(old, f"ssm = {json.dumps(str(ssm_path))}")
-    text = text.replace('name = "nightly"', 'name = "nightly-built-ssm"', 1)
-    out.write_text("# written by bench/ssm_purpose.py: scenes/suites/nightly.toml with the built SSM\n"
-                   + text)
+    text = text.replace('name = "nightly"', f'name = "nightly-{label}-ssm"', 1)
+    out.write_text(f"# written by bench/ssm_purpose.py: {nightly.name} with the {label} SSM\n" + text)
     load_suite(out)  # refuse a broken file now rather than after the sjtu run
     return out
 
@@ -416,9 +444,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ssm-file", type=Path, default=None,
                         help="use this built SSM instead of building (its .build.npz beside it, if "
                              "any, gives the generalisation)")
+    parser.add_argument("--z-percentile", type=float, default=70.0,
+                        help="the build's occlusal crop, as ssm build --z-percentile (default 70, "
+                             "the build's default; lower keeps more of the crown's walls)")
     parser.add_argument("--max-modes", type=int, default=15, help="largest k of the generalisation")
     parser.add_argument("--suite", type=Path, default=_NIGHTLY, help="the suite run with both SSMs")
     parser.add_argument("--skip-suites", action="store_true", help="generalisation only")
+    parser.add_argument("--no-truth-arm", action="store_true",
+                        help="skip the third suite run, with the SSM of the true correspondence")
     args = parser.parse_args(argv)
     warnings.simplefilter("ignore")
     work = args.work
@@ -428,12 +461,13 @@ def main(argv: list[str] | None = None) -> int:
                  "load_average_at_start": _load(), "seconds": {}}
     t0 = time.perf_counter()
 
-    ssm_path = args.ssm_file or work / f"ssm{args.tooth}_n{args.n}.npz"
+    crop = "" if args.z_percentile == 70.0 else f"_p{args.z_percentile:g}"
+    ssm_path = args.ssm_file or work / f"ssm{args.tooth}_n{args.n}{crop}.npz"
     side_path = ssm_path.with_suffix(".build.npz")
     if args.ssm_file is None and not (ssm_path.is_file() and side_path.is_file()):
         t = time.perf_counter()
         out["build"] = {"cached": False, **_build(args.ssm_dir, args.tooth, args.n, ssm_path,
-                                                   side_path)}
+                                                   side_path, z_percentile=args.z_percentile)}
         out["seconds"]["build"] = round(time.perf_counter() - t, 1)
         out["load_average_after_build"] = _load()
     else:
@@ -461,19 +495,29 @@ def main(argv: list[str] | None = None) -> int:
         from eval.compare import read_results
 
         data_dir = work / "datasets"
-        built_suite = _built_suite(args.suite, ssm_path.resolve(), work / "nightly_built.toml")
+        arms = {"built": ssm_path.resolve()}
+        if side_path.is_file() and not args.no_truth_arm:
+            arms["truth"] = _truth_ssm(ssm_path, side_path, work / f"{ssm_path.stem}_truth.npz")
+            out["ssms"]["truth"] = _describe(resolve_ssm(str(arms["truth"]), args.tooth), n_used)
         out["suites"] = {"sjtu": _run_suite(args.suite, work / "run_sjtu", data_dir)}
         print("suite sjtu", json.dumps(out["suites"]["sjtu"]), flush=True)
-        out["suites"]["built"] = _run_suite(built_suite, work / "run_built", data_dir)
-        print("suite built", json.dumps(out["suites"]["built"]), flush=True)
-        base, new = read_results(work / "run_sjtu"), read_results(work / "run_built")
-        out["rmsd_paired_built_minus_sjtu"] = {
-            m: asdict(p) for m, p in paired_difference(base, new, metric="rmsd_mm").items()}
-        print("rmsd", json.dumps(out["rmsd_paired_built_minus_sjtu"]), flush=True)
-        # why, where they differ: the shape alone (global similarity fit) and the fitted size
-        out["diagnostics_paired_built_minus_sjtu"] = {
-            metric: {m: asdict(p) for m, p in paired_difference(base, new, metric=metric).items()}
-            for metric in _DIAGNOSTICS if metric in base.columns and metric in new.columns}
+        tables = {"sjtu": read_results(work / "run_sjtu")}
+        for arm, path in arms.items():
+            suite = _ssm_suite(args.suite, path, work / f"nightly_{arm}.toml", arm)
+            out["suites"][arm] = _run_suite(suite, work / f"run_{arm}", data_dir)
+            print("suite", arm, json.dumps(out["suites"][arm]), flush=True)
+            tables[arm] = read_results(work / f"run_{arm}")
+        pairs = [("built", "sjtu")] + ([("truth", "sjtu"), ("built", "truth")] if "truth" in arms else [])
+        for new, base in pairs:
+            out[f"rmsd_paired_{new}_minus_{base}"] = {
+                m: asdict(p) for m, p in paired_difference(tables[base], tables[new]).items()}
+            print("rmsd", new, "-", base, json.dumps(out[f"rmsd_paired_{new}_minus_{base}"]), flush=True)
+            # where they differ: the shape alone (global similarity fit), as placed, the fitted size
+            out[f"diagnostics_paired_{new}_minus_{base}"] = {
+                metric: {m: asdict(p) for m, p in
+                         paired_difference(tables[base], tables[new], metric=metric).items()}
+                for metric in _DIAGNOSTICS
+                if metric in tables[base].columns and metric in tables[new].columns}
     out["seconds"]["total"] = round(time.perf_counter() - t0, 1)
     out["load_average_at_end"] = _load()
     out_path.parent.mkdir(parents=True, exist_ok=True)
