@@ -294,18 +294,20 @@ class _JointBilateral:
             den = cv2.GaussianBlur(wk, (0, 0), sigma_s_px, borderType=cv2.BORDER_REFLECT)[inner]
             alpha = 1.0 - np.abs(position[region] - k)
             coefficient = np.where(near[region], alpha, 0.0).astype(np.float32)
-            self.layers.append((outer, (region, inner), wk, den, den > 1e-8, coefficient))
+            self.layers.append((outer, (region, inner), wk, np.maximum(den, 1e-8), den <= 1e-8, coefficient))
 
     def filter(self, values: np.ndarray) -> np.ndarray:
         values = values.astype(np.float32)
         if self.empty:
             return values.copy()
         out = np.zeros_like(values)
-        for outer, (region, inner), wk, den, solid, coefficient in self.layers:
-            num = cv2.GaussianBlur(wk * values[outer], (0, 0), self.sigma_s_px,
+        for outer, (region, inner), wk, den, hollow, coefficient in self.layers:
+            num = cv2.GaussianBlur(np.multiply(wk, values[outer]), (0, 0), self.sigma_s_px,
                                    borderType=cv2.BORDER_REFLECT)[inner]
-            layer = np.where(solid, num / np.maximum(den, 1e-8), values[region])
-            out[region] += coefficient * layer
+            np.divide(num, den, out=num)
+            np.copyto(num, values[region], where=hollow)
+            np.multiply(coefficient, num, out=num)
+            out[region] += num
         return out
 
 
