@@ -185,7 +185,9 @@ def _real_ssm_entry(args, fdi: int) -> dict:
         lm = landmark_error(result, library, landmarks)
         row = {"truth": _round(correspondence_error(result, library).summary()),
                "landmarks": _round(lm.summary()),
-               "landmarks_per_name_mm": _round(lm.per_landmark()), **_registration(result)}
+               "landmarks_per_name_mm": _round(lm.per_landmark()),
+               "landmarks_off_template": [n for n, on in zip(landmarks.names, lm.on_template) if not on],
+               **_registration(result)}
         if name in ("default", "default_constant_stiffness", "paper_nicp") and not args.no_quality:
             row.update(_quality(result))
         entry["variants"][name] = row

@@ -641,6 +641,10 @@ class LandmarkError:
         Distance of each landmark's true position on the reference member to the template
         registered there (where it is read from).
     reference_index : int
+    on_template : (L,) bool
+        ``anchor_off_mm <= max_anchor_off_mm``: the landmark lies on the template. One that does
+        not (below the occlusal crop Z_th, where the template has a hole) has no registered
+        position, only the nearest template point's, and is left out of every mean.
     """
 
     landmarks: LandmarkSet
@@ -650,45 +654,51 @@ class LandmarkError:
     carried: np.ndarray
     anchor_off_mm: np.ndarray
     reference_index: int
+    on_template: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     def per_landmark(self) -> dict[str, float]:
-        """Mean error of each landmark over the members (the reference left out), mm."""
+        """Mean error of each landmark over the members (the reference left out), mm (also for
+        landmarks off the template, whose number is the nearest template point's)."""
         rows = np.arange(self.per_landmark_mm.shape[0]) != self.reference_index
         return {n: float(e) for n, e in zip(self.landmarks.names, self.per_landmark_mm[rows].mean(axis=0))}
 
     def summary(self, *, members: Sequence[int] | None = None) -> dict[str, float]:
-        """Mean error per kind over the well-defined landmarks and the members (the reference
-        left out): ``cusp_mean_mm`` ..., ``fissure_across_mean_mm``; the same over every landmark
-        of the kind (``all_cusp_mean_mm`` ...); ``ill_defined_mean_mm`` (the ill-defined ones
-        together), counts, and ``anchor_off_mean_mm``."""
+        """Mean error per kind over the well-defined landmarks on the template and the members
+        (the reference left out): ``cusp_mean_mm`` ..., ``fissure_across_mean_mm``; the same over
+        every landmark of the kind on the template (``all_cusp_mean_mm`` ...);
+        ``ill_defined_mean_mm`` (the ill-defined ones together), counts (``n_off_template``: left
+        out, not on the template), and ``anchor_off_mean_mm`` (on-template landmarks)."""
         rows = np.arange(self.per_landmark_mm.shape[0]) if members is None else np.asarray(members)
         rows = rows[rows != self.reference_index]
         kinds = np.array(self.landmarks.kinds)
         bad = (self.landmarks.ill_defined if self.landmarks.ill_defined.size
                else np.zeros(len(kinds), bool))
+        on = self.on_template if self.on_template.size else np.ones(len(kinds), bool)
         err = self.per_landmark_mm[rows]
         out: dict[str, float] = {}
         def mean(values, use):
             return float(values[:, use].mean()) if use.any() and len(rows) else float("nan")
 
         for kind in KINDS:
-            use = (kinds == kind) & ~bad
+            use = (kinds == kind) & ~bad & on
             out[f"n_{kind}"] = int(use.sum())
             out[f"{kind}_mean_mm"] = mean(err, use)
             if kind == "fissure":
                 out["fissure_across_mean_mm"] = mean(self.across_mm[rows], use)
         for kind in KINDS:
-            # every landmark of the kind, ill-defined ones included
-            out[f"all_{kind}_mean_mm"] = mean(err, kinds == kind)
-        out["all_fissure_across_mean_mm"] = mean(self.across_mm[rows], kinds == "fissure")
-        out["n_ill_defined"] = int(bad.sum())
-        out["ill_defined_mean_mm"] = mean(err, bad)
-        out["anchor_off_mean_mm"] = float(self.anchor_off_mm.mean())
+            # every landmark of the kind on the template, ill-defined ones included
+            out[f"all_{kind}_mean_mm"] = mean(err, (kinds == kind) & on)
+            out[f"n_all_{kind}"] = int(((kinds == kind) & on).sum())
+        out["all_fissure_across_mean_mm"] = mean(self.across_mm[rows], (kinds == "fissure") & on)
+        out["n_ill_defined"] = int((bad & on).sum())
+        out["ill_defined_mean_mm"] = mean(err, bad & on)
+        out["n_off_template"] = int((~on).sum())
+        out["anchor_off_mean_mm"] = float(self.anchor_off_mm[on].mean()) if on.any() else float("nan")
         return out
 
 
-def landmark_error(result, library, landmarks: LandmarkSet, *, registered: np.ndarray | None = None
-                   ) -> LandmarkError:
+def landmark_error(result, library, landmarks: LandmarkSet, *, registered: np.ndarray | None = None,
+                   max_anchor_off_mm: float = 0.05) -> LandmarkError:
     """Landmark error of a build on a real-SSM library (known truth).
 
     Each landmark's true position on member k is ``landmarks.carry(ssm_vertices_k)``, mapped by
@@ -710,6 +720,9 @@ def landmark_error(result, library, landmarks: LandmarkSet, *, registered: np.nd
     registered : (K, n, 3) float, keyword-only
         Score these registrations (a baseline, the truth, a start-at-truth run) instead of
         ``result.registered``.
+    max_anchor_off_mm : float, keyword-only
+        A landmark farther than this from the template registered on the reference member is not
+        on the template (`LandmarkError.on_template`).
 
     Returns
     -------
@@ -750,4 +763,5 @@ def landmark_error(result, library, landmarks: LandmarkSet, *, registered: np.nd
         for k, line in enumerate(lines):
             across[k, fissure] = polyline_distance(carried[k, fissure], line)
     return LandmarkError(landmarks=landmarks, per_landmark_mm=per, across_mm=across, truth=truth,
-                         carried=carried, anchor_off_mm=hit.distances, reference_index=ref)
+                         carried=carried, anchor_off_mm=hit.distances, reference_index=ref,
+                         on_template=hit.distances <= max_anchor_off_mm)

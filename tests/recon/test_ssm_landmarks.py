@@ -181,6 +181,26 @@ def test_landmark_error_is_zero_for_the_truth_and_the_shift_for_a_shifted_regist
         landmark_error(result, SimpleNamespace(truth=None, members=[], spec="x"), landmarks)
 
 
+def test_landmarks_in_a_hole_of_the_template_are_left_out():
+    shift = np.array([0.0, 0.0, 0.1])
+    result, library, landmarks = _fake_build(shift=tuple(shift))
+    # the template cropped like an occlusal subset: no faces within 0.4 mm of the fossae
+    fossae = landmarks.points[landmarks.of_kind("fossa")]
+    verts = library.members[result.reference_index].ssm_vertices
+    near = np.zeros(len(verts), bool)
+    for f in landmarks.carry(verts)[landmarks.of_kind("fossa")]:
+        near |= np.linalg.norm(verts - f, axis=1) < 0.4
+    result.ssm.faces = result.ssm.faces[~near[result.ssm.faces].any(axis=1)]
+    err = landmark_error(result, library, landmarks)
+    assert len(fossae) == 2 and not err.on_template[landmarks.of_kind("fossa")].any()
+    assert err.anchor_off_mm[landmarks.of_kind("fossa")].min() > 0.2
+    assert err.on_template[landmarks.of_kind("cusp")].all()
+    summary = err.summary()
+    assert summary["n_fossa"] == 0 and np.isnan(summary["fossa_mean_mm"])
+    assert summary["n_off_template"] >= 2
+    assert summary["cusp_mean_mm"] == pytest.approx(0.1, abs=1e-5)
+
+
 def test_moved_or_flat_topped_cusps_are_ill_defined():
     mesh = _crown()
     result, library, landmarks = _fake_build()
