@@ -18,8 +18,10 @@ The parameters and choices are those of the authors' C++ code as the SIHR toolbo
 pixels below 20 in every channel ("camera dark") left alone, ``Delta = |log|dI| - log|dI_sf||``
 with ``dI`` the difference of the pixel totals, one pass of the mechanism in raster
 order per iteration with the chromaticities of the pass's start, and a pixel turned negative by the
-mechanism left unchanged. Matches SIHR's ``Tan2005.m`` on tests/recon/data/sihr to >= 40 dB
-(README, highlight table).
+mechanism left unchanged. Unlike the reference, a black pixel (or one moved towards a maximum
+chromaticity of 1/3) is left unchanged too: the reference divides by zero there and writes NaN
+(``Tan2005/zSpecular2Diffuse.m``; met on a render's black background next to the tooth). Matches
+SIHR's ``Tan2005.m`` on tests/recon/data/sihr to >= 40 dB (README, highlight table).
 
 Difference from the paper, kept as the reference has it: ``Tan2005/zInit.m`` lines 5-12 take the
 logarithm of the difference of neighbouring totals, ``log|I(x+1) - I(x)|``, where the paper's
@@ -213,12 +215,15 @@ def _label(labels: np.ndarray, deltas: tuple, epsilon: float) -> int:
 
 
 def _to_diffuse(pixels: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """The mechanism on (k, 3) pixels towards maximum chromaticities (k,); negative results unchanged."""
+    """The mechanism on (k, 3) pixels towards maximum chromaticities (k,); negative results unchanged,
+    and so are pixels it cannot move (black, or towards 1/3: a division by zero; the reference
+    writes NaN or infinity there)."""
     c = _max_chroma(pixels)
     with np.errstate(invalid="ignore", divide="ignore"):
         diffuse = channel_max(pixels) * (3 * c - 1) / (c * (3 * target - 1))
     moved = pixels - ((channel_sum(pixels) - diffuse) / 3)[:, None]
-    return np.where((moved <= 0).any(1, keepdims=True), pixels, moved)
+    keep = (moved <= 0).any(1, keepdims=True) | ~np.isfinite(moved).all(1, keepdims=True)
+    return np.where(keep, pixels, moved)
 
 
 _MOVE, _EDGE, _FLAT = 0, 1, 2          # what a labelled pixel's pair does (`_Pairs`)

@@ -170,6 +170,16 @@ def test_tan2005_delta_of_the_paper_cancels_the_specular_free_scale_and_the_refe
     assert np.abs(out - diffuse)[lobe].mean() < 0.25 * before
 
 
+def test_tan2005_leaves_black_pixels_unchanged_where_the_reference_writes_nan():
+    """A saturated red (chromaticities r 0.8, g 0.1: not a boundary to black, whose g step is 0.1)
+    next to black: the mechanism moves the black pixel, of maximum chromaticity 0, which divides by
+    zero (SIHR: NaN, spreading); ours leaves it black and the output finite."""
+    rgb = np.tile(np.array([0.8, 0.1, 0.1]), (6, 8, 1))
+    rgb[:, 4] = 0.0
+    out = tan2005_separate(rgb).diffuse
+    assert np.isfinite(out).all() and (out[:, 4] == 0).all()
+
+
 def _patch(*, lobe: bool = True, h: int = 32, w: int = 40) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One body colour (0.7, 0.35, 0.2) under smooth shading, plus (`lobe`) a white Gaussian lobe.
 
