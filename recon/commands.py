@@ -66,7 +66,9 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                    help="occlusal threshold Z_th")
     b.add_argument("--z-percentile", type=float, default=70.0,
                    help="with --z-method percentile: keep heights above this percentile (lower keeps "
-                        "more of the crown's walls)")
+                        "more of the crown's walls). 70 is the paper's occlusal cut; an SSM that "
+                        "reconstruct or a suite fits to a silhouette needs the crown's widest "
+                        "outline: build it with 20")
     b.add_argument("--mean-rerun", action="store_true",
                    help="register again with the first pass's mean as the reference")
     b.add_argument("--prealign", choices=("affine", "rigid", "none"), default="affine",
@@ -160,6 +162,11 @@ def _cmd_build(args: argparse.Namespace) -> int:
           f"{result.seconds['total']:.1f} s")
     for name, rms in result.outliers:
         print(f"  registered badly: {name}: NICP residual {rms:.4f} mm RMS")
+    from recon.methods_builtin import occlusal_patch_note
+
+    note = occlusal_patch_note(ssm)
+    if note:
+        _LOG.warning("note: %s", note)
     for name, distance in result.shape_outliers:
         print(f"  far from the others: {name}: {distance:.4f} mm from the median of the other members")
     return 0

@@ -20,6 +20,7 @@ import functools
 import json
 import os
 import time
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,34 @@ from synth.core.dataset import decode
 from synth.core.errors import InputError
 from synth.core.paths import shared_root
 
-__all__ = ["sjtu_ssm_dir", "resolve_ssm", "PaperMethod"]
+__all__ = ["sjtu_ssm_dir", "resolve_ssm", "occlusal_patch_note", "PaperMethod"]
+
+#: Built SSMs cut above this height percentile lack the crown's widest outline (see
+#: `occlusal_patch_note`).
+PATCH_PERCENTILE = 30.0
+
+
+def occlusal_patch_note(ssm: SSM) -> str | None:
+    """Why a built SSM may not serve a silhouette fit, or None.
+
+    ``toothbench ssm build`` keeps, by default, the heights above the 70th percentile (the seed
+    paper's occlusal cut, Z_th): an open patch of the crown's top, narrower than its widest
+    outline, which lies lower. Fitted to a silhouette, such a template is inflated and tilted to
+    fill the mask. Measured on the nightly suite (tooth 26, 6 cases per method, bench/ssm_purpose.py):
+    mean RMSD with the default-cut SSM 1.40 / 1.34 / 0.62 mm (proposed / contour-ssm /
+    mean-shape) against 0.29 / 0.30 / 0.29 mm for the same members built with
+    ``--z-percentile 20``.
+    """
+    options = ssm.provenance.get("options", {}) if isinstance(ssm.provenance, dict) else {}
+    if options.get("z_method", "percentile") != "percentile" or "percentile" not in options:
+        return None
+    percentile = float(options["percentile"])
+    if percentile <= PATCH_PERCENTILE:
+        return None
+    return (f"the SSM of tooth {ssm.fdi} was built with --z-percentile {percentile:g}: an occlusal "
+            "patch narrower than the crown's outline, which a silhouette fit inflates (nightly "
+            "suite: RMSD 1.40 mm against 0.29 with --z-percentile 20); for reconstruction build it "
+            "with 'toothbench ssm build ... --z-percentile 20'")
 
 
 def sjtu_ssm_dir() -> Path:
@@ -53,7 +81,11 @@ def _load(spec: str, tooth: int | None) -> SSM:
     path = Path(spec.replace("{tooth}", str(tooth)) if "{tooth}" in spec else spec).expanduser()
     if "{tooth}" in spec and tooth is None:
         raise InputError(f"ssm {spec!r} names {{tooth}}, but the tooth is not known; pass --tooth")
-    return load_ssm(path)
+    ssm = load_ssm(path)
+    note = occlusal_patch_note(ssm)
+    if note:  # once per file and process (this function is cached)
+        warnings.warn(f"{path}: {note}", stacklevel=3)
+    return ssm
 
 
 def resolve_ssm(spec: str, tooth: int | None) -> SSM:

@@ -83,3 +83,29 @@ def test_real_sjtu_ssm_loads_as_point_only_ssm(sjtu_ssm_dir):
     samples = ssm.mean.ravel() + b @ ssm.modes.T
     spread = np.sqrt(np.mean(np.sum((samples.reshape(4000, -1, 3) - ssm.mean) ** 2, axis=2), axis=0))
     np.testing.assert_allclose(spread, ssm.sigma, rtol=0.06)
+
+
+def test_a_built_ssm_cut_at_the_papers_percentile_is_flagged_when_a_suite_loads_it(tmp_path):
+    import dataclasses
+    import warnings
+
+    from recon.methods_builtin import occlusal_patch_note, resolve_ssm
+
+    toy = _toy_ssm()
+
+    def built(percentile, z_method="percentile"):
+        return dataclasses.replace(toy, provenance={"options": {"z_method": z_method,
+                                                                "percentile": percentile}})
+
+    note = occlusal_patch_note(built(70.0))
+    assert note is not None and "--z-percentile 70" in note and "--z-percentile 20" in note
+    assert occlusal_patch_note(built(20.0)) is None
+    assert occlusal_patch_note(built(70.0, z_method="contour")) is None
+    assert occlusal_patch_note(toy) is None  # no build options: the real SSM, a hand-made file
+    patch = save_ssm(built(70.0), tmp_path / "patch.npz")
+    walls = save_ssm(built(20.0), tmp_path / "walls.npz")
+    with pytest.warns(UserWarning, match=r"patch\.npz: the SSM of tooth 26 .*--z-percentile 20"):
+        resolve_ssm(str(patch), 26)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        resolve_ssm(str(walls), 26)
