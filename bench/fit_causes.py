@@ -36,8 +36,9 @@ do not (700+) for a validation split.
     python bench/fit_causes.py --render --teeth 26 45 --views 1 2 --seed 700 --n 6 \
         --data-dir /tmp/fitcauses/data --out bench/results/fit_causes.json
 
-About 1.5-3 min per case on 2 shared cores (the 12 evaluations dominate; `--n-samples 10000` halves
-them). To run in parallel, one process per dataset group, then join their rows:
+Measured: 3 min for one case, and 58 min for 24 cases in two processes, on 2 cores shared at a load
+of 10-12 (the 12 evaluations dominate; `--n-samples 10000` halves them). To run in parallel, one
+process per dataset group, then join their rows:
 
     python bench/fit_causes.py --dataset DIR_26_V1 --dataset DIR_26_V2 --out t26.json &
     python bench/fit_causes.py --dataset DIR_45_V1 --dataset DIR_45_V2 --out t45.json
