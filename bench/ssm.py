@@ -24,7 +24,10 @@ Landmarks (`recon.ssm.landmarks`): cusp tips, fossae, marginal ridges and centra
 the SSM mean, carried to every member by the truth and by each registration; `landmarks` holds their
 definition and spread (ill-defined ones are left out of the means), and every variant, baseline and
 the start-at-truth run get the mean landmark error by kind (`landmarks` in their rows; the
-start-at-truth one is the floor). `--teeth 26 36 45` runs the real-SSM part for several teeth (the
+start-at-truth one is the floor), and the geometric landmark error: the distance of each
+registration's (and the true correspondence's) landmark to the landmark found afresh on the member's
+own surface (`geometric_*` and `truth_geometric_*` keys; `recon.ssm.landmarks.detect_on_members`),
+which asks no correspondence of the truth. `--teeth 26 36 45` runs the real-SSM part for several teeth (the
 first is stored as `libraries.ssm`, the others as `libraries.ssm_<FDI>`).
 """
 
@@ -43,7 +46,7 @@ import numpy as np
 from recon.nicp import global_icp, nicp
 from recon.ssm import BuildOptions, build_ssm, load_library
 from recon.ssm.build import pca
-from recon.ssm.landmarks import KINDS, landmark_error, landmark_spread, ssm_landmarks
+from recon.ssm.landmarks import KINDS, detect_on_members, landmark_error, landmark_spread, ssm_landmarks
 from recon.ssm.quality import compactness, correspondence_error, generalisation, specificity
 from synth.core.surface import Surface
 
@@ -80,12 +83,13 @@ def _closest(mesh, points: np.ndarray) -> np.ndarray:
     return Surface(mesh.vertices, mesh.faces).closest(points).points
 
 
-def _landmark_summary(result, library, landmarks, *, registered=None, members=None) -> dict:
-    err = landmark_error(result, library, landmarks, registered=registered)
+def _landmark_summary(result, library, marks, *, registered=None, members=None) -> dict:
+    landmarks, detected = marks
+    err = landmark_error(result, library, landmarks, registered=registered, detected=detected)
     return _round(err.summary(members=members))
 
 
-def _baselines(result, library, landmarks) -> dict:
+def _baselines(result, library, marks) -> dict:
     """Correspondence and landmark error of the template vertices after no / rigid / affine
     registration."""
     v = np.asarray(result.reference.vertices)
@@ -99,13 +103,13 @@ def _baselines(result, library, landmarks) -> dict:
         registered = np.stack(registered)
         summary = correspondence_error(result, library, registered=registered).summary()
         out[kind] = {"truth": summary, "seconds": round(time.perf_counter() - t, 2),
-                     "landmarks": _landmark_summary(result, library, landmarks,
+                     "landmarks": _landmark_summary(result, library, marks,
                                                     registered=registered)}
         print("baseline", kind, json.dumps(out[kind]), flush=True)
     return out
 
 
-def _start_at_truth(result, err, count: int, library, landmarks) -> dict:
+def _start_at_truth(result, err, count: int, library, marks) -> dict:
     """The default NICP on `count` members (not the reference's), started at the true positions;
     its landmark error on those members is the floor of the landmark error."""
     o = result.options
@@ -126,9 +130,9 @@ def _start_at_truth(result, err, count: int, library, landmarks) -> dict:
     return {"members": [int(k) for k in members], "drift_from_truth_mean_mm": float(np.mean(drift)),
             "default_error_on_these_mm": float(err.per_vertex_mm[members].mean()),
             "nicp_rms_mm_median": float(np.median(rms)), "seconds": round(time.perf_counter() - t, 2),
-            "landmarks": _landmark_summary(result, library, landmarks, registered=started,
+            "landmarks": _landmark_summary(result, library, marks, registered=started,
                                            members=members),
-            "default_landmarks_on_these": _landmark_summary(result, library, landmarks,
+            "default_landmarks_on_these": _landmark_summary(result, library, marks,
                                                             members=members)}
 
 
@@ -137,10 +141,14 @@ def _round(d: dict) -> dict:
 
 
 def _landmark_definition(library) -> tuple:
-    """The SSM mean's landmarks with their spread over the library members' true surfaces."""
+    """The SSM mean's landmarks with their spread over the library members' true surfaces, and
+    the landmarks found on every member (for the geometric error)."""
     t = time.perf_counter()
     real = library.truth
-    landmarks = landmark_spread(ssm_landmarks(real), real, [m.ssm_vertices for m in library.members])
+    members = [m.ssm_vertices for m in library.members]
+    landmarks = ssm_landmarks(real)
+    detected = detect_on_members(landmarks, real, members)
+    landmarks = landmark_spread(landmarks, real, members, detected=detected)
     table = landmarks.table()
     counts = {kind: int(landmarks.of_kind(kind).sum()) for kind in KINDS}
     info = {"counts": counts, "n_ill_defined": int(landmarks.ill_defined.sum()),
@@ -148,41 +156,43 @@ def _landmark_definition(library) -> tuple:
                                                "found_fraction", "flat_radius_mm")}
                             for r in table if r["ill_defined"]],
             "table": table, "seconds": round(time.perf_counter() - t, 2)}
-    return landmarks, info
+    return (landmarks, detected), info
 
 
 def _real_ssm_entry(args, fdi: int) -> dict:
     t = time.perf_counter()
     library = load_library(f"ssm:{args.ssm_dir}:{args.n}", fdi=fdi)
     entry: dict = {"tooth": fdi, "library_seconds": round(time.perf_counter() - t, 2)}
-    landmarks, entry["landmarks"] = _landmark_definition(library)
+    marks, entry["landmarks"] = _landmark_definition(library)
+    landmarks, detected = marks
     print("landmarks", fdi, json.dumps({k: v for k, v in entry["landmarks"].items() if k != "table"}),
           flush=True)
     for row in entry["landmarks"]["table"]:
         if row["kind"] != "fissure":
             print("  ", json.dumps(row), flush=True)
-    default = build_ssm(library, options=BuildOptions())
+    options = BuildOptions(percentile=args.z_percentile)
+    default = build_ssm(library, options=options)
     err = correspondence_error(default, library)
     entry["floor"] = {"anchor_off_true_surface_mm_interior": err.summary()[
         "floor_anchor_off_surface_mm_interior"],
         "truth_off_prepared_surface_mm_interior": err.summary()[
         "floor_truth_off_prepared_mm_interior"],
         # the true correspondence of the template vertices, read between them like a registration
-        "landmarks_truth_interpolated": _landmark_summary(default, library, landmarks,
+        "landmarks_truth_interpolated": _landmark_summary(default, library, marks,
                                                           registered=err.truth)}
     truth = replace(default, registered=err.truth)
     entry["truth_quality"] = _quality(truth)
     print("truth quality", json.dumps(entry["truth_quality"]), flush=True)
     if args.drift_members > 0:
-        entry["start_at_truth"] = _start_at_truth(default, err, args.drift_members, library, landmarks)
+        entry["start_at_truth"] = _start_at_truth(default, err, args.drift_members, library, marks)
         print("start at truth", json.dumps(entry["start_at_truth"]), flush=True)
     if not args.no_baselines:
-        entry["baselines"] = _baselines(default, library, landmarks)
+        entry["baselines"] = _baselines(default, library, marks)
     entry["variants"] = {}
     for name in args.variants:
         result = default if name == "default" else build_ssm(
-            library, options=replace(BuildOptions(), **VARIANTS[name]), prepared=default.prepared)
-        lm = landmark_error(result, library, landmarks)
+            library, options=replace(options, **VARIANTS[name]), prepared=default.prepared)
+        lm = landmark_error(result, library, landmarks, detected=detected)
         row = {"truth": _round(correspondence_error(result, library).summary()),
                "landmarks": _round(lm.summary()),
                "landmarks_per_name_mm": _round(lm.per_landmark()),
@@ -224,11 +234,15 @@ def main() -> None:
                         help="skip compactness / generalisation / specificity of the variants")
     parser.add_argument("--drift-members", type=int, default=10,
                         help="members for the start-at-truth run (default 10; 0 skips it)")
+    parser.add_argument("--z-percentile", type=float, default=BuildOptions().percentile,
+                        help="occlusal crop of every build (ssm build --z-percentile; default the "
+                             "paper's 70; 20 keeps the walls, the fossa and the fissure)")
     parser.add_argument("--out", type=Path, default=Path("bench/results/ssm.json"))
     args = parser.parse_args()
     warnings.simplefilter("ignore")
     teeth = args.teeth or [args.tooth]
-    out: dict = {"n": args.n, "tooth": teeth[0], "teeth": teeth, "cpus": os.cpu_count(),
+    out: dict = {"z_percentile": args.z_percentile, "n": args.n, "tooth": teeth[0], "teeth": teeth,
+                 "cpus": os.cpu_count(),
                  "load_average_at_start": [round(x, 2) for x in os.getloadavg()],
                  "default_options": {k: (list(v) if isinstance(v, tuple) else v)
                                      for k, v in BuildOptions().__dict__.items()},

@@ -50,8 +50,9 @@ from synth.core import fdi as fdi_mod
 from synth.core.errors import InputError
 from synth.core.surface import Surface
 
-__all__ = ["KINDS", "OcclusalLandmarks", "LandmarkSet", "LandmarkError", "detect_landmarks",
-           "ssm_landmarks", "landmark_spread", "landmark_error", "polyline_distance"]
+__all__ = ["KINDS", "OcclusalLandmarks", "LandmarkSet", "LandmarkError", "MemberLandmarks",
+           "detect_landmarks", "detect_on_members", "ssm_landmarks", "landmark_spread",
+           "landmark_error", "polyline_distance"]
 
 #: Landmark kinds, in report order.
 KINDS: tuple[str, ...] = ("cusp", "fossa", "ridge", "fissure")
@@ -534,16 +535,115 @@ def ssm_landmarks(real, *, vertices: np.ndarray | None = None, **detect_options)
                        flat_radius_mm=found.flat_radius_mm, prominence_mm=found.prominence_mm)
 
 
+@dataclass(frozen=True, eq=False)
+class MemberLandmarks:
+    """The landmarks found afresh on each member's own true surface (`detect_on_members`).
+
+    Attributes
+    ----------
+    points : (K, L, 3) float64
+        For each member and landmark, the detected landmark it is matched to (the nearest of its
+        kind to where the true correspondence carries it; a ridge: the ridge of the same name), in
+        the member's SSM frame (that of its coarse vertices); NaN where none is found, and for
+        fissure points (a point on a line is not fixed along it).
+    lines : list of (m_k, 3) float64
+        Each member's detected central fissure line (empty where none is found).
+    """
+
+    points: np.ndarray
+    lines: list
+
+    def distance(self, carried: np.ndarray, kinds: Sequence[str]) -> np.ndarray:
+        """(K, L) float64 distance of positions `carried` (K, L, 3; same frames) to the detected
+        landmarks: to the matched point, or for fissure points to the member's fissure line; NaN
+        where not found."""
+        carried = np.asarray(carried, dtype=np.float64)
+        out = np.linalg.norm(carried - self.points, axis=2)
+        fissure = np.array([k == "fissure" for k in kinds], dtype=bool)
+        if fissure.any():
+            for k, line in enumerate(self.lines):
+                out[k, fissure] = (polyline_distance(carried[k, fissure], line) if len(line)
+                                   else np.nan)
+        return out
+
+    def mapped(self, transforms: Sequence[np.ndarray]) -> "MemberLandmarks":
+        """The same landmarks mapped by one 4x4 (similarity) transform per member."""
+        points = np.stack([p @ T[:3, :3].T + T[:3, 3] for p, T in zip(self.points, transforms)])
+        lines = [line @ T[:3, :3].T + T[:3, 3] if len(line) else line
+                 for line, T in zip(self.lines, transforms)]
+        return MemberLandmarks(points, lines)
+
+
+def detect_on_members(landmarks: LandmarkSet, real, members: Sequence[np.ndarray],
+                      **detect_options) -> MemberLandmarks:
+    """Detect the landmarks afresh on each member's true fine mesh (``real.refine @ members[k]``)
+    and match them to `landmarks` as carried there by the true correspondence.
+
+    Parameters
+    ----------
+    landmarks : LandmarkSet
+    real : synth.teeth.ssm.RealSSM
+    members : sequence of (n, 3) float
+        True coarse SSM vertices of the members (e.g. ``LibraryMember.ssm_vertices``).
+    **detect_options
+        Passed to `detect_landmarks`.
+
+    Returns
+    -------
+    MemberLandmarks
+
+    Raises
+    ------
+    InputError
+        If `members` is empty or a member is not (n, 3) like the SSM's coarse vertices.
+    """
+    n = real.refine.shape[1]
+    if len(members) == 0:
+        raise InputError("members is empty; expected the true coarse vertices of at least one member")
+    points = np.full((len(members), len(landmarks.names), 3), np.nan)
+    lines: list = []
+    kinds = np.array(landmarks.kinds)
+    for k, coarse in enumerate(members):
+        coarse = np.asarray(coarse, dtype=np.float64)
+        if coarse.shape != (n, 3):
+            raise InputError(f"member {k} has vertices of shape {coarse.shape}; expected ({n}, 3), "
+                             "the SSM's coarse vertices")
+        fine = trimesh.Trimesh(real.refine @ coarse, real.fine_faces, process=False)
+        try:
+            found = detect_landmarks(fine, fdi=landmarks.fdi, **detect_options)
+        except InputError:
+            lines.append(np.zeros((0, 3)))
+            continue
+        lines.append(np.asarray(fine.vertices[found.fissure_path], dtype=np.float64))
+        carried = landmarks.carry(coarse)
+        for kind in KINDS:
+            mine = np.flatnonzero(kinds == kind)
+            if not len(mine) or kind == "fissure":
+                continue
+            if kind == "ridge":
+                # a ridge is its pair's: the mesial one is not found again in the distal one
+                for i in mine:
+                    name = landmarks.names[i]
+                    if name in found.names:
+                        points[k, i] = found.points[found.names.index(name)]
+                continue
+            theirs = found.points[found.of_kind(kind)]
+            if len(theirs):
+                points[k, mine] = theirs[cKDTree(theirs).query(carried[mine])[1]]
+    return MemberLandmarks(points, lines)
+
+
 def landmark_spread(landmarks: LandmarkSet, real, members: Sequence[np.ndarray], *,
                     max_spread_mm: float = 0.15, max_flat_radius_mm: float = 0.6,
-                    min_found_fraction: float = 0.9, **detect_options) -> LandmarkSet:
+                    min_found_fraction: float = 0.9, detected: MemberLandmarks | None = None,
+                    **detect_options) -> LandmarkSet:
     """How well each landmark is defined: found again on every member's own surface.
 
-    On member k's true fine mesh (``real.refine @ members[k]``) the landmarks are detected afresh
-    (`detect_landmarks`, same options); each carried landmark is compared with the nearest
-    detected landmark of its kind (a ridge: with the ridge of the same name; fissure points: the
+    On member k's true fine mesh the landmarks are detected afresh (`detect_on_members`); each
+    carried landmark is compared with the detected landmark it is matched to (fissure points: the
     distance to the detected fissure line). The spread is the mean of that distance over the
-    members on which it is found.
+    members on which it is found: how far the true correspondence itself carries the landmark
+    from where the member's geometry puts it.
 
     Parameters
     ----------
@@ -558,6 +658,8 @@ def landmark_spread(landmarks: LandmarkSet, real, members: Sequence[np.ndarray],
         radius) is ill-defined.
     min_found_fraction : float, keyword-only
         A landmark whose kind is found on fewer of the members than this share is ill-defined.
+    detected : MemberLandmarks, keyword-only
+        `detect_on_members` of the same members, if already computed.
     **detect_options
         Passed to `detect_landmarks`.
 
@@ -571,42 +673,10 @@ def landmark_spread(landmarks: LandmarkSet, real, members: Sequence[np.ndarray],
     InputError
         If `members` is empty or a member is not (n, 3) like the SSM's coarse vertices.
     """
-    n = real.refine.shape[1]
-    if len(members) == 0:
-        raise InputError("members is empty; expected the true coarse vertices of at least one member")
-    distance = np.zeros((len(members), len(landmarks.names)))
-    kinds = np.array(landmarks.kinds)
-    for k, coarse in enumerate(members):
-        coarse = np.asarray(coarse, dtype=np.float64)
-        if coarse.shape != (n, 3):
-            raise InputError(f"member {k} has vertices of shape {coarse.shape}; expected ({n}, 3), "
-                             "the SSM's coarse vertices")
-        fine = trimesh.Trimesh(real.refine @ coarse, real.fine_faces, process=False)
-        try:
-            found = detect_landmarks(fine, fdi=landmarks.fdi, **detect_options)
-        except InputError:
-            distance[k] = np.nan
-            continue
-        carried = landmarks.carry(coarse)
-        for kind in KINDS:
-            mine = kinds == kind
-            if not mine.any():
-                continue
-            if kind == "fissure":
-                line = fine.vertices[found.fissure_path]
-                distance[k, mine] = (polyline_distance(carried[mine], line) if len(line)
-                                     else np.nan)
-                continue
-            if kind == "ridge":
-                # a ridge is its pair's: the mesial one is not found again in the distal one
-                for i in np.flatnonzero(mine):
-                    name = landmarks.names[i]
-                    distance[k, i] = (np.linalg.norm(carried[i] - found.points[found.names.index(name)])
-                                      if name in found.names else np.nan)
-                continue
-            theirs = found.points[found.of_kind(kind)]
-            distance[k, mine] = (cKDTree(theirs).query(carried[mine])[0] if len(theirs)
-                                 else np.nan)
+    if detected is None:
+        detected = detect_on_members(landmarks, real, members, **detect_options)
+    carried = np.stack([landmarks.carry(np.asarray(c, dtype=np.float64)) for c in members])
+    distance = detected.distance(carried, landmarks.kinds)
     found = np.isfinite(distance)
     fraction = found.mean(axis=0)
     with np.errstate(invalid="ignore"):
@@ -645,6 +715,10 @@ class LandmarkError:
         ``anchor_off_mm <= max_anchor_off_mm``: the landmark lies on the template. One that does
         not (below the occlusal crop Z_th, where the template has a hole) has no registered
         position, only the nearest template point's, and is left out of every mean.
+    geometric_mm, truth_geometric_mm : (K, L) float64
+        With `landmark_error`'s ``detected``: the distance of the registration's (and of the true
+        correspondence's) landmark to the one member k's own geometry puts there (fissure points:
+        to its detected fissure line); NaN where it is not found; empty without ``detected``.
     """
 
     landmarks: LandmarkSet
@@ -655,6 +729,8 @@ class LandmarkError:
     anchor_off_mm: np.ndarray
     reference_index: int
     on_template: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    geometric_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    truth_geometric_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     def per_landmark(self) -> dict[str, float]:
         """Mean error of each landmark over the members (the reference left out), mm (also for
@@ -694,11 +770,22 @@ class LandmarkError:
         out["ill_defined_mean_mm"] = mean(err, bad & on)
         out["n_off_template"] = int((~on).sum())
         out["anchor_off_mean_mm"] = float(self.anchor_off_mm[on].mean()) if on.any() else float("nan")
+        if self.geometric_mm.size:
+            # against each member's own landmarks, every on-template landmark (the geometric
+            # error needs no well-defined correspondence), where found
+            for kind in KINDS:
+                use = (kinds == kind) & on
+                for key, values in (("geometric", self.geometric_mm),
+                                    ("truth_geometric", self.truth_geometric_mm)):
+                    picked = values[rows][:, use]
+                    out[f"{key}_{kind}_mean_mm"] = (float(np.nanmean(picked))
+                                                    if np.isfinite(picked).any() else float("nan"))
         return out
 
 
 def landmark_error(result, library, landmarks: LandmarkSet, *, registered: np.ndarray | None = None,
-                   max_anchor_off_mm: float = 0.05) -> LandmarkError:
+                   max_anchor_off_mm: float = 0.05, detected: MemberLandmarks | None = None
+                   ) -> LandmarkError:
     """Landmark error of a build on a real-SSM library (known truth).
 
     Each landmark's true position on member k is ``landmarks.carry(ssm_vertices_k)``, mapped by
@@ -723,6 +810,10 @@ def landmark_error(result, library, landmarks: LandmarkSet, *, registered: np.nd
     max_anchor_off_mm : float, keyword-only
         A landmark farther than this from the template registered on the reference member is not
         on the template (`LandmarkError.on_template`).
+    detected : MemberLandmarks, keyword-only
+        `detect_on_members` of the library's members: also score the registration (and the true
+        correspondence) against the landmarks each member's own geometry shows
+        (`LandmarkError.geometric_mm`).
 
     Returns
     -------
@@ -762,6 +853,15 @@ def landmark_error(result, library, landmarks: LandmarkSet, *, registered: np.nd
     if fissure.any() and landmarks.fissure_weights.shape[0]:
         for k, line in enumerate(lines):
             across[k, fissure] = polyline_distance(carried[k, fissure], line)
+    geometric = truth_geometric = np.zeros((0, 0))
+    if detected is not None:
+        if detected.points.shape != truth.shape:
+            raise InputError(f"detected landmarks are {detected.points.shape}; expected {truth.shape} "
+                             "(detect_on_members of this library's members and landmarks)")
+        moved = detected.mapped([prep.normalized.transform for prep in result.prepared])
+        geometric = moved.distance(carried, landmarks.kinds)
+        truth_geometric = moved.distance(truth, landmarks.kinds)
     return LandmarkError(landmarks=landmarks, per_landmark_mm=per, across_mm=across, truth=truth,
                          carried=carried, anchor_off_mm=hit.distances, reference_index=ref,
-                         on_template=hit.distances <= max_anchor_off_mm)
+                         on_template=hit.distances <= max_anchor_off_mm, geometric_mm=geometric,
+                         truth_geometric_mm=truth_geometric)

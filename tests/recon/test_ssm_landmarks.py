@@ -13,6 +13,7 @@ import trimesh
 from recon.ssm.landmarks import (
     LandmarkSet,
     detect_landmarks,
+    detect_on_members,
     landmark_error,
     landmark_spread,
     polyline_distance,
@@ -234,6 +235,44 @@ def test_moved_or_flat_topped_cusps_are_ill_defined():
         landmark_spread(landmarks, real, [])
     with pytest.raises(InputError, match=r"member 0 has vertices of shape \(3, 3\)"):
         landmark_spread(landmarks, real, [np.zeros((3, 3))])
+
+
+def test_geometric_error_is_measured_against_each_members_own_landmarks():
+    # member 2's cusp B1 is 0.3 mm away from where the true correspondence carries it (its
+    # geometry moved, its vertices' correspondence did not): against the truth a registration
+    # equal to the truth has no error there, against the member's own geometry it has 0.3 mm; a
+    # registration that follows the geometry instead has it the other way round
+    result, library, landmarks = _fake_build(n_members=3, reference=0)
+    b1 = landmarks.names.index("cusp_B1")
+    member = library.members[2]
+    moved = _crown(shift=(0.3, 0.0)).vertices
+    member.ssm_vertices = moved
+    result.registered[2] = moved
+    detected = detect_on_members(landmarks, library.truth, [m.ssm_vertices for m in library.members])
+    assert detected.points.shape == (3, len(landmarks.names), 3)
+    np.testing.assert_allclose(detected.points[2, b1, :2], [2.3, 2.0], atol=_STEP)
+    assert np.isnan(detected.points[:, landmarks.of_kind("fissure")]).all()
+    err = landmark_error(result, library, landmarks, detected=detected)
+    assert err.per_landmark_mm[2, b1] == pytest.approx(0.0, abs=1e-6)
+    assert err.geometric_mm[2, b1] == pytest.approx(0.3, abs=_STEP)
+    assert err.truth_geometric_mm[2, b1] == pytest.approx(0.3, abs=_STEP)
+    l2 = landmarks.names.index("cusp_L2")
+    assert err.geometric_mm[2, l2] < 0.02 and err.geometric_mm[1, b1] < 0.02
+    # following the geometry: the registration's B1 on member 2 moved onto the member's tip
+    follow = result.registered.copy()
+    tip = np.argmin(np.linalg.norm(moved - detected.points[2, b1], axis=1))
+    start = np.argmin(np.linalg.norm(moved - err.carried[2, b1], axis=1))
+    follow[2, start] = moved[tip]
+    err2 = landmark_error(result, library, landmarks, registered=follow, detected=detected)
+    assert err2.geometric_mm[2, b1] < err.geometric_mm[2, b1] - 0.1
+    assert err2.per_landmark_mm[2, b1] > 0.1
+    summary = err.summary()
+    assert summary["geometric_cusp_mean_mm"] == pytest.approx(
+        np.nanmean(err.geometric_mm[1:, landmarks.of_kind("cusp")]))
+    assert summary["truth_geometric_cusp_mean_mm"] == pytest.approx(summary["geometric_cusp_mean_mm"])
+    with pytest.raises(InputError, match="detected landmarks are"):
+        landmark_error(result, library, landmarks, detected=detect_on_members(
+            landmarks, library.truth, [m.ssm_vertices for m in library.members[:2]]))
 
 
 def test_four_cusps_and_both_marginal_ridges_on_the_real_first_upper_molar(sjtu_ssm_dir):
