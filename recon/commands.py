@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from recon.methods_builtin import resolve_ssm
+from recon.methods_builtin import occlusal_patch_note, resolve_ssm
 from recon.reconstruction import reconstruct
 from recon.ssm import BuildOptions, build_ssm, load_library, load_ssm, save_ssm
 from recon.ssm.quality import compactness
@@ -162,8 +162,6 @@ def _cmd_build(args: argparse.Namespace) -> int:
           f"{result.seconds['total']:.1f} s")
     for name, rms in result.outliers:
         print(f"  registered badly: {name}: NICP residual {rms:.4f} mm RMS")
-    from recon.methods_builtin import occlusal_patch_note
-
     note = occlusal_patch_note(ssm)
     if note:
         _LOG.warning("note: %s", note)
