@@ -743,7 +743,9 @@ class LandmarkError:
         (the reference left out): ``cusp_mean_mm`` ..., ``fissure_across_mean_mm``; the same over
         every landmark of the kind on the template (``all_cusp_mean_mm`` ...);
         ``ill_defined_mean_mm`` (the ill-defined ones together), counts (``n_off_template``: left
-        out, not on the template), and ``anchor_off_mean_mm`` (on-template landmarks)."""
+        out, not on the template), ``anchor_off_mean_mm`` (on-template landmarks) and, with
+        ``geometric_mm``, ``geometric_<kind>_mean_mm`` / ``_median_mm`` and the same of the truth
+        (``truth_geometric_...``) over every on-template landmark of the kind where found."""
         rows = np.arange(self.per_landmark_mm.shape[0]) if members is None else np.asarray(members)
         rows = rows[rows != self.reference_index]
         kinds = np.array(self.landmarks.kinds)
@@ -778,8 +780,11 @@ class LandmarkError:
                 for key, values in (("geometric", self.geometric_mm),
                                     ("truth_geometric", self.truth_geometric_mm)):
                     picked = values[rows][:, use]
-                    out[f"{key}_{kind}_mean_mm"] = (float(np.nanmean(picked))
-                                                    if np.isfinite(picked).any() else float("nan"))
+                    found = np.isfinite(picked).any()
+                    out[f"{key}_{kind}_mean_mm"] = float(np.nanmean(picked)) if found else float("nan")
+                    # the detector's mismatches on a few members weigh on the mean, not the median
+                    out[f"{key}_{kind}_median_mm"] = (float(np.nanmedian(picked)) if found
+                                                      else float("nan"))
         return out
 
 

@@ -270,6 +270,8 @@ def test_geometric_error_is_measured_against_each_members_own_landmarks():
     assert summary["geometric_cusp_mean_mm"] == pytest.approx(
         np.nanmean(err.geometric_mm[1:, landmarks.of_kind("cusp")]))
     assert summary["truth_geometric_cusp_mean_mm"] == pytest.approx(summary["geometric_cusp_mean_mm"])
+    assert summary["geometric_cusp_median_mm"] == pytest.approx(
+        np.nanmedian(err.geometric_mm[1:, landmarks.of_kind("cusp")]))
     with pytest.raises(InputError, match="detected landmarks are"):
         landmark_error(result, library, landmarks, detected=detect_on_members(
             landmarks, library.truth, [m.ssm_vertices for m in library.members[:2]]))
