@@ -1,0 +1,39 @@
+"""bench/recon_sweep.py: the switch grid and the per-setting summary, on known inputs."""
+
+from __future__ import annotations
+
+import pytest
+
+from bench import recon_sweep
+from synth.core.errors import InputError
+
+
+def test_the_grid_is_every_combination_with_typed_values():
+    grid = recon_sweep.parse_grid(["lambda2=0.08,1,8", "n_modes=3,10", "detail=relative"])
+    assert grid == {"lambda2": [0.08, 1, 8], "n_modes": [3, 10], "detail": ["relative"]}
+    combos = recon_sweep.combinations(grid)
+    assert len(combos) == 6
+    assert combos[0] == {"lambda2": 0.08, "n_modes": 3, "detail": "relative"}
+    assert combos[-1] == {"lambda2": 8, "n_modes": 10, "detail": "relative"}
+    assert recon_sweep.combinations({}) == [{}]
+    for bad in ("lambda2", "lambda2=", "=1,2", "lambda2=,"):
+        with pytest.raises(InputError, match="expected KEY=V1,V2"):
+            recon_sweep.parse_grid([bad])
+
+
+def test_the_summary_pairs_each_setting_with_mean_shape_on_the_same_sample():
+    rows = [{"sample": s, "method": "mean-shape", "switches": {}, "rmsd_mm": m}
+            for s, m in (("a", 0.30), ("b", 0.40), ("c", 0.50))]
+    rows += [{"sample": s, "method": "contour-ssm", "switches": {"lambda2": 1}, "rmsd_mm": m}
+             for s, m in (("a", 0.20), ("b", 0.45), ("c", 0.40))]
+    rows += [{"sample": s, "method": "contour-ssm", "switches": {"lambda2": 8}, "rmsd_mm": m}
+             for s, m in (("a", 0.31), ("b", 0.41), ("c", 0.51))]
+    summary = {(s["method"], s["switches"].get("lambda2")): s for s in recon_sweep.summarize(rows)}
+    one = summary[("contour-ssm", 1)]
+    assert one["n"] == 3 and one["beats_mean_shape"] == 2
+    assert one["rmsd_mean_mm"] == pytest.approx(0.35)
+    assert one["rmsd_median_mm"] == pytest.approx(0.40)
+    assert one["vs_mean_shape_mm"] == pytest.approx((-0.10 + 0.05 - 0.10) / 3, abs=1e-4)
+    eight = summary[("contour-ssm", 8)]
+    assert eight["beats_mean_shape"] == 0 and eight["vs_mean_shape_mm"] == pytest.approx(0.01)
+    assert summary[("mean-shape", None)]["vs_mean_shape_mm"] == 0.0
