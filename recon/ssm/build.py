@@ -13,6 +13,8 @@ import os
 import time
 import warnings
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -319,12 +321,24 @@ def _map(func: Callable, tasks: list, workers: int, tick: Callable[[], None]) ->
             tick()
         return out
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    with ctx.Pool(workers) as pool:
-        out = []
-        for r in pool.imap(func, tasks):
-            out.append(r)
+    out: list = []
+    try:
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            for r in pool.map(func, tasks):
+                out.append(r)
+                tick()
+    except BrokenProcessPool:
+        # a worker died (measured once: a protection fault inside Open3D in a forked worker);
+        # a multiprocessing.Pool would wait for it forever; the tasks are deterministic, so the
+        # ones left are run here instead, with the same results
+        left = len(tasks) - len(out)
+        warnings.warn(SSMBuildWarning(
+            f"a worker process died after {len(out)} of {len(tasks)} tasks; running the {left} "
+            "left in this process (slower, same results)"), stacklevel=3)
+        for t in tasks[len(out):]:
+            out.append(func(t))
             tick()
-        return out
+    return out
 
 
 def _warn(messages: list[str], text: str) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import warnings
 
 import numpy as np
@@ -184,3 +185,21 @@ def test_error_decomposition_separates_the_shared_error_from_each_members():
     assert d["member_mean_mm"] == pytest.approx(np.linalg.norm(own, axis=2).mean())
     assert d["normal_mean_mm"] == pytest.approx(normal.mean())
     assert "systematic_mean_mm" in err.summary()
+
+
+_PARENT = os.getpid()
+
+
+def _square_dying_in_a_worker(x: int) -> int:
+    if x == 3 and os.getpid() != _PARENT:
+        os._exit(1)  # a worker dying mid-task, as a fault in a native library does
+    return x * x
+
+
+def test_a_worker_that_dies_does_not_hang_the_build_and_the_rest_runs_here():
+    from recon.ssm.build import _map
+
+    ticks = []
+    with pytest.warns(SSMBuildWarning, match=r"a worker process died after \d of 6 tasks"):
+        out = _map(_square_dying_in_a_worker, list(range(6)), 2, lambda: ticks.append(1))
+    assert out == [x * x for x in range(6)] and len(ticks) == 6
