@@ -20,7 +20,8 @@ IOS_OPTIONS = ("up", "anterior", "frame", "units", "cap")
 SOURCE_KINDS = {
     "procedural": "our anatomical generator (no data needed)",
     "ssm:PATH": "samples of a real-population SSM folder in the sjtu-teeth layout "
-                "(e.g. ../shared/data/sjtu-teeth/ssm)",
+                "(e.g. ../shared/data/sjtu-teeth/ssm); 'ssm:PATH?remesh_mm=0.1' re-meshes each "
+                "sample (marching cubes), so it shares no triangulation with the SSM",
     "ios:PATH": "intraoral-scan files: one tooth mesh (STL/OBJ/PLY), a folder of them, or a "
                 "labelled jaw scan (Teeth3DS OBJ + JSON, or VTK .vtp); options as "
                 "'ios:PATH?frame=arch' or '?up=-y&anterior=+z&units=mm'",
@@ -61,14 +62,30 @@ def ios_options(text: str, *, spec: str | None = None) -> tuple[str, dict[str, o
     return path, options
 
 
+def _ssm_options(text: str, spec: str) -> tuple[str, dict[str, object]]:
+    """Split 'PATH?remesh_mm=X' (an 'ssm:' spec after the colon) into PATH and SSMSource options."""
+    path, _, query = text.partition("?")
+    options: dict[str, object] = {}
+    for item in filter(None, query.split("&")):
+        key, eq, value = item.partition("=")
+        if key != "remesh_mm" or not eq:
+            raise InputError(f"teeth source {spec!r}: option {item!r} not understood; expected "
+                             "remesh_mm=PITCH")
+        try:
+            options[key] = float(value)
+        except ValueError:
+            raise InputError(f"teeth source {spec!r}: remesh_mm={value!r}; expected a pitch in mm") from None
+    return path, options
+
+
 def source_from_spec(spec: str) -> TeethSource:
     """The teeth source a spec names.
 
     Parameters
     ----------
     spec : str
-        'procedural', 'ssm:PATH' or 'ios:PATH' (optionally 'ios:PATH?key=value&...' with keys
-        `IOS_OPTIONS`). '{shared}' in PATH stands for `shared_root()`.
+        'procedural', 'ssm:PATH' (optionally 'ssm:PATH?remesh_mm=X') or 'ios:PATH' (optionally
+        'ios:PATH?key=value&...' with keys `IOS_OPTIONS`). '{shared}' in PATH stands for `shared_root()`.
 
     Returns
     -------
@@ -88,11 +105,13 @@ def source_from_spec(spec: str) -> TeethSource:
         options: dict[str, object] = {}
         if kind == "ios":
             rest, options = ios_options(rest, spec=spec)
+        else:
+            rest, options = _ssm_options(rest, spec)
         path = Path(rest.replace("{shared}", str(shared_root()))).expanduser()
         if not path.exists():
             raise InputError(f"teeth source {spec!r}: {path} does not exist")
         if kind == "ssm":
-            return SSMSource(path)
+            return SSMSource(path, **options)
         return IOSSource(path, **options)
     choices = "; ".join(f"'{k}' ({v})" for k, v in SOURCE_KINDS.items())
     raise InputError(f"teeth source {spec!r} not understood; expected one of: {choices}")

@@ -411,6 +411,10 @@ class SSMSource:
         Bound on every coefficient in standard deviations (resampled, see `sample_shape`).
     subdivisions : int, keyword-only
         Loop-subdivision levels of the returned mesh.
+    remesh_mm : float, keyword-only, optional
+        Re-mesh every sample by marching cubes at this pitch (`synth.core.remesh`), so its
+        triangulation shares nothing with the SSM's (the spec ``ssm:PATH?remesh_mm=0.1``). None
+        (the default): the SSM's own triangulation, subdivided.
 
     Raises
     ------
@@ -419,7 +423,7 @@ class SSMSource:
     """
 
     def __init__(self, folder: str | os.PathLike, *, n_modes: int | None = None,
-                 truncate_sigma: float = 3.0, subdivisions: int = 2) -> None:
+                 truncate_sigma: float = 3.0, subdivisions: int = 2, remesh_mm: float | None = None) -> None:
         self.folder = Path(folder).expanduser()
         if not self.folder.is_dir():
             raise InputError(f"SSM folder {self.folder} does not exist; expected the sjtu-teeth SSM "
@@ -436,7 +440,11 @@ class SSMSource:
         self.n_modes = n_modes
         self.truncate_sigma = _check_sigma(truncate_sigma, "truncate_sigma")
         self.subdivisions = subdivisions
-        self.spec = f"ssm:{self.folder}"
+        if remesh_mm is not None and (isinstance(remesh_mm, bool) or not isinstance(remesh_mm, (int, float))
+                                      or not 0.02 <= remesh_mm <= 1.0):
+            raise InputError(f"remesh_mm={remesh_mm!r}; expected a pitch in mm between 0.02 and 1")
+        self.remesh_mm = None if remesh_mm is None else float(remesh_mm)
+        self.spec = f"ssm:{self.folder}" + (f"?remesh_mm={self.remesh_mm:g}" if self.remesh_mm else "")
 
     def available(self) -> tuple[int, ...]:
         """FDI numbers with all three files present."""
@@ -460,7 +468,14 @@ class SSMSource:
                                    truncate_sigma=self.truncate_sigma)
         mesh = ssm.mesh(vertices, refined=True)
         mesh.apply_translation(-mesh.center_mass)
+        if self.remesh_mm:
+            from synth.core.remesh import remesh_marching_cubes
+
+            mesh = remesh_marching_cubes(mesh, pitch_mm=self.remesh_mm,
+                                         rng=np.random.default_rng([int(seed), ssm.fdi, 1]))
+            mesh.apply_translation(-mesh.center_mass)
         params: dict[str, Any] = {
+            "remesh_mm": self.remesh_mm,
             "coefficients": [float(x) for x in b],
             "coefficients_sigma": [float(x) for x in b / ssm.sigma[:k]],
             "n_modes": k,

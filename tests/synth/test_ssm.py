@@ -192,3 +192,26 @@ def test_source_errors(sjtu_ssm_dir, tmp_path):
         src.sample(18, 0)
     with pytest.raises(InputError, match="seed"):
         src.sample(16, -1)
+
+
+def test_remeshed_samples_lie_on_the_sample_with_a_triangulation_of_their_own(sjtu_ssm_dir):
+    from synth.teeth.sources import source_from_spec
+
+    plain = source_from_spec(f"ssm:{sjtu_ssm_dir}").sample(45, 2)
+    source = source_from_spec(f"ssm:{sjtu_ssm_dir}?remesh_mm=0.15")
+    assert source.spec.endswith("?remesh_mm=0.15")
+    remeshed = source.sample(45, 2)
+    assert remeshed.mesh.is_watertight and remeshed.params["remesh_mm"] == 0.15
+    assert len(remeshed.mesh.vertices) != len(plain.mesh.vertices)
+    # the same crown: its vertices on the plain sample's surface (marching cubes' interpolation error)
+    d = Surface(plain.mesh.vertices, plain.mesh.faces).distance(np.asarray(remeshed.mesh.vertices))
+    assert np.percentile(d, 99) < 0.01
+    # and not a vertex of the SSM's triangulation kept: nearest plain vertices are generally off
+    near, _ = cKDTree(plain.mesh.vertices).query(remeshed.mesh.vertices)
+    assert np.median(near) > 0.01
+    with pytest.raises(InputError, match="remesh_mm"):
+        source_from_spec(f"ssm:{sjtu_ssm_dir}?remesh_mm=abc")
+    with pytest.raises(InputError, match="not understood"):
+        source_from_spec(f"ssm:{sjtu_ssm_dir}?pitch=0.1")
+    with pytest.raises(InputError, match="between 0.02 and 1"):
+        SSMSource(sjtu_ssm_dir, remesh_mm=5.0)
