@@ -17,6 +17,7 @@ from synth.core.faces import lazy_face
 _FACE = {
     "eval.evaluation": ("Evaluation", "evaluate"),
     "eval.metrics": ("SurfaceMetrics",),
+    "eval.calibration": ("UncertaintyScores", "load_sigma", "sigma_calibration"),
     "eval.alignment": ("Alignment", "align_similarity"),
     "eval.prediction": ("camera_to_world", "load_prediction", "prediction_in_world"),
     "eval.suite_config": ("SuiteConfig", "load_suite", "suite_from_dict"),
@@ -27,7 +28,8 @@ _FACE = {
 }
 
 _MODULE_OF = {name: module for module, names in _FACE.items() for name in names}
-__all__ = ["Evaluation", "evaluate", "SurfaceMetrics", "Alignment", "align_similarity", "camera_to_world",
+__all__ = ["Evaluation", "evaluate", "SurfaceMetrics", "UncertaintyScores", "load_sigma", "sigma_calibration",
+           "Alignment", "align_similarity", "camera_to_world",
            "load_prediction", "prediction_in_world", "SuiteConfig", "load_suite", "suite_from_dict",
            "SuiteResult", "run_suite", "Comparison", "compare_runs", "read_results", "write_report",
            "run_sweep", "score_dataset"]
@@ -35,6 +37,7 @@ __getattr__, __dir__ = lazy_face(__name__, _MODULE_OF, globals())
 
 if TYPE_CHECKING:  # pragma: no cover
     from eval.alignment import Alignment, align_similarity
+    from eval.calibration import UncertaintyScores, load_sigma, sigma_calibration
     from eval.compare import Comparison, compare_runs, read_results
     from eval.evaluation import Evaluation, evaluate
     from eval.highlight import run_sweep, score_dataset

@@ -14,6 +14,7 @@ import numpy as np
 import trimesh
 
 from eval.appearance import APPEARANCE_KEYS, dataset_appearance, summarize_appearance
+from eval.calibration import NORMAL_WITHIN_1, NORMAL_WITHIN_2, load_sigma, sigma_path
 from eval.compare import compare_runs, load_tolerances, read_results
 from eval.evaluation import evaluate
 from eval.prediction import load_prediction
@@ -45,7 +46,13 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                     "(z >= the ROI percentile of GT's heights, in GT's tooth frame, +Z occlusal) and "
                     "compute the seed paper's metrics from symmetric point-to-surface distances of "
                     "area-uniform samples.",
-        epilog="example:\n  toothbench evaluate pred.ply DATASET/samples/0000/tooth.ply --json")
+        epilog="uncertainty (optional): pred.sigma.npy beside pred.ply, or --sigma FILE, is a 1-D .npy\n"
+               "array of one standard deviation per PLY vertex, in the PLY's vertex order and in PRED's\n"
+               "units (mm under the method contract): how far the true surface may lie from that vertex,\n"
+               "along the normal, after the alignment. Scored over the ROI vertices (the 'uncertainty'\n"
+               "object of --json): the fraction within 1 and 2 sigma of GT (calibrated: 0.683 and 0.954),\n"
+               "the rank correlation of sigma and error, the mean sigma.\n\n"
+               "example:\n  toothbench evaluate pred.ply DATASET/samples/0000/tooth.ply --json")
     p.add_argument("pred", type=Path, help="prediction: mesh (PLY/OBJ/STL) or point cloud (PLY)")
     p.add_argument("gt", type=Path, help="ground-truth mesh in its tooth frame (e.g. tooth.ply)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
@@ -53,6 +60,11 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                    help="PRED is in this camera's frame (what 'toothbench reconstruct' writes): map it "
                    "into GT's tooth frame with inv(T_cam_world) first. Found by itself when PRED's "
                    ".json says it is in a camera frame and GT is a dataset sample's tooth.ply")
+    p.add_argument("--sigma", type=Path, default=None, metavar="FILE.npy",
+                   help="per-vertex standard deviations of PRED to score (see below). Default: "
+                   "PRED.sigma.npy when it lies beside PRED (pred.ply -> pred.sigma.npy)")
+    p.add_argument("--no-sigma", action="store_true",
+                   help="do not score a PRED.sigma.npy that lies beside PRED")
     p.add_argument("--no-align", action="store_true",
                    help="score in the given frames (a calibrated camera: scale errors count)")
     p.add_argument("--n-samples", type=_at_least_100, default=20000, help="samples per whole surface")
@@ -216,9 +228,28 @@ def _overlap_warning(pred, gt: trimesh.Trimesh) -> str | None:
     return None
 
 
+def _sigma_for(args: argparse.Namespace) -> Path | None:
+    """The sigma file to score: --sigma, else PRED.sigma.npy beside PRED (unless --no-sigma)."""
+    if args.sigma is not None and args.no_sigma:
+        raise InputError(f"--sigma {args.sigma} and --no-sigma contradict each other; pass one of them")
+    if args.sigma is not None or args.no_sigma:
+        return args.sigma
+    beside = sigma_path(args.pred)
+    if beside.is_file():
+        print(f"toothbench evaluate: note: scoring the per-vertex sigma in {beside} (--no-sigma: do not)",
+              file=sys.stderr)
+        return beside
+    return None
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     pred = load_prediction(args.pred, units=args.pred_units)
     gt = load_mesh(args.gt, units=args.gt_units)
+    sigma_file = _sigma_for(args)
+    sigma = None
+    if sigma_file is not None:
+        n_vertices = len(pred.vertices) if isinstance(pred, trimesh.Trimesh) else len(pred)
+        sigma = load_sigma(sigma_file, n_vertices) * UNIT_SCALES[args.pred_units]
     camera = _camera_for(args)
     if camera is not None:
         pred = _to_tooth_frame(pred, camera)
@@ -226,10 +257,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if warning:
         warnings.warn(warning, stacklevel=1)
     result = evaluate(pred, gt, align=not args.no_align, n_samples=args.n_samples, seed=args.seed,
-                      roi_percentile=args.roi_percentile, tau_mm=args.tau)
+                      roi_percentile=args.roi_percentile, tau_mm=args.tau, sigma=sigma)
     out = result.as_json()
     out["pred"], out["gt"] = str(args.pred), str(args.gt)
     out["camera"] = str(camera) if camera is not None else None
+    out["sigma"] = str(sigma_file) if sigma_file is not None else None
     if args.json:
         print(json.dumps(out, allow_nan=False))
         return 0
@@ -244,6 +276,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     print(f"  RMSD {m.rmsd_mm:.3f} mm   ASSD {m.assd_mm:.3f} mm   HD {m.hd_mm:.3f} mm   "
           f"CD {m.cd_mm2:.3f} mm2   DSC@{m.dsc_tau_mm:g} {m.dsc:.3f}")
     print("  DSC at " + ", ".join(f"{k} mm: {v:.3f}" for k, v in m.dsc_at.items()))
+    u = result.uncertainty
+    if u is not None:
+        def text(value: float) -> str:
+            return "undefined" if math.isnan(value) else f"{value:.3f}"
+
+        print(f"  sigma ({u.sigma_n} ROI vertices): within 1 sigma {text(u.sigma_within_1)} (calibrated "
+              f"{NORMAL_WITHIN_1:.3f}), within 2 sigma {text(u.sigma_within_2)} ({NORMAL_WITHIN_2:.3f}); "
+              f"rank corr. with the error {text(u.sigma_error_corr)}; mean {text(u.sigma_mean_mm)} mm")
     return 0
 
 

@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from eval.suite_results import UNCERTAINTY_COLUMNS
 from synth.core.errors import InputError, validation_message
 from synth.core.paths import read_toml
 
@@ -44,9 +45,12 @@ METRIC_DIRECTIONS: dict[str, int] = {
     "tre_max_mm": -1, "axis_error_deg": -1,
     **{f"placed_{k}": v for k, v in _FIVE.items()}, **{f"shape_{k}": v for k, v in _FIVE.items()},
 }
-#: Columns that neither identify a case nor are compared as a metric (pose_flip is counted).
+#: Columns that neither identify a case nor are compared as a metric (pose_flip is counted). The
+#: uncertainty columns are not compared: a calibrated coverage is a target value (0.683), not a
+#: direction, and a run whose methods write no sigma file has none of them.
 NON_KEY_COLUMNS = frozenset({"status", "error", "pred", "gt", "sample_dir", "run", "host", "started",
-                             "finished", "toothbench", "pose_scale", "flip_deg", "pose_flip"})
+                             "finished", "toothbench", "pose_scale", "flip_deg", "pose_flip",
+                             *UNCERTAINTY_COLUMNS})
 
 
 class Tolerance(BaseModel):

@@ -32,6 +32,11 @@ percentile of the Z coordinates of area-uniform samples of the ground-truth surf
 prediction has been aligned into that frame, the ROI of each surface is its samples with z >= z_th.
 Distances are measured from the ROI samples of one surface to the WHOLE other surface, so a ROI
 boundary that falls slightly differently on the two surfaces adds no spurious error.
+
+**Uncertainty** (`uncertainty`, optional): given a per-vertex standard deviation of the prediction
+(`eval.calibration`), its calibration against the distances of the prediction's vertices, moved by
+the same transform as the aligned score (`metrics`: the local refinement, or none with
+``align=False``), to the ground-truth surface, over the vertices in the ROI (z >= z_th).
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ import numpy as np
 import trimesh
 
 from eval.alignment import Alignment, align_similarity, icp, refine_similarity, rotation_between_deg
+from eval.calibration import UncertaintyScores, check_sigma, sigma_calibration
 from eval.metrics import (DEFAULT_TAUS_MM, SurfaceMetrics, cloud_distances, metrics_from_distances,
                           surface_distances)
 from synth.core.errors import InputError
@@ -146,6 +152,8 @@ class Evaluation:
         The shape-only score after the global search (None with ``align=False``).
     pose : PoseError
     registration : Registration
+    uncertainty : UncertaintyScores or None
+        The calibration of the prediction's per-vertex sigma (None when no sigma was given).
     """
 
     metrics: SurfaceMetrics
@@ -164,6 +172,7 @@ class Evaluation:
     shape_alignment: Alignment | None = None
     pose: PoseError | None = None
     registration: Registration | None = None
+    uncertainty: UncertaintyScores | None = None
 
     @property
     def flip_deg(self) -> float | None:
@@ -210,6 +219,7 @@ class Evaluation:
                 "targets_mm": self.registration.targets.tolist(), "tre_mm": self.registration.tre_mm.tolist(),
                 "matrix": self.registration.transform.matrix.tolist(),
                 "n_points": self.registration.n_points},
+            "uncertainty": None if self.uncertainty is None else self.uncertainty.as_json(),
         })
         return out
 
@@ -239,7 +249,7 @@ def _check_mesh(mesh: trimesh.Trimesh, what: str) -> None:
 def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: bool = True,
              n_samples: int = 20000, seed: int = 0, roi_percentile: float = 70.0,
              tau_mm: float = 0.5, taus_mm: tuple[float, ...] = DEFAULT_TAUS_MM,
-             max_scale_ratio: float = 10.0) -> Evaluation:
+             max_scale_ratio: float = 10.0, sigma: np.ndarray | None = None) -> Evaluation:
     """Score a predicted surface against the ground-truth mesh as the seed paper does.
 
     Parameters
@@ -261,6 +271,10 @@ def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: 
         DSC tolerances (main, sensitivity).
     max_scale_ratio : float
         Refuse pairs whose sizes differ by more than this factor (a unit mismatch, e.g. metres).
+    sigma : (n,) float, optional
+        Standard deviation of each prediction vertex's normal error after the alignment, mm, one
+        per vertex of `pred` in its order (`eval.calibration.load_sigma` reads a method's
+        ``pred.sigma.npy``): scored into `Evaluation.uncertainty` over the ROI vertices.
 
     Returns
     -------
@@ -269,7 +283,8 @@ def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: 
     Raises
     ------
     InputError
-        On empty, non-finite or degenerate input, a unit mismatch, or an empty ROI.
+        On empty, non-finite or degenerate input, a unit mismatch, an empty ROI, or a `sigma` that
+        is not one finite positive value per prediction vertex.
 
     References
     ----------
@@ -290,9 +305,13 @@ def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: 
             raise InputError(f"the predicted point cloud has shape {cloud.shape}, expected (n, 3)")
         if not np.isfinite(cloud).all():
             raise InputError("the predicted point cloud has non-finite coordinates")
+    if sigma is not None:  # before the costly part
+        sigma = check_sigma(sigma, len(cloud))
 
     gt_size = float(np.linalg.norm(gt.extents))
-    pred_size = float(np.linalg.norm(np.ptp(cloud, axis=0)))
+    # a mesh's vertices as written may include unreferenced ones: the surface's extent is its faces'
+    used = cloud if is_cloud else cloud[np.unique(pred.faces)]
+    pred_size = float(np.linalg.norm(np.ptp(used, axis=0)))
     if pred_size == 0:
         raise InputError("the prediction is a single point: it has no extent")
     ratio = pred_size / gt_size
@@ -346,9 +365,15 @@ def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: 
         alignment = local
     else:
         metrics, (d_pred, d_gt, pred_roi, gt_roi), alignment = placed, placed_arrays, None
+    uncertainty = None
+    if sigma is not None:
+        # the vertices moved exactly as the aligned score's samples were
+        moved_vertices = (alignment.transform if alignment else Similarity.identity()).apply(cloud)
+        uncertainty = sigma_calibration(moved_vertices, sigma, gt, roi_z=z_th)
     return Evaluation(metrics, alignment, z_th, roi_percentile, n_samples, seed, is_cloud,
                       d_pred, d_gt, pred_roi, gt_roi, placed=placed, shape=shape,
-                      shape_alignment=shape_alignment, pose=pose, registration=registration)
+                      shape_alignment=shape_alignment, pose=pose, registration=registration,
+                      uncertainty=uncertainty)
 
 
 def _pose_error(refinement: Similarity, gt: trimesh.Trimesh) -> PoseError:

@@ -3,6 +3,10 @@
 A reconstruction method writes its prediction in the CAMERA frame (OpenCV axes, mm); the ground truth
 is in the tooth (world) frame, so a prediction is mapped with inv(T_cam_world) from the sample's
 camera.json before it is scored (`eval.suite`, `eval.report`).
+
+A prediction mesh keeps its vertices as the file has them (order and count: no merging of duplicates,
+no dropping of unreferenced ones), so per-vertex data written beside it (a method's ``pred.sigma.npy``,
+`eval.calibration`) stays aligned with them.
 """
 
 from __future__ import annotations
@@ -14,7 +18,14 @@ import numpy as np
 import trimesh
 
 from synth.core.errors import InputError
-from synth.core.meshio import UNIT_SCALES, VTK_EXTENSIONS, load_mesh, read_geometry
+from synth.core.meshio import (
+    UNIT_SCALES,
+    VTK_EXTENSIONS,
+    as_single_trimesh,
+    read_geometry,
+    units_scale,
+    validated_arrays,
+)
 
 __all__ = ["load_prediction", "camera_to_world", "prediction_in_world"]
 
@@ -23,10 +34,17 @@ def load_prediction(path: Path, *, units: str = "mm") -> trimesh.Trimesh | np.nd
     """A predicted surface as a mesh, or as (n, 3) points when the file has no faces; mm. Any file
     trimesh reads (PLY, OBJ, STL, OFF, ...) or VTK PolyData (.vtp, .vtk).
 
+    Returns
+    -------
+    trimesh.Trimesh or (n, 3) float64
+        The mesh with its vertices in the file's order and number (unprocessed; ``metadata`` holds
+        'file', 'units' and 'scale_to_mm'), or the points in the file's order; mm.
+
     Raises
     ------
     InputError
-        If the file is missing or unreadable, or holds no points.
+        If the file is missing or unreadable, holds no points, has non-finite vertices or faces that
+        index missing vertices, or `units` is unknown.
     """
     if not path.exists():
         raise InputError(f"prediction {path} does not exist")
@@ -42,7 +60,16 @@ def load_prediction(path: Path, *, units: str = "mm") -> trimesh.Trimesh | np.nd
         if len(points) == 0:
             raise InputError(f"prediction {path} holds no points")
         return points
-    return load_mesh(path, units=units)
+    # not synth.core.meshio.load_mesh: it merges duplicate vertices and drops unreferenced ones,
+    # which would shift per-vertex data written beside the prediction
+    mesh = as_single_trimesh(loaded, path)
+    vertices, faces = validated_arrays(mesh, path)
+    diagonal = float(np.linalg.norm(np.ptp(vertices[np.unique(faces)], axis=0)))
+    scale = units_scale(units, diagonal, path=path)
+    out = trimesh.Trimesh(vertices * scale, faces, process=False)
+    out.metadata.update({"file": str(path), "units": "mm" if units == "auto" else units,
+                         "scale_to_mm": scale})
+    return out
 
 
 def camera_to_world(points: np.ndarray, T_cam_world: np.ndarray) -> np.ndarray:
@@ -66,7 +93,8 @@ def camera_to_world(points: np.ndarray, T_cam_world: np.ndarray) -> np.ndarray:
 
 def prediction_in_world(pred_path: Path, camera_json: Path) -> trimesh.Trimesh | np.ndarray:
     """The prediction at `pred_path` (camera frame, mm) mapped into the world (tooth) frame with
-    inv(T_cam_world) of `camera_json`: a mesh, or (n, 3) float64 points.
+    inv(T_cam_world) of `camera_json`: a mesh, or (n, 3) float64 points, vertices in the file's order
+    and number (`load_prediction`).
 
     Raises
     ------

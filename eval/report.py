@@ -5,6 +5,9 @@ can be mailed or archived alone. Sections:
 
 - Table 3 (the seed paper's form): one row per method x ablation, the mean +- std of RMSD, ASSD, HD,
   CD and DSC (and DSC at 0.3/0.5/0.7 mm), the best mean of each column in bold.
+- Uncertainty (only when some case's method wrote a sigma file, `eval.calibration`): per method the
+  mean coverage of its sigma (within 1 and 2 sigma, against the calibrated 0.683 / 0.954), the rank
+  correlation of sigma and error, and the mean sigma.
 - Table 4: the same means split by view, by individual and by tooth (best per block in bold).
 - Box plots per metric and method (matplotlib, Agg backend).
 - Error maps of the best, median and worst case by RMSD: the ground-truth mesh (tooth frame, seen
@@ -38,8 +41,8 @@ from synth.core.meshio import load_mesh
 from synth.core.transform import Similarity
 from synth.teeth.sheet import offscreen_pyvista
 
-__all__ = ["TABLE3_COLUMNS", "write_report", "table3_html", "pose_html", "table4_html", "box_plots_png",
-           "error_map_png", "overlay_png"]
+__all__ = ["TABLE3_COLUMNS", "UNCERTAINTY_TABLE", "write_report", "table3_html", "pose_html",
+           "uncertainty_html", "table4_html", "box_plots_png", "error_map_png", "overlay_png"]
 
 #: (column, header) of Table 3, in order.
 TABLE3_COLUMNS: tuple[tuple[str, str], ...] = (
@@ -119,6 +122,36 @@ def pose_html(summary: dict) -> str:
     return ("<table><caption>Pose and registration at the target (as placed in the calibrated frame; "
             "pose flip: the best global fit is more than 30° from the prediction's own pose)</caption>"
             f"<tr><th>Method</th><th>ok/n</th><th>pose flips</th>{head}</tr>" + "".join(rows) + "</table>")
+
+
+#: (column, header) of the uncertainty table (means over the cases with a sigma file).
+UNCERTAINTY_TABLE: tuple[tuple[str, str], ...] = (
+    ("sigma_within_1", "within 1σ (calibrated 0.683)"), ("sigma_within_2", "within 2σ (calibrated 0.954)"),
+    ("sigma_error_corr", "rank corr. σ vs error"), ("sigma_mean_mm", "mean σ (mm)"),
+    ("sigma_n", "vertices scored"))
+
+
+def uncertainty_html(summary: dict) -> str:
+    """Per method: the calibration of its per-vertex sigma (`eval.calibration`), means over the cases
+    that had a sigma file; an empty string when no case had one (a run of older methods)."""
+    groups = [g for g in summary["groups"]
+              if (g["metrics"].get("sigma_within_1") or {}).get("mean") is not None]
+    if not groups:
+        return ""
+    head = "".join(f"<th>{html.escape(h)}</th>" for _, h in UNCERTAINTY_TABLE)
+    rows = []
+    for g in groups:
+        cells = []
+        for column, _ in UNCERTAINTY_TABLE:
+            value = (g["metrics"].get(column) or {}).get("mean")
+            text = "–" if value is None else (f"{value:.0f}" if column == "sigma_n" else f"{value:.3f}")
+            cells.append(f"<td>{text}</td>")
+        n_sigma = g["metrics"]["sigma_within_1"]["n"]
+        rows.append(f"<tr><td class=l>{html.escape(_label(g))}</td><td>{n_sigma}/{g['n']}</td>"
+                    + "".join(cells) + "</tr>")
+    return ("<table><caption>Uncertainty: how often the true surface lies within the method's per-vertex "
+            "σ of each vertex (occlusal ROI, after the local alignment)</caption>"
+            f"<tr><th>Method</th><th>with σ/n</th>{head}</tr>" + "".join(rows) + "</table>")
 
 
 def table4_html(table: pd.DataFrame, *, factors: tuple[str, ...] = ("view", "individual", "tooth")) -> str:
@@ -338,8 +371,11 @@ def write_report(run: str | os.PathLike, *, table: pd.DataFrame | None = None,
              f"<p>{len(table)} cases, {n_failed} failed. Scoring: {html.escape(options)}. Predictions "
              "are in the camera frame, mapped into the tooth frame with inv(T_cam_world) before "
              "scoring.</p>", "<h2>Methods</h2>", table3_html(summary), "<h2>Pose and registration</h2>",
-             pose_html(summary), "<h2>Per view, individual "
-             "and tooth</h2>", table4_html(table), "<h2>Distributions</h2>"]
+             pose_html(summary)]
+    uncertainty = uncertainty_html(summary)
+    if uncertainty:
+        parts += ["<h2>Uncertainty</h2>", uncertainty]
+    parts += ["<h2>Per view, individual and tooth</h2>", table4_html(table), "<h2>Distributions</h2>"]
     box = box_plots_png(table)
     parts.append(_img(box, "box plots") if box else "<p>No successful case.</p>")
     if maps:

@@ -58,10 +58,11 @@ With `dataset` or `[photos]` the cases are that dataset's samples of `teeth` (in
 'view' is the manifest's view, for photos the photo index; 'sample' names the sample folder).
 
 Each case: the method sees a staging folder with only image.png, camera.json and mask.png (plus its
-`oracle_files`), writes RUN/cases/<case>/pred.ply in the CAMERA frame (mm); the prediction is mapped
-into the ground truth's tooth frame with inv(T_cam_world) from camera.json and scored by
-`eval.evaluation.evaluate` against tooth.ply. (With `align = true` the similarity ICP would hide a wrong
-frame; with `align = false` this mapping is what is scored.)
+`oracle_files`), writes RUN/cases/<case>/pred.ply in the CAMERA frame (mm), and optionally
+pred.sigma.npy, one standard deviation (mm) per PLY vertex (`eval.calibration`); the prediction is
+mapped into the ground truth's tooth frame with inv(T_cam_world) from camera.json and scored by
+`eval.evaluation.evaluate` against tooth.ply, with its sigma when there is one. (With `align = true`
+the similarity ICP would hide a wrong frame; with `align = false` this mapping is what is scored.)
 
 Outputs in RUN: cases.jsonl (one JSON line per finished case, appended atomically: the resume log),
 results.csv and results.parquet (one row per case of the current grid, rewritten from the log),
@@ -72,8 +73,11 @@ method, ablation, opt_<switch>..., align, n_samples, tau_mm, roi_percentile), st
 prediction's own pose), the pose and registration columns (`eval.suite_results.POSE_COLUMNS`:
 pose_rotation_deg, pose_translation_mm, pose_scale, flip_deg, pose_flip, tre_centroid_mm,
 tre_cusps_mm, tre_max_mm, axis_error_deg, and the five metrics as placed, placed_*, and for the shape
-alone, shape_*; `eval.evaluation`), the local alignment (scale, rotation_deg, translation_*_mm),
-timings (*_s) and the pred/sample_dir paths, so `eval.compare` pairs cases by the parameters alone.
+alone, shape_*; `eval.evaluation`), when some case of the run wrote a sigma file the uncertainty
+columns (`eval.suite_results.UNCERTAINTY_COLUMNS`: sigma_within_1, sigma_within_2, sigma_error_corr,
+sigma_mean_mm, sigma_n; NaN for a case without one), the local alignment (scale, rotation_deg,
+translation_*_mm), timings (*_s) and the pred/sample_dir paths, so `eval.compare` pairs cases by the
+parameters alone.
 
 With ``scheduler="tcp://HOST:PORT"`` (``toothbench suite --scheduler``) the datasets render and the
 cases run on the workers of a dask.distributed cluster, which must share the file system with this
@@ -105,7 +109,9 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
+import trimesh
 
+from eval.calibration import load_sigma, sigma_path
 from eval.evaluation import evaluate
 from eval.prediction import prediction_in_world
 from eval.report import write_report
@@ -510,8 +516,10 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
         _stage(sample, inputs_dir, (*CONTRACT_FILES, *method.oracle_files),
                copy=isinstance(method, CommandMethod))
         pred_path = case_dir / "pred.ply"
-        if pred_path.exists():
-            pred_path.unlink()
+        sigma_file = sigma_path(pred_path)
+        for stale in (pred_path, sigma_file):  # a rerun's method must write its own
+            if stale.exists():
+                stale.unlink()
         stage = "method"
         t0 = time.perf_counter()
         result = method(SampleInputs.from_folder(inputs_dir, tooth=int(case.params["tooth"])), pred_path,
@@ -527,13 +535,20 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
         t0 = time.perf_counter()
         pred = prediction_in_world(pred_path, sample / SampleFile.CAMERA)
         gt = load_mesh(sample / SampleFile.TOOTH, units="mm")
+        sigma = None
+        if sigma_file.is_file():
+            n_vertices = len(pred.vertices) if isinstance(pred, trimesh.Trimesh) else len(pred)
+            sigma = load_sigma(sigma_file, n_vertices)
+            record["sigma"] = _stored(sigma_file, run)
         ev = evaluate(pred, gt, align=metrics.align, n_samples=metrics.n_samples, seed=metrics.seed,
-                      roi_percentile=metrics.roi_percentile, tau_mm=metrics.tau_mm)
+                      roi_percentile=metrics.roi_percentile, tau_mm=metrics.tau_mm, sigma=sigma)
         record["timings"]["evaluate_s"] = time.perf_counter() - t0
         out = ev.as_json()
         record["metrics"] = {k: out[k] for k in ("rmsd_mm", "assd_mm", "hd_mm", "cd_mm2", "dsc")}
         record["metrics"].update({f"dsc_at_{k}": v for k, v in out["dsc_at"].items()})
         record["metrics"].update(pose_columns(ev))
+        if ev.uncertainty is not None:
+            record["metrics"].update(ev.uncertainty.as_json())
         record["alignment"] = {"scale": out["scale"], "rotation_deg": out["rotation_deg"],
                                "translation_mm": out["translation_mm"],
                                "matrix": (out["alignment"] or {}).get("matrix")}

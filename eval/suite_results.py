@@ -18,8 +18,8 @@ import pandas as pd
 from synth.core.errors import InputError
 from synth.core.io import append_line
 
-__all__ = ["METRIC_COLUMNS", "POSE_COLUMNS", "pose_columns", "append_case", "case_path", "read_cases",
-           "results_table", "summarize"]
+__all__ = ["METRIC_COLUMNS", "POSE_COLUMNS", "UNCERTAINTY_COLUMNS", "pose_columns", "append_case",
+           "case_path", "read_cases", "results_table", "summarize"]
 
 #: Metric columns of the results table, in report order: the seed paper's, after the LOCAL
 #: alignment from the prediction's own pose (`eval.evaluation`).
@@ -34,6 +34,10 @@ POSE_COLUMNS: tuple[str, ...] = ("pose_rotation_deg", "pose_translation_mm", "po
                                  "pose_flip", "tre_centroid_mm", "tre_cusps_mm", "tre_max_mm",
                                  "axis_error_deg", *(f"placed_{m}" for m in _FIVE),
                                  *(f"shape_{m}" for m in _FIVE))
+#: Calibration of a method's per-vertex sigma (`eval.calibration`; its ``UNCERTAINTY_KEYS``): in the
+#: results table only when some case of the run wrote a pred.sigma.npy, NaN for the cases without.
+UNCERTAINTY_COLUMNS: tuple[str, ...] = ("sigma_within_1", "sigma_within_2", "sigma_error_corr",
+                                        "sigma_mean_mm", "sigma_n")
 
 
 def pose_columns(evaluation) -> dict[str, Any]:
@@ -97,13 +101,16 @@ def read_cases(run: str | os.PathLike, *, repair: bool = False) -> dict[str, dic
     return out
 
 
-def _row(record: dict, run: Path) -> dict[str, Any]:
+def _row(record: dict, run: Path, *, uncertainty: bool = False) -> dict[str, Any]:
     row = dict(record["params"])
     row["status"], row["error"] = record["status"], record["error"]
     for name in METRIC_COLUMNS:
         row[name] = record["metrics"].get(name, math.nan)
     for name in POSE_COLUMNS:
         row[name] = record["metrics"].get(name, None if name == "pose_flip" else math.nan)
+    for name in UNCERTAINTY_COLUMNS if uncertainty else ():
+        value = record["metrics"].get(name)  # None: undefined (a constant sigma's correlation)
+        row[name] = math.nan if value is None else value
     a = record.get("alignment") or {}
     row["scale"] = a.get("scale", math.nan)
     row["rotation_deg"] = a.get("rotation_deg", math.nan)
@@ -134,8 +141,11 @@ def case_path(run: str | os.PathLike, value: str) -> Path:
 
 
 def results_table(records: Iterable[dict], run: Path) -> pd.DataFrame:
-    """The results table (one row per case) from case records."""
-    table = pd.DataFrame([_row(r, run) for r in records])
+    """The results table (one row per case) from case records; with `UNCERTAINTY_COLUMNS` when some
+    record has them (NaN in the others)."""
+    records = list(records)
+    uncertainty = any(name in r.get("metrics", {}) for r in records for name in UNCERTAINTY_COLUMNS)
+    table = pd.DataFrame([_row(r, run, uncertainty=uncertainty) for r in records])
     for column in [c for c in table.columns if c.startswith("opt_")]:
         kinds = {type(v) for v in table[column] if v is not None and not (isinstance(v, float) and math.isnan(v))}
         if len(kinds) > 1:  # pyarrow needs one type per column
@@ -163,8 +173,9 @@ def summarize(table: pd.DataFrame, *, confidence: float = 0.95) -> dict[str, Any
     dict
         ``{"confidence": .95, "groups": [{"method", "ablation", "n", "n_ok", "n_failed", "n_pose_flip",
         "metrics": {name: {"n", "mean", "median", "std", "ci_low", "ci_high"}},
-        "timings": {name: mean}}]}`` (metrics: `METRIC_COLUMNS` and `POSE_COLUMNS`);
-        undefined values (fewer than 2 cases) are None.
+        "timings": {name: mean}}]}`` (metrics: `METRIC_COLUMNS`, `POSE_COLUMNS` and, when the table
+        has them, `UNCERTAINTY_COLUMNS`, over the cases where they are defined); undefined values
+        (fewer than 2 cases) are None.
     """
     groups = []
     if table.empty:
@@ -177,7 +188,8 @@ def summarize(table: pd.DataFrame, *, confidence: float = 0.95) -> dict[str, Any
         if "pose_flip" in table.columns:
             flips = ok["pose_flip"].map(lambda v: v is True or v == "True" or v == 1.0)
             entry["n_pose_flip"] = int(flips.sum())
-        for name in [c for c in (*METRIC_COLUMNS, *POSE_COLUMNS) if c in table.columns and c != "pose_flip"]:
+        for name in [c for c in (*METRIC_COLUMNS, *POSE_COLUMNS, *UNCERTAINTY_COLUMNS)
+                     if c in table.columns and c != "pose_flip"]:
             values = pd.to_numeric(ok[name], errors="coerce").dropna().to_numpy(float)
             lo, hi = _t_ci(values, confidence)
             entry["metrics"][name] = {
