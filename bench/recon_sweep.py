@@ -12,7 +12,10 @@ often each beats `mean-shape` on the same sample. Writes one JSON file.
 
 The datasets are `toothbench generate` folders (e.g. those of `bench/fit_causes.py --render`: the
 default scene, seed 700, which no suite uses); `mean-shape` is always run once per sample, with the
-default switches, as the reference row.
+default switches, as the reference row. A method other than the seed paper's three (``learned-prior``,
+say) runs through the method registry on a staged copy of the sample's contract files, as a suite
+runs it; when it writes a per-vertex sigma beside its PLY, the row also holds its calibration
+(`eval.calibration`).
 """
 
 from __future__ import annotations
@@ -21,7 +24,9 @@ import argparse
 import itertools
 import json
 import os
+import shutil
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -32,8 +37,9 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from eval.evaluation import evaluate  # noqa: E402
+from eval.suite_results import pose_columns  # noqa: E402
 from recon.methods_builtin import resolve_ssm  # noqa: E402
-from recon.reconstruction import reconstruct  # noqa: E402
+from recon.reconstruction import METHODS, reconstruct  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
 from synth.core.errors import InputError  # noqa: E402
@@ -66,8 +72,10 @@ def combinations(grid: dict[str, list]) -> list[dict]:
 
 
 def summarize(rows: list[dict]) -> list[dict]:
-    """Per (method, switches): cases, mean RMSD, and the cases where it is below mean-shape's on
-    the same sample."""
+    """Per (method, switches): cases, mean RMSD, the cases where it is below mean-shape's on the same
+    sample and the ratio of the means on those samples, the share of cases whose pose rotation
+    error is at most 5 degrees, the pose flips, and (for methods that write a sigma) the mean
+    calibration scores."""
     reference = {r["sample"]: r["rmsd_mm"] for r in rows if r["method"] == "mean-shape"}
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
@@ -76,19 +84,71 @@ def summarize(rows: list[dict]) -> list[dict]:
     for (method, switches), group in groups.items():
         rmsd = np.array([r["rmsd_mm"] for r in group])
         paired = [(r["rmsd_mm"], reference[r["sample"]]) for r in group if r["sample"] in reference]
-        out.append({"method": method, "switches": json.loads(switches), "n": len(group),
-                    "rmsd_mean_mm": round(float(rmsd.mean()), 4),
-                    "rmsd_median_mm": round(float(np.median(rmsd)), 4),
-                    "beats_mean_shape": sum(a < b for a, b in paired),
-                    "vs_mean_shape_mm": (round(float(np.mean([a - b for a, b in paired])), 4)
-                                         if paired else None)})
+        rotation = np.array([r.get("pose_rotation_deg", np.nan) for r in group], dtype=float)
+        entry = {"method": method, "switches": json.loads(switches), "n": len(group),
+                 "rmsd_mean_mm": round(float(rmsd.mean()), 4),
+                 "rmsd_median_mm": round(float(np.median(rmsd)), 4),
+                 "beats_mean_shape": sum(a < b for a, b in paired),
+                 "vs_mean_shape_mm": (round(float(np.mean([a - b for a, b in paired])), 4)
+                                      if paired else None),
+                 "ratio_to_mean_shape": (round(float(np.mean([a for a, _ in paired])
+                                                     / np.mean([b for _, b in paired])), 4)
+                                         if paired else None),
+                 "rotation_le_5deg": int(np.sum(rotation <= 5.0)),
+                 "pose_flips": int(sum(bool(r.get("pose_flip")) for r in group))}
+        scored = [r["uncertainty"] for r in group if r.get("uncertainty")]
+        if scored:
+            for key in ("sigma_within_1", "sigma_within_2", "sigma_error_corr"):
+                values = np.array([np.nan if u.get(key) is None else u[key] for u in scored], dtype=float)
+                entry[f"{key}_mean"] = round(float(np.nanmean(values)), 4)
+            factors = sorted({f for u in scored for f in u.get("within_by_scale", {})}, key=float)
+            entry["within_by_scale_mean"] = {
+                f: [round(float(np.mean([u["within_by_scale"][f][j] for u in scored
+                                         if f in u.get("within_by_scale", {})])), 4) for j in (0, 1)]
+                for f in factors}
+        out.append(entry)
     return sorted(out, key=lambda s: (s["method"], s["rmsd_mean_mm"]))
 
 
-def _score(rec, camera: Camera, gt, n_samples: int) -> float:
-    mesh = rec.mesh.copy()
+def _score(mesh, camera: Camera, gt, n_samples: int, sigma: np.ndarray | None = None) -> dict:
+    mesh = mesh.copy()
     mesh.apply_transform(np.linalg.inv(camera.T_cam_world))
-    return float(evaluate(mesh, gt, align=True, n_samples=n_samples, seed=0).metrics.rmsd_mm)
+    kwargs = {"sigma": sigma} if sigma is not None else {}
+    ev = evaluate(mesh, gt, align=True, n_samples=n_samples, seed=0, **kwargs)
+    out = {"rmsd_mm": float(ev.metrics.rmsd_mm)}
+    out.update({k: v for k, v in pose_columns(ev).items() if k in ("pose_rotation_deg", "pose_flip")})
+    scores = ev.as_json().get("uncertainty")
+    if scores:
+        # coverage had the sigmas been scaled by each factor: chooses a calibration scale
+        d, s = ev.uncertainty.distances_mm, ev.uncertainty.sigma_mm
+        scores["within_by_scale"] = {f"{f:g}": [round(float(np.mean(d <= f * s)), 4),
+                                                round(float(np.mean(d <= 2 * f * s)), 4)]
+                                     for f in SIGMA_FACTORS} if len(d) else {}
+        out["uncertainty"] = scores
+    return out
+
+
+#: Sigma scale factors whose coverage each row records (`_score`).
+SIGMA_FACTORS = (0.6, 0.8, 1.0, 1.2, 1.4, 1.6, 2.0)
+
+
+def _run_registered(name: str, sample: Path, tooth: int, options: dict, work: Path):
+    """A registered method on a staged copy of the sample's contract files: (mesh, sigma or None)."""
+    import trimesh
+
+    from recon.method_registry import CONTRACT_FILES, SampleInputs
+    from recon.methods import get_method
+
+    staged = work / "input"
+    shutil.rmtree(work, ignore_errors=True)
+    staged.mkdir(parents=True)
+    for file in CONTRACT_FILES:
+        os.link(sample / file, staged / file) if os.stat(sample).st_dev == os.stat(work).st_dev \
+            else shutil.copy2(sample / file, staged / file)
+    out = work / "pred.ply"
+    get_method(name)(SampleInputs.from_folder(staged, tooth=tooth), out, options=options)
+    sigma_path = out.with_suffix(".sigma.npy")
+    return trimesh.load(out, process=False), (np.load(sigma_path) if sigma_path.is_file() else None)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     out: dict = {"datasets": [str(d) for d in args.dataset], "grid": grid, "ssm": args.ssm,
                  "cpus": os.cpu_count(), "load_average_at_start": [round(x, 2) for x in os.getloadavg()]}
     rows = []
+    work = Path(tempfile.mkdtemp(prefix="recon_sweep_"))
     for folder in args.dataset:
         dataset = Dataset(folder)
         for sample in dataset:
@@ -120,10 +181,16 @@ def main(argv: list[str] | None = None) -> int:
             ssm = resolve_ssm(args.ssm, sample.tooth_fdi)
             runs = [("mean-shape", {})] + [(m, c) for m in args.methods for c in combinations(grid)]
             for method, switches in runs:
-                rec = reconstruct(image, camera, ssm, method=method,
-                                  options={"segmenter": "oracle", **switches}, oracle_mask=mask)
+                options = {"segmenter": "oracle", **switches}
+                if method in METHODS:
+                    mesh = reconstruct(image, camera, ssm, method=method, options=options,
+                                       oracle_mask=mask).mesh
+                    sigma = None
+                else:
+                    mesh, sigma = _run_registered(method, path, sample.tooth_fdi,
+                                                  {"ssm": args.ssm, **options}, work)
                 rows.append({"sample": str(path), "tooth": sample.tooth_fdi, "method": method,
-                             "switches": switches, "rmsd_mm": _score(rec, camera, gt, args.n_samples)})
+                             "switches": switches, **_score(mesh, camera, gt, args.n_samples, sigma)})
             print(f"{path}: {len(runs)} runs, {time.perf_counter() - t0:.0f} s", flush=True)
     out["rows"] = rows
     out["summary"] = summarize(rows)

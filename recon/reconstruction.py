@@ -49,6 +49,7 @@ Seed paper, "Surgical tooth segmentation", "Image feature enhancement and height
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,8 +60,16 @@ import trimesh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.optimize import least_squares
 
-from recon.align import (align_template, bilinear, edge_distance, mesial_quadrant, outline_vertices, project,
-                         render_silhouette, undistort_mask)
+from recon.align import (
+    align_template,
+    bilinear,
+    edge_distance,
+    mesial_quadrant,
+    outline_vertices,
+    project,
+    render_silhouette,
+    undistort_mask,
+)
 from recon.heightfield import height_field
 from recon.highlight import remove_highlights
 from recon.sam import load_segmenter
@@ -317,7 +326,8 @@ def _visible(mesh_cam: trimesh.Trimesh) -> np.ndarray:
 def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "proposed",
                 options: ReconOptions | dict[str, Any] | None = None,
                 oracle_mask: np.ndarray | None = None,
-                prompt: tuple[float, float] | None = None) -> Reconstruction:
+                prompt: tuple[float, float] | None = None,
+                refine: Callable[..., tuple[Similarity, np.ndarray]] | None = None) -> Reconstruction:
     """Reconstruct the target tooth's occlusal surface from one image.
 
     Parameters
@@ -335,6 +345,11 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
         default source of the prompt point (its centroid) for benchmarks.
     prompt : (x, y), optional
         A point inside the crown in the distorted image, px.
+    refine : callable, optional
+        Called after step 5 as ``refine(pose=, b=, mask=, K=, robust_px=)`` (the fitted pose and
+        coefficients, the undistorted mask, K, the outline term's pseudo-Huber scale or None) and
+        returning the (pose, b) the later steps use: the hook of methods beyond the paper
+        (`recon.learned_prior`). None for the paper's methods.
 
     Returns
     -------
@@ -386,6 +401,10 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
         pose, b = _fit_shape(ssm, pose, mask, K, n_modes=min(opts.n_modes, ssm.n_modes),
                              lambda2=opts.lambda2,
                              robust_px=opts.occlusion_px if opts.occlusion == "robust" else None)
+    if refine is not None:
+        pose, b = refine(pose=pose, b=b, mask=mask, K=K,
+                         robust_px=opts.occlusion_px if opts.occlusion == "robust" else None)
+        b = np.asarray(b, dtype=np.float64)
     vertices = ssm.shape(b) if len(b) else ssm.mean.copy()
     faces = ssm.faces
     stability = ssm.weights

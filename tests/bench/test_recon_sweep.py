@@ -37,3 +37,22 @@ def test_the_summary_pairs_each_setting_with_mean_shape_on_the_same_sample():
     eight = summary[("contour-ssm", 8)]
     assert eight["beats_mean_shape"] == 0 and eight["vs_mean_shape_mm"] == pytest.approx(0.01)
     assert summary[("mean-shape", None)]["vs_mean_shape_mm"] == 0.0
+
+
+def test_the_summary_counts_poses_flips_and_averages_the_calibration():
+    rows = [{"sample": s, "method": "mean-shape", "switches": {}, "rmsd_mm": 0.4, "pose_rotation_deg": 10.0,
+             "pose_flip": False} for s in "ab"]
+    rows += [{"sample": "a", "method": "learned-prior", "switches": {}, "rmsd_mm": 0.2,
+              "pose_rotation_deg": 4.0, "pose_flip": False,
+              "uncertainty": {"sigma_within_1": 0.6, "sigma_within_2": 0.9, "sigma_error_corr": None}},
+             {"sample": "b", "method": "learned-prior", "switches": {}, "rmsd_mm": 0.4,
+              "pose_rotation_deg": 6.0, "pose_flip": True,
+              "uncertainty": {"sigma_within_1": 0.8, "sigma_within_2": 1.0, "sigma_error_corr": 0.2}}]
+    learned = next(s for s in recon_sweep.summarize(rows) if s["method"] == "learned-prior")
+    assert learned["ratio_to_mean_shape"] == pytest.approx(0.75)
+    assert learned["rotation_le_5deg"] == 1 and learned["pose_flips"] == 1
+    assert learned["sigma_within_1_mean"] == pytest.approx(0.7)
+    assert learned["sigma_within_2_mean"] == pytest.approx(0.95)
+    assert learned["sigma_error_corr_mean"] == pytest.approx(0.2)      # None (constant sigma) left out
+    mean_shape = next(s for s in recon_sweep.summarize(rows) if s["method"] == "mean-shape")
+    assert "sigma_within_1_mean" not in mean_shape

@@ -1,0 +1,506 @@
+"""A shape prior learned on toothbench renders, and the method ``learned-prior`` that uses it.
+
+Beyond the seed paper (its own name; the paper's method and baselines are unchanged). On teeth the
+SSM never saw, the silhouette fit's shape coefficients miss the truth by 0.7-1.7 sigma per mode and
+score worse than the aligned mean (bench/FINDINGS.md, "Why the silhouette fit loses"), yet they are
+not noise: they are a biased, coupled reading of the outline. `LearnedPrior` maps them to the
+coefficients of an oracle 3D fit of the same modes (`recon.ssm.fit.fit_ssm` to the ground-truth
+mesh), by ridge regression learned on rendered training datasets (`train/shape_prior.py`):
+
+    c = W [f; 1],    f = (the contour fit's coefficients / sigma, log of its pose scale)
+
+with the ridge weight chosen by leave-one-out error on the training cases, and keeps the
+leave-one-out residual covariance S of c (sigma units): the spread of the truth around the
+prediction. The method then
+
+1. runs the seed paper's pipeline up to the silhouette fit (`recon.reconstruction.reconstruct` with
+   the paper's fit settings, the prior's `fit_options`), giving f;
+2. replaces the coefficients by the prediction and refits the similarity pose alone to the
+   silhouette with that shape (``refit = "pose"``, the default), or refits pose and coefficients
+   with the prior N(c, S) in place of the SSM's N(0, I) (``refit = "posterior"``), or keeps the
+   contour fit's pose (``refit = "none"``);
+3. goes on as ``proposed`` (subdivision, relief injection; ``inject = false``: none).
+
+Per-vertex uncertainty (`vertex_sigma`): the standard deviation of each output vertex's error along
+its normal, sigma_i = sigma_scale * sqrt(n_i' D_i S D_i' n_i + floor^2), D_i the vertex's
+displacement per sigma of each mode (subdivided like the surface, in mm), floor the training
+cases' median RMS of the oracle fit (what the modes cannot represent). Written beside the PLY as
+``<out>.sigma.npy`` (one float per PLY vertex, mm), scored by `eval.calibration`.
+
+A prior serves one tooth type and one SSM (its number of modes, variances and vertex count are
+checked). The shipped priors (``recon/models/shape_prior_<FDI>.json``) were learned on procedural
+and sjtu-SSM-sampled renders of the default scene (their provenance names the datasets); they are
+tied to the sjtu SSM.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+from scipy.optimize import least_squares
+
+from recon.align import bilinear, edge_distance, outline_vertices, project
+from recon.method_registry import MethodResult, SampleInputs, register_method
+from recon.ssm.model import SSM
+from synth.core.errors import InputError
+from synth.core.io import atomic_write
+from synth.core.transform import Similarity
+
+__all__ = ["MODELS_DIR", "REFITS", "LearnedPrior", "fit_prior", "load_prior", "features_of", "vertex_sigma",
+           "refit", "LearnedPriorMethod"]
+
+#: Where the shipped priors live: shape_prior_<FDI>.json.
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+#: What step 2 refits (module docstring).
+REFITS = ("pose", "posterior", "none")
+#: The silhouette-fit settings whose coefficients are the features (the paper's, as `proposed`).
+FIT_OPTIONS = {"n_modes": 10, "lambda2": 0.08, "occlusion": "robust", "occlusion_px": 2.0}
+_FORMAT = "toothbench-learned-prior/1"
+
+
+def features_of(coefficients: np.ndarray, pose_scale: float, ssm: SSM, n_modes: int) -> np.ndarray:
+    """The regression's features of one silhouette fit: its coefficients in sigma units (padded
+    with zeros to `n_modes`), then the log of its pose scale.
+
+    Raises
+    ------
+    InputError
+        If the SSM has fewer than `n_modes` modes.
+    """
+    if ssm.n_modes < n_modes:
+        raise InputError(f"the SSM of tooth {ssm.fdi} has {ssm.n_modes} modes; the prior needs {n_modes}")
+    b = np.zeros(n_modes)
+    coefficients = np.asarray(coefficients, dtype=np.float64)[:n_modes]
+    b[:len(coefficients)] = coefficients
+    sd = np.sqrt(np.maximum(ssm.variances[:n_modes], 1e-12))
+    return np.r_[b / sd, np.log(max(float(pose_scale), 1e-9))]
+
+
+@dataclass(frozen=True, eq=False)
+class LearnedPrior:
+    """Ridge regression from silhouette-fit features to a tooth's true SSM coefficients.
+
+    Attributes
+    ----------
+    fdi : int
+    n_modes : int
+        Coefficients predicted (the first `n_modes` of the SSM).
+    weights : (n_modes, n_features + 1) float64
+        c = weights @ [(f - feature_mean) / feature_scale; 1], c in sigma units.
+    feature_mean, feature_scale : (n_features,) float64
+    covariance : (n_modes, n_modes) float64
+        Leave-one-out residual covariance of c on the training cases, sigma units.
+    floor_mm : float
+        Median RMS distance of the oracle fits to their ground truths (training cases).
+    ridge : float
+        The chosen ridge weight (on standardised features).
+    ssm_check : dict
+        The SSM the prior belongs to: ``n_points``, ``variances`` of the first `n_modes`.
+    provenance : dict
+        Training datasets, case counts, the leave-one-out errors of every ridge weight tried.
+    """
+
+    fdi: int
+    n_modes: int
+    weights: np.ndarray
+    feature_mean: np.ndarray
+    feature_scale: np.ndarray
+    covariance: np.ndarray
+    floor_mm: float
+    ridge: float
+    ssm_check: dict[str, Any]
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    def predict(self, features: np.ndarray) -> np.ndarray:
+        """(n_modes,) predicted coefficients, sigma units, for one feature vector."""
+        f = np.asarray(features, dtype=np.float64)
+        if f.shape != self.feature_mean.shape:
+            raise InputError(f"the prior of tooth {self.fdi} takes {self.feature_mean.size} features, got "
+                             f"{f.size}")
+        return self.weights @ np.r_[(f - self.feature_mean) / self.feature_scale, 1.0]
+
+    def check(self, ssm: SSM, *, what: str = "prior") -> None:
+        """Refuse an SSM other than the one the prior was learned for.
+
+        Raises
+        ------
+        InputError
+            Naming the tooth, the vertex count or the variances that differ.
+        """
+        if int(ssm.fdi) != self.fdi:
+            raise InputError(f"{what} is for tooth {self.fdi}, but the SSM models tooth {ssm.fdi}")
+        n_points = int(self.ssm_check.get("n_points", -1))
+        if len(ssm.mean) != n_points or ssm.n_modes < self.n_modes:
+            raise InputError(f"{what} was learned for an SSM of {n_points} points and >= {self.n_modes} "
+                             f"modes; this SSM has {len(ssm.mean)} points and {ssm.n_modes} modes")
+        expected = np.asarray(self.ssm_check.get("variances", []), dtype=np.float64)
+        if not np.allclose(ssm.variances[:self.n_modes], expected, rtol=1e-6):
+            raise InputError(f"{what} was learned for another SSM of tooth {self.fdi} (its mode variances "
+                             "differ); learn one for this SSM with train/shape_prior.py")
+
+    def to_json(self) -> dict[str, Any]:
+        return {"format": _FORMAT, "fdi": self.fdi, "n_modes": self.n_modes, "weights": self.weights.tolist(),
+                "feature_mean": self.feature_mean.tolist(), "feature_scale": self.feature_scale.tolist(),
+                "covariance": self.covariance.tolist(), "floor_mm": self.floor_mm, "ridge": self.ridge,
+                "ssm_check": self.ssm_check, "provenance": self.provenance}
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the prior as JSON (atomically)."""
+        return atomic_write(path, json.dumps(self.to_json(), indent=1) + "\n")
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any], *, source: str = "prior") -> LearnedPrior:
+        """Read a prior written by `save`.
+
+        Raises
+        ------
+        InputError
+            Naming `source` and the field that is missing or of the wrong shape.
+        """
+        if data.get("format") != _FORMAT:
+            raise InputError(f"{source}: format {data.get('format')!r}; expected {_FORMAT!r} (a file "
+                             "written by train/shape_prior.py)")
+        try:
+            k = int(data["n_modes"])
+            weights = np.asarray(data["weights"], dtype=np.float64)
+            mean = np.asarray(data["feature_mean"], dtype=np.float64)
+            scale = np.asarray(data["feature_scale"], dtype=np.float64)
+            cov = np.asarray(data["covariance"], dtype=np.float64)
+            prior = cls(int(data["fdi"]), k, weights, mean, scale, cov, float(data["floor_mm"]),
+                        float(data["ridge"]), dict(data["ssm_check"]), dict(data.get("provenance", {})))
+        except (KeyError, TypeError, ValueError) as error:
+            raise InputError(f"{source}: field {error} missing or malformed") from None
+        d = mean.size
+        if weights.shape != (k, d + 1) or scale.shape != (d,) or cov.shape != (k, k) \
+                or not np.all(np.isfinite(weights)) or not np.all(scale > 0):
+            raise InputError(f"{source}: weights {weights.shape}, feature_scale {scale.shape}, covariance "
+                             f"{cov.shape}; expected ({k}, {d + 1}), ({d},) > 0, ({k}, {k})")
+        return prior
+
+
+def load_prior(spec: str | os.PathLike, tooth: int | None) -> LearnedPrior:
+    """The prior a ``prior`` option names: ``"builtin"`` (the shipped one of `tooth`) or a path, in
+    which ``{tooth}`` becomes the FDI number.
+
+    Raises
+    ------
+    InputError
+        If the file is missing or malformed, or no prior ships for the tooth.
+    """
+    text = str(spec)
+    if text == "builtin":
+        if tooth is None:
+            raise InputError("the builtin learned prior needs the tooth's FDI number; pass --tooth")
+        path = MODELS_DIR / f"shape_prior_{int(tooth)}.json"
+        if not path.is_file():
+            shipped = sorted(p.stem.rsplit("_", 1)[-1] for p in MODELS_DIR.glob("shape_prior_*.json"))
+            raise InputError(f"no learned prior ships for tooth {tooth} (shipped: "
+                             f"{', '.join(shipped) or 'none'}); "
+                             "learn one with train/shape_prior.py and pass its path as prior")
+    else:
+        if "{tooth}" in text and tooth is None:
+            raise InputError(f"prior {text!r} names {{tooth}}, but the tooth is not known; pass --tooth")
+        path = Path(text.replace("{tooth}", str(tooth))).expanduser()
+        if not path.is_file():
+            raise InputError(f"learned prior {path} does not exist; expected a JSON file written by "
+                             "train/shape_prior.py, or prior = \"builtin\"")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise InputError(f"learned prior {path}: not readable as JSON ({error})") from None
+    prior = LearnedPrior.from_json(data, source=str(path))
+    if tooth is not None and prior.fdi != int(tooth):
+        raise InputError(f"learned prior {path} is for tooth {prior.fdi}, but the case is tooth {tooth}")
+    return prior
+
+
+def fit_prior(features: np.ndarray, targets: np.ndarray, *, fdi: int, ssm: SSM, floors_mm: Sequence[float],
+              ridges: Sequence[float] = (0.01, 0.1, 0.3, 1, 3, 10, 30, 100, 1000),
+              provenance: Mapping[str, Any] | None = None) -> LearnedPrior:
+    """Learn a prior from training cases: ridge regression chosen by leave-one-out error.
+
+    Parameters
+    ----------
+    features : (n, d) float64
+        `features_of` of each case's silhouette fit.
+    targets : (n, k) float64
+        Each case's oracle-fit coefficients, sigma units.
+    fdi : int
+    ssm : SSM
+        The SSM the features and targets were computed with.
+    floors_mm : sequence of float
+        Each case's oracle-fit RMS, mm.
+    ridges : sequence of float
+        Ridge weights tried (on standardised features; the intercept is not penalised).
+    provenance : mapping, optional
+
+    Returns
+    -------
+    LearnedPrior
+
+    Raises
+    ------
+    InputError
+        With fewer cases than features + 2, or non-finite values.
+    """
+    x = np.asarray(features, dtype=np.float64)
+    y = np.asarray(targets, dtype=np.float64)
+    if x.ndim != 2 or y.ndim != 2 or len(x) != len(y):
+        raise InputError(f"features {x.shape} and targets {y.shape}: expected (n, d) and (n, k)")
+    n, d = x.shape
+    if n < d + 2:
+        raise InputError(f"{n} training cases for {d} features; need at least {d + 2}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise InputError("training features or targets hold NaN or inf")
+    mean = x.mean(axis=0)
+    scale = x.std(axis=0)
+    scale = np.where(scale > 1e-12, scale, 1.0)
+    z = (x - mean) / scale
+    y_mean = y.mean(axis=0)
+    yc = y - y_mean
+    u, s, vt = np.linalg.svd(z, full_matrices=False)
+    scores = {}
+    best = None
+    for lam in ridges:
+        shrink = s ** 2 / (s ** 2 + lam)
+        hat = (u * shrink) @ u.T + 1.0 / n                     # with the (unpenalised) intercept
+        fitted = (u * shrink) @ (u.T @ yc) + y_mean
+        loo = (y - fitted) / (1.0 - np.diag(hat))[:, None]
+        err = float((loo ** 2).sum(axis=1).mean())
+        scores[f"{lam:g}"] = err
+        if best is None or err < best[0]:
+            best = (err, lam, loo)
+    _, lam, loo = best
+    coef = vt.T @ np.diag(s / (s ** 2 + lam)) @ u.T @ yc       # (d, k)
+    weights = np.c_[coef.T, y_mean]
+    covariance = loo.T @ loo / n
+    provenance = dict(provenance or {})
+    provenance.update(n_cases=int(n), loo_error_sigma2=scores,
+                      loo_error_intercept_only=float((((y - y_mean) * n / (n - 1)) ** 2).sum(axis=1).mean()),
+                      loo_error_zero=float((y ** 2).sum(axis=1).mean()), fit_options=FIT_OPTIONS)
+    k = y.shape[1]
+    return LearnedPrior(int(fdi), k, weights, mean, scale, covariance, float(np.median(floors_mm)),
+                        float(lam),
+                        {"n_points": int(len(ssm.mean)), "variances": ssm.variances[:k].tolist()}, provenance)
+
+
+def vertex_sigma(ssm: SSM, b_mm: np.ndarray, covariance: np.ndarray, *, pose_scale: float, subdivide: int,
+                 floor_mm: float, sigma_scale: float = 1.0) -> np.ndarray:
+    """Per-vertex standard deviation along the normal of the shape b, subdivided (module docstring).
+
+    Computed exactly at the SSM's vertices (normals of the shape b, each mode's displacement per
+    sigma), then Loop-subdivided with the surface as a scalar, like the stability weights in
+    `recon.reconstruction`: exact where neighbouring vertices move together, as the smooth modes
+    make them (on the test model: within 1% of the exact subdivided computation at the median vertex,
+    8% at the 95th percentile, where the coarse normals turn), and it costs two
+    subdivisions instead of one per mode.
+
+    Returns
+    -------
+    (n,) float64, mm
+        In the vertex order of the subdivided surface.
+    """
+    k = covariance.shape[0]
+    vertices = ssm.shape(np.asarray(b_mm, dtype=np.float64)) if len(b_mm) else ssm.mean.copy()
+    sd = np.sqrt(np.maximum(ssm.variances[:k], 1e-12))
+    modes = ssm.modes[:, :k].reshape(-1, 3, k) * sd
+    normals = np.asarray(trimesh.Trimesh(vertices, ssm.faces, process=False).vertex_normals)
+    along = np.einsum("nd,ndk->nk", normals, modes) * float(pose_scale)       # (n, k) mm per sigma
+    var = np.einsum("nk,kl,nl->n", along, covariance, along)
+    sigma = float(sigma_scale) * np.sqrt(np.maximum(var, 0.0) + float(floor_mm) ** 2)
+    faces = ssm.faces
+    for _ in range(subdivide):
+        vertices, fine, faces = _subdivide(vertices, sigma, faces)
+        sigma = fine
+    return sigma
+
+
+def _subdivide(vertices: np.ndarray, values: np.ndarray, faces: np.ndarray):
+    from recon.reconstruction import _subdivide as subdivide
+
+    return subdivide(vertices, values, faces)
+
+
+def refit(ssm: SSM, pose: Similarity, c_sigma: np.ndarray, mask: np.ndarray, K: np.ndarray, *,
+          robust_px: float | None, prior_cov: np.ndarray | None = None, prior_weight: float = 1.0,
+          rounds: int = 3) -> tuple[Similarity, np.ndarray]:
+    """Refit the similarity pose to the silhouette with the shape c (sigma units) held, or, with
+    `prior_cov`, pose and coefficients under the prior N(c, prior_cov) (weight `prior_weight`
+    against the outline term, as lambda2 weighs the SSM's prior in the paper's fit).
+
+    Returns
+    -------
+    pose : Similarity
+    b : (k,) float64
+        The coefficients, mm units of the modes.
+    """
+    from recon.reconstruction import _outline_residuals
+
+    k = len(c_sigma)
+    sd = np.sqrt(np.maximum(ssm.variances[:k], 1e-12))
+    c = np.asarray(c_sigma, dtype=np.float64).copy()
+    free = prior_cov is not None
+    whiten = np.linalg.inv(np.linalg.cholesky(prior_cov + 1e-9 * np.eye(k))) if free else None
+    centre = c.copy()
+    distance = np.where(mask, -1.0, 1.0).astype(np.float32) * edge_distance(mask)
+    for _ in range(rounds):
+        vertices = ssm.shape(c * sd)
+        ids = outline_vertices(trimesh.Trimesh(vertices, ssm.faces, process=False), K, pose, mask.shape)
+        if len(ids) < 10:
+            break
+        start = pose
+        basis = ssm.modes[:, :k].reshape(-1, 3, k)[ids] * sd
+        mean_ids = ssm.mean[ids]
+        m = len(ids)
+
+        def residuals(x: np.ndarray) -> np.ndarray:
+            coef = x[7:] if free else c
+            p = start.perturbed(x[:7])
+            cam = p.apply(mean_ids + basis @ coef)
+            d = _outline_residuals(bilinear(distance, project(cam, K)), robust_px=robust_px) \
+                if (cam[:, 2] > 1e-6).all() else np.full(m, 1e3)
+            extra = [np.sqrt(prior_weight) * whiten @ (coef - centre)] if free else []
+            # the paper's fit's weak hold on the scale (recon.reconstruction._fit_shape)
+            return np.concatenate([d / np.sqrt(m), *extra, [np.log(p.scale) / 0.05]])
+
+        x0 = np.r_[np.zeros(7), c] if free else np.zeros(7)
+        pose_scale = np.r_[[0.01] * 3, [0.1] * 3, [0.01]]
+        x_scale = np.r_[pose_scale, np.ones(k)] if free else pose_scale
+        x = least_squares(residuals, x0, method="trf", x_scale=x_scale).x
+        pose = start.perturbed(x[:7])
+        if free:
+            c = x[7:]
+    return pose, c * sd
+
+
+def _option(opts: dict, name: str, kind: type, default: Any) -> Any:
+    value = opts.pop(name, default)
+    wrong_float = isinstance(value, bool) or not isinstance(value, (int, float))
+    if (kind is bool and not isinstance(value, bool)) or (kind is float and wrong_float):
+        raise InputError(f"learned-prior option {name}: {value!r}; expected a {kind.__name__}")
+    return kind(value)
+
+
+@dataclass(frozen=True)
+class _Settings:
+    ssm: str
+    prior: str
+    refit: str
+    prior_weight: float
+    sigma_scale: float
+    recon: dict[str, Any]
+
+
+#: The defaults of the method's own options (chosen on the validation split, bench/FINDINGS.md).
+DEFAULTS = {"refit": "pose", "prior_weight": 1.0, "sigma_scale": 1.0, "inject": True}
+
+
+def _settings(options: Mapping[str, Any]) -> _Settings:
+    opts = dict(options)
+    ssm = str(opts.pop("ssm", "sjtu"))
+    prior = str(opts.pop("prior", "builtin"))
+    mode = str(opts.pop("refit", DEFAULTS["refit"]))
+    if mode not in REFITS:
+        raise InputError(f"learned-prior option refit: {mode!r}; expected one of {list(REFITS)}")
+    weight = _option(opts, "prior_weight", float, DEFAULTS["prior_weight"])
+    scale = _option(opts, "sigma_scale", float, DEFAULTS["sigma_scale"])
+    if weight <= 0 or scale <= 0:
+        raise InputError(f"learned-prior options prior_weight {weight} and sigma_scale {scale} must be > 0")
+    inject = _option(opts, "inject", bool, DEFAULTS["inject"])
+    for name, value in FIT_OPTIONS.items():
+        if name in opts and opts[name] != value:
+            raise InputError(f"learned-prior option {name}: {opts[name]!r}; the prior's features come from "
+                             f"the silhouette fit with {name} = {value!r} (learn a new prior to change it)")
+    recon = {**opts, **FIT_OPTIONS, "inject": inject}
+    return _Settings(ssm, prior, mode, weight, scale, recon)
+
+
+@register_method("learned-prior")
+class LearnedPriorMethod:
+    """``learned-prior`` (module docstring). Options: ``ssm`` (as the paper's methods), ``prior``
+    (``"builtin"`` or a path, ``{tooth}`` allowed), ``refit`` (`REFITS`), ``prior_weight``,
+    ``sigma_scale``, ``inject``, and the switches of `recon.reconstruction.ReconOptions` except the
+    silhouette fit's (`FIT_OPTIONS`, fixed by the prior)."""
+
+    name = "learned-prior"
+    oracle_files: tuple[str, ...] = ()
+
+    def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
+        """Refuse unknown switches, a missing SSM or prior, or a prior of another SSM, before any work.
+
+        Raises
+        ------
+        InputError
+        """
+        from recon.methods_builtin import resolve_ssm
+        from recon.reconstruction import parse_options
+
+        settings = _settings(options)
+        ssm = resolve_ssm(settings.ssm, tooth)
+        load_prior(settings.prior, tooth if tooth is not None else ssm.fdi).check(ssm)
+        parse_options("proposed", settings.recon)
+
+    def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
+        from recon.methods_builtin import resolve_ssm
+        from recon.reconstruction import reconstruct
+        from synth.core.camera import Camera
+        from synth.core.dataset import decode
+
+        settings = _settings(options)
+        t0 = time.perf_counter()
+        ssm = resolve_ssm(settings.ssm, inputs.tooth)
+        prior = load_prior(settings.prior, inputs.tooth if inputs.tooth is not None else ssm.fdi)
+        prior.check(ssm)
+        camera = Camera.load(inputs.camera)
+        image = decode(inputs.image)
+        mask = decode(inputs.mask) > 0
+        load_s = time.perf_counter() - t0
+        state: dict[str, Any] = {}
+
+        def step(*, pose: Similarity, b: np.ndarray, mask: np.ndarray, K: np.ndarray, robust_px: float | None
+                 ) -> tuple[Similarity, np.ndarray]:
+            t = time.perf_counter()
+            f = features_of(b, pose.scale, ssm, prior.n_modes)
+            c = prior.predict(f)
+            state.update(features=f.tolist(), predicted_sigma=c.tolist(), contour_scale=pose.scale)
+            sd = np.sqrt(np.maximum(ssm.variances[:prior.n_modes], 1e-12))
+            if settings.refit == "none":
+                new = (pose, c * sd)
+            else:
+                new = refit(ssm, pose, c, mask, K, robust_px=robust_px,
+                            prior_cov=prior.covariance if settings.refit == "posterior" else None,
+                            prior_weight=settings.prior_weight)
+            state["refit_s"] = time.perf_counter() - t
+            return new
+
+        result = reconstruct(image, camera, ssm, method="proposed", options=settings.recon, oracle_mask=mask,
+                             refine=step)
+        t = time.perf_counter()
+        sigma = vertex_sigma(ssm, result.coefficients, prior.covariance, pose_scale=result.pose.scale,
+                             subdivide=result.options.subdivide, floor_mm=prior.floor_mm,
+                             sigma_scale=settings.sigma_scale)
+        if len(sigma) != len(result.mesh.vertices):
+            raise InputError(f"internal: {len(sigma)} sigmas for {len(result.mesh.vertices)} vertices")
+        sigma_s = time.perf_counter() - t
+        data = result.mesh.export(file_type="ply", encoding="binary")
+        sigma_path = out.with_suffix(".sigma.npy")
+        tmp_sigma = sigma_path.with_name(f".{sigma_path.name}.tmp.npy")
+        np.save(tmp_sigma, sigma.astype(np.float64))
+        tmp = out.with_name(f".{out.name}.tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp_sigma, sigma_path)
+        os.replace(tmp, out)
+        info = result.info()
+        info.update(ssm=settings.ssm, prior=settings.prior, refit=settings.refit, **state,
+                    sigma_mean_mm=float(sigma.mean()))
+        json.dumps(info)
+        timings = {"load": load_s, **result.timings, "refit": state.get("refit_s", 0.0), "sigma": sigma_s}
+        return MethodResult(timings=timings, info=info)

@@ -1,0 +1,201 @@
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from recon.align import render_silhouette
+from recon.learned_prior import (
+    LearnedPrior,
+    LearnedPriorMethod,
+    features_of,
+    fit_prior,
+    load_prior,
+    refit,
+    vertex_sigma,
+)
+from recon.method_registry import SampleInputs
+from recon.methods import get_method
+from recon.ssm.model import SSM, save_ssm, stability
+from synth.core.camera import Camera, paper_view
+from synth.core.errors import InputError
+from synth.core.transform import Similarity
+
+
+@pytest.fixture(scope="module")
+def toy_ssm():
+    """A two-mode SSM on a coarse procedural 26 whose modes are smooth bulges (mm scale)."""
+    from synth.teeth.procedural import procedural_crown
+
+    mesh = procedural_crown(26, seed=0, resolution_mm=0.35).mesh
+    v = np.asarray(mesh.vertices)
+    n = len(v)
+    centre = v.mean(axis=0)
+    m0 = (v - centre) * np.array([1.0, 0.0, 0.0])                  # widen buccolingually
+    m1 = np.zeros_like(v)
+    m1[:, 2] = np.exp(-((v[:, 0] - centre[0]) ** 2 + (v[:, 1] - centre[1]) ** 2) / 4.0)  # raise the middle
+    modes = np.c_[m0.ravel() / np.linalg.norm(m0), m1.ravel() / np.linalg.norm(m1)]
+    sigma = np.full(n, 0.1)
+    sigma_norm, weights = stability(sigma)
+    return SSM(fdi=26, mean=v, modes=modes, variances=np.array([4.0, 1.0]), faces=np.asarray(mesh.faces),
+               sigma=sigma, sigma_norm=sigma_norm, weights=weights, z_th=float(np.percentile(v[:, 2], 70)),
+               l0_mm=float(np.linalg.norm(mesh.extents)), provenance={"test": True})
+
+
+def _prior(ssm, *, weights=None, cov=None, floor=0.05):
+    k = 2
+    weights = np.zeros((k, k + 2)) if weights is None else weights
+    return LearnedPrior(26, k, np.asarray(weights, float), np.zeros(k + 1), np.ones(k + 1),
+                        np.eye(k) if cov is None else np.asarray(cov, float), floor, 1.0,
+                        {"n_points": len(ssm.mean), "variances": ssm.variances[:k].tolist()}, {})
+
+
+def test_fit_prior_recovers_a_known_linear_map_and_its_noise():
+    rng = np.random.default_rng(1)
+    n, d, k = 400, 3, 2
+    x = rng.normal(size=(n, d)) * [1.0, 2.0, 0.5] + [0.3, -1.0, 2.0]
+    a = np.array([[1.0, -0.5, 0.0], [0.0, 0.25, 2.0]])
+    noise = rng.normal(size=(n, k)) * [0.1, 0.3]
+    y = x @ a.T + np.array([0.5, -2.0]) + noise
+
+    ssm = SSM(fdi=26, mean=np.zeros((3, 3)), modes=np.zeros((9, k)), variances=np.ones(k),
+              faces=np.array([[0, 1, 2]]), sigma=np.ones(3), sigma_norm=np.ones(3), weights=np.ones(3),
+              z_th=0.0, l0_mm=1.0, provenance={})
+    prior = fit_prior(x, y, fdi=26, ssm=ssm, floors_mm=[0.1, 0.2, 0.3], ridges=(0.01, 1e4))
+    assert prior.ridge == 0.01                                           # the small ridge wins
+    for point in (np.array([0.3, -1.0, 2.0]), np.array([1.3, 1.0, 1.5])):  # within the data
+        expected = a @ point + [0.5, -2.0]
+        assert np.allclose(prior.predict(point), expected, atol=0.05)
+    assert np.allclose(np.sqrt(np.diag(prior.covariance)), [0.1, 0.3], rtol=0.15)
+    assert prior.floor_mm == pytest.approx(0.2)
+    assert prior.provenance["loo_error_sigma2"]["0.01"] < prior.provenance["loo_error_intercept_only"]
+
+    with pytest.raises(InputError, match="training cases"):
+        fit_prior(x[:3], y[:3], fdi=26, ssm=ssm, floors_mm=[0.1])
+
+
+def test_ridge_leave_one_out_matches_refitting_without_each_case():
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(30, 2))
+    y = x @ np.array([[1.0], [-1.0]]) + rng.normal(size=(30, 1))
+    ssm = SSM(fdi=26, mean=np.zeros((3, 3)), modes=np.zeros((9, 1)), variances=np.ones(1),
+              faces=np.array([[0, 1, 2]]), sigma=np.ones(3), sigma_norm=np.ones(3), weights=np.ones(3),
+              z_th=0.0, l0_mm=1.0, provenance={})
+    prior = fit_prior(x, y, fdi=26, ssm=ssm, floors_mm=[0.1], ridges=(3.0,))
+    # the closed form against brute force: drop each case, standardise and fit again
+    errors = []
+    for i in range(30):
+        keep = np.arange(30) != i
+        sub = fit_prior(x[keep], y[keep], fdi=26, ssm=ssm, floors_mm=[0.1], ridges=(3.0,))
+        errors.append(float(((y[i] - sub.predict(x[i])) ** 2).sum()))
+    # both standardise with the training cases' statistics, so they agree to the shift of those
+    assert prior.provenance["loo_error_sigma2"]["3"] == pytest.approx(np.mean(errors), rel=0.05)
+
+
+def test_prior_round_trips_and_bad_files_are_named(toy_ssm, tmp_path):
+    prior = _prior(toy_ssm, weights=np.arange(8.0).reshape(2, 4))
+    path = prior.save(tmp_path / "p.json")
+    back = load_prior(path, 26)
+    assert np.array_equal(back.weights, prior.weights) and back.floor_mm == prior.floor_mm
+    back.check(toy_ssm)
+    with pytest.raises(InputError, match="tooth 26, but the case is tooth 45"):
+        load_prior(path, 45)
+    data = json.loads(path.read_text())
+    data["weights"] = [[1.0]]
+    (tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(InputError, match="bad.json.*weights"):
+        load_prior(tmp_path / "bad.json", 26)
+    with pytest.raises(InputError, match="does not exist"):
+        load_prior(tmp_path / "none.json", 26)
+    other = SSM(**{**toy_ssm.__dict__, "variances": np.array([9.0, 1.0])})
+    with pytest.raises(InputError, match="mode variances differ"):
+        prior.check(other)
+
+
+def test_vertex_sigma_is_the_floor_without_shape_uncertainty_and_the_mode_along_the_normal_with_it(toy_ssm):
+    sigma0 = vertex_sigma(toy_ssm, np.zeros(2), np.zeros((2, 2)), pose_scale=1.0, subdivide=1, floor_mm=0.07)
+    n_fine = len(trimesh.remesh.subdivide_loop(toy_ssm.mean, toy_ssm.faces)[0])
+    assert sigma0.shape == (n_fine,) and np.allclose(sigma0, 0.07)
+
+    # one mode, unit variance in sigma units: |n . mode| * sd, independently computed at subdivide 0
+    cov = np.diag([0.0, 1.0])
+    sigma = vertex_sigma(toy_ssm, np.zeros(2), cov, pose_scale=2.0, subdivide=0, floor_mm=0.0)
+    normals = trimesh.Trimesh(toy_ssm.mean, toy_ssm.faces, process=False).vertex_normals
+    mode = toy_ssm.modes[:, 1].reshape(-1, 3) * np.sqrt(toy_ssm.variances[1])
+    assert np.allclose(sigma, 2.0 * np.abs((normals * mode).sum(axis=1)), atol=1e-12)
+
+    # subdivided: close to the exact computation on the subdivided surface and mode fields
+    b = np.array([0.5, 1.0])
+    cov = np.array([[1.0, 0.3], [0.3, 0.5]])
+    sigma1 = vertex_sigma(toy_ssm, b * np.sqrt(toy_ssm.variances), cov, pose_scale=1.0, subdivide=1,
+                          floor_mm=0.01)
+    fine, fine_faces = trimesh.remesh.subdivide_loop(toy_ssm.shape(b * np.sqrt(toy_ssm.variances)), toy_ssm.faces)
+    fine_normals = trimesh.Trimesh(fine, fine_faces, process=False).vertex_normals
+    along = []
+    for j in range(2):
+        field, _ = trimesh.remesh.subdivide_loop(toy_ssm.modes[:, j].reshape(-1, 3)
+                                                 * np.sqrt(toy_ssm.variances[j]), toy_ssm.faces)
+        along.append((fine_normals * field).sum(axis=1))
+    along = np.array(along).T
+    exact = np.sqrt(np.einsum("nk,kl,nl->n", along, cov, along) + 0.01 ** 2)
+    assert sigma1.shape == exact.shape
+    assert np.median(np.abs(sigma1 / exact - 1)) < 0.01 and np.percentile(np.abs(sigma1 / exact - 1), 95) < 0.1
+
+
+def test_pose_refit_recovers_a_shifted_pose_with_the_true_shape_held(toy_ssm):
+    camera = Camera.ov9734(paper_view(1))
+    truth = Similarity(1.0, camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3])
+    c_true = np.array([1.0, -1.0])
+    sd = np.sqrt(toy_ssm.variances)
+    mask = render_silhouette(toy_ssm.shape(c_true * sd), toy_ssm.faces, camera.K, truth,
+                             (camera.height, camera.width))
+    start = Similarity(1.0, truth.rotation, truth.translation + np.array([0.3, -0.2, 0.0]))
+    pose, b = refit(toy_ssm, start, c_true, mask, camera.K, robust_px=None)
+    assert np.allclose(b, c_true * sd)
+    shape = toy_ssm.shape(c_true * sd)
+    # one view leaves depth and scale nearly interchangeable: the surface, not t, is pinned down
+    assert np.linalg.norm(pose.apply(shape) - truth.apply(shape), axis=1).max() < 0.1
+    assert np.linalg.norm(start.apply(shape) - truth.apply(shape), axis=1).min() > 0.3
+    # with the prior N(c, S) free, a prior centred on the truth keeps the truth
+    pose2, b2 = refit(toy_ssm, start, c_true, mask, camera.K, robust_px=None, prior_cov=np.eye(2) * 0.01)
+    assert np.allclose(b2 / sd, c_true, atol=0.2)
+
+
+def test_features_pad_and_scale(toy_ssm):
+    f = features_of(np.array([2.0]), 1.1, toy_ssm, 2)
+    assert np.allclose(f, [1.0, 0.0, np.log(1.1)])
+    with pytest.raises(InputError, match="has 2 modes"):
+        features_of(np.zeros(2), 1.0, toy_ssm, 3)
+
+
+def test_method_writes_a_prediction_and_one_sigma_per_vertex(toy_ssm, tmp_path):
+    from synth.core.dataset import encode
+    from tests.recon.test_reconstruction import _sample
+
+    image, mask, camera, pose = _sample(toy_ssm)
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "image.png").write_bytes(encode("image.png", image))
+    (tmp_path / "in" / "mask.png").write_bytes(encode("mask.png", (mask * 255).astype(np.uint8)))
+    camera.save(tmp_path / "in" / "camera.json")
+    save_ssm(toy_ssm, tmp_path / "ssm.npz")
+    # a prior predicting c = (0.5, 0) whatever the features, with mode-0 uncertainty only
+    weights = np.zeros((2, 4))
+    weights[0, -1] = 0.5
+    prior = _prior(toy_ssm, weights=weights, cov=np.diag([0.25, 0.0]), floor=0.02)
+    prior.save(tmp_path / "prior.json")
+    method = get_method("learned-prior")
+    assert isinstance(method, LearnedPriorMethod)
+    options = {"ssm": str(tmp_path / "ssm.npz"), "prior": str(tmp_path / "prior.json"), "segmenter": "oracle",
+               "subdivide": 1, "inject": False}
+    method.check_options(options, tooth=26)
+    out = tmp_path / "pred.ply"
+    result = method(SampleInputs.from_folder(tmp_path / "in", tooth=26), out, options=options)
+    mesh = trimesh.load(out, process=False)
+    sigma = np.load(tmp_path / "pred.sigma.npy")
+    assert sigma.shape == (len(mesh.vertices),) and np.all(sigma >= 0.02 - 1e-12)
+    assert result.info["predicted_sigma"] == pytest.approx([0.5, 0.0])
+    assert np.allclose(result.info["coefficients"], [0.5 * 2.0, 0.0])
+    with pytest.raises(InputError, match="n_modes"):
+        method.check_options({**options, "n_modes": 3}, tooth=26)
+    with pytest.raises(InputError, match="refit"):
+        method.check_options({**options, "refit": "all"}, tooth=26)
