@@ -109,8 +109,10 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                    help="SSM file (toothbench ssm build; '{tooth}' is replaced by --tooth), or 'sjtu'")
     r.add_argument("--tooth", type=int, default=None, help="FDI number (needed by --ssm sjtu)")
     r.add_argument("--out", type=Path, required=True, help="PLY to write (camera frame, mm)")
-    r.add_argument("--method", default="proposed", choices=["proposed", "contour-ssm", "mean-shape"],
-                   help="the paper's method or a baseline")
+    r.add_argument("--method", default="proposed", choices=["proposed", "contour-ssm", "mean-shape",
+                                                             "learned-prior"],
+                   help="the paper's method or a baseline, or learned-prior (beyond the paper: "
+                        "also writes PRED.sigma.npy, a per-vertex standard deviation in mm)")
     r.add_argument("--segmenter", default=None, choices=["classical", "oracle", "sam"],
                    help="segmentation backend (default classical, or sam when --sam-encoder/--sam-decoder "
                         "are given; oracle needs a mask)")
@@ -249,11 +251,18 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     if mask is None and prompt is None:
         raise InputError(f"without a mask the {options.get('segmenter', 'classical')} segmenter needs "
                          "--prompt X,Y inside the crown")
-    ssm = resolve_ssm(args.ssm, args.tooth)
-    result = reconstruct(image, camera, ssm, method=args.method, options=options, oracle_mask=mask,
-                         prompt=prompt)
-    atomic_write(args.out, result.mesh.export(file_type="ply", encoding="binary"))
-    info = result.info()
+    if args.method == "learned-prior":
+        from recon.learned_prior import reconstruct_learned, write_prediction
+
+        result, sigma, info = reconstruct_learned(image, camera, {"ssm": args.ssm, **options},
+                                                  tooth=args.tooth, oracle_mask=mask, prompt=prompt)
+        write_prediction(args.out, result.mesh, sigma)
+    else:
+        ssm = resolve_ssm(args.ssm, args.tooth)
+        result = reconstruct(image, camera, ssm, method=args.method, options=options, oracle_mask=mask,
+                             prompt=prompt)
+        atomic_write(args.out, result.mesh.export(file_type="ply", encoding="binary"))
+        info = result.info()
     info.update({"method": args.method, "ssm": args.ssm, "image": str(image_path),
                  "frame": "camera (OpenCV axes), mm"})
     atomic_write(args.out.with_suffix(".json"), json.dumps(info, indent=1))

@@ -55,7 +55,7 @@ from synth.core.io import atomic_write
 from synth.core.transform import Similarity
 
 __all__ = ["MODELS_DIR", "REFITS", "LearnedPrior", "fit_prior", "load_prior", "features_of", "vertex_sigma",
-           "refit", "LearnedPriorMethod"]
+           "refit", "reconstruct_learned", "write_prediction", "LearnedPriorMethod"]
 
 #: Where the shipped priors live: shape_prior_<FDI>.json.
 MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -449,58 +449,94 @@ class LearnedPriorMethod:
         parse_options("proposed", settings.recon)
 
     def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
-        from recon.methods_builtin import resolve_ssm
-        from recon.reconstruction import reconstruct
         from synth.core.camera import Camera
         from synth.core.dataset import decode
 
-        settings = _settings(options)
         t0 = time.perf_counter()
-        ssm = resolve_ssm(settings.ssm, inputs.tooth)
-        prior = load_prior(settings.prior, inputs.tooth if inputs.tooth is not None else ssm.fdi)
-        prior.check(ssm)
         camera = Camera.load(inputs.camera)
         image = decode(inputs.image)
         mask = decode(inputs.mask) > 0
         load_s = time.perf_counter() - t0
-        state: dict[str, Any] = {}
+        result, sigma, info = reconstruct_learned(image, camera, options, tooth=inputs.tooth,
+                                                  oracle_mask=mask)
+        write_prediction(out, result.mesh, sigma)
+        json.dumps(info)
+        return MethodResult(timings={"load": load_s, **info.pop("timings")}, info=info)
 
-        def step(*, pose: Similarity, b: np.ndarray, mask: np.ndarray, K: np.ndarray, robust_px: float | None
-                 ) -> tuple[Similarity, np.ndarray]:
-            t = time.perf_counter()
-            f = features_of(b, pose.scale, ssm, prior.n_modes)
-            c = prior.predict(f)
-            state.update(features=f.tolist(), predicted_sigma=c.tolist(), contour_scale=pose.scale)
-            sd = np.sqrt(np.maximum(ssm.variances[:prior.n_modes], 1e-12))
-            if settings.refit == "none":
-                new = (pose, c * sd)
-            else:
-                new = refit(ssm, pose, c, mask, K, robust_px=robust_px,
-                            prior_cov=prior.covariance if settings.refit == "posterior" else None,
-                            prior_weight=settings.prior_weight)
-            state["refit_s"] = time.perf_counter() - t
-            return new
 
-        result = reconstruct(image, camera, ssm, method="proposed", options=settings.recon, oracle_mask=mask,
-                             refine=step)
+def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *, tooth: int | None,
+                        oracle_mask: np.ndarray | None = None, prompt: tuple[float, float] | None = None):
+    """``learned-prior`` on one image (module docstring).
+
+    Returns
+    -------
+    result : recon.reconstruction.Reconstruction
+    sigma : (n,) float64
+        Per output vertex, mm.
+    info : dict
+        JSON-serialisable: the reconstruction's info, the features and prediction, ``timings``.
+
+    Raises
+    ------
+    InputError
+        For an unknown option, a missing SSM or prior, or a prior of another SSM.
+    """
+    from recon.methods_builtin import resolve_ssm
+    from recon.reconstruction import reconstruct
+
+    settings = _settings(options)
+    t0 = time.perf_counter()
+    ssm = resolve_ssm(settings.ssm, tooth)
+    prior = load_prior(settings.prior, tooth if tooth is not None else ssm.fdi)
+    prior.check(ssm)
+    load_s = time.perf_counter() - t0
+    state: dict[str, Any] = {}
+
+    def step(*, pose: Similarity, b: np.ndarray, mask: np.ndarray, K: np.ndarray, robust_px: float | None
+             ) -> tuple[Similarity, np.ndarray]:
         t = time.perf_counter()
-        sigma = vertex_sigma(ssm, result.coefficients, prior.covariance, pose_scale=result.pose.scale,
-                             subdivide=result.options.subdivide, floor_mm=prior.floor_mm,
-                             sigma_scale=settings.sigma_scale)
-        if len(sigma) != len(result.mesh.vertices):
-            raise InputError(f"internal: {len(sigma)} sigmas for {len(result.mesh.vertices)} vertices")
-        sigma_s = time.perf_counter() - t
-        data = result.mesh.export(file_type="ply", encoding="binary")
-        sigma_path = out.with_suffix(".sigma.npy")
-        tmp_sigma = sigma_path.with_name(f".{sigma_path.name}.tmp.npy")
-        np.save(tmp_sigma, sigma.astype(np.float64))
-        tmp = out.with_name(f".{out.name}.tmp")
-        tmp.write_bytes(data)
+        f = features_of(b, pose.scale, ssm, prior.n_modes)
+        c = prior.predict(f)
+        state.update(features=f.tolist(), predicted_sigma=c.tolist(), contour_scale=pose.scale)
+        sd = np.sqrt(np.maximum(ssm.variances[:prior.n_modes], 1e-12))
+        if settings.refit == "none":
+            new = (pose, c * sd)
+        else:
+            new = refit(ssm, pose, c, mask, K, robust_px=robust_px,
+                        prior_cov=prior.covariance if settings.refit == "posterior" else None,
+                        prior_weight=settings.prior_weight)
+        state["refit_s"] = time.perf_counter() - t
+        return new
+
+    result = reconstruct(image, camera, ssm, method="proposed", options=settings.recon,
+                         oracle_mask=oracle_mask, prompt=prompt, refine=step)
+    t = time.perf_counter()
+    sigma = vertex_sigma(ssm, result.coefficients, prior.covariance, pose_scale=result.pose.scale,
+                         subdivide=result.options.subdivide, floor_mm=prior.floor_mm,
+                         sigma_scale=settings.sigma_scale)
+    if len(sigma) != len(result.mesh.vertices):
+        raise RuntimeError(f"{len(sigma)} sigmas for {len(result.mesh.vertices)} vertices")
+    info = result.info()
+    info.update(ssm=settings.ssm, prior=settings.prior, refit=settings.refit, **state,
+                sigma_mean_mm=float(sigma.mean()))
+    info.pop("refit_s", None)
+    info["timings"] = {"ssm_load": load_s, **result.timings, "refit": state.get("refit_s", 0.0),
+                       "sigma": time.perf_counter() - t}
+    return result, sigma, info
+
+
+def write_prediction(out: Path, mesh: trimesh.Trimesh, sigma: np.ndarray) -> None:
+    """Write the PLY `out` and its ``.sigma.npy`` beside it, each atomically (the sigma first, so a
+    PLY on disk always has its sigma)."""
+    out = Path(out)
+    sigma_path = out.with_suffix(".sigma.npy")
+    tmp_sigma = sigma_path.with_name(f".{sigma_path.name}.tmp.npy")
+    tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        np.save(tmp_sigma, np.asarray(sigma, dtype=np.float64))
+        tmp.write_bytes(mesh.export(file_type="ply", encoding="binary"))
         os.replace(tmp_sigma, sigma_path)
         os.replace(tmp, out)
-        info = result.info()
-        info.update(ssm=settings.ssm, prior=settings.prior, refit=settings.refit, **state,
-                    sigma_mean_mm=float(sigma.mean()))
-        json.dumps(info)
-        timings = {"load": load_s, **result.timings, "refit": state.get("refit_s", 0.0), "sigma": sigma_s}
-        return MethodResult(timings=timings, info=info)
+    finally:
+        tmp_sigma.unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)

@@ -12,7 +12,7 @@ Use datasets of seeds no suite uses (the suites use 0-2; the validation split of
 is 700/710): the shipped priors were learned on
 
     procedural teeth, seed 800, 15 samples per tooth (26, 45) and view (1, 2), and sjtu-SSM samples
-    (scene ``tooth.source = "ssm:..."``), seed 810, 8 per tooth and view: 92 cases.
+    (scene ``tooth.source = "ssm:..."``), seed 810, 8 per tooth and view: 46 cases per tooth.
 
     python train/shape_prior.py --dataset DIR [--dataset DIR ...] --rows rows.jsonl \\
         --out-dir recon/models [--workers 2]

@@ -129,7 +129,8 @@ def test_vertex_sigma_is_the_floor_without_shape_uncertainty_and_the_mode_along_
     cov = np.array([[1.0, 0.3], [0.3, 0.5]])
     sigma1 = vertex_sigma(toy_ssm, b * np.sqrt(toy_ssm.variances), cov, pose_scale=1.0, subdivide=1,
                           floor_mm=0.01)
-    fine, fine_faces = trimesh.remesh.subdivide_loop(toy_ssm.shape(b * np.sqrt(toy_ssm.variances)), toy_ssm.faces)
+    fine, fine_faces = trimesh.remesh.subdivide_loop(toy_ssm.shape(b * np.sqrt(toy_ssm.variances)),
+                                                     toy_ssm.faces)
     fine_normals = trimesh.Trimesh(fine, fine_faces, process=False).vertex_normals
     along = []
     for j in range(2):
@@ -139,7 +140,8 @@ def test_vertex_sigma_is_the_floor_without_shape_uncertainty_and_the_mode_along_
     along = np.array(along).T
     exact = np.sqrt(np.einsum("nk,kl,nl->n", along, cov, along) + 0.01 ** 2)
     assert sigma1.shape == exact.shape
-    assert np.median(np.abs(sigma1 / exact - 1)) < 0.01 and np.percentile(np.abs(sigma1 / exact - 1), 95) < 0.1
+    relative = np.abs(sigma1 / exact - 1)
+    assert np.median(relative) < 0.01 and np.percentile(relative, 95) < 0.1
 
 
 def test_pose_refit_recovers_a_shifted_pose_with_the_true_shape_held(toy_ssm):
@@ -195,7 +197,38 @@ def test_method_writes_a_prediction_and_one_sigma_per_vertex(toy_ssm, tmp_path):
     assert sigma.shape == (len(mesh.vertices),) and np.all(sigma >= 0.02 - 1e-12)
     assert result.info["predicted_sigma"] == pytest.approx([0.5, 0.0])
     assert np.allclose(result.info["coefficients"], [0.5 * 2.0, 0.0])
+    # the command line runs the same reconstruction and writes the sigma beside the PLY
+    from synth.cli import main
+
+    cli_out = tmp_path / "cli.ply"
+    assert main(["reconstruct", str(tmp_path / "in"), "--ssm", options["ssm"], "--out", str(cli_out),
+                 "--method", "learned-prior", "--segmenter", "oracle", "--set", f"prior={options['prior']}",
+                 "--set", "subdivide=1", "--set", "inject=false"]) == 0
+    assert np.allclose(np.load(tmp_path / "cli.sigma.npy"), sigma)
+    assert np.allclose(trimesh.load(cli_out, process=False).vertices, mesh.vertices)
+    assert json.loads(cli_out.with_suffix(".json").read_text())["method"] == "learned-prior"
     with pytest.raises(InputError, match="n_modes"):
         method.check_options({**options, "n_modes": 3}, tooth=26)
     with pytest.raises(InputError, match="refit"):
         method.check_options({**options, "refit": "all"}, tooth=26)
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("fdi", [26, 45])
+def test_shipped_priors_belong_to_the_sjtu_ssm_and_beat_predicting_zero(sjtu_ssm_dir, monkeypatch, fdi):
+    monkeypatch.setenv("TOOTHBENCH_SHARED", str(sjtu_ssm_dir.parents[2]))
+    from recon.methods_builtin import resolve_ssm
+
+    ssm = resolve_ssm("sjtu", fdi)
+    prior = load_prior("builtin", fdi)
+    prior.check(ssm)
+    LearnedPriorMethod().check_options({"ssm": "sjtu", "segmenter": "oracle"}, tooth=fdi)
+    p = prior.provenance
+    assert p["n_cases"] >= 40 and set(p["fit_options"].items()) <= {("n_modes", 10), ("lambda2", 0.08),
+                                                                      ("occlusion", "robust"),
+                                                                      ("occlusion_px", 2.0)}
+    # on its own training cases, left out one at a time, it beats the SSM mean (zero) and the mean of c
+    assert p["loo_error_sigma2"][f"{prior.ridge:g}"] < p["loo_error_intercept_only"] < p["loo_error_zero"]
+    assert np.all(np.linalg.eigvalsh(prior.covariance) > 0)
+    with pytest.raises(InputError, match="no learned prior ships for tooth 16"):
+        load_prior("builtin", 16)
