@@ -3,7 +3,8 @@
 
 Reads the samples of a dataset (`--dataset DIR`, e.g. one of a suite's RUN/datasets/*), or renders
 `--n` samples of the default scene for `--tooth` into a temporary folder first. Every method of
-`recon.reconstruction.METHODS` runs `--repeats` times on every sample with the oracle mask (the
+`recon.reconstruction.METHODS`, and ``learned-prior`` (`recon.learned_prior`, target 10 s; its
+time includes the per-vertex sigma), runs `--repeats` times on every sample with the oracle mask (the
 segmentation is then a copy; pass `--segmenter classical` to time GrabCut too); the JSON holds the
 median and maximum seconds per method and the median of each stage's time.
 
@@ -26,6 +27,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from recon.learned_prior import reconstruct_learned  # noqa: E402
 from recon.methods_builtin import resolve_ssm  # noqa: E402
 from recon.reconstruction import METHODS, reconstruct  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
@@ -52,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ssm", default="sjtu", help="SSM spec: 'sjtu' or a .npz path ({tooth} allowed)")
     parser.add_argument("--segmenter", default="oracle", choices=["oracle", "classical"])
     parser.add_argument("--repeats", type=int, default=3, help="runs per method and sample")
+    parser.add_argument("--methods", nargs="+", default=[*METHODS, "learned-prior"],
+                        choices=[*METHODS, "learned-prior"], help="methods to time")
     args = parser.parse_args(argv)
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -60,28 +64,35 @@ def main(argv: list[str] | None = None) -> int:
         if not samples:
             parser.error(f"{dataset}/samples holds no sample with an image.png")
         ssm = resolve_ssm(args.ssm, args.tooth)
-        runs: dict[str, list[dict]] = {m: [] for m in METHODS}
+        runs: dict[str, list[dict]] = {m: [] for m in args.methods}
         for sample in samples:
             camera = Camera.load(sample / SampleFile.CAMERA)
             image = decode(sample / SampleFile.IMAGE)
             mask = decode(sample / SampleFile.MASK) > 0
             reconstruct(image, camera, ssm, method="mean-shape", options={"segmenter": "oracle"},
                         oracle_mask=mask)  # warm-up: imports, first kernels
-            for method in METHODS:
+            for method in args.methods:
                 for _ in range(args.repeats):
                     t = time.perf_counter()
-                    result = reconstruct(image, camera, ssm, method=method,
-                                         options={"segmenter": args.segmenter}, oracle_mask=mask)
+                    if method == "learned-prior":
+                        _, _, info = reconstruct_learned(image, camera, {"ssm": args.ssm,
+                                                                         "segmenter": args.segmenter},
+                                                         tooth=args.tooth, oracle_mask=mask)
+                        timings = info["timings"]
+                    else:
+                        timings = reconstruct(image, camera, ssm, method=method,
+                                              options={"segmenter": args.segmenter}, oracle_mask=mask).timings
                     total = time.perf_counter() - t
-                    runs[method].append({"sample": sample.name, "total_s": total, **result.timings})
+                    runs[method].append({"sample": sample.name, "total_s": total, **timings})
                     print(f"{method:12s} {sample.name} {total:6.2f} s", flush=True)
 
     summary = {}
     for method, rows in runs.items():
         totals = np.array([r["total_s"] for r in rows])
         stages = sorted({k for r in rows for k in r} - {"sample", "total_s"})
+        target = 10.0 if method == "learned-prior" else 3.0
         summary[method] = {"median_s": float(np.median(totals)), "max_s": float(totals.max()),
-                           "within_3s": bool(np.median(totals) <= 3.0),
+                           "target_s": target, "within_target": bool(np.median(totals) <= target),
                            "stages_median_s": {k: float(np.median([r.get(k, 0.0) for r in rows]))
                                                for k in stages}}
     report = {"benchmark": "recon", "dataset": str(args.dataset or "rendered default scene"),
