@@ -9,9 +9,9 @@ mesh), by ridge regression learned on rendered training datasets (`train/shape_p
 
     c = W [f; 1],    f = (the contour fit's coefficients / sigma, log of its pose scale)
 
-with the ridge weight chosen by leave-one-out error on the training cases, and keeps the
-leave-one-out residual covariance S of c (sigma units): the spread of the truth around the
-prediction. The method then
+with the ridge weight chosen by leave-one-individual-out error on the training cases (both views
+of a tooth left out together), and keeps the held-out residual covariance S of c (sigma units): the
+spread of the truth around the prediction. The method then
 
 1. runs the seed paper's pipeline up to the silhouette fit (`recon.reconstruction.reconstruct` with
    the paper's fit settings, the prior's `fit_options`), giving f;
@@ -97,7 +97,7 @@ class LearnedPrior:
         c = weights @ [(f - feature_mean) / feature_scale; 1], c in sigma units.
     feature_mean, feature_scale : (n_features,) float64
     covariance : (n_modes, n_modes) float64
-        Leave-one-out residual covariance of c on the training cases, sigma units.
+        Held-out (leave-one-group-out) residual covariance of c on the training cases, sigma units.
     floor_mm : float
         Median RMS distance of the oracle fits to their ground truths (training cases).
     ridge : float
@@ -105,7 +105,7 @@ class LearnedPrior:
     ssm_check : dict
         The SSM the prior belongs to: ``n_points``, ``variances`` of the first `n_modes`.
     provenance : dict
-        Training datasets, case counts, the leave-one-out errors of every ridge weight tried.
+        Training datasets, case counts, the held-out errors of every ridge weight tried.
     """
 
     fdi: int
@@ -222,10 +222,35 @@ def load_prior(spec: str | os.PathLike, tooth: int | None) -> LearnedPrior:
     return prior
 
 
+@dataclass(frozen=True)
+class _Ridge:
+    """A ridge fit on standardised features with an unpenalised intercept."""
+
+    mean: np.ndarray
+    scale: np.ndarray
+    weights: np.ndarray          # (k, d + 1)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        z = (np.atleast_2d(x) - self.mean) / self.scale
+        return z @ self.weights[:, :-1].T + self.weights[:, -1]
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, lam: float) -> _Ridge:
+    mean = x.mean(axis=0)
+    scale = x.std(axis=0)
+    scale = np.where(scale > 1e-12, scale, 1.0)
+    z = (x - mean) / scale
+    y_mean = y.mean(axis=0)
+    u, s, vt = np.linalg.svd(z, full_matrices=False)
+    coef = vt.T @ np.diag(s / (s ** 2 + lam)) @ u.T @ (y - y_mean)       # (d, k)
+    return _Ridge(mean, scale, np.c_[coef.T, y_mean])
+
+
 def fit_prior(features: np.ndarray, targets: np.ndarray, *, fdi: int, ssm: SSM, floors_mm: Sequence[float],
-              ridges: Sequence[float] = (0.01, 0.1, 0.3, 1, 3, 10, 30, 100, 1000),
+              ridges: Sequence[float] = (0.01, 0.1, 0.3, 1, 3, 10, 30, 100, 300, 1000),
+              groups: Sequence[Any] | None = None,
               provenance: Mapping[str, Any] | None = None) -> LearnedPrior:
-    """Learn a prior from training cases: ridge regression chosen by leave-one-out error.
+    """Learn a prior from training cases: ridge regression chosen by leave-one-group-out error.
 
     Parameters
     ----------
@@ -240,6 +265,10 @@ def fit_prior(features: np.ndarray, targets: np.ndarray, *, fdi: int, ssm: SSM, 
         Each case's oracle-fit RMS, mm.
     ridges : sequence of float
         Ridge weights tried (on standardised features; the intercept is not penalised).
+    groups : sequence, optional
+        A label per case: cases of one label are left out together (the views of one individual
+        share its targets, so leaving one view out while its twin stays in would flatter small
+        ridges). None: every case on its own.
     provenance : mapping, optional
 
     Returns
@@ -260,32 +289,33 @@ def fit_prior(features: np.ndarray, targets: np.ndarray, *, fdi: int, ssm: SSM, 
         raise InputError(f"{n} training cases for {d} features; need at least {d + 2}")
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         raise InputError("training features or targets hold NaN or inf")
-    mean = x.mean(axis=0)
-    scale = x.std(axis=0)
-    scale = np.where(scale > 1e-12, scale, 1.0)
-    z = (x - mean) / scale
-    y_mean = y.mean(axis=0)
-    yc = y - y_mean
-    u, s, vt = np.linalg.svd(z, full_matrices=False)
+    group_of = np.arange(n) if groups is None else np.unique(np.asarray(groups), return_inverse=True)[1]
+    if len(group_of) != n:
+        raise InputError(f"{len(group_of)} groups for {n} training cases")
     scores = {}
     best = None
     for lam in ridges:
-        shrink = s ** 2 / (s ** 2 + lam)
-        hat = (u * shrink) @ u.T + 1.0 / n                     # with the (unpenalised) intercept
-        fitted = (u * shrink) @ (u.T @ yc) + y_mean
-        loo = (y - fitted) / (1.0 - np.diag(hat))[:, None]
-        err = float((loo ** 2).sum(axis=1).mean())
+        held = np.zeros_like(y)
+        for g in np.unique(group_of):
+            out = group_of == g
+            fitted = _ridge(x[~out], y[~out], float(lam))
+            held[out] = y[out] - fitted(x[out])
+        err = float((held ** 2).sum(axis=1).mean())
         scores[f"{lam:g}"] = err
         if best is None or err < best[0]:
-            best = (err, lam, loo)
-    _, lam, loo = best
-    coef = vt.T @ np.diag(s / (s ** 2 + lam)) @ u.T @ yc       # (d, k)
-    weights = np.c_[coef.T, y_mean]
-    covariance = loo.T @ loo / n
+            best = (err, float(lam), held)
+    _, lam, held = best
+    model = _ridge(x, y, lam)
+    intercept_only = np.zeros_like(y)
+    for g in np.unique(group_of):
+        out = group_of == g
+        intercept_only[out] = y[out] - y[~out].mean(axis=0)
     provenance = dict(provenance or {})
-    provenance.update(n_cases=int(n), loo_error_sigma2=scores,
-                      loo_error_intercept_only=float((((y - y_mean) * n / (n - 1)) ** 2).sum(axis=1).mean()),
+    provenance.update(n_cases=int(n), n_groups=int(len(np.unique(group_of))), loo_error_sigma2=scores,
+                      loo_error_intercept_only=float((intercept_only ** 2).sum(axis=1).mean()),
                       loo_error_zero=float((y ** 2).sum(axis=1).mean()), fit_options=FIT_OPTIONS)
+    mean, scale, weights = model.mean, model.scale, model.weights
+    covariance = held.T @ held / n
     k = y.shape[1]
     return LearnedPrior(int(fdi), k, weights, mean, scale, covariance, float(np.median(floors_mm)),
                         float(lam),

@@ -5,8 +5,9 @@ geometry pass only matters, so ``--spp 1`` serves): the seed paper's silhouette 
 (`recon.reconstruction.reconstruct`, method ``contour-ssm``, the prior's fit settings) gives the
 features, the oracle 3D fit of the same modes to the sample's ``tooth.ply`` (`recon.ssm.fit.fit_ssm`)
 the targets. The rows are appended to ``--rows`` (JSON lines; a rerun skips the samples already
-there), then one prior per tooth is fitted (`recon.learned_prior.fit_prior`) and written to
-``--out-dir/shape_prior_<FDI>.json``.
+there), then one prior per tooth is fitted (`recon.learned_prior.fit_prior`; the ridge weight by
+leaving out one individual at a time: the samples of one tooth mesh, by its sha256 in the dataset
+manifests, i.e. both views of it) and written to ``--out-dir/shape_prior_<FDI>.json``.
 
 Use datasets of seeds no suite uses (the suites use 0-2; the validation split of bench/FINDINGS.md
 is 700/710): the shipped priors were learned on
@@ -54,6 +55,17 @@ def samples_of(dataset: Path) -> list[tuple[Path, int, int]]:
         if line.strip():
             entry = json.loads(line)
             out.append((dataset / "samples" / entry["id"], int(entry["tooth"]), int(entry["view"])))
+    return out
+
+
+def tooth_hashes(dataset: Path) -> dict[str, str]:
+    """Sample id -> sha256 of its tooth.ply, from a dataset's manifest: the views of one individual
+    share it, so it groups the cases for the leave-one-out choice of the ridge weight."""
+    out = {}
+    for line in (dataset / "manifest.jsonl").read_text().splitlines():
+        if line.strip():
+            entry = json.loads(line)
+            out[entry["id"]] = entry.get("files", {}).get("tooth.ply", f"{dataset}/{entry['id']}")
     return out
 
 
@@ -115,11 +127,17 @@ def main(argv: list[str] | None = None) -> int:
 
         rows = [json.loads(line) for line in args.rows.read_text().splitlines() if line.strip()]
         args.out_dir.mkdir(parents=True, exist_ok=True)
+        hashes: dict[Path, dict[str, str]] = {}
+        for r in rows:
+            dataset = Path(r["sample"]).parent.parent
+            if dataset not in hashes:
+                hashes[dataset] = tooth_hashes(dataset) if (dataset / "manifest.jsonl").is_file() else {}
+            r.setdefault("group", hashes[dataset].get(Path(r["sample"]).name, r["sample"]))
         for tooth in sorted({r["tooth"] for r in rows}):
             mine = [r for r in rows if r["tooth"] == tooth]
             prior = fit_prior(np.array([r["features"] for r in mine]), np.array([r["targets"] for r in mine]),
                               fdi=tooth, ssm=resolve_ssm("sjtu", tooth),
-                              floors_mm=[r["floor_mm"] for r in mine],
+                              floors_mm=[r["floor_mm"] for r in mine], groups=[r["group"] for r in mine],
                               provenance={"datasets": sorted({str(Path(r["sample"]).parent.parent.name)
                                                               for r in mine}),
                                           "trained": time.strftime("%Y-%m-%d"),
@@ -127,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
             path = prior.save(args.out_dir / f"shape_prior_{tooth}.json")
             loo = prior.provenance["loo_error_sigma2"][f"{prior.ridge:g}"]
             base = prior.provenance
-            print(f"tooth {tooth}: {len(mine)} cases, ridge {prior.ridge:g}, leave-one-out error {loo:.2f} "
+            print(f"tooth {tooth}: {len(mine)} cases, ridge {prior.ridge:g}, held-out error {loo:.2f} "
                   f"sigma^2 (the training mean: {base['loo_error_intercept_only']:.2f}, zero: "
                   f"{base['loo_error_zero']:.2f}), floor {prior.floor_mm:.3f} mm -> {path}")
     except InputError as error:

@@ -92,6 +92,27 @@ def test_ridge_leave_one_out_matches_refitting_without_each_case():
     assert prior.provenance["loo_error_sigma2"]["3"] == pytest.approx(np.mean(errors), rel=0.05)
 
 
+def test_twin_cases_are_left_out_together_when_grouped():
+    # each individual seen twice (two views: nearly the same features, the same targets): leaving one
+    # twin out while the other stays in rewards memorising, and picks the smallest ridge
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(15, 20))                                       # as many features as individuals
+    y = rng.normal(size=(15, 2))                                        # and no relation at all
+    x2 = np.r_[x, x + 0.01 * rng.normal(size=x.shape)]
+    y2 = np.r_[y, y]
+    ssm = SSM(fdi=26, mean=np.zeros((3, 3)), modes=np.zeros((9, 2)), variances=np.ones(2),
+              faces=np.array([[0, 1, 2]]), sigma=np.ones(3), sigma_norm=np.ones(3), weights=np.ones(3),
+              z_th=0.0, l0_mm=1.0, provenance={})
+    ridges = (0.01, 1e3)
+    alone = fit_prior(x2, y2, fdi=26, ssm=ssm, floors_mm=[0.1], ridges=ridges)
+    grouped = fit_prior(x2, y2, fdi=26, ssm=ssm, floors_mm=[0.1], ridges=ridges, groups=list(range(15)) * 2)
+    assert alone.ridge == 0.01 and grouped.ridge == 1e3
+    assert grouped.provenance["n_groups"] == 15
+    assert np.trace(grouped.covariance) > 3 * np.trace(alone.covariance)
+    with pytest.raises(InputError, match="groups"):
+        fit_prior(x2, y2, fdi=26, ssm=ssm, floors_mm=[0.1], groups=[0, 1])
+
+
 def test_prior_round_trips_and_bad_files_are_named(toy_ssm, tmp_path):
     prior = _prior(toy_ssm, weights=np.arange(8.0).reshape(2, 4))
     path = prior.save(tmp_path / "p.json")
