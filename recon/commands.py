@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from recon.learned_prior import reconstruct_learned, write_prediction
 from recon.methods_builtin import occlusal_patch_note, resolve_ssm
 from recon.reconstruction import reconstruct
 from recon.ssm import BuildOptions, build_ssm, load_library, load_ssm, save_ssm
@@ -252,8 +253,6 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         raise InputError(f"without a mask the {options.get('segmenter', 'classical')} segmenter needs "
                          "--prompt X,Y inside the crown")
     if args.method == "learned-prior":
-        from recon.learned_prior import reconstruct_learned, write_prediction
-
         result, sigma, info = reconstruct_learned(image, camera, {"ssm": args.ssm, **options},
                                                   tooth=args.tooth, oracle_mask=mask, prompt=prompt)
         write_prediction(args.out, result.mesh, sigma)

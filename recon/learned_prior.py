@@ -49,7 +49,11 @@ from scipy.optimize import least_squares
 
 from recon.align import bilinear, edge_distance, outline_vertices, project
 from recon.method_registry import MethodResult, SampleInputs, register_method
+from recon.methods_builtin import resolve_ssm
+from recon.reconstruction import _outline_residuals, _subdivide, parse_options, reconstruct
 from recon.ssm.model import SSM
+from synth.core.camera import Camera
+from synth.core.dataset import decode
 from synth.core.errors import InputError
 from synth.core.io import atomic_write
 from synth.core.transform import Similarity
@@ -353,12 +357,6 @@ def vertex_sigma(ssm: SSM, b_mm: np.ndarray, covariance: np.ndarray, *, pose_sca
     return sigma
 
 
-def _subdivide(vertices: np.ndarray, values: np.ndarray, faces: np.ndarray):
-    from recon.reconstruction import _subdivide as subdivide
-
-    return subdivide(vertices, values, faces)
-
-
 def refit(ssm: SSM, pose: Similarity, c_sigma: np.ndarray, mask: np.ndarray, K: np.ndarray, *,
           robust_px: float | None, prior_cov: np.ndarray | None = None, prior_weight: float = 1.0,
           rounds: int = 3) -> tuple[Similarity, np.ndarray]:
@@ -372,8 +370,6 @@ def refit(ssm: SSM, pose: Similarity, c_sigma: np.ndarray, mask: np.ndarray, K: 
     b : (k,) float64
         The coefficients, mm units of the modes.
     """
-    from recon.reconstruction import _outline_residuals
-
     k = len(c_sigma)
     sd = np.sqrt(np.maximum(ssm.variances[:k], 1e-12))
     c = np.asarray(c_sigma, dtype=np.float64).copy()
@@ -470,18 +466,12 @@ class LearnedPriorMethod:
         ------
         InputError
         """
-        from recon.methods_builtin import resolve_ssm
-        from recon.reconstruction import parse_options
-
         settings = _settings(options)
         ssm = resolve_ssm(settings.ssm, tooth)
         load_prior(settings.prior, tooth if tooth is not None else ssm.fdi).check(ssm)
         parse_options("proposed", settings.recon)
 
     def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
-        from synth.core.camera import Camera
-        from synth.core.dataset import decode
-
         t0 = time.perf_counter()
         camera = Camera.load(inputs.camera)
         image = decode(inputs.image)
@@ -511,9 +501,6 @@ def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *
     InputError
         For an unknown option, a missing SSM or prior, or a prior of another SSM.
     """
-    from recon.methods_builtin import resolve_ssm
-    from recon.reconstruction import reconstruct
-
     settings = _settings(options)
     t0 = time.perf_counter()
     ssm = resolve_ssm(settings.ssm, tooth)

@@ -35,8 +35,15 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from recon.learned_prior import FIT_OPTIONS, features_of, fit_prior  # noqa: E402
+from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
+from recon.reconstruction import reconstruct  # noqa: E402
+from recon.ssm.fit import fit_ssm  # noqa: E402
+from synth.core.camera import Camera  # noqa: E402
+from synth.core.dataset import SampleFile, decode  # noqa: E402
 from synth.core.errors import InputError  # noqa: E402
 from synth.core.io import append_line  # noqa: E402
+from synth.core.meshio import load_mesh  # noqa: E402
+from synth.teeth.ssm import load_real_ssm  # noqa: E402
 
 
 def samples_of(dataset: Path) -> list[tuple[Path, int, int]]:
@@ -71,14 +78,6 @@ def tooth_hashes(dataset: Path) -> dict[str, str]:
 
 def case_row(sample: str, tooth: int, view: int) -> dict:
     """Features and targets of one sample (module docstring)."""
-    from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir
-    from recon.reconstruction import reconstruct
-    from recon.ssm.fit import fit_ssm
-    from synth.core.camera import Camera
-    from synth.core.dataset import SampleFile, decode
-    from synth.core.meshio import load_mesh
-    from synth.teeth.ssm import load_real_ssm
-
     folder = Path(sample)
     t = time.perf_counter()
     ssm = resolve_ssm("sjtu", tooth)
@@ -123,8 +122,6 @@ def main(argv: list[str] | None = None) -> int:
                       f"({time.perf_counter() - t0:.0f} s so far)", flush=True)
         if args.out_dir is None:
             return 0
-        from recon.methods_builtin import resolve_ssm
-
         rows = [json.loads(line) for line in args.rows.read_text().splitlines() if line.strip()]
         args.out_dir.mkdir(parents=True, exist_ok=True)
         hashes: dict[Path, dict[str, str]] = {}

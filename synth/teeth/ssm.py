@@ -41,6 +41,7 @@ from scipy.spatial import ConvexHull
 
 from synth.core import fdi as fdi_mod
 from synth.core.errors import InputError
+from synth.core.remesh import remesh_marching_cubes
 from synth.teeth.base import Tooth
 
 __all__ = [
@@ -469,8 +470,6 @@ class SSMSource:
         mesh = ssm.mesh(vertices, refined=True)
         mesh.apply_translation(-mesh.center_mass)
         if self.remesh_mm:
-            from synth.core.remesh import remesh_marching_cubes
-
             mesh = remesh_marching_cubes(mesh, pitch_mm=self.remesh_mm,
                                          rng=np.random.default_rng([int(seed), ssm.fdi, 1]))
             mesh.apply_translation(-mesh.center_mass)
