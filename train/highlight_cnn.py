@@ -56,7 +56,8 @@ SPLITS = {"train": ("test_small", ((100, False), (101, False), (102, True), (103
           "test": ("test_small", ((200, False), (201, True))),
           "test-sss": ("sss", ((200, False), (201, True)))}
 LAB_METHODS = ("none", "telea", "ns", "yang2010", "shen2013", "shen2009", "shen2008", "yamamoto2019",
-               "yang2010-enamel", "shen2013-enamel", "dichromatic-lsq", "toothbench-cnn")
+               "yang2010-enamel", "shen2013-enamel", "dichromatic-lsq", "toothbench-cnn", "tan2005", "yoon2006",
+               "akashi2016")
 CHANNELS = (16, 32, 64)
 PATCH_PX = 64
 MULTIPLE = 4
