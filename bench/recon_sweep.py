@@ -24,7 +24,6 @@ import argparse
 import itertools
 import json
 import os
-import shutil
 import sys
 import tempfile
 import time
@@ -37,6 +36,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from eval.evaluation import evaluate  # noqa: E402
+from eval.suite import _stage  # noqa: E402
 from eval.suite_results import pose_columns  # noqa: E402
 from recon.methods_builtin import resolve_ssm  # noqa: E402
 from recon.reconstruction import METHODS, reconstruct  # noqa: E402
@@ -140,12 +140,10 @@ def _run_registered(name: str, sample: Path, tooth: int, options: dict, work: Pa
     from recon.methods import get_method
 
     staged = work / "input"
-    shutil.rmtree(work, ignore_errors=True)
-    staged.mkdir(parents=True)
-    for file in CONTRACT_FILES:
-        os.link(sample / file, staged / file) if os.stat(sample).st_dev == os.stat(work).st_dev \
-            else shutil.copy2(sample / file, staged / file)
+    _stage(sample, staged, CONTRACT_FILES)
     out = work / "pred.ply"
+    out.unlink(missing_ok=True)
+    out.with_suffix(".sigma.npy").unlink(missing_ok=True)
     get_method(name)(SampleInputs.from_folder(staged, tooth=tooth), out, options=options)
     sigma_path = out.with_suffix(".sigma.npy")
     return trimesh.load(out, process=False), (np.load(sigma_path) if sigma_path.is_file() else None)

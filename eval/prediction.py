@@ -18,14 +18,7 @@ import numpy as np
 import trimesh
 
 from synth.core.errors import InputError
-from synth.core.meshio import (
-    UNIT_SCALES,
-    VTK_EXTENSIONS,
-    as_single_trimesh,
-    read_geometry,
-    units_scale,
-    validated_arrays,
-)
+from synth.core.meshio import UNIT_SCALES, VTK_EXTENSIONS, mesh_in_mm, read_geometry
 
 __all__ = ["load_prediction", "camera_to_world", "prediction_in_world"]
 
@@ -62,14 +55,7 @@ def load_prediction(path: Path, *, units: str = "mm") -> trimesh.Trimesh | np.nd
         return points
     # not synth.core.meshio.load_mesh: it merges duplicate vertices and drops unreferenced ones,
     # which would shift per-vertex data written beside the prediction
-    mesh = as_single_trimesh(loaded, path)
-    vertices, faces = validated_arrays(mesh, path)
-    diagonal = float(np.linalg.norm(np.ptp(vertices[np.unique(faces)], axis=0)))
-    scale = units_scale(units, diagonal, path=path)
-    out = trimesh.Trimesh(vertices * scale, faces, process=False)
-    out.metadata.update({"file": str(path), "units": "mm" if units == "auto" else units,
-                         "scale_to_mm": scale})
-    return out
+    return mesh_in_mm(loaded, path, units, process=False)
 
 
 def camera_to_world(points: np.ndarray, T_cam_world: np.ndarray) -> np.ndarray:

@@ -55,7 +55,7 @@ from recon.ssm.model import SSM
 from synth.core.camera import Camera
 from synth.core.dataset import decode
 from synth.core.errors import InputError
-from synth.core.io import atomic_write
+from synth.core.io import atomic_path, atomic_write
 from synth.core.transform import Similarity
 
 __all__ = ["MODELS_DIR", "REFITS", "LearnedPrior", "fit_prior", "load_prior", "features_of", "vertex_sigma",
@@ -546,14 +546,7 @@ def write_prediction(out: Path, mesh: trimesh.Trimesh, sigma: np.ndarray) -> Non
     """Write the PLY `out` and its ``.sigma.npy`` beside it, each atomically (the sigma first, so a
     PLY on disk always has its sigma)."""
     out = Path(out)
-    sigma_path = out.with_suffix(".sigma.npy")
-    tmp_sigma = sigma_path.with_name(f".{sigma_path.name}.tmp.npy")
-    tmp = out.with_name(f".{out.name}.tmp")
-    try:
-        np.save(tmp_sigma, np.asarray(sigma, dtype=np.float64))
+    with atomic_path(out) as tmp, atomic_path(out.with_suffix(".sigma.npy")) as tmp_sigma:
+        with open(tmp_sigma, "wb") as handle:           # a handle: np.save would append .npy to a name
+            np.save(handle, np.asarray(sigma, dtype=np.float64))
         tmp.write_bytes(mesh.export(file_type="ply", encoding="binary"))
-        os.replace(tmp_sigma, sigma_path)
-        os.replace(tmp, out)
-    finally:
-        tmp_sigma.unlink(missing_ok=True)
-        tmp.unlink(missing_ok=True)

@@ -21,7 +21,7 @@ import trimesh
 
 from synth.core.errors import InputError
 
-__all__ = ["MESH_EXTENSIONS", "VTK_EXTENSIONS", "SURFACE_EXTENSIONS", "UNIT_SCALES", "load_mesh", "units_scale", "check_path", "read_geometry",
+__all__ = ["MESH_EXTENSIONS", "VTK_EXTENSIONS", "SURFACE_EXTENSIONS", "UNIT_SCALES", "load_mesh", "mesh_in_mm", "units_scale", "check_path", "read_geometry",
            "as_single_trimesh", "validated_arrays"]
 
 #: File extensions of single meshes (trimesh's readers; folder sources look for these).
@@ -230,11 +230,21 @@ def load_mesh(path: str | Path, *, units: str = "auto") -> trimesh.Trimesh:
         'auto' finds metres/micrometres.
     """
     p = check_path(path, SURFACE_EXTENSIONS, what="mesh file")
-    mesh = as_single_trimesh(read_geometry(p), p)
-    vertices, faces = validated_arrays(mesh, p)
+    return mesh_in_mm(read_geometry(p), p, units)
+
+
+def mesh_in_mm(loaded: Any, path: Path, units: str = "auto", *, process: bool = True) -> trimesh.Trimesh:
+    """A loaded geometry as one validated mesh in mm (`load_mesh` after reading).
+
+    `process` False keeps the vertices exactly as written (no merging of duplicates, no dropping of
+    unreferenced ones), for data stored per vertex beside the file. The units' size check looks at
+    the referenced vertices only. Raises as `load_mesh`.
+    """
+    mesh = as_single_trimesh(loaded, path)
+    vertices, faces = validated_arrays(mesh, path)
     diagonal = float(np.linalg.norm(np.ptp(vertices[np.unique(faces)], axis=0)))
-    scale = units_scale(units, diagonal, path=p)
-    out = trimesh.Trimesh(vertices * scale, faces, process=True)
-    out.metadata.update({"file": str(p), "units": "mm" if units == "auto" else units,
+    scale = units_scale(units, diagonal, path=path)
+    out = trimesh.Trimesh(vertices * scale, faces, process=process)
+    out.metadata.update({"file": str(path), "units": "mm" if units == "auto" else units,
                          "scale_to_mm": scale})
     return out
