@@ -15,10 +15,12 @@ Passes
   'vertex_clearcoat' attribute read by a `mesh_attribute` clearcoat texture, full coverage on drops
   and pools), and the diffuse pass sets that texture's scale to 0. Scenes that cannot wet keep the
   uniform weight.
-- one pass (`RenderWorker(one_pass=True)`, 'fast' only, off by default): image and diffuse from one
-  render with the `synth.one_pass` integrator, which traces each path once with the full BSDFs and
-  reweights it with a specular-off copy of each slot's BSDF (f_diffuse / pdf); both outputs unbiased.
-  bench/one_pass.py compares it with the two passes at equal noise.
+- one pass (scene `render.one_pass`; by default on for the 'fast' preset with diffuse_spp = spp, so
+  the two passes above are the 'sss' preset's and `render.one_pass = false`'s): image and diffuse
+  from one render with the `synth.one_pass` integrator, which traces each path once with the full
+  BSDFs and reweights it with a specular-off copy of each slot's BSDF (f_diffuse / pdf); both
+  outputs unbiased, the image the `path` integrator's. bench/one_pass.py compares it with the two
+  passes at equal noise (0.60x the Mitsuba seconds per sample, default scene, quiet 2-core machine).
 - geometry (depth, normals, labels, mask): instead of an `aov` render on the canvas (box filter,
   1 spp, jittered inside each pixel) followed by a nearest-neighbour remap (up to half a canvas pixel
   off), one ray is cast per *distorted output pixel centre*, along the exact direction
@@ -586,10 +588,11 @@ class RenderWorker:
         Preferred Mitsuba variant (`synth.mitsuba_env.choose_variant`).
     threads : int or None
         Dr.Jit worker threads (None: all cores).
-    one_pass : bool
+    one_pass : bool or None
         Render image and diffuse in one path-traced pass (`synth.one_pass`: each path traced once,
-        two unbiased estimates) instead of two; 'fast' preset only, diffuse_spp = spp. Off by
-        default: bench/one_pass.py measures it against the two passes.
+        two unbiased estimates) instead of two; 'fast' preset only, diffuse_spp = spp. None: the
+        scene's `render.one_pass`, and when that is unset, on wherever it applies (the 'fast'
+        preset with diffuse_spp = spp). bench/one_pass.py measures it against the two passes.
 
     Raises
     ------
@@ -598,7 +601,7 @@ class RenderWorker:
     """
 
     def __init__(self, config: SceneConfig, *, spp: int | None = None, variant: str = "llvm_ad_rgb",
-                 threads: int | None = None, one_pass: bool = False):
+                 threads: int | None = None, one_pass: bool | None = None):
         self.variant = choose_variant(variant)
         import drjit as dr
         import mitsuba as mi
@@ -611,6 +614,10 @@ class RenderWorker:
         self.diffuse_spp = int(config.render.diffuse_spp or self.spp) if spp is None else int(spp)
         self._scene = None
         self._camera_key = None
+        if one_pass is None:
+            one_pass = config.render.one_pass
+        if one_pass is None:
+            one_pass = config.preset == "fast" and self.diffuse_spp == self.spp
         self.one_pass = bool(one_pass)
         if self.one_pass and (config.preset != "fast" or self.diffuse_spp != self.spp):
             raise ValueError(f"one_pass renders preset 'fast' with diffuse_spp = spp, got preset "

@@ -133,6 +133,11 @@ class RenderConfig(_Model):
     spp: int = Field(32, ge=1, le=65536, description="samples per pixel of image.png's pass")
     diffuse_spp: int | None = Field(None, ge=1, description="spp of diffuse.png (default: spp); "
                                     "rendered with the same sampler seed as the image")
+    one_pass: bool | None = Field(None, description="image and diffuse from one path-traced pass "
+                                  "(each path traced once, two unbiased estimates; synth.one_pass) "
+                                  "instead of two: about 0.6x the seconds per sample at equal "
+                                  "noise. Unset: on for the 'fast' preset with diffuse_spp = spp, "
+                                  "else off; true needs both")
     max_depth: int = Field(4, ge=2, le=1024, description="path length (path tracer; volpath for "
                            "'sss', where scattering events inside the enamel count too)")
     rr_depth: int = Field(5, ge=1, le=1024, description="path length after which Russian roulette "
@@ -404,6 +409,12 @@ class SceneConfig(_Model):
                 expected = "wet_enamel" if cls is WetEnamel else "gingiva"
                 raise ValueError(f"{where}: material {name!r} has type "
                                  f"{self.materials[name].type!r}, expected {expected!r}")
+        r = self.render
+        if r.one_pass and (self.preset != "fast" or r.diffuse_spp not in (None, r.spp)):
+            raise ValueError(f"render.one_pass = true renders the 'fast' preset with diffuse_spp = spp, got "
+                             f"preset {self.preset!r}, spp {self.render.spp}, diffuse_spp "
+                             f"{self.render.diffuse_spp}: drop render.one_pass (or set it false) for "
+                             "the two passes")
         gum = self.materials[self.gingiva.material]
         if (self.preset == "sss" and self.gingiva.enabled and self.gingiva.kind == "jaw"
                 and gum.translucent):

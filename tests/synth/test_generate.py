@@ -127,7 +127,9 @@ def test_background_sampler_runs_at_the_lowest_priority_and_passes_errors_on():
             sample_scene(config, -1)
         sampler.submit(0)  # left pending: closing must not wait for it or hang
         t0 = time.perf_counter()
-    assert sampler._process.poll() is not None and time.perf_counter() - t0 < 5
+    # close waits 5 s for the child to see the closed socket, then kills it (a loaded machine may
+    # not schedule a nice-19 child that soon): it must not wait for the pending sample
+    assert sampler._process.poll() is not None and time.perf_counter() - t0 < 10
     assert os.nice(0) < 19  # this process keeps its priority
 
 

@@ -45,7 +45,7 @@ def both_methods(request):
     one = _renders(one_pass, sample, range(100, 100 + SEEDS))
     kind = "_FilmSlot" if request.param == "wet" else "_PrincipledSlot"
     assert type(one_pass._kinds["tooth"]).__name__ == kind
-    two = _renders(RenderWorker(config), sample, range(200, 200 + SEEDS))
+    two = _renders(RenderWorker(config, one_pass=False), sample, range(200, 200 + SEEDS))
     return one, two, sample.fdi
 
 
@@ -130,3 +130,29 @@ def test_diffuse_copy_zeroes_specular_and_clearcoat_and_refuses_other_bsdfs():
     assert bsdf["clearcoat"]["type"] == "mesh_attribute"  # the input is not changed
     with pytest.raises(ValueError, match="needs a 'principled' BSDF, got type 'roughdielectric'"):
         diffuse_copy_dict({"type": "roughdielectric"})
+
+
+def test_one_pass_is_the_fast_presets_default_and_the_scene_can_turn_it_off():
+    from synth.render import RenderWorker
+
+    assert RenderWorker(_config(spp=4, diffuse_spp=4)).one_pass
+    assert RenderWorker(_config(spp=4, diffuse_spp=None)).one_pass
+    assert RenderWorker(_config(spp=4, diffuse_spp=4), spp=8).one_pass  # spp= sets both
+    assert not RenderWorker(_config(spp=4, diffuse_spp=2)).one_pass    # cannot: two passes
+    assert not RenderWorker(_config(spp=4, diffuse_spp=4, one_pass=False)).one_pass
+    assert not RenderWorker(_config(spp=4, diffuse_spp=4, one_pass=True), one_pass=False).one_pass
+    data = tomllib.loads((SCENES_DIR / "test_small.toml").read_text())
+    data["preset"] = "sss"
+    assert not RenderWorker(scene_from_dict(data)).one_pass
+
+
+def test_scene_refuses_one_pass_where_it_cannot_render():
+    from synth.core.errors import InputError
+
+    with pytest.raises(InputError, match="render.one_pass = true renders the 'fast' preset.*diffuse_spp 2"):
+        _config(spp=4, diffuse_spp=2, one_pass=True)
+    data = tomllib.loads((SCENES_DIR / "test_small.toml").read_text())
+    data["preset"] = "sss"
+    data["render"]["one_pass"] = True
+    with pytest.raises(InputError, match="got preset 'sss'"):
+        scene_from_dict(data)
