@@ -260,11 +260,18 @@ def _best(problem: _Problem, starts: dict[str, Similarity], *, scale: bool, trim
 
 def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,
                       n_samples: int = 5000, seed: int = 0, scale: bool = True,
-                      trim_fraction: float = 0.05, max_iterations: int = 200,
-                      tolerance_mm: float = 1e-5) -> Alignment:
+                      trim_fraction: float = 0.05, max_iterations: int = 500,
+                      tolerance_mm: float = 1e-9, accelerate: bool = True) -> Alignment:
     """The LOCAL similarity that takes `source` onto `target`: ICP from the prediction's own pose
     ('own pose'), or from its own rotation and scale with the centroids matched ('own rotation'),
-    whichever scores better. Parameters as `align_similarity`.
+    whichever scores better, run to the trimmed ICP's fixed point. Parameters as
+    `align_similarity`.
+
+    The defaults converge: the aligned score and the pose error are the fixed point's, not where a
+    looser stop happened to leave the iteration. A badly fitting prediction has a flat trimmed
+    objective, where plain ICP stopped by an RMS change under 1e-5 mm lay up to 0.05 mm of aligned
+    RMSD and 2 degrees of rotation short of the fixed point (nightly cases, bench/metrics.py);
+    Anderson acceleration (`icp`) reaches it within 0.004 mm in about the plain iterations' time.
 
     Returns
     -------
@@ -278,10 +285,8 @@ def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trim
     problem = _problem(source, target, n_samples=n_samples, seed=seed, trim_fraction=trim_fraction)
     shift = problem.target_points.mean(axis=0) - problem.points.mean(axis=0)
     starts = {"own pose": Similarity.identity(), "own rotation": Similarity(1.0, np.eye(3), shift)}
-    # plain ICP: the aligned score and the pose error are defined by its stopping rule (a badly
-    # fitting prediction has a flat trimmed objective, where any other iteration stops elsewhere)
     return _best(problem, starts, scale=scale, trim_fraction=trim_fraction,
-                 max_iterations=max_iterations, tolerance_mm=tolerance_mm)
+                 max_iterations=max_iterations, tolerance_mm=tolerance_mm, accelerate=accelerate)
 
 
 def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,

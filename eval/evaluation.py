@@ -329,9 +329,10 @@ def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: 
     else:
         pred_points_placed = np.asarray(trimesh.sample.sample_surface(pred, n_samples, seed=seed + 1)[0])
 
+    centroid = _centroid(gt)
     local = refine_similarity(source, gt, seed=seed, n_samples=_ICP_SAMPLES)
-    pose = _pose_error(local.transform, gt)
-    registration = _registration(pred_points_placed, gt, z_th, seed=seed)
+    pose = _pose_error(local.transform, centroid)
+    registration = _registration(pred_points_placed, gt, z_th, centroid, seed=seed)
 
     def score(transform: Similarity, what: str, *, whole_if_empty: bool = False):
         pred_points = transform.apply(pred_points_placed)
@@ -349,9 +350,9 @@ def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: 
         if is_cloud:
             d_gt = cloud_distances(gt_roi, pred_points)
         else:
-            moved = pred.copy()
-            moved.vertices = transform.apply(pred.vertices)
-            d_gt = surface_distances(gt_roi, moved)
+            # the distance to the moved prediction is its scale times the distance of the points
+            # moved back to the prediction as given: one surface of the prediction serves every score
+            d_gt = transform.scale * surface_distances(transform.inverse().apply(gt_roi), pred)
         metrics = metrics_from_distances(d_pred, d_gt, tau_mm=tau_mm, taus_mm=taus_mm)
         return metrics, d_pred, d_gt, pred_roi, gt_roi
 
@@ -376,10 +377,9 @@ def evaluate(pred: trimesh.Trimesh | np.ndarray, gt: trimesh.Trimesh, *, align: 
                       uncertainty=uncertainty)
 
 
-def _pose_error(refinement: Similarity, gt: trimesh.Trimesh) -> PoseError:
+def _pose_error(refinement: Similarity, centroid: np.ndarray) -> PoseError:
     """The prediction's pose error from the local refinement T (prediction -> truth): the
-    prediction is T^-1 of where it should be."""
-    centroid = _centroid(gt)
+    prediction is T^-1 of where it should be; `centroid` is the ground truth's (`_centroid`)."""
     inverse = np.linalg.inv(refinement.matrix)
     placed = inverse[:3, :3] @ centroid + inverse[:3, 3]
     return PoseError(refinement.rotation_deg, float(np.linalg.norm(placed - centroid)),
@@ -393,7 +393,7 @@ def _centroid(gt: trimesh.Trimesh) -> np.ndarray:
 
 
 def target_points(gt: trimesh.Trimesh, *, depth_mm: float = TARGET_DEPTH_MM, n_samples: int = 20000,
-                  seed: int = 0) -> np.ndarray:
+                  seed: int = 0, centroid: np.ndarray | None = None) -> np.ndarray:
     """The drill targets of a crown in its tooth frame (+Z occlusal): its centroid, then one point
     `depth_mm` below the occlusal table under each of the four quadrant cusp tips (module docstring).
 
@@ -402,7 +402,7 @@ def target_points(gt: trimesh.Trimesh, *, depth_mm: float = TARGET_DEPTH_MM, n_s
     (5, 3) float64
         mm, tooth frame.
     """
-    centroid = _centroid(gt)
+    centroid = _centroid(gt) if centroid is None else np.asarray(centroid, dtype=np.float64)
     points = np.asarray(trimesh.sample.sample_surface(gt, n_samples, seed=seed)[0])
     rel = points[:, :2] - centroid[:2]
     tips = []
@@ -416,18 +416,20 @@ def target_points(gt: trimesh.Trimesh, *, depth_mm: float = TARGET_DEPTH_MM, n_s
     return np.vstack([centroid, below])
 
 
-def _registration(pred_points: np.ndarray, gt: trimesh.Trimesh, z_th: float, *, seed: int,
-                  trim_fraction: float = 0.05, min_points: int = 50) -> Registration:
+def _registration(pred_points: np.ndarray, gt: trimesh.Trimesh, z_th: float, centroid: np.ndarray, *,
+                  seed: int, trim_fraction: float = 0.05, min_points: int = 50) -> Registration:
     """Rigid trimmed ICP of the prediction's occlusal samples onto the ground truth, from the
-    prediction's own pose, and its error at the drill targets."""
+    prediction's own pose, to its fixed point (Anderson-accelerated, as the local refinement:
+    `eval.alignment.refine_similarity`), and its error at the drill targets."""
     occlusal = pred_points[pred_points[:, 2] >= z_th]
     if len(occlusal) < min_points:  # placed far off: register what there is
         occlusal = pred_points
     if len(occlusal) > _ICP_SAMPLES:
         occlusal = occlusal[np.random.default_rng(seed).choice(len(occlusal), _ICP_SAMPLES, replace=False)]
     transform, _, _, _ = icp(occlusal, surface_of(gt), Similarity.identity(),
-                              iterations=100, trim_fraction=trim_fraction, tolerance_mm=1e-5, scale=False)
-    targets = target_points(gt, seed=seed)
+                              iterations=500, trim_fraction=trim_fraction, tolerance_mm=1e-9, scale=False,
+                              accelerate=True)
+    targets = target_points(gt, seed=seed, centroid=centroid)
     inverse = np.linalg.inv(transform.matrix)
     estimated = targets @ inverse[:3, :3].T + inverse[:3, 3]
     tre = np.linalg.norm(estimated - targets, axis=1)

@@ -62,6 +62,11 @@ class Similarity:
         return Similarity(self.scale * inner.scale, self.rotation @ inner.rotation,
                           self.scale * self.rotation @ inner.translation + self.translation)
 
+    def inverse(self) -> Similarity:
+        """x -> (rotation' @ (x - translation)) / scale: undoes `apply`."""
+        rotation_t = self.rotation.T
+        return Similarity(1.0 / self.scale, rotation_t, -(rotation_t @ self.translation) / self.scale)
+
     def perturbed(self, x: np.ndarray) -> Similarity:
         """The transform moved by a local 7-vector, the parametrisation of the pose optimisers.
 

@@ -3,7 +3,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from eval.alignment import align_similarity, icp
+from eval.alignment import _problem, align_similarity, icp, refine_similarity
 from synth.core.errors import InputError
 from synth.core.surface import surface_of
 from synth.core.transform import Similarity
@@ -111,3 +111,27 @@ def test_the_screened_search_keeps_the_exhaustive_searchs_answer(euler_deg=(160,
     assert fast.start == exhaustive.start
     moved = fast.transform.apply(source.vertices), exhaustive.transform.apply(source.vertices)
     assert np.abs(moved[0] - moved[1]).max() < 2e-3
+
+
+def test_local_refinement_runs_to_the_fixed_point_where_the_objective_is_flat():
+    # a bumpy copy of an ellipsoid, turned by 10.8 deg: its trimmed objective is flat near the
+    # optimum, where a stop on a small RMS change (plain ICP, 1e-5 mm) leaves the rotation short
+    gt = trimesh.creation.icosphere(subdivisions=4, radius=5.0)
+    gt.vertices *= [1.0, 0.8, 0.6]
+    pred = gt.copy()
+    v = pred.vertices
+    pred.vertices = v * (1 + 0.1 * np.sin(2 * v[:, [0]] + 1) * np.cos(1.5 * v[:, [1]]))
+    pred.vertices = pred.vertices @ Rotation.from_rotvec([0.1, 0.15, 0.05]).as_matrix().T + [0.3, -0.2, 0.1]
+    found = refine_similarity(pred, gt, n_samples=2000)
+    problem = _problem(pred, gt, n_samples=2000, seed=0, trim_fraction=0.05)
+    fixed, _, _, converged = icp(problem.points, problem.surface, Similarity.identity(), iterations=5000,
+                                 trim_fraction=0.05, tolerance_mm=1e-11, scale=True)
+    assert converged and found.converged
+    early = refine_similarity(pred, gt, n_samples=2000, accelerate=False, tolerance_mm=1e-5)
+    assert abs(early.transform.rotation_deg - fixed.rotation_deg) > 0.5  # the case is a flat one
+    assert abs(found.transform.rotation_deg - fixed.rotation_deg) < 0.05
+    # one more plain ICP step from the result barely moves the points
+    step, _, _, _ = icp(problem.points, problem.surface, found.transform, iterations=1, trim_fraction=0.05,
+                        tolerance_mm=0.0, scale=True)
+    moved = step.apply(problem.points) - found.transform.apply(problem.points)
+    assert np.sqrt(np.mean(np.sum(moved ** 2, axis=1))) < 1e-4

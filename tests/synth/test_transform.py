@@ -20,3 +20,12 @@ def test_perturbed_matches_its_definition_and_zero_is_the_identity_move():
     assert np.allclose(moved.rotation, Rotation.from_rotvec(x[:3]).as_matrix() @ base.rotation)
     assert np.allclose(moved.apply(points), expected)
     assert np.allclose(Similarity.from_matrix(moved.matrix).matrix, moved.matrix)
+
+
+def test_inverse_undoes_apply_and_is_the_inverse_matrix():
+    rng = np.random.default_rng(1)
+    t = Similarity(0.7, Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), rng.normal(size=3) * 10)
+    points = rng.normal(size=(50, 3)) * 5
+    np.testing.assert_allclose(t.inverse().apply(t.apply(points)), points, atol=1e-12)
+    np.testing.assert_allclose(t.inverse().matrix, np.linalg.inv(t.matrix), atol=1e-12)
+    assert t.inverse().scale == pytest.approx(1 / 0.7)
