@@ -41,8 +41,8 @@ from synth.core.errors import InputError
 from synth.core.transform import Similarity
 
 __all__ = ["TemplateAlignment", "undistort_mask", "project", "render_silhouette",
-           "boundary_vertices", "outline_vertices", "bilinear", "edge_distance", "align_template",
-           "mesial_quadrant"]
+           "boundary_vertices", "outline_vertices", "bilinear", "spline_sampler", "edge_distance",
+           "align_template", "mesial_quadrant"]
 
 
 @dataclass(frozen=True)
@@ -149,6 +149,30 @@ def bilinear(image: np.ndarray, px: np.ndarray) -> np.ndarray:
     fx, fy = x - x0, y - y0
     return ((1 - fx) * (1 - fy) * image[y0, x0] + fx * (1 - fy) * image[y0, x0 + 1]
             + (1 - fx) * fy * image[y0 + 1, x0] + fx * fy * image[y0 + 1, x0 + 1])
+
+
+def spline_sampler(image: np.ndarray):
+    """A C2 sampler of a (H, W) map: its cubic B-spline interpolant (scipy.ndimage, prefiltered
+    once), evaluated at (n, 2) pixel positions clamped as `bilinear` clamps them.
+
+    Bilinear samples are piecewise linear: their gradient jumps at every pixel edge, and an
+    optimiser with finite-difference Jacobians that crosses such kinks follows a path that float
+    rounding alone can change. The spline's gradient is continuous.
+
+    Returns
+    -------
+    callable
+        ``sample(px) -> (n,) float64``.
+    """
+    h, w = image.shape
+    coefficients = ndimage.spline_filter(np.asarray(image, dtype=np.float64), order=3, mode="nearest")
+
+    def sample(px: np.ndarray) -> np.ndarray:
+        x = np.clip(px[:, 0], 0, w - 1.001)
+        y = np.clip(px[:, 1], 0, h - 1.001)
+        return ndimage.map_coordinates(coefficients, [y, x], order=3, mode="nearest", prefilter=False)
+
+    return sample
 
 
 def edge_distance(mask: np.ndarray) -> np.ndarray:

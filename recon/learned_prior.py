@@ -66,7 +66,9 @@ MODELS_DIR = Path(__file__).resolve().parent / "models"
 #: What step 2 refits (module docstring).
 REFITS = ("pose", "posterior", "none")
 #: The silhouette-fit settings whose coefficients are the features (the paper's, as `proposed`).
-FIT_OPTIONS = {"n_modes": 10, "lambda2": 0.08, "occlusion": "robust", "occlusion_px": 2.0}
+# the shipped priors were learned on fits that sampled the edge distance bilinearly
+FIT_OPTIONS = {"n_modes": 10, "lambda2": 0.08, "occlusion": "robust", "occlusion_px": 2.0,
+               "outline_sampler": "bilinear"}
 _FORMAT = "toothbench-learned-prior/1"
 
 

@@ -68,6 +68,7 @@ from recon.align import (
     outline_vertices,
     project,
     render_silhouette,
+    spline_sampler,
     undistort_mask,
 )
 from recon.heightfield import height_field
@@ -110,6 +111,11 @@ class ReconOptions(BaseModel):
                            "or gingiva hide the crown) costs a pseudo-Huber of scale occlusion_px; "
                            "'symmetric': squared distance on both sides")
     occlusion_px: float = Field(default=2.0, gt=0, description="pseudo-Huber scale, px")
+    outline_sampler: str = Field(default="cubic", pattern="^(cubic|bilinear)$",
+                                 description="how the shape fit samples the mask's signed edge distance: "
+                                 "'cubic' (a C2 spline, recon.align.spline_sampler), 'bilinear' (piecewise "
+                                 "linear: the fit's path then turns on float rounding, and a 1e-9 rad change "
+                                 "of its start moved the fitted surface by up to 0.57 mm)")
     fit_shape: bool = True
     inject: bool = True
     subdivide: int = Field(default=2, ge=0, le=3, description="Loop subdivisions of the fitted template "
@@ -247,14 +253,24 @@ def _outline_residuals(signed: np.ndarray, *, robust_px: float | None) -> np.nda
 
 def _fit_shape(ssm: SSM, pose: Similarity, mask: np.ndarray, K: np.ndarray, *, n_modes: int, lambda2: float,
                robust_px: float | None = None, rounds: int = 3, scale: float | None = None,
-               depth_mm: float | None = None) -> tuple[Similarity, np.ndarray]:
+               depth_mm: float | None = None, sampler: str = "cubic") -> tuple[Similarity, np.ndarray]:
     """Coarse-to-fine fit of pose and the first modes to the silhouette (step 5).
+
+    `sampler` samples the signed edge distance at the projected outline vertices: 'cubic'
+    (`recon.align.spline_sampler`) or 'bilinear' (`ReconstructionOptions.outline_sampler`).
 
     `scale` and `depth_mm` (both None by default: free) hold the pose's scale, and the camera z of
     the fitted shape's vertex centroid (mm), at the given values throughout, the start included:
     the one-view scale/depth ambiguity taken away (bench/fit_causes.py).
     """
     distance = np.where(mask, -1.0, 1.0).astype(np.float32) * edge_distance(mask)
+    if sampler == "cubic":
+        sample = spline_sampler(distance)
+    elif sampler == "bilinear":
+        def sample(px: np.ndarray) -> np.ndarray:
+            return bilinear(distance, px)
+    else:
+        raise InputError(f"outline sampler {sampler!r}: expected 'cubic' or 'bilinear'")
     b = np.zeros(0)
     faces = ssm.faces
     k_all = min(n_modes, ssm.n_modes)
@@ -290,7 +306,7 @@ def _fit_shape(ssm: SSM, pose: Similarity, mask: np.ndarray, K: np.ndarray, *, n
                 p = held(start.perturbed(x[:7]), coef)
                 pts = mean_ids + (basis @ coef if k else 0.0)
                 cam = p.apply(pts)
-                d = _outline_residuals(bilinear(distance, project(cam, K)), robust_px=robust_px) \
+                d = _outline_residuals(sample(project(cam, K)), robust_px=robust_px) \
                     if (cam[:, 2] > 1e-6).all() else np.full(m, 1e3)
                 return np.concatenate([d / np.sqrt(m), np.sqrt(lambda2) * coef / sd,
                                        [np.log(p.scale) / 0.05]])
@@ -400,7 +416,8 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
     if opts.fit_shape and opts.n_modes > 0:
         pose, b = _fit_shape(ssm, pose, mask, K, n_modes=min(opts.n_modes, ssm.n_modes),
                              lambda2=opts.lambda2,
-                             robust_px=opts.occlusion_px if opts.occlusion == "robust" else None)
+                             robust_px=opts.occlusion_px if opts.occlusion == "robust" else None,
+                             sampler=opts.outline_sampler)
     if refine is not None:
         pose, b = refine(pose=pose, b=b, mask=mask, K=K,
                          robust_px=opts.occlusion_px if opts.occlusion == "robust" else None)

@@ -118,3 +118,44 @@ def test_the_orientation_prior_keeps_a_molar_from_landing_a_half_turn_off(sjtu_s
     found = align_template(template, flipped_mask, OV9734_K, mesial_prior=mesial_quadrant(T))
     # the prior says mesial points the other way: the half-turned pose is not searched
     assert Rotation.from_matrix(found.pose.rotation @ turned.rotation.T).magnitude() > np.radians(90)
+
+
+def test_spline_sampler_interpolates_and_reproduces_a_bilinear_function():
+    from recon.align import bilinear, spline_sampler
+
+    yy, xx = np.mgrid[0:40, 0:60].astype(float)
+    image = 0.3 * xx - 0.2 * yy + 0.01 * xx * yy
+    sample = spline_sampler(image)
+    grid = np.c_[xx.ravel(), yy.ravel()]
+    # away from the border (where the 'nearest' boundary's error has decayed below 1e-5)
+    inner = (grid[:, 0] > 10) & (grid[:, 0] < 49) & (grid[:, 1] > 10) & (grid[:, 1] < 29)
+    np.testing.assert_allclose(sample(grid[inner]), image.ravel()[inner], atol=1e-5)
+    px = np.random.default_rng(0).uniform([10, 10], [49, 29], size=(200, 2))
+    exact = 0.3 * px[:, 0] - 0.2 * px[:, 1] + 0.01 * px[:, 0] * px[:, 1]
+    np.testing.assert_allclose(sample(px), exact, atol=1e-5)
+    # on a rough map the spline's slope is continuous across a pixel edge, bilinear's is not
+    rough = np.random.default_rng(1).normal(size=(20, 20))
+    h = 1e-6
+    left, right = np.array([[9.0 - h, 7.3], [9.0, 7.3]]), np.array([[9.0, 7.3], [9.0 + h, 7.3]])
+    s = spline_sampler(rough)
+    slope = [np.diff(s(p))[0] / h for p in (left, right)]
+    assert abs(slope[0] - slope[1]) < 1e-3
+    linear = [np.diff(bilinear(rough, p))[0] / h for p in (left, right)]
+    assert abs(linear[0] - linear[1]) > 1e-2
+
+
+def test_the_shape_fit_lands_in_the_same_place_from_starts_1e9_rad_apart(sjtu_ssm_dir):
+    from recon.reconstruction import _fit_shape
+    from recon.ssm.model import ssm_from_real
+
+    ssm = ssm_from_real(sjtu_ssm_dir, 26)
+    true_b = np.zeros(ssm.n_modes)
+    true_b[:3] = [1.0, -0.8, 0.5] * np.sqrt(ssm.variances[:3])
+    true = _perturbed_view(2)
+    mask = render_silhouette(ssm.shape(true_b), ssm.faces, OV9734_K, true, (720, 1280))
+    start = true.perturbed(np.r_[0.03, -0.02, 0.02, 0.3, -0.2, 0.5, 0.02])
+    fits = [_fit_shape(ssm, start.perturbed(np.r_[eps, -eps, eps, 0, 0, 0, 0]), mask, OV9734_K, n_modes=10,
+                       lambda2=0.08, robust_px=2.0) for eps in (0.0, 1e-9)]
+    (pose_a, b_a), (pose_b, b_b) = fits
+    moved = pose_a.apply(ssm.shape(b_a)) - pose_b.apply(ssm.shape(b_b))
+    assert np.abs(moved).max() < 0.01

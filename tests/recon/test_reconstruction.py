@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon.align import render_silhouette
+from recon.align import project, render_silhouette
 from recon.method_registry import SampleInputs
 from recon.methods import available_methods, get_method
 from recon.reconstruction import parse_options, reconstruct
@@ -123,20 +123,24 @@ def test_outline_residuals_are_square_inside_and_robust_beyond_the_mask():
 
 @pytest.mark.slow
 def test_robust_outline_resists_an_occluded_mask(toy_ssm):
-    """A neighbour hides one side of the crown: the robust fit stays closer to the true pose (the
-    IoU alignment alone moves the template 3.7 mm away to shrink it onto the visible part)."""
+    """A neighbour hides one side of the crown: the robust fit stays closer to the true crown, in
+    3D and, clearly, in the image (the symmetric fit shrinks the template onto the visible part;
+    how far along the view ray either lands, one view cannot tell)."""
     image, mask, camera, pose = _sample(toy_ssm)
     ys, xs = np.nonzero(mask)
     hidden = mask & (np.arange(camera.width)[None, :] > np.percentile(xs, 85))
     visible = mask & ~hidden
-    errors, shifts = {}, {}
+    errors, image_errors = {}, {}
+    truth = pose.apply(toy_ssm.mean)
     for occlusion in ("robust", "symmetric"):
         result = reconstruct(image, camera, toy_ssm, method="contour-ssm", oracle_mask=visible,
                              options={"segmenter": "oracle", "subdivide": 0, "occlusion": occlusion})
-        truth = pose.apply(toy_ssm.mean)
-        errors[occlusion] = float(np.linalg.norm(np.asarray(result.mesh.vertices) - truth, axis=1).mean())
-        shifts[occlusion] = float(np.linalg.norm(result.pose.translation - pose.translation))
-    assert shifts["robust"] < 0.6 * shifts["symmetric"] and errors["robust"] < errors["symmetric"]
+        vertices = np.asarray(result.mesh.vertices)
+        errors[occlusion] = float(np.linalg.norm(vertices - truth, axis=1).mean())
+        image_errors[occlusion] = float(np.linalg.norm(project(vertices, camera.K) - project(truth, camera.K),
+                                                       axis=1).mean())
+    assert errors["robust"] < errors["symmetric"]
+    assert image_errors["robust"] < 0.8 * image_errors["symmetric"]
 
 
 def test_switches_map_to_options_and_bad_ones_are_named():
