@@ -15,7 +15,10 @@ default scene, seed 700, which no suite uses); `mean-shape` is always run once p
 default switches, as the reference row. A method other than the seed paper's three (``learned-prior``,
 say) runs through the method registry on a staged copy of the sample's contract files, as a suite
 runs it; when it writes a per-vertex sigma beside its PLY, the row also holds its calibration
-(`eval.calibration`).
+(`eval.calibration`). A method that reads the sample's other views (``sibling_views``, e.g.
+``two-view``) gets them staged as a suite stages them (`eval.suite._stage`): the same sample id in
+each other given dataset of the same scene (but for its camera view) and seed, so give the
+datasets of both views.
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ sys.path.insert(0, str(REPO))
 from eval.evaluation import evaluate  # noqa: E402
 from eval.suite import _stage  # noqa: E402
 from eval.suite_results import pose_columns  # noqa: E402
+from recon.method_registry import CONTRACT_FILES, SampleInputs, wants_sibling_views  # noqa: E402
+from recon.methods import get_method  # noqa: E402
 from recon.methods_builtin import resolve_ssm  # noqa: E402
 from recon.reconstruction import METHODS, reconstruct  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
@@ -73,9 +78,9 @@ def combinations(grid: dict[str, list]) -> list[dict]:
 
 def summarize(rows: list[dict]) -> list[dict]:
     """Per (method, switches): cases, mean RMSD, the cases where it is below mean-shape's on the same
-    sample and the ratio of the means on those samples, the share of cases whose pose rotation
-    error is at most 5 degrees, the pose flips, and (for methods that write a sigma) the mean
-    calibration scores."""
+    sample and the ratio of the means on those samples, the cases whose pose rotation error is at
+    most 5 degrees and the median of that error, the pose flips, and (for methods that write a sigma)
+    the mean calibration scores."""
     reference = {r["sample"]: r["rmsd_mm"] for r in rows if r["method"] == "mean-shape"}
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
@@ -95,6 +100,8 @@ def summarize(rows: list[dict]) -> list[dict]:
                                                      / np.mean([b for _, b in paired])), 4)
                                          if paired else None),
                  "rotation_le_5deg": int(np.sum(rotation <= 5.0)),
+                 "rotation_median_deg": (round(float(np.nanmedian(rotation)), 2)
+                                         if np.isfinite(rotation).any() else None),
                  "pose_flips": int(sum(bool(r.get("pose_flip")) for r in group))}
         scored = [r["uncertainty"] for r in group if r.get("uncertainty")]
         if scored:
@@ -132,19 +139,53 @@ def _score(mesh, camera: Camera, gt, n_samples: int, sigma: np.ndarray | None = 
 SIGMA_FACTORS = (0.6, 0.8, 1.0, 1.2, 1.4, 1.6, 2.0)
 
 
-def _run_registered(name: str, sample: Path, tooth: int, options: dict, work: Path):
-    """A registered method on a staged copy of the sample's contract files: (mesh, sigma or None)."""
+def view_groups(folders: list[Path]) -> dict[Path, tuple[int, dict[int, Path]]]:
+    """For each dataset folder, its camera view and the folders of the same scene (but for the view)
+    and seed by view: where a sample's other views are.
+
+    Raises
+    ------
+    InputError
+        If two folders (or one folder twice) are the same view of the same scene and seed.
+    """
+    keys: list[tuple[Path, str, int]] = []
+    for folder in folders:
+        info = json.loads((Path(folder) / "dataset.json").read_text())
+        scene = json.loads(json.dumps(info["scene"]))
+        view = int(scene["camera"].pop("view"))
+        key = json.dumps({"scene": scene, "seed": info.get("seed")}, sort_keys=True)
+        keys.append((Path(folder), key, view))
+    groups: dict[str, dict[int, Path]] = {}
+    for folder, key, view in keys:
+        if view in groups.setdefault(key, {}):
+            raise InputError(f"--dataset {folder} and {groups[key][view]} are both view {view} of the same "
+                             "scene and seed; give each view once")
+        groups[key][view] = folder
+    return {folder: (view, groups[key]) for folder, key, view in keys}
+
+
+def _run_registered(name: str, sample: Path, tooth: int, options: dict, work: Path, *,
+                    view: int | None = None, siblings: dict[int, Path] | None = None):
+    """A registered method on a staged copy of the sample's contract files (and, for a method with
+    ``sibling_views``, those of `siblings`, view -> sample folder): (mesh, sigma or None).
+
+    Raises
+    ------
+    InputError
+        For a method that reads other views when `siblings` is empty.
+    """
     import trimesh
 
-    from recon.method_registry import CONTRACT_FILES, SampleInputs
-    from recon.methods import get_method
-
+    method = get_method(name)
+    if wants_sibling_views(method) and not siblings:
+        raise InputError(f"method {name!r} reads the same sample in another view, but no --dataset of "
+                         f"another view of {sample.parent.parent} (same scene and seed) was given")
     staged = work / "input"
-    _stage(sample, staged, CONTRACT_FILES)
+    _stage(sample, staged, CONTRACT_FILES, siblings=siblings if wants_sibling_views(method) else None)
     out = work / "pred.ply"
     out.unlink(missing_ok=True)
     out.with_suffix(".sigma.npy").unlink(missing_ok=True)
-    get_method(name)(SampleInputs.from_folder(staged, tooth=tooth), out, options=options)
+    method(SampleInputs.from_folder(staged, tooth=tooth, view=view), out, options=options)
     sigma_path = out.with_suffix(".sigma.npy")
     return trimesh.load(out, process=False), (np.load(sigma_path) if sigma_path.is_file() else None)
 
@@ -168,10 +209,13 @@ def main(argv: list[str] | None = None) -> int:
                  "cpus": os.cpu_count(), "load_average_at_start": [round(x, 2) for x in os.getloadavg()]}
     rows = []
     work = Path(tempfile.mkdtemp(prefix="recon_sweep_"))
+    groups = view_groups(args.dataset)
     for folder in args.dataset:
         dataset = Dataset(folder)
+        view, by_view = groups[Path(folder)]
         for sample in dataset:
             path = sample.folder
+            siblings = {v: Path(f) / "samples" / path.name for v, f in by_view.items() if v != view}
             camera = Camera.load(path / SampleFile.CAMERA)
             image = decode(path / SampleFile.IMAGE)
             mask = decode(path / SampleFile.MASK) > 0
@@ -186,8 +230,9 @@ def main(argv: list[str] | None = None) -> int:
                     sigma = None
                 else:
                     mesh, sigma = _run_registered(method, path, sample.tooth_fdi,
-                                                  {"ssm": args.ssm, **options}, work)
-                rows.append({"sample": str(path), "tooth": sample.tooth_fdi, "method": method,
+                                                  {"ssm": args.ssm, **options}, work, view=view,
+                                                  siblings=siblings)
+                rows.append({"sample": str(path), "tooth": sample.tooth_fdi, "view": view, "method": method,
                              "switches": switches, **_score(mesh, camera, gt, args.n_samples, sigma)})
             print(f"{path}: {len(runs)} runs, {time.perf_counter() - t0:.0f} s", flush=True)
     out["rows"] = rows

@@ -58,11 +58,13 @@ With `dataset` or `[photos]` the cases are that dataset's samples of `teeth` (in
 'view' is the manifest's view, for photos the photo index; 'sample' names the sample folder).
 
 Each case: the method sees a staging folder with only image.png, camera.json and mask.png (plus its
-`oracle_files`), writes RUN/cases/<case>/pred.ply in the CAMERA frame (mm), and optionally
-pred.sigma.npy, one standard deviation (mm) per PLY vertex (`eval.calibration`); the prediction is
-mapped into the ground truth's tooth frame with inv(T_cam_world) from camera.json and scored by
-`eval.evaluation.evaluate` against tooth.ply, with its sigma when there is one. (With `align = true`
-the similarity ICP would hide a wrong frame; with `align = false` this mapping is what is scored.)
+`oracle_files`; a method with ``sibling_views = True`` also gets the same three files of the same
+sample in each other view of the suite, in ``views/<view>/``: `recon.method_registry`), writes
+RUN/cases/<case>/pred.ply in the CAMERA frame (mm), and optionally pred.sigma.npy, one standard
+deviation (mm) per PLY vertex (`eval.calibration`); the prediction is mapped into the ground truth's
+tooth frame with inv(T_cam_world) from camera.json and scored by `eval.evaluation.evaluate` against
+tooth.ply, with its sigma when there is one. (With `align = true` the similarity ICP would hide a
+wrong frame; with `align = false` this mapping is what is scored.)
 
 Outputs in RUN: cases.jsonl (one JSON line per finished case, appended atomically: the resume log),
 results.csv and results.parquet (one row per case of the current grid, rewritten from the log),
@@ -127,7 +129,7 @@ from eval.suite_config import (
     set_scene_field,
 )
 from eval.suite_results import append_case, pose_columns, read_cases, results_table, summarize
-from recon.method_registry import CONTRACT_FILES, MethodError, SampleInputs
+from recon.method_registry import CONTRACT_FILES, SIBLINGS_DIR, MethodError, SampleInputs, wants_sibling_views
 from recon.methods import CommandMethod, get_method
 from synth import __version__
 from synth.core.dataset import SampleFile, decode, read_manifest
@@ -391,6 +393,7 @@ def check_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Pa
     """
     run, base = Path(run), Path(base)
     methods = {m.name: _method_for(m, base) for m in suite.methods}
+    _check_sibling_views(suite, methods)
     if suite.dataset is not None:
         root, samples = dataset_samples(suite, base)
         cases = expand_cases(suite, samples)
@@ -412,6 +415,31 @@ def check_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Pa
         base / suite.data_dir if suite.data_dir is not None else run / "datasets")
     plan_datasets(suite, root, base=base)
     return methods, cases, root
+
+
+def _check_sibling_views(suite: SuiteConfig, methods: dict) -> None:
+    """Refuse a method that reads the sample's other views (``sibling_views``) in a suite that has none:
+    one view, or existing samples (`dataset`, `[photos]`) whose views are not paired."""
+    wanting = sorted(name for name, method in methods.items() if wants_sibling_views(method))
+    if not wanting:
+        return
+    if suite.dataset is not None or suite.photos is not None:
+        source = "dataset" if suite.dataset is not None else "[photos]"
+        raise InputError(f"suite {suite.name!r}: method {wanting[0]!r} reads the same sample in another view "
+                         f"(sibling_views), but the suite scores the existing samples of its {source}, "
+                         "which pairs no views; render the views instead (views = [1, 2], no dataset)")
+    if len(set(suite.views)) < 2:
+        raise InputError(f"suite {suite.name!r}: method {wanting[0]!r} reads the same sample in another view "
+                         f"(sibling_views), but the suite has views = {suite.views}; set views = [1, 2]")
+
+
+def _sibling_samples(suite: SuiteConfig, case: Case, datasets: dict) -> dict[int, Path]:
+    """The same sample as `case` (tooth, seed, index) in each other view of the suite: view -> folder."""
+    if "dataset" in datasets:
+        return {}
+    tooth, view, seed = case.dataset_key
+    return {other: datasets[(tooth, other, seed)] / "samples" / case.sample_id
+            for other in sorted(set(suite.views)) if other != view and (tooth, other, seed) in datasets}
 
 
 def _check_case_options(suite: SuiteConfig, cases: list[Case], methods: dict) -> None:
@@ -472,10 +500,20 @@ def _method_for(entry: MethodEntry, base: Path):
     return method
 
 
-def _stage(sample: Path, folder: Path, names: Iterable[str], *, copy: bool = False) -> None:
+def _stage(sample: Path, folder: Path, names: Iterable[str], *, copy: bool = False,
+           siblings: dict[int, Path] | None = None) -> None:
     """Hard-link (or, with `copy` or across file systems, copy) the named files of `sample` into a
     fresh `folder`. External programs get copies: one that wrote into its input through a hard link
-    would change the dataset's own file."""
+    would change the dataset's own file.
+
+    `siblings` (view -> sample folder: the same sample in the other views) get their contract files
+    alone, never ground truth, in ``folder/views/<view>/`` (`recon.method_registry.SIBLINGS_DIR`).
+
+    Raises
+    ------
+    InputError
+        Naming the file or the sibling sample that is missing.
+    """
     if folder.exists():
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
@@ -490,6 +528,11 @@ def _stage(sample: Path, folder: Path, names: Iterable[str], *, copy: bool = Fal
             os.link(source, folder / name)
         except OSError:
             shutil.copy2(source, folder / name)
+    for view, other in sorted((siblings or {}).items()):
+        if not other.is_dir():
+            raise InputError(f"the view-{view} image of sample {sample.name} is missing: {other} does not "
+                             "exist (render that view's dataset with the same scene, seed and individuals)")
+        _stage(other, folder / SIBLINGS_DIR / str(int(view)), CONTRACT_FILES, copy=copy)
 
 
 def _case_record(case: Case, sample: Path, run: Path) -> dict[str, Any]:
@@ -506,15 +549,21 @@ def _failed_record(case: Case, sample: Path, run: Path, error: str) -> dict[str,
 
 
 def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricOptions, *,
-              run: Path) -> dict:
-    """Run one case; never raises for a failure of the method or the evaluation (status 'error')."""
+              run: Path, siblings: dict[int, Path] | None = None) -> dict:
+    """Run one case; never raises for a failure of the method or the evaluation (status 'error').
+    `siblings` (view -> sample folder) are staged for a method with ``sibling_views``."""
     record = _case_record(case, sample, run)
     t_start = time.perf_counter()
     stage = "stage inputs"
     try:
         inputs_dir = case_dir / "input"
+        wants = wants_sibling_views(method)
+        if wants and not siblings:
+            raise InputError(f"method {case.method.name!r} reads the same sample in another view "
+                             f"(sibling_views), but no other view of sample {sample} is known to the suite "
+                             f"(view {case.params['view']} only)")
         _stage(sample, inputs_dir, (*CONTRACT_FILES, *method.oracle_files),
-               copy=isinstance(method, CommandMethod))
+               copy=isinstance(method, CommandMethod), siblings=siblings if wants else None)
         pred_path = case_dir / "pred.ply"
         sigma_file = sigma_path(pred_path)
         for stale in (pred_path, sigma_file):  # a rerun's method must write its own
@@ -522,7 +571,8 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
                 stale.unlink()
         stage = "method"
         t0 = time.perf_counter()
-        result = method(SampleInputs.from_folder(inputs_dir, tooth=int(case.params["tooth"])), pred_path,
+        result = method(SampleInputs.from_folder(inputs_dir, tooth=int(case.params["tooth"]),
+                                                 view=int(case.params["view"])), pred_path,
                         options=dict(case.options))
         record["timings"]["method_s"] = time.perf_counter() - t0
         for key, value in (result.timings or {}).items():
@@ -565,7 +615,8 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
 _WORKER_METHODS: dict[tuple[str, str], Any] = {}
 
 
-def _dask_case(case: Case, base: str, sample: str, case_dir: str, metrics: MetricOptions, run: str) -> dict:
+def _dask_case(case: Case, base: str, sample: str, case_dir: str, metrics: MetricOptions, run: str,
+               siblings: dict[int, str] | None = None) -> dict:
     """`_run_case` on a dask worker (`eval.suite_cluster`): the method is rebuilt from the case's suite
     entry (`_method_for`) and kept in this process for the next case of that entry.
 
@@ -580,14 +631,24 @@ def _dask_case(case: Case, base: str, sample: str, case_dir: str, metrics: Metri
         if len(_WORKER_METHODS) >= 32:  # a long-lived worker that ran many suites
             _WORKER_METHODS.clear()
         _WORKER_METHODS[key] = _method_for(case.method, Path(base))
-    return _run_case(case, _WORKER_METHODS[key], Path(sample), Path(case_dir), metrics, run=Path(run))
+    return _run_case(case, _WORKER_METHODS[key], Path(sample), Path(case_dir), metrics, run=Path(run),
+                     siblings={int(v): Path(p) for v, p in (siblings or {}).items()})
 
 
 def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict, plan: dict | None, *,
-                   run: Path, base: Path, finish: Callable[[dict], None], progress: bool) -> None:
+                   run: Path, base: Path, finish: Callable[[dict], None], progress: bool,
+                   sibling_methods: frozenset[str] = frozenset()) -> None:
     """Render the datasets of `plan` (None: they exist) through `client`, one after the other, and
-    run the `todo` cases of each on the cluster once it is complete; `finish` each record here."""
+    run the `todo` cases of each on the cluster once it is complete (a case of `sibling_methods` once
+    its other views' datasets are complete too); `finish` each record here."""
     run_abs, base_abs = Path(os.path.abspath(run)), Path(os.path.abspath(base))
+
+    def needed(case: Case) -> set:
+        keys = {case.dataset_key}
+        if case.method.name in sibling_methods:
+            tooth, _, seed = case.dataset_key
+            keys |= {(tooth, view, seed) for view in suite.views}
+        return keys
 
     def sample_of(case: Case) -> Path:
         folder = datasets["dataset"] if "dataset" in datasets else datasets[case.dataset_key]
@@ -598,18 +659,25 @@ def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict,
 
     def submit(cases: Iterable[Case]) -> None:
         for case in cases:
+            siblings = {} if case.method.name not in sibling_methods else {
+                v: str(Path(os.path.abspath(p))) for v, p in _sibling_samples(suite, case, datasets).items()}
             tasks.submit(case, _dask_case, case, str(base_abs), str(sample_of(case)),
-                         str(run_abs / "cases" / case.id), suite.metrics, str(run_abs))
+                         str(run_abs / "cases" / case.id), suite.metrics, str(run_abs), siblings)
 
     try:
         if plan is None:
             submit(todo)
         else:
+            complete: set = set()
+            waiting = list(todo)
             for key, (config, root) in plan.items():
                 if not _dataset_complete(suite, config, root, key[2]):
                     _render_dataset(suite, config, root, key, scheduler=client, progress=progress,
                                     after_sample=tasks.collect)
-                submit(c for c in todo if c.dataset_key == key)
+                complete.add(key)
+                ready = [c for c in waiting if needed(c) <= complete]
+                waiting = [c for c in waiting if not needed(c) <= complete]
+                submit(ready)
                 tasks.collect()
         tasks.collect(wait=True)
     finally:
@@ -775,7 +843,7 @@ def _run_suite(suite: SuiteConfig, run: Path, base: Path, methods: dict, cases: 
         folder = datasets["dataset"] if "dataset" in datasets else datasets[case.dataset_key]
         sample = folder / "samples" / case.sample_id
         return _run_case(case, methods[case.method.name], sample, run / "cases" / case.id, suite.metrics,
-                         run=run)
+                         run=run, siblings=_sibling_samples(suite, case, datasets))
 
     def finish(record: dict) -> None:
         append_case(log, record)
@@ -790,7 +858,8 @@ def _run_suite(suite: SuiteConfig, run: Path, base: Path, methods: dict, cases: 
     try:
         if client is not None:
             _cluster_cases(client, suite, todo, datasets, plan, run=run, base=base, finish=finish,
-                           progress=progress)
+                           progress=progress,
+                           sibling_methods=frozenset(n for n, m in methods.items() if wants_sibling_views(m)))
         elif workers == 1:
             for case in todo:
                 finish(job(case))

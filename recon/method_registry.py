@@ -12,6 +12,13 @@ truth (`tooth.ply`, `depth.exr`, `diffuse.png`, ...) by accident. A method that
 is explicitly an oracle (an ablation with the true highlight map, say) lists the extra files it may
 read in `oracle_files`; they are then staged too, and the case's `oracle_files` column records it.
 
+A method that reads several views of one tooth sets ``sibling_views = True``: the suite runner then
+also stages the contract files (never ground truth, whatever `oracle_files` says) of the same sample
+(scene, tooth, seed, index) in each other view's dataset into ``<staging>/views/<view>/``
+(`SIBLINGS_DIR`), and `SampleInputs.others` lists them (each with its `view`). Such a method reads
+each view's camera.json only for the relative camera motion between the views (what the robot that
+moved the endoscope knows), not for where the tooth is.
+
 `options` is the dict of the case's ablation switches (`segmenter = "oracle"`, `no_gating = true`,
 ...). A method raises `InputError` for a switch it does not know; a method that can tell before
 running has ``check_options(options, *, tooth)``, which a suite calls for every case before any
@@ -37,12 +44,14 @@ from typing import Any, Protocol, runtime_checkable
 from synth.core.dataset import SampleFile
 from synth.core.errors import InputError
 
-__all__ = ["CONTRACT_FILES", "SampleInputs", "MethodResult", "Method", "MethodError", "METHOD_FACTORIES",
-           "register_method"]
+__all__ = ["CONTRACT_FILES", "SIBLINGS_DIR", "SampleInputs", "MethodResult", "Method", "MethodError",
+           "METHOD_FACTORIES", "register_method", "wants_sibling_views"]
 
 #: The files every method may read: what a real endoscope setup also has (the mask stands in for a
 #: segmenter's output; the built-in segmenters may ignore it).
 CONTRACT_FILES: tuple[str, ...] = (SampleFile.IMAGE, SampleFile.CAMERA, SampleFile.MASK)
+#: The folder of a staging folder that holds the other views of the sample, one subfolder per view.
+SIBLINGS_DIR = "views"
 
 
 @dataclass(frozen=True)
@@ -60,6 +69,11 @@ class SampleInputs:
         Extra ground-truth files the method asked for in its `oracle_files`, by file name.
     tooth : int or None
         The FDI number of the tooth being treated (the surgeon knows it; it picks the SSM).
+    view : int or None
+        The paper view of this sample's image, where known (set for the `others`).
+    others : tuple of SampleInputs
+        The same tooth seen from the other views (`SIBLINGS_DIR`), by increasing view; empty unless
+        the method set ``sibling_views = True``. Their own `oracle` is always empty.
     """
 
     sample: Path
@@ -68,13 +82,34 @@ class SampleInputs:
     mask: Path
     oracle: Mapping[str, Path] = field(default_factory=dict)
     tooth: int | None = None
+    view: int | None = None
+    others: tuple[SampleInputs, ...] = ()
 
     @classmethod
-    def from_folder(cls, folder: str | os.PathLike, *, tooth: int | None = None) -> SampleInputs:
+    def from_folder(cls, folder: str | os.PathLike, *, tooth: int | None = None,
+                    view: int | None = None) -> SampleInputs:
+        """The inputs staged in `folder`: its contract files, any other file as an oracle file, and
+        each ``views/<view>/`` subfolder as one of `others`.
+
+        Raises
+        ------
+        InputError
+            If a subfolder of ``views/`` is not named by a view number.
+        """
         folder = Path(folder)
-        oracle = {p.name: p for p in folder.iterdir() if p.name not in CONTRACT_FILES}
-        return cls(folder, folder / SampleFile.IMAGE, folder / SampleFile.CAMERA, folder / SampleFile.MASK, oracle,
-                   tooth)
+        oracle = {p.name: p for p in folder.iterdir()
+                  if p.name not in CONTRACT_FILES and p.name != SIBLINGS_DIR}
+        others = []
+        siblings = folder / SIBLINGS_DIR
+        if siblings.is_dir():
+            for sub in siblings.iterdir():
+                if not sub.is_dir() or not sub.name.isdigit():
+                    raise InputError(f"{sub}: expected only folders named by a view number in {siblings}")
+                others.append(cls(sub, sub / SampleFile.IMAGE, sub / SampleFile.CAMERA, sub / SampleFile.MASK,
+                                  {}, tooth, int(sub.name)))
+        others.sort(key=lambda o: o.view)
+        return cls(folder, folder / SampleFile.IMAGE, folder / SampleFile.CAMERA, folder / SampleFile.MASK,
+                   oracle, tooth, view, tuple(others))
 
 
 @dataclass
@@ -106,6 +141,8 @@ class Method(Protocol):
     name : str
     oracle_files : tuple of str
         Ground-truth files beyond `CONTRACT_FILES` the method reads (empty for a fair method).
+    sibling_views : bool
+        Optional (False when absent): the method reads the sample's other views (`SampleInputs.others`).
     """
 
     name: str
@@ -147,3 +184,8 @@ def register_method(name: str) -> Callable:
         return factory
 
     return decorate
+
+
+def wants_sibling_views(method: Any) -> bool:
+    """Whether `method` reads the sample's other views (its ``sibling_views``, False when absent)."""
+    return bool(getattr(method, "sibling_views", False))
