@@ -8,8 +8,13 @@ runs are paired; for each metric the per-case change is signed so that positive 
 
     d > abs_tol  and  d > rel_tol * |baseline mean|  and  d > noise_k * SE(d),
 
-SE(d) = std(d) / sqrt(n) over the n paired cases: all three, so a change must be large in absolute
-terms, large relative to the metric's scale, and larger than the case-to-case noise of the pairing.
+SE(d) the standard error of that mean over the n paired cases: all three, so a change must be large
+in absolute terms, large relative to the metric's scale, and larger than the case-to-case noise of
+the pairing. Cases that share a sample (the methods and ablations run on one image: the columns
+`SAMPLE_COLUMNS` among the keys) are not independent, as a change of that image moves all of them:
+SE(d) is clustered by sample (the cluster-robust standard error of a mean, sqrt(G / (G - 1) *
+sum_g S_g^2) / n, S_g the sum of the centred changes of sample g, over G samples), and std(d) /
+sqrt(n) where no two cases share one.
 A case that succeeded in the baseline and failed in the new run ('status' column) is a regression
 too.
 
@@ -34,8 +39,8 @@ from eval.suite_results import UNCERTAINTY_COLUMNS
 from synth.core.errors import InputError, validation_message
 from synth.core.paths import read_toml
 
-__all__ = ["METRIC_DIRECTIONS", "NON_KEY_COLUMNS", "Tolerance", "DEFAULT_TOLERANCES", "load_tolerances",
-           "read_results", "MetricChange", "Comparison", "compare_runs"]
+__all__ = ["METRIC_DIRECTIONS", "NON_KEY_COLUMNS", "SAMPLE_COLUMNS", "Tolerance", "DEFAULT_TOLERANCES",
+           "load_tolerances", "read_results", "MetricChange", "Comparison", "compare_runs", "paired_se"]
 
 #: +1: higher is better; -1: lower is better.
 _FIVE = {"rmsd_mm": -1, "assd_mm": -1, "hd_mm": -1, "cd_mm2": -1, "dsc": +1}
@@ -51,6 +56,32 @@ METRIC_DIRECTIONS: dict[str, int] = {
 NON_KEY_COLUMNS = frozenset({"status", "error", "pred", "gt", "sample_dir", "run", "host", "started",
                              "finished", "toothbench", "pose_scale", "flip_deg", "pose_flip",
                              *UNCERTAINTY_COLUMNS})
+
+
+#: The key columns that say which sample (image) a case was run on; cases agreeing on all of them
+#: share it, and their changes are clustered in the standard error.
+SAMPLE_COLUMNS = ("scene", "tooth", "view", "seed", "individual", "sample", "dataset")
+
+
+def paired_se(worse: np.ndarray, clusters: np.ndarray | None = None) -> float:
+    """The standard error of the mean of the paired changes `worse`, clustered by `clusters` (one
+    label per change; module docstring); the plain std / sqrt(n) without clusters or with one case
+    per cluster, and 0 for fewer than two changes (or one cluster)."""
+    worse = np.asarray(worse, dtype=np.float64)
+    n = len(worse)
+    if n < 2:
+        return 0.0
+    plain = float(worse.std(ddof=1) / math.sqrt(n))
+    if clusters is None:
+        return plain
+    labels, index = np.unique(np.asarray(clusters), return_inverse=True)
+    g = len(labels)
+    if g == n:
+        return plain
+    if g < 2:
+        return 0.0
+    sums = np.bincount(index, weights=worse - worse.mean(), minlength=g)
+    return float(math.sqrt(g / (g - 1) * float((sums ** 2).sum())) / n)
 
 
 class Tolerance(BaseModel):
@@ -276,6 +307,9 @@ def compare_runs(baseline: pd.DataFrame, run: pd.DataFrame, *,
         if flips[1] > flips[0]:
             problems.append(f"pose_flip: {flips[1]} paired case(s) of the new run are flagged, "
                             f"{flips[0]} of the baseline's: a reconstruction's pose turned around")
+    sample_keys = [k for k in keys if k in SAMPLE_COLUMNS]
+    samples = (paired[sample_keys].astype(str).agg("\x1f".join, axis=1).to_numpy()
+               if sample_keys and len(paired) else None)
     for metric, direction in METRIC_DIRECTIONS.items():
         if metric not in baseline.columns:
             continue
@@ -295,7 +329,7 @@ def compare_runs(baseline: pd.DataFrame, run: pd.DataFrame, *,
         worse = -direction * (new[valid] - base[valid])
         n = int(valid.sum())
         mean = float(worse.mean())
-        se = float(worse.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+        se = paired_se(worse, samples[valid] if samples is not None else None)
         tol = tolerances[metric]
         base_mean = float(base[valid].mean())
         regressed = mean > tol.abs and mean > tol.rel * abs(base_mean) and mean > noise_k * se

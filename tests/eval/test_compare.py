@@ -2,7 +2,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from eval.compare import Tolerance, compare_runs, load_tolerances, read_results
+from eval.compare import Tolerance, compare_runs, load_tolerances, paired_se, read_results
 from synth.cli import main
 from synth.core.errors import InputError
 
@@ -149,3 +149,35 @@ def test_the_committed_nightly_baseline_passes_against_itself(capsys):
     baseline = Path(__file__).resolve().parents[2] / "scenes" / "suites" / "baselines" / "nightly"
     assert main(["compare", str(baseline), str(baseline), "--tolerances", str(baseline / "tolerances.toml")]) == 0
     assert "FAIL" not in capsys.readouterr().out
+
+
+def test_paired_se_is_the_cluster_robust_one_and_the_plain_one_without_shared_samples():
+    rng = np.random.default_rng(3)
+    worse = rng.normal(size=12)
+    plain = worse.std(ddof=1) / np.sqrt(12)
+    assert paired_se(worse) == pytest.approx(plain)
+    assert paired_se(worse, np.arange(12)) == pytest.approx(plain)  # one case per sample
+    # an independent computation: G/(G-1) * sum over clusters of (sum of centred changes)^2, / n^2
+    clusters = np.repeat(np.arange(4), 3)
+    centred = worse - worse.mean()
+    expected = np.sqrt(4 / 3 * sum(centred[clusters == g].sum() ** 2 for g in range(4))) / 12
+    assert paired_se(worse, clusters) == pytest.approx(expected)
+    # three cases per sample moving together: three times the cases, but no more information
+    shared = np.repeat(rng.normal(size=6), 3)
+    assert paired_se(shared, np.repeat(np.arange(6), 3)) == pytest.approx(
+        shared[::3].std(ddof=1) / np.sqrt(6) * np.sqrt(5 / 6 * 6 / 5), rel=0.05)
+    assert paired_se(worse[:1]) == 0.0
+
+
+def test_methods_sharing_an_image_do_not_count_as_independent_evidence():
+    # 6 images x 3 methods; each image's change moves all three methods alike
+    rng = np.random.default_rng(5)
+    rows = [{"tooth": 26, "view": 1, "seed": 0, "individual": i, "method": m, "rmsd_mm": 0.4, "dsc": 0.7}
+            for i in range(6) for m in ("a", "b", "c")]
+    base = pd.DataFrame(rows)
+    image_change = np.repeat(0.02 + 0.03 * rng.normal(size=6), 3)
+    new = base.assign(rmsd_mm=base["rmsd_mm"] + image_change)
+    change = next(m for m in compare_runs(base, new).metrics if m.metric == "rmsd_mm")
+    naive = image_change.std(ddof=1) / np.sqrt(18)
+    assert change.se > 1.5 * naive  # about sqrt(3) x: 6 samples of evidence, not 18
+    assert change.se == pytest.approx(paired_se(image_change, np.repeat(np.arange(6), 3)))
