@@ -300,6 +300,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         return 1 if result.regressed else 0
     for problem in result.problems:
         print(f"FAIL: {problem}")
+    for note in result.notes:
+        print(f"note: {note}")
     print(f"cases paired by {', '.join(result.key_columns) or '(nothing)'}")
     print(f"{'metric':12s} {'n':>4s} {'baseline':>10s} {'new':>10s} {'worse by':>10s} {'+-SE':>8s} "
           f"{'abs tol':>8s} {'rel tol':>8s}  verdict")

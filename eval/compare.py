@@ -151,9 +151,34 @@ def _suite_name(folder: Path) -> str | None:
     return None
 
 
+def _produced_by(folder: Path) -> dict | None:
+    """summary.json's `produced_by` (versions, commit, machine), or None."""
+    import json
+
+    path = folder / "summary.json"
+    try:
+        value = json.loads(path.read_text()).get("produced_by") if path.is_file() else None
+    except (ValueError, UnicodeDecodeError, AttributeError):
+        return None
+    return value if isinstance(value, dict) else None
+
+
+#: `produced_by` entries whose difference between two runs is worth a note (`Comparison.notes`).
+_ENVIRONMENT_KEYS = ("machine", "mitsuba", "drjit", "numpy", "open3d", "trimesh", "variant", "python")
+
+
+def _environment_notes(baseline: dict | None, run: dict | None) -> list[str]:
+    if not baseline or not run:
+        return []
+    differ = [k for k in _ENVIRONMENT_KEYS if k in baseline and k in run and baseline[k] != run[k]]
+    return [f"the runs differ in {key}: baseline {baseline[key]!r}, new {run[key]!r}; float rounding "
+            "differs with it, so a change may come from the machine rather than the code" for key in differ]
+
+
 def read_results(run: str | os.PathLike) -> pd.DataFrame:
     """The results table of a run folder (results.parquet if present, else results.csv), or a file.
-    ``attrs["suite"]`` holds the suite's name when the folder's summary.json or suite.json says it.
+    ``attrs["suite"]`` holds the suite's name when the folder's summary.json or suite.json says it,
+    ``attrs["produced_by"]`` summary.json's `produced_by` (or None).
 
     Raises
     ------
@@ -174,6 +199,7 @@ def read_results(run: str | os.PathLike) -> pd.DataFrame:
                 raise InputError(f"{path} has no metric column; expected some of "
                                  f"{sorted(METRIC_DIRECTIONS)}")
             table.attrs["suite"] = _suite_name(path.parent)
+            table.attrs["produced_by"] = _produced_by(path.parent)
             return table
     raise InputError(f"{run} holds no results.parquet or results.csv; run 'toothbench suite' first")
 
@@ -201,6 +227,10 @@ class Comparison:
     problems : list of str
         Why the comparison cannot vouch for the new run (missing or unpaired cases, NaN metrics,
         another suite), one line each; any of them fails it like a regression.
+    notes : list of str
+        What the reader should know but does not fail the run: the runs were produced on different
+        CPUs or with different library versions (summary.json's `produced_by`), so a change may come
+        from the machine rather than the code.
     """
 
     key_columns: list[str]
@@ -210,6 +240,7 @@ class Comparison:
     newly_failing: list[dict] = field(default_factory=list)
     worst_cases: dict[str, list[dict]] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
     @property
     def regressed(self) -> bool:
@@ -285,6 +316,7 @@ def compare_runs(baseline: pd.DataFrame, run: pd.DataFrame, *,
     r = run.assign(_ok=_ok(run)).astype({k: str for k in keys})
     merged = b.merge(r, on=keys, how="outer", suffixes=("_base", "_new"), indicator=True)
     comparison = Comparison(key_columns=keys, metrics=[])
+    comparison.notes = _environment_notes(baseline.attrs.get("produced_by"), run.attrs.get("produced_by"))
     comparison.new_cases = merged.loc[merged["_merge"] == "right_only", keys].to_dict("records")
     comparison.missing_cases = merged.loc[merged["_merge"] == "left_only", keys].to_dict("records")
     both = merged[merged["_merge"] == "both"]

@@ -145,7 +145,8 @@ from synth.scene_config import SCENES_DIR, SceneConfig, load_scene, scene_from_d
 from synth.twins import render_twins
 
 __all__ = ["SuiteResult", "check_suite", "plan_datasets", "prepare_datasets", "dataset_samples",
-           "photo_inputs", "photo_dataset", "twin_dataset", "run_suite", "run_versions"]
+           "photo_inputs", "photo_dataset", "twin_dataset", "run_suite", "run_versions",
+           "machine_description"]
 
 _LOG = logger(__name__)
 
@@ -888,6 +889,28 @@ def _run_suite(suite: SuiteConfig, run: Path, base: Path, methods: dict, cases: 
     return result
 
 
+#: CPU features that change what the JIT-compiled renderer and NumPy's SIMD loops round differently.
+_ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_vnni", "neon",
+              "asimd")
+
+
+def machine_description() -> str:
+    """The CPU model and its vector-instruction flags (`_ISA_FLAGS`), e.g. 'AMD EPYC [avx avx2 fma
+    sse4_2]': on another CPU the same code may round differently (README, "Nightly regression")."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            name, _, value = line.partition(":")
+            name = name.strip().lower()
+            if name in ("model name", "cpu model") and value.strip():
+                model = value.strip()
+            elif name in ("flags", "features"):
+                flags |= set(value.split())
+    except OSError:
+        pass
+    return f"{model} [{' '.join(sorted(f for f in _ISA_FLAGS if f in flags))}]"
+
+
 def run_versions() -> dict[str, Any]:
     """What produced a run: toothbench's version and git commit (when run from a checkout), and
     the versions of Python, Mitsuba and Dr.Jit and the Mitsuba variant this machine renders with."""
@@ -901,6 +924,7 @@ def run_versions() -> dict[str, Any]:
         out["variant"] = render_variant()
     except Exception:  # noqa: BLE001 - a version report never fails a run
         out["variant"] = None
+    out["machine"] = machine_description()
     try:
         done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
                               capture_output=True, text=True, timeout=10)

@@ -181,3 +181,27 @@ def test_methods_sharing_an_image_do_not_count_as_independent_evidence():
     naive = image_change.std(ddof=1) / np.sqrt(18)
     assert change.se > 1.5 * naive  # about sqrt(3) x: 6 samples of evidence, not 18
     assert change.se == pytest.approx(paired_se(image_change, np.repeat(np.arange(6), 3)))
+
+
+def test_runs_from_different_cpus_get_a_note_not_a_failure(tmp_path, capsys):
+    import json
+
+    base = _run_folder(tmp_path / "base", _table())
+    new = _run_folder(tmp_path / "new", _table())
+    for folder, cpu in ((base, "CPU A [avx avx2 avx512f]"), (new, "CPU B [avx avx2]")):
+        (folder / "summary.json").write_text(json.dumps(
+            {"suite": "nightly", "produced_by": {"machine": cpu, "mitsuba": "3.9.1"}}))
+    assert main(["compare", str(base), str(new)]) == 0
+    out = capsys.readouterr().out
+    assert "note: the runs differ in machine: baseline 'CPU A [avx avx2 avx512f]', new 'CPU B [avx avx2]'" in out
+    assert "mitsuba" not in out and "FAIL" not in out
+    same = compare_runs(read_results(base), read_results(base))
+    assert same.notes == []
+
+
+def test_run_versions_name_the_cpu_and_its_vector_flags():
+    from eval.suite import machine_description, run_versions
+
+    text = machine_description()
+    assert text.endswith("]") and "[" in text
+    assert run_versions()["machine"] == text
