@@ -136,7 +136,7 @@ from synth.core.dataset import SampleFile, decode, read_manifest
 from synth.core.errors import InputError
 from synth.core.io import atomic_path, atomic_write
 from synth.core.meshio import load_mesh
-from synth.core.paths import confined, shared_root
+from synth.core.paths import confined, is_dir, is_file, shared_root
 from synth.core.progress import logger, progress_bar
 from synth.generation import connect_scheduler, generate, render_variant
 from synth.photos import import_photos, photo_files
@@ -157,10 +157,11 @@ def _suite_scene(spec: str, base: Path, *, what: str = "suite scene") -> tuple[S
     """A scene a suite names (a file relative to the suite's folder, or a built-in name) and how to
     record it (the file's path, or the name)."""
     path = Path(spec) if Path(spec).is_absolute() else base / spec
-    if not path.is_file() and not (SCENES_DIR / f"{spec}.toml").is_file():
-        raise InputError(f"{what} {spec!r}: neither a file (looked at {str(path)!r}) nor a "
+    if not is_file(path) and not is_file(SCENES_DIR / f"{spec}.toml"):
+        shown = spec if len(spec) <= 80 else spec[:77] + "..."
+        raise InputError(f"{what} {shown!r}: neither a file (looked at {str(path)[:200]!r}) nor a "
                          "built-in scene")
-    return (load_scene(path), str(path)) if path.is_file() else (load_scene(spec), spec)
+    return (load_scene(path), str(path)) if is_file(path) else (load_scene(spec), spec)
 
 
 def _scene_for(suite: SuiteConfig, base: Path, tooth: int, view: int):
@@ -278,9 +279,9 @@ def photo_inputs(photos: PhotoSource, base: Path) -> tuple[Path, Path, list[tupl
         If the folder, a photo, its boundary image or the fit is missing.
     """
     folder, crowns = _user_path(photos.folder, base), _user_path(photos.crowns, base)
-    if not folder.is_dir():
+    if not is_dir(folder):
         raise InputError(f"suite photos.folder {photos.folder!r}: {folder} is not a folder")
-    if not crowns.is_dir():
+    if not is_dir(crowns):
         raise InputError(f"suite photos.crowns {photos.crowns!r}: {crowns} is not a folder")
     fit = None if photos.fit is None else _user_path(photos.fit, base)
     try:

@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from synth.core.dataset import SAMPLE_FILES
 from synth.core.errors import InputError, validation_message
 from synth.core.fdi import validate_fdi
-from synth.core.paths import read_toml
+from synth.core.paths import is_file, read_toml
 
 __all__ = ["MetricOptions", "MethodEntry", "SuiteConfig", "load_suite", "suite_from_dict", "Case",
            "DatasetSample", "PhotoSource", "expand_cases", "set_scene_field"]
@@ -314,7 +314,7 @@ def _ssm_identity(value: Any, tooth: int) -> Any:
     if not isinstance(value, str) or value == "sjtu":
         return value
     path = Path(value.replace("{tooth}", str(tooth))).expanduser()
-    if not path.is_file():
+    if not is_file(path):
         return value
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     return f"{path.name}@sha256:{digest[:16]}"

@@ -16,7 +16,7 @@ from pathlib import Path
 from synth.core.errors import InputError
 
 __all__ = ["SAFE_NAME", "SAFE_NAME_RULE", "is_safe_name", "safe_name", "confined", "read_toml", "shared_root",
-           "output_file"]
+           "output_file", "is_file", "is_dir"]
 
 #: A plain file or folder name: starts with a letter or digit, then letters, digits, '.', '_', '-';
 #: at most 128 characters. No separators, no '..', no hidden names, no spaces.
@@ -84,6 +84,23 @@ def confined(root: str | os.PathLike, *parts: str, what: str = "path") -> Path:
         raise InputError(f"{what} {path} resolves to {real}, outside {real_root}; names from user "
                          f"data must be {SAFE_NAME_RULE}")
     return path
+
+
+def is_file(path: str | os.PathLike) -> bool:
+    """`Path.is_file`, but False for a name the file system refuses (too long, say) instead of an
+    OSError: a user's path that cannot exist is simply not there."""
+    try:
+        return Path(path).is_file()
+    except (OSError, ValueError):  # ENAMETOOLONG; an embedded NUL
+        return False
+
+
+def is_dir(path: str | os.PathLike) -> bool:
+    """`Path.is_dir`, False for a name the file system refuses (as `is_file`)."""
+    try:
+        return Path(path).is_dir()
+    except (OSError, ValueError):
+        return False
 
 
 def read_toml(path: str | os.PathLike, *, what: str = "file") -> dict:

@@ -282,3 +282,15 @@ def test_fuzzed_dataset_trees_never_pass_verify_and_resume_never_harms_them(data
                 event("resume exit 0, the dataset verifies")
         else:
             event("resume exit 2")
+
+
+def test_a_suite_naming_a_file_the_file_system_refuses_gets_an_input_error(tmp_path):
+    from eval.suite import check_suite
+    from eval.suite_config import suite_from_dict
+
+    suite = copy.deepcopy(SUITE)
+    suite["scene"] = "x" * 300  # longer than a file name may be (ENAMETOOLONG)
+    config = suite_from_dict(suite, source="suite")
+    with pytest.raises(InputError, match=r"suite scene 'x{77}\.\.\.': neither a file"):
+        check_suite(config, tmp_path / "run", base=REPO / "scenes" / "suites", data_dir=tmp_path / "data")
+    assert not list(tmp_path.iterdir())
