@@ -59,7 +59,7 @@ from synth.core.io import atomic_path, atomic_write
 from synth.core.transform import Similarity
 
 __all__ = ["MODELS_DIR", "REFITS", "LearnedPrior", "fit_prior", "load_prior", "features_of", "vertex_sigma",
-           "refit", "reconstruct_learned", "write_prediction", "LearnedPriorMethod"]
+           "prediction_sigma", "refit", "reconstruct_learned", "write_prediction", "LearnedPriorMethod"]
 
 #: Where the shipped priors live: shape_prior_<FDI>.json.
 MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -328,6 +328,22 @@ def fit_prior(features: np.ndarray, targets: np.ndarray, *, fdi: int, ssm: SSM, 
                         {"n_points": int(len(ssm.mean)), "variances": ssm.variances[:k].tolist()}, provenance)
 
 
+def prediction_sigma(ssm: SSM, result, prior: LearnedPrior, *, sigma_scale: float) -> np.ndarray:
+    """`vertex_sigma` of a reconstruction (`recon.reconstruction.Reconstruction`) under `prior`:
+    one value per vertex of ``result.mesh``.
+
+    Raises
+    ------
+    RuntimeError
+        If the sigmas do not match the mesh's vertices one to one.
+    """
+    sigma = vertex_sigma(ssm, result.coefficients, prior.covariance, pose_scale=result.pose.scale,
+                         subdivide=result.options.subdivide, floor_mm=prior.floor_mm, sigma_scale=sigma_scale)
+    if len(sigma) != len(result.mesh.vertices):
+        raise RuntimeError(f"{len(sigma)} sigmas for {len(result.mesh.vertices)} vertices")
+    return sigma
+
+
 def vertex_sigma(ssm: SSM, b_mm: np.ndarray, covariance: np.ndarray, *, pose_scale: float, subdivide: int,
                  floor_mm: float, sigma_scale: float = 1.0) -> np.ndarray:
     """Per-vertex standard deviation along the normal of the shape b, subdivided (module docstring).
@@ -530,11 +546,7 @@ def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *
     result = reconstruct(image, camera, ssm, method="proposed", options=settings.recon,
                          oracle_mask=oracle_mask, prompt=prompt, refine=step)
     t = time.perf_counter()
-    sigma = vertex_sigma(ssm, result.coefficients, prior.covariance, pose_scale=result.pose.scale,
-                         subdivide=result.options.subdivide, floor_mm=prior.floor_mm,
-                         sigma_scale=settings.sigma_scale)
-    if len(sigma) != len(result.mesh.vertices):
-        raise RuntimeError(f"{len(sigma)} sigmas for {len(result.mesh.vertices)} vertices")
+    sigma = prediction_sigma(ssm, result, prior, sigma_scale=settings.sigma_scale)
     info = result.info()
     info.update(ssm=settings.ssm, prior=settings.prior, refit=settings.refit, **state,
                 sigma_mean_mm=float(sigma.mean()))

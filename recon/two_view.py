@@ -69,7 +69,7 @@ import trimesh
 from scipy.optimize import least_squares
 
 from recon.align import bilinear, edge_distance, outline_vertices, project
-from recon.learned_prior import FIT_OPTIONS, features_of, load_prior, vertex_sigma, write_prediction
+from recon.learned_prior import FIT_OPTIONS, features_of, load_prior, prediction_sigma, write_prediction
 from recon.method_registry import MethodResult, SampleInputs, register_method
 from recon.methods_builtin import resolve_ssm
 from recon.reconstruction import _outline_residuals, parse_options, reconstruct
@@ -420,11 +420,7 @@ def reconstruct_two_view(primary: tuple[np.ndarray, Camera, np.ndarray],
     t = time.perf_counter()
     sigma = None
     if prior is not None:
-        sigma = vertex_sigma(ssm, result.coefficients, prior.covariance, pose_scale=result.pose.scale,
-                             subdivide=result.options.subdivide, floor_mm=prior.floor_mm,
-                             sigma_scale=settings.sigma_scale)
-        if len(sigma) != len(result.mesh.vertices):
-            raise RuntimeError(f"{len(sigma)} sigmas for {len(result.mesh.vertices)} vertices")
+        sigma = prediction_sigma(ssm, result, prior, sigma_scale=settings.sigma_scale)
     info = result.info()
     info.update(ssm=settings.ssm, prior=settings.prior if prior is not None else None, shape=settings.shape,
                 poses=settings.poses, views=views,
