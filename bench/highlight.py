@@ -68,6 +68,11 @@ def _image(dataset: str | None):
     return image, mask, "synthetic 1280x720 enamel-like image, 40 white lobes"
 
 
+def _warm_up_options(name: str) -> dict:
+    """Options that keep the warm-up short (one update for akashi2016)."""
+    return {"max_iter": 1} if name == "akashi2016" else {}
+
+
 def _time(run, repeat: int) -> tuple[list[float], list[float], object]:
     walls, cpus, result = [], [], None
     for _ in range(repeat):
@@ -110,7 +115,8 @@ def main(argv=None) -> int:
     for name in methods:
         results[name] = {}
         try:
-            remove_highlights(image[:64, :64], mask[:64, :64], method=name)   # warm-up (imports)
+            # warm-up: imports and compiled code (numba's cache); no mask, so the method runs
+            remove_highlights(image[:64, :64], None, method=name, **_warm_up_options(name))
         except Exception as error:  # noqa: BLE001  (recorded, the other methods still run)
             results[name] = {"error": f"{type(error).__name__}: {error}"}
             print(f"{name:16s} failed: {error}", flush=True)

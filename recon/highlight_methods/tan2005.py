@@ -32,14 +32,19 @@ that factor (about 0.1 for near-white enamel), so most pixels are labelled specu
 ``epsilon`` and the mechanism, not the labelling, decides (it leaves pairs of equal chromaticity
 alone as noise). ``log_difference=False`` runs the paper's.
 
-The pass is sequential (a pixel moved by its left or upper neighbour is read again); it runs here in
-dependency levels with the result of the raster scan. Whether a labelled pixel's pair is a boundary,
-noise or a move follows from the chromaticities of the pass's start, and boundaries and noise change
-only their own label, so a moving pixel waits only for the moving pixels before it in raster order
-whose pairs share a pixel with its own (left, above, above right); the pixels of one level move at
-once. After a pass the totals, chromaticities and ``Delta`` are computed again only where it moved
-pixels. Cost: a few hundred passes over the labelled pixels, each with a few operations over the
-whole image (on the 1280x720 benchmark frame, 760 passes: README, highlight table).
+The pass is sequential: a pixel moved by its left or upper neighbour is read again, as moved, when
+its own turn comes. It runs as the reference's loop does, in raster order, compiled (numba), over
+the list of the pixels labelled specular; what a pixel's pair does (a boundary, noise or a move) and
+the maximum chromaticity a pixel is moved to are those of the pass's start. After a pass the totals,
+chromaticities and ``Delta`` are computed again at the pixels it changed and for the pairs that hold
+them, and only the pixels it touched (both of each pair it moved, the pairs computed again) are
+labelled again: any other pixel keeps the label a labelling of the whole image would give it (a
+boundary, noise, dark, or diffuse with the ``Delta`` it was labelled with). The result is that of
+the whole-image labelling and raster pass to the bit (tests/recon/test_tan2005_speed.py holds a
+plain implementation). Cost: a few hundred passes, each over the labelled pixels only, and one
+labelling of the whole image per ``epsilon`` (on the 1280x720 benchmark frame, 660 passes over 10
+million labelled pixels in all; README, highlight table). The compiled functions are cached in
+``__pycache__``; with none there, the first call compiles them (about 8 s).
 
 References
 ----------
@@ -52,12 +57,11 @@ Software 2020, 5(45):1822 (the reference implementation compared with: tests/rec
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from recon.highlight_methods._common import (
     Separation,
-    channel_max,
-    channel_sum,
     check_positive,
     check_rgb,
     run_separation,
@@ -65,16 +69,44 @@ from recon.highlight_methods._common import (
 from recon.highlight_methods.registry import HighlightResult, register_highlight_method
 from synth.core.errors import InputError
 
-__all__ = ["tan2005", "tan2005_separate", "specular_free", "raster_levels"]
+__all__ = ["tan2005", "tan2005_separate", "specular_free"]
 
 # pixel labels of the iteration
 _SPECULAR_X, _SPECULAR_Y, _DIFFUSE, _BOUNDARY, _NOISE, _DARK = 1, 2, 3, 4, 5, 6
+_MOVE, _EDGE, _FLAT = 0, 1, 2          # what a labelled pixel's pair does (`_pair_at`)
+# what the iteration keeps of each pixel, one row of 8 (one cache line): its total, red and green
+# chromaticities, maximum chromaticity, |Delta| of its pairs along x and y, and the specular-free
+# image's logarithmic differences along x and y
+_TOTAL, _RED, _GREEN, _MAX_CHROMA, _DELTA, _FREE_DLOG = 0, 1, 2, 3, 4, 6
+_DIGIT_BITS = 10                        # the digits of `_sort`
 
 
-def _max_chroma(rgb: np.ndarray) -> np.ndarray:
-    total = channel_sum(rgb)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(total != 0, channel_max(rgb) / total, 0.0)
+# The compiled part: the iteration on the padded image, its pixels by flat index p = y * width + x
+# (the pair of p along x is p + 1, along y p + width; the pixels off the last row and column are
+# the ones labelled). IEEE arithmetic as numpy's (error_model="numpy"): a division by zero gives an
+# infinity or NaN, not an exception.
+
+@numba.njit(cache=True, error_model="numpy")
+def _specular_free_at(r, g, b, lambda_):
+    """One pixel of the specular-free image (`specular_free`)."""
+    total = r + g + b
+    largest = max(max(r, g), b)
+    c = largest / total if total != 0 else 0.0
+    shift = (total - largest * (3 * c - 1) / (c * (3 * lambda_ - 1))) / 3
+    return _clip_255(r - shift), _clip_255(g - shift), _clip_255(b - shift)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _clip_255(value):
+    """`value` clipped to [0, 255], NaN (from a black pixel) to 0."""
+    return 0.0 if np.isnan(value) else min(max(value, 0.0), 255.0)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _specular_free_image(rgb, out, lambda_):
+    """`specular_free` of (n, 3) pixels into `out`."""
+    for p in range(len(rgb)):
+        out[p, 0], out[p, 1], out[p, 2] = _specular_free_at(rgb[p, 0], rgb[p, 1], rgb[p, 2], lambda_)
 
 
 def specular_free(rgb: np.ndarray, *, lambda_: float = 0.6) -> np.ndarray:
@@ -92,241 +124,203 @@ def specular_free(rgb: np.ndarray, *, lambda_: float = 0.6) -> np.ndarray:
     (h, w, 3) float64
         Black where the pixel is black.
     """
-    c = _max_chroma(rgb)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        diffuse = channel_max(rgb) * (3 * c - 1) / (c * (3 * lambda_ - 1))
-        out = np.clip(rgb - ((channel_sum(rgb) - diffuse) / 3)[..., None], 0, 255)
-    return np.nan_to_num(out, nan=0.0)
+    rgb = np.ascontiguousarray(rgb, np.float64)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise InputError(f"tan2005 specular_free: rgb is {rgb.shape}; expected (h, w, 3)")
+    out = np.empty_like(rgb)
+    _specular_free_image(rgb.reshape(-1, 3), out.reshape(-1, 3), float(lambda_))
+    return out
 
 
-def _log_differences(total: np.ndarray, log_difference: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Along x and y: ``log|dI|`` (the reference's) or ``d log I`` (the paper's), (h - 1, w - 1) each."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        if log_difference:
-            return (np.log(np.abs(total[:-1, 1:] - total[:-1, :-1])),
-                    np.log(np.abs(total[1:, :-1] - total[:-1, :-1])))
-        log = np.log(total)
-        return log[:-1, 1:] - log[:-1, :-1], log[1:, :-1] - log[:-1, :-1]
+@numba.njit(cache=True, error_model="numpy")
+def _chromaticities_at(work, p, state):
+    """Total, red and green chromaticities and maximum chromaticity of pixel p (0 where black)."""
+    r, g, b = work[p, 0], work[p, 1], work[p, 2]
+    t = r + g + b
+    state[p, _TOTAL] = t
+    if t != 0:
+        state[p, _RED], state[p, _GREEN], state[p, _MAX_CHROMA] = r / t, g / t, max(max(r, g), b) / t
+    else:
+        state[p, _RED], state[p, _GREEN], state[p, _MAX_CHROMA] = 0.0, 0.0, 0.0
 
 
-def raster_levels(along_x: np.ndarray, along_y: np.ndarray) -> np.ndarray:
-    """Dependency level of each labelled pixel in one raster pass of the mechanism.
+@numba.njit(cache=True, error_model="numpy")
+def _pair_at(p, axis, width, state, kinds, log_difference, threshold_r, threshold_g, noise):
+    """``|Delta|`` and the kind of the pair of pixel p with its right (axis 0) or lower (axis 1)
+    neighbour: a colour boundary (both chromaticity steps above the thresholds), noise (maximum
+    chromaticities within `noise`) or a move."""
+    q = p + 1 if axis == 0 else p + width
+    if log_difference:
+        step = np.log(np.abs(state[q, _TOTAL] - state[p, _TOTAL]))
+    else:
+        step = np.log(state[q, _TOTAL]) - np.log(state[p, _TOTAL])
+    state[p, _DELTA + axis] = np.abs(step - state[p, _FREE_DLOG + axis])
+    edge = ((np.abs(state[q, _RED] - state[p, _RED]) > threshold_r)
+            & (np.abs(state[q, _GREEN] - state[p, _GREEN]) > threshold_g))
+    flat = np.abs(state[p, _MAX_CHROMA] - state[q, _MAX_CHROMA]) < noise
+    kinds[p, axis] = _EDGE if edge else (_FLAT if flat else _MOVE)
 
-    A pixel labelled along x changes itself and its right neighbour, one labelled along y itself and
-    the one below; a pixel waits for the earlier pixels that change one of its two: the left one if
-    labelled along x, the one above if along y, and, if it is labelled along x, the one above right
-    if along y. ``level = 1 + max(level of those)``, 0 without any; pixels of one level share no
-    pixel, so they can be moved at once in any order.
+
+@numba.njit(cache=True, error_model="numpy")
+def _label_at(p, labels, state, epsilon, first):
+    """Label pixel p specular along x, along y or diffuse unless it is dark or (after the `first`
+    labelling at an epsilon) a boundary or noise; whether it is now specular. (Without branches:
+    the labels of neighbours vary at random.)"""
+    label = labels[p]
+    free = (label != _DARK) & (first | ((label != _BOUNDARY) & (label != _NOISE)))
+    along_x, along_y = state[p, _DELTA] > epsilon, state[p, _DELTA + 1] > epsilon
+    new = _SPECULAR_X if along_x else (_SPECULAR_Y if along_y else _DIFFUSE)
+    labels[p] = new if free else label
+    return free & (along_x | along_y)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _to_diffuse(work, p, target):
+    """The mechanism on pixel p towards maximum chromaticity `target`, in place; whether it changed
+    the pixel. A pixel it would turn negative is left unchanged, and so is one it cannot move
+    (black, or towards 1/3: a division by zero; the reference writes NaN or infinity there)."""
+    r, g, b = work[p, 0], work[p, 1], work[p, 2]
+    total = r + g + b
+    largest = max(max(r, g), b)
+    c = largest / total if total != 0 else 0.0
+    diffuse = largest * (3 * c - 1) / (c * (3 * target - 1))
+    shift = (total - diffuse) / 3
+    r, g, b = r - shift, g - shift, b - shift
+    if r > 0 and g > 0 and b > 0 and np.isfinite(r) and np.isfinite(g) and np.isfinite(b):
+        work[p, 0], work[p, 1], work[p, 2] = r, g, b
+        return True
+    return False
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _iterate(work, height, width, lambda_, dark, epsilons, log_difference, threshold_r, threshold_g,
+             noise):
+    """The iteration (module docstring) on the padded image, in place; the number of passes.
 
     Parameters
     ----------
-    along_x, along_y : (h, w) bool
-        Disjoint; the last row and column of the image the pass runs on are neither.
-
-    Returns
-    -------
-    (h, w) int
-        -1 where neither.
+    work : (height * width, 3) float64
+        The padded image on the 0-255 scale, changed in place.
+    lambda_ : float
+    dark : float
+        The camera-dark level, on the 0-255 scale.
+    epsilons : (k,) float64
+    log_difference : bool
+    threshold_r, threshold_g, noise : float
     """
-    h, w = along_x.shape
-    active = along_x | along_y
-    cells = np.flatnonzero(active)
-    if len(cells) < active.size // 64:
-        return _sparse_levels(along_x, along_y, cells)
-    levels = np.where(active, 0, -1).astype(np.int64)
-    # links: (y, x) after its left neighbour, after the one above, after the one above right
-    after_left = np.zeros((h, w), bool)
-    after_left[:, 1:] = active[:, 1:] & along_x[:, :-1]
-    after_above = np.zeros((h, w), bool)
-    after_above[1:] = active[1:] & along_y[:-1]
-    after_diagonal = np.zeros((h, w), bool)
-    after_diagonal[1:, :-1] = along_x[1:, :-1] & along_y[:-1, 1:]
-    # longest paths by closures: along each run of left links (rows) and of above links (columns)
-    # the level is a running maximum of (level - position) + position; repeated with the diagonal
-    # links until nothing changes (as many rounds as a path changes direction)
-    while True:
-        before = levels.copy()
-        levels = _chain_closure(levels, after_left)
-        levels = _chain_closure(levels.T, after_above.T).T
-        step = np.full((h, w), -1, np.int64)
-        step[1:, :-1] = levels[:-1, 1:] + 1
-        levels = np.where(after_diagonal, np.maximum(levels, step), levels)
-        if np.array_equal(levels, before):
-            return np.ascontiguousarray(levels)
-
-
-def _sparse_levels(along_x: np.ndarray, along_y: np.ndarray, cells: np.ndarray) -> np.ndarray:
-    """`raster_levels` for few labelled pixels (flat indices `cells`): the recurrence relaxed over
-    them alone, as many rounds as the longest path."""
-    h, w = along_x.shape
-    n = len(cells)
-    levels = np.full(h * w, -1, np.int64)
-    if not n:
-        return levels.reshape(h, w)
-    # position of each pixel among the labelled ones; n (level -1) for the others and off the image
-    pos = np.full(h * w + 2 * w + 2, n, np.int64)
-    pos[cells + w + 1] = np.arange(n)                 # pos[p + w + 1]: pixel p, p >= -w - 1
-    x_cell = np.append(along_x.ravel()[cells], False)
-    y_cell = np.append(along_y.ravel()[cells], False)
-    at = cells + w + 1
-    column = cells % w
-    left = np.where(column == 0, n, pos[at - 1])
-    left = np.where(x_cell[left], left, n)
-    up = pos[at - w]
-    up = np.where(y_cell[up], up, n)
-    up_right = np.where(column == w - 1, n, pos[at - w + 1])
-    up_right = np.where(x_cell[:n] & y_cell[up_right], up_right, n)
-    level = np.zeros(n + 1, np.int64)
-    level[n] = -1
-    while True:
-        new = np.maximum(np.maximum(level[left], level[up]), level[up_right]) + 1
-        if np.array_equal(new, level[:n]):
-            break
-        level[:n] = new
-    levels[cells] = level[:n]
-    return levels.reshape(h, w)
-
-
-def _chain_closure(levels: np.ndarray, linked: np.ndarray) -> np.ndarray:
-    """``level(x) = max(level(x), level(x - 1) + 1)`` along each row where `linked` (x after x - 1)."""
-    shape = levels.shape
-    flat = np.ascontiguousarray(levels).ravel()
-    start = ~np.ascontiguousarray(linked).ravel()
-    segment = np.cumsum(start)
-    position = np.arange(flat.size)
-    big = 4 * (flat.size + 2)
-    value = flat - position + segment * big
-    return (np.maximum.accumulate(value) - segment * big + position).reshape(shape)
-
-
-def _label(labels: np.ndarray, deltas: tuple, epsilon: float) -> int:
-    """Relabel the free pixels specular in x, in y or diffuse; return how many are specular."""
-    with np.errstate(invalid="ignore"):
-        ex = deltas[0] > epsilon
-        ey = deltas[1] > epsilon
-    inner = labels[:-1, :-1]
-    free = (inner != _BOUNDARY) & (inner != _NOISE) & (inner != _DARK)
-    spec_x = free & ex
-    spec_y = free & ~ex & ey
-    inner[free] = _DIFFUSE
-    inner[spec_x] = _SPECULAR_X
-    inner[spec_y] = _SPECULAR_Y
-    return int(np.count_nonzero(spec_x) + np.count_nonzero(spec_y))
-
-
-def _to_diffuse(pixels: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """The mechanism on (k, 3) pixels towards maximum chromaticities (k,); negative results unchanged,
-    and so are pixels it cannot move (black, or towards 1/3: a division by zero; the reference
-    writes NaN or infinity there)."""
-    c = _max_chroma(pixels)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        diffuse = channel_max(pixels) * (3 * c - 1) / (c * (3 * target - 1))
-    moved = pixels - ((channel_sum(pixels) - diffuse) / 3)[:, None]
-    keep = (moved <= 0).any(1, keepdims=True) | ~np.isfinite(moved).all(1, keepdims=True)
-    return np.where(keep, pixels, moved)
-
-
-_MOVE, _EDGE, _FLAT = 0, 1, 2          # what a labelled pixel's pair does (`_Pairs`)
-
-
-class _Pairs:
-    """What the labelling and a pass read of each pixel's pairs with its right and lower neighbours,
-    (h - 1, w - 1) each: ``|Delta|`` (`deltas`) and whether the pair is a colour boundary (both
-    chromaticity steps above the thresholds), noise (maximum chromaticities within `noise`) or a
-    move (`classes`); with the per-pixel totals, chromaticities and maximum chromaticities, (h, w).
-    After a pass they are computed again at the moved pixels and the pairs that hold them."""
-
-    def __init__(self, rgb: np.ndarray, sf_dlog: tuple, *, log_difference: bool, threshold_r: float,
-                 threshold_g: float, noise: float):
-        self.sf_dlog, self.log_difference = sf_dlog, log_difference
-        self.thresholds = (threshold_r, threshold_g, noise)
-        self.total = channel_sum(rgb)
-        self.chroma, self.max_chroma = self._chromaticities(rgb, self.total)
-        h, w = self.total.shape
-        ys, xs = np.mgrid[:h - 1, :w - 1]
-        self.deltas = [np.empty((h - 1, w - 1)), np.empty((h - 1, w - 1))]
-        self.classes = [np.empty((h - 1, w - 1), np.uint8), np.empty((h - 1, w - 1), np.uint8)]
-        self._pairs(ys.ravel(), xs.ravel())
-
-    @staticmethod
-    def _chromaticities(pixels: np.ndarray, total: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            chroma = np.where(total[..., None] != 0, pixels[..., :2] / total[..., None], 0.0)
-            return chroma, np.where(total != 0, channel_max(pixels) / total, 0.0)
-
-    def _pairs(self, ys: np.ndarray, xs: np.ndarray) -> None:
-        threshold_r, threshold_g, noise = self.thresholds
-        for axis, (py, px) in enumerate(((ys, xs + 1), (ys + 1, xs))):
-            here_t, there_t = self.total[ys, xs], self.total[py, px]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                step = (np.log(np.abs(there_t - here_t)) if self.log_difference
-                        else np.log(there_t) - np.log(here_t))
-                self.deltas[axis][ys, xs] = np.abs(step - self.sf_dlog[axis][ys, xs])
-            chroma_step = np.abs(self.chroma[py, px] - self.chroma[ys, xs])
-            edge = (chroma_step[:, 0] > threshold_r) & (chroma_step[:, 1] > threshold_g)
-            flat = ~edge & (np.abs(self.max_chroma[ys, xs] - self.max_chroma[py, px]) < noise)
-            self.classes[axis][ys, xs] = np.where(edge, _EDGE, np.where(flat, _FLAT, _MOVE))
-
-    def update(self, rgb: np.ndarray, moved: np.ndarray) -> None:
-        """Recompute at the moved pixels (flat indices into (h, w)) and the pairs holding them."""
-        h, w = self.total.shape
-        moved = np.unique(moved)
-        ys, xs = np.divmod(moved, w)
-        pixels = rgb[ys, xs]
-        total = channel_sum(pixels)
-        self.total[ys, xs] = total
-        self.chroma[ys, xs], self.max_chroma[ys, xs] = self._chromaticities(pixels, total)
-        # pairs holding a moved pixel: its own, its left neighbour's (along x), the upper one's (y)
-        cy, cx = np.concatenate([ys, ys, ys - 1]), np.concatenate([xs, xs - 1, xs])
-        keep = (cy >= 0) & (cx >= 0) & (cy < h - 1) & (cx < w - 1)
-        cells = np.unique(cy[keep] * w + cx[keep])
-        self._pairs(*np.divmod(cells, w))
-
-
-def _pass(rgb: np.ndarray, labels: np.ndarray, pairs: _Pairs) -> np.ndarray:
-    """One raster pass of the mechanism over the specular-labelled pixels, in place; the flat indices
-    of the pixels it moved.
-
-    What a labelled pixel does (boundary, noise or move) follows from the chromaticities of the
-    pass's start (`pairs`); boundaries and noise change only their own label,
-    so only the moving pixels wait for each other (`raster_levels`); the others are labelled after,
-    unless a moving pixel before them made them diffuse.
-    """
-    (class_x, class_y), max_chroma = pairs.classes, pairs.max_chroma
-    inner = labels[:-1, :-1]
-    along_x, along_y = inner == _SPECULAR_X, inner == _SPECULAR_Y
-    moving_x, moving_y = along_x & (class_x == _MOVE), along_y & (class_y == _MOVE)
-    moved = []
-    if moving_x.any() or moving_y.any():
-        width = labels.shape[1]
-        flat_rgb, flat_labels, flat_chroma = rgb.reshape(-1, 3), labels.reshape(-1), max_chroma.reshape(-1)
-        levels = raster_levels(moving_x, moving_y)
-        ys, xs = np.nonzero(levels >= 0)
-        level = levels[ys, xs]
-        order = np.argsort(level, kind="stable")
-        cells = (ys * width + xs)[order]
-        bounds = np.flatnonzero(np.diff(level[order])) + 1
-        for group in np.split(cells, bounds):
-            label = flat_labels[group]
-            along = label == _SPECULAR_X
-            keep = along | (label == _SPECULAR_Y)
-            if not keep.all():                            # turned diffuse by an earlier pair
-                group, along = group[keep], along[keep]
-                if not len(group):
+    n = height * width
+    labelled = np.zeros(n, np.bool_)            # off the last row and column
+    for y in range(height - 1):
+        labelled[y * width:(y + 1) * width - 1] = True
+    labels = np.zeros(n, np.uint8)
+    # per pixel: the columns _TOTAL ... _FREE_DLOG + 1, a row a cache line (aligned to 64 bytes)
+    memory = np.zeros(8 * n + 8)
+    start = (-memory.ctypes.data % 64) // 8
+    state = memory[start:start + 8 * n].reshape((n, 8))
+    kinds = np.zeros((n, 2), np.uint8)          # the kinds of the pairs along x and y
+    free_total = np.empty(n)                    # the specular-free image's
+    for p in range(n):
+        r, g, b = work[p, 0], work[p, 1], work[p, 2]
+        if r < dark and g < dark and b < dark:
+            labels[p] = _DARK
+        _chromaticities_at(work, p, state)
+        r, g, b = _specular_free_at(r, g, b, lambda_)
+        free_total[p] = r + g + b
+    for p in range(n):
+        if labelled[p]:
+            for axis in range(2):
+                # the specular-free image's log|dI| (the reference's) or d log I (the paper's)
+                q = p + 1 if axis == 0 else p + width
+                if log_difference:
+                    state[p, _FREE_DLOG + axis] = np.log(np.abs(free_total[q] - free_total[p]))
+                else:
+                    state[p, _FREE_DLOG + axis] = np.log(free_total[q]) - np.log(free_total[p])
+                _pair_at(p, axis, width, state, kinds, log_difference, threshold_r, threshold_g, noise)
+    specular = np.empty(n, np.int64)            # the specular pixels in raster order: specular[:count]
+    moved = np.empty(n, np.int64)               # the pixels a pass changed (a few twice)
+    touched = np.empty(n, np.int64)             # the pixels to label again after a pass
+    touched_in = np.zeros(n, np.int32)          # the pass that put a pixel in `touched`
+    scratch, buckets = np.empty(n, np.int64), np.empty((1 << _DIGIT_BITS) + 1, np.int64)  # `_sort`'s
+    passes = 0
+    for epsilon in epsilons:
+        count = 0
+        for p in range(n):
+            if labelled[p] and labels[p] != _DARK:  # (most of a render's background is dark)
+                specular[count] = p
+                count += _label_at(p, labels, state, epsilon, True)
+        while True:
+            passes += 1
+            n_moved = n_touched = 0
+            # the pass, in raster order, with the kinds and maximum chromaticities of its start
+            for k in range(count):
+                p = specular[k]
+                label = labels[p]
+                if label != _SPECULAR_X and label != _SPECULAR_Y:   # made diffuse by an earlier pair
                     continue
-            partner = group + np.where(along, 1, width)
-            here, there = flat_chroma[group], flat_chroma[partner]
-            lower = here < there
-            target = np.where(lower, group, partner)
-            flat_rgb[target] = _to_diffuse(flat_rgb[target], np.where(lower, there, here))
-            moved.append(target)
-            flat_labels[group] = _DIFFUSE
-            flat_labels[partner] = _DIFFUSE
-    # the boundaries and noise that no moving pixel before them made diffuse
-    kind = np.where(inner == _SPECULAR_X, class_x, np.where(inner == _SPECULAR_Y, class_y, _MOVE))
-    inner[kind == _EDGE] = _BOUNDARY
-    inner[kind == _FLAT] = _NOISE
-    return np.concatenate(moved) if moved else np.zeros(0, np.int64)
+                axis = 0 if label == _SPECULAR_X else 1
+                q, kind = p + 1 + axis * (width - 1), kinds[p, axis]
+                if kind != _MOVE:
+                    labels[p] = _BOUNDARY if kind == _EDGE else _NOISE
+                    continue
+                if state[p, _MAX_CHROMA] < state[q, _MAX_CHROMA]:
+                    target, towards = p, state[q, _MAX_CHROMA]
+                else:
+                    target, towards = q, state[p, _MAX_CHROMA]
+                if _to_diffuse(work, target, towards):
+                    moved[n_moved] = target
+                    n_moved += 1
+                labels[p] = labels[q] = _DIFFUSE
+                n_touched = _touch(p, labelled, touched, touched_in, n_touched, passes)
+                n_touched = _touch(q, labelled, touched, touched_in, n_touched, passes)
+            # the changed pixels' values, then the pairs that hold them: both of their own, their
+            # left neighbour's along x, the upper one's along y
+            for k in range(n_moved):
+                _chromaticities_at(work, moved[k], state)
+            for k in range(n_moved):
+                p = moved[k]
+                for c, axis in ((p, 0), (p, 1), (p - 1, 0), (p - width, 1)):
+                    if c >= 0 and labelled[c]:
+                        _pair_at(c, axis, width, state, kinds, log_difference, threshold_r, threshold_g,
+                                 noise)
+                        n_touched = _touch(c, labelled, touched, touched_in, n_touched, passes)
+            # the labelling: only a touched pixel can change; the others keep their label (a
+            # boundary, noise, dark, or diffuse with the Deltas it was labelled with)
+            previous, count = count, 0
+            for k in range(n_touched):
+                specular[count] = touched[k]
+                count += _label_at(touched[k], labels, state, epsilon, False)
+            if previous <= count:
+                break
+            _sort(specular, count, n, scratch, buckets)
+    return passes
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _sort(values, count, n, scratch, buckets):
+    """Sort `values[:count]`, integers in [0, n), in place: a radix sort, the lowest digit first."""
+    shift, mask = 0, (1 << _DIGIT_BITS) - 1
+    while (n - 1) >> shift:
+        buckets[:] = 0
+        for k in range(count):
+            buckets[((values[k] >> shift) & mask) + 1] += 1
+        for digit in range(mask + 1):
+            buckets[digit + 1] += buckets[digit]
+        for k in range(count):
+            digit = (values[k] >> shift) & mask
+            scratch[buckets[digit]] = values[k]
+            buckets[digit] += 1
+        values[:count] = scratch[:count]
+        shift += _DIGIT_BITS
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _touch(p, labelled, touched, touched_in, n_touched, passes):
+    """Add labelled pixel p to `touched[:n_touched]` unless this pass did; the new length."""
+    if labelled[p] and touched_in[p] != passes:
+        touched_in[p] = passes
+        touched[n_touched] = p
+        n_touched += 1
+    return n_touched
 
 
 def tan2005_separate(rgb: np.ndarray, *, lambda_: float = 0.6, dark: float = 20 / 255,
@@ -379,30 +373,17 @@ def tan2005_separate(rgb: np.ndarray, *, lambda_: float = 0.6, dark: float = 20 
         if not value >= 0:
             raise InputError(f"highlight method 'tan2005': {name}={value!r}; expected a number >= 0")
     work = 255 * np.concatenate([rgb, rgb[-1:]], 0)
-    work = np.concatenate([work, work[:, -1:]], 1)
-    labels = np.zeros(work.shape[:2], np.uint8)
-    labels[(work < 255 * dark).all(-1)] = _DARK
-    sf_dlog = _log_differences(channel_sum(specular_free(work, lambda_=lambda_)), log_difference)
+    work = np.ascontiguousarray(np.concatenate([work, work[:, -1:]], 1))
     epsilons = [epsilon_start]
     epsilon = epsilon_start
     while epsilon >= 0:
         epsilons.append(epsilon)
         epsilon = epsilon - epsilon_step
-    passes = 0
-    pairs = _Pairs(work, sf_dlog, log_difference=log_difference, threshold_r=threshold_r,
-                   threshold_g=threshold_g, noise=noise)
-    for epsilon in epsilons:
-        count = _label(labels, pairs.deltas, epsilon)
-        while True:
-            moved = _pass(work, labels, pairs)
-            if moved.size:
-                pairs.update(work, moved)
-            passes += 1
-            previous, count = count, _label(labels, pairs.deltas, epsilon)
-            if previous <= count:
-                break
-        labels[labels != _DARK] = 0
-    return Separation(work[:-1, :-1] / 255, {"passes": passes})
+    height, width = work.shape[:2]
+    passes = _iterate(work.reshape(-1, 3), height, width, float(lambda_), float(255 * dark),
+                      np.array(epsilons, np.float64), bool(log_difference), float(threshold_r),
+                      float(threshold_g), float(noise))
+    return Separation(work[:-1, :-1] / 255, {"passes": int(passes)})
 
 
 @register_highlight_method("tan2005")

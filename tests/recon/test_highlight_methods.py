@@ -19,7 +19,7 @@ from recon.highlight_methods.registry import available_highlight_methods
 from recon.highlight_methods.shen2008 import shen2008_separate
 from recon.highlight_methods.shen2009 import largest_region, shen2009_separate
 from recon.highlight_methods.shen2013 import shen2013_separate
-from recon.highlight_methods.tan2005 import _sparse_levels, raster_levels, tan2005_separate
+from recon.highlight_methods.tan2005 import tan2005_separate
 from recon.highlight_methods.yamamoto2019 import otsu_level, yamamoto2019_refine
 from recon.highlight_methods.yang2010 import yang2010_separate
 from recon.highlight_methods.yoon2006 import yoon2006_separate
@@ -123,34 +123,6 @@ def test_yoon2006_differs_from_sihr_by_its_line_58_only(image):
     out = yoon2006_separate(rgb).diffuse
     assert psnr_db(out, fixed) > 60 and psnr_db(out, as_is) < 55
     assert psnr_db(yoon2006_separate(rgb, column_ends=False).diffuse, as_is) > 60
-
-
-def test_tan2005_pass_levels_follow_the_raster_dependencies():
-    """Known answers of `raster_levels`: a row along x is one chain (each waits for its left), a column
-    along y likewise, pixels along y side by side are independent, and a pixel along x waits for the
-    one above right if that one is along y."""
-    along_x, along_y = np.zeros((4, 6), bool), np.zeros((4, 6), bool)
-    along_x[0, :4] = True
-    assert raster_levels(along_x, along_y)[0, :4].tolist() == [0, 1, 2, 3]
-    along_x[:], along_y[:3, 1:3] = False, True
-    levels = raster_levels(along_x, along_y)
-    assert levels[:3, 1].tolist() == [0, 1, 2] and levels[:3, 2].tolist() == [0, 1, 2]
-    along_x[1, 0] = True                                   # waits for (0, 1), along y
-    levels = raster_levels(along_x, along_y)
-    assert levels[1, 0] == 1 and levels[0, 0] == -1
-    along_y[:] = False
-    along_y[0, 1], along_y[0, 2] = False, True              # (1, 1) along x waits for (0, 2) along y
-    along_x[:] = False
-    along_x[1, 1] = True
-    assert raster_levels(along_x, along_y)[1, 1] == 1
-    # the two ways of computing them agree: closures along rows and columns (many labelled pixels)
-    # and the recurrence relaxed over the labelled pixels (few)
-    rng = np.random.default_rng(0)
-    kind = rng.choice(3, size=(30, 40), p=[0.5, 0.3, 0.2])
-    along_x, along_y = kind == 1, kind == 2
-    cells = np.flatnonzero(along_x | along_y)
-    dense = raster_levels(along_x, along_y)
-    assert dense.max() > 5 and np.array_equal(dense, _sparse_levels(along_x, along_y, cells))
 
 
 def test_tan2005_delta_of_the_paper_cancels_the_specular_free_scale_and_the_reference_does_not():
