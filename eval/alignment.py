@@ -34,7 +34,7 @@ from synth.core.errors import InputError
 from synth.core.surface import Surface, surface_of
 from synth.core.transform import Similarity
 
-__all__ = ["Alignment", "align_similarity", "refine_similarity", "icp", "rotation_between_deg"]
+__all__ = ["Alignment", "align_similarity", "refine_similarity", "icp", "rigid_icp", "rotation_between_deg"]
 
 
 @dataclass(frozen=True)
@@ -163,6 +163,95 @@ def icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations: 
         if not scale:
             transform = Similarity(1.0, transform.rotation, transform.translation)
     return transform, previous, iterations, False
+
+
+def rigid_icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations: int = 200,
+              trim_fraction: float, tolerance_mm: float = 1e-9,
+              step_tolerance_mm: float = 1e-7) -> tuple[Similarity, float, int, bool]:
+    """Rigid trimmed ICP's fixed point, reached by Levenberg-Marquardt on the trimmed sum of squared
+    point-to-surface distances instead of by alternating closest points and Procrustes.
+
+    The objective is ``F = sum d(T x_i)^2`` over the kept (best ``1 - trim_fraction``) points. Its
+    gradient, ``2 sum (p_i - c_i) . dp_i`` with ``c_i`` the closest surface points (the distance's
+    gradient where the closest point is unique), is what vanishes at plain ICP's fixed point, so
+    both stop at the same poses. Each step linearises the distances along ``u_i = (p_i - c_i) / d_i``
+    (point-to-plane where the closest point lies inside a triangle: a Gauss-Newton step that slides
+    along the surface, where plain ICP creeps), damped by the point-to-point metric (a large damping
+    is a small plain-ICP-like step); a step is kept only when it lowers the trimmed RMS, else the
+    damping grows. When a kept step moves the points by less than `step_tolerance_mm` (RMS) or
+    lowers the trimmed RMS by less than `tolerance_mm`, or no damped step lowers it (a kink of the
+    objective, where the trimmed set or a closest point switches), one plain ICP step decides:
+    converged if it lowers the trimmed RMS by less than `tolerance_mm`, else it is taken and the
+    iteration goes on.
+
+    Returns
+    -------
+    (Similarity, float, int, bool)
+        As `icp`: the transform (scale 1), the trimmed RMS (mm), the steps taken, and whether it
+        converged before `iterations` ran out.
+
+    References
+    ----------
+    Chen Y, Medioni G. Object modelling by registration of multiple range images. Image and Vision
+    Computing 1992, 10(3):145-155 (point-to-plane). Fitzgibbon AW. Robust registration of 2D and 3D
+    point sets. Image and Vision Computing 2003, 21:1145-1153 (Levenberg-Marquardt on the
+    closest-point distances).
+    """
+    source = np.asarray(source, dtype=np.float64)
+    keep = max(3, int(round(len(source) * (1.0 - trim_fraction))))
+
+    def state(transform: Similarity):
+        moved = transform.apply(source)
+        found = surface.closest(moved)
+        kept = (np.argpartition(found.distances, keep - 1)[:keep] if keep < len(source)
+                else np.arange(len(source)))
+        return moved, found, kept, float(np.mean(found.distances[kept] ** 2))
+
+    transform = Similarity(1.0, start.rotation, start.translation)
+    moved, found, kept, f = state(transform)
+    damping = 1e-3
+    for iteration in range(1, iterations + 1):
+        p, d = moved[kept], found.distances[kept]
+        e = p - found.points[kept]
+        u = np.divide(e, d[:, None], out=found.normals[kept].copy(), where=d[:, None] > 1e-12)
+        m = p.mean(axis=0)
+        q = p - m
+        jac = np.hstack([np.cross(q, u), u])                  # d distance / d(rotation vector, shift)
+        hessian, gradient = jac.T @ jac, jac.T @ d
+        qq = q.T @ q                                          # the point-to-point metric (damping)
+        metric = np.zeros((6, 6))
+        metric[:3, :3] = np.trace(qq) * np.eye(3) - qq
+        metric[3:, 3:] = len(q) * np.eye(3)
+        stalled = False
+        while True:
+            delta = -np.linalg.solve(hessian + damping * metric, gradient)
+            rotation = Rotation.from_rotvec(delta[:3]).as_matrix()
+            shift_about_mean = m + delta[3:] - rotation @ m
+            trial = Similarity(1.0, rotation @ transform.rotation,
+                               rotation @ transform.translation + shift_about_mean)
+            moved2, found2, kept2, f2 = state(trial)
+            if f2 <= f:
+                shift = float(np.sqrt(np.mean(np.sum((moved2 - moved) ** 2, axis=1))))
+                gain = np.sqrt(f) - np.sqrt(f2)
+                transform, moved, found, kept, f = trial, moved2, found2, kept2, f2
+                damping = max(damping / 3.0, 1e-9)
+                break
+            damping *= 4.0
+            if damping > 1e8:           # no step along the linearisation lowers the objective
+                stalled = True
+                break
+        if stalled or shift < step_tolerance_mm or gain < tolerance_mm:
+            # where the trimmed set or a closest point switches, the objective has a kink that
+            # stalls the linearisation: plain ICP's step (which never raises it) decides
+            matrix = procrustes(source[kept], found.points[kept], reflection=False, scale=False,
+                                return_cost=False)
+            plain = Similarity.from_matrix(matrix)
+            moved2, found2, kept2, f2 = state(plain)
+            if not np.sqrt(f) - np.sqrt(f2) >= tolerance_mm:
+                return transform, float(np.sqrt(f)), iteration, True
+            transform, moved, found, kept, f = plain, moved2, found2, kept2, f2
+            damping = 1e-3
+    return transform, float(np.sqrt(f)), iterations, False
 
 
 def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:

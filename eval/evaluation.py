@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from eval.alignment import Alignment, align_similarity, icp, refine_similarity, rotation_between_deg
+from eval.alignment import Alignment, align_similarity, refine_similarity, rigid_icp, rotation_between_deg
 from eval.calibration import UncertaintyScores, check_sigma, sigma_calibration
 from eval.metrics import (DEFAULT_TAUS_MM, SurfaceMetrics, cloud_distances, metrics_from_distances,
                           surface_distances)
@@ -419,16 +419,15 @@ def target_points(gt: trimesh.Trimesh, *, depth_mm: float = TARGET_DEPTH_MM, n_s
 def _registration(pred_points: np.ndarray, gt: trimesh.Trimesh, z_th: float, centroid: np.ndarray, *,
                   seed: int, trim_fraction: float = 0.05, min_points: int = 50) -> Registration:
     """Rigid trimmed ICP of the prediction's occlusal samples onto the ground truth, from the
-    prediction's own pose, to its fixed point (Anderson-accelerated, as the local refinement:
-    `eval.alignment.refine_similarity`), and its error at the drill targets."""
+    prediction's own pose, to its fixed point (by Levenberg-Marquardt: `eval.alignment.rigid_icp`),
+    and its error at the drill targets."""
     occlusal = pred_points[pred_points[:, 2] >= z_th]
     if len(occlusal) < min_points:  # placed far off: register what there is
         occlusal = pred_points
     if len(occlusal) > _ICP_SAMPLES:
         occlusal = occlusal[np.random.default_rng(seed).choice(len(occlusal), _ICP_SAMPLES, replace=False)]
-    transform, _, _, _ = icp(occlusal, surface_of(gt), Similarity.identity(),
-                              iterations=500, trim_fraction=trim_fraction, tolerance_mm=1e-9, scale=False,
-                              accelerate=True)
+    transform, _, _, _ = rigid_icp(occlusal, surface_of(gt), Similarity.identity(), iterations=200,
+                                    trim_fraction=trim_fraction, tolerance_mm=1e-9)
     targets = target_points(gt, seed=seed, centroid=centroid)
     inverse = np.linalg.inv(transform.matrix)
     estimated = targets @ inverse[:3, :3].T + inverse[:3, 3]

@@ -98,13 +98,14 @@ import contextlib
 import hashlib
 import itertools
 import json
+import multiprocessing
 import os
 import platform
 import shutil
 import subprocess
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -550,6 +551,25 @@ def _failed_record(case: Case, sample: Path, run: Path, error: str) -> dict[str,
     return record
 
 
+_GROUND_TRUTH: dict[tuple[str, int, int], trimesh.Trimesh] = {}
+
+
+def _ground_truth(path: Path) -> trimesh.Trimesh:
+    """The ground-truth mesh of a sample, loaded once for the cases that share it (a suite's
+    methods and ablations run on each sample in turn): the same object then keeps its Open3D
+    surface (`synth.core.surface.surface_of`) and trimesh's cached properties between them. Keyed by
+    the file and its modification time and size; the last one is kept. `evaluate` reads the mesh
+    and never changes it."""
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    mesh = _GROUND_TRUTH.get(key)
+    if mesh is None:
+        mesh = load_mesh(path, units="mm")
+        _GROUND_TRUTH.clear()
+        _GROUND_TRUTH[key] = mesh
+    return mesh
+
+
 def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricOptions, *,
               run: Path, siblings: dict[int, Path] | None = None) -> dict:
     """Run one case; never raises for a failure of the method or the evaluation (status 'error').
@@ -586,7 +606,7 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
         stage = "evaluate"
         t0 = time.perf_counter()
         pred = prediction_in_world(pred_path, sample / SampleFile.CAMERA)
-        gt = load_mesh(sample / SampleFile.TOOTH, units="mm")
+        gt = _ground_truth(sample / SampleFile.TOOTH)
         sigma = None
         if sigma_file.is_file():
             n_vertices = len(pred.vertices) if isinstance(pred, trimesh.Trimesh) else len(pred)
@@ -619,8 +639,9 @@ _WORKER_METHODS: dict[tuple[str, str], Any] = {}
 
 def _dask_case(case: Case, base: str, sample: str, case_dir: str, metrics: MetricOptions, run: str,
                siblings: dict[int, str] | None = None) -> dict:
-    """`_run_case` on a dask worker (`eval.suite_cluster`): the method is rebuilt from the case's suite
-    entry (`_method_for`) and kept in this process for the next case of that entry.
+    """`_run_case` on a dask worker (`eval.suite_cluster`) or a local worker process
+    (`_process_cases`): the method is rebuilt from the case's suite entry (`_method_for`) and kept
+    in this process for the next case of that entry.
 
     Raises
     ------
@@ -686,6 +707,39 @@ def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict,
         tasks.cancel()
 
 
+def _process_cases(suite: SuiteConfig, todo: list[Case], datasets: dict, workers: int, *, run: Path,
+                   base: Path, finish: Callable[[dict], None]) -> None:
+    """Run the `todo` cases in `workers` processes of this machine (each rebuilds a case's method
+    from its suite entry once, as a dask worker does: `_dask_case`), and `finish` each record here,
+    in the order they end. Processes, not threads: most of a case is Python that holds the GIL. A
+    worker process that dies fails its case, not the run."""
+    run_abs, base_abs = Path(os.path.abspath(run)), Path(os.path.abspath(base))
+    context = multiprocessing.get_context("spawn")    # no fork of a process with Dr.Jit's threads
+    with ProcessPoolExecutor(workers, mp_context=context) as pool:
+        futures = {}
+        for case in todo:
+            folder = datasets["dataset"] if "dataset" in datasets else datasets[case.dataset_key]
+            sample = Path(os.path.abspath(folder / "samples" / case.sample_id))
+            siblings = {v: str(Path(os.path.abspath(p)))
+                        for v, p in _sibling_samples(suite, case, datasets).items()}
+            future = pool.submit(_dask_case, case, str(base_abs), str(sample),
+                                 str(run_abs / "cases" / case.id), suite.metrics, str(run_abs), siblings)
+            futures[future] = (case, sample)
+        try:
+            for future in as_completed(futures):
+                case, sample = futures[future]
+                try:
+                    record = future.result()
+                except Exception as error:  # noqa: BLE001  (a dead worker process: this case fails)
+                    record = _failed_record(case, sample, run,
+                                            f"worker process: {type(error).__name__}: {error}")
+                finish(record)
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+
 #: What a run folder holds (a folder with only these, e.g. datasets/ rendered beforehand, may be used).
 _RUN_ENTRIES = frozenset({"datasets", "cases", "cases.jsonl", "suite.json", "results.csv", "results.parquet",
                           "summary.json", "report.html"})
@@ -744,7 +798,8 @@ def run_suite(suite: SuiteConfig, run: str | os.PathLike, *, base: str | os.Path
     resume : bool
         Continue a run in `run`: cases in its cases.jsonl are not redone.
     workers : int
-        Cases run at once (threads; external commands are processes) and render processes.
+        Cases run at once (worker processes, each rebuilding a case's method from its suite entry)
+        and render processes.
     scheduler : str, optional
         ``tcp://HOST:PORT`` of a dask.distributed scheduler: render the datasets and run the cases
         on its workers (`eval.suite_cluster`), which must share this machine's file system at the
@@ -866,9 +921,7 @@ def _run_suite(suite: SuiteConfig, run: Path, base: Path, methods: dict, cases: 
             for case in todo:
                 finish(job(case))
         else:
-            with ThreadPoolExecutor(workers) as pool:
-                for future in as_completed([pool.submit(job, c) for c in todo]):
-                    finish(future.result())
+            _process_cases(suite, todo, datasets, workers, run=run, base=base, finish=finish)
     finally:
         if bar is not None:
             bar.close()

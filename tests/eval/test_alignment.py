@@ -3,7 +3,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from eval.alignment import _problem, align_similarity, icp, refine_similarity
+from eval.alignment import _problem, align_similarity, icp, refine_similarity, rigid_icp
 from synth.core.errors import InputError
 from synth.core.surface import surface_of
 from synth.core.transform import Similarity
@@ -135,3 +135,41 @@ def test_local_refinement_runs_to_the_fixed_point_where_the_objective_is_flat():
                         tolerance_mm=0.0, scale=True)
     moved = step.apply(problem.points) - found.transform.apply(problem.points)
     assert np.sqrt(np.mean(np.sum(moved ** 2, axis=1))) < 1e-4
+
+
+def test_rigid_icp_recovers_a_known_rigid_motion_in_a_few_steps():
+    target = _asymmetric_shape()
+    true = Similarity(1.0, Rotation.from_euler("xyz", (6, -4, 8), degrees=True).as_matrix(),
+                      np.array([0.3, -0.2, 0.1]))
+    points = true.apply(trimesh.sample.sample_surface(target, 3000, seed=0)[0])
+    surface = surface_of(target)
+    found, rms, steps, converged = rigid_icp(points, surface, Similarity.identity(), trim_fraction=0.05)
+    assert converged and rms < 1e-4
+    assert found.scale == 1.0
+    assert np.abs(found.matrix - np.linalg.inv(true.matrix)).max() < 1e-4
+    _, _, plain_steps, _ = icp(points, surface, Similarity.identity(), iterations=500, trim_fraction=0.05,
+                               tolerance_mm=1e-9, scale=False, accelerate=True)
+    assert steps < plain_steps / 2, (steps, plain_steps)
+
+
+def test_rigid_icp_stops_at_plain_icps_fixed_point_where_the_objective_is_flat():
+    # the bumpy ellipsoid of the local-refinement test, registered rigidly: plain ICP creeps for
+    # hundreds of iterations along the flat direction (and stops by its RMS change a little short);
+    # Levenberg-Marquardt lands on the same pose, at an RMS no higher
+    gt = trimesh.creation.icosphere(subdivisions=4, radius=5.0)
+    gt.vertices *= [1.0, 0.8, 0.6]
+    pred = gt.copy()
+    v = pred.vertices
+    pred.vertices = v * (1 + 0.1 * np.sin(2 * v[:, [0]] + 1) * np.cos(1.5 * v[:, [1]]))
+    pred.vertices = pred.vertices @ Rotation.from_rotvec([0.1, 0.15, 0.05]).as_matrix().T + [0.3, -0.2, 0.1]
+    problem = _problem(pred, gt, n_samples=2000, seed=0, trim_fraction=0.05)
+    fixed, fixed_rms, plain_steps, plain_converged = icp(
+        problem.points, problem.surface, Similarity.identity(), iterations=5000, trim_fraction=0.05,
+        tolerance_mm=1e-11, scale=False)
+    found, rms, steps, converged = rigid_icp(problem.points, problem.surface, Similarity.identity(),
+                                             trim_fraction=0.05)
+    assert plain_converged and converged
+    assert plain_steps > 100 and steps < plain_steps / 5, (steps, plain_steps)
+    moved = found.apply(problem.points) - fixed.apply(problem.points)
+    assert np.sqrt(np.mean(np.sum(moved ** 2, axis=1))) < 2e-3
+    assert rms <= fixed_rms

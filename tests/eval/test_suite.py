@@ -269,3 +269,20 @@ def test_an_external_method_that_writes_into_its_inputs_cannot_change_the_datase
     assert result.n_run == 1
     dataset = next(iter(result.datasets.values()))
     assert verify(dataset).ok  # the program overwrote its copy of image.png, not the dataset's
+
+
+def test_worker_processes_score_every_case_as_one_process_does(oracle_run, suite_data, tmp_path):
+    result, _ = oracle_run
+    counter = tmp_path / "calls.txt"
+    suite = suite_from_dict(oracle_suite(counter))
+    parallel = run_suite(suite, tmp_path / "run", base=DATA, data_dir=suite_data, workers=2, report=False,
+                         progress=False)
+    assert (parallel.n_run, parallel.n_skipped) == (4, 0)
+    assert len(counter.read_text().splitlines()) == 4
+    key = ["method", "individual"]
+    one = result.table.sort_values(key).reset_index(drop=True)
+    two = parallel.table.sort_values(key).reset_index(drop=True)
+    assert list(two["status"]) == list(one["status"])
+    assert (two["status"] == "error").sum() == 2        # the broken command still fails, alone
+    for column in ("rmsd_mm", "dsc", "tre_cusps_mm"):
+        assert np.allclose(two[column], one[column], equal_nan=True), column
