@@ -4,7 +4,7 @@ Runs each method on one 1280x720 image (a rendered sample from --dataset when gi
 synthetic dichromatic tooth-like image with a disk mask covering ~45% of the frame), in two ways:
 ``crop``, with the tooth mask (the methods of `recon.highlight_methods` work on the mask's bounding
 box: the lab's path), and ``frame``, without a mask (the whole 1280x720 frame). OpenCV and the BLAS
-are limited to --threads threads (default 2, the target machine). Writes JSON::
+and the compiled loops (numba) are limited to --threads threads (default 2, the target machine). Writes JSON::
 
     {"image": ..., "threads": 2, "methods": {name: {"crop": {"median_s": ..., "cpu_s": ...,
      "runs": [...], "target_s": 1.0, "meets_target": bool, "note": ...}, "frame": {...}}}}
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     parser.add_argument("--akashi-updates", type=int, default=20,
                         help="updates timed for akashi2016 on the frame (default 20)")
     args = parser.parse_args(argv)
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ[var] = str(args.threads)
     import cv2
 
