@@ -3,8 +3,9 @@
 Runs each method on one 1280x720 image (a rendered sample from --dataset when given, else a
 synthetic dichromatic tooth-like image with a disk mask covering ~45% of the frame), in two ways:
 ``crop``, with the tooth mask (the methods of `recon.highlight_methods` work on the mask's bounding
-box: the lab's path), and ``frame``, without a mask (the whole 1280x720 frame). OpenCV and the BLAS
-and the compiled loops (numba) are limited to --threads threads (default 2, the target machine). Writes JSON::
+box: the lab's path), and ``frame``, without a mask (the whole 1280x720 frame). OpenCV, the BLAS and
+the compiled loops (numba) are limited to --threads threads (default 2, the target machine). Writes
+JSON::
 
     {"image": ..., "threads": 2, "methods": {name: {"crop": {"median_s": ..., "cpu_s": ...,
      "runs": [...], "target_s": 1.0, "meets_target": bool, "note": ...}, "frame": {...}}}}
