@@ -22,8 +22,9 @@ in SIHR: the diffuse estimate does not depend on it. Matches SIHR's ``Yamamoto20
 on tests/recon/data/sihr to >= 40 dB with ``Shen2013.m`` line 158 corrected (see
 `recon.highlight_methods.shen2013`).
 
-Cost: the neighbourhood grows with the specular area (hundreds of pixels a side on a 1280x720 frame),
-and each error pixel searches all of it (README, highlight table: seconds per image).
+Cost: the neighbourhood grows with the specular area (55 px a side on the 1280x720 benchmark frame,
+where 73,000 pixels are errors), and each error pixel searches all of it: (2 half + 1)^2 evaluations
+of ``Phi`` a pixel, compiled (`_search`, about 1 ns each: 0.2 s on that frame).
 
 References
 ----------
@@ -38,9 +39,10 @@ Software 2020, 5(45):1822 (the reference implementation compared with: tests/rec
 from __future__ import annotations
 
 import cv2
+import numba
 import numpy as np
 
-from recon.highlight_methods._common import Separation, check_positive, check_rgb, run_separation
+from recon.highlight_methods._common import Separation, channel_sum, check_positive, check_rgb, run_separation
 from recon.highlight_methods.registry import HighlightResult, register_highlight_method
 from recon.highlight_methods.shen2008 import shen2008_separate
 from recon.highlight_methods.shen2009 import shen2009_separate
@@ -91,40 +93,59 @@ def otsu_level(values: np.ndarray) -> float:
 
 
 def _emphasise(image: np.ndarray, kernel: np.ndarray) -> np.ndarray:
-    return np.clip(cv2.filter2D(image, cv2.CV_64F, kernel, borderType=cv2.BORDER_REFLECT), 0.0, 1.0)
+    out = cv2.filter2D(image, cv2.CV_64F, kernel, borderType=cv2.BORDER_REFLECT)
+    return np.clip(out, 0.0, 1.0, out=out)
 
 
-def _most_similar(rgb: np.ndarray, consistency: np.ndarray, rows: np.ndarray, cols: np.ndarray, *,
+@numba.njit(cache=True, error_model="numpy")
+def _search(planes, consistency, rows, cols, half, omega):
+    """`_most_similar` on column-major planes: planes (3, w, h) and consistency (w, h), so that each
+    window column is contiguous. Per window column, Phi of its pixels first (vectorised, the same
+    operations in the same order as the reference, no fused multiply-add), then the strict
+    improvements in order, top to bottom: the same scan. It stops at Phi = 0 (no Phi is below)."""
+    _, w, h = planes.shape
+    best_rows, best_cols = np.empty(rows.size, np.int64), np.empty(rows.size, np.int64)
+    phi = np.empty(2 * half + 1)
+    for k in range(rows.size):
+        r, c = rows[k], cols[k]
+        x0, x1, x2 = planes[0, c, r], planes[1, c, r], planes[2, c, r]
+        r0, r1 = max(0, r - half), min(h - 1, r + half)
+        n = r1 - r0 + 1
+        best, best_r, best_c = np.inf, r, c
+        for qc in range(max(0, c - half), min(w - 1, c + half) + 1):
+            p0, p1, p2 = planes[0, qc, r0:r1 + 1], planes[1, qc, r0:r1 + 1], planes[2, qc, r0:r1 + 1]
+            cost = consistency[qc, r0:r1 + 1]
+            below = 0
+            for i in range(n):
+                d = x0 - p0[i]
+                s = d * d
+                d = x1 - p1[i]
+                s = s + d * d
+                d = x2 - p2[i]
+                s = s + d * d
+                phi[i] = s * omega + cost[i]
+                below += phi[i] < best
+            if below:
+                for i in range(n):
+                    if phi[i] < best:
+                        best, best_r, best_c = phi[i], r0 + i, qc
+                if best == 0.0:                 # Phi >= 0: nothing later improves on it
+                    break
+        best_rows[k], best_cols[k] = best_r, best_c
+    return best_rows, best_cols
+
+
+def _most_similar(planes: np.ndarray, consistency: np.ndarray, rows: np.ndarray, cols: np.ndarray, *,
                   half: int, omega: float) -> tuple[np.ndarray, np.ndarray]:
     """For each pixel (rows, cols): the pixel of its (2 half + 1)^2 window minimising the similarity.
 
-    The window is scanned in column-major order with strict improvement, so the first minimiser wins
-    (MATLAB's min). The planes are padded by `half` with an infinite cost outside the image, which
-    keeps the windows of border pixels to the image.
+    The window, cut to the image, is scanned in column-major order with strict improvement, so the
+    first minimiser wins (MATLAB's min). `planes` is the image as (3, w, h) (column-major planes),
+    `consistency` the (h, w) second term. Cost: (2 half + 1)^2 evaluations of Phi per pixel (compiled,
+    about 1 ns each).
     """
-    h, w, _ = rgb.shape
-    width = w + 2 * half
-    planes = [np.pad(rgb[..., i], half).ravel() for i in range(3)]
-    cost = np.pad(consistency, half, constant_values=np.inf).ravel()
-    at = (rows + half) * width + cols + half
-    centre = [plane[at] for plane in planes]
-    best = np.full(at.size, np.inf)
-    best_at = at.copy()
-    phi, step = np.empty(at.size), np.empty(at.size)
-    for dc in range(-half, half + 1):
-        for dr in range(-half, half + 1):
-            q = at + (dr * width + dc)
-            np.subtract(centre[0], planes[0][q], out=step)
-            np.multiply(step, step, out=phi)
-            for i in (1, 2):
-                np.subtract(centre[i], planes[i][q], out=step)
-                phi += step * step
-            phi *= omega
-            phi += cost[q]
-            better = phi < best
-            np.copyto(best, phi, where=better)
-            np.copyto(best_at, q, where=better)
-    return best_at // width - half, best_at % width - half
+    return _search(planes, np.ascontiguousarray(consistency.T), rows.astype(np.int64), cols.astype(np.int64),
+                   int(half), float(omega))
 
 
 def yamamoto2019_refine(rgb: np.ndarray, diffuse: np.ndarray, *, omega: float = 0.3, k: float = 10.0,
@@ -177,26 +198,37 @@ def yamamoto2019_refine(rgb: np.ndarray, diffuse: np.ndarray, *, omega: float = 
     kernel = np.full((3, 3), -k / 9)
     kernel[1, 1] = 1 + k - k / 9
     theta = _emphasise(rgb, kernel)
-    current, previous = diffuse.copy(), diffuse.copy()
-    specular = np.clip(rgb - current, 0.0, 1.0)
+    planes = np.ascontiguousarray(rgb.transpose(2, 1, 0))           # (3, w, h): window columns contiguous
+    # (whole-image temporaries are reused: on a frame each new one costs its page faults)
+    current, previous = diffuse.copy(), diffuse                      # previous is only read
+    specular = np.subtract(rgb, current)
+    np.clip(specular, 0.0, 1.0, out=specular)
     iterations, window, corrected = 0, 0, 0
     while True:
         up_d = _emphasise(current, kernel)
-        up = np.clip(up_d + _emphasise(specular, kernel), 0.0, 1.0)
-        errors = (up_d > theta).all(-1)
+        up = _emphasise(specular, kernel)
+        np.add(up_d, up, out=up)
+        np.clip(up, 0.0, 1.0, out=up)
+        errors = ((up_d[..., 0] > theta[..., 0]) & (up_d[..., 1] > theta[..., 1])
+                  & (up_d[..., 2] > theta[..., 2]))                  # (up_d > theta).all(-1)
         n_specular = int(((specular @ _GREY) > otsu_level(specular[..., 0])).sum())
         if n_specular == 0:
             break
         window = 2 * int(np.ceil(np.sqrt(n_specular) / 2)) + 1
         half = (window + 1) // 2 - 1
         rows, cols = np.nonzero(errors)
-        consistency = (1 - omega) * ((theta - up) ** 2).sum(-1)        # (h, w): the second term
-        best_r, best_c = _most_similar(rgb, consistency, rows, cols, half=half, omega=omega)
+        np.subtract(theta, up, out=up)
+        np.multiply(up, up, out=up)
+        consistency = (1 - omega) * channel_sum(up)                    # (h, w): the second term
+        best_r, best_c = _most_similar(planes, consistency, rows, cols, half=half, omega=omega)
         current[rows, cols] = previous[best_r, best_c]
         corrected += int(rows.size)
         iterations += 1
-        specular = np.clip(rgb - current, 0.0, 1.0)
-        if np.sqrt(np.mean((current - previous) ** 2)) < epsilon or iterations >= int(max_iter):
+        np.subtract(rgb, current, out=specular)
+        np.clip(specular, 0.0, 1.0, out=specular)
+        change = np.subtract(current, previous, out=up)
+        np.multiply(change, change, out=change)
+        if np.sqrt(np.mean(change)) < epsilon or iterations >= int(max_iter):
             break
         previous = current.copy()
     return Separation(current, {"iterations": iterations, "window_px": window, "corrected": corrected})
