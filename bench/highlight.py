@@ -13,11 +13,10 @@ JSON::
 ``median_s`` is wall-clock, ``cpu_s`` the process CPU time of the median run (the machine may be
 shared: wall time then exceeds CPU time), ``load`` the 1-minute load average when the runs ended
 (``os.getloadavg``; compare timings only at similar load, or old and new code in the same run). The
-target is 1 s per image for the classical methods. The slow ones (``akashi2016``, ``yamamoto2019``,
-``tan2005``, ``yoon2006``) are run once per path.
+target is 1 s per image for the classical methods; ``akashi2016``, the slow one, runs once per path.
 ``akashi2016`` needs thousands of matrix-factorisation updates over every pixel; on the frame it is
-timed over --akashi-updates updates and the full run estimated from the updates the crop needed
-(``estimated: true``). A method that fails is recorded with its error in ``note``.
+timed over --akashi-updates updates and a fifth of them, and the full run extrapolated to the updates
+the crop needed (``estimated: true``). A method that fails is recorded with its error in ``note``.
 
     python bench/highlight.py --out bench/results/highlight.json [--dataset DATASET] [--repeat 3]
 """
@@ -99,8 +98,9 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--methods", nargs="*", help="default: every registered classical method")
-    parser.add_argument("--akashi-updates", type=int, default=20,
-                        help="updates timed for akashi2016 on the frame (default 20)")
+    parser.add_argument("--akashi-updates", type=int, default=100,
+                        help="updates timed for akashi2016 on the frame (and a fifth of them, for the "
+                             "fixed cost; default 100)")
     args = parser.parse_args(argv)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ[var] = str(args.threads)
@@ -124,15 +124,21 @@ def main(argv=None) -> int:
             continue
         crop_updates = None
         for path, region in (("crop", mask), ("frame", None)):
-            slow = name in ("akashi2016", "yamamoto2019", "tan2005", "yoon2006")
+            slow = name == "akashi2016"
             if name == "akashi2016" and path == "frame" and crop_updates:
-                updates = args.akashi_updates
-                walls, cpus, result = _time(lambda: remove_highlights(image, None, method=name,
-                                                                      max_iter=updates - 1), 1)
-                scale = crop_updates / updates
-                entry = _entry([w * scale for w in walls], [c * scale for c in cpus],
-                               f"timed over {updates} updates, scaled to the {crop_updates} the crop needed",
-                               estimated=True, timed_s=walls[0])
+                # the per-update cost from two runs (the fixed cost of a run, the sRGB decoding and
+                # the start, cancels), extrapolated to the updates the crop needed
+                few, more = max(1, args.akashi_updates // 5), args.akashi_updates
+                (w1,), (c1,), _ = _time(lambda: remove_highlights(image, None, method=name,
+                                                                  max_iter=few - 1), 1)
+                (w2,), (c2,), result = _time(lambda: remove_highlights(image, None, method=name,
+                                                                       max_iter=more - 1), 1)
+                per_wall, per_cpu = (w2 - w1) / (more - few), (c2 - c1) / (more - few)
+                extra = crop_updates - few
+                entry = _entry([w1 + per_wall * extra], [c1 + per_cpu * extra],
+                               f"runs of {few} and {more} updates, extrapolated to the {crop_updates} the "
+                               f"crop needed ({per_wall * 1e3:.1f} ms an update)", estimated=True,
+                               timed_s=w1 + w2, update_s=per_wall)
             else:
                 walls, cpus, result = _time(lambda: remove_highlights(image, region, method=name),
                                             1 if slow else args.repeat)

@@ -246,7 +246,9 @@ def _factorise(v, h, n, basis, lam, tol, max_iter, squared_norm, v_norm, s, para
                 for q in range(rank - 1):
                     w_g += w_bar[j, q] * hh[1 + q, 1 + k]
                 w = w_bar[j, k]
-                new[j, 1 + k] = w * (v_l_h[j, k] + w * one_w_g) / (w_g + w * col_l[k])
+                den = w_g + w * col_l[k]
+                # a body colour no pixel uses any more (0 / 0) keeps its direction
+                new[j, 1 + k] = w * (v_l_h[j, k] + w * one_w_g) / den if den > 0 else w
         basis = new
         # ||V - W H||^2 = ||V||^2 - 2 <W, V H'> + <W'W, H H'>
         cross, quad = 0.0, 0.0
@@ -349,6 +351,9 @@ def akashi2016_separate(rgb: np.ndarray, *, n_colours: int = 6, lam: float = 3.0
     s = float(1 / np.sqrt(3))                                           # i_s = (s, s, s)
     basis = np.ascontiguousarray(np.hstack([np.full((3, 1), s), _unit_columns(w_d)]))
     v_norm = float(np.einsum("ij,ij->", v, v))
+    if v_norm == 0:         # a black image: nothing to factorise, and its diffuse part is black
+        return Separation(np.zeros_like(rgb, dtype=np.float64), {"iterations": 0, "objective": 0.0,
+                                                                 "seed": seed})
     h_blocks = _blocks(np.asarray(h0, np.float64))
     iterations, objective, basis = _factorise(_blocks(v), h_blocks, n, basis, float(lam), float(tol),
                                               min(int(max_iter), 2 ** 62), bool(squared_norm), v_norm, s,

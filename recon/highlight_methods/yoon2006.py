@@ -129,6 +129,8 @@ def yoon2006_separate(rgb: np.ndarray, *, threshold_r: float = 0.05, threshold_g
     skip[ends[ends <= len(skip)] - 1] = True
     skip |= lowest[:-1] < dark
     pairs = np.flatnonzero(~skip)
+    if not len(pairs):      # no neighbours to compare (a dark or flat image): nothing is specular
+        return Separation(rgb.astype(np.float64, copy=True), {"passes": 0})
     first, second = pairs, pairs + 1
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = free_sum[first] / free_sum[second]

@@ -6,6 +6,7 @@ constant body colours), the enamel variants on synthetic images, and the errors.
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 
 import cv2
@@ -435,3 +436,15 @@ def test_command_method_errors_name_the_problem(tmp_path):
         remove_highlights(image, None, method="command", template="true {in} {out} {nope}")
     with pytest.raises(InputError, match="highlight method 'command': could not start '/no/such/program'"):
         remove_highlights(image, None, method="command", template="/no/such/program {in} {out}")
+
+
+@pytest.mark.parametrize("name", [m for m in available_highlight_methods()
+                                  if m not in ("command", "onnx", "toothbench-cnn")])
+def test_every_classical_method_leaves_a_black_image_black_without_nan(name):
+    # no neighbour to compare, no colour to factorise: yoon2006 indexed an empty pair list and
+    # akashi2016 divided 0 by 0 here
+    black = np.zeros((24, 32, 3), np.uint8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        result = remove_highlights(black, None, method=name)
+    assert result.image.shape == black.shape and result.image.max() == 0
