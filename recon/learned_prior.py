@@ -47,7 +47,7 @@ import numpy as np
 import trimesh
 from scipy.optimize import least_squares
 
-from recon.align import bilinear, edge_distance, outline_vertices, project
+from recon.align import edge_distance, outline_vertices, project, spline_sampler
 from recon.method_registry import MethodResult, SampleInputs, register_method
 from recon.methods_builtin import resolve_ssm
 from recon.reconstruction import _outline_residuals, _subdivide, parse_options, reconstruct
@@ -65,10 +65,10 @@ __all__ = ["MODELS_DIR", "REFITS", "LearnedPrior", "fit_prior", "load_prior", "f
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 #: What step 2 refits (module docstring).
 REFITS = ("pose", "posterior", "none")
-#: The silhouette-fit settings whose coefficients are the features (the paper's, as `proposed`).
-# the shipped priors were learned on fits that sampled the edge distance bilinearly
+#: The silhouette-fit settings whose coefficients are the features (the paper's, as `proposed`,
+#: with the edge distance sampled by its cubic spline, as the refits here sample it too).
 FIT_OPTIONS = {"n_modes": 10, "lambda2": 0.08, "occlusion": "robust", "occlusion_px": 2.0,
-               "outline_sampler": "bilinear"}
+               "outline_sampler": "cubic"}
 _FORMAT = "toothbench-learned-prior/1"
 
 
@@ -394,7 +394,7 @@ def refit(ssm: SSM, pose: Similarity, c_sigma: np.ndarray, mask: np.ndarray, K: 
     free = prior_cov is not None
     whiten = np.linalg.inv(np.linalg.cholesky(prior_cov + 1e-9 * np.eye(k))) if free else None
     centre = c.copy()
-    distance = np.where(mask, -1.0, 1.0).astype(np.float32) * edge_distance(mask)
+    distance = spline_sampler(np.where(mask, -1.0, 1.0).astype(np.float32) * edge_distance(mask))
     for _ in range(rounds):
         vertices = ssm.shape(c * sd)
         ids = outline_vertices(trimesh.Trimesh(vertices, ssm.faces, process=False), K, pose, mask.shape)
@@ -409,7 +409,7 @@ def refit(ssm: SSM, pose: Similarity, c_sigma: np.ndarray, mask: np.ndarray, K: 
             coef = x[7:] if free else c
             p = start.perturbed(x[:7])
             cam = p.apply(mean_ids + basis @ coef)
-            d = _outline_residuals(bilinear(distance, project(cam, K)), robust_px=robust_px) \
+            d = _outline_residuals(distance(project(cam, K)), robust_px=robust_px) \
                 if (cam[:, 2] > 1e-6).all() else np.full(m, 1e3)
             extra = [np.sqrt(prior_weight) * whiten @ (coef - centre)] if free else []
             # the paper's fit's weak hold on the scale (recon.reconstruction._fit_shape)

@@ -68,7 +68,7 @@ import numpy as np
 import trimesh
 from scipy.optimize import least_squares
 
-from recon.align import bilinear, edge_distance, outline_vertices, project
+from recon.align import edge_distance, outline_vertices, project, spline_sampler
 from recon.learned_prior import FIT_OPTIONS, features_of, load_prior, prediction_sigma, write_prediction
 from recon.method_registry import MethodResult, SampleInputs, register_method
 from recon.methods_builtin import resolve_ssm
@@ -224,7 +224,8 @@ def fit_views(ssm: SSM, views: Sequence[ViewFit], c_sigma: np.ndarray, *, tied: 
     free_shape = prior != "held"
     whiten = np.linalg.inv(np.linalg.cholesky(prior_cov + 1e-9 * np.eye(k))) if prior == "learned" else None
     motions = [_rigid(v.motion) for v in views]
-    fields = [np.where(v.mask, -1.0, 1.0).astype(np.float32) * edge_distance(v.mask) for v in views]
+    fields = [spline_sampler(np.where(v.mask, -1.0, 1.0).astype(np.float32) * edge_distance(v.mask))
+              for v in views]
     n_pose = 7 if tied else 7 * n_views
     # the parameters: the primary camera's pose (tied) or every view's; each view's pose from them
     params = list(starts)
@@ -251,7 +252,7 @@ def fit_views(ssm: SSM, views: Sequence[ViewFit], c_sigma: np.ndarray, *, tied: 
             for j, v in enumerate(views):
                 cam = ps[j].apply(mean_ids[j] + basis[j] @ coef)
                 m = len(cam)
-                d = _outline_residuals(bilinear(fields[j], project(cam, v.K)), robust_px=v.robust_px) \
+                d = _outline_residuals(fields[j](project(cam, v.K)), robust_px=v.robust_px) \
                     if (cam[:, 2] > 1e-6).all() else np.full(m, 1e3)
                 parts.append(d / np.sqrt(m))
             if prior == "ssm":

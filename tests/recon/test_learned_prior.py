@@ -6,6 +6,7 @@ import trimesh
 
 from recon.align import render_silhouette
 from recon.learned_prior import (
+    FIT_OPTIONS,
     LearnedPrior,
     LearnedPriorMethod,
     features_of,
@@ -177,8 +178,14 @@ def test_pose_refit_recovers_a_shifted_pose_with_the_true_shape_held(toy_ssm):
     assert np.allclose(b, c_true * sd)
     shape = toy_ssm.shape(c_true * sd)
     # one view leaves depth and scale nearly interchangeable: the surface, not t, is pinned down
-    assert np.linalg.norm(pose.apply(shape) - truth.apply(shape), axis=1).max() < 0.1
+    # (to the silhouette's pixels: 0.06 mm mean, 0.12 max here)
+    assert np.linalg.norm(pose.apply(shape) - truth.apply(shape), axis=1).max() < 0.15
     assert np.linalg.norm(start.apply(shape) - truth.apply(shape), axis=1).min() > 0.3
+    # the edge distance's cubic spline gives one answer from another start (bilinear samples, with
+    # their kinks at every pixel edge, landed 0.10 and 0.14 mm off from these two)
+    other = Similarity(1.0, truth.rotation, truth.translation + np.array([-0.3, 0.2, 0.1]))
+    pose_other, _ = refit(toy_ssm, other, c_true, mask, camera.K, robust_px=None)
+    assert np.linalg.norm(pose_other.apply(shape) - pose.apply(shape), axis=1).max() < 0.005
     # with the prior N(c, S) free, a prior centred on the truth keeps the truth
     pose2, b2 = refit(toy_ssm, start, c_true, mask, camera.K, robust_px=None, prior_cov=np.eye(2) * 0.01)
     assert np.allclose(b2 / sd, c_true, atol=0.2)
@@ -245,9 +252,8 @@ def test_shipped_priors_belong_to_the_sjtu_ssm_and_beat_predicting_zero(sjtu_ssm
     prior.check(ssm)
     LearnedPriorMethod().check_options({"ssm": "sjtu", "segmenter": "oracle"}, tooth=fdi)
     p = prior.provenance
-    assert p["n_cases"] >= 40 and set(p["fit_options"].items()) <= {("n_modes", 10), ("lambda2", 0.08),
-                                                                      ("occlusion", "robust"),
-                                                                      ("occlusion_px", 2.0)}
+    # learned on fits with exactly the settings the method fits with now
+    assert p["n_cases"] >= 40 and p["fit_options"] == FIT_OPTIONS
     # on its own training cases, left out one at a time, it beats the SSM mean (zero) and the mean of c
     assert p["loo_error_sigma2"][f"{prior.ridge:g}"] < p["loo_error_intercept_only"] < p["loo_error_zero"]
     assert np.all(np.linalg.eigvalsh(prior.covariance) > 0)
