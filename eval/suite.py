@@ -436,6 +436,17 @@ def _check_sibling_views(suite: SuiteConfig, methods: dict) -> None:
                          f"(sibling_views), but the suite has views = {suite.views}; set views = [1, 2]")
 
 
+def _sample_of(case: Case, datasets: dict) -> Path:
+    """The sample folder of `case`: in the suite's one `dataset`, or in its (tooth, view, seed) dataset."""
+    folder = datasets["dataset"] if "dataset" in datasets else datasets[case.dataset_key]
+    return folder / "samples" / case.sample_id
+
+
+def _worker_siblings(suite: SuiteConfig, case: Case, datasets: dict) -> dict[int, str]:
+    """`_sibling_samples` as a worker process takes them: absolute paths, as strings."""
+    return {v: os.path.abspath(p) for v, p in _sibling_samples(suite, case, datasets).items()}
+
+
 def _sibling_samples(suite: SuiteConfig, case: Case, datasets: dict) -> dict[int, Path]:
     """The same sample as `case` (tooth, seed, index) in each other view of the suite: view -> folder."""
     if "dataset" in datasets:
@@ -674,16 +685,14 @@ def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict,
         return keys
 
     def sample_of(case: Case) -> Path:
-        folder = datasets["dataset"] if "dataset" in datasets else datasets[case.dataset_key]
-        return Path(os.path.abspath(folder / "samples" / case.sample_id))
+        return Path(os.path.abspath(_sample_of(case, datasets)))
 
     tasks = CaseTasks(client, finish=finish,
                       failed=lambda case, error: _failed_record(case, sample_of(case), run, error))
 
     def submit(cases: Iterable[Case]) -> None:
         for case in cases:
-            siblings = {} if case.method.name not in sibling_methods else {
-                v: str(Path(os.path.abspath(p))) for v, p in _sibling_samples(suite, case, datasets).items()}
+            siblings = _worker_siblings(suite, case, datasets) if case.method.name in sibling_methods else {}
             tasks.submit(case, _dask_case, case, str(base_abs), str(sample_of(case)),
                          str(run_abs / "cases" / case.id), suite.metrics, str(run_abs), siblings)
 
@@ -718,12 +727,10 @@ def _process_cases(suite: SuiteConfig, todo: list[Case], datasets: dict, workers
     with ProcessPoolExecutor(workers, mp_context=context) as pool:
         futures = {}
         for case in todo:
-            folder = datasets["dataset"] if "dataset" in datasets else datasets[case.dataset_key]
-            sample = Path(os.path.abspath(folder / "samples" / case.sample_id))
-            siblings = {v: str(Path(os.path.abspath(p)))
-                        for v, p in _sibling_samples(suite, case, datasets).items()}
+            sample = Path(os.path.abspath(_sample_of(case, datasets)))
             future = pool.submit(_dask_case, case, str(base_abs), str(sample),
-                                 str(run_abs / "cases" / case.id), suite.metrics, str(run_abs), siblings)
+                                 str(run_abs / "cases" / case.id), suite.metrics, str(run_abs),
+                                 _worker_siblings(suite, case, datasets))
             futures[future] = (case, sample)
         try:
             for future in as_completed(futures):
@@ -897,10 +904,8 @@ def _run_suite(suite: SuiteConfig, run: Path, base: Path, methods: dict, cases: 
         bar.update(len(cases) - len(todo))
 
     def job(case: Case) -> dict:
-        folder = datasets["dataset"] if "dataset" in datasets else datasets[case.dataset_key]
-        sample = folder / "samples" / case.sample_id
-        return _run_case(case, methods[case.method.name], sample, run / "cases" / case.id, suite.metrics,
-                         run=run, siblings=_sibling_samples(suite, case, datasets))
+        return _run_case(case, methods[case.method.name], _sample_of(case, datasets), run / "cases" / case.id,
+                         suite.metrics, run=run, siblings=_sibling_samples(suite, case, datasets))
 
     def finish(record: dict) -> None:
         append_case(log, record)

@@ -26,6 +26,18 @@ def _real_crown(sjtu_crowns_dir):
     return mesh
 
 
+def _bumpy_ellipsoid_pair():
+    """(ground truth, prediction): an ellipsoid and a bumpy copy of it turned by 10.8 deg and shifted,
+    whose trimmed ICP objective is flat near the optimum."""
+    gt = trimesh.creation.icosphere(subdivisions=4, radius=5.0)
+    gt.vertices *= [1.0, 0.8, 0.6]
+    pred = gt.copy()
+    v = pred.vertices
+    pred.vertices = v * (1 + 0.1 * np.sin(2 * v[:, [0]] + 1) * np.cos(1.5 * v[:, [1]]))
+    pred.vertices = pred.vertices @ Rotation.from_rotvec([0.1, 0.15, 0.05]).as_matrix().T + [0.3, -0.2, 0.1]
+    return gt, pred
+
+
 @pytest.mark.parametrize("euler_deg", [(25, -10, 40), (0, 0, 170), (160, 20, -30)])
 def test_icp_recovers_a_known_similarity_of_an_analytic_shape(euler_deg):
     target = _asymmetric_shape()
@@ -116,12 +128,7 @@ def test_the_screened_search_keeps_the_exhaustive_searchs_answer(euler_deg=(160,
 def test_local_refinement_runs_to_the_fixed_point_where_the_objective_is_flat():
     # a bumpy copy of an ellipsoid, turned by 10.8 deg: its trimmed objective is flat near the
     # optimum, where a stop on a small RMS change (plain ICP, 1e-5 mm) leaves the rotation short
-    gt = trimesh.creation.icosphere(subdivisions=4, radius=5.0)
-    gt.vertices *= [1.0, 0.8, 0.6]
-    pred = gt.copy()
-    v = pred.vertices
-    pred.vertices = v * (1 + 0.1 * np.sin(2 * v[:, [0]] + 1) * np.cos(1.5 * v[:, [1]]))
-    pred.vertices = pred.vertices @ Rotation.from_rotvec([0.1, 0.15, 0.05]).as_matrix().T + [0.3, -0.2, 0.1]
+    gt, pred = _bumpy_ellipsoid_pair()
     found = refine_similarity(pred, gt, n_samples=2000)
     problem = _problem(pred, gt, n_samples=2000, seed=0, trim_fraction=0.05)
     fixed, _, _, converged = icp(problem.points, problem.surface, Similarity.identity(), iterations=5000,
@@ -156,12 +163,7 @@ def test_rigid_icp_stops_at_plain_icps_fixed_point_where_the_objective_is_flat()
     # the bumpy ellipsoid of the local-refinement test, registered rigidly: plain ICP creeps for
     # hundreds of iterations along the flat direction (and stops by its RMS change a little short);
     # Levenberg-Marquardt lands on the same pose, at an RMS no higher
-    gt = trimesh.creation.icosphere(subdivisions=4, radius=5.0)
-    gt.vertices *= [1.0, 0.8, 0.6]
-    pred = gt.copy()
-    v = pred.vertices
-    pred.vertices = v * (1 + 0.1 * np.sin(2 * v[:, [0]] + 1) * np.cos(1.5 * v[:, [1]]))
-    pred.vertices = pred.vertices @ Rotation.from_rotvec([0.1, 0.15, 0.05]).as_matrix().T + [0.3, -0.2, 0.1]
+    gt, pred = _bumpy_ellipsoid_pair()
     problem = _problem(pred, gt, n_samples=2000, seed=0, trim_fraction=0.05)
     fixed, fixed_rms, plain_steps, plain_converged = icp(
         problem.points, problem.surface, Similarity.identity(), iterations=5000, trim_fraction=0.05,
