@@ -70,11 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     pred = _crown(16, mirror=True)
     n = args.n_samples
     align_similarity(pred, gt)  # first use: Open3D's start-up, not the alignment's cost
-    # the global alignment as it runs (screened starts, accelerated final ICP) and, in the same
+    # the global alignment as it runs (screened starts, Levenberg-Marquardt final ICP) and, in the same
     # sitting, the exhaustive plain search it replaced; the metrics after each
     t_align, t_align_median, alignment = _best_of(args.repeats, lambda: align_similarity(pred, gt))
     t_plain, t_plain_median, plain = _best_of(
-        args.repeats, lambda: align_similarity(pred, gt, accelerate=False, screen_keep=None))
+        args.repeats, lambda: align_similarity(pred, gt, solver="plain", screen_keep=None))
 
     def aligned_metrics(transform):
         moved = pred.copy()

@@ -34,7 +34,8 @@ from synth.core.errors import InputError
 from synth.core.surface import Surface, surface_of
 from synth.core.transform import Similarity
 
-__all__ = ["Alignment", "align_similarity", "refine_similarity", "icp", "rigid_icp", "rotation_between_deg"]
+__all__ = ["Alignment", "align_similarity", "refine_similarity", "icp", "lm_icp", "rigid_icp", "SOLVERS",
+           "rotation_between_deg"]
 
 
 @dataclass(frozen=True)
@@ -168,47 +169,72 @@ def icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations: 
 def rigid_icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations: int = 200,
               trim_fraction: float, tolerance_mm: float = 1e-9,
               step_tolerance_mm: float = 1e-7) -> tuple[Similarity, float, int, bool]:
-    """Rigid trimmed ICP's fixed point, reached by Levenberg-Marquardt on the trimmed sum of squared
-    point-to-surface distances instead of by alternating closest points and Procrustes.
+    """Rigid trimmed ICP's fixed point by Levenberg-Marquardt: `lm_icp` without scale."""
+    return lm_icp(source, surface, start, iterations=iterations, trim_fraction=trim_fraction,
+                  tolerance_mm=tolerance_mm, step_tolerance_mm=step_tolerance_mm, scale=False)
 
-    The objective is ``F = sum d(T x_i)^2`` over the kept (best ``1 - trim_fraction``) points. Its
-    gradient, ``2 sum (p_i - c_i) . dp_i`` with ``c_i`` the closest surface points (the distance's
-    gradient where the closest point is unique), is what vanishes at plain ICP's fixed point, so
-    both stop at the same poses. Each step linearises the distances along ``u_i = (p_i - c_i) / d_i``
-    (point-to-plane where the closest point lies inside a triangle: a Gauss-Newton step that slides
-    along the surface, where plain ICP creeps), damped by the point-to-point metric (a large damping
-    is a small plain-ICP-like step); a step is kept only when it lowers the trimmed RMS, else the
-    damping grows. When a kept step moves the points by less than `step_tolerance_mm` (RMS) or
-    lowers the trimmed RMS by less than `tolerance_mm`, or no damped step lowers it (a kink of the
-    objective, where the trimmed set or a closest point switches), one plain ICP step decides:
-    converged if it lowers the trimmed RMS by less than `tolerance_mm`, else it is taken and the
-    iteration goes on.
+
+def lm_icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterations: int = 200,
+           trim_fraction: float, tolerance_mm: float = 1e-9, step_tolerance_mm: float = 1e-7,
+           scale: bool = False) -> tuple[Similarity, float, int, bool]:
+    """Trimmed ICP's fixed point (rigid, or with scale), reached by Levenberg-Marquardt on the
+    closest-point distances instead of by alternating closest points and Procrustes (`icp`).
+
+    Rigid: the objective is ``F = sum d(T x_i)^2`` over the kept (best ``1 - trim_fraction``)
+    points. Its gradient, ``2 sum (p_i - c_i) . dp_i`` with ``c_i`` the closest surface points (the
+    distance's gradient where the closest point is unique), is what vanishes at plain ICP's fixed
+    point, so both stop at the same poses.
+
+    With scale, ICP's Procrustes step sets the scale to the ratio of the RMS spreads of the
+    correspondences (not the least-squares scale, which would shrink a partial prediction onto a
+    patch). Its fixed point is where ``G = F / s`` is stationary: the rotation and translation
+    conditions are F's (the factor 1/s does not move them), and ``dG/ds = 0`` reads ``2 sum (p_i -
+    c_i) . (p_i - m) = sum |p_i - c_i|^2`` (m the points' mean, the translation condition making
+    the residuals' mean zero), which is exactly ``s^2 sum |x_i - x_m|^2 = sum |c_i - c_m|^2``, the
+    spread ratio. G, not F, is then minimised over the rotation vector, the shift and log s.
+
+    Each step linearises the distances along ``u_i = (p_i - c_i) / d_i`` (point-to-plane where the
+    closest point lies inside a triangle: a Gauss-Newton step that slides along the surface, where
+    plain ICP creeps), damped by the point-to-point metric (a large damping is a small plain-ICP-like
+    step); a step is kept only when it lowers the objective, else the damping grows. When a kept
+    step moves the points by less than `step_tolerance_mm` (RMS) or lowers the square root of the
+    objective by less than `tolerance_mm`, or no damped step lowers it (a kink of the objective,
+    where the trimmed set or a closest point switches), one plain ICP step decides: converged if it
+    lowers it by less than `tolerance_mm`, else it is taken and the iteration goes on.
+
+    Measured on the nightly suite's 18 evaluations with scale (2000 samples): 8-17 steps against
+    Anderson-accelerated ICP's 46-117 iterations, a third of the time, and within 0.0001 mm (RMS
+    displacement of the samples) of where plain ICP run on from there for 3000 iterations ends,
+    where the Anderson answer was up to 0.025 mm from it.
 
     Returns
     -------
     (Similarity, float, int, bool)
-        As `icp`: the transform (scale 1), the trimmed RMS (mm), the steps taken, and whether it
-        converged before `iterations` ran out.
+        As `icp`: the transform (scale 1 when not `scale`), the trimmed RMS distance (mm), the
+        steps taken, and whether it converged before `iterations` ran out.
 
     References
     ----------
     Chen Y, Medioni G. Object modelling by registration of multiple range images. Image and Vision
     Computing 1992, 10(3):145-155 (point-to-plane). Fitzgibbon AW. Robust registration of 2D and 3D
     point sets. Image and Vision Computing 2003, 21:1145-1153 (Levenberg-Marquardt on the
-    closest-point distances).
+    closest-point distances). Horn BKP. Closed-form solution of absolute orientation using unit
+    quaternions. JOSA A 1987, 4(4):629-642 (the symmetric, spread-ratio scale).
     """
     source = np.asarray(source, dtype=np.float64)
     keep = max(3, int(round(len(source) * (1.0 - trim_fraction))))
+    n_params = 7 if scale else 6
 
     def state(transform: Similarity):
         moved = transform.apply(source)
         found = surface.closest(moved)
         kept = (np.argpartition(found.distances, keep - 1)[:keep] if keep < len(source)
                 else np.arange(len(source)))
-        return moved, found, kept, float(np.mean(found.distances[kept] ** 2))
+        f = float(np.mean(found.distances[kept] ** 2))
+        return moved, found, kept, f, f / transform.scale
 
-    transform = Similarity(1.0, start.rotation, start.translation)
-    moved, found, kept, f = state(transform)
+    transform = start if scale else Similarity(1.0, start.rotation, start.translation)
+    moved, found, kept, f, g = state(transform)
     damping = 1e-3
     for iteration in range(1, iterations + 1):
         p, d = moved[kept], found.distances[kept]
@@ -216,24 +242,35 @@ def rigid_icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterat
         u = np.divide(e, d[:, None], out=found.normals[kept].copy(), where=d[:, None] > 1e-12)
         m = p.mean(axis=0)
         q = p - m
-        jac = np.hstack([np.cross(q, u), u])                  # d distance / d(rotation vector, shift)
+        columns = [np.cross(q, u), u] + ([np.sum(u * q, axis=1)[:, None]] if scale else [])
+        jac = np.hstack(columns)                 # d distance / d(rotation vector, shift[, log s])
         hessian, gradient = jac.T @ jac, jac.T @ d
         qq = q.T @ q                                          # the point-to-point metric (damping)
-        metric = np.zeros((6, 6))
+        metric = np.zeros((n_params, n_params))
         metric[:3, :3] = np.trace(qq) * np.eye(3) - qq
-        metric[3:, 3:] = len(q) * np.eye(3)
+        metric[3:6, 3:6] = len(q) * np.eye(3)
+        if scale:
+            # half the Gauss-Newton model of G = e^(-log s) F about the current scale
+            total = float(d @ d)
+            hessian[6, :] -= gradient
+            hessian[:, 6] -= gradient
+            hessian[6, 6] += 0.5 * total
+            gradient = gradient.copy()
+            gradient[6] -= 0.5 * total
+            metric[6, 6] = np.trace(qq)
         stalled = False
         while True:
             delta = -np.linalg.solve(hessian + damping * metric, gradient)
             rotation = Rotation.from_rotvec(delta[:3]).as_matrix()
-            shift_about_mean = m + delta[3:] - rotation @ m
-            trial = Similarity(1.0, rotation @ transform.rotation,
-                               rotation @ transform.translation + shift_about_mean)
-            moved2, found2, kept2, f2 = state(trial)
-            if f2 <= f:
+            factor = float(np.exp(delta[6])) if scale else 1.0
+            shift_about_mean = m + delta[3:6] - factor * rotation @ m
+            trial = Similarity(transform.scale * factor, rotation @ transform.rotation,
+                               factor * rotation @ transform.translation + shift_about_mean)
+            moved2, found2, kept2, f2, g2 = state(trial)
+            if g2 <= g:
                 shift = float(np.sqrt(np.mean(np.sum((moved2 - moved) ** 2, axis=1))))
-                gain = np.sqrt(f) - np.sqrt(f2)
-                transform, moved, found, kept, f = trial, moved2, found2, kept2, f2
+                gain = np.sqrt(g) - np.sqrt(g2)
+                transform, moved, found, kept, f, g = trial, moved2, found2, kept2, f2, g2
                 damping = max(damping / 3.0, 1e-9)
                 break
             damping *= 4.0
@@ -242,14 +279,16 @@ def rigid_icp(source: np.ndarray, surface: Surface, start: Similarity, *, iterat
                 break
         if stalled or shift < step_tolerance_mm or gain < tolerance_mm:
             # where the trimmed set or a closest point switches, the objective has a kink that
-            # stalls the linearisation: plain ICP's step (which never raises it) decides
-            matrix = procrustes(source[kept], found.points[kept], reflection=False, scale=False,
+            # stalls the linearisation: plain ICP's step decides
+            matrix = procrustes(source[kept], found.points[kept], reflection=False, scale=scale,
                                 return_cost=False)
             plain = Similarity.from_matrix(matrix)
-            moved2, found2, kept2, f2 = state(plain)
-            if not np.sqrt(f) - np.sqrt(f2) >= tolerance_mm:
+            if not scale:
+                plain = Similarity(1.0, plain.rotation, plain.translation)
+            moved2, found2, kept2, f2, g2 = state(plain)
+            if not np.sqrt(g) - np.sqrt(g2) >= tolerance_mm:
                 return transform, float(np.sqrt(f)), iteration, True
-            transform, moved, found, kept, f = plain, moved2, found2, kept2, f2
+            transform, moved, found, kept, f, g = plain, moved2, found2, kept2, f2, g2
             damping = 1e-3
     return transform, float(np.sqrt(f)), iterations, False
 
@@ -268,11 +307,31 @@ def rotation_between_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+class _SampledSurface:
+    """A stand-in for a `Surface` in the screening of starts: its closest point is the nearest of
+    dense area-uniform samples (a KD-tree), off the true one by about their spacing (0.1 mm on a
+    molar crown with 20,000), at a cost that does not grow with the distance (Open3D's exact query
+    takes 20x longer 1 mm off the surface than 0.05 mm off: a poor start is a far one)."""
+
+    def __init__(self, mesh: trimesh.Trimesh, n_samples: int, seed: int):
+        self.points = np.asarray(trimesh.sample.sample_surface(mesh, n_samples, seed=seed)[0])
+        self._tree = cKDTree(self.points)
+
+    def nearest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        distances, ids = self._tree.query(points)
+        return self.points[ids], distances
+
+
+#: Samples of the target that stand in for its surface while the starts are screened (`_best`).
+SCREEN_SURFACE_SAMPLES = 20000
+
+
 @dataclass
 class _Problem:
     points: np.ndarray          # source samples
     surface: Surface            # the target surface
     target_points: np.ndarray   # target samples
+    target: trimesh.Trimesh | None = None   # the target mesh (for the screening's stand-in surface)
 
     def score(self, transform: Similarity, trim_fraction: float) -> float:
         """Symmetric trimmed RMS of `transform` (see the module docstring), mm."""
@@ -306,26 +365,31 @@ def _problem(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *, n
     if not np.isfinite(points).all() or not np.isfinite(target.vertices).all():
         raise InputError("non-finite coordinates (NaN or inf) in the prediction or ground truth")
     target_points = np.asarray(trimesh.sample.sample_surface(target, n_samples, seed=seed + 1)[0])
-    return _Problem(points, surface_of(target), target_points)
+    return _Problem(points, surface_of(target), target_points, target)
 
 
-def _subproblem(problem: _Problem, n: int, rng: np.random.Generator) -> _Problem:
-    return _Problem(problem.points[rng.permutation(len(problem.points))[:n]], problem.surface,
-                    problem.target_points[rng.permutation(len(problem.target_points))[:n]])
+def _subproblem(problem: _Problem, n: int, rng: np.random.Generator, surface=None) -> _Problem:
+    return _Problem(problem.points[rng.permutation(len(problem.points))[:n]],
+                    problem.surface if surface is None else surface,
+                    problem.target_points[rng.permutation(len(problem.target_points))[:n]], problem.target)
 
 
 def _best(problem: _Problem, starts: dict[str, Similarity], *, scale: bool, trim_fraction: float,
           max_iterations: int, tolerance_mm: float, coarse_points: int = 500,
           coarse_iterations: int = 10, screen_points: int = 200, screen_iterations: int = 3,
-          screen_keep: int = 4, accelerate: bool = False) -> Alignment:
+          screen_keep: int = 4, solver: str = "plain") -> Alignment:
     """From many starts, a screening (`screen_iterations` of ICP on `screen_points` samples,
-    ranked by the symmetric score) keeps the `screen_keep` best; each of those gets a short ICP on
+    ranked by the symmetric score, closest points from `_SampledSurface`: on the nightly suite's 18
+    global alignments the same starts were kept as with the exact surface, at 0.64 of the time)
+    keeps the `screen_keep` best; each of those gets a short ICP on
     `coarse_points` samples, and the best of them (symmetric score) runs on every sample to
-    convergence (`icp`, Anderson-accelerated with `accelerate`)."""
+    convergence by `solver` (`_final`)."""
     rng = np.random.default_rng(0)
     coarse = _subproblem(problem, coarse_points, rng)
     if len(starts) > screen_keep:
-        screen = _subproblem(problem, screen_points, rng)
+        stand_in = (None if problem.target is None else
+                    _SampledSurface(problem.target, SCREEN_SURFACE_SAMPLES, seed=0))
+        screen = _subproblem(problem, screen_points, rng, surface=stand_in)
         screened = []
         for name, start in starts.items():
             transform, _, _, _ = icp(screen.points, screen.surface, start, iterations=screen_iterations,
@@ -340,17 +404,32 @@ def _best(problem: _Problem, starts: dict[str, Similarity], *, scale: bool, trim
                                   accelerate=False)
         trials.append((coarse.score(transform, trim_fraction), name, transform))
     _, name, transform = min(trials, key=lambda t: t[0])
-    transform, rmse, iterations, converged = icp(problem.points, problem.surface, transform,
-                                                  iterations=max_iterations, trim_fraction=trim_fraction,
-                                                  tolerance_mm=tolerance_mm, scale=scale,
-                                                  accelerate=accelerate)
+    transform, rmse, iterations, converged = _final(problem, transform, solver=solver, scale=scale,
+                                                     max_iterations=max_iterations,
+                                                     trim_fraction=trim_fraction, tolerance_mm=tolerance_mm)
     return Alignment(transform, rmse, iterations, name, converged)
+
+
+#: The final ICP's solvers: Levenberg-Marquardt (`lm_icp`), Anderson-accelerated and plain ICP (`icp`).
+SOLVERS = ("lm", "anderson", "plain")
+
+
+def _final(problem: _Problem, start: Similarity, *, solver: str, scale: bool, max_iterations: int,
+           trim_fraction: float, tolerance_mm: float) -> tuple[Similarity, float, int, bool]:
+    """The ICP fixed point from `start` on every sample of `problem`, by `solver` (`SOLVERS`)."""
+    if solver not in SOLVERS:
+        raise InputError(f"solver {solver!r} is not one of {', '.join(SOLVERS)}")
+    if solver == "lm":
+        return lm_icp(problem.points, problem.surface, start, iterations=max_iterations,
+                      trim_fraction=trim_fraction, tolerance_mm=tolerance_mm, scale=scale)
+    return icp(problem.points, problem.surface, start, iterations=max_iterations, trim_fraction=trim_fraction,
+               tolerance_mm=tolerance_mm, scale=scale, accelerate=solver == "anderson")
 
 
 def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,
                       n_samples: int = 5000, seed: int = 0, scale: bool = True,
                       trim_fraction: float = 0.05, max_iterations: int = 500,
-                      tolerance_mm: float = 1e-9, accelerate: bool = True) -> Alignment:
+                      tolerance_mm: float = 1e-9, solver: str = "lm") -> Alignment:
     """The LOCAL similarity that takes `source` onto `target`: ICP from the prediction's own pose
     ('own pose'), or from its own rotation and scale with the centroids matched ('own rotation'),
     whichever scores better, run to the trimmed ICP's fixed point. Parameters as
@@ -360,7 +439,8 @@ def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trim
     looser stop happened to leave the iteration. A badly fitting prediction has a flat trimmed
     objective, where plain ICP stopped by an RMS change under 1e-5 mm lay up to 0.05 mm of aligned
     RMSD and 2 degrees of rotation short of the fixed point (nightly cases, bench/metrics.py);
-    Anderson acceleration (`icp`) reaches it within 0.004 mm in about the plain iterations' time.
+    Levenberg-Marquardt (`lm_icp`, the default `solver`) reaches it in 8-17 steps, Anderson
+    acceleration (`solver="anderson"`) to within 0.025 mm in 46-117 iterations.
 
     Returns
     -------
@@ -375,14 +455,14 @@ def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trim
     shift = problem.target_points.mean(axis=0) - problem.points.mean(axis=0)
     starts = {"own pose": Similarity.identity(), "own rotation": Similarity(1.0, np.eye(3), shift)}
     return _best(problem, starts, scale=scale, trim_fraction=trim_fraction,
-                 max_iterations=max_iterations, tolerance_mm=tolerance_mm, accelerate=accelerate)
+                 max_iterations=max_iterations, tolerance_mm=tolerance_mm, solver=solver)
 
 
 def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,
                      n_samples: int = 5000, seed: int = 0, scale: bool = True,
                      trim_fraction: float = 0.05, max_iterations: int = 200,
                      tolerance_mm: float = 1e-6, also: dict[str, Similarity] | None = None,
-                     accelerate: bool = True, screen_keep: int | None = 4) -> Alignment:
+                     solver: str = "lm", screen_keep: int | None = 4) -> Alignment:
     """The GLOBAL similarity that takes `source` onto the surface of `target`, from any pose (the
     shape-only score; see the module docstring).
 
@@ -407,8 +487,9 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
     also : dict of str to Similarity, optional
         More starts (a local refinement already found, say: when it wins, the final ICP from it
         converges at once).
-    accelerate : bool
-        Anderson-accelerated final ICP (`icp`); False: plain ICP.
+    solver : {'lm', 'anderson', 'plain'}
+        How the final ICP reaches its fixed point: Levenberg-Marquardt (`lm_icp`), Anderson-
+        accelerated or plain ICP (`icp`).
     screen_keep : int or None
         Starts kept after the cheap screening for the coarse ICP; None: every start gets it (the
         exhaustive search, about 5x the coarse work).
@@ -451,16 +532,16 @@ def align_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trime
               for name, rotation in rotations.items()}
     starts.update(also or {})
     best = _best(problem, starts, scale=scale, trim_fraction=trim_fraction,
-                 max_iterations=max_iterations, tolerance_mm=tolerance_mm, accelerate=accelerate,
+                 max_iterations=max_iterations, tolerance_mm=tolerance_mm, solver=solver,
                  screen_keep=screen_keep if screen_keep is not None else len(starts))
     # a converged alignment given in `also` is kept when the search's winner is no better on every
     # sample (the coarse ranking uses a subsample)
     score = problem.score(best.transform, trim_fraction)
     for name, transform in (also or {}).items():
         if problem.score(transform, trim_fraction) <= score:
-            refined, rmse, iterations, converged = icp(
-                problem.points, problem.surface, transform, iterations=max_iterations,
-                trim_fraction=trim_fraction, tolerance_mm=tolerance_mm, scale=scale, accelerate=accelerate)
+            refined, rmse, iterations, converged = _final(
+                problem, transform, solver=solver, scale=scale, max_iterations=max_iterations,
+                trim_fraction=trim_fraction, tolerance_mm=tolerance_mm)
             best = Alignment(refined, rmse, iterations, name, converged)
             score = problem.score(refined, trim_fraction)
     return best

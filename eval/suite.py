@@ -716,31 +716,50 @@ def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict,
         tasks.cancel()
 
 
+def _dask_cases(jobs: list[tuple]) -> list[dict]:
+    """`_dask_case` for each argument tuple of `jobs`, in turn, in this process."""
+    return [_dask_case(*job) for job in jobs]
+
+
+def _by_sample(todo: list[Case], samples: list[Path], workers: int) -> list[list[int]]:
+    """The indices of `todo` in groups of one sample each, in the order the samples first appear,
+    split so that no group holds more than ceil(n / (2 workers)) cases: a worker process then runs
+    the methods of one sample one after the other and aligns the sample once (`recon.align`'s
+    memo), while every worker still gets work."""
+    limit = max(1, -(-len(todo) // (2 * workers)))
+    groups: dict[Path, list[int]] = {}
+    for index, sample in enumerate(samples):
+        groups.setdefault(sample, []).append(index)
+    return [group[i:i + limit] for group in groups.values() for i in range(0, len(group), limit)]
+
+
 def _process_cases(suite: SuiteConfig, todo: list[Case], datasets: dict, workers: int, *, run: Path,
                    base: Path, finish: Callable[[dict], None]) -> None:
     """Run the `todo` cases in `workers` processes of this machine (each rebuilds a case's method
-    from its suite entry once, as a dask worker does: `_dask_case`), and `finish` each record here,
-    in the order they end. Processes, not threads: most of a case is Python that holds the GIL. A
-    worker process that dies fails its case, not the run."""
+    from its suite entry once, as a dask worker does: `_dask_case`), the cases of one sample
+    together (`_by_sample`), and `finish` each record here, in the order the groups end. Processes,
+    not threads: most of a case is Python that holds the GIL. A worker process that dies fails the
+    cases of its group, not the run."""
     run_abs, base_abs = Path(os.path.abspath(run)), Path(os.path.abspath(base))
+    samples = [Path(os.path.abspath(_sample_of(case, datasets))) for case in todo]
     context = multiprocessing.get_context("spawn")    # no fork of a process with Dr.Jit's threads
     with ProcessPoolExecutor(workers, mp_context=context) as pool:
         futures = {}
-        for case in todo:
-            sample = Path(os.path.abspath(_sample_of(case, datasets)))
-            future = pool.submit(_dask_case, case, str(base_abs), str(sample),
-                                 str(run_abs / "cases" / case.id), suite.metrics, str(run_abs),
-                                 _worker_siblings(suite, case, datasets))
-            futures[future] = (case, sample)
+        for group in _by_sample(todo, samples, workers):
+            jobs = [(todo[i], str(base_abs), str(samples[i]), str(run_abs / "cases" / todo[i].id),
+                     suite.metrics, str(run_abs), _worker_siblings(suite, todo[i], datasets)) for i in group]
+            futures[pool.submit(_dask_cases, jobs)] = group
         try:
             for future in as_completed(futures):
-                case, sample = futures[future]
+                group = futures[future]
                 try:
-                    record = future.result()
-                except Exception as error:  # noqa: BLE001  (a dead worker process: this case fails)
-                    record = _failed_record(case, sample, run,
-                                            f"worker process: {type(error).__name__}: {error}")
-                finish(record)
+                    records = future.result()
+                except Exception as error:  # noqa: BLE001  (a dead worker process: its cases fail)
+                    records = [_failed_record(todo[i], samples[i], run,
+                                              f"worker process: {type(error).__name__}: {error}")
+                               for i in group]
+                for record in records:
+                    finish(record)
         except BaseException:
             for future in futures:
                 future.cancel()

@@ -20,6 +20,12 @@ tooth mask (the seed paper's "Image-template alignment", first stage).
    Euclidean distance to the mask's edge, over rotation, translation and scale; a weak prior keeps
    log(scale) near 0, since scale and depth are nearly interchangeable in one calibrated view.
 
+The alignment is a pure function of the template, the mask, K and the options, and the costliest
+step a method shares: the paper's method and both of its baselines align the same SSM mean to the
+same mask. The last `MEMO_SIZE` alignments are therefore kept in the process, keyed by a digest of
+every input (`align_template`), so a suite's methods on one sample align it once; each call returns
+its own copy.
+
 References
 ----------
 Seed paper, "Image-template alignment and occlusal surface reconstruction" (E_align, IoU grid search).
@@ -27,7 +33,9 @@ Seed paper, "Image-template alignment and occlusal surface reconstruction" (E_al
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import hashlib
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -342,6 +350,8 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
     Returns
     -------
     TemplateAlignment
+        A new object on every call; an input seen among the last `MEMO_SIZE` calls of this process
+        gets that call's answer again, not a new search (module docstring).
 
     Raises
     ------
@@ -353,6 +363,32 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
         raise InputError(f"the mask holds {int(mask.sum())} pixels; alignment needs a visible tooth")
     if len(template.faces) == 0:
         raise InputError("the template mesh has no faces")
+    vertices = np.asarray(template.vertices, dtype=np.float64)
+    faces = np.asarray(template.faces)
+    prior = None if mesial_prior is None else np.asarray(mesial_prior, dtype=np.float64)
+    settings = (max_tilt_deg, tilt_step_deg, roll_step_deg, raster_scale, n_refine, scale_prior_sigma,
+                rounds, grid_faces, prior_window_deg, prior is None)
+    key = _digest(vertices, faces, np.packbits(mask), np.asarray(K, dtype=np.float64), np.asarray(mask.shape),
+                  *(() if prior is None else (prior,)), options=settings)
+    found = _MEMO.get(key)
+    if found is None:
+        found = _align(template, mask, K, max_tilt_deg=max_tilt_deg, tilt_step_deg=tilt_step_deg,
+                       roll_step_deg=roll_step_deg, raster_scale=raster_scale, n_refine=n_refine,
+                       scale_prior_sigma=scale_prior_sigma, rounds=rounds, grid_faces=grid_faces,
+                       mesial_prior=mesial_prior, prior_window_deg=prior_window_deg)
+        _MEMO[key] = found
+        while len(_MEMO) > MEMO_SIZE:
+            _MEMO.popitem(last=False)
+    else:
+        _MEMO.move_to_end(key)
+    return _copy(found)
+
+
+def _align(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *, max_tilt_deg: float,
+           tilt_step_deg: float, roll_step_deg: float, raster_scale: float, n_refine: int,
+           scale_prior_sigma: float, rounds: int, grid_faces: int, mesial_prior: np.ndarray | None,
+           prior_window_deg: float) -> TemplateAlignment:
+    """`align_template` after its checks, without the memo."""
     vertices, faces = np.asarray(template.vertices, float), np.asarray(template.faces)
     coarse_v, coarse_f = _coarse(template, grid_faces)
     shape = mask.shape
@@ -430,3 +466,25 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
     # same coarse IoU, and only the polished silhouettes tell them apart
     pose, _, rms, history = max((polish(p, s) for s, p in refined), key=lambda r: r[1])
     return TemplateAlignment(pose, score(pose, full=True), grid_iou, rms, n_grid, history)
+
+
+#: How many alignments `align_template` keeps (least recently used out first).
+MEMO_SIZE = 8
+_MEMO: OrderedDict[str, TemplateAlignment] = OrderedDict()
+
+
+def _digest(*arrays: np.ndarray, options: tuple) -> str:
+    """A digest of the arrays (dtype, shape and bytes) and the options' repr."""
+    h = hashlib.blake2b(digest_size=20)
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    h.update(repr(options).encode())
+    return h.hexdigest()
+
+
+def _copy(alignment: TemplateAlignment) -> TemplateAlignment:
+    pose = alignment.pose
+    return replace(alignment, pose=Similarity(pose.scale, pose.rotation.copy(), pose.translation.copy()),
+                   history=list(alignment.history))

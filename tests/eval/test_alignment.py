@@ -3,7 +3,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from eval.alignment import _problem, align_similarity, icp, refine_similarity, rigid_icp
+from eval.alignment import _problem, align_similarity, icp, lm_icp, refine_similarity, rigid_icp
 from synth.core.errors import InputError
 from synth.core.surface import surface_of
 from synth.core.transform import Similarity
@@ -119,7 +119,7 @@ def test_the_screened_search_keeps_the_exhaustive_searchs_answer(euler_deg=(160,
     source.vertices = Similarity(0.9, Rotation.from_euler("xyz", euler_deg, degrees=True).as_matrix(),
                                  np.array([1.0, 2.0, -1.0])).apply(target.vertices)
     fast = align_similarity(source, target, n_samples=3000)
-    exhaustive = align_similarity(source, target, n_samples=3000, accelerate=False, screen_keep=None)
+    exhaustive = align_similarity(source, target, n_samples=3000, solver="plain", screen_keep=None)
     assert fast.start == exhaustive.start
     moved = fast.transform.apply(source.vertices), exhaustive.transform.apply(source.vertices)
     assert np.abs(moved[0] - moved[1]).max() < 2e-3
@@ -130,18 +130,52 @@ def test_local_refinement_runs_to_the_fixed_point_where_the_objective_is_flat():
     # optimum, where a stop on a small RMS change (plain ICP, 1e-5 mm) leaves the rotation short
     gt, pred = _bumpy_ellipsoid_pair()
     found = refine_similarity(pred, gt, n_samples=2000)
+    anderson = refine_similarity(pred, gt, n_samples=2000, solver="anderson")
     problem = _problem(pred, gt, n_samples=2000, seed=0, trim_fraction=0.05)
-    fixed, _, _, converged = icp(problem.points, problem.surface, Similarity.identity(), iterations=5000,
-                                 trim_fraction=0.05, tolerance_mm=1e-11, scale=True)
+    fixed, fixed_rms, _, converged = icp(problem.points, problem.surface, Similarity.identity(),
+                                         iterations=5000, trim_fraction=0.05, tolerance_mm=1e-11, scale=True)
     assert converged and found.converged
-    early = refine_similarity(pred, gt, n_samples=2000, accelerate=False, tolerance_mm=1e-5)
+    early = refine_similarity(pred, gt, n_samples=2000, solver="plain", tolerance_mm=1e-5)
     assert abs(early.transform.rotation_deg - fixed.rotation_deg) > 0.5  # the case is a flat one
-    assert abs(found.transform.rotation_deg - fixed.rotation_deg) < 0.05
-    # one more plain ICP step from the result barely moves the points
-    step, _, _, _ = icp(problem.points, problem.surface, found.transform, iterations=1, trim_fraction=0.05,
-                        tolerance_mm=0.0, scale=True)
-    moved = step.apply(problem.points) - found.transform.apply(problem.points)
-    assert np.sqrt(np.mean(np.sum(moved ** 2, axis=1))) < 1e-4
+    # the objective is so flat that plain ICP still creeps after 5000 iterations; both solvers stop
+    # within 0.1 deg (0.006 mm) of where it is, at a trimmed RMS within 0.01 micrometre of it
+    for result in (found, anderson):
+        assert abs(result.transform.rotation_deg - fixed.rotation_deg) < 0.1
+        assert abs(result.rmse_mm - fixed_rms) < 1e-5
+        # one more plain ICP step from the result barely moves the points
+        step, _, _, _ = icp(problem.points, problem.surface, result.transform, iterations=1,
+                            trim_fraction=0.05, tolerance_mm=0.0, scale=True)
+        moved = step.apply(problem.points) - result.transform.apply(problem.points)
+        assert np.sqrt(np.mean(np.sum(moved ** 2, axis=1))) < 1e-4
+    # Levenberg-Marquardt lands on the fixed point in fewer steps than Anderson's iterations
+    assert found.iterations < anderson.iterations / 2, (found.iterations, anderson.iterations)
+    moved = found.transform.apply(problem.points) - fixed.apply(problem.points)
+    assert np.sqrt(np.mean(np.sum(moved ** 2, axis=1))) < 0.01
+    with pytest.raises(InputError, match="solver 'newton' is not one of lm, anderson, plain"):
+        refine_similarity(pred, gt, n_samples=200, solver="newton")
+
+
+def test_lm_icp_with_scale_recovers_a_known_similarity_at_plain_icps_fixed_point():
+    # the spread-ratio scale of ICP's Procrustes step, not a least-squares one: the same fixed point
+    target = _asymmetric_shape()
+    true = Similarity(1.08, Rotation.from_euler("xyz", (7, -5, 9), degrees=True).as_matrix(),
+                      np.array([0.4, -0.2, 0.3]))
+    points = true.apply(trimesh.sample.sample_surface(target, 3000, seed=1)[0])
+    surface = surface_of(target)
+    found, rms, steps, converged = lm_icp(points, surface, Similarity.identity(), trim_fraction=0.05,
+                                          scale=True)
+    assert converged and rms < 1e-4 and steps < 20
+    assert np.abs(found.matrix - np.linalg.inv(true.matrix)).max() < 1e-4
+    # a partial, noisy copy (a patch of the surface, off it by noise): where plain ICP ends too
+    keep = points[:, 2] > np.percentile(points[:, 2], 40)
+    noisy = keep.nonzero()[0]
+    partial = points[noisy] + np.random.default_rng(0).normal(0, 0.05, (len(noisy), 3))
+    fixed, _, _, plain_ok = icp(partial, surface, Similarity.identity(), iterations=20000, trim_fraction=0.05,
+                                tolerance_mm=1e-12, scale=True)
+    lm, _, lm_steps, lm_ok = lm_icp(partial, surface, Similarity.identity(), trim_fraction=0.05, scale=True)
+    assert lm_ok and lm_steps < 40
+    assert abs(lm.scale - fixed.scale) < 1e-4
+    assert np.sqrt(np.mean(np.sum((lm.apply(partial) - fixed.apply(partial)) ** 2, axis=1))) < 1e-3
 
 
 def test_rigid_icp_recovers_a_known_rigid_motion_in_a_few_steps():

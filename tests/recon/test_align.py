@@ -159,3 +159,65 @@ def test_the_shape_fit_lands_in_the_same_place_from_starts_1e9_rad_apart(sjtu_ss
     (pose_a, b_a), (pose_b, b_b) = fits
     moved = pose_a.apply(ssm.shape(b_a)) - pose_b.apply(ssm.shape(b_b))
     assert np.abs(moved).max() < 0.01
+
+
+def test_alignments_are_memoized_by_every_input(monkeypatch):
+    import recon.align as align_module
+
+    calls = []
+
+    def fake(template, mask, K, **options):
+        calls.append(options)
+        return align_module.TemplateAlignment(Similarity(1.0 + len(calls), np.eye(3), np.zeros(3)),
+                                              0.9, 0.8, 1.0, 10, [0.8, 0.9])
+
+    monkeypatch.setattr(align_module, "_align", fake)
+    monkeypatch.setattr(align_module, "_MEMO", type(align_module._MEMO)())
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=5.0)
+    mask = np.zeros((72, 128), bool)
+    mask[20:50, 30:80] = True
+    first = align_template(sphere, mask, OV9734_K)
+    again = align_template(sphere, mask.astype(np.uint8), OV9734_K)    # the same mask, another dtype
+    assert len(calls) == 1 and again.pose.scale == first.pose.scale == 2.0
+    again.history.append(0.0)
+    again.pose.rotation[0, 0] = 5.0                     # a caller's change stays its own
+    third = align_template(sphere, mask, OV9734_K)
+    assert third.history == [0.8, 0.9] and third.pose.rotation[0, 0] == 1.0 and len(calls) == 1
+
+    moved = mask.copy()
+    moved[20, 29] = True
+    other_k = OV9734_K.copy()
+    other_k[0, 2] += 0.5
+    other_mesh = trimesh.Trimesh(sphere.vertices * 1.001, sphere.faces, process=False)
+    variants = [dict(mask=moved), dict(K=other_k), dict(template=other_mesh),
+                dict(options=dict(mesial_prior=np.array([0.0, 1.0]))),
+                dict(options=dict(mesial_prior=np.array([1.0, 0.0]))),
+                dict(options=dict(roll_step_deg=10.0))]
+    for n, variant in enumerate(variants, start=2):
+        align_template(variant.get("template", sphere), variant.get("mask", mask), variant.get("K", OV9734_K),
+                       **variant.get("options", {}))
+        assert len(calls) == n, variant
+    assert calls[-1]["roll_step_deg"] == 10.0
+
+    for n in range(align_module.MEMO_SIZE):             # the oldest entries leave the memo
+        small = np.zeros((72, 128), bool)
+        small[10:30 + n, 10:30] = True
+        align_template(sphere, small, OV9734_K)
+    before = len(calls)
+    align_template(sphere, mask, OV9734_K)
+    assert len(calls) == before + 1
+
+
+def test_a_memoized_alignment_is_the_search_s_own_answer():
+    import recon.align as align_module
+
+    template = _procedural_template()
+    mask = render_silhouette(template.vertices, template.faces, OV9734_K, _perturbed_view(2), (720, 1280))
+    direct = align_module._align(template, mask, OV9734_K, max_tilt_deg=60.0, tilt_step_deg=15.0,
+                                 roll_step_deg=15.0, raster_scale=0.25, n_refine=4, scale_prior_sigma=0.05,
+                                 rounds=3, grid_faces=1500, mesial_prior=None, prior_window_deg=90.0)
+    first, second = align_template(template, mask, OV9734_K), align_template(template, mask, OV9734_K)
+    for found in (first, second):
+        assert found.pose.scale == direct.pose.scale and found.iou == direct.iou
+        np.testing.assert_array_equal(found.pose.rotation, direct.pose.rotation)
+        np.testing.assert_array_equal(found.pose.translation, direct.pose.translation)
