@@ -669,6 +669,16 @@ def _dask_case(case: Case, base: str, sample: str, case_dir: str, metrics: Metri
                      siblings={int(v): Path(p) for v, p in (siblings or {}).items()})
 
 
+def _needed(suite: SuiteConfig, case: Case, sibling_methods: frozenset[str]) -> set:
+    """The (tooth, view, seed) datasets a case reads: its own, and for a method of
+    `sibling_methods` the same tooth and seed in every view of the suite."""
+    keys = {case.dataset_key}
+    if case.method.name in sibling_methods:
+        tooth, _, seed = case.dataset_key
+        keys |= {(tooth, view, seed) for view in suite.views}
+    return keys
+
+
 def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict, plan: dict | None, *,
                    run: Path, base: Path, finish: Callable[[dict], None], progress: bool,
                    sibling_methods: frozenset[str] = frozenset()) -> None:
@@ -678,11 +688,7 @@ def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict,
     run_abs, base_abs = Path(os.path.abspath(run)), Path(os.path.abspath(base))
 
     def needed(case: Case) -> set:
-        keys = {case.dataset_key}
-        if case.method.name in sibling_methods:
-            tooth, _, seed = case.dataset_key
-            keys |= {(tooth, view, seed) for view in suite.views}
-        return keys
+        return _needed(suite, case, sibling_methods)
 
     def sample_of(case: Case) -> Path:
         return Path(os.path.abspath(_sample_of(case, datasets)))
@@ -716,6 +722,15 @@ def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict,
         tasks.cancel()
 
 
+def _warm_worker(entries: list[MethodEntry], base: str) -> None:
+    """Build a worker process's methods (its imports, `_WORKER_METHODS`) before its first case,
+    while this process renders the first sample."""
+    for entry in entries:
+        key = (entry.model_dump_json(), base)
+        if key not in _WORKER_METHODS:
+            _WORKER_METHODS[key] = _method_for(entry, Path(base))
+
+
 def _dask_cases(jobs: list[tuple]) -> list[dict]:
     """`_dask_case` for each argument tuple of `jobs`, in turn, in this process."""
     return [_dask_case(*job) for job in jobs]
@@ -734,32 +749,64 @@ def _by_sample(todo: list[Case], samples: list[Path], workers: int) -> list[list
 
 
 def _process_cases(suite: SuiteConfig, todo: list[Case], datasets: dict, workers: int, *, run: Path,
-                   base: Path, finish: Callable[[dict], None]) -> None:
+                   base: Path, finish: Callable[[dict], None], plan: dict | None = None,
+                   progress: bool = True, sibling_methods: frozenset[str] = frozenset()) -> None:
     """Run the `todo` cases in `workers` processes of this machine (each rebuilds a case's method
     from its suite entry once, as a dask worker does: `_dask_case`), the cases of one sample
     together (`_by_sample`), and `finish` each record here, in the order the groups end. Processes,
     not threads: most of a case is Python that holds the GIL. A worker process that dies fails the
-    cases of its group, not the run."""
+    cases of its group, not the run.
+
+    With a `plan` (`plan_datasets`), this process renders its datasets one after the other while
+    the workers run the cases of those already complete (a case of `sibling_methods` once its
+    datasets in every view are). Nightly suite on two cores, fresh: 87.6 s, against 99.6 s when
+    each sample's cases started as soon as it was written (the renderer's threads and the cases
+    then compete for longer) and about 127 s when each dataset was rendered in two processes
+    before any case ran."""
     run_abs, base_abs = Path(os.path.abspath(run)), Path(os.path.abspath(base))
-    samples = [Path(os.path.abspath(_sample_of(case, datasets))) for case in todo]
+    samples = {case.id: Path(os.path.abspath(_sample_of(case, datasets))) for case in todo}
     context = multiprocessing.get_context("spawn")    # no fork of a process with Dr.Jit's threads
     with ProcessPoolExecutor(workers, mp_context=context) as pool:
-        futures = {}
-        for group in _by_sample(todo, samples, workers):
-            jobs = [(todo[i], str(base_abs), str(samples[i]), str(run_abs / "cases" / todo[i].id),
-                     suite.metrics, str(run_abs), _worker_siblings(suite, todo[i], datasets)) for i in group]
-            futures[pool.submit(_dask_cases, jobs)] = group
-        try:
-            for future in as_completed(futures):
-                group = futures[future]
+        futures: dict = {}
+
+        def submit(cases: list[Case]) -> None:
+            for group in _by_sample(cases, [samples[c.id] for c in cases], workers):
+                members = [cases[i] for i in group]
+                jobs = [(c, str(base_abs), str(samples[c.id]), str(run_abs / "cases" / c.id), suite.metrics,
+                         str(run_abs), _worker_siblings(suite, c, datasets)) for c in members]
+                futures[pool.submit(_dask_cases, jobs)] = members
+
+        def collect(wait: bool = False) -> None:
+            done = list(as_completed(futures)) if wait else [f for f in futures if f.done()]
+            for future in done:
+                members = futures.pop(future)
                 try:
                     records = future.result()
                 except Exception as error:  # noqa: BLE001  (a dead worker process: its cases fail)
-                    records = [_failed_record(todo[i], samples[i], run,
+                    records = [_failed_record(c, samples[c.id], run,
                                               f"worker process: {type(error).__name__}: {error}")
-                               for i in group]
+                               for c in members]
                 for record in records:
                     finish(record)
+
+        try:
+            if plan is None:
+                submit(todo)
+            else:
+                entries = list({c.method.model_dump_json(): c.method for c in todo}.values())
+                for _ in range(workers):
+                    pool.submit(_warm_worker, entries, str(base_abs))
+                complete: set = set()
+                waiting = list(todo)
+
+                for key, (config, root) in plan.items():
+                    if not _dataset_complete(suite, config, root, key[2]):
+                        _render_dataset(suite, config, root, key, progress=progress, after_sample=collect)
+                    complete.add(key)
+                    submit([c for c in waiting if _needed(suite, c, sibling_methods) <= complete])
+                    waiting = [c for c in waiting if not _needed(suite, c, sibling_methods) <= complete]
+                    collect()
+            collect(wait=True)
         except BaseException:
             for future in futures:
                 future.cancel()
@@ -905,9 +952,9 @@ def _run_suite(suite: SuiteConfig, run: Path, base: Path, methods: dict, cases: 
             datasets = {"dataset": photo_root}
         elif suite.dataset is not None:
             datasets = {"dataset": root}
-        elif client is None:
+        elif client is None and workers == 1:
             datasets = prepare_datasets(suite, root, base=base, workers=workers, progress=progress)
-        else:  # rendered on the cluster, each one's cases started as soon as it is complete
+        else:  # rendered here or on the cluster, each one's cases started as soon as it is complete
             plan = plan_datasets(suite, root, base=base)
             datasets = {key: folder for key, (_, folder) in plan.items()}
     except BaseException:
@@ -945,7 +992,9 @@ def _run_suite(suite: SuiteConfig, run: Path, base: Path, methods: dict, cases: 
             for case in todo:
                 finish(job(case))
         else:
-            _process_cases(suite, todo, datasets, workers, run=run, base=base, finish=finish)
+            _process_cases(suite, todo, datasets, workers, run=run, base=base, finish=finish, plan=plan,
+                           progress=progress,
+                           sibling_methods=frozenset(n for n, m in methods.items() if wants_sibling_views(m)))
     finally:
         if bar is not None:
             bar.close()

@@ -4,6 +4,7 @@ turns it into the distorted OV9734 image, so a render matches OpenCV's projectio
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -14,7 +15,7 @@ import numpy as np
 from synth.core.camera import Camera
 from synth.core.errors import InputError
 
-__all__ = ["Canvas", "undistorted_canvas", "distortion_maps", "remap", "mitsuba_sensor"]
+__all__ = ["Canvas", "undistorted_canvas", "pixel_rays", "distortion_maps", "remap", "mitsuba_sensor"]
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,29 @@ def undistorted_canvas(camera: Camera, *, margin_px: int = 3, supersample: float
                   cy=float(top))
 
 
+def pixel_rays(camera: Camera) -> np.ndarray:
+    """The normalised undistorted coordinates (x/z, y/z) of every pixel centre of the camera's
+    image, row by row (`Camera.undistort_pixels` of the pixel grid): computed once per intrinsics
+    in a process (0.7 s for 1280x720; every dataset of a suite has the same camera).
+
+    Returns
+    -------
+    (height * width, 2) float64, read-only
+    """
+    return _pixel_rays(camera.width, camera.height, np.asarray(camera.K, np.float64).tobytes(),
+                       np.asarray(camera.dist, np.float64).tobytes())
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_rays(width: int, height: int, k: bytes, dist: bytes) -> np.ndarray:
+    camera = Camera(width, height, np.frombuffer(k).reshape(3, 3).copy(), np.frombuffer(dist).copy(),
+                    np.eye(4))
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    rays = camera.undistort_pixels(np.c_[u.ravel(), v.ravel()])
+    rays.flags.writeable = False
+    return rays
+
+
 def distortion_maps(camera: Camera, canvas: Canvas) -> tuple[np.ndarray, np.ndarray]:
     """`cv2.remap` maps from the canvas to the camera's distorted image.
 
@@ -79,11 +103,10 @@ def distortion_maps(camera: Camera, canvas: Canvas) -> tuple[np.ndarray, np.ndar
     -------
     map_x, map_y : (height, width) float32
     """
-    u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64),
-                       np.arange(camera.height, dtype=np.float64))
-    normalised = camera.undistort_pixels(np.c_[u.ravel(), v.ravel()])
-    map_x = (normalised[:, 0] * canvas.focal_px + canvas.cx).reshape(u.shape).astype(np.float32)
-    map_y = (normalised[:, 1] * canvas.focal_px + canvas.cy).reshape(u.shape).astype(np.float32)
+    normalised = pixel_rays(camera)
+    shape = (camera.height, camera.width)
+    map_x = (normalised[:, 0] * canvas.focal_px + canvas.cx).reshape(shape).astype(np.float32)
+    map_y = (normalised[:, 1] * canvas.focal_px + canvas.cy).reshape(shape).astype(np.float32)
     return map_x, map_y
 
 

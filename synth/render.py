@@ -101,7 +101,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from synth.canvas import distortion_maps, mitsuba_sensor, remap, undistorted_canvas
+from synth.canvas import distortion_maps, mitsuba_sensor, pixel_rays, remap, undistorted_canvas
 from synth.core.camera import Camera
 from synth.materials import (
     SPECULAR_KEYS,
@@ -685,8 +685,7 @@ class RenderWorker:
         cam = sample.camera
         self._canvas = undistorted_canvas(cam)
         self._maps = distortion_maps(cam, self._canvas)
-        v, u = np.mgrid[0:cam.height, 0:cam.width]
-        xy = cam.undistort_pixels(np.c_[u.ravel(), v.ravel()].astype(np.float64))
+        xy = pixel_rays(cam)
         d = np.c_[xy, np.ones(len(xy))]
         self._dirs_cam = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float64)
         self._camera_key = (cam.width, cam.height, cam.K.tobytes(), cam.dist.tobytes())

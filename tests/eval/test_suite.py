@@ -301,3 +301,33 @@ def test_worker_groups_keep_a_sample_s_cases_together_and_every_worker_busy():
     mixed = [Path(p) for p in "abacbcaaaaa"]                 # 11 cases, 1 worker: at most 6 a group
     groups = _by_sample([None] * 11, mixed, 1)
     assert groups == [[0, 2, 6, 7, 8, 9], [10], [1, 4], [3, 5]]
+
+
+def test_worker_processes_render_here_one_dataset_at_a_time_and_score_as_one_process(tmp_path, monkeypatch):
+    import eval.suite as suite_module
+    from synth.core.dataset import read_manifest
+
+    workers_of_renders = []
+    render = suite_module._render_dataset
+
+    def spy(*args, **kwargs):
+        workers_of_renders.append(kwargs.get("workers", 1))
+        return render(*args, **kwargs)
+
+    monkeypatch.setattr(suite_module, "_render_dataset", spy)
+    data = oracle_suite(tmp_path / "calls.txt")
+    data.update(views=[1, 2], individuals=1, scale=0.1, spp=2)
+    suite = suite_from_dict(data)
+    two = run_suite(suite, tmp_path / "two", base=DATA, data_dir=tmp_path / "data2", workers=2, report=False,
+                    progress=False)
+    assert workers_of_renders == [1, 1]           # each dataset in this process, before its cases
+    one = run_suite(suite, tmp_path / "one", base=DATA, data_dir=tmp_path / "data1", report=False,
+                    progress=False)
+    key = ["method", "view"]
+    a = one.table.sort_values(key).reset_index(drop=True)
+    b = two.table.sort_values(key).reset_index(drop=True)
+    assert list(a["status"]) == list(b["status"]) == ["error", "error", "ok", "ok"]
+    assert np.allclose(a["rmsd_mm"], b["rmsd_mm"], equal_nan=True)
+    for dataset_key, folder in one.datasets.items():   # and the same files, byte for byte
+        files = [r["files"] for r in read_manifest(folder)]
+        assert files == [r["files"] for r in read_manifest(two.datasets[dataset_key])]

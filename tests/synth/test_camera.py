@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from synth.canvas import distortion_maps, mitsuba_sensor, remap, undistorted_canvas
+from synth.canvas import distortion_maps, mitsuba_sensor, pixel_rays, remap, undistorted_canvas
 from synth.core.camera import OV9734_K, Camera, look_at, paper_view, random_view, view2_rotation
 from synth.core.errors import InputError
 
@@ -158,3 +158,17 @@ def test_a_mitsuba_render_through_the_recipe_matches_opencv_projection():
     expected = cam.project(points)
     error = np.array([np.linalg.norm(centres - p, axis=1).min() for p in expected])
     assert error.max() < 0.1, error
+
+
+def test_pixel_rays_are_the_undistorted_pixel_grid_computed_once_per_intrinsics():
+    camera = Camera.ov9734(paper_view(1))
+    v, u = np.mgrid[0:camera.height, 0:camera.width]
+    expected = camera.undistort_pixels(np.c_[u.ravel(), v.ravel()].astype(np.float64))
+    rays = pixel_rays(camera)
+    np.testing.assert_array_equal(rays, expected)
+    assert not rays.flags.writeable
+    assert pixel_rays(Camera.ov9734(paper_view(2))) is rays          # another pose, the same rays
+    other = Camera.ov9734(paper_view(1))
+    other.dist[0] += 0.01
+    changed = pixel_rays(other)
+    assert changed is not rays and np.abs(changed - rays).max() > 1e-4
