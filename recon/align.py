@@ -23,7 +23,7 @@ tooth mask (the seed paper's "Image-template alignment", first stage).
 The alignment is a pure function of the template, the mask, K and the options, and the costliest
 step a method shares: the paper's method and both of its baselines align the same SSM mean to the
 same mask. The last `MEMO_SIZE` alignments are therefore kept in the process, keyed by a digest of
-every input (`align_template`), so a suite's methods on one sample align it once; each call returns
+every input (`recon.memo`), so a suite's methods on one sample align it once; each call returns
 its own copy.
 
 References
@@ -33,8 +33,6 @@ Seed paper, "Image-template alignment and occlusal surface reconstruction" (E_al
 
 from __future__ import annotations
 
-import hashlib
-from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -44,6 +42,7 @@ from scipy import ndimage
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from recon.memo import Memo, digest
 from synth.core.camera import Camera
 from synth.core.errors import InputError
 from synth.core.transform import Similarity
@@ -368,19 +367,15 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
     prior = None if mesial_prior is None else np.asarray(mesial_prior, dtype=np.float64)
     settings = (max_tilt_deg, tilt_step_deg, roll_step_deg, raster_scale, n_refine, scale_prior_sigma,
                 rounds, grid_faces, prior_window_deg, prior is None)
-    key = _digest(vertices, faces, np.packbits(mask), np.asarray(K, dtype=np.float64), np.asarray(mask.shape),
-                  *(() if prior is None else (prior,)), options=settings)
+    key = digest(vertices, faces, np.packbits(mask), np.asarray(K, dtype=np.float64), np.asarray(mask.shape),
+                 prior, options=settings)
     found = _MEMO.get(key)
     if found is None:
         found = _align(template, mask, K, max_tilt_deg=max_tilt_deg, tilt_step_deg=tilt_step_deg,
                        roll_step_deg=roll_step_deg, raster_scale=raster_scale, n_refine=n_refine,
                        scale_prior_sigma=scale_prior_sigma, rounds=rounds, grid_faces=grid_faces,
                        mesial_prior=mesial_prior, prior_window_deg=prior_window_deg)
-        _MEMO[key] = found
-        while len(_MEMO) > MEMO_SIZE:
-            _MEMO.popitem(last=False)
-    else:
-        _MEMO.move_to_end(key)
+        _MEMO.put(key, found)
     return _copy(found)
 
 
@@ -470,18 +465,7 @@ def _align(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *, max_ti
 
 #: How many alignments `align_template` keeps (least recently used out first).
 MEMO_SIZE = 8
-_MEMO: OrderedDict[str, TemplateAlignment] = OrderedDict()
-
-
-def _digest(*arrays: np.ndarray, options: tuple) -> str:
-    """A digest of the arrays (dtype, shape and bytes) and the options' repr."""
-    h = hashlib.blake2b(digest_size=20)
-    for a in arrays:
-        a = np.ascontiguousarray(a)
-        h.update(f"{a.dtype.str}{a.shape}".encode())
-        h.update(a.tobytes())
-    h.update(repr(options).encode())
-    return h.hexdigest()
+_MEMO = Memo(MEMO_SIZE)
 
 
 def _copy(alignment: TemplateAlignment) -> TemplateAlignment:

@@ -73,6 +73,7 @@ from recon.align import (
 )
 from recon.heightfield import height_field
 from recon.highlight import remove_highlights
+from recon.memo import Memo, digest
 from recon.sam import load_segmenter
 from recon.segmentation import segment
 from recon.ssm.model import SSM
@@ -251,6 +252,11 @@ def _outline_residuals(signed: np.ndarray, *, robust_px: float | None) -> np.nda
     return np.where(signed > 0, out, signed)
 
 
+#: How many silhouette fits `_fit_shape` keeps in a process (`recon.memo`).
+FIT_MEMO_SIZE = 8
+_FIT_MEMO = Memo(FIT_MEMO_SIZE)
+
+
 def _fit_shape(ssm: SSM, pose: Similarity, mask: np.ndarray, K: np.ndarray, *, n_modes: int, lambda2: float,
                robust_px: float | None = None, rounds: int = 3, scale: float | None = None,
                depth_mm: float | None = None, sampler: str = "cubic") -> tuple[Similarity, np.ndarray]:
@@ -262,7 +268,30 @@ def _fit_shape(ssm: SSM, pose: Similarity, mask: np.ndarray, K: np.ndarray, *, n
     `scale` and `depth_mm` (both None by default: free) hold the pose's scale, and the camera z of
     the fitted shape's vertex centroid (mm), at the given values throughout, the start included:
     the one-view scale/depth ambiguity taken away (bench/fit_causes.py).
+
+    A fit of the same inputs among the last `FIT_MEMO_SIZE` of this process is not run again
+    (`recon.memo`: `proposed` and `contour-ssm` fit the same modes to the same mask); each call
+    gets its own copy.
     """
+    mask = np.asarray(mask) > 0
+    k_all = min(n_modes, ssm.n_modes)
+    key = digest(ssm.mean, ssm.faces, ssm.modes[:, :k_all], ssm.variances[:k_all], np.packbits(mask),
+                 np.asarray(mask.shape), np.asarray(K, dtype=np.float64),
+                 np.asarray(pose.rotation, np.float64), np.asarray(pose.translation, np.float64),
+                 options=(float(pose.scale), n_modes, lambda2, robust_px, rounds, scale, depth_mm, sampler))
+    found = _FIT_MEMO.get(key)
+    if found is None:
+        found = _fit_shape_once(ssm, pose, mask, K, n_modes=n_modes, lambda2=lambda2, robust_px=robust_px,
+                                rounds=rounds, scale=scale, depth_mm=depth_mm, sampler=sampler)
+        _FIT_MEMO.put(key, found)
+    fitted, b = found
+    return Similarity(fitted.scale, fitted.rotation.copy(), fitted.translation.copy()), b.copy()
+
+
+def _fit_shape_once(ssm: SSM, pose: Similarity, mask: np.ndarray, K: np.ndarray, *, n_modes: int,
+                    lambda2: float, robust_px: float | None, rounds: int, scale: float | None,
+                    depth_mm: float | None, sampler: str) -> tuple[Similarity, np.ndarray]:
+    """`_fit_shape` without the memo."""
     distance = np.where(mask, -1.0, 1.0).astype(np.float32) * edge_distance(mask)
     if sampler == "cubic":
         sample = spline_sampler(distance)

@@ -172,7 +172,7 @@ def test_alignments_are_memoized_by_every_input(monkeypatch):
                                               0.9, 0.8, 1.0, 10, [0.8, 0.9])
 
     monkeypatch.setattr(align_module, "_align", fake)
-    monkeypatch.setattr(align_module, "_MEMO", type(align_module._MEMO)())
+    monkeypatch.setattr(align_module, "_MEMO", align_module.Memo(align_module.MEMO_SIZE))
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=5.0)
     mask = np.zeros((72, 128), bool)
     mask[20:50, 30:80] = True
@@ -221,3 +221,55 @@ def test_a_memoized_alignment_is_the_search_s_own_answer():
         assert found.pose.scale == direct.pose.scale and found.iou == direct.iou
         np.testing.assert_array_equal(found.pose.rotation, direct.pose.rotation)
         np.testing.assert_array_equal(found.pose.translation, direct.pose.translation)
+
+
+def test_silhouette_fits_are_memoized_by_every_input(monkeypatch):
+    import recon.reconstruction as reconstruction
+    from recon.memo import Memo
+    from recon.ssm.model import SSM
+
+    calls = []
+
+    def fake(ssm, pose, mask, K, **options):
+        calls.append(options)
+        n = len(calls)
+        return Similarity(1.0 + n, np.eye(3), np.zeros(3)), np.full(options["n_modes"], float(n))
+
+    monkeypatch.setattr(reconstruction, "_fit_shape_once", fake)
+    monkeypatch.setattr(reconstruction, "_FIT_MEMO", Memo(reconstruction.FIT_MEMO_SIZE))
+    sphere = trimesh.creation.icosphere(subdivisions=1, radius=5.0)
+    n = len(sphere.vertices)
+    modes = np.linalg.qr(np.random.default_rng(0).normal(size=(3 * n, 4)))[0]
+    ones = np.ones(n)
+    ssm = SSM(26, np.asarray(sphere.vertices), modes, np.array([4.0, 3.0, 2.0, 1.0]),
+              np.asarray(sphere.faces), ones, ones, ones, 0.0, 10.0)
+    mask = np.zeros((72, 128), bool)
+    mask[20:50, 30:80] = True
+    pose = Similarity(1.0, np.eye(3), np.array([0.0, 0.0, 40.0]))
+
+    def fit(**changes):
+        args = dict(ssm=ssm, pose=pose, mask=mask, K=OV9734_K, n_modes=3, lambda2=0.08)
+        args.update(changes)
+        return reconstruction._fit_shape(args.pop("ssm"), args.pop("pose"), args.pop("mask"), args.pop("K"),
+                                         **args)
+
+    first_pose, first_b = fit()
+    first_b[0] = 99.0                                      # a caller's change stays its own
+    again_pose, again_b = fit()
+    assert len(calls) == 1 and again_b[0] == 1.0 and again_pose.scale == 2.0
+    unused = modes.copy()                                  # a mode beyond the fitted ones: the same fit
+    unused[:, 3] *= -1
+    fit(ssm=SSM(26, ssm.mean, unused, ssm.variances, ssm.faces, ones, ones, ones, 0.0, 10.0))
+    assert len(calls) == 1
+    moved = mask.copy()
+    moved[20, 29] = True
+    other_modes = modes.copy()
+    other_modes[0, 2] += 1e-3
+    variants = [dict(mask=moved), dict(pose=Similarity(1.0, np.eye(3), np.array([0.0, 0.0, 40.5]))),
+                dict(n_modes=4), dict(lambda2=1.0), dict(sampler="bilinear"), dict(robust_px=2.0),
+                dict(scale=1.0), dict(depth_mm=39.0),
+                dict(ssm=SSM(26, ssm.mean, other_modes, ssm.variances, ssm.faces, ones, ones, ones, 0.0,
+                             10.0))]
+    for count, variant in enumerate(variants, start=2):
+        fit(**variant)
+        assert len(calls) == count, variant
