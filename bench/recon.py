@@ -5,8 +5,10 @@ Reads the samples of a dataset (`--dataset DIR`, e.g. one of a suite's RUN/datas
 `--n` samples of the default scene for `--tooth` into a temporary folder first. Every method of
 `recon.reconstruction.METHODS`, and ``learned-prior`` (`recon.learned_prior`, target 10 s; its
 time includes the per-vertex sigma), runs `--repeats` times on every sample with the oracle mask (the
-segmentation is then a copy; pass `--segmenter classical` to time GrabCut too); the JSON holds the
-median and maximum seconds per method and the median of each stage's time.
+segmentation is then a copy; pass `--segmenter classical` to time GrabCut too), each run with the
+per-process memo of alignments and fits emptied first (`recon.memo`: a suite's second method on a
+sample recalls the first one's); the JSON holds the median and maximum seconds per method and the
+median of each stage's time.
 
     python bench/recon.py --out bench/results/recon.json [--dataset DIR] [--ssm sjtu] [--repeats 3]
 """
@@ -29,6 +31,7 @@ sys.path.insert(0, str(REPO))
 
 from recon.learned_prior import reconstruct_learned  # noqa: E402
 from recon.methods_builtin import resolve_ssm  # noqa: E402
+from recon.memo import clear_memos  # noqa: E402
 from recon.reconstruction import METHODS, reconstruct  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
@@ -73,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
                         oracle_mask=mask)  # warm-up: imports, first kernels
             for method in args.methods:
                 for _ in range(args.repeats):
+                    clear_memos()      # each run pays for its alignment and fit (recon.memo)
                     t = time.perf_counter()
                     if method == "learned-prior":
                         _, _, info = reconstruct_learned(image, camera, {"ssm": args.ssm,

@@ -17,7 +17,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["digest", "Memo"]
+__all__ = ["digest", "Memo", "clear_memos"]
+
+#: Every `Memo` made in this process (`clear_memos`).
+_ALL: list[Memo] = []
 
 
 def digest(*arrays: Any, options: tuple = ()) -> str:
@@ -40,6 +43,7 @@ class Memo:
     def __init__(self, size: int):
         self.size = int(size)
         self._items: OrderedDict[str, Any] = OrderedDict()
+        _ALL.append(self)
 
     def __len__(self) -> int:
         return len(self._items)
@@ -58,3 +62,9 @@ class Memo:
 
     def clear(self) -> None:
         self._items.clear()
+
+
+def clear_memos() -> None:
+    """Empty every memo of this process: a timing of a step (bench/recon.py) must not time a recall."""
+    for memo in _ALL:
+        memo.clear()

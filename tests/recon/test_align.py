@@ -273,3 +273,17 @@ def test_silhouette_fits_are_memoized_by_every_input(monkeypatch):
     for count, variant in enumerate(variants, start=2):
         fit(**variant)
         assert len(calls) == count, variant
+
+
+def test_clear_memos_empties_every_memo():
+    import recon.align as align_module
+    import recon.reconstruction as reconstruction
+    from recon.memo import Memo, clear_memos
+
+    mine = Memo(2)
+    mine.put("a", 1)
+    align_module._MEMO.put("x", object())
+    reconstruction._FIT_MEMO.put("y", object())
+    clear_memos()
+    assert len(mine) == len(align_module._MEMO) == len(reconstruction._FIT_MEMO) == 0
+    assert mine.get("a") is None
