@@ -12,6 +12,7 @@ bytes, dtype and shape (`digest`); callers hand out copies, so no caller sees an
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections import OrderedDict
 from typing import Any
 
@@ -38,30 +39,35 @@ def digest(*arrays: Any, options: tuple = ()) -> str:
 
 
 class Memo:
-    """The last `size` results by key, the least recently used dropped first."""
+    """The last `size` results by key, the least recently used dropped first (safe to share
+    between threads; two threads that miss the same key both compute it)."""
 
     def __init__(self, size: int):
         self.size = int(size)
         self._items: OrderedDict[str, Any] = OrderedDict()
+        self._lock = threading.Lock()
         _ALL.append(self)
 
     def __len__(self) -> int:
         return len(self._items)
 
     def get(self, key: str) -> Any | None:
-        value = self._items.get(key)
-        if value is not None:
-            self._items.move_to_end(key)
-        return value
+        with self._lock:
+            value = self._items.get(key)
+            if value is not None:
+                self._items.move_to_end(key)
+            return value
 
     def put(self, key: str, value: Any) -> None:
-        self._items[key] = value
-        self._items.move_to_end(key)
-        while len(self._items) > self.size:
-            self._items.popitem(last=False)
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
 
     def clear(self) -> None:
-        self._items.clear()
+        with self._lock:
+            self._items.clear()
 
 
 def clear_memos() -> None:

@@ -287,3 +287,24 @@ def test_clear_memos_empties_every_memo():
     clear_memos()
     assert len(mine) == len(align_module._MEMO) == len(reconstruction._FIT_MEMO) == 0
     assert mine.get("a") is None
+
+
+def test_a_memo_shared_between_threads_keeps_its_size_and_raises_nothing():
+    from concurrent.futures import ThreadPoolExecutor
+
+    from recon.memo import Memo
+
+    memo = Memo(3)
+
+    def hammer(seed):
+        rng = np.random.default_rng(seed)
+        for _ in range(3000):
+            key = str(rng.integers(6))
+            if memo.get(key) is None:
+                memo.put(key, int(key))
+            assert len(memo) <= 3
+        return True
+
+    with ThreadPoolExecutor(4) as pool:
+        assert all(pool.map(hammer, range(4)))
+    assert len(memo) == 3 and all(memo.get(k) in (None, int(k)) for k in "012345")
