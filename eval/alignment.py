@@ -255,7 +255,6 @@ def lm_icp(source: np.ndarray, surface: Surface, start: Similarity, *, iteration
             hessian[6, :] -= gradient
             hessian[:, 6] -= gradient
             hessian[6, 6] += 0.5 * total
-            gradient = gradient.copy()
             gradient[6] -= 0.5 * total
             metric[6, 6] = np.trace(qq)
         stalled = False

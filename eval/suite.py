@@ -648,6 +648,17 @@ def _run_case(case: Case, method, sample: Path, case_dir: Path, metrics: MetricO
 _WORKER_METHODS: dict[tuple[str, str], Any] = {}
 
 
+def _worker_method(entry: MethodEntry, base: str):
+    """The method of a suite entry in a worker process, built once (`_method_for`) and kept for
+    the next case of that entry."""
+    key = (entry.model_dump_json(), base)
+    if key not in _WORKER_METHODS:
+        if len(_WORKER_METHODS) >= 32:  # a long-lived worker that ran many suites
+            _WORKER_METHODS.clear()
+        _WORKER_METHODS[key] = _method_for(entry, Path(base))
+    return _WORKER_METHODS[key]
+
+
 def _dask_case(case: Case, base: str, sample: str, case_dir: str, metrics: MetricOptions, run: str,
                siblings: dict[int, str] | None = None) -> dict:
     """`_run_case` on a dask worker (`eval.suite_cluster`) or a local worker process
@@ -660,13 +671,8 @@ def _dask_case(case: Case, base: str, sample: str, case_dir: str, metrics: Metri
         If this worker cannot see the sample folder (`require_visible`).
     """
     require_visible(Path(sample))
-    key = (case.method.model_dump_json(), base)
-    if key not in _WORKER_METHODS:
-        if len(_WORKER_METHODS) >= 32:  # a long-lived worker that ran many suites
-            _WORKER_METHODS.clear()
-        _WORKER_METHODS[key] = _method_for(case.method, Path(base))
-    return _run_case(case, _WORKER_METHODS[key], Path(sample), Path(case_dir), metrics, run=Path(run),
-                     siblings={int(v): Path(p) for v, p in (siblings or {}).items()})
+    return _run_case(case, _worker_method(case.method, base), Path(sample), Path(case_dir), metrics,
+                     run=Path(run), siblings={int(v): Path(p) for v, p in (siblings or {}).items()})
 
 
 def _needed(suite: SuiteConfig, case: Case, sibling_methods: frozenset[str]) -> set:
@@ -679,6 +685,15 @@ def _needed(suite: SuiteConfig, case: Case, sibling_methods: frozenset[str]) -> 
     return keys
 
 
+def _ready(suite: SuiteConfig, waiting: list[Case], complete: set,
+           sibling_methods: frozenset[str]) -> tuple[list[Case], list[Case]]:
+    """`waiting` split into the cases whose datasets are all `complete` (`_needed`) and the rest."""
+    ready, rest = [], []
+    for case in waiting:
+        (ready if _needed(suite, case, sibling_methods) <= complete else rest).append(case)
+    return ready, rest
+
+
 def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict, plan: dict | None, *,
                    run: Path, base: Path, finish: Callable[[dict], None], progress: bool,
                    sibling_methods: frozenset[str] = frozenset()) -> None:
@@ -686,9 +701,6 @@ def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict,
     run the `todo` cases of each on the cluster once it is complete (a case of `sibling_methods` once
     its other views' datasets are complete too); `finish` each record here."""
     run_abs, base_abs = Path(os.path.abspath(run)), Path(os.path.abspath(base))
-
-    def needed(case: Case) -> set:
-        return _needed(suite, case, sibling_methods)
 
     def sample_of(case: Case) -> Path:
         return Path(os.path.abspath(_sample_of(case, datasets)))
@@ -713,8 +725,7 @@ def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict,
                     _render_dataset(suite, config, root, key, scheduler=client, progress=progress,
                                     after_sample=tasks.collect)
                 complete.add(key)
-                ready = [c for c in waiting if needed(c) <= complete]
-                waiting = [c for c in waiting if not needed(c) <= complete]
+                ready, waiting = _ready(suite, waiting, complete, sibling_methods)
                 submit(ready)
                 tasks.collect()
         tasks.collect(wait=True)
@@ -726,9 +737,7 @@ def _warm_worker(entries: list[MethodEntry], base: str) -> None:
     """Build a worker process's methods (its imports, `_WORKER_METHODS`) before its first case,
     while this process renders the first sample."""
     for entry in entries:
-        key = (entry.model_dump_json(), base)
-        if key not in _WORKER_METHODS:
-            _WORKER_METHODS[key] = _method_for(entry, Path(base))
+        _worker_method(entry, base)
 
 
 def _dask_cases(jobs: list[tuple]) -> list[dict]:
@@ -736,12 +745,12 @@ def _dask_cases(jobs: list[tuple]) -> list[dict]:
     return [_dask_case(*job) for job in jobs]
 
 
-def _by_sample(todo: list[Case], samples: list[Path], workers: int) -> list[list[int]]:
-    """The indices of `todo` in groups of one sample each, in the order the samples first appear,
-    split so that no group holds more than ceil(n / (2 workers)) cases: a worker process then runs
-    the methods of one sample one after the other and aligns the sample once (`recon.align`'s
-    memo), while every worker still gets work."""
-    limit = max(1, -(-len(todo) // (2 * workers)))
+def _by_sample(samples: list[Path], workers: int) -> list[list[int]]:
+    """The indices of cases (given by their sample folders) in groups of one sample each, in the
+    order the samples first appear, split so that no group holds more than ceil(n / (2 workers))
+    cases: a worker process then runs the methods of one sample one after the other and aligns and
+    fits the sample once (`recon.memo`), while every worker still gets work."""
+    limit = max(1, -(-len(samples) // (2 * workers)))
     groups: dict[Path, list[int]] = {}
     for index, sample in enumerate(samples):
         groups.setdefault(sample, []).append(index)
@@ -770,7 +779,7 @@ def _process_cases(suite: SuiteConfig, todo: list[Case], datasets: dict, workers
         futures: dict = {}
 
         def submit(cases: list[Case]) -> None:
-            for group in _by_sample(cases, [samples[c.id] for c in cases], workers):
+            for group in _by_sample([samples[c.id] for c in cases], workers):
                 members = [cases[i] for i in group]
                 jobs = [(c, str(base_abs), str(samples[c.id]), str(run_abs / "cases" / c.id), suite.metrics,
                          str(run_abs), _worker_siblings(suite, c, datasets)) for c in members]
@@ -803,8 +812,8 @@ def _process_cases(suite: SuiteConfig, todo: list[Case], datasets: dict, workers
                     if not _dataset_complete(suite, config, root, key[2]):
                         _render_dataset(suite, config, root, key, progress=progress, after_sample=collect)
                     complete.add(key)
-                    submit([c for c in waiting if _needed(suite, c, sibling_methods) <= complete])
-                    waiting = [c for c in waiting if not _needed(suite, c, sibling_methods) <= complete]
+                    ready, waiting = _ready(suite, waiting, complete, sibling_methods)
+                    submit(ready)
                     collect()
             collect(wait=True)
         except BaseException:

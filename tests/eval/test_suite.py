@@ -294,12 +294,12 @@ def test_worker_groups_keep_a_sample_s_cases_together_and_every_worker_busy():
     from eval.suite import _by_sample
 
     nightly = [Path(f"s{i // 3}") for i in range(18)]          # 6 samples x 3 methods
-    groups = _by_sample([None] * 18, nightly, 2)
+    groups = _by_sample(nightly, 2)
     assert groups == [[3 * g, 3 * g + 1, 3 * g + 2] for g in range(6)]
     one_sample = [Path("s")] * 6                                # 1 sample x 6 methods: split in 3
-    assert _by_sample([None] * 6, one_sample, 2) == [[0, 1], [2, 3], [4, 5]]
+    assert _by_sample(one_sample, 2) == [[0, 1], [2, 3], [4, 5]]
     mixed = [Path(p) for p in "abacbcaaaaa"]                 # 11 cases, 1 worker: at most 6 a group
-    groups = _by_sample([None] * 11, mixed, 1)
+    groups = _by_sample(mixed, 1)
     assert groups == [[0, 2, 6, 7, 8, 9], [10], [1, 4], [3, 5]]
 
 
