@@ -35,7 +35,7 @@ from synth.core.surface import Surface, surface_of
 from synth.core.transform import Similarity
 
 __all__ = ["Alignment", "align_similarity", "refine_similarity", "icp", "lm_icp", "rigid_icp", "SOLVERS",
-           "rotation_between_deg"]
+           "REFINE_TOLERANCE_MM", "rotation_between_deg"]
 
 
 @dataclass(frozen=True)
@@ -196,11 +196,15 @@ def lm_icp(source: np.ndarray, surface: Surface, start: Similarity, *, iteration
     Each step linearises the distances along ``u_i = (p_i - c_i) / d_i`` (point-to-plane where the
     closest point lies inside a triangle: a Gauss-Newton step that slides along the surface, where
     plain ICP creeps), damped by the point-to-point metric (a large damping is a small plain-ICP-like
-    step); a step is kept only when it lowers the objective, else the damping grows. When a kept
-    step moves the points by less than `step_tolerance_mm` (RMS) or lowers the square root of the
-    objective by less than `tolerance_mm`, or no damped step lowers it (a kink of the objective,
-    where the trimmed set or a closest point switches), one plain ICP step decides: converged if it
-    lowers it by less than `tolerance_mm`, else it is taken and the iteration goes on.
+    step); a step is kept only when it lowers the objective, else the damping grows (at once to
+    1e-2, below which it hardly shortens the step). When a kept step moves the points by less than
+    `step_tolerance_mm` (RMS) or lowers the square root of the objective by less than
+    `tolerance_mm`, or no damped step that moves them by at least `step_tolerance_mm` lowers it (a
+    kink of the objective, where the trimmed set or a closest point switches), one plain ICP step
+    decides: converged if it lowers it by less than `tolerance_mm`, else it is taken and the
+    iteration goes on. (A converged run used to spend about 17 closest-point queries raising the
+    damping from 1e-9 to 1e8; it now spends about 5, and the nightly scores moved by at most
+    0.00016 mm.)
 
     Measured on the nightly suite's 18 evaluations with scale (2000 samples): 8-17 steps against
     Anderson-accelerated ICP's 46-117 iterations, a third of the time, and within 0.0001 mm (RMS
@@ -225,8 +229,8 @@ def lm_icp(source: np.ndarray, surface: Surface, start: Similarity, *, iteration
     keep = max(3, int(round(len(source) * (1.0 - trim_fraction))))
     n_params = 7 if scale else 6
 
-    def state(transform: Similarity):
-        moved = transform.apply(source)
+    def state(transform: Similarity, moved: np.ndarray | None = None):
+        moved = transform.apply(source) if moved is None else moved
         found = surface.closest(moved)
         kept = (np.argpartition(found.distances, keep - 1)[:keep] if keep < len(source)
                 else np.arange(len(source)))
@@ -265,17 +269,22 @@ def lm_icp(source: np.ndarray, surface: Surface, start: Similarity, *, iteration
             shift_about_mean = m + delta[3:6] - factor * rotation @ m
             trial = Similarity(transform.scale * factor, rotation @ transform.rotation,
                                factor * rotation @ transform.translation + shift_about_mean)
-            moved2, found2, kept2, f2, g2 = state(trial)
+            moved2 = trial.apply(source)
+            shift = float(np.sqrt(np.mean(np.sum((moved2 - moved) ** 2, axis=1))))
+            if shift < step_tolerance_mm or damping > 1e8:
+                # no step along the linearisation that moves the points measurably lowers the
+                # objective (a damped step this short is not worth a closest-point query)
+                stalled = True
+                break
+            moved2, found2, kept2, f2, g2 = state(trial, moved2)
             if g2 <= g:
-                shift = float(np.sqrt(np.mean(np.sum((moved2 - moved) ** 2, axis=1))))
                 gain = np.sqrt(g) - np.sqrt(g2)
                 transform, moved, found, kept, f, g = trial, moved2, found2, kept2, f2, g2
                 damping = max(damping / 3.0, 1e-9)
                 break
-            damping *= 4.0
-            if damping > 1e8:           # no step along the linearisation lowers the objective
-                stalled = True
-                break
+            # below about 1e-2 the damping hardly shortens the step (the Gauss-Newton matrix and
+            # the point-to-point metric are of one size): a rejected step jumps there at once
+            damping = max(damping * 4.0, 1e-2)
         if stalled or shift < step_tolerance_mm or gain < tolerance_mm:
             # where the trimmed set or a closest point switches, the objective has a kink that
             # stalls the linearisation: plain ICP's step decides
@@ -425,21 +434,31 @@ def _final(problem: _Problem, start: Similarity, *, solver: str, scale: bool, ma
                tolerance_mm=tolerance_mm, scale=scale, accelerate=solver == "anderson")
 
 
+#: `refine_similarity`'s stop per solver: Levenberg-Marquardt converges fast near the fixed point, so
+#: a gain under 1e-7 mm is the fixed point's; Anderson's and plain ICP's iterations creep on a flat
+#: objective (a bumpy ellipsoid's, tests), where such a gain can come 0.5 deg short of it.
+REFINE_TOLERANCE_MM = {"lm": 1e-7, "anderson": 1e-9, "plain": 1e-9}
+
+
 def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trimesh, *,
                       n_samples: int = 5000, seed: int = 0, scale: bool = True,
                       trim_fraction: float = 0.05, max_iterations: int = 500,
-                      tolerance_mm: float = 1e-9, solver: str = "lm") -> Alignment:
+                      tolerance_mm: float | None = None, solver: str = "lm") -> Alignment:
     """The LOCAL similarity that takes `source` onto `target`: ICP from the prediction's own pose
     ('own pose'), or from its own rotation and scale with the centroids matched ('own rotation'),
     whichever scores better, run to the trimmed ICP's fixed point. Parameters as
-    `align_similarity`.
+    `align_similarity`, but `tolerance_mm` defaults to the solver's (`REFINE_TOLERANCE_MM`).
 
     The defaults converge: the aligned score and the pose error are the fixed point's, not where a
     looser stop happened to leave the iteration. A badly fitting prediction has a flat trimmed
     objective, where plain ICP stopped by an RMS change under 1e-5 mm lay up to 0.05 mm of aligned
     RMSD and 2 degrees of rotation short of the fixed point (nightly cases, bench/metrics.py);
     Levenberg-Marquardt (`lm_icp`, the default `solver`) reaches it in 8-17 steps, Anderson
-    acceleration (`solver="anderson"`) to within 0.025 mm in 46-117 iterations.
+    acceleration (`solver="anderson"`) to within 0.025 mm in 46-117 iterations. The stop at a
+    trimmed-RMS gain under 1e-7 mm (Levenberg-Marquardt's default `tolerance_mm`) rather than 1e-9
+    moved the nightly suite's 18
+    aligned scores by at most 3e-5 mm (RMSD), 1.3e-4 mm (HD) and 0.002 deg, and saved a fifth of
+    the evaluation's closest-point queries.
 
     Returns
     -------
@@ -450,6 +469,10 @@ def refine_similarity(source: trimesh.Trimesh | np.ndarray, target: trimesh.Trim
     InputError
         If either input is empty or non-finite, or an option is out of range.
     """
+    if tolerance_mm is None:
+        if solver not in REFINE_TOLERANCE_MM:
+            raise InputError(f"solver {solver!r} is not one of {', '.join(SOLVERS)}")
+        tolerance_mm = REFINE_TOLERANCE_MM[solver]
     problem = _problem(source, target, n_samples=n_samples, seed=seed, trim_fraction=trim_fraction)
     shift = problem.target_points.mean(axis=0) - problem.points.mean(axis=0)
     starts = {"own pose": Similarity.identity(), "own rotation": Similarity(1.0, np.eye(3), shift)}

@@ -77,6 +77,7 @@ from recon.memo import Memo, digest
 from recon.sam import load_segmenter
 from recon.segmentation import segment
 from recon.ssm.model import SSM
+from recon.subdivision import subdivide
 from synth.core.camera import Camera
 from synth.core.errors import InputError, validation_message
 from synth.core.surface import Surface
@@ -355,9 +356,8 @@ def _subdivide(vertices: np.ndarray, values: np.ndarray, faces: np.ndarray
 
     Loop's weights depend on the connectivity alone, so the scalar is subdivided as a coordinate.
     """
-    fine, fine_faces = trimesh.remesh.subdivide_loop(vertices, faces)
-    fine_values, _ = trimesh.remesh.subdivide_loop(np.repeat(np.asarray(values, float)[:, None], 3, 1), faces)
-    return fine, fine_values[:, 0], fine_faces
+    fine, fine_faces = subdivide(np.c_[vertices, values], faces)  # recon.subdivision: kept per template
+    return fine[:, :3], fine[:, 3], fine_faces
 
 
 def _visible(mesh_cam: trimesh.Trimesh) -> np.ndarray:

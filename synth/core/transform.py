@@ -81,8 +81,28 @@ class Similarity:
         Similarity
             ``Similarity(scale * exp(x[6]), R(x[:3]) @ rotation, translation + x[3:6])``.
         """
-        from scipy.spatial.transform import Rotation
-
         x = np.asarray(x, dtype=np.float64)
-        return Similarity(self.scale * float(np.exp(x[6])),
-                          Rotation.from_rotvec(x[:3]).as_matrix() @ self.rotation, self.translation + x[3:6])
+        return Similarity(self.scale * float(np.exp(x[6])), _rotvec_matrix(x[:3]) @ self.rotation,
+                          self.translation + x[3:6])
+
+
+# The pose optimisers' finite-difference Jacobians perturb one parameter at a time, so most of their
+# `perturbed` calls repeat a rotation vector: its matrix is kept (scipy's conversion costs about 50
+# microseconds a call, most of a residual's time). The same floats as a fresh conversion.
+_ROTVEC_CACHE: dict[bytes, np.ndarray] = {}
+_ROTVEC_CACHE_SIZE = 64
+
+
+def _rotvec_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """The (3, 3) rotation matrix of a rotation vector (scipy's), read-only, remembered."""
+    from scipy.spatial.transform import Rotation
+
+    key = np.ascontiguousarray(rotvec, dtype=np.float64).tobytes()
+    matrix = _ROTVEC_CACHE.get(key)
+    if matrix is None:
+        matrix = Rotation.from_rotvec(rotvec).as_matrix()
+        matrix.flags.writeable = False
+        if len(_ROTVEC_CACHE) >= _ROTVEC_CACHE_SIZE:
+            _ROTVEC_CACHE.clear()
+        _ROTVEC_CACHE[key] = matrix
+    return matrix

@@ -209,3 +209,33 @@ def test_rigid_icp_stops_at_plain_icps_fixed_point_where_the_objective_is_flat()
     moved = found.apply(problem.points) - fixed.apply(problem.points)
     assert np.sqrt(np.mean(np.sum(moved ** 2, axis=1))) < 2e-3
     assert rms <= fixed_rms
+
+
+class _CountedSurface:
+    """A surface that counts its closest-point queries."""
+
+    def __init__(self, surface):
+        self.surface, self.queries = surface, 0
+
+    def closest(self, points):
+        self.queries += 1
+        return self.surface.closest(points)
+
+
+@pytest.mark.parametrize("scale", [False, True])
+def test_lm_icp_confirms_a_fixed_point_in_a_few_queries(scale):
+    # started where it converged, a run only has to find that no measurable step helps, then take
+    # the deciding plain step: 9 queries here, where raising the damping by 4x up to 1e8 took 12
+    # (and about 20 on the nightly suite's cases: each rejected step cost one)
+    gt, pred = _bumpy_ellipsoid_pair()
+    problem = _problem(pred, gt, n_samples=2000, seed=0, trim_fraction=0.05)
+    found, rms, _, converged = lm_icp(problem.points, problem.surface, Similarity.identity(),
+                                      trim_fraction=0.05, scale=scale)
+    assert converged
+    counted = _CountedSurface(problem.surface)
+    again, rms_again, steps, converged_again = lm_icp(problem.points, counted, found, trim_fraction=0.05,
+                                                      scale=scale)
+    assert converged_again and steps <= 2 and counted.queries <= 9, (steps, counted.queries)
+    assert rms_again <= rms + 1e-9
+    moved = again.apply(problem.points) - found.apply(problem.points)
+    assert np.sqrt(np.mean(np.sum(moved ** 2, axis=1))) < 1e-4

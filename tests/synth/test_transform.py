@@ -22,6 +22,22 @@ def test_perturbed_matches_its_definition_and_zero_is_the_identity_move():
     assert np.allclose(Similarity.from_matrix(moved.matrix).matrix, moved.matrix)
 
 
+def test_a_remembered_rotation_is_the_same_floats_and_no_caller_can_change_it():
+    rng = np.random.default_rng(2)
+    base = Similarity(0.9, Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), rng.normal(size=3))
+    for _ in range(200):  # more rotation vectors than the cache holds, each asked for twice
+        x = np.r_[rng.normal(scale=0.3, size=3), rng.normal(size=3), 0.01]
+        first, again = base.perturbed(x), base.perturbed(x.copy())
+        fresh = Rotation.from_rotvec(x[:3]).as_matrix() @ base.rotation
+        assert np.array_equal(first.rotation, fresh) and np.array_equal(again.rotation, fresh)
+    # the result is a product, never the remembered matrix itself
+    x = np.r_[0.2, 0.1, -0.3, 0, 0, 0, 0]
+    moved = Similarity.identity().perturbed(x)
+    moved.rotation[0, 0] = 5.0
+    fresh = Rotation.from_rotvec(x[:3]).as_matrix()
+    assert np.array_equal(Similarity.identity().perturbed(x).rotation, fresh)
+
+
 def test_inverse_undoes_apply_and_is_the_inverse_matrix():
     rng = np.random.default_rng(1)
     t = Similarity(0.7, Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), rng.normal(size=3) * 10)
