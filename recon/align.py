@@ -49,7 +49,7 @@ from synth.core.transform import Similarity
 
 __all__ = ["TemplateAlignment", "undistort_mask", "project", "render_silhouette",
            "boundary_vertices", "outline_vertices", "bilinear", "spline_sampler", "edge_distance",
-           "align_template", "mesial_quadrant"]
+           "align_template", "align_candidates", "mesial_quadrant"]
 
 
 @dataclass(frozen=True)
@@ -376,14 +376,50 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
                        scale_prior_sigma=scale_prior_sigma, rounds=rounds, grid_faces=grid_faces,
                        mesial_prior=mesial_prior, prior_window_deg=prior_window_deg)
         _MEMO.put(key, found)
-    return _copy(found)
+    return _copy(found[0])
+
+
+def align_candidates(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *, n_refine: int = 8,
+                     mesial_prior: np.ndarray | None = None, **options) -> list[TemplateAlignment]:
+    """Every polished candidate of `align_template`'s search, the one it returns first (the best
+    silhouette IoU), then the others in the order of their coarse scores: the poses between
+    which a silhouette cannot choose well (a molar crown seen from 60 degrees elsewhere can give
+    nearly the same outline), for a method that chooses by more than the outline. Parameters as
+    `align_template` (`options`: its grid and fit settings), `n_refine` candidates.
+
+    Returns
+    -------
+    list of TemplateAlignment
+        New objects on every call (recalled from the same memo as `align_template`'s).
+    """
+    mask = np.asarray(mask) > 0
+    if mask.sum() < 50:
+        raise InputError(f"the mask holds {int(mask.sum())} pixels; alignment needs a visible tooth")
+    if len(template.faces) == 0:
+        raise InputError("the template mesh has no faces")
+    settings = {"max_tilt_deg": 60.0, "tilt_step_deg": 15.0, "roll_step_deg": 15.0, "raster_scale": 0.25,
+                "scale_prior_sigma": 0.05, "rounds": 3, "grid_faces": 1500, "prior_window_deg": 90.0}
+    unknown = set(options) - set(settings)
+    if unknown:
+        raise InputError(f"align_candidates: unknown option(s) {sorted(unknown)}; known: {sorted(settings)}")
+    settings.update(options)
+    vertices = np.asarray(template.vertices, dtype=np.float64)
+    prior = None if mesial_prior is None else np.asarray(mesial_prior, dtype=np.float64)
+    key = digest(vertices, np.asarray(template.faces), np.packbits(mask), np.asarray(K, dtype=np.float64),
+                 np.asarray(mask.shape), prior, options=("candidates", n_refine, sorted(settings.items())))
+    found = _MEMO.get(key)
+    if found is None:
+        found = _align(template, mask, K, n_refine=n_refine, mesial_prior=mesial_prior, **settings)
+        _MEMO.put(key, found)
+    return [_copy(alignment) for alignment in found]
 
 
 def _align(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *, max_tilt_deg: float,
            tilt_step_deg: float, roll_step_deg: float, raster_scale: float, n_refine: int,
            scale_prior_sigma: float, rounds: int, grid_faces: int, mesial_prior: np.ndarray | None,
-           prior_window_deg: float) -> TemplateAlignment:
-    """`align_template` after its checks, without the memo."""
+           prior_window_deg: float) -> list[TemplateAlignment]:
+    """`align_template`'s search after its checks, without the memo: every polished candidate, the
+    best IoU first (`align_candidates`)."""
     vertices, faces = np.asarray(template.vertices, float), np.asarray(template.faces)
     coarse_v, coarse_f = _coarse(template, grid_faces)
     shape = mask.shape
@@ -459,8 +495,11 @@ def _align(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *, max_ti
 
     # every refined candidate is polished: near-symmetric crowns give several poses of almost the
     # same coarse IoU, and only the polished silhouettes tell them apart
-    pose, _, rms, history = max((polish(p, s) for s, p in refined), key=lambda r: r[1])
-    return TemplateAlignment(pose, score(pose, full=True), grid_iou, rms, n_grid, history)
+    polished = [polish(p, s) for s, p in refined]
+    best = max(range(len(polished)), key=lambda i: polished[i][1])
+    order = [best] + [i for i in range(len(polished)) if i != best]
+    return [TemplateAlignment(polished[i][0], score(polished[i][0], full=True), grid_iou, polished[i][2],
+                              n_grid, polished[i][3]) for i in order]
 
 
 #: How many alignments `align_template` keeps (least recently used out first).

@@ -47,10 +47,11 @@ import numpy as np
 import trimesh
 from scipy.optimize import least_squares
 
-from recon.align import edge_distance, outline_vertices, project, spline_sampler
+from recon.align import align_candidates, edge_distance, outline_vertices, project, spline_sampler
 from recon.method_registry import MethodResult, SampleInputs, register_method
 from recon.methods_builtin import resolve_ssm
 from recon.reconstruction import _outline_residuals, _subdivide, parse_options, reconstruct
+from recon.shading import ShadingTarget, shading_energies
 from recon.ssm.model import SSM
 from synth.core.camera import Camera
 from synth.core.dataset import decode
@@ -441,10 +442,16 @@ class _Settings:
     prior_weight: float
     sigma_scale: float
     recon: dict[str, Any]
+    align: str = "silhouette"
+    candidates: int = 8
+    led_mm: tuple[float, float, float] = (3.0, 0.0, 0.0)
 
 
 #: The defaults of the method's own options (chosen on the validation split, bench/FINDINGS.md).
 DEFAULTS = {"refit": "pose", "prior_weight": 1.0, "sigma_scale": 1.0, "inject": True}
+#: How the template's starting pose is chosen: the silhouette alignment's best IoU (`learned-prior`),
+#: or the lowest shading energy among its polished candidates (`shading-pose`, `recon.shading`).
+ALIGNS = ("silhouette", "shading")
 
 
 def _settings(options: Mapping[str, Any]) -> _Settings:
@@ -459,12 +466,25 @@ def _settings(options: Mapping[str, Any]) -> _Settings:
     if weight <= 0 or scale <= 0:
         raise InputError(f"learned-prior options prior_weight {weight} and sigma_scale {scale} must be > 0")
     inject = _option(opts, "inject", bool, DEFAULTS["inject"])
+    align = str(opts.pop("align", "silhouette"))
+    if align not in ALIGNS:
+        raise InputError(f"learned-prior option align: {align!r}; expected one of {list(ALIGNS)}")
+    candidates = opts.pop("candidates", 8)
+    if isinstance(candidates, bool) or not isinstance(candidates, int) or not 1 <= candidates <= 32:
+        raise InputError(f"learned-prior option candidates: {candidates!r}; expected an integer in 1..32")
+    led = opts.pop("led_mm", [3.0, 0.0, 0.0])
+    try:
+        led_mm = tuple(float(v) for v in led)
+    except (TypeError, ValueError):
+        led_mm = ()
+    if len(led_mm) != 3 or not np.isfinite(led_mm).all():
+        raise InputError(f"learned-prior option led_mm: {led!r}; expected 3 numbers (mm, camera frame)")
     for name, value in FIT_OPTIONS.items():
         if name in opts and opts[name] != value:
             raise InputError(f"learned-prior option {name}: {opts[name]!r}; the prior's features come from "
                              f"the silhouette fit with {name} = {value!r} (learn a new prior to change it)")
     recon = {**opts, **FIT_OPTIONS, "inject": inject}
-    return _Settings(ssm, prior, mode, weight, scale, recon)
+    return _Settings(ssm, prior, mode, weight, scale, recon, align, candidates, led_mm)
 
 
 @register_method("learned-prior")
@@ -500,6 +520,23 @@ class LearnedPriorMethod:
         write_prediction(out, result.mesh, sigma)
         json.dumps(info)
         return MethodResult(timings={"load": load_s, **info.pop("timings")}, info=info)
+
+
+@register_method("shading-pose")
+class ShadingPoseMethod(LearnedPriorMethod):
+    """``shading-pose``: ``learned-prior`` whose silhouette fit starts from the pose chosen by the
+    shading (``align = "shading"``): among the silhouette alignment's `candidates` polished poses
+    (`recon.align.align_candidates`), the one whose aligned mean shape best explains the image's
+    shading under a Lambertian LED model (`recon.shading`, the LED at ``led_mm`` in the camera frame).
+    Options as ``learned-prior``'s; ``align = "silhouette"`` is ``learned-prior`` itself."""
+
+    name = "shading-pose"
+
+    def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
+        super().check_options({"align": "shading", **options}, tooth=tooth)
+
+    def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
+        return super().__call__(inputs, out, options={"align": "shading", **options})
 
 
 def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *, tooth: int | None,
@@ -543,16 +580,33 @@ def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *
         state["refit_s"] = time.perf_counter() - t
         return new
 
+    def choose(*, template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, mesial_prior,
+               image: np.ndarray):
+        t = time.perf_counter()
+        candidates = align_candidates(template, mask, K, n_refine=settings.candidates,
+                                      mesial_prior=mesial_prior)
+        target = ShadingTarget(image, mask, K, led_mm=settings.led_mm)
+        energies = shading_energies(target, ssm, [c.pose for c in candidates])
+        chosen = int(np.argmin(energies))
+        state.update(shading_energies=energies.tolist(), shading_chosen=chosen,
+                     candidate_ious=[c.iou for c in candidates], shading_s=time.perf_counter() - t)
+        return candidates[chosen]
+
     result = reconstruct(image, camera, ssm, method="proposed", options=settings.recon,
-                         oracle_mask=oracle_mask, prompt=prompt, refine=step)
+                         oracle_mask=oracle_mask, prompt=prompt, refine=step,
+                         align=choose if settings.align == "shading" else None)
     t = time.perf_counter()
     sigma = prediction_sigma(ssm, result, prior, sigma_scale=settings.sigma_scale)
     info = result.info()
     info.update(ssm=settings.ssm, prior=settings.prior, refit=settings.refit, **state,
                 sigma_mean_mm=float(sigma.mean()))
     info.pop("refit_s", None)
+    info.pop("shading_s", None)
     info["timings"] = {"ssm_load": load_s, **result.timings, "refit": state.get("refit_s", 0.0),
                        "sigma": time.perf_counter() - t}
+    if settings.align == "shading":
+        info["timings"]["shading"] = state.get("shading_s", 0.0)   # part of "align"
+    info["align"] = settings.align
     return result, sigma, info
 
 

@@ -61,6 +61,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.optimize import least_squares
 
 from recon.align import (
+    TemplateAlignment,
     align_template,
     bilinear,
     edge_distance,
@@ -372,7 +373,8 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
                 options: ReconOptions | dict[str, Any] | None = None,
                 oracle_mask: np.ndarray | None = None,
                 prompt: tuple[float, float] | None = None,
-                refine: Callable[..., tuple[Similarity, np.ndarray]] | None = None) -> Reconstruction:
+                refine: Callable[..., tuple[Similarity, np.ndarray]] | None = None,
+                align: Callable[..., TemplateAlignment] | None = None) -> Reconstruction:
     """Reconstruct the target tooth's occlusal surface from one image.
 
     Parameters
@@ -395,6 +397,11 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
         coefficients, the undistorted mask, K, the outline term's pseudo-Huber scale or None) and
         returning the (pose, b) the later steps use: the hook of methods beyond the paper
         (`recon.learned_prior`). None for the paper's methods.
+    align : callable, optional
+        Called in place of step 4's `recon.align.align_template` as ``align(template=, mask=, K=,
+        mesial_prior=, image=)`` (the undistorted mask and image) and returning the
+        `TemplateAlignment` the fit starts from: the other hook of methods beyond the paper
+        (`recon.learned_prior`'s ``align = "shading"``). None for the paper's methods.
 
     Returns
     -------
@@ -436,7 +443,10 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
     t = time.perf_counter()
     template = ssm.mesh()
     prior = mesial_quadrant(camera.T_cam_world) if opts.orientation_prior == "quadrant" else None
-    alignment = align_template(template, mask, K, mesial_prior=prior)
+    if align is None:
+        alignment = align_template(template, mask, K, mesial_prior=prior)
+    else:
+        alignment = align(template=template, mask=mask, K=K, mesial_prior=prior, image=pinhole)
     pose = alignment.pose
     timings["align"] = time.perf_counter() - t
 

@@ -226,6 +226,38 @@ class Surface:
         rays = np.ascontiguousarray(np.c_[origins, directions], dtype=np.float32)
         return self._scene.cast_rays(self._o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
 
+    def hits(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where and on which triangle each ray first meets the surface.
+
+        Returns
+        -------
+        t : (m,) float64
+            As `cast` (inf where the ray misses).
+        face : (m,) int64
+            The triangle hit (-1 where the ray misses).
+        weights : (m, 3) float64
+            Barycentric weights of the hit point on that triangle's three vertices (0 on a miss).
+
+        Raises
+        ------
+        InputError
+            As `cast`.
+        """
+        origins = _as_points(origins, "ray origins") - self.origin
+        directions = _as_points(directions, "ray directions")
+        if len(origins) != len(directions):
+            raise InputError(f"{len(origins)} ray origins but {len(directions)} directions; give one "
+                             "direction per origin")
+        rays = np.ascontiguousarray(np.c_[origins, directions], dtype=np.float32)
+        found = self._scene.cast_rays(self._o3d.core.Tensor(rays))
+        t = found["t_hit"].numpy().astype(np.float64)
+        hit = np.isfinite(t)
+        face = np.where(hit, found["primitive_ids"].numpy().astype(np.int64), -1)
+        uv = found["primitive_uvs"].numpy().astype(np.float64)
+        weights = np.c_[1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]]
+        weights[~hit] = 0.0
+        return t, face, weights
+
 
 _SURFACES: dict[tuple[int, int], Surface] = {}
 _SURFACES_KEPT = 4

@@ -168,8 +168,8 @@ def test_alignments_are_memoized_by_every_input(monkeypatch):
 
     def fake(template, mask, K, **options):
         calls.append(options)
-        return align_module.TemplateAlignment(Similarity(1.0 + len(calls), np.eye(3), np.zeros(3)),
-                                              0.9, 0.8, 1.0, 10, [0.8, 0.9])
+        return [align_module.TemplateAlignment(Similarity(1.0 + len(calls), np.eye(3), np.zeros(3)),
+                                               0.9, 0.8, 1.0, 10, [0.8, 0.9])]
 
     monkeypatch.setattr(align_module, "_align", fake)
     monkeypatch.setattr(align_module, "_MEMO", align_module.Memo(align_module.MEMO_SIZE))
@@ -215,7 +215,7 @@ def test_a_memoized_alignment_is_the_search_s_own_answer():
     mask = render_silhouette(template.vertices, template.faces, OV9734_K, _perturbed_view(2), (720, 1280))
     direct = align_module._align(template, mask, OV9734_K, max_tilt_deg=60.0, tilt_step_deg=15.0,
                                  roll_step_deg=15.0, raster_scale=0.25, n_refine=4, scale_prior_sigma=0.05,
-                                 rounds=3, grid_faces=1500, mesial_prior=None, prior_window_deg=90.0)
+                                 rounds=3, grid_faces=1500, mesial_prior=None, prior_window_deg=90.0)[0]
     first, second = align_template(template, mask, OV9734_K), align_template(template, mask, OV9734_K)
     for found in (first, second):
         assert found.pose.scale == direct.pose.scale and found.iou == direct.iou
@@ -308,3 +308,24 @@ def test_a_memo_shared_between_threads_keeps_its_size_and_raises_nothing():
     with ThreadPoolExecutor(4) as pool:
         assert all(pool.map(hammer, range(4)))
     assert len(memo) == 3 and all(memo.get(k) in (None, int(k)) for k in "012345")
+
+
+def test_the_candidates_start_with_the_alignment_and_are_its_other_polished_poses():
+    from recon.align import align_candidates
+
+    template = _procedural_template()
+    mask = render_silhouette(template.vertices, template.faces, OV9734_K, _perturbed_view(3), (720, 1280))
+    best = align_template(template, mask, OV9734_K)
+    candidates = align_candidates(template, mask, OV9734_K, n_refine=4)
+    assert len(candidates) == 4
+    np.testing.assert_array_equal(candidates[0].pose.rotation, best.pose.rotation)
+    assert candidates[0].iou == best.iou == max(c.iou for c in candidates)
+    # other poses, each polished to a silhouette close to the mask's
+    angles = [Rotation.from_matrix(c.pose.rotation @ best.pose.rotation.T).magnitude()
+              for c in candidates[1:]]
+    assert max(angles) > np.radians(2) and all(c.iou > 0.8 for c in candidates)
+    # a caller's change stays its own
+    candidates[0].pose.rotation[:] = 0
+    assert np.abs(align_candidates(template, mask, OV9734_K, n_refine=4)[0].pose.rotation).sum() > 0
+    with pytest.raises(InputError, match="unknown option"):
+        align_candidates(template, mask, OV9734_K, tilt_deg=5)

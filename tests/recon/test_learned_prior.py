@@ -259,3 +259,36 @@ def test_shipped_priors_belong_to_the_sjtu_ssm_and_beat_predicting_zero(sjtu_ssm
     assert np.all(np.linalg.eigvalsh(prior.covariance) > 0)
     with pytest.raises(InputError, match="no learned prior ships for tooth 16"):
         load_prior("builtin", 16)
+
+
+def test_shading_pose_chooses_the_lowest_shading_energy_among_the_alignments_candidates(toy_ssm, tmp_path):
+    from synth.core.dataset import encode
+    from tests.recon.test_reconstruction import _sample
+
+    image, mask, camera, pose = _sample(toy_ssm)
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "image.png").write_bytes(encode("image.png", image))
+    (tmp_path / "in" / "mask.png").write_bytes(encode("mask.png", (mask * 255).astype(np.uint8)))
+    camera.save(tmp_path / "in" / "camera.json")
+    save_ssm(toy_ssm, tmp_path / "ssm.npz")
+    _prior(toy_ssm).save(tmp_path / "prior.json")
+    method = get_method("shading-pose")
+    assert isinstance(method, LearnedPriorMethod) and method.name == "shading-pose"
+    options = {"ssm": str(tmp_path / "ssm.npz"), "prior": str(tmp_path / "prior.json"),
+               "segmenter": "oracle", "subdivide": 1, "inject": False, "candidates": 3}
+    method.check_options(options, tooth=26)
+    inputs = SampleInputs.from_folder(tmp_path / "in", tooth=26)
+    result = method(inputs, tmp_path / "pred.ply", options=options)
+    info = result.info
+    assert info["align"] == "shading" and len(info["shading_energies"]) == 3
+    assert info["shading_chosen"] == int(np.argmin(info["shading_energies"]))
+    assert "shading" in result.timings
+    # learned-prior itself keeps the silhouette's choice
+    plain = get_method("learned-prior")(SampleInputs.from_folder(tmp_path / "in", tooth=26),
+                                        tmp_path / "lp.ply",
+                                        options={k: v for k, v in options.items() if k != "candidates"})
+    assert plain.info["align"] == "silhouette" and "shading_energies" not in plain.info
+    for bad, match in (({"align": "outline"}, "align"), ({"candidates": 0}, "candidates"),
+                       ({"led_mm": [1, 2]}, "led_mm")):
+        with pytest.raises(InputError, match=match):
+            method.check_options({**options, **bad}, tooth=26)

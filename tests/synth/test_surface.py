@@ -123,3 +123,24 @@ def test_inside_agrees_with_the_sign_of_the_signed_distance_and_the_analytic_cub
     inside = surface.inside(points)
     np.testing.assert_array_equal(inside, _cube_distance(points, FAR) < 0)
     np.testing.assert_array_equal(inside, surface.signed_distance(points) < 0)
+
+
+def test_ray_hits_give_the_triangle_and_barycentric_weights_of_the_first_hit():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=2.0)
+    vertices = np.asarray(sphere.vertices) + [0.0, 0.0, 10.0]
+    surface = Surface(vertices, sphere.faces)
+    rng = np.random.default_rng(0)
+    directions = np.c_[rng.uniform(-0.12, 0.12, (200, 2)), np.ones(200)]   # all within the sphere
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    directions = np.r_[directions, [[1.0, 0.0, 0.0]]]           # the last ray misses
+    origins = np.zeros_like(directions)
+    t, face, weights = surface.hits(origins, directions)
+    assert face[-1] == -1 and np.isinf(t[-1]) and not weights[-1].any()
+    hit = face >= 0
+    assert hit[:-1].all()
+    np.testing.assert_allclose(t, surface.cast(origins, directions))
+    # the weights rebuild the hit point from the triangle's corners, on the near side of the sphere
+    rebuilt = np.einsum("ij,ijk->ik", weights[hit], vertices[sphere.faces[face[hit]]])
+    np.testing.assert_allclose(rebuilt, directions[hit] * t[hit, None], atol=1e-4)
+    assert np.all(weights[hit] >= -1e-6) and np.allclose(weights[hit].sum(axis=1), 1.0)
+    assert np.all(rebuilt[:, 2] < 10.0)
