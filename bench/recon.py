@@ -3,9 +3,10 @@
 
 Reads the samples of a dataset (`--dataset DIR`, e.g. one of a suite's RUN/datasets/*), or renders
 `--n` samples of the default scene for `--tooth` into a temporary folder first. Every method of
-`recon.reconstruction.METHODS`, and ``learned-prior`` (`recon.learned_prior`, target 10 s; its
-time includes the per-vertex sigma), runs `--repeats` times on every sample with the oracle mask (the
-segmentation is then a copy; pass `--segmenter classical` to time GrabCut too), each run with the
+`recon.reconstruction.METHODS`, and ``learned-prior`` and ``shading-pose`` (`recon.learned_prior`,
+target 10 s; their time includes the per-vertex sigma), runs `--repeats` times on every sample with
+the oracle mask (the segmentation is then a copy; pass `--segmenter classical` to time GrabCut too),
+each run with the
 per-process memo of alignments and fits emptied first (`recon.memo`: a suite's second method on a
 sample recalls the first one's); the JSON holds the median and maximum seconds per method and the
 median of each stage's time.
@@ -37,6 +38,10 @@ from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
 
 
+#: The methods beyond the paper timed here (`recon.learned_prior`), by their ``align`` option.
+BEYOND = {"learned-prior": "silhouette", "shading-pose": "shading"}
+
+
 def _render(tooth: int, n: int, folder: Path) -> Path:
     from synth.generation import generate
     from synth.scene_config import load_scene
@@ -57,8 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ssm", default="sjtu", help="SSM spec: 'sjtu' or a .npz path ({tooth} allowed)")
     parser.add_argument("--segmenter", default="oracle", choices=["oracle", "classical"])
     parser.add_argument("--repeats", type=int, default=3, help="runs per method and sample")
-    parser.add_argument("--methods", nargs="+", default=[*METHODS, "learned-prior"],
-                        choices=[*METHODS, "learned-prior"], help="methods to time")
+    parser.add_argument("--methods", nargs="+", default=[*METHODS, *BEYOND],
+                        choices=[*METHODS, *BEYOND], help="methods to time")
     args = parser.parse_args(argv)
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -78,9 +83,10 @@ def main(argv: list[str] | None = None) -> int:
                 for _ in range(args.repeats):
                     clear_memos()      # each run pays for its alignment and fit (recon.memo)
                     t = time.perf_counter()
-                    if method == "learned-prior":
+                    if method in BEYOND:
                         _, _, info = reconstruct_learned(image, camera, {"ssm": args.ssm,
-                                                                         "segmenter": args.segmenter},
+                                                                         "segmenter": args.segmenter,
+                                                                         "align": BEYOND[method]},
                                                          tooth=args.tooth, oracle_mask=mask)
                         timings = info["timings"]
                     else:
@@ -94,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     for method, rows in runs.items():
         totals = np.array([r["total_s"] for r in rows])
         stages = sorted({k for r in rows for k in r} - {"sample", "total_s"})
-        target = 10.0 if method == "learned-prior" else 3.0
+        target = 10.0 if method in BEYOND else 3.0
         summary[method] = {"median_s": float(np.median(totals)), "max_s": float(totals.max()),
                            "target_s": target, "within_target": bool(np.median(totals) <= target),
                            "stages_median_s": {k: float(np.median([r.get(k, 0.0) for r in rows]))

@@ -27,6 +27,14 @@ displacement per sigma of each mode (subdivided like the surface, in mm), floor 
 cases' median RMS of the oracle fit (what the modes cannot represent). Written beside the PLY as
 ``<out>.sigma.npy`` (one float per PLY vertex, mm), scored by `eval.calibration`.
 
+``shading-pose`` is the same method started from another pose (``align = "shading"``): step 1's
+silhouette fit starts from the one of the template alignment's `candidates` polished poses
+(`recon.align.align_candidates`) whose aligned mean shape best explains the image's shading under a
+Lambertian model of the LED at ``led_mm`` (`recon.shading`), rather than from the best-IoU one. A
+molar's outline is nearly the same from poses tens of degrees apart; its shading is not.
+Validation (bench/FINDINGS.md, "Choosing the pose by the shading"): median rotation error 20.6
+against 37.9 degrees on procedural teeth, RMSD 0.276 against 0.278 mm.
+
 A prior serves one tooth type and one SSM (its number of modes, variances and vertex count are
 checked). The shipped priors (``recon/models/shape_prior_<FDI>.json``) were learned on procedural
 and sjtu-SSM-sampled renders of the default scene (their provenance names the datasets); they are

@@ -2,9 +2,10 @@
 
 Beyond the seed paper. The paper reads the crown's pose and shape from its outline alone, and a
 molar crown's outline cannot tell poses tens of degrees apart: on a validation split the
-silhouette alignment's best-IoU pose was 66-78 degrees from the truth in 5 of 12 molar cases, while
-another of its polished candidates lay within 10 degrees (bench/FINDINGS.md, "Choosing the pose by
-the shading"). The shading tells them apart: the endoscope's LED sits a few millimetres beside the
+silhouette alignment's best-IoU pose was 66-78 degrees from the truth in 5 of 10 molar cases, while
+another of its polished candidates lay within 13 degrees, and the lowest shading energy found it in
+all 10 (a mean error of 7.9 degrees against 41.7; bench/FINDINGS.md, "Choosing the pose by the
+shading"). The shading tells them apart: the endoscope's LED sits a few millimetres beside the
 lens, so the image's brightness falls off with the angle between the surface and the viewing ray.
 
 The model (`ShadingTarget`): a Lambertian surface of one albedo, lit by a point light at `led_mm` in
@@ -25,7 +26,8 @@ predicts 0.
 What the model leaves out: the albedo's variation (stained fissures, dentin near the cervical
 line), interreflection, the enamel's non-Lambertian diffuse lobe and the LED's beam profile (the
 crown lies well inside the beam). With the ground-truth mesh at its true pose the energy is
-0.16-0.19 on the validation renders, against 0.23-0.37 for the aligned mean at a wrong pose.
+0.16-0.19 on the validation renders' ground-truth diffuse images, against 0.34 for the aligned mean
+66-70 degrees off.
 
 References
 ----------
