@@ -699,7 +699,9 @@ def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict,
                    sibling_methods: frozenset[str] = frozenset()) -> None:
     """Render the datasets of `plan` (None: they exist) through `client`, one after the other, and
     run the `todo` cases of each on the cluster once it is complete (a case of `sibling_methods` once
-    its other views' datasets are complete too); `finish` each record here."""
+    its other views' datasets are complete too), the cases of one sample in one task (`_by_sample`,
+    at most ceil(n / (2 threads)) per task, over the cluster's worker threads), so that its methods
+    share the sample's alignment and fit on that worker (`recon.memo`); `finish` each record here."""
     run_abs, base_abs = Path(os.path.abspath(run)), Path(os.path.abspath(base))
 
     def sample_of(case: Case) -> Path:
@@ -707,12 +709,17 @@ def _cluster_cases(client, suite: SuiteConfig, todo: list[Case], datasets: dict,
 
     tasks = CaseTasks(client, finish=finish,
                       failed=lambda case, error: _failed_record(case, sample_of(case), run, error))
+    threads = max(1, sum(client.nthreads().values()))
 
     def submit(cases: Iterable[Case]) -> None:
-        for case in cases:
-            siblings = _worker_siblings(suite, case, datasets) if case.method.name in sibling_methods else {}
-            tasks.submit(case, _dask_case, case, str(base_abs), str(sample_of(case)),
-                         str(run_abs / "cases" / case.id), suite.metrics, str(run_abs), siblings)
+        # a sample's cases go to one worker together (`_by_sample`), as in `_process_cases`
+        cases = list(cases)
+        for group in _by_sample([sample_of(c) for c in cases], threads):
+            members = [cases[i] for i in group]
+            jobs = [(c, str(base_abs), str(sample_of(c)), str(run_abs / "cases" / c.id), suite.metrics,
+                     str(run_abs), _worker_siblings(suite, c, datasets) if c.method.name in sibling_methods
+                     else {}) for c in members]
+            tasks.submit_group(members, _dask_cases, jobs)
 
     try:
         if plan is None:

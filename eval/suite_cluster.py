@@ -139,12 +139,19 @@ class CaseTasks:
         self._client = client
         self._finish = finish
         self._failed = failed
-        self._pending: dict[Any, Case] = {}
+        self._pending: dict[Any, Case | list[Case]] = {}
 
     def submit(self, case: Case, task: Callable, *args) -> None:
         """Run ``task(*args)`` (a case's record) on a worker."""
         future = self._client.submit(task, *args, key=f"case-{case.id}-{os.urandom(4).hex()}", pure=False)
         self._pending[future] = case
+
+    def submit_group(self, cases: list[Case], task: Callable, *args) -> None:
+        """Run ``task(*args)`` (the records of `cases`, in their order) on one worker: the cases of
+        one sample, whose methods then share its alignment and fit there (`recon.memo`)."""
+        future = self._client.submit(task, *args, key=f"cases-{cases[0].id}-{os.urandom(4).hex()}",
+                                     pure=False)
+        self._pending[future] = list(cases)
 
     def collect(self, *, wait: bool = False) -> None:
         """Hand every finished case to `finish`; with `wait`, until none is left.
@@ -159,13 +166,16 @@ class CaseTasks:
 
         ready = as_completed(list(self._pending)) if wait else [f for f in list(self._pending) if f.done()]
         for future in ready:
-            case = self._pending.pop(future)
+            cases = self._pending.pop(future)
             try:
-                record = future.result()
+                records = future.result()
             except KilledWorker as error:
-                record = self._failed(case, f"the dask worker running it died ({error})")
+                message = f"the dask worker running it died ({error})"
+                records = ([self._failed(case, message) for case in cases] if isinstance(cases, list)
+                           else self._failed(cases, message))
             future.release()
-            self._finish(record)
+            for record in (records if isinstance(cases, list) else [records]):
+                self._finish(record)
 
     def cancel(self) -> None:
         """Cancel the cases not yet finished (one running on a worker runs to its end there)."""

@@ -170,3 +170,76 @@ def test_without_dask_distributed_the_scheduler_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "distributed", None)  # as if it were not installed
     with pytest.raises(ImportError, match=r"--scheduler needs dask.distributed: pip install 'toothbench\[cluster\]'"):
         connect_scheduler("tcp://127.0.0.1:1")
+
+
+def test_a_dead_worker_fails_every_case_of_its_group(tmp_path):
+    from distributed.scheduler import KilledWorker
+
+    class Future:
+        key = "cases-x"
+
+        def done(self):
+            return True
+
+        def result(self):
+            raise KilledWorker("cases-x", types.SimpleNamespace(address="tcp://10.0.0.3:40000"), 3)
+
+        def release(self):
+            pass
+
+    class Finished(Future):
+        def __init__(self, records):
+            self.records = records
+
+        def result(self):
+            return self.records
+
+    cases = expand_cases(_tiny(tmp_path / "calls.txt"))
+    done = [{"case": c.id, "status": "ok"} for c in cases[2:]]
+    futures = iter([Future(), Finished(done)])
+    client = types.SimpleNamespace(submit=lambda *args, **kwargs: next(futures), cancel=lambda futures: None)
+    records = []
+    tasks = CaseTasks(client, finish=records.append,
+                      failed=lambda c, error: _failed_record(c, tmp_path / "s" / c.sample_id, tmp_path, error))
+    tasks.submit_group(cases[:2], print)
+    tasks.submit_group(cases[2:], print)
+    tasks.collect(wait=False)
+    assert [r["case"] for r in records] == [c.id for c in cases]
+    assert all(r["status"] == "error" and "tcp://10.0.0.3:40000" in r["error"] for r in records[:2])
+    assert records[2:] == done
+
+
+def test_the_cluster_path_sends_a_samples_cases_in_one_task(tmp_path, monkeypatch):
+    # _cluster_cases groups the cases by sample (_by_sample over the cluster's threads)
+    submitted = []
+
+    class Tasks:
+        def __init__(self, client, *, finish, failed):
+            pass
+
+        def submit_group(self, cases, task, jobs):
+            assert task is suite_module._dask_cases and len(jobs) == len(cases)
+            submitted.append([c.id for c in cases])
+
+        def collect(self, *, wait=False):
+            pass
+
+        def cancel(self):
+            pass
+
+    monkeypatch.setattr(suite_module, "CaseTasks", Tasks)
+    suite = _tiny(tmp_path / "calls.txt")
+    cases = expand_cases(suite)
+    datasets = {key: tmp_path / "data" for key in {c.dataset_key for c in cases}}
+    client = types.SimpleNamespace(nthreads=lambda: {"tcp://a": 1, "tcp://b": 1})
+    suite_module._cluster_cases(client, suite, cases, datasets, None, run=tmp_path / "run", base=DATA,
+                                finish=lambda r: None, progress=False)
+    by_sample = {}
+    for c in cases:
+        by_sample.setdefault(c.sample_id, []).append(c.id)
+    limit = -(-len(cases) // 4)
+    assert sorted(sum(submitted, [])) == sorted(c.id for c in cases)
+    for group in submitted:        # one sample per task, at most ceil(n / 2 threads) cases
+        samples = {next(c.sample_id for c in cases if c.id == i) for i in group}
+        assert len(samples) == 1 and len(group) <= limit
+    assert len(submitted) >= min(len(by_sample), 2)
