@@ -197,10 +197,14 @@ def test_a_dead_worker_fails_every_case_of_its_group(tmp_path):
     cases = expand_cases(_tiny(tmp_path / "calls.txt"))
     done = [{"case": c.id, "status": "ok"} for c in cases[2:]]
     futures = iter([Future(), Finished(done)])
-    client = types.SimpleNamespace(submit=lambda *args, **kwargs: next(futures), cancel=lambda futures: None)
+    client = types.SimpleNamespace(submit=lambda *args, **kwargs: next(futures),
+                                   cancel=lambda futures: None)
     records = []
-    tasks = CaseTasks(client, finish=records.append,
-                      failed=lambda c, error: _failed_record(c, tmp_path / "s" / c.sample_id, tmp_path, error))
+
+    def failed(c, error):
+        return _failed_record(c, tmp_path / "s" / c.sample_id, tmp_path, error)
+
+    tasks = CaseTasks(client, finish=records.append, failed=failed)
     tasks.submit_group(cases[:2], print)
     tasks.submit_group(cases[2:], print)
     tasks.collect(wait=False)
@@ -232,8 +236,8 @@ def test_the_cluster_path_sends_a_samples_cases_in_one_task(tmp_path, monkeypatc
     cases = expand_cases(suite)
     datasets = {key: tmp_path / "data" for key in {c.dataset_key for c in cases}}
     client = types.SimpleNamespace(nthreads=lambda: {"tcp://a": 1, "tcp://b": 1})
-    suite_module._cluster_cases(client, suite, cases, datasets, None, run=tmp_path / "run", base=DATA,
-                                finish=lambda r: None, progress=False)
+    suite_module._cluster_cases(client, suite, cases, datasets, None, run=tmp_path / "run",
+                                base=DATA, finish=lambda r: None, progress=False)
     by_sample = {}
     for c in cases:
         by_sample.setdefault(c.sample_id, []).append(c.id)
