@@ -218,13 +218,17 @@ class Surface:
         InputError
             If `origins` or `directions` is not (m, 3), or their lengths differ.
         """
+        return self._cast(origins, directions)["t_hit"].numpy().astype(np.float64)
+
+    def _cast(self, origins: np.ndarray, directions: np.ndarray) -> dict:
+        """Open3D's answer for the rays, after the checks of `cast`."""
         origins = _as_points(origins, "ray origins") - self.origin
         directions = _as_points(directions, "ray directions")
         if len(origins) != len(directions):
             raise InputError(f"{len(origins)} ray origins but {len(directions)} directions; give one "
                              "direction per origin")
         rays = np.ascontiguousarray(np.c_[origins, directions], dtype=np.float32)
-        return self._scene.cast_rays(self._o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+        return self._scene.cast_rays(self._o3d.core.Tensor(rays))
 
     def hits(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Where and on which triangle each ray first meets the surface.
@@ -243,13 +247,7 @@ class Surface:
         InputError
             As `cast`.
         """
-        origins = _as_points(origins, "ray origins") - self.origin
-        directions = _as_points(directions, "ray directions")
-        if len(origins) != len(directions):
-            raise InputError(f"{len(origins)} ray origins but {len(directions)} directions; give one "
-                             "direction per origin")
-        rays = np.ascontiguousarray(np.c_[origins, directions], dtype=np.float32)
-        found = self._scene.cast_rays(self._o3d.core.Tensor(rays))
+        found = self._cast(origins, directions)
         t = found["t_hit"].numpy().astype(np.float64)
         hit = np.isfinite(t)
         face = np.where(hit, found["primitive_ids"].numpy().astype(np.int64), -1)

@@ -128,20 +128,28 @@ def test_a_case_whose_sample_the_worker_cannot_see_raises_naming_it(tmp_path):
                    suite.metrics, str(tmp_path))
 
 
+class _KilledFuture:
+    """A finished dask future whose worker died (`result` raises KilledWorker)."""
+
+    def __init__(self, address: str):
+        self.address = address
+
+    def done(self):
+        return True
+
+    def result(self):
+        from distributed.scheduler import KilledWorker
+
+        raise KilledWorker("case-x", types.SimpleNamespace(address=self.address), 3)
+
+    def release(self):
+        pass
+
+
 def test_a_worker_that_died_running_a_case_makes_it_an_error_case(tmp_path):
-    from distributed.scheduler import KilledWorker
-
-    class Future:
-        def done(self):
-            return True
-
-        def result(self):
-            raise KilledWorker("case-x", types.SimpleNamespace(address="tcp://10.0.0.2:40000"), 3)
-
-        def release(self):
-            pass
-
-    client = types.SimpleNamespace(submit=lambda *args, **kwargs: Future(), cancel=lambda futures: None)
+    pytest.importorskip("distributed", reason="dask[distributed] is not installed")
+    client = types.SimpleNamespace(submit=lambda *args, **kwargs: _KilledFuture("tcp://10.0.0.2:40000"),
+                                   cancel=lambda futures: None)
     case = expand_cases(_tiny(tmp_path / "calls.txt"))[0]
     records = []
     tasks = CaseTasks(client, finish=records.append,
@@ -173,21 +181,9 @@ def test_without_dask_distributed_the_scheduler_names_the_extra(monkeypatch):
 
 
 def test_a_dead_worker_fails_every_case_of_its_group(tmp_path):
-    from distributed.scheduler import KilledWorker
+    pytest.importorskip("distributed", reason="dask[distributed] is not installed")
 
-    class Future:
-        key = "cases-x"
-
-        def done(self):
-            return True
-
-        def result(self):
-            raise KilledWorker("cases-x", types.SimpleNamespace(address="tcp://10.0.0.3:40000"), 3)
-
-        def release(self):
-            pass
-
-    class Finished(Future):
+    class Finished(_KilledFuture):
         def __init__(self, records):
             self.records = records
 
@@ -196,7 +192,7 @@ def test_a_dead_worker_fails_every_case_of_its_group(tmp_path):
 
     cases = expand_cases(_tiny(tmp_path / "calls.txt"))
     done = [{"case": c.id, "status": "ok"} for c in cases[2:]]
-    futures = iter([Future(), Finished(done)])
+    futures = iter([_KilledFuture("tcp://10.0.0.3:40000"), Finished(done)])
     client = types.SimpleNamespace(submit=lambda *args, **kwargs: next(futures),
                                    cancel=lambda futures: None)
     records = []

@@ -198,16 +198,21 @@ def test_features_pad_and_scale(toy_ssm):
         features_of(np.zeros(2), 1.0, toy_ssm, 3)
 
 
-def test_method_writes_a_prediction_and_one_sigma_per_vertex(toy_ssm, tmp_path):
+def _sample_folder(ssm, tmp_path):
+    """tmp_path/in: a sample of the toy SSM (image.png, mask.png, camera.json); tmp_path/ssm.npz."""
     from synth.core.dataset import encode
     from tests.recon.test_reconstruction import _sample
 
-    image, mask, camera, pose = _sample(toy_ssm)
+    image, mask, camera, _ = _sample(ssm)
     (tmp_path / "in").mkdir()
     (tmp_path / "in" / "image.png").write_bytes(encode("image.png", image))
     (tmp_path / "in" / "mask.png").write_bytes(encode("mask.png", (mask * 255).astype(np.uint8)))
     camera.save(tmp_path / "in" / "camera.json")
-    save_ssm(toy_ssm, tmp_path / "ssm.npz")
+    save_ssm(ssm, tmp_path / "ssm.npz")
+
+
+def test_method_writes_a_prediction_and_one_sigma_per_vertex(toy_ssm, tmp_path):
+    _sample_folder(toy_ssm, tmp_path)
     # a prior predicting c = (0.5, 0) whatever the features, with mode-0 uncertainty only
     weights = np.zeros((2, 4))
     weights[0, -1] = 0.5
@@ -262,15 +267,7 @@ def test_shipped_priors_belong_to_the_sjtu_ssm_and_beat_predicting_zero(sjtu_ssm
 
 
 def test_shading_pose_chooses_the_lowest_shading_energy_among_the_alignments_candidates(toy_ssm, tmp_path):
-    from synth.core.dataset import encode
-    from tests.recon.test_reconstruction import _sample
-
-    image, mask, camera, pose = _sample(toy_ssm)
-    (tmp_path / "in").mkdir()
-    (tmp_path / "in" / "image.png").write_bytes(encode("image.png", image))
-    (tmp_path / "in" / "mask.png").write_bytes(encode("mask.png", (mask * 255).astype(np.uint8)))
-    camera.save(tmp_path / "in" / "camera.json")
-    save_ssm(toy_ssm, tmp_path / "ssm.npz")
+    _sample_folder(toy_ssm, tmp_path)
     _prior(toy_ssm).save(tmp_path / "prior.json")
     method = get_method("shading-pose")
     assert isinstance(method, LearnedPriorMethod) and method.name == "shading-pose"
