@@ -285,6 +285,17 @@ def test_shading_pose_chooses_the_lowest_shading_energy_among_the_alignments_can
                                         tmp_path / "lp.ply",
                                         options={k: v for k, v in options.items() if k != "candidates"})
     assert plain.info["align"] == "silhouette" and "shading_energies" not in plain.info
+    # the command line runs the same reconstruction
+    from synth.cli import main
+
+    cli_out = tmp_path / "cli.ply"
+    assert main(["reconstruct", str(tmp_path / "in"), "--ssm", options["ssm"], "--out", str(cli_out),
+                 "--method", "shading-pose", "--segmenter", "oracle", "--set", f"prior={options['prior']}",
+                 "--set", "subdivide=1", "--set", "inject=false", "--set", "candidates=3"]) == 0
+    assert np.allclose(trimesh.load(cli_out, process=False).vertices,
+                       trimesh.load(tmp_path / "pred.ply", process=False).vertices)
+    written = json.loads(cli_out.with_suffix(".json").read_text())
+    assert written["method"] == "shading-pose" and written["shading_chosen"] == info["shading_chosen"]
     for bad, match in (({"align": "outline"}, "align"), ({"candidates": 0}, "candidates"),
                        ({"led_mm": [1, 2]}, "led_mm")):
         with pytest.raises(InputError, match=match):
