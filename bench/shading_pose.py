@@ -9,7 +9,10 @@ same SSM to tooth.ply (`recon.ssm.fit.fit_ssm`, 10 modes, carried into the camer
 camera.json). It reports, per case and per tooth, the rotation error of the alignment's own choice
 (`align_template`: the best IoU of its 4 candidates), of the best-IoU and the lowest-energy of the
 `--candidates` candidates, and of the nearest candidate. Also the energies of the ground-truth mesh
-and of the oracle fit at their true poses (the model's floor). Writes one JSON file.
+and of the oracle fit at their true poses (the model's floor), and the suites' pose score of the
+oracle fit at its own pose (`oracle_fit_pose_error_deg`: the rotation of the local similarity
+alignment to the ground truth that `eval.evaluation` reads as a pose error; what the best shape of
+these modes, placed as well as it can be, already scores). Writes one JSON file.
 
     python bench/shading_pose.py --dataset DIR [--dataset DIR ...] --out bench/results/shading_pose.json
 """
@@ -26,11 +29,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import trimesh
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from eval.alignment import rotation_between_deg  # noqa: E402
+from eval.evaluation import evaluate  # noqa: E402
 from recon.align import align_candidates, align_template, mesial_quadrant, undistort_mask  # noqa: E402
 from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
 from recon.shading import ShadingTarget, shading_energies, shape_vertices  # noqa: E402
@@ -66,6 +71,8 @@ def run_case(sample: Path, *, candidates: int, led_mm: list[float]) -> dict:
     on_diffuse = shading_energies(truth_target, ssm, poses)
     errors = [rotation_between_deg(p.rotation, true_pose.rotation) for p in poses]
     gt_cam = T_cam_world.apply(np.asarray(gt.vertices))
+    oracle_cam = shape_vertices(ssm, np.asarray(oracle.coefficients), true_pose)
+    T_world_cam = T_cam_world.inverse()
     return {
         "sample": str(sample), "tooth": tooth,
         "alignment_deg": rotation_between_deg(own.pose.rotation, true_pose.rotation),
@@ -74,8 +81,12 @@ def run_case(sample: Path, *, candidates: int, led_mm: list[float]) -> dict:
         "candidates": [{"iou": c.iou, "energy": float(e), "energy_on_diffuse": float(d), "rotation_deg": r}
                        for c, e, d, r in zip(found, on_image, on_diffuse, errors)],
         "energy_of_truth_on_diffuse": truth_target.energy(gt_cam, np.asarray(gt.faces)),
-        "energy_of_oracle_fit_on_diffuse": truth_target.energy(
-            *shape_vertices(ssm, np.asarray(oracle.coefficients), true_pose))}
+        "energy_of_oracle_fit_on_diffuse": truth_target.energy(*oracle_cam),
+        # the floor of the suites' pose score for these modes: the oracle fit, placed at its own
+        # pose and scored as a method's output is (`eval.evaluation.evaluate`, in the tooth frame)
+        "oracle_fit_pose_error_deg": evaluate(trimesh.Trimesh(T_world_cam.apply(oracle_cam[0]), oracle_cam[1],
+                                                              process=False), gt, align=True,
+                                              n_samples=10000).pose.rotation_deg}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -99,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     for tooth in sorted({r["tooth"] for r in rows}):
         group = [r for r in rows if r["tooth"] == tooth]
         keys = ("alignment_deg", "best_iou_deg", "lowest_energy_deg", "lowest_energy_on_diffuse_deg",
-                "nearest_deg")
+                "nearest_deg", "oracle_fit_pose_error_deg")
         summary[str(tooth)] = {key: round(float(np.mean([r[key] for r in group])), 2) for key in keys}
         summary[str(tooth)]["cases"] = len(group)
         summary[str(tooth)]["alignment_over_45deg"] = sum(r["alignment_deg"] > 45 for r in group)

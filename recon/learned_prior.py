@@ -55,7 +55,8 @@ import numpy as np
 import trimesh
 from scipy.optimize import least_squares
 
-from recon.align import align_candidates, edge_distance, outline_vertices, project, spline_sampler
+from recon.align import (align_candidates, align_template, edge_distance, outline_vertices, project,
+                         spline_sampler)
 from recon.method_registry import MethodResult, SampleInputs, register_method
 from recon.methods_builtin import resolve_ssm
 from recon.reconstruction import _outline_residuals, _subdivide, parse_options, reconstruct
@@ -67,8 +68,9 @@ from synth.core.errors import InputError
 from synth.core.io import atomic_path, atomic_write
 from synth.core.transform import Similarity
 
-__all__ = ["MODELS_DIR", "REFITS", "LearnedPrior", "fit_prior", "load_prior", "features_of", "vertex_sigma",
-           "prediction_sigma", "refit", "reconstruct_learned", "write_prediction", "LearnedPriorMethod"]
+__all__ = ["MODELS_DIR", "REFITS", "ALIGNS", "REFIT_FROM", "LearnedPrior", "fit_prior", "load_prior",
+           "features_of", "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
+           "write_prediction", "LearnedPriorMethod", "ShadingPoseMethod"]
 
 #: Where the shipped priors live: shape_prior_<FDI>.json.
 MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -453,6 +455,7 @@ class _Settings:
     align: str = "silhouette"
     candidates: int = 8
     led_mm: tuple[float, float, float] = (3.0, 0.0, 0.0)
+    refit_from: str = "fit"
 
 
 #: The defaults of the method's own options (chosen on the validation split, bench/FINDINGS.md).
@@ -460,6 +463,9 @@ DEFAULTS = {"refit": "pose", "prior_weight": 1.0, "sigma_scale": 1.0, "inject": 
 #: How the template's starting pose is chosen: the silhouette alignment's best IoU (`learned-prior`),
 #: or the lowest shading energy among its polished candidates (`shading-pose`, `recon.shading`).
 ALIGNS = ("silhouette", "shading")
+#: Where the pose refit starts: the silhouette fit's pose, or the template alignment's (the pose the
+#: fit started from, before the outline pulled it with the SSM's shape).
+REFIT_FROM = ("fit", "alignment")
 
 
 def _settings(options: Mapping[str, Any]) -> _Settings:
@@ -487,12 +493,16 @@ def _settings(options: Mapping[str, Any]) -> _Settings:
         led_mm = ()
     if len(led_mm) != 3 or not np.isfinite(led_mm).all():
         raise InputError(f"learned-prior option led_mm: {led!r}; expected 3 numbers (mm, camera frame)")
+    refit_from = str(opts.pop("refit_from", "fit"))
+    if refit_from not in REFIT_FROM:
+        raise InputError(f"learned-prior option refit_from: {refit_from!r}; expected one of "
+                         f"{list(REFIT_FROM)}")
     for name, value in FIT_OPTIONS.items():
         if name in opts and opts[name] != value:
             raise InputError(f"learned-prior option {name}: {opts[name]!r}; the prior's features come from "
                              f"the silhouette fit with {name} = {value!r} (learn a new prior to change it)")
     recon = {**opts, **FIT_OPTIONS, "inject": inject}
-    return _Settings(ssm, prior, mode, weight, scale, recon, align, candidates, led_mm)
+    return _Settings(ssm, prior, mode, weight, scale, recon, align, candidates, led_mm, refit_from)
 
 
 @register_method("learned-prior")
@@ -536,7 +546,9 @@ class ShadingPoseMethod(LearnedPriorMethod):
     shading (``align = "shading"``): among the silhouette alignment's `candidates` polished poses
     (`recon.align.align_candidates`), the one whose aligned mean shape best explains the image's
     shading under a Lambertian LED model (`recon.shading`, the LED at ``led_mm`` in the camera frame).
-    Options as ``learned-prior``'s; ``align = "silhouette"`` is ``learned-prior`` itself."""
+    Options as ``learned-prior``'s (``refit_from = "alignment"`` starts the pose refit from the chosen
+    candidate instead of the silhouette fit's pose; `REFIT_FROM`); ``align = "silhouette"`` is
+    ``learned-prior`` itself."""
 
     name = "shading-pose"
 
@@ -579,6 +591,8 @@ def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *
         c = prior.predict(f)
         state.update(features=f.tolist(), predicted_sigma=c.tolist(), contour_scale=pose.scale)
         sd = np.sqrt(np.maximum(ssm.variances[:prior.n_modes], 1e-12))
+        if settings.refit_from == "alignment":
+            pose = aligned["pose"]
         if settings.refit == "none":
             new = (pose, c * sd)
         else:
@@ -598,11 +612,19 @@ def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *
         chosen = int(np.argmin(energies))
         state.update(shading_energies=energies.tolist(), shading_chosen=chosen,
                      candidate_ious=[c.iou for c in candidates], shading_s=time.perf_counter() - t)
+        aligned["pose"] = candidates[chosen].pose
         return candidates[chosen]
 
+    def silhouette(*, template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, mesial_prior,
+                   image: np.ndarray):
+        found = align_template(template, mask, K, mesial_prior=mesial_prior)   # reconstruct's own
+        aligned["pose"] = found.pose
+        return found
+
+    aligned: dict[str, Similarity] = {}
     result = reconstruct(image, camera, ssm, method="proposed", options=settings.recon,
                          oracle_mask=oracle_mask, prompt=prompt, refine=step,
-                         align=choose if settings.align == "shading" else None)
+                         align=choose if settings.align == "shading" else silhouette)
     t = time.perf_counter()
     sigma = prediction_sigma(ssm, result, prior, sigma_scale=settings.sigma_scale)
     info = result.info()

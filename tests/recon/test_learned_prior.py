@@ -296,7 +296,20 @@ def test_shading_pose_chooses_the_lowest_shading_energy_among_the_alignments_can
                        trimesh.load(tmp_path / "pred.ply", process=False).vertices)
     written = json.loads(cli_out.with_suffix(".json").read_text())
     assert written["method"] == "shading-pose" and written["shading_chosen"] == info["shading_chosen"]
+    # refit_from = "alignment" with refit = "none": the pose is the chosen candidate's, unfitted
+    from recon.align import align_candidates, mesial_quadrant, undistort_mask
+    from synth.core.camera import Camera
+    from synth.core.dataset import decode
+
+    held = method(inputs, tmp_path / "held.ply",
+                  options={**options, "refit": "none", "refit_from": "alignment"})
+    camera = Camera.load(tmp_path / "in" / "camera.json")
+    mask = undistort_mask(decode(tmp_path / "in" / "mask.png") > 0, camera)
+    candidates = align_candidates(toy_ssm.mesh(), mask, camera.K, n_refine=3,
+                                  mesial_prior=mesial_quadrant(camera.T_cam_world))
+    chosen = candidates[held.info["shading_chosen"]].pose
+    np.testing.assert_allclose(np.asarray(held.info["pose"]), chosen.matrix, atol=1e-12)
     for bad, match in (({"align": "outline"}, "align"), ({"candidates": 0}, "candidates"),
-                       ({"led_mm": [1, 2]}, "led_mm")):
+                       ({"led_mm": [1, 2]}, "led_mm"), ({"refit_from": "start"}, "refit_from")):
         with pytest.raises(InputError, match=match):
             method.check_options({**options, **bad}, tooth=26)
