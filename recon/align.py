@@ -357,26 +357,11 @@ def align_template(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *
     InputError
         If the mask is empty or the template has no faces.
     """
-    mask = np.asarray(mask) > 0
-    if mask.sum() < 50:
-        raise InputError(f"the mask holds {int(mask.sum())} pixels; alignment needs a visible tooth")
-    if len(template.faces) == 0:
-        raise InputError("the template mesh has no faces")
-    vertices = np.asarray(template.vertices, dtype=np.float64)
-    faces = np.asarray(template.faces)
-    prior = None if mesial_prior is None else np.asarray(mesial_prior, dtype=np.float64)
-    settings = (max_tilt_deg, tilt_step_deg, roll_step_deg, raster_scale, n_refine, scale_prior_sigma,
-                rounds, grid_faces, prior_window_deg, prior is None)
-    key = digest(vertices, faces, np.packbits(mask), np.asarray(K, dtype=np.float64), np.asarray(mask.shape),
-                 prior, options=settings)
-    found = _MEMO.get(key)
-    if found is None:
-        found = _align(template, mask, K, max_tilt_deg=max_tilt_deg, tilt_step_deg=tilt_step_deg,
-                       roll_step_deg=roll_step_deg, raster_scale=raster_scale, n_refine=n_refine,
-                       scale_prior_sigma=scale_prior_sigma, rounds=rounds, grid_faces=grid_faces,
-                       mesial_prior=mesial_prior, prior_window_deg=prior_window_deg)
-        _MEMO.put(key, found)
-    return _copy(found[0])
+    return align_candidates(template, mask, K, n_refine=n_refine, mesial_prior=mesial_prior,
+                            max_tilt_deg=max_tilt_deg, tilt_step_deg=tilt_step_deg,
+                            roll_step_deg=roll_step_deg, raster_scale=raster_scale,
+                            scale_prior_sigma=scale_prior_sigma, rounds=rounds, grid_faces=grid_faces,
+                            prior_window_deg=prior_window_deg)[0]
 
 
 def align_candidates(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray, *, n_refine: int = 8,
@@ -390,7 +375,13 @@ def align_candidates(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray,
     Returns
     -------
     list of TemplateAlignment
-        New objects on every call (recalled from the same memo as `align_template`'s).
+        New objects on every call; an input seen among the last `MEMO_SIZE` searches of this process
+        gets that search's answer again (`align_template` is the first of them).
+
+    Raises
+    ------
+    InputError
+        If the mask is empty, the template has no faces, or an option is unknown.
     """
     mask = np.asarray(mask) > 0
     if mask.sum() < 50:
@@ -406,7 +397,7 @@ def align_candidates(template: trimesh.Trimesh, mask: np.ndarray, K: np.ndarray,
     vertices = np.asarray(template.vertices, dtype=np.float64)
     prior = None if mesial_prior is None else np.asarray(mesial_prior, dtype=np.float64)
     key = digest(vertices, np.asarray(template.faces), np.packbits(mask), np.asarray(K, dtype=np.float64),
-                 np.asarray(mask.shape), prior, options=("candidates", n_refine, sorted(settings.items())))
+                 np.asarray(mask.shape), prior, options=(n_refine, sorted(settings.items())))
     found = _MEMO.get(key)
     if found is None:
         found = _align(template, mask, K, n_refine=n_refine, mesial_prior=mesial_prior, **settings)
