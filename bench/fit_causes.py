@@ -67,7 +67,7 @@ from eval.evaluation import evaluate  # noqa: E402
 from recon.align import align_template, mesial_quadrant, render_silhouette  # noqa: E402
 from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
 from recon.reconstruction import _fit_shape, parse_options, reconstruct  # noqa: E402
-from recon.ssm.fit import fit_ssm  # noqa: E402
+from recon.ssm.fit import UPRIGHT_DEG, fit_ssm  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
 from synth.core.meshio import load_mesh  # noqa: E402
@@ -166,7 +166,7 @@ def run_case(sample: Path, *, tooth: int, n_samples: int = 20000, roll_window_de
     alignment = align_template(template, visible, K, mesial_prior=prior)
 
     t = time.perf_counter()
-    oracle = fit_ssm(load_real_ssm(sjtu_ssm_dir(), tooth), gt, n_modes=n_modes)
+    oracle = fit_ssm(load_real_ssm(sjtu_ssm_dir(), tooth), gt, n_modes=n_modes, max_tilt_deg=UPRIGHT_DEG)
     timings["oracle_fit_s"] = time.perf_counter() - t
     b_true = np.asarray(oracle.coefficients, dtype=np.float64)
     pose_true = T_cam_world.compose(Similarity(oracle.scale, oracle.rotation, oracle.translation))

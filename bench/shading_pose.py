@@ -39,7 +39,7 @@ from eval.evaluation import evaluate  # noqa: E402
 from recon.align import align_candidates, align_template, mesial_quadrant, undistort_mask  # noqa: E402
 from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
 from recon.shading import ShadingTarget, shading_energies, shape_vertices  # noqa: E402
-from recon.ssm.fit import fit_ssm  # noqa: E402
+from recon.ssm.fit import UPRIGHT_DEG, fit_ssm  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
 from synth.core.meshio import load_mesh  # noqa: E402
@@ -59,7 +59,7 @@ def run_case(sample: Path, *, candidates: int, led_mm: list[float]) -> dict:
     diffuse = cv2.undistort(decode(sample / SampleFile.DIFFUSE), K, camera.dist)
     gt = load_mesh(sample / SampleFile.TOOTH, units="mm")
     T_cam_world = Similarity.from_matrix(camera.T_cam_world)
-    oracle = fit_ssm(load_real_ssm(sjtu_ssm_dir(), tooth), gt, n_modes=10)
+    oracle = fit_ssm(load_real_ssm(sjtu_ssm_dir(), tooth), gt, n_modes=10, max_tilt_deg=UPRIGHT_DEG)
     true_pose = T_cam_world.compose(Similarity(oracle.scale, oracle.rotation, oracle.translation))
     prior = mesial_quadrant(camera.T_cam_world)
     template = ssm.mesh()

@@ -37,7 +37,7 @@ sys.path.insert(0, str(REPO))
 from recon.learned_prior import FIT_OPTIONS, features_of, fit_prior  # noqa: E402
 from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
 from recon.reconstruction import reconstruct  # noqa: E402
-from recon.ssm.fit import fit_ssm  # noqa: E402
+from recon.ssm.fit import UPRIGHT_DEG, fit_ssm  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
 from synth.core.errors import InputError  # noqa: E402
@@ -88,7 +88,7 @@ def case_row(sample: str, tooth: int, view: int) -> dict:
                       oracle_mask=decode(folder / SampleFile.MASK) > 0)
     features = features_of(rec.coefficients, rec.pose.scale, ssm, k)
     gt = load_mesh(folder / SampleFile.TOOTH, units="mm")
-    oracle = fit_ssm(load_real_ssm(sjtu_ssm_dir(), tooth), gt, n_modes=k)
+    oracle = fit_ssm(load_real_ssm(sjtu_ssm_dir(), tooth), gt, n_modes=k, max_tilt_deg=UPRIGHT_DEG)
     sd = np.sqrt(np.maximum(ssm.variances[:k], 1e-12))
     return {"sample": str(folder), "tooth": tooth, "view": view, "features": features.tolist(),
             "targets": (np.asarray(oracle.coefficients) / sd).tolist(), "floor_mm": oracle.rms_mm,

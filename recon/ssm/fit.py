@@ -19,7 +19,7 @@ from synth.core.errors import InputError
 from synth.core.surface import Surface, surface_of
 from synth.teeth.ssm import RealSSM, _check_modes, _check_sigma
 
-__all__ = ["SSMFit", "fit_ssm", "surface_distances"]
+__all__ = ["SSMFit", "UPRIGHT_DEG", "fit_ssm", "surface_distances"]
 
 
 @dataclass(eq=False)
@@ -163,6 +163,12 @@ def _pca_axes(points: np.ndarray) -> np.ndarray:
     return vec
 
 
+#: `fit_ssm`'s ``max_tilt_deg`` for a crown in the tooth frame (the oracle fits of the benches and of
+#: the prior's training): its occlusal side is up, so no start more than a quarter turn off is
+#: taken.
+UPRIGHT_DEG = 90.0
+
+
 def _starts(model_pts: np.ndarray, target_pts: np.ndarray) -> list[tuple[str, np.ndarray]]:
     """Initial rotations: the identity (same frame convention) and principal-axes alignments."""
     am, at = _pca_axes(model_pts), _pca_axes(target_pts)
@@ -187,7 +193,7 @@ def fit_ssm(ssm: RealSSM, target: trimesh.Trimesh, *, n_modes: int = 30, max_sig
             regularization: float = 1e-5, point_weight: float = 0.1, iterations: int = 60,
             tol: float = 1e-6,
             n_fit_samples: int = 4000, n_eval_samples: int = 20000, seed: int = 0,
-            init_iterations: int = 8) -> SSMFit:
+            init_iterations: int = 8, max_tilt_deg: float | None = None) -> SSMFit:
     """Fit the SSM to a target surface: similarity transform plus bounded mode coefficients.
 
     Method. Start: both shapes are centred at their centroids and scaled to the same RMS radius;
@@ -236,6 +242,13 @@ def fit_ssm(ssm: RealSSM, target: trimesh.Trimesh, *, n_modes: int = 30, max_sig
         Seed of the target and evaluation samples.
     init_iterations : int, keyword-only
         Similarity-only ICP iterations per starting rotation.
+    max_tilt_deg : float or None, keyword-only
+        For a target in the tooth frame (occlusal side +Z, as the SSM): a start whose similarity ICP
+        turns the model's +Z more than this from the target's +Z is not considered. The start is
+        chosen by the mean shape's error after `init_iterations` steps, and on a procedural premolar
+        (validation split) a principal-axes start turned upside down (155 deg) won that way at
+        0.140 mm RMS, where the identity start ends at 0.130 mm. None (default): every start, for a
+        target in any frame.
 
     Returns
     -------
@@ -267,6 +280,8 @@ def fit_ssm(ssm: RealSSM, target: trimesh.Trimesh, *, n_modes: int = 30, max_sig
     for name, value in (("regularization", regularization), ("point_weight", point_weight)):
         if not np.isfinite(value) or value < 0:
             raise InputError(f"{name}={value!r}; expected a number >= 0")
+    if max_tilt_deg is not None and not (np.isfinite(max_tilt_deg) and 0 < max_tilt_deg <= 180):
+        raise InputError(f"max_tilt_deg={max_tilt_deg!r}; expected None or a number of degrees in (0, 180]")
 
     n = ssm.n_points
     sigma = ssm.sigma[:k]
@@ -311,8 +326,13 @@ def fit_ssm(ssm: RealSSM, target: trimesh.Trimesh, *, n_modes: int = 30, max_sig
             err = objective(s, rot, t, mean, fwd_q, idx, bary)
             s, rot, t = _umeyama(model_points(mean, idx, bary), np.concatenate([fwd_q, tgt_pts]),
                                  weights)
+        if max_tilt_deg is not None and np.degrees(np.arccos(np.clip(rot[2, 2], -1.0, 1.0))) > max_tilt_deg:
+            continue
         if best is None or err < best[0]:
             best = (err, name, s, rot, t)
+    if best is None:
+        raise InputError(f"fit_ssm: every start turns the model's +Z more than max_tilt_deg={max_tilt_deg} "
+                         "from the target's; is the target in the tooth frame (occlusal side +Z)?")
     _, start, s, rot, t = best
 
     # -- joint refinement ---------------------------------------------------------------------

@@ -73,6 +73,23 @@ def test_fit_recovers_arch_frame_crown_by_principal_axes(sjtu_ssm_dir, sjtu_crow
     assert fit.start.startswith("pca") and fit.rms_mm < 0.2
 
 
+def test_max_tilt_deg_keeps_the_fit_upright(sjtu_ssm_dir):
+    # the mean crown turned upside down (180 deg about x): every start finds the half turn; with
+    # max_tilt_deg the upside-down starts are skipped and the fit keeps the occlusal side up
+    ssm = load_real_ssm(sjtu_ssm_dir, 36)
+    flip = _rotation([1.0, 0.0, 0.0], 180.0)
+    target = trimesh.Trimesh(ssm.mean @ flip.T, ssm.faces, process=False)
+    free = fit_ssm(ssm, target, n_modes=0)
+    assert free.rotation[2, 2] < -0.99 and free.rms_mm < 0.01
+    upright = fit_ssm(ssm, target, n_modes=0, max_tilt_deg=90.0)
+    assert upright.rotation[2, 2] > 0.0 and upright.rms_mm > 10 * free.rms_mm
+    # an upright target: the option changes nothing
+    crown = trimesh.Trimesh(ssm.mean @ _rotation([0.0, 0.0, 1.0], 10.0).T, ssm.faces, process=False)
+    a, b = fit_ssm(ssm, crown, n_modes=3), fit_ssm(ssm, crown, n_modes=3, max_tilt_deg=90.0)
+    np.testing.assert_array_equal(a.rotation, b.rotation)
+    assert a.start == b.start
+
+
 def test_fit_errors(sjtu_ssm_dir):
     ssm = load_real_ssm(sjtu_ssm_dir, 16)
     box = trimesh.creation.box((8.0, 8.0, 6.0))
@@ -90,3 +107,6 @@ def test_fit_errors(sjtu_ssm_dir):
         fit_ssm(ssm, box, iterations=0)
     with pytest.raises(InputError, match="regularization"):
         fit_ssm(ssm, box, regularization=np.nan)
+    for bad in (0.0, 181.0, np.nan):
+        with pytest.raises(InputError, match="max_tilt_deg"):
+            fit_ssm(ssm, box, max_tilt_deg=bad)
