@@ -13,6 +13,7 @@ import numpy as np
 from recon.learned_prior import reconstruct_learned, write_prediction
 from recon.methods_builtin import occlusal_patch_note, resolve_ssm
 from recon.reconstruction import reconstruct
+from recon.relief import reconstruct_relief
 from recon.ssm import BuildOptions, build_ssm, load_library, load_ssm, save_ssm
 from recon.ssm.quality import compactness
 from synth.core.camera import Camera
@@ -111,9 +112,9 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     r.add_argument("--tooth", type=int, default=None, help="FDI number (needed by --ssm sjtu)")
     r.add_argument("--out", type=Path, required=True, help="PLY to write (camera frame, mm)")
     r.add_argument("--method", default="proposed", choices=["proposed", "contour-ssm", "mean-shape",
-                                                             "learned-prior", "shading-pose"],
-                   help="the paper's method or a baseline, or learned-prior or shading-pose (beyond "
-                        "the paper: also write PRED.sigma.npy, a per-vertex standard deviation in mm)")
+                                                             "learned-prior", "shading-pose", "shading-relief"],
+                   help="the paper's method or a baseline, or learned-prior, shading-pose or shading-relief "
+                        "(beyond the paper: also write PRED.sigma.npy, a per-vertex standard deviation in mm)")
     r.add_argument("--segmenter", default=None, choices=["classical", "oracle", "sam"],
                    help="segmentation backend (default classical, or sam when --sam-encoder/--sam-decoder "
                         "are given; oracle needs a mask)")
@@ -252,7 +253,11 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     if mask is None and prompt is None:
         raise InputError(f"without a mask the {options.get('segmenter', 'classical')} segmenter needs "
                          "--prompt X,Y inside the crown")
-    if args.method in ("learned-prior", "shading-pose"):
+    if args.method == "shading-relief":
+        result, sigma, info = reconstruct_relief(image, camera, {"ssm": args.ssm, **options}, tooth=args.tooth,
+                                                 oracle_mask=mask, prompt=prompt)
+        write_prediction(args.out, result.mesh, sigma)
+    elif args.method in ("learned-prior", "shading-pose"):
         align = {"align": "shading"} if args.method == "shading-pose" else {}
         result, sigma, info = reconstruct_learned(image, camera, {"ssm": args.ssm, **align, **options},
                                                   tooth=args.tooth, oracle_mask=mask, prompt=prompt)

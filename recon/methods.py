@@ -21,6 +21,7 @@ from typing import Any
 
 import recon.learned_prior  # noqa: F401  (registers learned-prior, beyond the paper)
 import recon.methods_builtin  # noqa: F401  (registers the seed paper's method and its baselines)
+import recon.relief  # noqa: F401  (registers shading-relief, beyond the paper)
 import recon.saved_fit  # noqa: F401  (registers reference 7's saved result, ref7-saved-fit)
 import recon.two_view  # noqa: F401  (registers two-view, beyond the paper)
 from recon.command_runner import CommandError, fill_template, parse_template, run_command, text_tail

@@ -21,7 +21,7 @@ LAYERS = {"synth": 0, "recon": 1, "eval": 2, "bench": 3}
 ALLOWED_OUTSIDE_CORE = (
     ("eval.suite", "synth.generation"), ("eval.suite", "synth.scene"), ("eval.suite", "synth.photos"), ("eval.suite", "synth.twins"),
     ("eval.highlight", "synth.generation"), ("eval.highlight", "synth.scene"),
-    ("recon.ssm", "synth.teeth"),
+    ("recon.ssm", "synth.teeth"), ("recon.relief", "synth.mitsuba_env"),
     ("recon.saved_fit", "synth.photos"), ("recon.saved_fit", "synth.teeth.ssm"),
     ("eval.report", "synth.teeth.sheet"),
     ("recon.commands", "synth.cli"), ("eval.commands", "synth.cli"), ("eval.highlight_commands", "synth.cli"),

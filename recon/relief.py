@@ -1,0 +1,294 @@
+"""Relief from the shading: a bounded displacement of every vertex along its normal, refined so that a
+differentiable render of the surface matches the image's shading inside the tooth mask.
+
+Beyond the seed paper. The paper injects relief from a pseudo-height field of the fissures (a
+filter response scaled into millimetres); here the relief is whatever the shading asks for. The
+render is `recon.shading`'s model, a Lambertian surface under a point light at the LED seen through
+the pinhole K, but ray-cast by Mitsuba 3 (`Scene.ray_intersect`) and differentiated by Dr.Jit's
+automatic differentiation: the hit points and the interpolated vertex normals depend on the vertex
+positions, and Dr.Jit carries the derivative of the energy back to them (checked against finite
+differences in the tests). The visibility (which triangle a pixel's ray meets) is not
+differentiated; inside the eroded mask it hardly changes.
+
+Unknowns: h, one displacement per vertex along its starting normal n0 (mm), |h| <= `h_max_mm`. The
+objective, minimised by projected Adam steps from h = 0:
+
+    E(h) = mean_pixels (L - a s(h))^2 / mean(L)^2 + smooth |(I - A) h|^2 / n + magnitude |h|^2 / n
+
+L the image's linear luminance at `recon.shading.ShadingTarget`'s pixels, s(h) the render, a its
+best scale (in closed form; being the minimiser, its own derivative does not enter the gradient),
+A the mesh's neighbour-averaging operator (trimesh's umbrella Laplacian), n the vertex count. The
+smoothness and magnitude weights, the bound and the number of steps were chosen on a validation
+split (bench/FINDINGS.md, "Relief from the shading").
+
+What the model leaves out (albedo variation, interreflection, the enamel's non-Lambertian lobe)
+the relief will try to explain with geometry: a stained fissure is read as a deeper one. The bound
+and the smoothness keep that in check; the validation split measures what is left.
+
+References
+----------
+Horn BKP. Obtaining shape from shading information. In: The Psychology of Computer Vision, 1975.
+Kingma DP, Ba J. Adam: a method for stochastic optimization. ICLR 2015.
+Jakob W, Speierer S, Roussel N, et al. Dr.Jit: a just-in-time compiler for differentiable
+rendering. ACM TOG 2022;41(4).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import trimesh
+
+from recon.learned_prior import LearnedPriorMethod, reconstruct_learned, write_prediction
+from recon.method_registry import MethodResult, SampleInputs, register_method
+from recon.shading import ShadingTarget
+from synth.core.camera import Camera
+from synth.core.dataset import decode
+from synth.core.errors import InputError
+from synth.core.surface import Surface
+from synth.mitsuba_env import choose_variant
+
+__all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "OPTIONS", "reconstruct_relief",
+           "ShadingReliefMethod"]
+
+#: Rings of faces kept around those the pixels see (`ShadingRelief`).
+RINGS = 3
+#: The refinement's defaults (chosen on the validation split, bench/FINDINGS.md).
+DEFAULTS = {"smooth": 0.1, "magnitude": 0.01, "h_max_mm": 0.3, "iterations": 100, "step_mm": 0.01}
+
+
+@dataclass(frozen=True)
+class ReliefResult:
+    """The refined surface and how it got there.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float64
+        The displaced vertices (camera frame, mm), in the input's order; the faces are the input's.
+    displacement_mm : (n,) float64
+        h, along each vertex's starting normal.
+    energy_start, energy_end : float
+        The shading term of E (relative mean squared residual) at h = 0 and at the end.
+    seconds : float
+    energies : list of float
+        The shading term at each step.
+    """
+
+    vertices: np.ndarray
+    displacement_mm: np.ndarray
+    energy_start: float
+    energy_end: float
+    seconds: float
+    energies: list[float] = field(default_factory=list, repr=False)
+
+
+def _check(*, smooth: float, magnitude: float, h_max_mm: float, iterations: int, step_mm: float) -> None:
+    """Raise InputError unless the weights are >= 0, the bound and step > 0, the steps an integer >= 1."""
+    numbers = (smooth, magnitude, h_max_mm, step_mm)
+    if any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in numbers) \
+            or not (smooth >= 0 and magnitude >= 0 and h_max_mm > 0 and step_mm > 0) \
+            or isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise InputError(f"relief: smooth {smooth!r}, magnitude {magnitude!r} (numbers >= 0), h_max_mm "
+                         f"{h_max_mm!r}, step_mm {step_mm!r} (> 0), iterations {iterations!r} "
+                         "(an integer >= 1)")
+
+
+class ShadingRelief:
+    """A surface, a shading target, and the differentiable render between them (module docstring).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        The surface in the camera frame, mm.
+    faces : (m, 3) int
+    target : recon.shading.ShadingTarget
+        The image's pixels, luminance and LED.
+
+    Raises
+    ------
+    InputError
+        If Dr.Jit's LLVM backend (or CUDA) is not available: automatic differentiation needs it.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, target: ShadingTarget) -> None:
+        variant = choose_variant("llvm_ad_rgb")       # the renderer's own choice (one variant a process)
+        if "_ad_" not in variant:
+            raise InputError(f"relief from the shading: Mitsuba runs as {variant}, which does not "
+                             "differentiate; install Debian's libllvm19 (apt-get install libllvm19) or "
+                             "set DRJIT_LIBLLVM_PATH so that llvm_ad_rgb can run")
+        import drjit as dr
+        import mitsuba as mi
+
+        self._dr, self._mi = dr, mi
+        self.v0 = np.asarray(vertices, dtype=np.float64)
+        self.faces = np.asarray(faces, dtype=np.int64)
+        mesh = trimesh.Trimesh(self.v0, self.faces, process=False)
+        self.n0 = np.asarray(mesh.vertex_normals, dtype=np.float64)
+        self.averaging = trimesh.smoothing.laplacian_calculation(mesh, equal_weight=True)
+        # Mitsuba holds only the part the pixels see (the faces their rays meet at the start, grown by
+        # `RINGS` rings: the normals there are those of the whole surface), as its ray-casting
+        # structure is rebuilt at every step; the rest keeps h = 0 but for the smoothness term
+        rays = np.asarray(target.directions, dtype=np.float64)
+        _, hit_face, _ = Surface(self.v0, self.faces).hits(np.zeros_like(rays), rays)
+        if not (hit_face >= 0).any():
+            raise InputError("relief from the shading: no pixel of the mask sees the surface; is it in the "
+                             "camera frame of the image?")
+        seen = np.zeros(len(self.faces), dtype=bool)
+        seen[hit_face[hit_face >= 0]] = True
+        for _ in range(RINGS):
+            near = np.zeros(len(self.v0), dtype=bool)
+            near[self.faces[seen].ravel()] = True
+            seen = near[self.faces].any(axis=1)
+        self._used, local = np.unique(self.faces[seen], return_inverse=True)
+        shape = mi.Mesh("relief", len(self._used), int(seen.sum()), has_vertex_normals=True)
+        params = mi.traverse(shape)
+        params["vertex_positions"] = mi.Float(self.v0[self._used].astype(np.float32).ravel())
+        params["faces"] = mi.UInt32(local.astype(np.uint32).ravel())
+        params.update()
+        self._scene = mi.load_dict({"type": "scene", "relief": shape})
+        self._params = mi.traverse(self._scene)
+        d = [np.ascontiguousarray(target.directions[:, i], dtype=np.float32) for i in range(3)]
+        self._rays = mi.Ray3f(mi.Point3f(0.0, 0.0, 0.0), mi.Vector3f(*d))
+        self._luminance = mi.Float(np.asarray(target.luminance, dtype=np.float32))
+        self._norm = float(np.mean(target.luminance)) ** 2
+        self._led = mi.Point3f(*(float(x) for x in target.led))
+
+    def shading_energy(self, h: np.ndarray, *, gradient: bool = True) -> tuple[float, np.ndarray | None]:
+        """The shading term of E at displacement h, and its gradient with respect to h."""
+        dr, mi = self._dr, self._mi
+        used = self._used
+        moved = self.v0[used] + self.n0[used] * np.asarray(h)[used, None]
+        positions = mi.Float(moved.astype(np.float32).ravel())
+        if gradient:
+            dr.enable_grad(positions)
+        self._params["relief.vertex_positions"] = positions
+        self._params.update()
+        si = self._scene.ray_intersect(self._rays)
+        to_led = self._led - si.p
+        r2 = dr.squared_norm(to_led)
+        lambert = dr.maximum(dr.dot(si.sh_frame.n, to_led), 0.0) / (dr.sqrt(r2) * r2)
+        shading = dr.select(si.is_valid(), lambert, 0.0)
+        fixed = dr.detach(shading)
+        scale = dr.sum(self._luminance * fixed) / dr.maximum(dr.sum(fixed * fixed), 1e-30)
+        residual = self._luminance - scale * shading     # scale stays an array: no literal per step
+        energy = dr.mean(residual * residual) / self._norm
+        value = float(energy[0])
+        if not gradient:
+            return value, None
+        dr.backward(energy)
+        g = np.asarray(dr.grad(positions), dtype=np.float64).reshape(-1, 3)
+        out = np.zeros(len(self.v0))
+        out[used] = np.einsum("ij,ij->i", g, self.n0[used])
+        return value, out
+
+    def refine(self, *, smooth: float = DEFAULTS["smooth"], magnitude: float = DEFAULTS["magnitude"],
+               h_max_mm: float = DEFAULTS["h_max_mm"], iterations: int = DEFAULTS["iterations"],
+               step_mm: float = DEFAULTS["step_mm"]) -> ReliefResult:
+        """Projected Adam on E from h = 0 (module docstring); `step_mm` is Adam's step size.
+
+        Raises
+        ------
+        InputError
+            For a weight below 0, a bound or step not above 0, or fewer than 1 iteration.
+        """
+        _check(smooth=smooth, magnitude=magnitude, h_max_mm=h_max_mm, iterations=iterations, step_mm=step_mm)
+        t0 = time.perf_counter()
+        n = len(self.v0)
+        h = np.zeros(n)
+        m1, m2 = np.zeros(n), np.zeros(n)
+        beta1, beta2 = 0.9, 0.999
+        energies = []
+        for it in range(1, iterations + 1):
+            energy, g = self.shading_energy(h)
+            energies.append(energy)
+            lap = h - self.averaging @ h
+            g = g + (2.0 * smooth * (lap - self.averaging.T @ lap) + 2.0 * magnitude * h) / n
+            m1 = beta1 * m1 + (1 - beta1) * g
+            m2 = beta2 * m2 + (1 - beta2) * g * g
+            step = step_mm * (m1 / (1 - beta1 ** it)) / (np.sqrt(m2 / (1 - beta2 ** it)) + 1e-12)
+            h = np.clip(h - step, -h_max_mm, h_max_mm)
+        end, _ = self.shading_energy(h, gradient=False)
+        return ReliefResult(self.v0 + self.n0 * h[:, None], h, energies[0], end, time.perf_counter() - t0,
+                            energies + [end])
+
+
+#: The method's own options and the `ShadingRelief.refine` keywords they set.
+OPTIONS = {"relief_smooth": "smooth", "relief_magnitude": "magnitude", "relief_h_max_mm": "h_max_mm",
+           "relief_iterations": "iterations", "relief_step_mm": "step_mm"}
+
+
+def _split(options: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(every `ShadingRelief.refine` keyword, defaults filled in and checked; the other options)."""
+    rest = dict(options)
+    keywords = {**DEFAULTS, **{OPTIONS[name]: rest.pop(name) for name in list(rest) if name in OPTIONS}}
+    try:
+        _check(**keywords)
+    except InputError as error:
+        raise InputError(f"shading-relief options ({', '.join(OPTIONS)}): {error}") from None
+    return keywords, rest
+
+
+def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, Any], *, tooth: int | None,
+                       oracle_mask: np.ndarray | None = None, prompt: tuple[float, float] | None = None):
+    """``shading-relief`` on one image: ``shading-pose`` (`recon.learned_prior.reconstruct_learned`
+    with ``align = "shading"``), then its output surface refined by `ShadingRelief` against the
+    undistorted image inside the segmentation, the LED at the method's ``led_mm``.
+
+    Returns
+    -------
+    result : recon.reconstruction.Reconstruction
+        With the refined mesh (the same vertices and faces, displaced).
+    sigma : (n,) float64
+        ``shading-pose``'s per-vertex standard deviation, mm.
+    info : dict
+        ``shading-pose``'s, with ``relief`` (energies, largest displacement, steps) and its seconds in
+        ``timings``.
+
+    Raises
+    ------
+    InputError
+        For an unknown or malformed option (the relief's or ``shading-pose``'s).
+    """
+    settings, rest = _split(options)
+    result, sigma, info = reconstruct_learned(image, camera, {**rest, "align": "shading"}, tooth=tooth,
+                                              oracle_mask=oracle_mask, prompt=prompt)
+    t = time.perf_counter()
+    K = camera.K
+    led = rest.get("led_mm", [3.0, 0.0, 0.0])
+    target = ShadingTarget(cv2.undistort(image, K, camera.dist), result.mask, K, led_mm=led)
+    mesh = result.mesh
+    refined = ShadingRelief(mesh.vertices, mesh.faces, target).refine(**settings)
+    result = replace(result, mesh=trimesh.Trimesh(refined.vertices, np.asarray(mesh.faces), process=False))
+    info["relief"] = {"energy_start": refined.energy_start, "energy_end": refined.energy_end,
+                      "max_displacement_mm": float(np.abs(refined.displacement_mm).max()), **settings}
+    info["timings"]["relief"] = time.perf_counter() - t
+    return result, sigma, info
+
+
+@register_method("shading-relief")
+class ShadingReliefMethod(LearnedPriorMethod):
+    """``shading-relief``: ``shading-pose``, then a bounded relief refined by the shading (module
+    docstring). Options: ``shading-pose``'s, and `OPTIONS` (``relief_smooth``, ``relief_magnitude``,
+    ``relief_h_max_mm``, ``relief_iterations``, ``relief_step_mm``; defaults `DEFAULTS`)."""
+
+    name = "shading-relief"
+
+    def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
+        _, rest = _split(options)
+        super().check_options({**rest, "align": "shading"}, tooth=tooth)
+
+    def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
+        t0 = time.perf_counter()
+        camera = Camera.load(inputs.camera)
+        image = decode(inputs.image)
+        mask = decode(inputs.mask) > 0
+        load_s = time.perf_counter() - t0
+        result, sigma, info = reconstruct_relief(image, camera, options, tooth=inputs.tooth, oracle_mask=mask)
+        write_prediction(out, result.mesh, sigma)
+        return MethodResult(timings={"load": load_s, **info.pop("timings")}, info=info)

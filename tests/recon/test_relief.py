@@ -1,0 +1,130 @@
+"""Tests of recon.relief: the differentiable shading render and the relief it refines."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+import recon.relief as relief_mod
+from recon.method_registry import SampleInputs
+from recon.methods import get_method
+from recon.relief import ShadingRelief
+from recon.shading import ShadingTarget
+from synth.core.color import srgb_encode
+from synth.core.errors import InputError
+from tests.recon.test_learned_prior import _prior, _sample_folder, toy_ssm  # noqa: F401  (fixture)
+
+# an off-grid principal point: no pixel ray runs exactly along the icosphere's edges in x = 0 or y = 0,
+# through which a ray cast can slip to the far side
+K = np.array([[600.0, 0.0, 100.37], [0.0, 600.0, 99.71], [0.0, 0.0, 1.0]])
+LED = (3.0, 0.0, 0.0)
+
+
+def _sphere(bump_mm: float = 0.0) -> trimesh.Trimesh:
+    """A 3 mm sphere 15 mm in front of the camera, with a Gaussian bump (sigma 0.8 mm, along the
+    normals) on the side facing the camera, centred 1 mm right of the axis."""
+    sphere = trimesh.creation.icosphere(4, radius=3.0)
+    v = np.asarray(sphere.vertices)
+    n = v / np.linalg.norm(v, axis=1, keepdims=True)
+    front = np.array([1.0, 0.0, -np.sqrt(8.0)])                # on the sphere: |front| = 3
+    bump = bump_mm * np.exp(-np.sum((v - front) ** 2, axis=1) / (2 * 0.8 ** 2))
+    return trimesh.Trimesh(v + n * bump[:, None] + [0.0, 0.0, 15.0], sphere.faces, process=False)
+
+
+def _image_of(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """(image, mask) of the mesh under recon.shading's own model (no vignetting), 200 x 200."""
+    everything = ShadingTarget(np.full((200, 200, 3), 128, np.uint8), np.ones((200, 200), bool), K, led_mm=LED,
+                               vignetting=0.0, step=1, erode_px=0, exclude_brightest=0.0)
+    shading, hit = everything.render(mesh.vertices, mesh.faces)
+    linear = 0.6 * shading.reshape(200, 200) / shading.max()
+    image = np.round(255 * srgb_encode(linear)).astype(np.uint8)
+    return np.repeat(image[..., None], 3, axis=2), hit.reshape(200, 200)
+
+
+def _target(mesh: trimesh.Trimesh) -> ShadingTarget:
+    image, mask = _image_of(mesh)
+    return ShadingTarget(image, mask, K, led_mm=LED, vignetting=0.0, step=1, erode_px=3, exclude_brightest=0.0)
+
+
+def test_the_energy_gradient_is_the_finite_difference_of_the_energy():
+    sphere = _sphere()
+    model = ShadingRelief(sphere.vertices, sphere.faces, _target(_sphere(0.2)))
+    rng = np.random.default_rng(0)
+    h0 = 0.02 * rng.standard_normal(len(sphere.vertices))
+    _, gradient = model.shading_energy(h0)
+    v = np.asarray(sphere.vertices)
+    for _ in range(3):
+        centre = v[np.argmin(v[:, 2])] + rng.normal(size=3)
+        delta = np.exp(-np.sum((v - centre) ** 2, axis=1) / 2.0)
+        eps = 1e-3
+        fd = (model.shading_energy(h0 + eps * delta, gradient=False)[0]
+              - model.shading_energy(h0 - eps * delta, gradient=False)[0]) / (2 * eps)
+        assert gradient @ delta == pytest.approx(fd, rel=0.03, abs=1e-6)
+
+
+def test_refine_recovers_a_bump_the_outline_cannot_see():
+    truth, start = _sphere(0.25), _sphere(0.0)
+    model = ShadingRelief(start.vertices, start.faces, _target(truth))
+    result = model.refine(iterations=150)
+    assert result.energy_end < 0.2 * result.energy_start
+    v = np.asarray(start.vertices)
+    seen = v[:, 2] < 15.0 - 1.5                        # the cap the camera sees well
+    bump = np.linalg.norm(np.asarray(truth.vertices) - v, axis=1)
+    h = result.displacement_mm
+    assert np.corrcoef(h[seen], bump[seen])[0, 1] > 0.9
+    # up to a uniform offset along the normals (a slightly larger sphere shades alike once the
+    # brightness is fitted): the error left is under 40% of the bump's RMS
+    error = h[seen] - bump[seen]
+    assert np.std(error) < 0.4 * np.sqrt(np.mean(bump[seen] ** 2))
+    assert np.abs(h).max() <= 0.3 + 1e-12                               # the default bound
+    # the truth itself is a fixed point: nothing to explain, nothing moves far
+    still = ShadingRelief(truth.vertices, truth.faces, _target(truth)).refine(iterations=50)
+    assert np.abs(still.displacement_mm[seen]).mean() < 0.02
+
+
+def test_bad_settings_and_a_variant_without_derivatives_are_refused(monkeypatch):
+    sphere = _sphere()
+    model = ShadingRelief(sphere.vertices, sphere.faces, _target(sphere))
+    for bad in ({"smooth": -1.0}, {"h_max_mm": 0.0}, {"iterations": 0}, {"iterations": 2.5}, {"step_mm": True}):
+        with pytest.raises(InputError, match="relief"):
+            model.refine(**bad)
+    monkeypatch.setattr(relief_mod, "choose_variant", lambda variant: "scalar_rgb")
+    with pytest.raises(InputError, match="libllvm19"):
+        ShadingRelief(sphere.vertices, sphere.faces, _target(sphere))
+
+
+def test_shading_relief_refines_shading_pose_s_surface(toy_ssm, tmp_path):  # noqa: F811
+    _sample_folder(toy_ssm, tmp_path)
+    _prior(toy_ssm).save(tmp_path / "prior.json")
+    options = {"ssm": str(tmp_path / "ssm.npz"), "prior": str(tmp_path / "prior.json"),
+               "segmenter": "oracle", "subdivide": 1, "inject": False, "candidates": 3}
+    inputs = SampleInputs.from_folder(tmp_path / "in", tooth=26)
+    base = get_method("shading-pose")(inputs, tmp_path / "sp.ply", options=options)
+    method = get_method("shading-relief")
+    method.check_options({**options, "relief_iterations": 20}, tooth=26)
+    result = method(inputs, tmp_path / "sr.ply", options={**options, "relief_iterations": 20})
+    sp = trimesh.load(tmp_path / "sp.ply", process=False)
+    sr = trimesh.load(tmp_path / "sr.ply", process=False)
+    # the same surface, displaced along its normals by at most the bound; the same sigma
+    assert np.array_equal(sp.faces, sr.faces)
+    moved = np.linalg.norm(np.asarray(sr.vertices) - np.asarray(sp.vertices), axis=1)
+    assert 0 < moved.max() <= 0.3 + 1e-5
+    assert np.array_equal(np.load(tmp_path / "sp.sigma.npy"), np.load(tmp_path / "sr.sigma.npy"))
+    relief = result.info["relief"]
+    assert relief["iterations"] == 20 and relief["energy_end"] < relief["energy_start"]
+    assert result.info["shading_chosen"] == base.info["shading_chosen"] and "relief" in result.timings
+    # the command line runs the same reconstruction
+    from synth.cli import main
+
+    cli_out = tmp_path / "cli.ply"
+    assert main(["reconstruct", str(tmp_path / "in"), "--ssm", options["ssm"], "--out", str(cli_out),
+                 "--method", "shading-relief", "--segmenter", "oracle", "--set", f"prior={options['prior']}",
+                 "--set", "subdivide=1", "--set", "inject=false", "--set", "candidates=3",
+                 "--set", "relief_iterations=20"]) == 0
+    assert np.allclose(trimesh.load(cli_out, process=False).vertices, sr.vertices, atol=1e-5)
+    assert json.loads(cli_out.with_suffix(".json").read_text())["relief"]["iterations"] == 20
+    with pytest.raises(InputError, match="relief_iterations"):
+        method.check_options({**options, "relief_iterations": 0}, tooth=26)
+    with pytest.raises(InputError, match="refit"):
+        method.check_options({**options, "refit": "all"}, tooth=26)
