@@ -1,15 +1,14 @@
 """Benchmark: seconds per single-view reconstruction, per method and stage (target: at most 3 s on
 2 cores, not counting a SAM encoder).
 
-Reads the samples of a dataset (`--dataset DIR`, e.g. one of a suite's RUN/datasets/*), or renders
-`--n` samples of the default scene for `--tooth` into a temporary folder first. Every method of
-`recon.reconstruction.METHODS`, and ``learned-prior`` and ``shading-pose`` (`recon.learned_prior`,
-target 10 s; their time includes the per-vertex sigma), runs `--repeats` times on every sample with
-the oracle mask (the segmentation is then a copy; pass `--segmenter classical` to time GrabCut too),
-each run with the
-per-process memo of alignments and fits emptied first (`recon.memo`: a suite's second method on a
-sample recalls the first one's); the JSON holds the median and maximum seconds per method and the
-median of each stage's time.
+Reads the samples of a dataset (`--dataset DIR`, e.g. one of a suite's RUN/datasets/*), or renders `--n`
+samples of the default scene for `--tooth` into a temporary folder first. Every method of
+`recon.reconstruction.METHODS`, and ``learned-prior``, ``shading-pose`` (`recon.learned_prior`) and
+``shading-relief`` (`recon.relief`; target 10 s; their time includes the per-vertex sigma), runs
+`--repeats` times on every sample with the oracle mask (the segmentation is then a copy; pass
+`--segmenter classical` to time GrabCut too), each run with the per-process memo of alignments and fits
+emptied first (`recon.memo`: a suite's second method on a sample recalls the first one's); the JSON
+holds the median and maximum seconds per method and the median of each stage's time.
 
     python bench/recon.py --out bench/results/recon.json [--dataset DIR] [--ssm sjtu] [--repeats 3]
 """
@@ -34,12 +33,13 @@ from recon.learned_prior import reconstruct_learned  # noqa: E402
 from recon.methods_builtin import resolve_ssm  # noqa: E402
 from recon.memo import clear_memos  # noqa: E402
 from recon.reconstruction import METHODS, reconstruct  # noqa: E402
+from recon.relief import reconstruct_relief  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
 
 
 #: The methods beyond the paper timed here (`recon.learned_prior`), by their ``align`` option.
-BEYOND = {"learned-prior": "silhouette", "shading-pose": "shading"}
+BEYOND = {"learned-prior": "silhouette", "shading-pose": "shading", "shading-relief": "relief"}
 
 
 def _render(tooth: int, n: int, folder: Path) -> Path:
@@ -83,7 +83,12 @@ def main(argv: list[str] | None = None) -> int:
                 for _ in range(args.repeats):
                     clear_memos()      # each run pays for its alignment and fit (recon.memo)
                     t = time.perf_counter()
-                    if method in BEYOND:
+                    if method == "shading-relief":
+                        options = {"ssm": args.ssm, "segmenter": args.segmenter}
+                        _, _, info = reconstruct_relief(image, camera, options, tooth=args.tooth,
+                                                        oracle_mask=mask)
+                        timings = info["timings"]
+                    elif method in BEYOND:
                         _, _, info = reconstruct_learned(image, camera, {"ssm": args.ssm,
                                                                          "segmenter": args.segmenter,
                                                                          "align": BEYOND[method]},

@@ -111,10 +111,12 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                    help="SSM file (toothbench ssm build; '{tooth}' is replaced by --tooth), or 'sjtu'")
     r.add_argument("--tooth", type=int, default=None, help="FDI number (needed by --ssm sjtu)")
     r.add_argument("--out", type=Path, required=True, help="PLY to write (camera frame, mm)")
-    r.add_argument("--method", default="proposed", choices=["proposed", "contour-ssm", "mean-shape",
-                                                             "learned-prior", "shading-pose", "shading-relief"],
+    r.add_argument("--method", default="proposed",
+                   choices=["proposed", "contour-ssm", "mean-shape", "learned-prior", "shading-pose",
+                            "shading-relief"],
                    help="the paper's method or a baseline, or learned-prior, shading-pose or shading-relief "
-                        "(beyond the paper: also write PRED.sigma.npy, a per-vertex standard deviation in mm)")
+                        "(beyond the paper: also write PRED.sigma.npy, a per-vertex standard deviation in "
+                        "mm)")
     r.add_argument("--segmenter", default=None, choices=["classical", "oracle", "sam"],
                    help="segmentation backend (default classical, or sam when --sam-encoder/--sam-decoder "
                         "are given; oracle needs a mask)")
@@ -254,8 +256,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         raise InputError(f"without a mask the {options.get('segmenter', 'classical')} segmenter needs "
                          "--prompt X,Y inside the crown")
     if args.method == "shading-relief":
-        result, sigma, info = reconstruct_relief(image, camera, {"ssm": args.ssm, **options}, tooth=args.tooth,
-                                                 oracle_mask=mask, prompt=prompt)
+        result, sigma, info = reconstruct_relief(image, camera, {"ssm": args.ssm, **options},
+                                                 tooth=args.tooth, oracle_mask=mask, prompt=prompt)
         write_prediction(args.out, result.mesh, sigma)
     elif args.method in ("learned-prior", "shading-pose"):
         align = {"align": "shading"} if args.method == "shading-pose" else {}

@@ -54,13 +54,18 @@ from synth.core.errors import InputError
 from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
 
-__all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "OPTIONS", "reconstruct_relief",
+__all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "OPTIONS", "reconstruct_relief",
            "ShadingReliefMethod"]
 
 #: Rings of faces kept around those the pixels see (`ShadingRelief`).
 RINGS = 3
 #: The refinement's defaults (chosen on the validation split, bench/FINDINGS.md).
-DEFAULTS = {"smooth": 0.1, "magnitude": 0.01, "h_max_mm": 0.3, "iterations": 100, "step_mm": 0.01}
+DEFAULTS = {"smooth": 0.03, "magnitude": 0.01, "h_max_mm": 0.3, "iterations": 100, "step_mm": 0.01}
+#: The method's default ``sigma_scale`` (``learned-prior``'s option): the relief brings the surface
+#: nearer the truth than the prior's posterior says, and at 1 the SSM samples of the validation split
+#: had 82% of their errors within 1 sigma; at 0.8, 61% / 92% (procedural) and 73% / 95% (SSM samples)
+#: within 1 / 2 sigma.
+SIGMA_SCALE = 0.8
 
 
 @dataclass(frozen=True)
@@ -256,6 +261,7 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
         For an unknown or malformed option (the relief's or ``shading-pose``'s).
     """
     settings, rest = _split(options)
+    rest = {"sigma_scale": SIGMA_SCALE, **rest}
     result, sigma, info = reconstruct_learned(image, camera, {**rest, "align": "shading"}, tooth=tooth,
                                               oracle_mask=oracle_mask, prompt=prompt)
     t = time.perf_counter()
@@ -274,8 +280,9 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
 @register_method("shading-relief")
 class ShadingReliefMethod(LearnedPriorMethod):
     """``shading-relief``: ``shading-pose``, then a bounded relief refined by the shading (module
-    docstring). Options: ``shading-pose``'s, and `OPTIONS` (``relief_smooth``, ``relief_magnitude``,
-    ``relief_h_max_mm``, ``relief_iterations``, ``relief_step_mm``; defaults `DEFAULTS`)."""
+    docstring). Options: ``shading-pose``'s (``sigma_scale`` defaults to `SIGMA_SCALE` here), and
+    `OPTIONS` (``relief_smooth``, ``relief_magnitude``, ``relief_h_max_mm``, ``relief_iterations``,
+    ``relief_step_mm``; defaults `DEFAULTS`)."""
 
     name = "shading-relief"
 

@@ -9,7 +9,7 @@ import trimesh
 import recon.relief as relief_mod
 from recon.method_registry import SampleInputs
 from recon.methods import get_method
-from recon.relief import ShadingRelief
+from recon.relief import SIGMA_SCALE, ShadingRelief
 from recon.shading import ShadingTarget
 from synth.core.color import srgb_encode
 from synth.core.errors import InputError
@@ -34,7 +34,8 @@ def _sphere(bump_mm: float = 0.0) -> trimesh.Trimesh:
 
 def _image_of(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
     """(image, mask) of the mesh under recon.shading's own model (no vignetting), 200 x 200."""
-    everything = ShadingTarget(np.full((200, 200, 3), 128, np.uint8), np.ones((200, 200), bool), K, led_mm=LED,
+    grey = np.full((200, 200, 3), 128, np.uint8)
+    everything = ShadingTarget(grey, np.ones((200, 200), bool), K, led_mm=LED,
                                vignetting=0.0, step=1, erode_px=0, exclude_brightest=0.0)
     shading, hit = everything.render(mesh.vertices, mesh.faces)
     linear = 0.6 * shading.reshape(200, 200) / shading.max()
@@ -44,7 +45,8 @@ def _image_of(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
 
 def _target(mesh: trimesh.Trimesh) -> ShadingTarget:
     image, mask = _image_of(mesh)
-    return ShadingTarget(image, mask, K, led_mm=LED, vignetting=0.0, step=1, erode_px=3, exclude_brightest=0.0)
+    return ShadingTarget(image, mask, K, led_mm=LED, vignetting=0.0, step=1, erode_px=3,
+                         exclude_brightest=0.0)
 
 
 def test_the_energy_gradient_is_the_finite_difference_of_the_energy():
@@ -86,7 +88,8 @@ def test_refine_recovers_a_bump_the_outline_cannot_see():
 def test_bad_settings_and_a_variant_without_derivatives_are_refused(monkeypatch):
     sphere = _sphere()
     model = ShadingRelief(sphere.vertices, sphere.faces, _target(sphere))
-    for bad in ({"smooth": -1.0}, {"h_max_mm": 0.0}, {"iterations": 0}, {"iterations": 2.5}, {"step_mm": True}):
+    for bad in ({"smooth": -1.0}, {"h_max_mm": 0.0}, {"iterations": 0}, {"iterations": 2.5},
+                {"step_mm": True}):
         with pytest.raises(InputError, match="relief"):
             model.refine(**bad)
     monkeypatch.setattr(relief_mod, "choose_variant", lambda variant: "scalar_rgb")
@@ -106,11 +109,12 @@ def test_shading_relief_refines_shading_pose_s_surface(toy_ssm, tmp_path):  # no
     result = method(inputs, tmp_path / "sr.ply", options={**options, "relief_iterations": 20})
     sp = trimesh.load(tmp_path / "sp.ply", process=False)
     sr = trimesh.load(tmp_path / "sr.ply", process=False)
-    # the same surface, displaced along its normals by at most the bound; the same sigma
+    # the same surface, displaced along its normals by at most the bound; shading-pose's sigma, scaled
     assert np.array_equal(sp.faces, sr.faces)
     moved = np.linalg.norm(np.asarray(sr.vertices) - np.asarray(sp.vertices), axis=1)
     assert 0 < moved.max() <= 0.3 + 1e-5
-    assert np.array_equal(np.load(tmp_path / "sp.sigma.npy"), np.load(tmp_path / "sr.sigma.npy"))
+    np.testing.assert_allclose(np.load(tmp_path / "sr.sigma.npy"),
+                               SIGMA_SCALE * np.load(tmp_path / "sp.sigma.npy"))
     relief = result.info["relief"]
     assert relief["iterations"] == 20 and relief["energy_end"] < relief["energy_start"]
     assert result.info["shading_chosen"] == base.info["shading_chosen"] and "relief" in result.timings
