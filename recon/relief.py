@@ -36,7 +36,7 @@ rendering. ACM TOG 2022;41(4).
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -48,6 +48,7 @@ import trimesh
 from recon.learned_prior import LearnedPriorMethod, reconstruct_learned, write_prediction
 from recon.method_registry import MethodResult, SampleInputs, register_method
 from recon.shading import ShadingTarget
+from recon.two_view import TwoViewMethod, reconstruct_two_view
 from synth.core.camera import Camera
 from synth.core.dataset import decode
 from synth.core.errors import InputError
@@ -55,7 +56,7 @@ from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
 
 __all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "OPTIONS", "reconstruct_relief",
-           "ShadingReliefMethod"]
+           "reconstruct_two_view_relief", "ShadingReliefMethod", "TwoViewReliefMethod"]
 
 #: Rings of faces kept around those the pixels see (`ShadingRelief`).
 RINGS = 3
@@ -114,14 +115,20 @@ class ShadingRelief:
     faces : (m, 3) int
     target : recon.shading.ShadingTarget
         The image's pixels, luminance and LED.
+    others : sequence of (ShadingTarget, (4, 4) float)
+        Other views of the same surface: each one's target (in its own camera's frame) and the rigid
+        motion from the first camera's frame into its own (`recon.two_view.relative_motion`). The
+        shading term is then the mean of the views' terms, each with its own brightness scale.
 
     Raises
     ------
     InputError
-        If Dr.Jit's LLVM backend (or CUDA) is not available: automatic differentiation needs it.
+        If Dr.Jit's LLVM backend (or CUDA) is not available (automatic differentiation needs it), or
+        no pixel sees the surface.
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, target: ShadingTarget) -> None:
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, target: ShadingTarget, *,
+                 others: Sequence[tuple[ShadingTarget, np.ndarray]] = ()) -> None:
         variant = choose_variant("llvm_ad_rgb")       # the renderer's own choice (one variant a process)
         if "_ad_" not in variant:
             raise InputError(f"relief from the shading: Mitsuba runs as {variant}, which does not "
@@ -139,13 +146,22 @@ class ShadingRelief:
         # Mitsuba holds only the part the pixels see (the faces their rays meet at the start, grown by
         # `RINGS` rings: the normals there are those of the whole surface), as its ray-casting
         # structure is rebuilt at every step; the rest keeps h = 0 but for the smoothness term
-        rays = np.asarray(target.directions, dtype=np.float64)
-        _, hit_face, _ = Surface(self.v0, self.faces).hits(np.zeros_like(rays), rays)
-        if not (hit_face >= 0).any():
+        # each view's rays, its LED and its luminance, carried into the first camera's frame
+        views = []
+        for view_target, motion in [(target, np.eye(4)), *others]:
+            inverse = np.linalg.inv(np.asarray(motion, dtype=np.float64))
+            directions = np.asarray(view_target.directions, dtype=np.float64) @ inverse[:3, :3].T
+            origin = inverse[:3, 3]
+            led = inverse[:3, :3] @ np.asarray(view_target.led, dtype=np.float64) + origin
+            views.append((origin, directions, led, np.asarray(view_target.luminance, dtype=np.float64)))
+        surface = Surface(self.v0, self.faces)
+        seen = np.zeros(len(self.faces), dtype=bool)
+        for origin, directions, _, _ in views:
+            _, hit_face, _ = surface.hits(np.broadcast_to(origin, directions.shape).copy(), directions)
+            seen[hit_face[hit_face >= 0]] = True
+        if not seen.any():
             raise InputError("relief from the shading: no pixel of the mask sees the surface; is it in the "
                              "camera frame of the image?")
-        seen = np.zeros(len(self.faces), dtype=bool)
-        seen[hit_face[hit_face >= 0]] = True
         for _ in range(RINGS):
             near = np.zeros(len(self.v0), dtype=bool)
             near[self.faces[seen].ravel()] = True
@@ -158,11 +174,12 @@ class ShadingRelief:
         params.update()
         self._scene = mi.load_dict({"type": "scene", "relief": shape})
         self._params = mi.traverse(self._scene)
-        d = [np.ascontiguousarray(target.directions[:, i], dtype=np.float32) for i in range(3)]
-        self._rays = mi.Ray3f(mi.Point3f(0.0, 0.0, 0.0), mi.Vector3f(*d))
-        self._luminance = mi.Float(np.asarray(target.luminance, dtype=np.float32))
-        self._norm = float(np.mean(target.luminance)) ** 2
-        self._led = mi.Point3f(*(float(x) for x in target.led))
+        self._views = []
+        for origin, directions, led, luminance in views:
+            d = [np.ascontiguousarray(directions[:, i], dtype=np.float32) for i in range(3)]
+            rays = mi.Ray3f(mi.Point3f(*(float(x) + 0.0 for x in origin)), mi.Vector3f(*d))   # no -0.0
+            self._views.append((rays, mi.Float(luminance.astype(np.float32)), float(np.mean(luminance)) ** 2,
+                                mi.Point3f(*(float(x) for x in led))))
 
     def shading_energy(self, h: np.ndarray, *, gradient: bool = True) -> tuple[float, np.ndarray | None]:
         """The shading term of E at displacement h, and its gradient with respect to h."""
@@ -174,15 +191,18 @@ class ShadingRelief:
             dr.enable_grad(positions)
         self._params["relief.vertex_positions"] = positions
         self._params.update()
-        si = self._scene.ray_intersect(self._rays)
-        to_led = self._led - si.p
-        r2 = dr.squared_norm(to_led)
-        lambert = dr.maximum(dr.dot(si.sh_frame.n, to_led), 0.0) / (dr.sqrt(r2) * r2)
-        shading = dr.select(si.is_valid(), lambert, 0.0)
-        fixed = dr.detach(shading)
-        scale = dr.sum(self._luminance * fixed) / dr.maximum(dr.sum(fixed * fixed), 1e-30)
-        residual = self._luminance - scale * shading     # scale stays an array: no literal per step
-        energy = dr.mean(residual * residual) / self._norm
+        energy = None
+        for rays, luminance, norm, led in self._views:
+            si = self._scene.ray_intersect(rays)
+            to_led = led - si.p
+            r2 = dr.squared_norm(to_led)
+            lambert = dr.maximum(dr.dot(si.sh_frame.n, to_led), 0.0) / (dr.sqrt(r2) * r2)
+            shading = dr.select(si.is_valid(), lambert, 0.0)
+            fixed = dr.detach(shading)
+            scale = dr.sum(luminance * fixed) / dr.maximum(dr.sum(fixed * fixed), 1e-30)
+            residual = luminance - scale * shading     # scale stays an array: no literal per step
+            term = dr.mean(residual * residual) / (norm * len(self._views))
+            energy = term if energy is None else energy + term
         value = float(energy[0])
         if not gradient:
             return value, None
@@ -204,21 +224,30 @@ class ShadingRelief:
         """
         _check(smooth=smooth, magnitude=magnitude, h_max_mm=h_max_mm, iterations=iterations, step_mm=step_mm)
         t0 = time.perf_counter()
-        n = len(self.v0)
-        h = np.zeros(n)
-        m1, m2 = np.zeros(n), np.zeros(n)
-        beta1, beta2 = 0.9, 0.999
-        energies = []
-        for it in range(1, iterations + 1):
-            energy, g = self.shading_energy(h)
-            energies.append(energy)
-            lap = h - self.averaging @ h
-            g = g + (2.0 * smooth * (lap - self.averaging.T @ lap) + 2.0 * magnitude * h) / n
-            m1 = beta1 * m1 + (1 - beta1) * g
-            m2 = beta2 * m2 + (1 - beta2) * g * g
-            step = step_mm * (m1 / (1 - beta1 ** it)) / (np.sqrt(m2 / (1 - beta2 ** it)) + 1e-12)
-            h = np.clip(h - step, -h_max_mm, h_max_mm)
-        end, _ = self.shading_energy(h, gradient=False)
+        # one Dr.Jit thread: the gradient's scatter-adds and sums are then done in one order, and a
+        # refinement is the same from run to run (with two threads the atomic float additions came
+        # in varying order, and Adam's steps, which normalise each vertex's gradient, carried that
+        # noise to 0.1 mm at a few vertices and 0.003 mm of RMSD)
+        threads = self._dr.thread_count()
+        self._dr.set_thread_count(1)
+        try:
+            n = len(self.v0)
+            h = np.zeros(n)
+            m1, m2 = np.zeros(n), np.zeros(n)
+            beta1, beta2 = 0.9, 0.999
+            energies = []
+            for it in range(1, iterations + 1):
+                energy, g = self.shading_energy(h)
+                energies.append(energy)
+                lap = h - self.averaging @ h
+                g = g + (2.0 * smooth * (lap - self.averaging.T @ lap) + 2.0 * magnitude * h) / n
+                m1 = beta1 * m1 + (1 - beta1) * g
+                m2 = beta2 * m2 + (1 - beta2) * g * g
+                step = step_mm * (m1 / (1 - beta1 ** it)) / (np.sqrt(m2 / (1 - beta2 ** it)) + 1e-12)
+                h = np.clip(h - step, -h_max_mm, h_max_mm)
+            end, _ = self.shading_energy(h, gradient=False)
+        finally:
+            self._dr.set_thread_count(threads)
         return ReliefResult(self.v0 + self.n0 * h[:, None], h, energies[0], end, time.perf_counter() - t0,
                             energies + [end])
 
@@ -299,3 +328,80 @@ class ShadingReliefMethod(LearnedPriorMethod):
         result, sigma, info = reconstruct_relief(image, camera, options, tooth=inputs.tooth, oracle_mask=mask)
         write_prediction(out, result.mesh, sigma)
         return MethodResult(timings={"load": load_s, **info.pop("timings")}, info=info)
+
+
+def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
+                                others: Sequence[tuple[np.ndarray, Camera, np.ndarray]],
+                                options: Mapping[str, Any], *, tooth: int | None,
+                                views: Sequence[int | None] | None = None):
+    """``two-view-relief``: ``two-view`` (`recon.two_view.reconstruct_two_view`: one shape fitted to
+    every view's outline, the poses tied by the known motion), then its surface refined by
+    `ShadingRelief` against the shading of every view at once, each view's pixels and nominal LED
+    carried into the primary camera's frame by the view's fitted pose relative to the primary's.
+
+    Returns
+    -------
+    result, sigma, info
+        As `reconstruct_relief` (the result in the primary camera's frame).
+
+    Raises
+    ------
+    InputError
+        For an unknown or malformed option, or from ``two-view``.
+    """
+    settings, rest = _split(options)
+    rest = {"sigma_scale": SIGMA_SCALE, **rest}
+    fits: list = []
+    result, sigma, info = reconstruct_two_view(primary, others, rest, tooth=tooth, views=views,
+                                               fits_out=fits)
+    t = time.perf_counter()
+    image, camera, _ = primary
+    target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K)
+    # each other view sees the primary's surface through the pose the joint fit gave it
+    other_poses = [np.asarray(m, dtype=np.float64) for m in info.get("other_poses", [])]
+    mesh = result.mesh
+    extra = []
+    for (view_image, view_camera, _), fit, pose in zip(others, fits, other_poses):
+        to_view = pose @ np.linalg.inv(result.pose.matrix)      # primary camera -> this view's camera
+        view_target = ShadingTarget(cv2.undistort(view_image, view_camera.K, view_camera.dist), fit.mask,
+                                    view_camera.K)
+        extra.append((view_target, to_view))
+    refined = ShadingRelief(mesh.vertices, mesh.faces, target, others=extra).refine(**settings)
+    result = replace(result, mesh=trimesh.Trimesh(refined.vertices, np.asarray(mesh.faces), process=False))
+    info["relief"] = {"energy_start": refined.energy_start, "energy_end": refined.energy_end,
+                      "max_displacement_mm": float(np.abs(refined.displacement_mm).max()),
+                      "views": 1 + len(extra), **settings}
+    info["timings"]["relief"] = time.perf_counter() - t
+    return result, sigma, info
+
+
+@register_method("two-view-relief")
+class TwoViewReliefMethod(TwoViewMethod):
+    """``two-view-relief`` (`reconstruct_two_view_relief`): reads the sample's other views. Options:
+    ``two-view``'s (``sigma_scale`` defaults to `SIGMA_SCALE` here) and `OPTIONS`."""
+
+    name = "two-view-relief"
+
+    def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
+        _, rest = _split(options)
+        super().check_options(rest, tooth=tooth)
+
+    def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
+        if not inputs.others:
+            raise InputError(f"two-view-relief reads the same sample in another view, but {inputs.sample} "
+                             "holds none (a suite stages them when it has views = [1, 2])")
+        t0 = time.perf_counter()
+        primary = _read(inputs)
+        others = [_read(o) for o in inputs.others]
+        load_s = time.perf_counter() - t0
+        views = [inputs.view, *(o.view for o in inputs.others)]
+        result, sigma, info = reconstruct_two_view_relief(primary, others, options, tooth=inputs.tooth,
+                                                          views=views)
+        if sigma is None:
+            raise InputError("two-view-relief needs a learned prior's sigma; shape = \"joint\" has none")
+        write_prediction(out, result.mesh, sigma)
+        return MethodResult(timings={"load": load_s, **info.pop("timings")}, info=info)
+
+
+def _read(inputs: SampleInputs) -> tuple[np.ndarray, Camera, np.ndarray]:
+    return decode(inputs.image), Camera.load(inputs.camera), decode(inputs.mask) > 0

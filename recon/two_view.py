@@ -324,7 +324,7 @@ def _inputs(inputs: SampleInputs) -> tuple[np.ndarray, Camera, np.ndarray]:
 def reconstruct_two_view(primary: tuple[np.ndarray, Camera, np.ndarray],
                          others: Sequence[tuple[np.ndarray, Camera, np.ndarray]],
                          options: Mapping[str, Any], *, tooth: int | None,
-                         views: Sequence[int | None] | None = None):
+                         views: Sequence[int | None] | None = None, fits_out: list | None = None):
     """``two-view`` on the primary view and the other views of the same tooth (module docstring).
 
     Parameters
@@ -339,6 +339,9 @@ def reconstruct_two_view(primary: tuple[np.ndarray, Camera, np.ndarray],
     tooth : int or None
     views : sequence of int or None, optional
         The view numbers of `primary` and `others`, for the info.
+    fits_out : list, optional
+        Receives the other views' `ViewFit` (their own silhouette fits and undistorted
+        segmentations), in the order of `others`.
 
     Returns
     -------
@@ -385,6 +388,8 @@ def reconstruct_two_view(primary: tuple[np.ndarray, Camera, np.ndarray],
             raise InputError(f"two-view, the other view{'' if views[j] is None else f' (view {views[j]})'}: "
                              f"{error}") from None
     timings["other_views"] = time.perf_counter() - t
+    if fits_out is not None:
+        fits_out.extend(fits)
     state: dict[str, Any] = {}
 
     def step(*, pose: Similarity, b: np.ndarray, mask: np.ndarray, K: np.ndarray, robust_px: float | None

@@ -80,9 +80,42 @@ def test_refine_recovers_a_bump_the_outline_cannot_see():
     error = h[seen] - bump[seen]
     assert np.std(error) < 0.4 * np.sqrt(np.mean(bump[seen] ** 2))
     assert np.abs(h).max() <= 0.3 + 1e-12                               # the default bound
+    # the same from run to run (one Dr.Jit thread: the float additions always in one order)
+    again = model.refine(iterations=150)
+    np.testing.assert_array_equal(again.vertices, result.vertices)
     # the truth itself is a fixed point: nothing to explain, nothing moves far
     still = ShadingRelief(truth.vertices, truth.faces, _target(truth)).refine(iterations=50)
     assert np.abs(still.displacement_mm[seen]).mean() < 0.02
+
+
+def test_a_second_view_is_carried_into_the_first_camera_s_frame():
+    # view 2: the camera turned 10 degrees about the sphere's centre; its term, computed with the
+    # surface moved into its own frame, is what the two-view model adds to the first view's
+    from scipy.spatial.transform import Rotation
+
+    truth, start = _sphere(0.25), _sphere(0.0)
+    centre = np.array([0.0, 0.0, 15.0])
+    turn = Rotation.from_rotvec(np.radians(10.0) * np.array([0.0, 1.0, 0.0])).as_matrix()
+    motion = np.eye(4)
+    motion[:3, :3] = turn
+    motion[:3, 3] = centre - turn @ centre
+    moved = lambda m: trimesh.Trimesh(m.vertices @ turn.T + motion[:3, 3], m.faces, process=False)  # noqa: E731
+    first, second = _target(truth), _target(moved(truth))
+    both = ShadingRelief(start.vertices, start.faces, first, others=[(second, motion)])
+    alone = ShadingRelief(start.vertices, start.faces, first)
+    other = ShadingRelief(moved(start).vertices, start.faces, second)
+    h = 0.05 * np.sin(np.asarray(start.vertices)[:, 0])
+    e_both, g_both = both.shading_energy(h)
+    e_alone, g_alone = alone.shading_energy(h)
+    e_other, g_other = other.shading_energy(h)          # the same h: normals turn with the surface
+    assert e_both == pytest.approx((e_alone + e_other) / 2, rel=1e-3)
+    np.testing.assert_allclose(g_both, (g_alone + g_other) / 2, atol=1e-3 * np.abs(g_alone).max())
+    # and both views together recover the bump
+    result = both.refine(iterations=150)
+    v = np.asarray(start.vertices)
+    seen = v[:, 2] < 15.0 - 1.5
+    bump = np.linalg.norm(np.asarray(truth.vertices) - v, axis=1)
+    assert np.corrcoef(result.displacement_mm[seen], bump[seen])[0, 1] > 0.9
 
 
 def test_bad_settings_and_a_variant_without_derivatives_are_refused(monkeypatch):
@@ -132,3 +165,38 @@ def test_shading_relief_refines_shading_pose_s_surface(toy_ssm, tmp_path):  # no
         method.check_options({**options, "relief_iterations": 0}, tooth=26)
     with pytest.raises(InputError, match="refit"):
         method.check_options({**options, "refit": "all"}, tooth=26)
+
+
+@pytest.mark.slow
+def test_two_view_relief_refines_two_view_s_surface_with_both_views(toy_ssm, tmp_path):  # noqa: F811
+    from synth.core.camera import Camera, paper_view
+    from tests.recon.test_reconstruction import _sample
+    from tests.recon.test_two_view import _write
+
+    samples = {v: _sample(toy_ssm, camera=Camera.ov9734(paper_view(v))) for v in (1, 2)}
+    _write(tmp_path / "in1", *samples[1][:3])
+    _write(tmp_path / "in1" / "views" / "2", *samples[2][:3])
+    from recon.ssm.model import save_ssm
+
+    save_ssm(toy_ssm, tmp_path / "ssm.npz")
+    _prior(toy_ssm).save(tmp_path / "prior.json")
+    options = {"ssm": str(tmp_path / "ssm.npz"), "prior": str(tmp_path / "prior.json"), "segmenter": "oracle",
+               "subdivide": 1, "inject": False}
+    inputs = SampleInputs.from_folder(tmp_path / "in1", tooth=26, view=1)
+    get_method("two-view")(inputs, tmp_path / "tv.ply", options=options)
+    method = get_method("two-view-relief")
+    assert method.sibling_views
+    method.check_options({**options, "relief_iterations": 20}, tooth=26)
+    result = method(inputs, tmp_path / "tvr.ply", options={**options, "relief_iterations": 20})
+    tv = trimesh.load(tmp_path / "tv.ply", process=False)
+    tvr = trimesh.load(tmp_path / "tvr.ply", process=False)
+    assert np.array_equal(tv.faces, tvr.faces)
+    moved = np.linalg.norm(np.asarray(tvr.vertices) - np.asarray(tv.vertices), axis=1)
+    assert 0 < moved.max() <= 0.3 + 1e-5
+    relief = result.info["relief"]
+    assert relief["views"] == 2 and relief["energy_end"] < relief["energy_start"]
+    np.testing.assert_allclose(np.load(tmp_path / "tvr.sigma.npy"),
+                               SIGMA_SCALE * np.load(tmp_path / "tv.sigma.npy"))
+    alone = SampleInputs.from_folder(tmp_path / "in1" / "views" / "2", tooth=26, view=2)
+    with pytest.raises(InputError, match="another view"):
+        method(alone, tmp_path / "x.ply", options=options)
