@@ -533,11 +533,15 @@ class LearnedPriorMethod:
         image = decode(inputs.image)
         mask = decode(inputs.mask) > 0
         load_s = time.perf_counter() - t0
-        result, sigma, info = reconstruct_learned(image, camera, options, tooth=inputs.tooth,
-                                                  oracle_mask=mask)
+        result, sigma, info = self.reconstruct(image, camera, options, tooth=inputs.tooth, oracle_mask=mask)
         write_prediction(out, result.mesh, sigma)
         json.dumps(info)
         return MethodResult(timings={"load": load_s, **info.pop("timings")}, info=info)
+
+    def reconstruct(self, image: np.ndarray, camera: Camera, options: Mapping[str, Any], *, tooth: int | None,
+                    oracle_mask: np.ndarray):
+        """(result, sigma, info) of one image: `reconstruct_learned` (a subclass may run more)."""
+        return reconstruct_learned(image, camera, options, tooth=tooth, oracle_mask=oracle_mask)
 
 
 @register_method("shading-pose")

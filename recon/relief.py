@@ -319,15 +319,9 @@ class ShadingReliefMethod(LearnedPriorMethod):
         _, rest = _split(options)
         super().check_options({**rest, "align": "shading"}, tooth=tooth)
 
-    def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
-        t0 = time.perf_counter()
-        camera = Camera.load(inputs.camera)
-        image = decode(inputs.image)
-        mask = decode(inputs.mask) > 0
-        load_s = time.perf_counter() - t0
-        result, sigma, info = reconstruct_relief(image, camera, options, tooth=inputs.tooth, oracle_mask=mask)
-        write_prediction(out, result.mesh, sigma)
-        return MethodResult(timings={"load": load_s, **info.pop("timings")}, info=info)
+    def reconstruct(self, image: np.ndarray, camera: Camera, options: Mapping[str, Any], *, tooth: int | None,
+                    oracle_mask: np.ndarray):
+        return reconstruct_relief(image, camera, options, tooth=tooth, oracle_mask=oracle_mask)
 
 
 def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
