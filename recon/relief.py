@@ -18,8 +18,15 @@ objective, minimised by projected Adam steps from h = 0:
 L the image's linear luminance at `recon.shading.ShadingTarget`'s pixels, s(h) the render, a its
 best scale (in closed form; being the minimiser, its own derivative does not enter the gradient),
 A the mesh's neighbour-averaging operator (trimesh's umbrella Laplacian), n the vertex count. The
-smoothness and magnitude weights, the bound and the number of steps were chosen on a validation
-split (bench/FINDINGS.md, "Relief from the shading").
+smoothness weight was chosen on a design and a validation split; the size weight, the bound and
+the number of steps were tried on a few design cases and kept (bench/FINDINGS.md, "Relief from the
+shading"). Mitsuba holds only the faces the pixels' rays meet at the start, grown by `RINGS`
+rings, since its ray-casting structure is rebuilt at every step. The steps run on one Dr.Jit
+thread, so a refinement is the same from run to run.
+
+With several views (``two-view-relief``) the shading term is the mean of the views' terms, each
+with its own scale a: every view's rays and LED are carried into the first camera's frame by the
+rigid motion between the views, so one surface answers to every image.
 
 What the model leaves out (albedo variation, interreflection, the enamel's non-Lambertian lobe)
 the relief will try to explain with geometry: a stained fissure is read as a deeper one. The bound
@@ -279,7 +286,8 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
     result : recon.reconstruction.Reconstruction
         With the refined mesh (the same vertices and faces, displaced).
     sigma : (n,) float64
-        ``shading-pose``'s per-vertex standard deviation, mm.
+        ``shading-pose``'s per-vertex standard deviation, mm, at ``sigma_scale`` (default
+        `SIGMA_SCALE`).
     info : dict
         ``shading-pose``'s, with ``relief`` (energies, largest displacement, steps) and its seconds in
         ``timings``.
