@@ -45,19 +45,17 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import trimesh
 
-from recon.learned_prior import LearnedPriorMethod, reconstruct_learned, write_prediction
-from recon.method_registry import MethodResult, SampleInputs, register_method
+from recon.learned_prior import LearnedPriorMethod, reconstruct_learned
+from recon.method_registry import register_method
 from recon.shading import ShadingTarget
 from recon.two_view import TwoViewMethod, reconstruct_two_view
 from synth.core.camera import Camera
-from synth.core.dataset import decode
 from synth.core.errors import InputError
 from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
@@ -150,9 +148,6 @@ class ShadingRelief:
         mesh = trimesh.Trimesh(self.v0, self.faces, process=False)
         self.n0 = np.asarray(mesh.vertex_normals, dtype=np.float64)
         self.averaging = trimesh.smoothing.laplacian_calculation(mesh, equal_weight=True)
-        # Mitsuba holds only the part the pixels see (the faces their rays meet at the start, grown by
-        # `RINGS` rings: the normals there are those of the whole surface), as its ray-casting
-        # structure is rebuilt at every step; the rest keeps h = 0 but for the smoothness term
         # each view's rays, its LED and its luminance, carried into the first camera's frame
         views = []
         for view_target, motion in [(target, np.eye(4)), *others]:
@@ -161,6 +156,9 @@ class ShadingRelief:
             origin = inverse[:3, 3]
             led = inverse[:3, :3] @ np.asarray(view_target.led, dtype=np.float64) + origin
             views.append((origin, directions, led, np.asarray(view_target.luminance, dtype=np.float64)))
+        # Mitsuba holds only the part the pixels see (the faces their rays meet at the start, grown by
+        # `RINGS` rings: the normals there are those of the whole surface), as its ray-casting
+        # structure is rebuilt at every step; the rest keeps h = 0 but for the smoothness term
         surface = Surface(self.v0, self.faces)
         seen = np.zeros(len(self.faces), dtype=bool)
         for origin, directions, _, _ in views:
@@ -174,6 +172,7 @@ class ShadingRelief:
             near[self.faces[seen].ravel()] = True
             seen = near[self.faces].any(axis=1)
         self._used, local = np.unique(self.faces[seen], return_inverse=True)
+        self._v0_used, self._n0_used = self.v0[self._used], self.n0[self._used]
         shape = mi.Mesh("relief", len(self._used), int(seen.sum()), has_vertex_normals=True)
         params = mi.traverse(shape)
         params["vertex_positions"] = mi.Float(self.v0[self._used].astype(np.float32).ravel())
@@ -192,7 +191,7 @@ class ShadingRelief:
         """The shading term of E at displacement h, and its gradient with respect to h."""
         dr, mi = self._dr, self._mi
         used = self._used
-        moved = self.v0[used] + self.n0[used] * np.asarray(h)[used, None]
+        moved = self._v0_used + self._n0_used * np.asarray(h)[used, None]
         positions = mi.Float(moved.astype(np.float32).ravel())
         if gradient:
             dr.enable_grad(positions)
@@ -216,7 +215,7 @@ class ShadingRelief:
         dr.backward(energy)
         g = np.asarray(dr.grad(positions), dtype=np.float64).reshape(-1, 3)
         out = np.zeros(len(self.v0))
-        out[used] = np.einsum("ij,ij->i", g, self.n0[used])
+        out[used] = np.einsum("ij,ij->i", g, self._n0_used)
         return value, out
 
     def refine(self, *, smooth: float = DEFAULTS["smooth"], magnitude: float = DEFAULTS["magnitude"],
@@ -302,16 +301,21 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
     result, sigma, info = reconstruct_learned(image, camera, {**rest, "align": "shading"}, tooth=tooth,
                                               oracle_mask=oracle_mask, prompt=prompt)
     t = time.perf_counter()
-    K = camera.K
-    led = rest.get("led_mm", [3.0, 0.0, 0.0])
-    target = ShadingTarget(cv2.undistort(image, K, camera.dist), result.mask, K, led_mm=led)
+    led = {"led_mm": rest["led_mm"]} if "led_mm" in rest else {}      # else ShadingTarget's nominal LED
+    target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K, **led)
+    return _refined(result, info, target, [], settings, t), sigma, info
+
+
+def _refined(result, info: dict[str, Any], target: ShadingTarget, others: list, settings: dict[str, Any],
+             t0: float):
+    """`result` with its mesh refined by `ShadingRelief` (`info` gets ``relief`` and its seconds)."""
     mesh = result.mesh
-    refined = ShadingRelief(mesh.vertices, mesh.faces, target).refine(**settings)
-    result = replace(result, mesh=trimesh.Trimesh(refined.vertices, np.asarray(mesh.faces), process=False))
+    refined = ShadingRelief(mesh.vertices, mesh.faces, target, others=others).refine(**settings)
     info["relief"] = {"energy_start": refined.energy_start, "energy_end": refined.energy_end,
-                      "max_displacement_mm": float(np.abs(refined.displacement_mm).max()), **settings}
-    info["timings"]["relief"] = time.perf_counter() - t
-    return result, sigma, info
+                      "max_displacement_mm": float(np.abs(refined.displacement_mm).max()),
+                      **({"views": 1 + len(others)} if others else {}), **settings}
+    info["timings"]["relief"] = time.perf_counter() - t0
+    return replace(result, mesh=trimesh.Trimesh(refined.vertices, np.asarray(mesh.faces), process=False))
 
 
 @register_method("shading-relief")
@@ -361,20 +365,13 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
     target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K)
     # each other view sees the primary's surface through the pose the joint fit gave it
     other_poses = [np.asarray(m, dtype=np.float64) for m in info.get("other_poses", [])]
-    mesh = result.mesh
     extra = []
     for (view_image, view_camera, _), fit, pose in zip(others, fits, other_poses):
         to_view = pose @ np.linalg.inv(result.pose.matrix)      # primary camera -> this view's camera
         view_target = ShadingTarget(cv2.undistort(view_image, view_camera.K, view_camera.dist), fit.mask,
                                     view_camera.K)
         extra.append((view_target, to_view))
-    refined = ShadingRelief(mesh.vertices, mesh.faces, target, others=extra).refine(**settings)
-    result = replace(result, mesh=trimesh.Trimesh(refined.vertices, np.asarray(mesh.faces), process=False))
-    info["relief"] = {"energy_start": refined.energy_start, "energy_end": refined.energy_end,
-                      "max_displacement_mm": float(np.abs(refined.displacement_mm).max()),
-                      "views": 1 + len(extra), **settings}
-    info["timings"]["relief"] = time.perf_counter() - t
-    return result, sigma, info
+    return _refined(result, info, target, extra, settings, t), sigma, info
 
 
 @register_method("two-view-relief")
@@ -388,22 +385,10 @@ class TwoViewReliefMethod(TwoViewMethod):
         _, rest = _split(options)
         super().check_options(rest, tooth=tooth)
 
-    def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
-        if not inputs.others:
-            raise InputError(f"two-view-relief reads the same sample in another view, but {inputs.sample} "
-                             "holds none (a suite stages them when it has views = [1, 2])")
-        t0 = time.perf_counter()
-        primary = _read(inputs)
-        others = [_read(o) for o in inputs.others]
-        load_s = time.perf_counter() - t0
-        views = [inputs.view, *(o.view for o in inputs.others)]
-        result, sigma, info = reconstruct_two_view_relief(primary, others, options, tooth=inputs.tooth,
-                                                          views=views)
+    def reconstruct(self, primary: tuple[np.ndarray, Camera, np.ndarray],
+                    others: Sequence[tuple[np.ndarray, Camera, np.ndarray]], options: Mapping[str, Any], *,
+                    tooth: int | None, views: Sequence[int | None]):
+        result, sigma, info = reconstruct_two_view_relief(primary, others, options, tooth=tooth, views=views)
         if sigma is None:
             raise InputError("two-view-relief needs a learned prior's sigma; shape = \"joint\" has none")
-        write_prediction(out, result.mesh, sigma)
-        return MethodResult(timings={"load": load_s, **info.pop("timings")}, info=info)
-
-
-def _read(inputs: SampleInputs) -> tuple[np.ndarray, Camera, np.ndarray]:
-    return decode(inputs.image), Camera.load(inputs.camera), decode(inputs.mask) > 0
+        return result, sigma, info

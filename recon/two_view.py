@@ -479,15 +479,15 @@ class TwoViewMethod:
             `reconstruct_two_view`.
         """
         if not inputs.others:
-            raise InputError(f"two-view reads the same sample in another view, but {inputs.sample} holds "
+            raise InputError(f"{self.name} reads the same sample in another view, but {inputs.sample} holds "
                              "none (expected views/<view>/image.png, camera.json, mask.png; a suite stages "
                              "them when it has views = [1, 2])")
         t0 = time.perf_counter()
         primary = _inputs(inputs)
         others = [_inputs(o) for o in inputs.others]
         load_s = time.perf_counter() - t0
-        result, sigma, info = reconstruct_two_view(primary, others, options, tooth=inputs.tooth,
-                                                   views=[inputs.view, *(o.view for o in inputs.others)])
+        result, sigma, info = self.reconstruct(primary, others, options, tooth=inputs.tooth,
+                                               views=[inputs.view, *(o.view for o in inputs.others)])
         out = Path(out)
         if sigma is not None:
             write_prediction(out, result.mesh, sigma)
@@ -496,3 +496,9 @@ class TwoViewMethod:
                 tmp.write_bytes(result.mesh.export(file_type="ply", encoding="binary"))
         json.dumps(info)
         return MethodResult(timings={"load": load_s, **info.pop("timings")}, info=info)
+
+    def reconstruct(self, primary: tuple[np.ndarray, Camera, np.ndarray],
+                    others: Sequence[tuple[np.ndarray, Camera, np.ndarray]], options: Mapping[str, Any], *,
+                    tooth: int | None, views: Sequence[int | None]):
+        """(result, sigma, info) of the views: `reconstruct_two_view` (a subclass may run more)."""
+        return reconstruct_two_view(primary, others, options, tooth=tooth, views=views)
