@@ -4,11 +4,15 @@ differentiable render of the surface matches the image's shading inside the toot
 Beyond the seed paper. The paper injects relief from a pseudo-height field of the fissures (a
 filter response scaled into millimetres); here the relief is whatever the shading asks for. The
 render is `recon.shading`'s model, a Lambertian surface under a point light at the LED seen through
-the pinhole K, but ray-cast by Mitsuba 3 (`Scene.ray_intersect`) and differentiated by Dr.Jit's
-automatic differentiation: the hit points and the interpolated vertex normals depend on the vertex
-positions, and Dr.Jit carries the derivative of the energy back to them (checked against finite
-differences in the tests). The visibility (which triangle a pixel's ray meets) is not
-differentiated; inside the eroded mask it hardly changes.
+the pinhole K, written in Dr.Jit (through Mitsuba 3's types) and differentiated by its automatic
+differentiation. At every step Open3D's ray cast finds the face each pixel's ray meets; the hit
+point on that face (Moeller-Trumbore) and the angle-weighted vertex normals interpolated there
+depend on the vertex positions, and Dr.Jit carries the derivative of the energy back to them. The
+render equals the one from Mitsuba's own `Scene.ray_intersect` and shading normal to float
+precision, and the gradient the energy's finite difference (tests). The visibility (which face a
+pixel's ray meets) is not differentiated; inside the eroded mask it hardly changes. Rebuilding
+Mitsuba's own ray-casting structure at every step instead cost 3.5 times as much
+(bench/FINDINGS.md, "Relief from the shading").
 
 Unknowns: h, one displacement per vertex along its starting normal n0 (mm), |h| <= `h_max_mm`. The
 objective, minimised by projected Adam steps from h = 0:
@@ -20,8 +24,8 @@ best scale (in closed form; being the minimiser, its own derivative does not ent
 A the mesh's neighbour-averaging operator (trimesh's umbrella Laplacian), n the vertex count. The
 smoothness weight was chosen on a design and a validation split; the size weight, the bound and
 the number of steps were tried on a few design cases and kept (bench/FINDINGS.md, "Relief from the
-shading"). Mitsuba holds only the faces the pixels' rays meet at the start, grown by `RINGS`
-rings, since its ray-casting structure is rebuilt at every step. The steps run on one Dr.Jit
+shading"). The render holds only the faces the pixels' rays meet at the start, grown by `RINGS`
+rings, since the ray-casting structure is rebuilt at every step. The steps run on one Dr.Jit
 thread, so a refinement is the same from run to run.
 
 With several views (``two-view-relief``) the shading term is the mean of the views' terms, each
@@ -156,8 +160,8 @@ class ShadingRelief:
             origin = inverse[:3, 3]
             led = inverse[:3, :3] @ np.asarray(view_target.led, dtype=np.float64) + origin
             views.append((origin, directions, led, np.asarray(view_target.luminance, dtype=np.float64)))
-        # Mitsuba holds only the part the pixels see (the faces their rays meet at the start, grown by
-        # `RINGS` rings: the normals there are those of the whole surface), as its ray-casting
+        # the render holds only the part the pixels see (the faces their rays meet at the start, grown
+        # by `RINGS` rings: the normals there are those of the whole surface), as the ray-casting
         # structure is rebuilt at every step; the rest keeps h = 0 but for the smoothness term
         surface = Surface(self.v0, self.faces)
         seen = np.zeros(len(self.faces), dtype=bool)
@@ -173,13 +177,13 @@ class ShadingRelief:
             seen = near[self.faces].any(axis=1)
         self._used, local = np.unique(self.faces[seen], return_inverse=True)
         self._v0_used, self._n0_used = self.v0[self._used], self.n0[self._used]
-        shape = mi.Mesh("relief", len(self._used), int(seen.sum()), has_vertex_normals=True)
-        params = mi.traverse(shape)
-        params["vertex_positions"] = mi.Float(self.v0[self._used].astype(np.float32).ravel())
-        params["faces"] = mi.UInt32(local.astype(np.uint32).ravel())
-        params.update()
-        self._scene = mi.load_dict({"type": "scene", "relief": shape})
-        self._params = mi.traverse(self._scene)
+        self._faces_used = local.reshape(-1, 3).astype(np.int64)
+        self._face_flat = mi.UInt32(self._faces_used.ravel().astype(np.uint32))
+        self._corner_index = [mi.UInt32(np.ascontiguousarray(self._faces_used[:, i], dtype=np.uint32))
+                              for i in range(3)]
+        self._hits: list | None = None
+        self._rays = [(np.broadcast_to(origin, directions.shape).copy(), directions)
+                      for origin, directions, _, _ in views]
         self._views = []
         for origin, directions, led, luminance in views:
             d = [np.ascontiguousarray(directions[:, i], dtype=np.float32) for i in range(3)]
@@ -187,23 +191,78 @@ class ShadingRelief:
             self._views.append((rays, mi.Float(luminance.astype(np.float32)), float(np.mean(luminance)) ** 2,
                                 mi.Point3f(*(float(x) for x in led))))
 
-    def shading_energy(self, h: np.ndarray, *, gradient: bool = True) -> tuple[float, np.ndarray | None]:
-        """The shading term of E at displacement h, and its gradient with respect to h."""
+    def _intersect(self, h: np.ndarray) -> None:
+        """Which face each pixel's ray meets on the surface displaced by h (Open3D's ray cast, its
+        ray-casting structure built for the displaced surface: a few milliseconds)."""
+        mi = self._mi
+        moved = self._v0_used + self._n0_used * np.asarray(h)[self._used, None]
+        surface = Surface(moved, self._faces_used)
+        self._hits = []
+        for origins, directions in self._rays:
+            _, face, _ = surface.hits(origins, directions)
+            self._hits.append((mi.UInt32(np.maximum(face, 0).astype(np.uint32)), mi.Bool(face >= 0)))
+
+    def _render(self, positions):
+        """Per view, the predicted shading (a Dr.Jit Float per pixel) of the surface at `positions`
+        (the used vertices, flat, camera frame), the faces the rays meet held (`_intersect`): the
+        hit point by Moeller-Trumbore on that face, the vertex normals angle-weighted (as Mitsuba
+        computes a mesh's) and interpolated with the hit's barycentric weights."""
         dr, mi = self._dr, self._mi
+        points = dr.unravel(mi.Point3f, positions)
+        corners = [dr.gather(mi.Point3f, points, f) for f in self._corner_index]
+        face_normal = dr.normalize(dr.cross(corners[1] - corners[0], corners[2] - corners[0]))
+        sums = [dr.zeros(mi.Float, len(self._used)) for _ in range(3)]
+        for i in range(3):
+            angle = dr.unit_angle(dr.normalize(corners[(i + 1) % 3] - corners[i]),
+                                  dr.normalize(corners[(i + 2) % 3] - corners[i]))
+            for axis in range(3):
+                dr.scatter_add(sums[axis], face_normal[axis] * angle, self._corner_index[i])
+        normals = dr.normalize(mi.Vector3f(*sums))
+        out = []
+        for (rays, _, _, led), (prim, valid) in zip(self._views, self._hits):
+            index = [dr.gather(mi.UInt32, self._face_flat, 3 * prim + i) for i in range(3)]
+            a, b, c = (dr.gather(mi.Point3f, points, j) for j in index)
+            e1, e2 = b - a, c - a
+            pvec = dr.cross(rays.d, e2)
+            inverse = dr.rcp(dr.dot(e1, pvec))
+            tvec = rays.o - a
+            u = dr.dot(tvec, pvec) * inverse
+            qvec = dr.cross(tvec, e1)
+            v = dr.dot(rays.d, qvec) * inverse
+            p = rays.o + rays.d * (dr.dot(e2, qvec) * inverse)
+            n = dr.normalize(dr.gather(mi.Vector3f, normals, index[0]) * (1.0 - u - v)
+                             + dr.gather(mi.Vector3f, normals, index[1]) * u
+                             + dr.gather(mi.Vector3f, normals, index[2]) * v)
+            to_led = led - p
+            r2 = dr.squared_norm(to_led)
+            out.append(dr.select(valid, dr.maximum(dr.dot(n, to_led), 0.0) / (dr.sqrt(r2) * r2), 0.0))
+        return out
+
+    def render(self, h: np.ndarray) -> list[np.ndarray]:
+        """The unscaled predicted shading of every view's pixels (float64, 0 where the ray misses) on
+        the surface displaced by h, the faces the rays meet found again."""
+        self._intersect(h)
+        moved = self._v0_used + self._n0_used * np.asarray(h)[self._used, None]
+        return [np.asarray(s, dtype=np.float64) for s in self._render(self._mi.Float(
+            moved.astype(np.float32).ravel()))]
+
+    def shading_energy(self, h: np.ndarray, *, gradient: bool = True,
+                       intersect: bool = True) -> tuple[float, np.ndarray | None]:
+        """The shading term of E at displacement h, and its gradient with respect to h.
+
+        With ``intersect = False`` each ray keeps the face it met at the last intersection (the
+        first call always intersects): the energy is then a smooth function of h, and a step costs
+        no rebuild of the ray-casting structure."""
+        dr, mi = self._dr, self._mi
+        if intersect or self._hits is None:
+            self._intersect(h)
         used = self._used
         moved = self._v0_used + self._n0_used * np.asarray(h)[used, None]
         positions = mi.Float(moved.astype(np.float32).ravel())
         if gradient:
             dr.enable_grad(positions)
-        self._params["relief.vertex_positions"] = positions
-        self._params.update()
         energy = None
-        for rays, luminance, norm, led in self._views:
-            si = self._scene.ray_intersect(rays)
-            to_led = led - si.p
-            r2 = dr.squared_norm(to_led)
-            lambert = dr.maximum(dr.dot(si.sh_frame.n, to_led), 0.0) / (dr.sqrt(r2) * r2)
-            shading = dr.select(si.is_valid(), lambert, 0.0)
+        for shading, (_, luminance, norm, _) in zip(self._render(positions), self._views):
             fixed = dr.detach(shading)
             scale = dr.sum(luminance * fixed) / dr.maximum(dr.sum(fixed * fixed), 1e-30)
             residual = luminance - scale * shading     # scale stays an array: no literal per step

@@ -65,6 +65,40 @@ def test_the_energy_gradient_is_the_finite_difference_of_the_energy():
         assert gradient @ delta == pytest.approx(fd, rel=0.03, abs=1e-6)
 
 
+def test_the_render_is_mitsuba_s_own_ray_cast_and_holds_the_faces_between_intersections():
+    import drjit as dr
+    import mitsuba as mi
+
+    sphere = _sphere()
+    model = ShadingRelief(sphere.vertices, sphere.faces, _target(_sphere(0.2)))
+    h = 0.05 * np.sin(3.0 * np.asarray(sphere.vertices)[:, 0])
+    mine = model.render(h)[0]
+    # Mitsuba's own ray cast of the same displaced surface, its shading normal at the hit
+    shape = mi.Mesh("sphere", len(sphere.vertices), len(sphere.faces), has_vertex_normals=True)
+    params = mi.traverse(shape)
+    moved = model.v0 + model.n0 * h[:, None]
+    params["vertex_positions"] = mi.Float(moved.astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(np.asarray(sphere.faces, dtype=np.uint32).ravel())
+    params.update()
+    rays, _, _, led = model._views[0]
+    hit = mi.load_dict({"type": "scene", "sphere": shape}).ray_intersect(rays)
+    to_led = led - hit.p
+    r2 = dr.squared_norm(to_led)
+    theirs = np.asarray(dr.select(hit.is_valid(), dr.maximum(dr.dot(hit.sh_frame.n, to_led), 0.0)
+                                  / (dr.sqrt(r2) * r2), 0.0))
+    assert (theirs > 0).sum() > 30000
+    np.testing.assert_allclose(mine, theirs, rtol=0, atol=1e-5 * theirs.max())
+    # between intersections the faces are held: the energy is then smooth in h, and its
+    # finite difference matches the gradient closely
+    _, gradient = model.shading_energy(h)
+    v = np.asarray(sphere.vertices)
+    delta = np.exp(-np.sum((v - v[np.argmin(v[:, 2])]) ** 2, axis=1) / 2.0)
+    eps = 3e-3
+    plus = model.shading_energy(h + eps * delta, gradient=False, intersect=False)[0]
+    minus = model.shading_energy(h - eps * delta, gradient=False, intersect=False)[0]
+    assert gradient @ delta == pytest.approx((plus - minus) / (2 * eps), rel=2e-3)
+
+
 def test_refine_recovers_a_bump_the_outline_cannot_see():
     truth, start = _sphere(0.25), _sphere(0.0)
     model = ShadingRelief(start.vertices, start.faces, _target(truth))
