@@ -15,10 +15,11 @@ default scene, seed 700, which no suite uses); `mean-shape` is always run once p
 default switches, as the reference row. A method other than the seed paper's three (``learned-prior``,
 say) runs through the method registry on a staged copy of the sample's contract files, as a suite
 runs it; when it writes a per-vertex sigma beside its PLY, the row also holds its calibration
-(`eval.calibration`). A method that reads the sample's other views (``sibling_views``, e.g.
-``two-view``) gets them staged as a suite stages them (`eval.suite._stage`): the same sample id in
-each other given dataset of the same scene (but for its camera view) and seed, so give the
-datasets of both views.
+(`eval.calibration`), and the row's ``info`` the numbers of the method's own info
+(`method_numbers`: ``relief.energy_end``, say), for studies of what predicts a case's error. A
+method that reads the sample's other views (``sibling_views``, e.g. ``two-view``) gets them staged
+as a suite stages them (`eval.suite._stage`): the same sample id in each other given dataset of the
+same scene (but for its camera view) and seed, so give the datasets of both views.
 """
 
 from __future__ import annotations
@@ -167,7 +168,8 @@ def view_groups(folders: list[Path]) -> dict[Path, tuple[int, dict[int, Path]]]:
 def _run_registered(name: str, sample: Path, tooth: int, options: dict, work: Path, *,
                     view: int | None = None, siblings: dict[int, Path] | None = None):
     """A registered method on a staged copy of the sample's contract files (and, for a method with
-    ``sibling_views``, those of `siblings`, view -> sample folder): (mesh, sigma or None).
+    ``sibling_views``, those of `siblings`, view -> sample folder): (mesh, sigma or None, the numbers
+    of its info, `method_numbers`).
 
     Raises
     ------
@@ -185,9 +187,21 @@ def _run_registered(name: str, sample: Path, tooth: int, options: dict, work: Pa
     out = work / "pred.ply"
     out.unlink(missing_ok=True)
     out.with_suffix(".sigma.npy").unlink(missing_ok=True)
-    method(SampleInputs.from_folder(staged, tooth=tooth, view=view), out, options=options)
+    result = method(SampleInputs.from_folder(staged, tooth=tooth, view=view), out, options=options)
     sigma_path = out.with_suffix(".sigma.npy")
-    return trimesh.load(out, process=False), (np.load(sigma_path) if sigma_path.is_file() else None)
+    return (trimesh.load(out, process=False), (np.load(sigma_path) if sigma_path.is_file() else None),
+            method_numbers(getattr(result, "info", None) or {}))
+
+
+def method_numbers(info: dict, prefix: str = "") -> dict[str, float]:
+    """The finite numbers of a method's info, nested keys joined by '.' (lists and text left out)."""
+    out: dict[str, float] = {}
+    for key, value in info.items():
+        if isinstance(value, dict):
+            out.update(method_numbers(value, f"{prefix}{key}."))
+        elif isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value):
+            out[f"{prefix}{key}"] = float(value)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -227,13 +241,14 @@ def main(argv: list[str] | None = None) -> int:
                 if method in METHODS:
                     mesh = reconstruct(image, camera, ssm, method=method, options=options,
                                        oracle_mask=mask).mesh
-                    sigma = None
+                    sigma, numbers = None, {}
                 else:
-                    mesh, sigma = _run_registered(method, path, sample.tooth_fdi,
-                                                  {"ssm": args.ssm, **options}, work, view=view,
-                                                  siblings=siblings)
+                    mesh, sigma, numbers = _run_registered(method, path, sample.tooth_fdi,
+                                                           {"ssm": args.ssm, **options}, work, view=view,
+                                                           siblings=siblings)
                 rows.append({"sample": str(path), "tooth": sample.tooth_fdi, "view": view, "method": method,
-                             "switches": switches, **_score(mesh, camera, gt, args.n_samples, sigma)})
+                             "switches": switches, **_score(mesh, camera, gt, args.n_samples, sigma),
+                             **({"info": numbers} if numbers else {})})
             print(f"{path}: {len(runs)} runs, {time.perf_counter() - t0:.0f} s", flush=True)
     out["rows"] = rows
     out["summary"] = summarize(rows)

@@ -347,8 +347,8 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
         ``shading-pose``'s per-vertex standard deviation, mm, at ``sigma_scale`` (default
         `SIGMA_SCALE`).
     info : dict
-        ``shading-pose``'s, with ``relief`` (energies, largest displacement, steps) and its seconds in
-        ``timings``.
+        ``shading-pose``'s, with ``relief`` (energies, the largest and the RMS displacement, the
+        settings) and its seconds in ``timings``.
 
     Raises
     ------
@@ -372,6 +372,7 @@ def _refined(result, info: dict[str, Any], target: ShadingTarget, others: list, 
     refined = ShadingRelief(mesh.vertices, mesh.faces, target, others=others).refine(**settings)
     info["relief"] = {"energy_start": refined.energy_start, "energy_end": refined.energy_end,
                       "max_displacement_mm": float(np.abs(refined.displacement_mm).max()),
+                      "rms_displacement_mm": float(np.sqrt(np.mean(refined.displacement_mm ** 2))),
                       **({"views": 1 + len(others)} if others else {}), **settings}
     info["timings"]["relief"] = time.perf_counter() - t0
     return replace(result, mesh=trimesh.Trimesh(refined.vertices, np.asarray(mesh.faces), process=False))

@@ -56,3 +56,10 @@ def test_the_summary_counts_poses_flips_and_averages_the_calibration():
     assert learned["sigma_error_corr_mean"] == pytest.approx(0.2)      # None (constant sigma) left out
     mean_shape = next(s for s in recon_sweep.summarize(rows) if s["method"] == "mean-shape")
     assert "sigma_within_1_mean" not in mean_shape
+
+
+def test_a_row_keeps_the_finite_numbers_of_the_method_s_info():
+    info = {"iou": 0.9, "align": "shading", "pose": [[1.0]], "flip": True, "bad": float("nan"),
+            "relief": {"energy_end": 0.01, "views": 2, "nested": {"x": 3}}}
+    assert recon_sweep.method_numbers(info) == {"iou": 0.9, "relief.energy_end": 0.01, "relief.views": 2.0,
+                                                "relief.nested.x": 3.0}
