@@ -22,9 +22,12 @@ objective, minimised by projected Adam steps from h = 0:
 L the image's linear luminance at `recon.shading.ShadingTarget`'s pixels, s(h) the render, a its
 best scale (in closed form; being the minimiser, its own derivative does not enter the gradient),
 A the mesh's neighbour-averaging operator (trimesh's umbrella Laplacian), n the vertex count. The
-smoothness weight was chosen on a design and a validation split; the size weight, the bound and
-the number of steps were tried on a few design cases and kept (bench/FINDINGS.md, "Relief from the
-shading"). The render holds only the faces the pixels' rays meet at the start, grown by `RINGS`
+smoothness weight was chosen on a design and a validation split, and Adam's step size (0.02 mm) on
+the validation split; the size weight and the number of steps were tried on a few design cases and
+kept (bench/FINDINGS.md, "Relief from the shading"). Larger steps (0.04, 0.08 mm) scored better
+still on the validation split's procedural teeth, but at 0.08 the analytic bump of the tests is no
+longer recovered, and at 0.04 the truth is no longer a fixed point: Adam moves every vertex by
+about the step size whatever its gradient. A bound of 0.5 mm scored worse. The render holds only the faces the pixels' rays meet at the start, grown by `RINGS`
 rings, since the ray-casting structure is rebuilt at every step. The steps run on one Dr.Jit
 thread, so a refinement is the same from run to run.
 
@@ -70,11 +73,11 @@ __all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "OPTIONS"
 #: Rings of faces kept around those the pixels see (`ShadingRelief`).
 RINGS = 3
 #: The refinement's defaults (chosen on the validation split, bench/FINDINGS.md).
-DEFAULTS = {"smooth": 0.03, "magnitude": 0.01, "h_max_mm": 0.3, "iterations": 100, "step_mm": 0.01}
+DEFAULTS = {"smooth": 0.03, "magnitude": 0.01, "h_max_mm": 0.3, "iterations": 100, "step_mm": 0.02}
 #: The method's default ``sigma_scale`` (``learned-prior``'s option): the relief brings the surface
 #: nearer the truth than the prior's posterior says, and at 1 the SSM samples of the validation split
 #: had 82% of their errors within 1 sigma; at 0.8, 61% / 92% (procedural) and 73% / 95% (SSM samples)
-#: within 1 / 2 sigma.
+#: within 1 / 2 sigma (60% / 91% and 73% / 95% with the steps of 0.02 mm).
 SIGMA_SCALE = 0.8
 
 
