@@ -27,9 +27,11 @@ the validation split; the size weight and the number of steps were tried on a fe
 kept (bench/FINDINGS.md, "Relief from the shading"). Larger steps (0.04, 0.08 mm) scored better
 still on the validation split's procedural teeth, but at 0.08 the analytic bump of the tests is no
 longer recovered, and at 0.04 the truth is no longer a fixed point: Adam moves every vertex by
-about the step size whatever its gradient. A bound of 0.5 mm scored worse. The render holds only the faces the pixels' rays meet at the start, grown by `RINGS`
-rings, since the ray-casting structure is rebuilt at every step. The steps run on one Dr.Jit
-thread, so a refinement is the same from run to run.
+about the step size whatever its gradient. A bound of 0.5 mm scored worse.
+
+The render holds only the faces the pixels' rays meet at the start, grown by `RINGS` rings, since
+the ray-casting structure is rebuilt at every step. The steps run on one Dr.Jit thread, so a
+refinement is the same from run to run.
 
 With several views (``two-view-relief``) the shading term is the mean of the views' terms, each
 with its own scale a: every view's rays and LED are carried into the first camera's frame by the
