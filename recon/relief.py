@@ -11,8 +11,8 @@ depend on the vertex positions, and Dr.Jit carries the derivative of the energy 
 render equals the one from Mitsuba's own `Scene.ray_intersect` and shading normal to float
 precision, and the gradient the energy's finite difference (tests). The visibility (which face a
 pixel's ray meets) is not differentiated; inside the eroded mask it hardly changes. Rebuilding
-Mitsuba's own ray-casting structure at every step instead cost 3.5 times as much
-(bench/FINDINGS.md, "Relief from the shading").
+Mitsuba's own ray-casting structure at every step instead made a refinement about 3 times as slow
+(bench/FINDINGS.md, "A faster render").
 
 Unknowns: h, one displacement per vertex along its starting normal n0 (mm), |h| <= `h_max_mm`. The
 objective, minimised by projected Adam steps from h = 0:
@@ -196,12 +196,15 @@ class ShadingRelief:
             self._views.append((rays, mi.Float(luminance.astype(np.float32)), float(np.mean(luminance)) ** 2,
                                 mi.Point3f(*(float(x) for x in led))))
 
+    def _moved(self, h: np.ndarray) -> np.ndarray:
+        """The used vertices displaced by h along their starting normals."""
+        return self._v0_used + self._n0_used * np.asarray(h)[self._used, None]
+
     def _intersect(self, h: np.ndarray) -> None:
         """Which face each pixel's ray meets on the surface displaced by h (Open3D's ray cast, its
         ray-casting structure built for the displaced surface: a few milliseconds)."""
         mi = self._mi
-        moved = self._v0_used + self._n0_used * np.asarray(h)[self._used, None]
-        surface = Surface(moved, self._faces_used)
+        surface = Surface(self._moved(h), self._faces_used)
         self._hits = []
         for origins, directions in self._rays:
             _, face, _ = surface.hits(origins, directions)
@@ -247,9 +250,8 @@ class ShadingRelief:
         """The unscaled predicted shading of every view's pixels (float64, 0 where the ray misses) on
         the surface displaced by h, the faces the rays meet found again."""
         self._intersect(h)
-        moved = self._v0_used + self._n0_used * np.asarray(h)[self._used, None]
-        return [np.asarray(s, dtype=np.float64) for s in self._render(self._mi.Float(
-            moved.astype(np.float32).ravel()))]
+        positions = self._mi.Float(self._moved(h).astype(np.float32).ravel())
+        return [np.asarray(s, dtype=np.float64) for s in self._render(positions)]
 
     def shading_energy(self, h: np.ndarray, *, gradient: bool = True,
                        intersect: bool = True) -> tuple[float, np.ndarray | None]:
@@ -261,9 +263,7 @@ class ShadingRelief:
         dr, mi = self._dr, self._mi
         if intersect or self._hits is None:
             self._intersect(h)
-        used = self._used
-        moved = self._v0_used + self._n0_used * np.asarray(h)[used, None]
-        positions = mi.Float(moved.astype(np.float32).ravel())
+        positions = mi.Float(self._moved(h).astype(np.float32).ravel())
         if gradient:
             dr.enable_grad(positions)
         energy = None
@@ -279,7 +279,7 @@ class ShadingRelief:
         dr.backward(energy)
         g = np.asarray(dr.grad(positions), dtype=np.float64).reshape(-1, 3)
         out = np.zeros(len(self.v0))
-        out[used] = np.einsum("ij,ij->i", g, self._n0_used)
+        out[self._used] = np.einsum("ij,ij->i", g, self._n0_used)
         return value, out
 
     def refine(self, *, smooth: float = DEFAULTS["smooth"], magnitude: float = DEFAULTS["magnitude"],
