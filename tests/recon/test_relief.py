@@ -164,6 +164,21 @@ def test_bad_settings_and_a_variant_without_derivatives_are_refused(monkeypatch)
         ShadingRelief(sphere.vertices, sphere.faces, _target(sphere))
 
 
+def _check_refined(base: str, refined: str, result, folder) -> dict:
+    """The refined PLY is the base's surface displaced along its normals by at most the default bound,
+    its sigma the base's times SIGMA_SCALE, its shading energy lowered; returns the info's relief."""
+    before = trimesh.load(folder / f"{base}.ply", process=False)
+    after = trimesh.load(folder / f"{refined}.ply", process=False)
+    assert np.array_equal(before.faces, after.faces)
+    moved = np.linalg.norm(np.asarray(after.vertices) - np.asarray(before.vertices), axis=1)
+    assert 0 < moved.max() <= 0.3 + 1e-5
+    np.testing.assert_allclose(np.load(folder / f"{refined}.sigma.npy"),
+                               SIGMA_SCALE * np.load(folder / f"{base}.sigma.npy"))
+    relief = result.info["relief"]
+    assert relief["energy_end"] < relief["energy_start"]
+    return relief
+
+
 def test_shading_relief_refines_shading_pose_s_surface(toy_ssm, tmp_path):  # noqa: F811
     _sample_folder(toy_ssm, tmp_path)
     _prior(toy_ssm).save(tmp_path / "prior.json")
@@ -174,16 +189,9 @@ def test_shading_relief_refines_shading_pose_s_surface(toy_ssm, tmp_path):  # no
     method = get_method("shading-relief")
     method.check_options({**options, "relief_iterations": 20}, tooth=26)
     result = method(inputs, tmp_path / "sr.ply", options={**options, "relief_iterations": 20})
-    sp = trimesh.load(tmp_path / "sp.ply", process=False)
-    sr = trimesh.load(tmp_path / "sr.ply", process=False)
     # the same surface, displaced along its normals by at most the bound; shading-pose's sigma, scaled
-    assert np.array_equal(sp.faces, sr.faces)
-    moved = np.linalg.norm(np.asarray(sr.vertices) - np.asarray(sp.vertices), axis=1)
-    assert 0 < moved.max() <= 0.3 + 1e-5
-    np.testing.assert_allclose(np.load(tmp_path / "sr.sigma.npy"),
-                               SIGMA_SCALE * np.load(tmp_path / "sp.sigma.npy"))
-    relief = result.info["relief"]
-    assert relief["iterations"] == 20 and relief["energy_end"] < relief["energy_start"]
+    assert _check_refined("sp", "sr", result, tmp_path)["iterations"] == 20
+    sr = trimesh.load(tmp_path / "sr.ply", process=False)
     assert result.info["shading_chosen"] == base.info["shading_chosen"] and "relief" in result.timings
     # the command line runs the same reconstruction
     from synth.cli import main
@@ -222,15 +230,7 @@ def test_two_view_relief_refines_two_view_s_surface_with_both_views(toy_ssm, tmp
     assert method.sibling_views
     method.check_options({**options, "relief_iterations": 20}, tooth=26)
     result = method(inputs, tmp_path / "tvr.ply", options={**options, "relief_iterations": 20})
-    tv = trimesh.load(tmp_path / "tv.ply", process=False)
-    tvr = trimesh.load(tmp_path / "tvr.ply", process=False)
-    assert np.array_equal(tv.faces, tvr.faces)
-    moved = np.linalg.norm(np.asarray(tvr.vertices) - np.asarray(tv.vertices), axis=1)
-    assert 0 < moved.max() <= 0.3 + 1e-5
-    relief = result.info["relief"]
-    assert relief["views"] == 2 and relief["energy_end"] < relief["energy_start"]
-    np.testing.assert_allclose(np.load(tmp_path / "tvr.sigma.npy"),
-                               SIGMA_SCALE * np.load(tmp_path / "tv.sigma.npy"))
+    assert _check_refined("tv", "tvr", result, tmp_path)["views"] == 2
     alone = SampleInputs.from_folder(tmp_path / "in1" / "views" / "2", tooth=26, view=2)
     with pytest.raises(InputError, match="another view"):
         method(alone, tmp_path / "x.ply", options=options)
