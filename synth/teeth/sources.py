@@ -14,7 +14,8 @@ from synth.teeth.ssm import SSMSource
 __all__ = ["SOURCE_KINDS", "IOS_OPTIONS", "ios_options", "source_from_spec"]
 
 #: Options of 'ios:PATH?key=value&...' (passed to `synth.teeth.files.IOSSource`).
-IOS_OPTIONS = ("up", "anterior", "frame", "units", "cap")
+#: A jaw scan also takes its label map (`synth.teeth.jaw.LABEL_MAPS`), label array and jaw.
+IOS_OPTIONS = ("up", "anterior", "frame", "units", "cap", "label_map", "label_array", "jaw")
 
 
 SOURCE_KINDS = {
@@ -24,7 +25,8 @@ SOURCE_KINDS = {
                 "sample (marching cubes), so it shares no triangulation with the SSM",
     "ios:PATH": "intraoral-scan files: one tooth mesh (STL/OBJ/PLY), a folder of them, or a "
                 "labelled jaw scan (Teeth3DS OBJ + JSON, or VTK .vtp); options as "
-                "'ios:PATH?frame=arch' or '?up=-y&anterior=+z&units=mm'",
+                "'ios:PATH?frame=arch' or '?up=-y&anterior=+z&units=mm', for a jaw scan "
+                "'?label_map=mesh-labeler-lower'",
 }
 
 

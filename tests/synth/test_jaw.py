@@ -488,6 +488,23 @@ def test_ios_source_rejects_options_of_the_other_kind(upper_scan, tmp_path):
         IOSSource(single, label_map="fdi", jaw="upper")
 
 
+def test_ios_spec_names_the_label_map_of_a_lower_jaw_vtp(tmp_path):
+    from synth.teeth.sources import source_from_spec
+
+    t = random_rigid(5)
+    v, f, lab = synthetic_jaw(lower_arch(), scan_from_arch=t)
+    p = write_vtp(tmp_path / "lower.vtp", v, f, _mesh_labeler_labels(face_labels_majority(f, lab),
+                                                                     "mesh-labeler-lower"))
+    src = source_from_spec(f"ios:{p}?label_map=mesh-labeler-lower&jaw=lower")
+    assert src.available() == tuple(sorted(lower_arch()))
+    direct = IOSSource(p, label_map="mesh-labeler-lower").sample(46, 0)
+    np.testing.assert_allclose(src.sample(46, 0).mesh.vertices, direct.mesh.vertices, atol=1e-12)
+    # read with the default (upper) map, the same labels name upper teeth: 16, not 46
+    assert 16 in source_from_spec(f"ios:{p}").available()
+    with pytest.raises(InputError, match=r"label_map='lower': unknown; expected one of"):
+        source_from_spec(f"ios:{p}?label_map=lower")
+
+
 # --------------------------------------------------------------------------------------------------
 # the real Mesh Labeler scan
 
