@@ -8,8 +8,12 @@ Three scores of the same pair (the paper's five metrics each, `SurfaceMetrics`):
 - **aligned** (`metrics`, the paper's "similarity + ICP"): after `eval.alignment.refine_similarity`,
   a LOCAL refinement from the prediction's own pose; it never turns the prediction around.
 - **shape** (`shape`): after `eval.alignment.align_similarity`, a GLOBAL search from any pose. When
-  its rotation is more than `FLIP_DEG` from the local one's, the prediction's own pose is in another
-  basin than its best fit (a half turn about the tooth axis, say): `pose_flip`.
+  its rotation is more than `FLIP_DEG` from the local one's and its occlusal RMSD is below the
+  local one's, the prediction's own pose is in another basin than its best fit (a half turn about
+  the tooth axis, say): `pose_flip`. The global search ranks whole surfaces in both directions;
+  where the ground truth holds more of the tooth than the prediction (a scanned crown cut at the
+  gum line, taller than the SSM's), a half turn can rank a little better there and still fit the
+  occlusal surface far worse. That is no better fit, and not flagged.
 
 **Pose error** (`PoseError`): the similarity that the local refinement had to apply, read as the
 prediction's error: its rotation angle (deg), how far the prediction placed the crown's centroid
@@ -58,7 +62,8 @@ from synth.core.transform import Similarity
 __all__ = ["FLIP_DEG", "TARGET_DEPTH_MM", "PoseError", "Registration", "Evaluation",
            "occlusal_threshold", "target_points", "evaluate"]
 
-#: A case whose global (shape) alignment is this far from its local one is flagged `pose_flip`.
+#: A case whose global (shape) alignment is this far from its local one, and fits the occlusal ROI
+#: better, is flagged `pose_flip`.
 FLIP_DEG = 30.0
 #: Depth of the drill targets below the occlusal table, mm.
 TARGET_DEPTH_MM = 4.0
@@ -184,8 +189,13 @@ class Evaluation:
 
     @property
     def pose_flip(self) -> bool | None:
+        """Whether the global alignment is more than `FLIP_DEG` from the local one AND fits the
+        occlusal ROI better (module docstring); None without the alignments."""
         flip = self.flip_deg
-        return None if flip is None else bool(flip > FLIP_DEG)
+        if flip is None:
+            return None
+        better = self.shape is None or self.shape.rmsd_mm < self.metrics.rmsd_mm
+        return bool(flip > FLIP_DEG and better)
 
     def as_json(self) -> dict[str, Any]:
         """The `toothbench evaluate --json` object (its first keys are a contract: README, "Evaluation")."""

@@ -1,5 +1,7 @@
 """Pose error, pose flips, registration error at the target, and alignment from any start: known answers."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -46,6 +48,10 @@ def test_a_crown_turned_half_a_turn_about_its_axis_is_flagged(crown):
     # the aligned score stays in the turned pose's basin, so it is worse than the shape's
     assert result.metrics.rmsd_mm > 5 * result.shape.rmsd_mm
     assert np.isfinite(result.registration.tre_mm).all()
+    # the flag needs the other basin to fit the occlusal ROI better: the same alignments with the
+    # global one scored worse there are no flip (flip_deg unchanged)
+    worse = replace(result, shape=replace(result.shape, rmsd_mm=1.2 * result.metrics.rmsd_mm))
+    assert worse.flip_deg == result.flip_deg and worse.pose_flip is False
 
 
 def test_an_offset_along_the_tooth_axis_is_the_registration_error_at_every_target(crown):
