@@ -36,9 +36,22 @@ Validation (bench/FINDINGS.md, "Choosing the pose by the shading"): median rotat
 against 37.9 degrees on procedural teeth, RMSD 0.276 against 0.278 mm.
 
 A prior serves one tooth type and one SSM (its number of modes, variances and vertex count are
-checked). The shipped priors (``recon/models/shape_prior_<FDI>.json``) were learned on procedural
-and sjtu-SSM-sampled renders of the default scene (their provenance names the datasets); they are
-tied to the sjtu SSM.
+checked). Two ship for teeth 26 and 45, both tied to the sjtu SSM and learned on renders of the
+default scene (their provenance names the datasets):
+
+Which prior
+-----------
+- ``prior = "builtin"`` (``recon/models/shape_prior_<FDI>.json``, the default): 30 procedural teeth
+  and 16 SSM samples per tooth. It has learned the procedural generator's offset from the SSM mean
+  (the training mean of c alone beats zero), which serves procedural teeth and harms real ones.
+- ``prior = "builtin-ssm"`` (``recon/models/ssm_samples/shape_prior_<FDI>.json``): 56 SSM samples
+  per tooth (28 individuals, both views), the real population as the SSM describes it. Its floor
+  is 0.07-0.08 mm against 0.2.
+
+On the validation split (bench/FINDINGS.md, "An unseen real crown"), ``shading-relief`` with
+``builtin-ssm`` against ``builtin``: -0.061 mm RMSD on a real crown the SSM never saw (16 of 16
+cases better), -0.018 on SSM samples, +0.098 on procedural teeth (0 of 16). So: ``builtin-ssm``
+for real teeth, ``builtin`` for toothbench's procedural ones.
 """
 
 from __future__ import annotations
@@ -68,12 +81,16 @@ from synth.core.errors import InputError
 from synth.core.io import atomic_path, atomic_write
 from synth.core.transform import Similarity
 
-__all__ = ["MODELS_DIR", "REFITS", "ALIGNS", "REFIT_FROM", "LearnedPrior", "fit_prior", "load_prior",
-           "features_of", "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
+__all__ = ["MODELS_DIR", "BUILTIN_PRIORS", "REFITS", "ALIGNS", "REFIT_FROM", "LearnedPrior", "fit_prior",
+           "load_prior", "features_of", "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
            "write_prediction", "LearnedPriorMethod", "ShadingPoseMethod"]
 
 #: Where the shipped priors live: shape_prior_<FDI>.json.
 MODELS_DIR = Path(__file__).resolve().parent / "models"
+#: The shipped priors a ``prior`` option can name, and the folder of each one's shape_prior_<FDI>.json:
+#: ``builtin`` learned on procedural and SSM-sampled renders, ``builtin-ssm`` on SSM-sampled renders
+#: only (module docstring, "Which prior").
+BUILTIN_PRIORS = {"builtin": MODELS_DIR, "builtin-ssm": MODELS_DIR / "ssm_samples"}
 #: What step 2 refits (module docstring).
 REFITS = ("pose", "posterior", "none")
 #: The silhouette-fit settings whose coefficients are the features (the paper's, as `proposed`,
@@ -204,22 +221,23 @@ class LearnedPrior:
 
 
 def load_prior(spec: str | os.PathLike, tooth: int | None) -> LearnedPrior:
-    """The prior a ``prior`` option names: ``"builtin"`` (the shipped one of `tooth`) or a path, in
-    which ``{tooth}`` becomes the FDI number.
+    """The prior a ``prior`` option names: a shipped one of `tooth` (``"builtin"``, ``"builtin-ssm"``:
+    `BUILTIN_PRIORS`) or a path, in which ``{tooth}`` becomes the FDI number.
 
     Raises
     ------
     InputError
-        If the file is missing or malformed, or no prior ships for the tooth.
+        If the file is missing or malformed, or no prior of that name ships for the tooth.
     """
     text = str(spec)
-    if text == "builtin":
+    if text in BUILTIN_PRIORS:
         if tooth is None:
-            raise InputError("the builtin learned prior needs the tooth's FDI number; pass --tooth")
-        path = MODELS_DIR / f"shape_prior_{int(tooth)}.json"
+            raise InputError(f"the {text} learned prior needs the tooth's FDI number; pass --tooth")
+        folder = BUILTIN_PRIORS[text]
+        path = folder / f"shape_prior_{int(tooth)}.json"
         if not path.is_file():
-            shipped = sorted(p.stem.rsplit("_", 1)[-1] for p in MODELS_DIR.glob("shape_prior_*.json"))
-            raise InputError(f"no learned prior ships for tooth {tooth} (shipped: "
+            shipped = sorted(p.stem.rsplit("_", 1)[-1] for p in folder.glob("shape_prior_*.json"))
+            raise InputError(f"no {text} learned prior ships for tooth {tooth} (shipped: "
                              f"{', '.join(shipped) or 'none'}); "
                              "learn one with train/shape_prior.py and pass its path as prior")
     else:
@@ -228,7 +246,7 @@ def load_prior(spec: str | os.PathLike, tooth: int | None) -> LearnedPrior:
         path = Path(text.replace("{tooth}", str(tooth))).expanduser()
         if not path.is_file():
             raise InputError(f"learned prior {path} does not exist; expected a JSON file written by "
-                             "train/shape_prior.py, or prior = \"builtin\"")
+                             f"train/shape_prior.py, or one of {', '.join(map(repr, BUILTIN_PRIORS))}")
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
@@ -508,9 +526,9 @@ def _settings(options: Mapping[str, Any]) -> _Settings:
 @register_method("learned-prior")
 class LearnedPriorMethod:
     """``learned-prior`` (module docstring). Options: ``ssm`` (as the paper's methods), ``prior``
-    (``"builtin"`` or a path, ``{tooth}`` allowed), ``refit`` (`REFITS`), ``prior_weight``,
-    ``sigma_scale``, ``inject``, and the switches of `recon.reconstruction.ReconOptions` except the
-    silhouette fit's (`FIT_OPTIONS`, fixed by the prior)."""
+    (``"builtin"``, ``"builtin-ssm"`` or a path, ``{tooth}`` allowed), ``refit`` (`REFITS`),
+    ``prior_weight``, ``sigma_scale``, ``inject``, and the switches of
+    `recon.reconstruction.ReconOptions` except the silhouette fit's (`FIT_OPTIONS`, fixed by the prior)."""
 
     name = "learned-prior"
     oracle_files: tuple[str, ...] = ()

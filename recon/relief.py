@@ -69,7 +69,8 @@ from synth.core.errors import InputError
 from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
 
-__all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "OPTIONS", "reconstruct_relief",
+__all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "POSE_REFIT_FROM", "OPTIONS",
+           "reconstruct_relief",
            "reconstruct_two_view_relief", "ShadingReliefMethod", "TwoViewReliefMethod"]
 
 #: Rings of faces kept around those the pixels see (`ShadingRelief`).
@@ -81,6 +82,11 @@ DEFAULTS = {"smooth": 0.03, "magnitude": 0.01, "h_max_mm": 0.3, "iterations": 10
 #: had 82% of their errors within 1 sigma; at 0.8, 61% / 92% (procedural) and 73% / 95% (SSM samples)
 #: within 1 / 2 sigma (60% / 91% and 73% / 95% with the steps of 0.02 mm).
 SIGMA_SCALE = 0.8
+#: The method's default ``refit_from`` (``shading-pose``'s option): the pose refit starts from the
+#: candidate the shading chose, not from the silhouette fit's pose. On the validation split, with
+#: either shipped prior, it scored better in 5 of 6 populations x priors (-0.011 to +0.000 mm) and
+#: brought the rotation nearer (bench/FINDINGS.md, "An unseen real crown").
+POSE_REFIT_FROM = "alignment"
 
 
 @dataclass(frozen=True)
@@ -341,8 +347,9 @@ def _split(options: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
 def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, Any], *, tooth: int | None,
                        oracle_mask: np.ndarray | None = None, prompt: tuple[float, float] | None = None):
     """``shading-relief`` on one image: ``shading-pose`` (`recon.learned_prior.reconstruct_learned`
-    with ``align = "shading"``), then its output surface refined by `ShadingRelief` against the
-    undistorted image inside the segmentation, the LED at the method's ``led_mm``.
+    with ``align = "shading"``, ``refit_from`` defaulting to `POSE_REFIT_FROM`), then its output surface
+    refined by `ShadingRelief` against the undistorted image inside the segmentation, the LED at the
+    method's ``led_mm``.
 
     Returns
     -------
@@ -361,7 +368,7 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
         For an unknown or malformed option (the relief's or ``shading-pose``'s).
     """
     settings, rest = _split(options)
-    rest = {"sigma_scale": SIGMA_SCALE, **rest}
+    rest = {"sigma_scale": SIGMA_SCALE, "refit_from": POSE_REFIT_FROM, **rest}
     result, sigma, info = reconstruct_learned(image, camera, {**rest, "align": "shading"}, tooth=tooth,
                                               oracle_mask=oracle_mask, prompt=prompt)
     t = time.perf_counter()
@@ -386,9 +393,9 @@ def _refined(result, info: dict[str, Any], target: ShadingTarget, others: list, 
 @register_method("shading-relief")
 class ShadingReliefMethod(LearnedPriorMethod):
     """``shading-relief``: ``shading-pose``, then a bounded relief refined by the shading (module
-    docstring). Options: ``shading-pose``'s (``sigma_scale`` defaults to `SIGMA_SCALE` here), and
-    `OPTIONS` (``relief_smooth``, ``relief_magnitude``, ``relief_h_max_mm``, ``relief_iterations``,
-    ``relief_step_mm``; defaults `DEFAULTS`)."""
+    docstring). Options: ``shading-pose``'s (``sigma_scale`` defaults to `SIGMA_SCALE` here,
+    ``refit_from`` to `POSE_REFIT_FROM`), and `OPTIONS` (``relief_smooth``, ``relief_magnitude``,
+    ``relief_h_max_mm``, ``relief_iterations``, ``relief_step_mm``; defaults `DEFAULTS`)."""
 
     name = "shading-relief"
 

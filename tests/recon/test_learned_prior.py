@@ -247,23 +247,32 @@ def test_method_writes_a_prediction_and_one_sigma_per_vertex(toy_ssm, tmp_path):
 
 
 @pytest.mark.shared
+@pytest.mark.parametrize("name", ["builtin", "builtin-ssm"])
 @pytest.mark.parametrize("fdi", [26, 45])
-def test_shipped_priors_belong_to_the_sjtu_ssm_and_beat_predicting_zero(sjtu_ssm_dir, monkeypatch, fdi):
+def test_shipped_priors_belong_to_the_sjtu_ssm_and_beat_predicting_zero(sjtu_ssm_dir, monkeypatch, fdi, name):
     monkeypatch.setenv("TOOTHBENCH_SHARED", str(sjtu_ssm_dir.parents[2]))
     from recon.methods_builtin import resolve_ssm
 
     ssm = resolve_ssm("sjtu", fdi)
-    prior = load_prior("builtin", fdi)
+    prior = load_prior(name, fdi)
     prior.check(ssm)
-    LearnedPriorMethod().check_options({"ssm": "sjtu", "segmenter": "oracle"}, tooth=fdi)
+    LearnedPriorMethod().check_options({"ssm": "sjtu", "segmenter": "oracle", "prior": name}, tooth=fdi)
     p = prior.provenance
     # learned on fits with exactly the settings the method fits with now
     assert p["n_cases"] >= 40 and p["fit_options"] == FIT_OPTIONS
-    # on its own training cases, left out one at a time, it beats the SSM mean (zero) and the mean of c
-    assert p["loo_error_sigma2"][f"{prior.ridge:g}"] < p["loo_error_intercept_only"] < p["loo_error_zero"]
+    assert p["n_groups"] == p["n_cases"] // 2         # individuals, each seen from both views
+    # on its own training cases, left out one at a time, it beats the SSM mean (zero)
+    assert p["loo_error_sigma2"][f"{prior.ridge:g}"] < min(p["loo_error_intercept_only"], p["loo_error_zero"])
+    kinds = {d.split("-")[0] for d in p["datasets"]}
+    if name == "builtin":
+        # the procedural teeth's offset from the SSM mean: the mean of c beats zero
+        assert kinds == {"procedural", "ssm"} and p["loo_error_intercept_only"] < p["loo_error_zero"]
+    else:
+        # SSM samples only: their coefficients are drawn around zero
+        assert kinds == {"ssm"} and p["loo_error_intercept_only"] > p["loo_error_zero"]
     assert np.all(np.linalg.eigvalsh(prior.covariance) > 0)
-    with pytest.raises(InputError, match="no learned prior ships for tooth 16"):
-        load_prior("builtin", 16)
+    with pytest.raises(InputError, match=f"no {name} learned prior ships for tooth 16"):
+        load_prior(name, 16)
 
 
 def test_shading_pose_chooses_the_lowest_shading_energy_among_the_alignments_candidates(toy_ssm, tmp_path):

@@ -9,7 +9,7 @@ import trimesh
 import recon.relief as relief_mod
 from recon.method_registry import SampleInputs
 from recon.methods import get_method
-from recon.relief import SIGMA_SCALE, ShadingRelief
+from recon.relief import POSE_REFIT_FROM, SIGMA_SCALE, ShadingRelief
 from recon.shading import ShadingTarget
 from synth.core.color import srgb_encode
 from synth.core.errors import InputError
@@ -170,8 +170,12 @@ def _check_refined(base: str, refined: str, result, folder) -> dict:
     before = trimesh.load(folder / f"{base}.ply", process=False)
     after = trimesh.load(folder / f"{refined}.ply", process=False)
     assert np.array_equal(before.faces, after.faces)
-    moved = np.linalg.norm(np.asarray(after.vertices) - np.asarray(before.vertices), axis=1)
+    step = np.asarray(after.vertices) - np.asarray(before.vertices)
+    moved = np.linalg.norm(step, axis=1)
     assert 0 < moved.max() <= 0.3 + 1e-5
+    # along the base's own normals: the refinement started from the base's surface
+    across = np.linalg.norm(np.cross(step, np.asarray(before.vertex_normals)), axis=1)
+    assert across.max() <= 1e-4 + 1e-3 * moved.max()
     np.testing.assert_allclose(np.load(folder / f"{refined}.sigma.npy"),
                                SIGMA_SCALE * np.load(folder / f"{base}.sigma.npy"))
     relief = result.info["relief"]
@@ -185,7 +189,10 @@ def test_shading_relief_refines_shading_pose_s_surface(toy_ssm, tmp_path):  # no
     options = {"ssm": str(tmp_path / "ssm.npz"), "prior": str(tmp_path / "prior.json"),
                "segmenter": "oracle", "subdivide": 1, "inject": False, "candidates": 3}
     inputs = SampleInputs.from_folder(tmp_path / "in", tooth=26)
-    base = get_method("shading-pose")(inputs, tmp_path / "sp.ply", options=options)
+    # shading-relief's start is shading-pose's refit from the chosen candidate (POSE_REFIT_FROM)
+    assert POSE_REFIT_FROM == "alignment"
+    base = get_method("shading-pose")(inputs, tmp_path / "sp.ply",
+                                      options={**options, "refit_from": POSE_REFIT_FROM})
     method = get_method("shading-relief")
     method.check_options({**options, "relief_iterations": 20}, tooth=26)
     result = method(inputs, tmp_path / "sr.ply", options={**options, "relief_iterations": 20})
