@@ -49,6 +49,7 @@ from recon.reconstruction import METHODS, reconstruct  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
 from synth.core.errors import InputError  # noqa: E402
+from synth.core.io import atomic_write  # noqa: E402
 from synth.core.meshio import load_mesh  # noqa: E402
 from synth.core.options import option_value  # noqa: E402
 from synth.core.reader import Dataset  # noqa: E402
@@ -204,6 +205,31 @@ def method_numbers(info: dict, prefix: str = "") -> dict[str, float]:
     return out
 
 
+def _sample_rows(sample, view: int, siblings: dict[int, Path], args, grid: dict, work: Path) -> list[dict]:
+    """The rows of one sample: `mean-shape`, then every method at every grid point, scored."""
+    path = sample.folder
+    camera = Camera.load(path / SampleFile.CAMERA)
+    image = decode(path / SampleFile.IMAGE)
+    mask = decode(path / SampleFile.MASK) > 0
+    gt = load_mesh(path / SampleFile.TOOTH, units="mm")
+    ssm = resolve_ssm(args.ssm, sample.tooth_fdi)
+    rows = []
+    runs = [("mean-shape", {})] + [(m, c) for m in args.methods for c in combinations(grid)]
+    for method, switches in runs:
+        options = {"segmenter": "oracle", **switches}
+        if method in METHODS:
+            mesh = reconstruct(image, camera, ssm, method=method, options=options, oracle_mask=mask).mesh
+            sigma, numbers = None, {}
+        else:
+            mesh, sigma, numbers = _run_registered(method, path, sample.tooth_fdi,
+                                                   {"ssm": args.ssm, **options}, work, view=view,
+                                                   siblings=siblings)
+        rows.append({"sample": str(path), "tooth": sample.tooth_fdi, "view": view, "method": method,
+                     "switches": switches, **_score(mesh, camera, gt, args.n_samples, sigma),
+                     **({"info": numbers} if numbers else {})})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -222,34 +248,16 @@ def main(argv: list[str] | None = None) -> int:
     out: dict = {"datasets": [str(d) for d in args.dataset], "grid": grid, "ssm": args.ssm,
                  "cpus": os.cpu_count(), "load_average_at_start": [round(x, 2) for x in os.getloadavg()]}
     rows = []
-    work = Path(tempfile.mkdtemp(prefix="recon_sweep_"))
     groups = view_groups(args.dataset)
-    for folder in args.dataset:
-        dataset = Dataset(folder)
-        view, by_view = groups[Path(folder)]
-        for sample in dataset:
-            path = sample.folder
-            siblings = {v: Path(f) / "samples" / path.name for v, f in by_view.items() if v != view}
-            camera = Camera.load(path / SampleFile.CAMERA)
-            image = decode(path / SampleFile.IMAGE)
-            mask = decode(path / SampleFile.MASK) > 0
-            gt = load_mesh(path / SampleFile.TOOTH, units="mm")
-            ssm = resolve_ssm(args.ssm, sample.tooth_fdi)
-            runs = [("mean-shape", {})] + [(m, c) for m in args.methods for c in combinations(grid)]
-            for method, switches in runs:
-                options = {"segmenter": "oracle", **switches}
-                if method in METHODS:
-                    mesh = reconstruct(image, camera, ssm, method=method, options=options,
-                                       oracle_mask=mask).mesh
-                    sigma, numbers = None, {}
-                else:
-                    mesh, sigma, numbers = _run_registered(method, path, sample.tooth_fdi,
-                                                           {"ssm": args.ssm, **options}, work, view=view,
-                                                           siblings=siblings)
-                rows.append({"sample": str(path), "tooth": sample.tooth_fdi, "view": view, "method": method,
-                             "switches": switches, **_score(mesh, camera, gt, args.n_samples, sigma),
-                             **({"info": numbers} if numbers else {})})
-            print(f"{path}: {len(runs)} runs, {time.perf_counter() - t0:.0f} s", flush=True)
+    with tempfile.TemporaryDirectory(prefix="recon_sweep_") as scratch:
+        for folder in args.dataset:
+            view, by_view = groups[Path(folder)]
+            for sample in Dataset(folder):
+                siblings = {v: Path(f) / "samples" / sample.folder.name
+                            for v, f in by_view.items() if v != view}
+                rows += _sample_rows(sample, view, siblings, args, grid, Path(scratch))
+                print(f"{sample.folder}: {1 + len(args.methods) * len(combinations(grid))} runs, "
+                      f"{time.perf_counter() - t0:.0f} s", flush=True)
     out["rows"] = rows
     out["summary"] = summarize(rows)
     out["by_tooth"] = {str(t): summarize([r for r in rows if r["tooth"] == t])
@@ -257,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     out["seconds"] = round(time.perf_counter() - t0, 1)
     out["load_average_at_end"] = [round(x, 2) for x in os.getloadavg()]
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=1))
+    atomic_write(args.out, json.dumps(out, indent=1))
     for s in out["summary"]:
         print(json.dumps(s))
     print(f"wrote {args.out}")
