@@ -49,7 +49,8 @@ class Memo:
         _ALL.append(self)
 
     def __len__(self) -> int:
-        return len(self._items)
+        with self._lock:       # a put holds size + 1 items until it has dropped the oldest
+            return len(self._items)
 
     def get(self, key: str) -> Any | None:
         with self._lock:
