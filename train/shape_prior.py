@@ -9,11 +9,15 @@ there), then one prior per tooth is fitted (`recon.learned_prior.fit_prior`; the
 leaving out one individual at a time: the samples of one tooth mesh, by its sha256 in the dataset
 manifests, i.e. both views of it) and written to ``--out-dir/shape_prior_<FDI>.json``.
 
-Use datasets of seeds no suite uses (the suites use 0-2; the validation split of bench/FINDINGS.md
-is 700/710): the shipped priors were learned on
+Use datasets of seeds no suite uses (the suites use 0-2; the validation splits of bench/FINDINGS.md
+use 700/710, 720/721 and 730-737): the shipped priors were learned on
 
     procedural teeth, seed 800, 15 samples per tooth (26, 45) and view (1, 2), and sjtu-SSM samples
-    (scene ``tooth.source = "ssm:..."``), seed 810, 8 per tooth and view: 46 cases per tooth.
+    (scene ``tooth.source = "ssm:..."``), seed 810, 8 per tooth and view: 46 cases per tooth
+    (``prior = "builtin"``, recon/models/);
+
+    the SSM samples alone: seed 810 as above and seed 831, 20 more per tooth and view: 56 cases per
+    tooth (``prior = "builtin-ssm"``, recon/models/ssm_samples/).
 
     python train/shape_prior.py --dataset DIR [--dataset DIR ...] --rows rows.jsonl \\
         --out-dir recon/models [--workers 2]
