@@ -194,8 +194,9 @@ class Evaluation:
         flip = self.flip_deg
         if flip is None:
             return None
-        better = self.shape is None or self.shape.rmsd_mm < self.metrics.rmsd_mm
-        return bool(flip > FLIP_DEG and better)
+        # only a global fit known to be no better on the ROI clears the flag (a NaN score keeps it)
+        no_better = self.shape is not None and bool(self.shape.rmsd_mm >= self.metrics.rmsd_mm)
+        return bool(flip > FLIP_DEG and not no_better)
 
     def as_json(self) -> dict[str, Any]:
         """The `toothbench evaluate --json` object (its first keys are a contract: README, "Evaluation")."""

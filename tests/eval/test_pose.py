@@ -52,6 +52,9 @@ def test_a_crown_turned_half_a_turn_about_its_axis_is_flagged(crown):
     # global one scored worse there are no flip (flip_deg unchanged)
     worse = replace(result, shape=replace(result.shape, rmsd_mm=1.2 * result.metrics.rmsd_mm))
     assert worse.flip_deg == result.flip_deg and worse.pose_flip is False
+    # a score that cannot be compared (NaN) hides nothing: the flag stays
+    unknown = replace(result, shape=replace(result.shape, rmsd_mm=float("nan")))
+    assert unknown.pose_flip is True
 
 
 def test_an_offset_along_the_tooth_axis_is_the_registration_error_at_every_target(crown):
