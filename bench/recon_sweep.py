@@ -255,9 +255,9 @@ def main(argv: list[str] | None = None) -> int:
             for sample in Dataset(folder):
                 siblings = {v: Path(f) / "samples" / sample.folder.name
                             for v, f in by_view.items() if v != view}
-                rows += _sample_rows(sample, view, siblings, args, grid, Path(scratch))
-                print(f"{sample.folder}: {1 + len(args.methods) * len(combinations(grid))} runs, "
-                      f"{time.perf_counter() - t0:.0f} s", flush=True)
+                mine = _sample_rows(sample, view, siblings, args, grid, Path(scratch))
+                rows += mine
+                print(f"{sample.folder}: {len(mine)} runs, {time.perf_counter() - t0:.0f} s", flush=True)
     out["rows"] = rows
     out["summary"] = summarize(rows)
     out["by_tooth"] = {str(t): summarize([r for r in rows if r["tooth"] == t])

@@ -70,8 +70,7 @@ from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
 
 __all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "POSE_REFIT_FROM", "OPTIONS",
-           "reconstruct_relief",
-           "reconstruct_two_view_relief", "ShadingReliefMethod", "TwoViewReliefMethod"]
+           "reconstruct_relief", "reconstruct_two_view_relief", "ShadingReliefMethod", "TwoViewReliefMethod"]
 
 #: Rings of faces kept around those the pixels see (`ShadingRelief`).
 RINGS = 3
@@ -84,8 +83,8 @@ DEFAULTS = {"smooth": 0.03, "magnitude": 0.01, "h_max_mm": 0.3, "iterations": 10
 SIGMA_SCALE = 0.8
 #: The method's default ``refit_from`` (``shading-pose``'s option): the pose refit starts from the
 #: candidate the shading chose, not from the silhouette fit's pose. On the validation split, with
-#: either shipped prior, it scored better in 5 of 6 populations x priors (-0.011 to +0.000 mm) and
-#: brought the rotation nearer (bench/FINDINGS.md, "An unseen real crown").
+#: either shipped prior, it scored better in 5 of 6 populations x priors (-0.011 to -0.001 mm; +0.0003
+#: on the sixth) and brought the rotation nearer (bench/FINDINGS.md, "An unseen real crown").
 POSE_REFIT_FROM = "alignment"
 
 
