@@ -81,8 +81,9 @@ from synth.core.errors import InputError
 from synth.core.io import atomic_path, atomic_write
 from synth.core.transform import Similarity
 
-__all__ = ["MODELS_DIR", "BUILTIN_PRIORS", "REFITS", "ALIGNS", "REFIT_FROM", "LearnedPrior", "fit_prior",
-           "load_prior", "features_of", "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
+__all__ = ["MODELS_DIR", "BUILTIN_PRIORS", "AUTO", "MIXES", "REFITS", "ALIGNS", "REFIT_FROM", "LearnedPrior",
+           "PriorChoice", "CasePrior", "AutoPrior", "fit_prior", "load_prior", "load_choice", "features_of",
+           "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
            "write_prediction", "LearnedPriorMethod", "ShadingPoseMethod"]
 
 #: Where the shipped priors live: shape_prior_<FDI>.json.
@@ -91,6 +92,11 @@ MODELS_DIR = Path(__file__).resolve().parent / "models"
 #: ``builtin`` learned on procedural and SSM-sampled renders, ``builtin-ssm`` on SSM-sampled renders
 #: only (module docstring, "Which prior").
 BUILTIN_PRIORS = {"builtin": MODELS_DIR, "builtin-ssm": MODELS_DIR / "ssm_samples"}
+#: The ``prior`` value that picks a shipped prior per case (`AutoPrior`; module docstring, "Which prior").
+AUTO = "auto"
+#: How ``prior = "auto"`` uses the classifier's probability (``prior_mix``): the likelier population's
+#: prior, or the two priors' predictions and covariances mixed by it (`AutoPrior.case`).
+MIXES = ("pick", "blend")
 #: What step 2 refits (module docstring).
 REFITS = ("pose", "posterior", "none")
 #: The silhouette-fit settings whose coefficients are the features (the paper's, as `proposed`,
@@ -98,6 +104,7 @@ REFITS = ("pose", "posterior", "none")
 FIT_OPTIONS = {"n_modes": 10, "lambda2": 0.08, "occlusion": "robust", "occlusion_px": 2.0,
                "outline_sampler": "cubic"}
 _FORMAT = "toothbench-learned-prior/1"
+_CHOICE_FORMAT = "toothbench-prior-choice/1"
 
 
 def features_of(coefficients: np.ndarray, pose_scale: float, ssm: SSM, n_modes: int) -> np.ndarray:
@@ -161,6 +168,11 @@ class LearnedPrior:
                              f"{f.size}")
         return self.weights @ np.r_[(f - self.feature_mean) / self.feature_scale, 1.0]
 
+    def case(self, features: Sequence[np.ndarray]) -> CasePrior:
+        """The prior of one case seen in ``len(features)`` views: each view's prediction, and this
+        prior's covariance and floor."""
+        return CasePrior([self.predict(f) for f in features], self.covariance, self.floor_mm, {})
+
     def check(self, ssm: SSM, *, what: str = "prior") -> None:
         """Refuse an SSM other than the one the prior was learned for.
 
@@ -220,9 +232,187 @@ class LearnedPrior:
         return prior
 
 
-def load_prior(spec: str | os.PathLike, tooth: int | None) -> LearnedPrior:
+@dataclass(frozen=True)
+class CasePrior:
+    """The prior of one case (`LearnedPrior.case`, `AutoPrior.case`).
+
+    Attributes
+    ----------
+    predictions : list of (n_modes,) float64
+        The predicted coefficients of each view's silhouette fit, sigma units.
+    covariance : (n_modes, n_modes) float64
+        The spread of the truth around the prediction, sigma units (the refit's and sigma's).
+    floor_mm : float
+        What the modes cannot represent (`vertex_sigma`).
+    info : dict
+        JSON-serialisable: how the prior was chosen (empty for one named prior).
+    """
+
+    predictions: list[np.ndarray]
+    covariance: np.ndarray
+    floor_mm: float
+    info: dict[str, Any]
+
+
+@dataclass(frozen=True, eq=False)
+class PriorChoice:
+    """Logistic regression from silhouette-fit features (`features_of`) to the population a case
+    looks like: P(``classes[1]``) = 1 / (1 + exp(-(weights . (f - feature_mean) / feature_scale +
+    intercept))). Learned by `train/prior_choice.py` on the training rows of the shipped priors.
+
+    Attributes
+    ----------
+    fdi : int
+    classes : (str, str)
+        The shipped priors (`BUILTIN_PRIORS`) of the two populations.
+    feature_mean, feature_scale, weights : (n_features,) float64
+    intercept : float
+    provenance : dict
+        Training rows per class, the regularisation tried and chosen, leave-one-individual-out accuracy.
+    """
+
+    fdi: int
+    classes: tuple[str, str]
+    feature_mean: np.ndarray
+    feature_scale: np.ndarray
+    weights: np.ndarray
+    intercept: float
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    def probability(self, features: np.ndarray) -> float:
+        """P(``classes[1]``) of one feature vector.
+
+        Raises
+        ------
+        InputError
+            For a feature vector of another length.
+        """
+        f = np.asarray(features, dtype=np.float64)
+        if f.shape != self.feature_mean.shape:
+            raise InputError(f"the prior choice of tooth {self.fdi} takes {self.feature_mean.size} features, "
+                             f"got {f.size}")
+        z = float(self.weights @ ((f - self.feature_mean) / self.feature_scale) + self.intercept)
+        return float(0.5 * (1.0 + np.tanh(0.5 * z)))     # the logistic function, without overflow
+
+    def to_json(self) -> dict[str, Any]:
+        return {"format": _CHOICE_FORMAT, "fdi": self.fdi, "classes": list(self.classes),
+                "feature_mean": self.feature_mean.tolist(), "feature_scale": self.feature_scale.tolist(),
+                "weights": self.weights.tolist(), "intercept": self.intercept, "provenance": self.provenance}
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the choice as JSON (atomically)."""
+        return atomic_write(path, json.dumps(self.to_json(), indent=1) + "\n")
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any], *, source: str = "prior choice") -> PriorChoice:
+        """Read a choice written by `save`.
+
+        Raises
+        ------
+        InputError
+            Naming `source` and the field that is missing or malformed.
+        """
+        if data.get("format") != _CHOICE_FORMAT:
+            raise InputError(f"{source}: format {data.get('format')!r}; expected {_CHOICE_FORMAT!r} (a file "
+                             "written by train/prior_choice.py)")
+        try:
+            classes = tuple(str(c) for c in data["classes"])
+            mean = np.asarray(data["feature_mean"], dtype=np.float64)
+            scale = np.asarray(data["feature_scale"], dtype=np.float64)
+            weights = np.asarray(data["weights"], dtype=np.float64)
+            choice = cls(int(data["fdi"]), classes, mean, scale, weights, float(data["intercept"]),
+                         dict(data.get("provenance", {})))
+        except (KeyError, TypeError, ValueError) as error:
+            raise InputError(f"{source}: field {error} missing or malformed") from None
+        if len(classes) != 2 or classes[0] == classes[1]:
+            raise InputError(f"{source}: classes {list(classes)}; expected two different prior names")
+        if mean.ndim != 1 or scale.shape != mean.shape or weights.shape != mean.shape \
+                or not np.all(np.isfinite(weights)) or not np.all(scale > 0) \
+                or not np.isfinite(choice.intercept):
+            raise InputError(f"{source}: feature_mean {mean.shape}, feature_scale {scale.shape}, weights "
+                             f"{weights.shape}; expected one (n,) shape, scales > 0, finite weights")
+        return choice
+
+
+class AutoPrior:
+    """``prior = "auto"``: the shipped priors of two populations and the `PriorChoice` between them.
+
+    `case` asks the classifier how likely each population is (the mean probability over the case's
+    views) and, with ``mix = "pick"``, uses the likelier population's prior; with ``"blend"``, the
+    priors mixed by the probability p: predictions (1 - p) c_0 + p c_1, covariance the mixture's,
+    (1 - p) S_0 + p S_1 + p (1 - p) d d' (d the mean over views of c_1 - c_0), floor
+    sqrt((1 - p) floor_0^2 + p floor_1^2).
+    """
+
+    def __init__(self, choice: PriorChoice, priors: Mapping[str, LearnedPrior], *, mix: str = "pick"):
+        if mix not in MIXES:
+            raise InputError(f"prior_mix: {mix!r}; expected one of {list(MIXES)}")
+        self.choice = choice
+        self.priors = [priors[name] for name in choice.classes]
+        self.mix = mix
+        sizes = {p.n_modes for p in self.priors}
+        features = {p.feature_mean.size for p in self.priors} | {choice.feature_mean.size}
+        if len(sizes) != 1 or len(features) != 1:
+            raise InputError(f"the priors {list(choice.classes)} of tooth {choice.fdi} and their choice "
+                             f"disagree: {sorted(sizes)} modes, {sorted(features)} features")
+        self.n_modes = self.priors[0].n_modes
+
+    def check(self, ssm: SSM, *, what: str = "prior") -> None:
+        """Refuse an SSM other than the one both priors were learned for (`LearnedPrior.check`)."""
+        for name, prior in zip(self.choice.classes, self.priors):
+            prior.check(ssm, what=f"{what} {name!r}")
+        if int(ssm.fdi) != self.choice.fdi:
+            raise InputError(f"the prior choice is for tooth {self.choice.fdi}, but the SSM models tooth "
+                             f"{ssm.fdi}")
+
+    def case(self, features: Sequence[np.ndarray]) -> CasePrior:
+        """The prior of one case seen in ``len(features)`` views (class docstring)."""
+        p = float(np.mean([self.choice.probability(f) for f in features]))
+        first, second = self.choice.classes
+        info: dict[str, Any] = {"prior_probability": {second: p}, "prior_mix": self.mix}
+        if self.mix == "pick":
+            chosen = self.priors[int(p > 0.5)]
+            info["prior_chosen"] = second if p > 0.5 else first
+            return CasePrior([chosen.predict(f) for f in features], chosen.covariance, chosen.floor_mm, info)
+        a, b = ([prior.predict(f) for f in features] for prior in self.priors)
+        d = np.mean([cb - ca for ca, cb in zip(a, b)], axis=0)
+        covariance = (1 - p) * self.priors[0].covariance + p * self.priors[1].covariance \
+            + p * (1 - p) * np.outer(d, d)
+        floor = float(np.sqrt((1 - p) * self.priors[0].floor_mm ** 2 + p * self.priors[1].floor_mm ** 2))
+        return CasePrior([(1 - p) * ca + p * cb for ca, cb in zip(a, b)], covariance, floor, info)
+
+
+def load_choice(tooth: int, path: str | os.PathLike | None = None) -> PriorChoice:
+    """The shipped `PriorChoice` of `tooth` (``recon/models/prior_choice_<FDI>.json``), or the one at
+    `path`.
+
+    Raises
+    ------
+    InputError
+        If no choice ships for the tooth, or the file is missing, malformed or of another tooth.
+    """
+    if path is None:
+        path = MODELS_DIR / f"prior_choice_{int(tooth)}.json"
+        if not path.is_file():
+            shipped = sorted(p.stem.rsplit("_", 1)[-1] for p in MODELS_DIR.glob("prior_choice_*.json"))
+            raise InputError(f"prior {AUTO!r}: no prior choice ships for tooth {tooth} (shipped: "
+                             f"{', '.join(shipped) or 'none'}); name a prior instead, or learn a choice "
+                             "with train/prior_choice.py")
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise InputError(f"prior choice {path}: not readable as JSON ({error})") from None
+    choice = PriorChoice.from_json(data, source=str(path))
+    if choice.fdi != int(tooth):
+        raise InputError(f"prior choice {path} is for tooth {choice.fdi}, but the case is tooth {tooth}")
+    return choice
+
+
+def load_prior(spec: str | os.PathLike, tooth: int | None, *, mix: str = "pick") -> LearnedPrior | AutoPrior:
     """The prior a ``prior`` option names: a shipped one of `tooth` (``"builtin"``, ``"builtin-ssm"``:
-    `BUILTIN_PRIORS`) or a path, in which ``{tooth}`` becomes the FDI number.
+    `BUILTIN_PRIORS`), ``"auto"`` (both, chosen per case by the shipped `PriorChoice`: `AutoPrior`,
+    with `mix`), or a path, in which ``{tooth}`` becomes the FDI number.
 
     Raises
     ------
@@ -230,6 +420,17 @@ def load_prior(spec: str | os.PathLike, tooth: int | None) -> LearnedPrior:
         If the file is missing or malformed, or no prior of that name ships for the tooth.
     """
     text = str(spec)
+    if text == AUTO:
+        if tooth is None:
+            raise InputError(f"prior {AUTO!r} needs the tooth's FDI number; pass --tooth")
+        choice = load_choice(int(tooth))
+        unknown = [name for name in choice.classes if name not in BUILTIN_PRIORS]
+        if unknown:
+            raise InputError(f"the prior choice of tooth {tooth} names {unknown}; expected shipped priors "
+                             f"({', '.join(map(repr, BUILTIN_PRIORS))})")
+        return AutoPrior(choice, {name: load_prior(name, tooth) for name in choice.classes}, mix=mix)
+    if mix not in MIXES:
+        raise InputError(f"prior_mix: {mix!r}; expected one of {list(MIXES)}")
     if text in BUILTIN_PRIORS:
         if tooth is None:
             raise InputError(f"the {text} learned prior needs the tooth's FDI number; pass --tooth")
@@ -246,7 +447,8 @@ def load_prior(spec: str | os.PathLike, tooth: int | None) -> LearnedPrior:
         path = Path(text.replace("{tooth}", str(tooth))).expanduser()
         if not path.is_file():
             raise InputError(f"learned prior {path} does not exist; expected a JSON file written by "
-                             f"train/shape_prior.py, or one of {', '.join(map(repr, BUILTIN_PRIORS))}")
+                             "train/shape_prior.py, or one of "
+                             f"{', '.join(map(repr, [*BUILTIN_PRIORS, AUTO]))}")
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
@@ -357,9 +559,9 @@ def fit_prior(features: np.ndarray, targets: np.ndarray, *, fdi: int, ssm: SSM, 
                         {"n_points": int(len(ssm.mean)), "variances": ssm.variances[:k].tolist()}, provenance)
 
 
-def prediction_sigma(ssm: SSM, result, prior: LearnedPrior, *, sigma_scale: float) -> np.ndarray:
-    """`vertex_sigma` of a reconstruction (`recon.reconstruction.Reconstruction`) under `prior`:
-    one value per vertex of ``result.mesh``.
+def prediction_sigma(ssm: SSM, result, prior: LearnedPrior | CasePrior, *, sigma_scale: float) -> np.ndarray:
+    """`vertex_sigma` of a reconstruction (`recon.reconstruction.Reconstruction`) under `prior` (its
+    ``covariance`` and ``floor_mm``): one value per vertex of ``result.mesh``.
 
     Raises
     ------
@@ -474,6 +676,7 @@ class _Settings:
     candidates: int = 8
     led_mm: tuple[float, float, float] = (3.0, 0.0, 0.0)
     refit_from: str = "fit"
+    prior_mix: str = "pick"
 
 
 #: The defaults of the method's own options (chosen on the validation split, bench/FINDINGS.md).
@@ -515,19 +718,23 @@ def _settings(options: Mapping[str, Any]) -> _Settings:
     if refit_from not in REFIT_FROM:
         raise InputError(f"learned-prior option refit_from: {refit_from!r}; expected one of "
                          f"{list(REFIT_FROM)}")
+    mix = str(opts.pop("prior_mix", "pick"))
+    if mix not in MIXES:
+        raise InputError(f"learned-prior option prior_mix: {mix!r}; expected one of {list(MIXES)}")
     for name, value in FIT_OPTIONS.items():
         if name in opts and opts[name] != value:
             raise InputError(f"learned-prior option {name}: {opts[name]!r}; the prior's features come from "
                              f"the silhouette fit with {name} = {value!r} (learn a new prior to change it)")
     recon = {**opts, **FIT_OPTIONS, "inject": inject}
-    return _Settings(ssm, prior, mode, weight, scale, recon, align, candidates, led_mm, refit_from)
+    return _Settings(ssm, prior, mode, weight, scale, recon, align, candidates, led_mm, refit_from, mix)
 
 
 @register_method("learned-prior")
 class LearnedPriorMethod:
     """``learned-prior`` (module docstring). Options: ``ssm`` (as the paper's methods), ``prior``
-    (``"builtin"``, ``"builtin-ssm"`` or a path, ``{tooth}`` allowed), ``refit`` (`REFITS`),
-    ``prior_weight``, ``sigma_scale``, ``inject``, and the switches of
+    (``"builtin"``, ``"builtin-ssm"``, ``"auto"`` or a path, ``{tooth}`` allowed), ``prior_mix``
+    (`MIXES`, for ``"auto"``), ``refit`` (`REFITS`), ``prior_weight``, ``sigma_scale``, ``inject``,
+    and the switches of
     `recon.reconstruction.ReconOptions` except the silhouette fit's (`FIT_OPTIONS`, fixed by the prior)."""
 
     name = "learned-prior"
@@ -542,7 +749,7 @@ class LearnedPriorMethod:
         """
         settings = _settings(options)
         ssm = resolve_ssm(settings.ssm, tooth)
-        load_prior(settings.prior, tooth if tooth is not None else ssm.fdi).check(ssm)
+        load_prior(settings.prior, tooth if tooth is not None else ssm.fdi, mix=settings.prior_mix).check(ssm)
         parse_options("proposed", settings.recon)
 
     def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
@@ -601,17 +808,19 @@ def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *
     settings = _settings(options)
     t0 = time.perf_counter()
     ssm = resolve_ssm(settings.ssm, tooth)
-    prior = load_prior(settings.prior, tooth if tooth is not None else ssm.fdi)
+    prior = load_prior(settings.prior, tooth if tooth is not None else ssm.fdi, mix=settings.prior_mix)
     prior.check(ssm)
     load_s = time.perf_counter() - t0
     state: dict[str, Any] = {}
+    picked: dict[str, CasePrior] = {}
 
     def step(*, pose: Similarity, b: np.ndarray, mask: np.ndarray, K: np.ndarray, robust_px: float | None
              ) -> tuple[Similarity, np.ndarray]:
         t = time.perf_counter()
         f = features_of(b, pose.scale, ssm, prior.n_modes)
-        c = prior.predict(f)
-        state.update(features=f.tolist(), predicted_sigma=c.tolist(), contour_scale=pose.scale)
+        case = picked["case"] = prior.case([f])
+        c = case.predictions[0]
+        state.update(features=f.tolist(), predicted_sigma=c.tolist(), contour_scale=pose.scale, **case.info)
         sd = np.sqrt(np.maximum(ssm.variances[:prior.n_modes], 1e-12))
         if settings.refit_from == "alignment":
             pose = aligned["pose"]
@@ -619,7 +828,7 @@ def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *
             new = (pose, c * sd)
         else:
             new = refit(ssm, pose, c, mask, K, robust_px=robust_px,
-                        prior_cov=prior.covariance if settings.refit == "posterior" else None,
+                        prior_cov=case.covariance if settings.refit == "posterior" else None,
                         prior_weight=settings.prior_weight)
         state["refit_s"] = time.perf_counter() - t
         return new
@@ -648,7 +857,7 @@ def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *
                          oracle_mask=oracle_mask, prompt=prompt, refine=step,
                          align=choose if settings.align == "shading" else silhouette)
     t = time.perf_counter()
-    sigma = prediction_sigma(ssm, result, prior, sigma_scale=settings.sigma_scale)
+    sigma = prediction_sigma(ssm, result, picked["case"], sigma_scale=settings.sigma_scale)
     info = result.info()
     info.update(ssm=settings.ssm, prior=settings.prior, refit=settings.refit, **state,
                 sigma_mean_mm=float(sigma.mean()))

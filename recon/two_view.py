@@ -69,7 +69,8 @@ import trimesh
 from scipy.optimize import least_squares
 
 from recon.align import edge_distance, outline_vertices, project, spline_sampler
-from recon.learned_prior import FIT_OPTIONS, features_of, load_prior, prediction_sigma, write_prediction
+from recon.learned_prior import (FIT_OPTIONS, MIXES, CasePrior, features_of, load_prior, prediction_sigma,
+                                 write_prediction)
 from recon.method_registry import MethodResult, SampleInputs, register_method
 from recon.methods_builtin import resolve_ssm
 from recon.reconstruction import _outline_residuals, parse_options, reconstruct
@@ -283,6 +284,7 @@ class _Settings:
     joint_lambda2: float
     sigma_scale: float
     recon: dict[str, Any]
+    prior_mix: str = "pick"
 
 
 def _number(opts: dict, name: str, default: float) -> float:
@@ -308,13 +310,16 @@ def _settings(options: Mapping[str, Any]) -> _Settings:
     inject = opts.pop("inject", DEFAULTS["inject"])
     if not isinstance(inject, bool):
         raise InputError(f"two-view option inject: {inject!r}; expected true or false")
+    mix = str(opts.pop("prior_mix", "pick"))
+    if mix not in MIXES:
+        raise InputError(f"two-view option prior_mix: {mix!r}; expected one of {list(MIXES)}")
     for name, value in FIT_OPTIONS.items():
         if name in opts and opts[name] != value:
             raise InputError(f"two-view option {name}: {opts[name]!r}; each view's silhouette fit runs with "
                              f"{name} = {value!r}, the learned prior's features (joint_lambda2 weighs the "
                              "shape = 'joint' fit)")
     recon = {**opts, **FIT_OPTIONS, "inject": inject}
-    return _Settings(ssm, prior, str(shape), str(poses), weight, lambda2, scale, recon)
+    return _Settings(ssm, prior, str(shape), str(poses), weight, lambda2, scale, recon, mix)
 
 
 def _inputs(inputs: SampleInputs) -> tuple[np.ndarray, Camera, np.ndarray]:
@@ -364,7 +369,7 @@ def reconstruct_two_view(primary: tuple[np.ndarray, Camera, np.ndarray],
     ssm = resolve_ssm(settings.ssm, tooth)
     prior = None
     if settings.shape != "joint":
-        prior = load_prior(settings.prior, tooth if tooth is not None else ssm.fdi)
+        prior = load_prior(settings.prior, tooth if tooth is not None else ssm.fdi, mix=settings.prior_mix)
         prior.check(ssm)
     k = prior.n_modes if prior is not None else int(FIT_OPTIONS["n_modes"])
     k = min(k, ssm.n_modes)
@@ -391,6 +396,7 @@ def reconstruct_two_view(primary: tuple[np.ndarray, Camera, np.ndarray],
     if fits_out is not None:
         fits_out.extend(fits)
     state: dict[str, Any] = {}
+    picked: dict[str, CasePrior] = {}
 
     def step(*, pose: Similarity, b: np.ndarray, mask: np.ndarray, K: np.ndarray, robust_px: float | None
              ) -> tuple[Similarity, np.ndarray]:
@@ -399,8 +405,11 @@ def reconstruct_two_view(primary: tuple[np.ndarray, Camera, np.ndarray],
                     *fits]
         own = [np.r_[f.b[:k], np.zeros(k - len(f.b[:k]))] / sd for f in all_fits]
         if prior is not None:
-            predicted = [prior.predict(features_of(f.b, f.pose.scale, ssm, prior.n_modes)) for f in all_fits]
+            case = picked["case"] = prior.case([features_of(f.b, f.pose.scale, ssm, prior.n_modes)
+                                                for f in all_fits])
+            predicted = case.predictions
             state["predicted_sigma"] = [p.tolist() for p in predicted]
+            state.update(case.info)
             c = predicted[0] if settings.shape == "primary" else np.mean(predicted, axis=0)
         else:
             c = np.mean(own, axis=0)
@@ -409,7 +418,7 @@ def reconstruct_two_view(primary: tuple[np.ndarray, Camera, np.ndarray],
         # tied: each view's own fit, carried into the primary camera, is a start; keep the better end
         candidates = ([[_rigid(np.linalg.inv(f.motion)).compose(f.pose)] for f in all_fits] if tied
                       else [[f.pose for f in all_fits]])
-        cov = prior.covariance if prior is not None else None
+        cov = picked["case"].covariance if prior is not None else None
         ends = [fit_views(ssm, all_fits, c, tied=tied, starts=start, prior=mode,
                           lambda2=settings.joint_lambda2, prior_cov=cov, prior_weight=settings.prior_weight)
                 for start in candidates]
@@ -426,7 +435,7 @@ def reconstruct_two_view(primary: tuple[np.ndarray, Camera, np.ndarray],
     t = time.perf_counter()
     sigma = None
     if prior is not None:
-        sigma = prediction_sigma(ssm, result, prior, sigma_scale=settings.sigma_scale)
+        sigma = prediction_sigma(ssm, result, picked["case"], sigma_scale=settings.sigma_scale)
     info = result.info()
     info.update(ssm=settings.ssm, prior=settings.prior if prior is not None else None, shape=settings.shape,
                 poses=settings.poses, views=views,
@@ -444,7 +453,8 @@ def reconstruct_two_view(primary: tuple[np.ndarray, Camera, np.ndarray],
 class TwoViewMethod:
     """``two-view`` (module docstring): reads the sample's other views (``sibling_views``).
 
-    Options: ``ssm`` (as the paper's methods), ``prior`` (as ``learned-prior``), ``shape``
+    Options: ``ssm`` (as the paper's methods), ``prior`` and ``prior_mix`` (as ``learned-prior``; with
+    ``prior = "auto"`` the views' mean probability chooses one prior for both), ``shape``
     (`SHAPES`), ``poses`` (`POSES`), ``prior_weight`` (``shape = "posterior"``), ``joint_lambda2``
     (``shape = "joint"``), ``sigma_scale``, ``inject``, and the switches of
     `recon.reconstruction.ReconOptions` except the silhouette fit's (`recon.learned_prior.FIT_OPTIONS`).
@@ -465,7 +475,8 @@ class TwoViewMethod:
         settings = _settings(options)
         ssm = resolve_ssm(settings.ssm, tooth)
         if settings.shape != "joint":
-            load_prior(settings.prior, tooth if tooth is not None else ssm.fdi).check(ssm)
+            fdi = tooth if tooth is not None else ssm.fdi
+            load_prior(settings.prior, fdi, mix=settings.prior_mix).check(ssm)
         parse_options("proposed", settings.recon)
 
     def __call__(self, inputs: SampleInputs, out: Path, *, options: Mapping[str, Any]) -> MethodResult:
