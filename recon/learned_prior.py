@@ -81,9 +81,9 @@ from synth.core.errors import InputError
 from synth.core.io import atomic_path, atomic_write
 from synth.core.transform import Similarity
 
-__all__ = ["MODELS_DIR", "BUILTIN_PRIORS", "AUTO", "MIXES", "REFITS", "ALIGNS", "REFIT_FROM", "LearnedPrior",
-           "PriorChoice", "CasePrior", "AutoPrior", "fit_prior", "load_prior", "load_choice", "features_of",
-           "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
+__all__ = ["MODELS_DIR", "BUILTIN_PRIORS", "AUTO", "MIXES", "PRIOR_MIX", "REFITS", "ALIGNS", "REFIT_FROM",
+           "LearnedPrior", "PriorChoice", "CasePrior", "AutoPrior", "fit_prior", "load_prior", "load_choice",
+           "features_of", "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
            "write_prediction", "LearnedPriorMethod", "ShadingPoseMethod"]
 
 #: Where the shipped priors live: shape_prior_<FDI>.json.
@@ -97,6 +97,11 @@ AUTO = "auto"
 #: How ``prior = "auto"`` uses the classifier's probability (``prior_mix``): the likelier population's
 #: prior, or the two priors' predictions and covariances mixed by it (`AutoPrior.case`).
 MIXES = ("pick", "blend")
+#: The default ``prior_mix``. On the validation split the two scored alike (``shading-relief``: blend
+#: - pick -0.002 +- 0.003 mm, 24 of 48 cases better; ``two-view-relief`` +0.001 +- 0.003); blending
+#: widens the sigma where the classifier is unsure, and brought the procedural teeth's 2-sigma
+#: coverage from 0.888 to 0.905 (bench/FINDINGS.md, "A prior chosen per case").
+PRIOR_MIX = "blend"
 #: What step 2 refits (module docstring).
 REFITS = ("pose", "posterior", "none")
 #: The silhouette-fit settings whose coefficients are the features (the paper's, as `proposed`,
@@ -344,7 +349,7 @@ class AutoPrior:
     sqrt((1 - p) floor_0^2 + p floor_1^2).
     """
 
-    def __init__(self, choice: PriorChoice, priors: Mapping[str, LearnedPrior], *, mix: str = "pick"):
+    def __init__(self, choice: PriorChoice, priors: Mapping[str, LearnedPrior], *, mix: str = PRIOR_MIX):
         if mix not in MIXES:
             raise InputError(f"prior_mix: {mix!r}; expected one of {list(MIXES)}")
         self.choice = choice
@@ -409,7 +414,8 @@ def load_choice(tooth: int, path: str | os.PathLike | None = None) -> PriorChoic
     return choice
 
 
-def load_prior(spec: str | os.PathLike, tooth: int | None, *, mix: str = "pick") -> LearnedPrior | AutoPrior:
+def load_prior(spec: str | os.PathLike, tooth: int | None, *,
+               mix: str = PRIOR_MIX) -> LearnedPrior | AutoPrior:
     """The prior a ``prior`` option names: a shipped one of `tooth` (``"builtin"``, ``"builtin-ssm"``:
     `BUILTIN_PRIORS`), ``"auto"`` (both, chosen per case by the shipped `PriorChoice`: `AutoPrior`,
     with `mix`), or a path, in which ``{tooth}`` becomes the FDI number.
@@ -676,7 +682,7 @@ class _Settings:
     candidates: int = 8
     led_mm: tuple[float, float, float] = (3.0, 0.0, 0.0)
     refit_from: str = "fit"
-    prior_mix: str = "pick"
+    prior_mix: str = PRIOR_MIX
 
 
 #: The defaults of the method's own options (chosen on the validation split, bench/FINDINGS.md).
@@ -718,7 +724,7 @@ def _settings(options: Mapping[str, Any]) -> _Settings:
     if refit_from not in REFIT_FROM:
         raise InputError(f"learned-prior option refit_from: {refit_from!r}; expected one of "
                          f"{list(REFIT_FROM)}")
-    mix = str(opts.pop("prior_mix", "pick"))
+    mix = str(opts.pop("prior_mix", PRIOR_MIX))
     if mix not in MIXES:
         raise InputError(f"learned-prior option prior_mix: {mix!r}; expected one of {list(MIXES)}")
     for name, value in FIT_OPTIONS.items():

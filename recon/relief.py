@@ -69,7 +69,7 @@ from synth.core.errors import InputError
 from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
 
-__all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "POSE_REFIT_FROM", "OPTIONS",
+__all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "POSE_REFIT_FROM", "PRIOR", "OPTIONS",
            "reconstruct_relief", "reconstruct_two_view_relief", "ShadingReliefMethod", "TwoViewReliefMethod"]
 
 #: Rings of faces kept around those the pixels see (`ShadingRelief`).
@@ -86,6 +86,13 @@ SIGMA_SCALE = 0.8
 #: either shipped prior, it scored better in 5 of 6 populations x priors (-0.011 to -0.001 mm; +0.0003
 #: on the sixth) and brought the rotation nearer (bench/FINDINGS.md, "An unseen real crown").
 POSE_REFIT_FROM = "alignment"
+#: The relief methods' default ``prior`` (``learned-prior``'s option): the shipped prior of the
+#: population the case looks like (`recon.learned_prior.AutoPrior`, mixed by the classifier's
+#: probability). On the validation split (48 cases: procedural teeth, SSM samples, a real crown the
+#: SSM never saw) ``shading-relief`` scored 0.198 mm against 0.212 with ``builtin`` and 0.220 with
+#: ``builtin-ssm`` (better than ``builtin`` in 30 of 48), ``two-view-relief`` 0.190 against 0.202
+#: and 0.215 (32 of 48); bench/FINDINGS.md, "A prior chosen per case".
+PRIOR = "auto"
 
 
 @dataclass(frozen=True)
@@ -367,7 +374,7 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
         For an unknown or malformed option (the relief's or ``shading-pose``'s).
     """
     settings, rest = _split(options)
-    rest = {"sigma_scale": SIGMA_SCALE, "refit_from": POSE_REFIT_FROM, **rest}
+    rest = {"prior": PRIOR, "sigma_scale": SIGMA_SCALE, "refit_from": POSE_REFIT_FROM, **rest}
     result, sigma, info = reconstruct_learned(image, camera, {**rest, "align": "shading"}, tooth=tooth,
                                               oracle_mask=oracle_mask, prompt=prompt)
     t = time.perf_counter()
@@ -400,7 +407,7 @@ class ShadingReliefMethod(LearnedPriorMethod):
 
     def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
         _, rest = _split(options)
-        super().check_options({**rest, "align": "shading"}, tooth=tooth)
+        super().check_options({"prior": PRIOR, **rest, "align": "shading"}, tooth=tooth)
 
     def reconstruct(self, image: np.ndarray, camera: Camera, options: Mapping[str, Any], *, tooth: int | None,
                     oracle_mask: np.ndarray):
@@ -427,7 +434,7 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
         For an unknown or malformed option, or from ``two-view``.
     """
     settings, rest = _split(options)
-    rest = {"sigma_scale": SIGMA_SCALE, **rest}
+    rest = {"prior": PRIOR, "sigma_scale": SIGMA_SCALE, **rest}
     fits: list = []
     result, sigma, info = reconstruct_two_view(primary, others, rest, tooth=tooth, views=views,
                                                fits_out=fits)
@@ -454,7 +461,7 @@ class TwoViewReliefMethod(TwoViewMethod):
 
     def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
         _, rest = _split(options)
-        super().check_options(rest, tooth=tooth)
+        super().check_options({"prior": PRIOR, **rest}, tooth=tooth)
 
     def reconstruct(self, primary: tuple[np.ndarray, Camera, np.ndarray],
                     others: Sequence[tuple[np.ndarray, Camera, np.ndarray]], options: Mapping[str, Any], *,

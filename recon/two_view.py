@@ -69,8 +69,8 @@ import trimesh
 from scipy.optimize import least_squares
 
 from recon.align import edge_distance, outline_vertices, project, spline_sampler
-from recon.learned_prior import (FIT_OPTIONS, MIXES, CasePrior, features_of, load_prior, prediction_sigma,
-                                 write_prediction)
+from recon.learned_prior import (FIT_OPTIONS, MIXES, PRIOR_MIX, CasePrior, features_of, load_prior,
+                                 prediction_sigma, write_prediction)
 from recon.method_registry import MethodResult, SampleInputs, register_method
 from recon.methods_builtin import resolve_ssm
 from recon.reconstruction import _outline_residuals, parse_options, reconstruct
@@ -284,7 +284,7 @@ class _Settings:
     joint_lambda2: float
     sigma_scale: float
     recon: dict[str, Any]
-    prior_mix: str = "pick"
+    prior_mix: str = PRIOR_MIX
 
 
 def _number(opts: dict, name: str, default: float) -> float:
@@ -310,7 +310,7 @@ def _settings(options: Mapping[str, Any]) -> _Settings:
     inject = opts.pop("inject", DEFAULTS["inject"])
     if not isinstance(inject, bool):
         raise InputError(f"two-view option inject: {inject!r}; expected true or false")
-    mix = str(opts.pop("prior_mix", "pick"))
+    mix = str(opts.pop("prior_mix", PRIOR_MIX))
     if mix not in MIXES:
         raise InputError(f"two-view option prior_mix: {mix!r}; expected one of {list(MIXES)}")
     for name, value in FIT_OPTIONS.items():

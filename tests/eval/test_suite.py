@@ -73,9 +73,9 @@ def test_shipped_suites_validate():
     assert {c.params["method"] for c in expand_cases(demo)} == {"proposed", "contour-ssm", "mean-shape"}
     geometry = load_suite(DATA.parents[2] / "scenes" / "suites" / "highlight_geometry.toml")
     assert len(expand_cases(geometry)) == 3 * 10  # individuals x highlight methods
-    counts = {"paper_table3": 2 * 2 * 3 * 3 * 10, "paper_ablation": 11 * 2 * 3 * 3,
-              "paper_table4": 2 * 2 * 3 * 3, "nightly": 2 * 3 * 3, "paper_table3_real": 2 * 2 * 3 * 10,
-              "paper_table3_ssm": 2 * 2 * 3 * 3 * 10, "paper_table3_unseen": 2 * 3 * 10}
+    counts = {"paper_table3": 2 * 2 * 3 * 3 * 12, "paper_ablation": 11 * 2 * 3 * 3,
+              "paper_table4": 2 * 2 * 3 * 3, "nightly": 2 * 3 * 3, "paper_table3_real": 2 * 2 * 3 * 12,
+              "paper_table3_ssm": 2 * 2 * 3 * 3 * 12, "paper_table3_unseen": 2 * 3 * 12}
     for name, n in counts.items():
         assert len(expand_cases(load_suite(DATA.parents[2] / "scenes" / "suites" / f"{name}.toml"))) == n
     real = load_suite(DATA.parents[2] / "scenes" / "suites" / "real_photos.toml")

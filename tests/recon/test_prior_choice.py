@@ -10,6 +10,7 @@ from sklearn.linear_model import LogisticRegression
 import recon.learned_prior as learned_prior
 from recon.learned_prior import AutoPrior, LearnedPriorMethod, PriorChoice, load_choice, load_prior
 from recon.method_registry import SampleInputs
+from recon.relief import ShadingReliefMethod, TwoViewReliefMethod
 from synth.core.errors import InputError
 from tests.recon.test_learned_prior import _prior, _sample_folder, toy_ssm  # noqa: F401 (a fixture)
 from train.prior_choice import fit_choice, main as train_main
@@ -146,23 +147,37 @@ def test_learned_prior_auto_uses_the_chosen_priors_prediction_and_sigma(toy_ssm,
                                                                          intercept, chosen, floor, c0):
     _sample_folder(toy_ssm, tmp_path)
     _shipped(monkeypatch, tmp_path, toy_ssm, intercept)
-    options = {"ssm": str(tmp_path / "ssm.npz"), "prior": "auto", "segmenter": "oracle", "subdivide": 0,
-               "inject": False}
+    options = {"ssm": str(tmp_path / "ssm.npz"), "prior": "auto", "prior_mix": "pick", "segmenter": "oracle",
+               "subdivide": 0, "inject": False}
     method = LearnedPriorMethod()
     method.check_options(options, tooth=26)
-    result = method(SampleInputs.from_folder(tmp_path / "in", tooth=26), tmp_path / "pred.ply",
-                    options=options)
+    sample = SampleInputs.from_folder(tmp_path / "in", tooth=26)
+    result = method(sample, tmp_path / "pred.ply", options=options)
     assert result.info["prior_chosen"] == chosen and result.info["prior"] == "auto"
     assert result.info["predicted_sigma"] == pytest.approx([c0, 0.0])
     sigma = np.load(tmp_path / "pred.sigma.npy")
     assert sigma.shape == (len(trimesh.load(tmp_path / "pred.ply", process=False).vertices),)
     assert sigma.min() == pytest.approx(floor, rel=1e-6)
+    # blended (the default): the predictions mixed by p = logistic(intercept)
+    p = 1 / (1 + np.exp(-intercept))
+    blended = method(sample, tmp_path / "blend.ply", options={**options, "prior_mix": "blend"})
+    assert blended.info["prior_probability"]["builtin-ssm"] == pytest.approx(p)
+    assert blended.info["predicted_sigma"] == pytest.approx([0.5 * (1 - p) - 0.5 * p, 0.0])
     with pytest.raises(InputError, match="prior_mix: 'soft'"):
         method.check_options({**options, "prior_mix": "soft"}, tooth=26)
     with pytest.raises(InputError, match="needs the tooth's FDI number"):
         load_prior("auto", None)
     with pytest.raises(InputError, match="no prior choice ships for tooth 45 \\(shipped: 26\\)"):
         load_prior("auto", 45)
+    # the relief methods choose the prior per case unless told otherwise
+    relief = {"ssm": options["ssm"], "segmenter": "oracle"}
+    ShadingReliefMethod().check_options(relief, tooth=26)
+    TwoViewReliefMethod().check_options(relief, tooth=26)
+    (tmp_path / "a" / "prior_choice_26.json").unlink()
+    for relief_method in (ShadingReliefMethod(), TwoViewReliefMethod()):
+        with pytest.raises(InputError, match="'auto': no prior choice ships for tooth 26"):
+            relief_method.check_options(relief, tooth=26)
+        relief_method.check_options({**relief, "prior": "builtin"}, tooth=26)
 
 
 def test_training_command_labels_rows_by_dataset_and_refuses_a_bad_class(tmp_path, capsys):
