@@ -52,6 +52,14 @@ On the validation split (bench/FINDINGS.md, "An unseen real crown"), ``shading-r
 ``builtin-ssm`` against ``builtin``: -0.061 mm RMSD on a real crown the SSM never saw (16 of 16
 cases better), -0.018 on SSM samples, +0.098 on procedural teeth (0 of 16). So: ``builtin-ssm``
 for real teeth, ``builtin`` for toothbench's procedural ones.
+
+- ``prior = "auto"`` (`AutoPrior`): both, chosen per case by `PriorChoice`, a logistic regression on
+  the same features (``recon/models/prior_choice_<FDI>.json``, learned by `train/prior_choice.py`
+  on both priors' training rows; right in 90% / 88% of them for teeth 26 / 45, one individual left
+  out at a time). ``prior_mix = "blend"`` (`PRIOR_MIX`) mixes the two priors by the probability,
+  ``"pick"`` takes the likelier. On the validation split (48 cases of three kinds of teeth)
+  ``shading-relief`` scored 0.198 mm with it against 0.212 (``builtin``) and 0.220
+  (``builtin-ssm``); the relief methods default to it (`recon.relief.PRIOR`).
 """
 
 from __future__ import annotations
