@@ -144,6 +144,9 @@ def main(argv: list[str] | None = None) -> int:
                 raise InputError(f"{r['sample']}: dataset {dataset.name!r} matches both --class patterns")
             if hits:
                 labelled.append((r, hits[0], dataset))
+        if not labelled:
+            raise InputError(f"no row of {args.rows} is in a dataset matching "
+                             f"{' or '.join(p for _, p in classes)}")
         hashes: dict[Path, dict[str, str]] = {}
         for _, _, dataset in labelled:
             if dataset not in hashes:
@@ -166,9 +169,6 @@ def main(argv: list[str] | None = None) -> int:
             per_class = ", ".join(f"{n} {held['accuracy_' + n]:.2f}" for n in names)
             print(f"tooth {tooth}: {choice.provenance['n_rows']}, C {choice.provenance['C']:g}, held-out "
                   f"accuracy {held['accuracy']:.2f} ({per_class}), log loss {held['log_loss']:.3f} -> {path}")
-        if not labelled:
-            raise InputError(f"no row of {args.rows} is in a dataset matching "
-                             f"{' or '.join(p for _, p in classes)}")
     except InputError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
