@@ -42,6 +42,6 @@ def test_the_test_extra_holds_every_other_extra():
 def test_optional_imports_name_their_extra():
     sources = {"sss": REPO / "synth" / "render.py", "sam": REPO / "recon" / "sam.py",
                "learned": REPO / "recon" / "highlight_methods" / "onnx_method.py",
-               "cluster": REPO / "synth" / "generation.py"}
+               "cluster": REPO / "synth" / "generation.py", "train": REPO / "train" / "prior_choice.py"}
     for extra, path in sources.items():
         assert f"toothbench[{extra}]" in path.read_text(encoding="utf-8"), path

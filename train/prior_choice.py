@@ -15,7 +15,7 @@ seeds 810 and 831 (``builtin-ssm``'s), 70 and 56 rows per tooth:
     python train/prior_choice.py --rows rows.jsonl --class builtin='procedural-*' \\
         --class builtin-ssm='ssm-*' --out-dir recon/models
 
-Requires scikit-learn (``pip install -e ".[train]"``).
+Requires scikit-learn (``pip install 'toothbench[train]'``).
 """
 
 from __future__ import annotations
@@ -30,9 +30,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sklearn.linear_model import LogisticRegression
-from sklearn.metrics import log_loss
-from sklearn.model_selection import LeaveOneGroupOut
+
+try:
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.metrics import log_loss
+    from sklearn.model_selection import LeaveOneGroupOut
+except ImportError as error:
+    raise ImportError("train/prior_choice.py needs scikit-learn, the train extra: "
+                      "pip install 'toothbench[train]'") from error
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
