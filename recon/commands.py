@@ -274,6 +274,11 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                  "frame": "camera (OpenCV axes), mm"})
     atomic_write(args.out.with_suffix(".json"), json.dumps(info, indent=1))
     total = sum(result.timings.values())
+    chosen = ""
+    if "prior_probability" in info:          # prior = "auto" (recon.learned_prior.AutoPrior)
+        (name, p), = info["prior_probability"].items()
+        picked = f" -> {info['prior_chosen']}" if "prior_chosen" in info else f", {info['prior_mix']}ed"
+        chosen = f"prior auto: P({name}) {p:.2f}{picked}, "
     print(f"{args.method}: silhouette IoU {result.iou:.3f}, {result.n_injected} vertices injected, "
-          f"{total:.1f} s -> {args.out}")
+          f"{chosen}{total:.1f} s -> {args.out}")
     return 0

@@ -11,6 +11,7 @@ import recon.learned_prior as learned_prior
 from recon.learned_prior import AutoPrior, LearnedPriorMethod, PriorChoice, load_choice, load_prior
 from recon.method_registry import SampleInputs
 from recon.relief import ShadingReliefMethod, TwoViewReliefMethod
+from synth.cli import main as cli_main
 from synth.core.errors import InputError
 from tests.recon.test_learned_prior import _prior, _sample_folder, toy_ssm  # noqa: F401 (a fixture)
 from train.prior_choice import fit_choice, main as train_main
@@ -143,8 +144,8 @@ def _shipped(monkeypatch, tmp_path, ssm, intercept):
 
 @pytest.mark.parametrize("intercept, chosen, floor, c0",
                          [(-6.0, "builtin", 0.2, 0.5), (6.0, "builtin-ssm", 0.03, -0.5)])
-def test_learned_prior_auto_uses_the_chosen_priors_prediction_and_sigma(toy_ssm, tmp_path, monkeypatch,  # noqa: F811
-                                                                         intercept, chosen, floor, c0):
+def test_learned_prior_auto_uses_the_chosen_priors_prediction_and_sigma(
+        toy_ssm, tmp_path, monkeypatch, capsys, intercept, chosen, floor, c0):  # noqa: F811
     _sample_folder(toy_ssm, tmp_path)
     _shipped(monkeypatch, tmp_path, toy_ssm, intercept)
     options = {"ssm": str(tmp_path / "ssm.npz"), "prior": "auto", "prior_mix": "pick", "segmenter": "oracle",
@@ -163,6 +164,12 @@ def test_learned_prior_auto_uses_the_chosen_priors_prediction_and_sigma(toy_ssm,
     blended = method(sample, tmp_path / "blend.ply", options={**options, "prior_mix": "blend"})
     assert blended.info["prior_probability"]["builtin-ssm"] == pytest.approx(p)
     assert blended.info["predicted_sigma"] == pytest.approx([0.5 * (1 - p) - 0.5 * p, 0.0])
+    # the command line says which prior it took
+    assert cli_main(["reconstruct", str(tmp_path / "in"), "--ssm", options["ssm"], "--tooth", "26",
+                     "--out", str(tmp_path / "cli.ply"), "--method", "learned-prior", "--segmenter", "oracle",
+                     "--set", "prior=auto", "--set", "prior_mix=pick", "--set", "subdivide=0"]) == 0
+    assert f"prior auto: P(builtin-ssm) {p:.2f} -> {chosen}, " in capsys.readouterr().out
+    assert np.allclose(np.load(tmp_path / "cli.sigma.npy").min(), floor)
     with pytest.raises(InputError, match="prior_mix: 'soft'"):
         method.check_options({**options, "prior_mix": "soft"}, tooth=26)
     with pytest.raises(InputError, match="needs the tooth's FDI number"):
