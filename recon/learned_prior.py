@@ -68,7 +68,7 @@ import json
 import os
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -384,9 +384,8 @@ class AutoPrior:
         first, second = self.choice.classes
         info: dict[str, Any] = {"prior_probability": {second: p}, "prior_mix": self.mix}
         if self.mix == "pick":
-            chosen = self.priors[int(p > 0.5)]
             info["prior_chosen"] = second if p > 0.5 else first
-            return CasePrior([chosen.predict(f) for f in features], chosen.covariance, chosen.floor_mm, info)
+            return replace(self.priors[int(p > 0.5)].case(features), info=info)
         a, b = ([prior.predict(f) for f in features] for prior in self.priors)
         d = np.mean([cb - ca for ca, cb in zip(a, b)], axis=0)
         covariance = (1 - p) * self.priors[0].covariance + p * self.priors[1].covariance \

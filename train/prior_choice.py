@@ -44,7 +44,7 @@ sys.path.insert(0, str(REPO))
 
 from recon.learned_prior import BUILTIN_PRIORS, PriorChoice  # noqa: E402
 from synth.core.errors import InputError  # noqa: E402
-from train.shape_prior import tooth_hashes  # noqa: E402
+from train.shape_prior import row_groups  # noqa: E402
 
 #: Regularisations tried (scikit-learn's C: the inverse of the L2 weight on standardised features).
 C_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 100.0)
@@ -152,18 +152,13 @@ def main(argv: list[str] | None = None) -> int:
         if not labelled:
             raise InputError(f"no row of {args.rows} is in a dataset matching "
                              f"{' or '.join(p for _, p in classes)}")
-        hashes: dict[Path, dict[str, str]] = {}
-        for _, _, dataset in labelled:
-            if dataset not in hashes:
-                hashes[dataset] = tooth_hashes(dataset) if (dataset / "manifest.jsonl").is_file() else {}
         args.out_dir.mkdir(parents=True, exist_ok=True)
         names = (classes[0][0], classes[1][0])
         for tooth in sorted({r["tooth"] for r, _, _ in labelled}):
             mine = [(r, label, d) for r, label, d in labelled if r["tooth"] == tooth]
             choice = fit_choice(np.array([r["features"] for r, _, _ in mine]),
                                 np.array([label for _, label, _ in mine]), fdi=tooth, classes=names,
-                                groups=[hashes[d].get(Path(r["sample"]).name, r["sample"])
-                                        for r, _, d in mine],
+                                groups=row_groups([r for r, _, _ in mine]),
                                 provenance={"datasets": {name: sorted({d.name for _, label, d in mine
                                                                         if label == i})
                                                          for i, name in enumerate(names)},

@@ -80,6 +80,19 @@ def tooth_hashes(dataset: Path) -> dict[str, str]:
     return out
 
 
+def row_groups(rows: list[dict]) -> list[str]:
+    """The individual of each row (`tooth_hashes` of its dataset; the sample itself where the dataset
+    has no manifest): the rows of one label are left out together when a weight is chosen."""
+    hashes: dict[Path, dict[str, str]] = {}
+    out = []
+    for r in rows:
+        dataset = Path(r["sample"]).parent.parent
+        if dataset not in hashes:
+            hashes[dataset] = tooth_hashes(dataset) if (dataset / "manifest.jsonl").is_file() else {}
+        out.append(hashes[dataset].get(Path(r["sample"]).name, r["sample"]))
+    return out
+
+
 def case_row(sample: str, tooth: int, view: int) -> dict:
     """Features and targets of one sample (module docstring)."""
     folder = Path(sample)
@@ -128,12 +141,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         rows = [json.loads(line) for line in args.rows.read_text().splitlines() if line.strip()]
         args.out_dir.mkdir(parents=True, exist_ok=True)
-        hashes: dict[Path, dict[str, str]] = {}
-        for r in rows:
-            dataset = Path(r["sample"]).parent.parent
-            if dataset not in hashes:
-                hashes[dataset] = tooth_hashes(dataset) if (dataset / "manifest.jsonl").is_file() else {}
-            r.setdefault("group", hashes[dataset].get(Path(r["sample"]).name, r["sample"]))
+        for r, group in zip(rows, row_groups(rows)):
+            r.setdefault("group", group)
         for tooth in sorted({r["tooth"] for r in rows}):
             mine = [r for r in rows if r["tooth"] == tooth]
             prior = fit_prior(np.array([r["features"] for r in mine]), np.array([r["targets"] for r in mine]),
