@@ -138,7 +138,8 @@ def _score(mesh, camera: Camera, gt, n_samples: int, sigma: np.ndarray | None = 
 
 
 #: Sigma scale factors whose coverage each row records (`_score`).
-SIGMA_FACTORS = (0.6, 0.8, 1.0, 1.2, 1.4, 1.6, 2.0)
+SIGMA_FACTORS = (0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.15, 1.2, 1.25, 1.3, 1.4,
+                 1.5, 1.6, 2.0)
 
 
 def view_groups(folders: list[Path]) -> dict[Path, tuple[int, dict[int, Path]]]:

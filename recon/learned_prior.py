@@ -382,7 +382,8 @@ class AutoPrior:
         """The prior of one case seen in ``len(features)`` views (class docstring)."""
         p = float(np.mean([self.choice.probability(f) for f in features]))
         first, second = self.choice.classes
-        info: dict[str, Any] = {"prior_probability": {second: p}, "prior_mix": self.mix}
+        info: dict[str, Any] = {"prior_probability": {second: p}, "prior_classes": [first, second],
+                                "prior_mix": self.mix}
         if self.mix == "pick":
             info["prior_chosen"] = second if p > 0.5 else first
             return replace(self.priors[int(p > 0.5)].case(features), info=info)

@@ -60,7 +60,7 @@ import cv2
 import numpy as np
 import trimesh
 
-from recon.learned_prior import LearnedPriorMethod, reconstruct_learned
+from recon.learned_prior import AUTO, LearnedPriorMethod, reconstruct_learned
 from recon.method_registry import register_method
 from recon.shading import ShadingTarget
 from recon.two_view import TwoViewMethod, reconstruct_two_view
@@ -69,18 +69,28 @@ from synth.core.errors import InputError
 from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
 
-__all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "POSE_REFIT_FROM", "PRIOR", "OPTIONS",
-           "reconstruct_relief", "reconstruct_two_view_relief", "ShadingReliefMethod", "TwoViewReliefMethod"]
+__all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "SIGMA_SCALES", "POSE_REFIT_FROM",
+           "PRIOR", "OPTIONS", "sigma_scale_for", "reconstruct_relief", "reconstruct_two_view_relief",
+           "ShadingReliefMethod", "TwoViewReliefMethod"]
 
 #: Rings of faces kept around those the pixels see (`ShadingRelief`).
 RINGS = 3
 #: The refinement's defaults (chosen on the validation split, bench/FINDINGS.md).
 DEFAULTS = {"smooth": 0.03, "magnitude": 0.01, "h_max_mm": 0.3, "iterations": 100, "step_mm": 0.02}
-#: The method's default ``sigma_scale`` (``learned-prior``'s option): the relief brings the surface
-#: nearer the truth than the prior's posterior says, and at 1 the SSM samples of the validation split
-#: had 82% of their errors within 1 sigma; at 0.8, 61% / 92% (procedural) and 73% / 95% (SSM samples)
-#: within 1 / 2 sigma (60% / 91% and 73% / 95% with the steps of 0.02 mm).
+#: The methods' ``sigma_scale`` (``learned-prior``'s option) for a prior file: the relief brings the
+#: surface nearer the truth than the prior's posterior says; at 0.8, 61% / 92% (procedural) and
+#: 73% / 95% (SSM samples) of the validation split's errors were within 1 / 2 sigma.
 SIGMA_SCALE = 0.8
+#: The default ``sigma_scale`` by the shipped prior a case used (``prior`` a name of
+#: `recon.learned_prior.BUILTIN_PRIORS`); with ``prior = "auto"`` the chosen prior's (``pick``) or the
+#: scales mixed by the classifier's probability (``blend``); `SIGMA_SCALE` for a prior file
+#: (`sigma_scale_for`). A ``sigma_scale`` option overrides it for every prior. Chosen on two
+#: validation splits (96 cases of procedural teeth, SSM samples and a real crown the SSM never saw,
+#: both relief methods) to centre the coverage in 58-78% / 90-98%: at 0.8 for both, the procedural
+#: teeth (mostly ``builtin``) had 57-59% / 89% within 1 / 2 sigma and the real crown (``builtin-ssm``)
+#: 72-79% / 96-97%; at these, 67-69% / 93-95% and 65-73% / 93-95% (bench/FINDINGS.md, "The sigma
+#: scale per prior").
+SIGMA_SCALES = {"builtin": 1.1, "builtin-ssm": 0.67}
 #: The method's default ``refit_from`` (``shading-pose``'s option): the pose refit starts from the
 #: candidate the shading chose, not from the silhouette fit's pose. On the validation split, with
 #: either shipped prior, it scored better in 5 of 6 populations x priors (-0.011 to -0.001 mm; +0.0003
@@ -362,8 +372,8 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
     result : recon.reconstruction.Reconstruction
         With the refined mesh (the same vertices and faces, displaced).
     sigma : (n,) float64
-        ``shading-pose``'s per-vertex standard deviation, mm, at ``sigma_scale`` (default
-        `SIGMA_SCALE`).
+        ``shading-pose``'s per-vertex standard deviation, mm, at ``sigma_scale`` (default: the prior's,
+        `sigma_scale_for`).
     info : dict
         ``shading-pose``'s, with ``relief`` (energies, the largest and the RMS displacement, the
         settings) and its seconds in ``timings``.
@@ -374,13 +384,42 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
         For an unknown or malformed option (the relief's or ``shading-pose``'s).
     """
     settings, rest = _split(options)
-    rest = {"prior": PRIOR, "sigma_scale": SIGMA_SCALE, "refit_from": POSE_REFIT_FROM, **rest}
+    given = "sigma_scale" in rest
+    rest = {"prior": PRIOR, "sigma_scale": 1.0, "refit_from": POSE_REFIT_FROM, **rest}
     result, sigma, info = reconstruct_learned(image, camera, {**rest, "align": "shading"}, tooth=tooth,
                                               oracle_mask=oracle_mask, prompt=prompt)
+    sigma = _scaled(sigma, info, given, rest["sigma_scale"])
     t = time.perf_counter()
     led = {"led_mm": rest["led_mm"]} if "led_mm" in rest else {}      # else ShadingTarget's nominal LED
     target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K, **led)
     return _refined(result, info, target, [], settings, t), sigma, info
+
+
+def sigma_scale_for(info: Mapping[str, Any]) -> float:
+    """The relief methods' default ``sigma_scale`` for a case whose learned-prior step returned `info`
+    (its ``prior``; with ``"auto"`` its ``prior_classes``, ``prior_probability``, ``prior_chosen``):
+    `SIGMA_SCALES` of the named shipped prior; with ``"auto"`` the chosen one's (``pick``), or both
+    mixed by the probability p of the second, (1 - p) s_0 + p s_1 (``blend``); `SIGMA_SCALE` for a
+    prior file."""
+    prior = info.get("prior")
+    if prior != AUTO:
+        return float(SIGMA_SCALES.get(str(prior), SIGMA_SCALE))
+    if info.get("prior_chosen") is not None:
+        return float(SIGMA_SCALES.get(info["prior_chosen"], SIGMA_SCALE))
+    first, second = (float(SIGMA_SCALES.get(name, SIGMA_SCALE)) for name in info["prior_classes"])
+    p = float(info["prior_probability"][info["prior_classes"][1]])
+    return (1.0 - p) * first + p * second
+
+
+def _scaled(sigma: np.ndarray, info: dict[str, Any], given: bool, scale: float) -> np.ndarray:
+    """`sigma` (computed at `scale`) at the option's scale when `given`, else at `sigma_scale_for`;
+    `info` gets the scale used and the mean sigma."""
+    if not given:
+        scale = sigma_scale_for(info)
+        sigma = scale * np.asarray(sigma)
+    info["sigma_scale"] = float(scale)
+    info["sigma_mean_mm"] = float(np.mean(sigma))
+    return sigma
 
 
 def _refined(result, info: dict[str, Any], target: ShadingTarget, others: list, settings: dict[str, Any],
@@ -399,7 +438,7 @@ def _refined(result, info: dict[str, Any], target: ShadingTarget, others: list, 
 @register_method("shading-relief")
 class ShadingReliefMethod(LearnedPriorMethod):
     """``shading-relief``: ``shading-pose``, then a bounded relief refined by the shading (module
-    docstring). Options: ``shading-pose``'s (``sigma_scale`` defaults to `SIGMA_SCALE` here,
+    docstring). Options: ``shading-pose``'s (``sigma_scale`` defaults to the prior's, `SIGMA_SCALES`,
     ``refit_from`` to `POSE_REFIT_FROM`), and `OPTIONS` (``relief_smooth``, ``relief_magnitude``,
     ``relief_h_max_mm``, ``relief_iterations``, ``relief_step_mm``; defaults `DEFAULTS`)."""
 
@@ -434,10 +473,13 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
         For an unknown or malformed option, or from ``two-view``.
     """
     settings, rest = _split(options)
-    rest = {"prior": PRIOR, "sigma_scale": SIGMA_SCALE, **rest}
+    given = "sigma_scale" in rest
+    rest = {"prior": PRIOR, "sigma_scale": 1.0, **rest}
     fits: list = []
     result, sigma, info = reconstruct_two_view(primary, others, rest, tooth=tooth, views=views,
                                                fits_out=fits)
+    if sigma is not None:
+        sigma = _scaled(sigma, info, given, rest["sigma_scale"])
     t = time.perf_counter()
     image, camera, _ = primary
     target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K)
@@ -455,7 +497,7 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
 @register_method("two-view-relief")
 class TwoViewReliefMethod(TwoViewMethod):
     """``two-view-relief`` (`reconstruct_two_view_relief`): reads the sample's other views. Options:
-    ``two-view``'s (``sigma_scale`` defaults to `SIGMA_SCALE` here) and `OPTIONS`."""
+    ``two-view``'s (``sigma_scale`` defaults to the prior's, `SIGMA_SCALES`) and `OPTIONS`."""
 
     name = "two-view-relief"
 

@@ -10,7 +10,9 @@ from sklearn.linear_model import LogisticRegression
 import recon.learned_prior as learned_prior
 from recon.learned_prior import AutoPrior, LearnedPriorMethod, PriorChoice, load_choice, load_prior
 from recon.method_registry import SampleInputs
-from recon.relief import ShadingReliefMethod, TwoViewReliefMethod
+import recon.relief as relief_mod
+from recon.methods import get_method
+from recon.relief import POSE_REFIT_FROM, ShadingReliefMethod, TwoViewReliefMethod, sigma_scale_for
 from synth.cli import main as cli_main
 from synth.core.errors import InputError
 from tests.recon.test_learned_prior import _prior, _sample_folder, toy_ssm  # noqa: F401 (a fixture)
@@ -185,6 +187,32 @@ def test_learned_prior_auto_uses_the_chosen_priors_prediction_and_sigma(
         with pytest.raises(InputError, match="'auto': no prior choice ships for tooth 26"):
             relief_method.check_options(relief, tooth=26)
         relief_method.check_options({**relief, "prior": "builtin"}, tooth=26)
+
+
+def test_the_relief_sigma_scale_follows_the_prior_the_case_used(toy_ssm, tmp_path, monkeypatch):  # noqa: F811
+    _sample_folder(toy_ssm, tmp_path)
+    _shipped(monkeypatch, tmp_path, toy_ssm, 1.0)
+    monkeypatch.setattr(relief_mod, "SIGMA_SCALES", {"builtin": 0.5, "builtin-ssm": 1.5})
+    p = 1 / (1 + np.exp(-1.0))
+    options = {"ssm": str(tmp_path / "ssm.npz"), "segmenter": "oracle", "subdivide": 0, "inject": False,
+               "candidates": 2, "relief_iterations": 3}
+    sample = SampleInputs.from_folder(tmp_path / "in", tooth=26)
+    base_options = {**options, "refit_from": POSE_REFIT_FROM, "sigma_scale": 1.0}
+    base_options.pop("relief_iterations")
+    # (prior options, expected scale): the named prior's, the pick's, the blend's mixture, an override
+    for extra, scale in (({"prior": "builtin"}, 0.5), ({"prior_mix": "pick"}, 1.5),
+                         ({"prior_mix": "blend"}, 0.5 * (1 - p) + 1.5 * p), ({"sigma_scale": 0.9}, 0.9)):
+        prior = {"prior": extra.get("prior", "auto"), "prior_mix": extra.get("prior_mix", "blend")}
+        get_method("shading-pose")(sample, tmp_path / "sp.ply", options={**base_options, **prior})
+        result = get_method("shading-relief")(sample, tmp_path / "sr.ply", options={**options, **extra})
+        assert result.info["sigma_scale"] == pytest.approx(scale)
+        np.testing.assert_allclose(np.load(tmp_path / "sr.sigma.npy"),
+                                   scale * np.load(tmp_path / "sp.sigma.npy"), rtol=1e-9)
+    # from the info alone; a prior file keeps the one scale
+    assert sigma_scale_for({"prior": "builtin-ssm"}) == 1.5
+    assert sigma_scale_for({"prior": str(tmp_path / "prior.json")}) == relief_mod.SIGMA_SCALE
+    assert sigma_scale_for({"prior": "auto", "prior_classes": ["builtin", "builtin-ssm"],
+                            "prior_probability": {"builtin-ssm": 0.25}}) == pytest.approx(0.75)
 
 
 def test_training_command_labels_rows_by_dataset_and_refuses_a_bad_class(tmp_path, capsys):
