@@ -279,6 +279,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         (name, p), = info["prior_probability"].items()
         picked = f" -> {info['prior_chosen']}" if "prior_chosen" in info else f", {info['prior_mix']}ed"
         chosen = f"prior auto: P({name}) {p:.2f}{picked}, "
+    if "sigma_scale" in info:                # the relief methods' scale (recon.relief.sigma_scale_for)
+        chosen += f"sigma scale {info['sigma_scale']:.2f}, "
     print(f"{args.method}: silhouette IoU {result.iou:.3f}, {result.n_injected} vertices injected, "
           f"{chosen}{total:.1f} s -> {args.out}")
     return 0

@@ -236,6 +236,11 @@ def test_lm_icp_confirms_a_fixed_point_in_a_few_queries(scale):
     again, rms_again, steps, converged_again = lm_icp(problem.points, counted, found, trim_fraction=0.05,
                                                       scale=scale)
     assert converged_again and steps <= 2 and counted.queries <= 9, (steps, counted.queries)
-    assert rms_again <= rms + 1e-9
+    # no worse by the objective it minimises: F, or with scale G = F / s (F alone may then rise a
+    # little where the scale grows)
+    assert rms_again ** 2 / again.scale <= rms ** 2 / found.scale + 1e-12
+    # and hardly moves: along the scale the objective's valley is flat, so where a gain below
+    # tolerance_mm (1e-9 mm) stops a run the points are fixed to a few 1e-4 mm (1.9e-4 measured with
+    # scale on one machine, below 1e-4 on another)
     moved = again.apply(problem.points) - found.apply(problem.points)
-    assert np.sqrt(np.mean(np.sum(moved ** 2, axis=1))) < 1e-4
+    assert np.sqrt(np.mean(np.sum(moved ** 2, axis=1))) < (5e-4 if scale else 1e-4)

@@ -189,7 +189,8 @@ def test_learned_prior_auto_uses_the_chosen_priors_prediction_and_sigma(
         relief_method.check_options({**relief, "prior": "builtin"}, tooth=26)
 
 
-def test_the_relief_sigma_scale_follows_the_prior_the_case_used(toy_ssm, tmp_path, monkeypatch):  # noqa: F811
+def test_the_relief_sigma_scale_follows_the_prior_the_case_used(toy_ssm, tmp_path, monkeypatch,  # noqa: F811
+                                                                  capsys):
     _sample_folder(toy_ssm, tmp_path)
     _shipped(monkeypatch, tmp_path, toy_ssm, 1.0)
     monkeypatch.setattr(relief_mod, "SIGMA_SCALES", {"builtin": 0.5, "builtin-ssm": 1.5})
@@ -208,6 +209,12 @@ def test_the_relief_sigma_scale_follows_the_prior_the_case_used(toy_ssm, tmp_pat
         assert result.info["sigma_scale"] == pytest.approx(scale)
         np.testing.assert_allclose(np.load(tmp_path / "sr.sigma.npy"),
                                    scale * np.load(tmp_path / "sp.sigma.npy"), rtol=1e-9)
+    # the command line says which scale it took
+    assert cli_main(["reconstruct", str(tmp_path / "in"), "--ssm", options["ssm"], "--tooth", "26",
+                     "--out", str(tmp_path / "cli.ply"), "--method", "shading-relief",
+                     "--segmenter", "oracle", "--set", "subdivide=0", "--set", "inject=false",
+                     "--set", "candidates=2", "--set", "relief_iterations=3"]) == 0
+    assert f"blended, sigma scale {0.5 * (1 - p) + 1.5 * p:.2f}, " in capsys.readouterr().out
     # from the info alone; a prior file keeps the one scale
     assert sigma_scale_for({"prior": "builtin-ssm"}) == 1.5
     assert sigma_scale_for({"prior": str(tmp_path / "prior.json")}) == relief_mod.SIGMA_SCALE
