@@ -88,8 +88,8 @@ SIGMA_SCALE = 0.8
 #: validation splits (96 cases of procedural teeth, SSM samples and a real crown the SSM never saw,
 #: both relief methods) to centre the coverage in 58-78% / 90-98%: at 0.8 for both, the procedural
 #: teeth (mostly ``builtin``) had 57-59% / 89% within 1 / 2 sigma and the real crown (``builtin-ssm``)
-#: 72-79% / 96-97%; at these, 67-69% / 93-95% and 65-73% / 93-95% (bench/FINDINGS.md, "The sigma
-#: scale per prior").
+#: 72-79% / 96-97%; at these, 67-69% / 93-95% and 65-73% / 93-95% (`bench/sigma_scales.py`;
+#: bench/FINDINGS.md, "The sigma scale per prior").
 SIGMA_SCALES = {"builtin": 1.1, "builtin-ssm": 0.67}
 #: The method's default ``refit_from`` (``shading-pose``'s option): the pose refit starts from the
 #: candidate the shading chose, not from the silhouette fit's pose. On the validation split, with

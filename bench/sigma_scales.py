@@ -1,0 +1,153 @@
+"""Benchmark: the relief methods' sigma scale per shipped prior, chosen on validation sweeps.
+
+Reads `bench/recon_sweep.py` JSON files of the relief methods run with ``prior = "auto"`` blended
+(their default): every row holds the classifier's probability p of the second prior
+(``info["prior_probability.<name>"]``), the scale its sigma was written at (``info["sigma_scale"]``)
+and its coverage had that sigma been scaled by each of a set of factors (``within_by_scale``). For
+scales (s_0, s_1) of the two shipped priors, a case's sigma scale is the blend's (1 - p) s_0 + p s_1
+(`recon.relief.sigma_scale_for`), and its coverage within 1 and 2 sigma at that scale is read off
+its factors by linear interpolation. The pair is chosen on a grid to minimise, over the (method,
+population) groups, the squared distance of each group's mean coverage from the centre of the
+target ranges (68% and 94%, half-widths 10 and 4 points), in units of the half-widths. A row's
+population is the first ``--population NAME=PATTERN`` whose pattern (fnmatch, on the sample path)
+it matches.
+
+    python bench/sigma_scales.py SWEEP.json [SWEEP.json ...] \\
+        --population procedural='*/data-paper_table3/*' --population ssm='*_ssm/*' \\
+        --out bench/results/sigma_scales.json
+
+Writes one JSON file: the chosen scales, every group's coverage at them and at the rows' own scale.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from recon.learned_prior import BUILTIN_PRIORS  # noqa: E402
+from synth.core.errors import InputError  # noqa: E402
+from synth.core.io import atomic_write  # noqa: E402
+
+#: The centre of the target coverage ranges (58-78% within 1 sigma, 90-98% within 2) and their
+#: half-widths, the objective's units.
+TARGET = (0.68, 0.94)
+HALF_WIDTH = (0.10, 0.04)
+#: The grid each scale is searched on.
+GRID = np.round(np.arange(0.5, 1.5 + 1e-9, 0.01), 2)
+
+
+def read_rows(paths: list[Path], populations: list[tuple[str, str]]) -> list[dict]:
+    """The scored relief rows of the sweeps, each with its method, population, p, base scale and
+    coverage by factor.
+
+    Raises
+    ------
+    InputError
+        For a file that is not a sweep, a row without the classifier's probability or its scale
+        (a named prior, or ``prior_mix = "pick"``), a row no population matches, or no rows.
+    """
+    rows = []
+    for path in paths:
+        try:
+            sweep = json.loads(Path(path).read_text())
+            records = sweep["rows"]
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            raise InputError(f"{path}: not a bench/recon_sweep.py JSON file ({error})") from None
+        for r in records:
+            if r["method"] == "mean-shape" or not r.get("uncertainty", {}).get("within_by_scale"):
+                continue
+            info = r.get("info", {})
+            probability = {k.split(".", 1)[1]: v for k, v in info.items()
+                           if k.startswith("prior_probability.")}
+            if len(probability) != 1 or "sigma_scale" not in info:
+                raise InputError(f"{path}: row {r['sample']} ({r['method']}) holds no classifier probability "
+                                 "or sigma scale; run the sweep with prior = auto and prior_mix = blend")
+            (second, p), = probability.items()
+            name = next((n for n, pattern in populations if fnmatch.fnmatch(r["sample"], pattern)), None)
+            if name is None:
+                raise InputError(f"{path}: sample {r['sample']} matches no --population pattern")
+            table = r["uncertainty"]["within_by_scale"]
+            factors = np.array(sorted(float(f) for f in table))
+            rows.append({"method": r["method"], "population": name, "second": second, "p": float(p),
+                         "base": float(info["sigma_scale"]), "factors": factors,
+                         "within": np.array([table[f"{f:g}"] for f in factors], dtype=np.float64)})
+    if not rows:
+        raise InputError("no scored relief rows in " + ", ".join(map(str, paths)))
+    return rows
+
+
+def coverage(rows: list[dict], scales: tuple[float, float]) -> dict[tuple[str, str], list[float]]:
+    """Per (method, population): [cases, mean within 1 sigma, mean within 2 sigma] at `scales`."""
+    groups: dict[tuple[str, str], list] = {}
+    for r in rows:
+        factor = ((1.0 - r["p"]) * scales[0] + r["p"] * scales[1]) / r["base"]
+        groups.setdefault((r["method"], r["population"]), []).append(
+            [np.interp(factor, r["factors"], r["within"][:, j]) for j in (0, 1)])
+    return {key: [len(v), *np.mean(v, axis=0).tolist()] for key, v in sorted(groups.items())}
+
+
+def loss(rows: list[dict], scales: tuple[float, float]) -> float:
+    """The objective (module docstring)."""
+    return float(sum(((w1 - TARGET[0]) / HALF_WIDTH[0]) ** 2 + ((w2 - TARGET[1]) / HALF_WIDTH[1]) ** 2
+                     for _, w1, w2 in coverage(rows, scales).values()))
+
+
+def choose(rows: list[dict]) -> tuple[float, float]:
+    """The grid pair (s_0, s_1) of least `loss`."""
+    best = min(((a, b) for a in GRID for b in GRID), key=lambda s: loss(rows, s))
+    return float(best[0]), float(best[1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("sweeps", type=Path, nargs="+", help="bench/recon_sweep.py JSON files")
+    parser.add_argument("--population", action="append", required=True, metavar="NAME=PATTERN",
+                        help="a population and the sample paths it holds (fnmatch; repeat)")
+    parser.add_argument("--out", type=Path, default=REPO / "bench/results/sigma_scales.json")
+    args = parser.parse_args(argv)
+    populations = []
+    for item in args.population:
+        name, sep, pattern = item.partition("=")
+        if not sep or not name or not pattern:
+            raise InputError(f"--population {item!r}: expected NAME=PATTERN (e.g. ssm='*_ssm/*')")
+        populations.append((name, pattern))
+    rows = read_rows(args.sweeps, populations)
+    seconds = sorted({r["second"] for r in rows})
+    if len(seconds) != 1 or seconds[0] not in BUILTIN_PRIORS:
+        raise InputError(f"the rows' classifiers name {seconds}; expected one shipped prior of "
+                         f"{list(BUILTIN_PRIORS)}")
+    first = next(n for n in BUILTIN_PRIORS if n != seconds[0])
+    scales = choose(rows)
+    own = sorted({r["base"] for r in rows})
+    out = {"sweeps": [str(s) for s in args.sweeps], "populations": dict(populations), "target": TARGET,
+           "half_width": HALF_WIDTH, "scales": {first: scales[0], seconds[0]: scales[1]},
+           "loss": round(loss(rows, scales), 4),
+           "coverage": {f"{m} {p}": [round(x, 4) for x in v] for (m, p), v in coverage(rows, scales).items()},
+           "rows_scale": own}
+    if len(own) == 1:
+        out["coverage_at_rows_scale"] = {f"{m} {p}": [round(x, 4) for x in v]
+                                         for (m, p), v in coverage(rows, (own[0], own[0])).items()}
+        out["loss_at_rows_scale"] = round(loss(rows, (own[0], own[0])), 4)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(args.out, json.dumps(out, indent=1))
+    print(json.dumps({"scales": out["scales"], "loss": out["loss"]}))
+    for key, value in out["coverage"].items():
+        print(f"  {key}: {value[0]} cases, within 1 / 2 sigma {value[1]:.3f} / {value[2]:.3f}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        raise SystemExit(main())
+    except InputError as error:
+        raise SystemExit(f"error: {error}") from None

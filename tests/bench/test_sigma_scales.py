@@ -1,0 +1,82 @@
+"""bench/sigma_scales.py: the per-prior sigma scales recovered from sweep rows of known coverage."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from bench import sigma_scales
+from bench.recon_sweep import SIGMA_FACTORS
+from synth.core.errors import InputError
+
+
+def _within(k: float) -> float:
+    """P(|z| <= k), z standard normal: the coverage of half-normal errors at k of their sigma."""
+    return math.erf(k / math.sqrt(2.0))
+
+
+def _row(sample: str, p: float, true_ratio: float, *, base: float = 0.8, method: str = "shading-relief"):
+    """A sweep row whose errors are |N(0, true_ratio)| in units of the unscaled sigma, written at
+    `base`: at factor f the sigma is f * base, so f * base / true_ratio of the errors' own sigma."""
+    table = {f"{f:g}": [_within(f * base / true_ratio), _within(2 * f * base / true_ratio)]
+             for f in SIGMA_FACTORS}
+    return {"sample": sample, "method": method, "rmsd_mm": 0.2,
+            "uncertainty": {"within_by_scale": table},
+            "info": {"prior_probability.builtin-ssm": p, "sigma_scale": base}}
+
+
+def _best_alone(true_ratio: float) -> float:
+    """The grid scale whose exact coverage is nearest the targets (an independent computation)."""
+    return min(sigma_scales.GRID, key=lambda s: ((_within(s / true_ratio) - 0.68) / 0.10) ** 2
+               + ((_within(2 * s / true_ratio) - 0.94) / 0.04) ** 2)
+
+
+def _sweep(tmp_path, rows, name="sweep.json"):
+    path = tmp_path / name
+    path.write_text(json.dumps({"rows": [{"sample": r["sample"], "method": "mean-shape", "rmsd_mm": 0.3}
+                                         for r in rows] + rows}))
+    return path
+
+
+def test_each_priors_scale_is_recovered_and_centres_its_populations_coverage(tmp_path, capsys):
+    # procedural cases take builtin (p = 0), their errors 1.1 of the unscaled sigma; SSM-like ones
+    # take builtin-ssm (p = 1), 0.6 of it; the blended ones in between carry both
+    rows = [_row(f"/d/proc/{i}", 0.0, 1.1) for i in range(6)]
+    rows += [_row(f"/d/ssm/{i}", 1.0, 0.6) for i in range(6)]
+    chosen = sigma_scales.choose(sigma_scales.read_rows([_sweep(tmp_path, rows)],
+                                                        [("procedural", "*/proc/*"), ("ssm", "*/ssm/*")]))
+    assert chosen[0] == pytest.approx(_best_alone(1.1), abs=0.015)
+    assert chosen[1] == pytest.approx(_best_alone(0.6), abs=0.015)
+    assert 1.0 < chosen[0] < 1.1 and 0.55 < chosen[1] < 0.6      # a little below the errors' sigma
+    # a blended case's scale is the mixture of the two
+    mixed = [_row("/d/mix/0", 0.25, 0.25 * 0.6 + 0.75 * 1.1)]
+    cover = sigma_scales.coverage(sigma_scales.read_rows([_sweep(tmp_path, mixed, "m.json")], [("mix", "*")]),
+                                  (1.1, 0.6))
+    assert cover[("shading-relief", "mix")][1] == pytest.approx(_within(1.0), abs=2e-3)
+    # the command writes the scales by prior name and each group's coverage
+    out = tmp_path / "scales.json"
+    assert sigma_scales.main([str(_sweep(tmp_path, rows)), "--population", "procedural=*/proc/*",
+                              "--population", "ssm=*/ssm/*", "--out", str(out)]) == 0
+    written = json.loads(out.read_text())
+    assert written["scales"] == {"builtin": chosen[0], "builtin-ssm": chosen[1]}
+    for _, within_1, within_2 in written["coverage"].values():
+        assert 0.58 <= within_1 <= 0.78 and 0.90 <= within_2 <= 0.98
+    # at the rows' own 0.8 the procedural cases were under-covered
+    assert written["coverage_at_rows_scale"]["shading-relief procedural"][1] < 0.58
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_rows_it_cannot_use_are_named(tmp_path):
+    good = _row("/d/proc/0", 0.0, 1.0)
+    named = {**good, "info": {"sigma_scale": 0.8}}           # a named prior: no probability
+    with pytest.raises(InputError, match="sweep.json: row /d/proc/0 .*prior = auto"):
+        sigma_scales.read_rows([_sweep(tmp_path, [named])], [("p", "*")])
+    with pytest.raises(InputError, match="matches no --population"):
+        sigma_scales.read_rows([_sweep(tmp_path, [good])], [("ssm", "*/ssm/*")])
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(InputError, match="bad.json: not a bench/recon_sweep.py JSON"):
+        sigma_scales.read_rows([tmp_path / "bad.json"], [("p", "*")])
+    with pytest.raises(InputError, match="expected NAME=PATTERN"):
+        sigma_scales.main([str(_sweep(tmp_path, [good])), "--population", "nopattern"])
