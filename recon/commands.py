@@ -274,13 +274,13 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                  "frame": "camera (OpenCV axes), mm"})
     atomic_write(args.out.with_suffix(".json"), json.dumps(info, indent=1))
     total = sum(result.timings.values())
-    chosen = ""
+    said = ""                               # what the method chose for this case
     if "prior_probability" in info:          # prior = "auto" (recon.learned_prior.AutoPrior)
         (name, p), = info["prior_probability"].items()
         picked = f" -> {info['prior_chosen']}" if "prior_chosen" in info else f", {info['prior_mix']}ed"
-        chosen = f"prior auto: P({name}) {p:.2f}{picked}, "
+        said = f"prior auto: P({name}) {p:.2f}{picked}, "
     if "sigma_scale" in info:                # the relief methods' scale (recon.relief.sigma_scale_for)
-        chosen += f"sigma scale {info['sigma_scale']:.2f}, "
+        said += f"sigma scale {info['sigma_scale']:.2f}, "
     print(f"{args.method}: silhouette IoU {result.iou:.3f}, {result.n_injected} vertices injected, "
-          f"{chosen}{total:.1f} s -> {args.out}")
+          f"{said}{total:.1f} s -> {args.out}")
     return 0
