@@ -80,7 +80,7 @@ from recon.align import (align_candidates, align_template, edge_distance, outlin
                          spline_sampler)
 from recon.method_registry import MethodResult, SampleInputs, register_method
 from recon.methods_builtin import resolve_ssm
-from recon.reconstruction import _outline_residuals, _subdivide, parse_options, reconstruct
+from recon.reconstruction import _outline_residuals, _subdivide, parse_options, reconstruct, segment_view
 from recon.shading import ShadingTarget, shading_energies
 from recon.ssm.model import SSM
 from synth.core.camera import Camera
@@ -803,8 +803,22 @@ class ShadingPoseMethod(LearnedPriorMethod):
 
 
 def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *, tooth: int | None,
-                        oracle_mask: np.ndarray | None = None, prompt: tuple[float, float] | None = None):
+                        oracle_mask: np.ndarray | None = None, prompt: tuple[float, float] | None = None,
+                        other_views: Sequence[tuple[np.ndarray, Camera, np.ndarray | None, np.ndarray]] = (),
+                        targets_out: list | None = None):
     """``learned-prior`` on one image (module docstring).
+
+    Parameters
+    ----------
+    other_views : sequence of (image, Camera, mask or None, (4, 4) float64)
+        With ``align = "shading"``: other views of the same tooth, each as delivered (image, camera,
+        the oracle mask in distorted geometry or None) with the rigid motion from this camera's frame
+        into its own. Each is segmented as this image is, and a candidate pose P is scored by the
+        mean of every view's shading energy, the other views seeing the template at ``motion o P``.
+        Empty: this image's energy alone.
+    targets_out : list, optional
+        Receives each other view's `ShadingTarget` (its undistorted image inside its segmentation,
+        the LED at ``led_mm``), in the order of `other_views`.
 
     Returns
     -------
@@ -853,7 +867,14 @@ def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *
         candidates = align_candidates(template, mask, K, n_refine=settings.candidates,
                                       mesial_prior=mesial_prior)
         target = ShadingTarget(image, mask, K, led_mm=settings.led_mm)
-        energies = shading_energies(target, ssm, [c.pose for c in candidates])
+        poses = [c.pose for c in candidates]
+        energies = shading_energies(target, ssm, poses)
+        if other_views:
+            per_view = [energies]
+            for other, motion in zip(others, motions):
+                per_view.append(shading_energies(other, ssm, [motion.compose(p) for p in poses]))
+            energies = np.mean(per_view, axis=0)
+            state["shading_energies_views"] = [e.tolist() for e in per_view]
         chosen = int(np.argmin(energies))
         state.update(shading_energies=energies.tolist(), shading_chosen=chosen,
                      candidate_ious=[c.iou for c in candidates], shading_s=time.perf_counter() - t)
@@ -866,6 +887,21 @@ def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *
         aligned["pose"] = found.pose
         return found
 
+    others: list[ShadingTarget] = []
+    motions = [Similarity(1.0, m[:3, :3], m[:3, 3])
+               for m in (np.asarray(view[3], dtype=np.float64) for view in other_views)]
+    if other_views:
+        if settings.align != "shading":
+            raise InputError("learned-prior: other views inform only the shading's choice of the pose "
+                             "(align = \"shading\")")
+        t = time.perf_counter()
+        opts = parse_options("proposed", settings.recon)
+        for view_image, view_camera, view_mask, _ in other_views:
+            pinhole, seg = segment_view(view_image, view_camera, opts, oracle_mask=view_mask)
+            others.append(ShadingTarget(pinhole, seg.mask, view_camera.K, led_mm=settings.led_mm))
+        if targets_out is not None:
+            targets_out.extend(others)
+        state["other_views_s"] = time.perf_counter() - t
     aligned: dict[str, Similarity] = {}
     result = reconstruct(image, camera, ssm, method="proposed", options=settings.recon,
                          oracle_mask=oracle_mask, prompt=prompt, refine=step,
@@ -877,8 +913,11 @@ def reconstruct_learned(image: np.ndarray, camera, options: Mapping[str, Any], *
                 sigma_mean_mm=float(sigma.mean()))
     info.pop("refit_s", None)
     info.pop("shading_s", None)
+    info.pop("other_views_s", None)
     info["timings"] = {"ssm_load": load_s, **result.timings, "refit": state.get("refit_s", 0.0),
                        "sigma": time.perf_counter() - t}
+    if other_views:
+        info["timings"]["other_views"] = state["other_views_s"]
     if settings.align == "shading":
         info["timings"]["shading"] = state.get("shading_s", 0.0)   # part of "align"
     info["align"] = settings.align

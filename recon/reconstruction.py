@@ -75,8 +75,8 @@ from recon.align import (
 from recon.heightfield import height_field
 from recon.highlight import remove_highlights
 from recon.memo import Memo, digest
-from recon.sam import load_segmenter
-from recon.segmentation import segment
+from recon.sam import SamSegmenter, load_segmenter
+from recon.segmentation import Segmentation, segment
 from recon.ssm.model import SSM
 from recon.subdivision import subdivide
 from synth.core.camera import Camera
@@ -84,7 +84,8 @@ from synth.core.errors import InputError, validation_message
 from synth.core.surface import Surface
 from synth.core.transform import Similarity
 
-__all__ = ["METHODS", "ABLATIONS", "ReconOptions", "Reconstruction", "parse_options", "reconstruct"]
+__all__ = ["METHODS", "ABLATIONS", "ReconOptions", "Reconstruction", "parse_options", "segment_view",
+           "reconstruct"]
 
 METHODS = ("proposed", "contour-ssm", "mean-shape")
 
@@ -369,6 +370,63 @@ def _visible(mesh_cam: trimesh.Trimesh) -> np.ndarray:
     return hit >= dist - 1e-3 * np.maximum(dist, 1.0)
 
 
+def _load_sam(method: str, opts: ReconOptions) -> SamSegmenter | None:
+    if opts.segmenter != "sam":
+        return None
+    _check_sam(method, opts)
+    return load_segmenter(opts.sam_encoder, opts.sam_decoder)
+
+
+def segment_view(image: np.ndarray, camera: Camera, opts: ReconOptions, *,
+                 oracle_mask: np.ndarray | None = None, prompt: tuple[float, float] | None = None,
+                 sam: SamSegmenter | None = None) -> tuple[np.ndarray, Segmentation]:
+    """Step 1 of `reconstruct`: undistort `image` and segment the tooth in it (`opts.segmenter`).
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8
+        As the camera delivers it, the size of camera.json.
+    camera : Camera
+    opts : ReconOptions
+    oracle_mask : (H, W) bool, optional
+        The dataset's mask.png (distorted geometry).
+    prompt : (x, y), optional
+        A point inside the crown in the distorted image, px.
+    sam : SamSegmenter, optional
+        The loaded SAM model; loaded from `opts` when the segmenter is 'sam' and none is given.
+
+    Returns
+    -------
+    pinhole : (H, W, 3) uint8
+        The undistorted image (pinhole geometry of camera.K).
+    segmentation : recon.segmentation.Segmentation
+        Its mask in the same geometry.
+
+    Raises
+    ------
+    InputError
+        If the image does not match camera.json, or the segmentation holds fewer than 50 pixels.
+    """
+    if sam is None:
+        sam = _load_sam("segment_view", opts)
+    image = np.asarray(image)
+    if image.shape[:2] != (camera.height, camera.width) or image.ndim != 3:
+        raise InputError(f"image is {image.shape}, expected ({camera.height}, {camera.width}, 3) to "
+                         "match camera.json width/height")
+    K = camera.K
+    pinhole = cv2.undistort(image, K, camera.dist)
+    pin_mask = undistort_mask(oracle_mask, camera) if oracle_mask is not None else None
+    pin_prompt = None
+    if prompt is not None:
+        und = camera.undistort_pixels(np.array([prompt], dtype=np.float64))[0]
+        pin_prompt = (float(und[0] * K[0, 0] + K[0, 2]), float(und[1] * K[1, 1] + K[1, 2]))
+    seg = segment(pinhole, method=opts.segmenter, prompt=pin_prompt, oracle_mask=pin_mask,
+                  degrade_px=opts.degrade_px, sam=sam, sam_tau=opts.sam_tau)
+    if seg.mask.sum() < 50:
+        raise InputError(f"the segmentation holds {int(seg.mask.sum())} pixels: no tooth to reconstruct")
+    return pinhole, seg
+
+
 def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "proposed",
                 options: ReconOptions | dict[str, Any] | None = None,
                 oracle_mask: np.ndarray | None = None,
@@ -416,28 +474,12 @@ def reconstruct(image: np.ndarray, camera: Camera, ssm: SSM, *, method: str = "p
         For segmenter 'sam' without onnxruntime (the ``sam`` extra).
     """
     opts = options if isinstance(options, ReconOptions) else parse_options(method, options)
-    sam = None
-    if opts.segmenter == "sam":
-        _check_sam(method, opts)
-        sam = load_segmenter(opts.sam_encoder, opts.sam_decoder)
-    image = np.asarray(image)
-    if image.shape[:2] != (camera.height, camera.width) or image.ndim != 3:
-        raise InputError(f"image is {image.shape}, expected ({camera.height}, {camera.width}, 3) to "
-                         "match camera.json width/height")
+    sam = _load_sam(method, opts)
     timings: dict[str, float] = {}
     t = time.perf_counter()
     K = camera.K
-    pinhole = cv2.undistort(image, K, camera.dist)
-    pin_mask = undistort_mask(oracle_mask, camera) if oracle_mask is not None else None
-    pin_prompt = None
-    if prompt is not None:
-        und = camera.undistort_pixels(np.array([prompt], dtype=np.float64))[0]
-        pin_prompt = (float(und[0] * K[0, 0] + K[0, 2]), float(und[1] * K[1, 1] + K[1, 2]))
-    seg = segment(pinhole, method=opts.segmenter, prompt=pin_prompt, oracle_mask=pin_mask,
-                  degrade_px=opts.degrade_px, sam=sam, sam_tau=opts.sam_tau)
+    pinhole, seg = segment_view(image, camera, opts, oracle_mask=oracle_mask, prompt=prompt, sam=sam)
     mask = seg.mask
-    if mask.sum() < 50:
-        raise InputError(f"the segmentation holds {int(mask.sum())} pixels: no tooth to reconstruct")
     timings["segment"] = time.perf_counter() - t
 
     t = time.perf_counter()

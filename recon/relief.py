@@ -35,7 +35,13 @@ refinement is the same from run to run.
 
 With several views (``two-view-relief``) the shading term is the mean of the views' terms, each
 with its own scale a: every view's rays and LED are carried into the first camera's frame by the
-rigid motion between the views, so one surface answers to every image.
+rigid motion between the views, so one surface answers to every image. Its start (``base``) is
+``two-view``'s surface (the default) or ``shading-pose``'s, whose candidate poses are then scored by
+every view's shading (`reconstruct_two_view_relief`). On three validation splits (144 cases) the
+second start gave nearer poses on the SSM-like teeth (a real crown the SSM never saw: 32 of 48 within
+5 degrees, median 3.4, against 12 and 7.4) and the same shape on procedural teeth and SSM samples,
+but a worse shape on that real crown (0.171 mm against 0.160, better in 8 of 48), so the default
+stays (bench/FINDINGS.md, "two-view-relief from the shading's pose").
 
 What the model leaves out (albedo variation, interreflection, the enamel's non-Lambertian lobe)
 the relief will try to explain with geometry: a stained fissure is read as a deeper one. The bound
@@ -63,7 +69,7 @@ import trimesh
 from recon.learned_prior import AUTO, LearnedPriorMethod, reconstruct_learned
 from recon.method_registry import register_method
 from recon.shading import ShadingTarget
-from recon.two_view import TwoViewMethod, reconstruct_two_view
+from recon.two_view import TwoViewMethod, _angle_deg, reconstruct_two_view, relative_motion
 from synth.core.camera import Camera
 from synth.core.errors import InputError
 from synth.core.surface import Surface
@@ -103,6 +109,11 @@ POSE_REFIT_FROM = "alignment"
 #: ``builtin-ssm`` (better than ``builtin`` in 30 of 48), ``two-view-relief`` 0.190 against 0.202
 #: and 0.215 (32 of 48); bench/FINDINGS.md, "A prior chosen per case".
 PRIOR = "auto"
+#: What ``two-view-relief`` refines (`reconstruct_two_view_relief`), and its default.
+BASES = ("two-view", "shading-pose")
+BASE = "two-view"
+#: ``two-view``'s own options, which ``base = "shading-pose"`` refuses.
+TWO_VIEW_ONLY = ("shape", "poses", "joint_lambda2")
 
 
 @dataclass(frozen=True)
@@ -457,10 +468,19 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
                                 others: Sequence[tuple[np.ndarray, Camera, np.ndarray]],
                                 options: Mapping[str, Any], *, tooth: int | None,
                                 views: Sequence[int | None] | None = None):
-    """``two-view-relief``: ``two-view`` (`recon.two_view.reconstruct_two_view`: one shape fitted to
-    every view's outline, the poses tied by the known motion), then its surface refined by
-    `ShadingRelief` against the shading of every view at once, each view's pixels and nominal LED
-    carried into the primary camera's frame by the view's fitted pose relative to the primary's.
+    """``two-view-relief``: a shape and pose for the primary view (``base``), then its surface refined
+    by `ShadingRelief` against the shading of every view at once, each view's pixels and nominal LED
+    carried into the primary camera's frame.
+
+    ``base``:
+
+    - ``"two-view"``: `recon.two_view.reconstruct_two_view` (one shape fitted to every view's
+      outline, the poses tied by the known motion); each other view sees the surface through the
+      pose the joint fit gave it;
+    - ``"shading-pose"``: ``shading-pose`` on the primary view (`reconstruct_relief`'s start), its
+      candidate poses scored by the mean shading energy of every view, each other view seeing the
+      candidate through the known motion between the cameras (`recon.two_view.relative_motion`), as
+      it then sees the surface the relief refines.
 
     Returns
     -------
@@ -470,9 +490,12 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
     Raises
     ------
     InputError
-        For an unknown or malformed option, or from ``two-view``.
+        For an unknown or malformed option, or from ``two-view`` / ``shading-pose``.
     """
     settings, rest = _split(options)
+    base, rest = _base(rest)
+    if base == "shading-pose":
+        return _relief_from_shading_pose(primary, others, rest, settings, tooth=tooth, views=views)
     given = "sigma_scale" in rest
     rest = {"prior": PRIOR, "sigma_scale": 1.0, **rest}
     fits: list = []
@@ -491,7 +514,45 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
         view_target = ShadingTarget(cv2.undistort(view_image, view_camera.K, view_camera.dist), fit.mask,
                                     view_camera.K)
         extra.append((view_target, to_view))
+    info["base"] = base
     return _refined(result, info, target, extra, settings, t), sigma, info
+
+
+def _base(rest: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
+    """(``base``, the other options) of ``two-view-relief``'s options (less the relief's), checked."""
+    rest = dict(rest)
+    base = rest.pop("base", BASE)
+    if base not in BASES:
+        raise InputError(f"two-view-relief option base: {base!r}; expected one of {list(BASES)}")
+    if base == "shading-pose":
+        for name in TWO_VIEW_ONLY:
+            if name in rest:
+                raise InputError(f"two-view-relief option {name}: it belongs to base = \"two-view\" (the "
+                                 "joint silhouette fit); base = \"shading-pose\" takes shading-relief's "
+                                 "options")
+    return str(base), rest
+
+
+def _relief_from_shading_pose(primary, others, rest: dict[str, Any], settings: dict[str, Any], *,
+                              tooth: int | None, views: Sequence[int | None] | None):
+    """`reconstruct_two_view_relief` with ``base = "shading-pose"``."""
+    if not others:
+        raise InputError("two-view-relief needs at least one other view of the same tooth; none was given")
+    given = "sigma_scale" in rest
+    rest = {"prior": PRIOR, "sigma_scale": 1.0, "refit_from": POSE_REFIT_FROM, **rest, "align": "shading"}
+    image, camera, mask = primary
+    motions = [relative_motion(camera, view_camera) for _, view_camera, _ in others]
+    targets: list[ShadingTarget] = []
+    result, sigma, info = reconstruct_learned(
+        image, camera, rest, tooth=tooth, oracle_mask=mask,
+        other_views=[(*view, motion) for view, motion in zip(others, motions)], targets_out=targets)
+    sigma = _scaled(sigma, info, given, rest["sigma_scale"])
+    t = time.perf_counter()
+    led = {"led_mm": rest["led_mm"]} if "led_mm" in rest else {}
+    target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K, **led)
+    info.update(base="shading-pose", views=list(views) if views is not None else [None] * (1 + len(others)),
+                motion_rotation_deg=[_angle_deg(m[:3, :3]) for m in motions])
+    return _refined(result, info, target, list(zip(targets, motions)), settings, t), sigma, info
 
 
 @register_method("two-view-relief")
@@ -503,7 +564,11 @@ class TwoViewReliefMethod(TwoViewMethod):
 
     def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
         _, rest = _split(options)
-        super().check_options({"prior": PRIOR, **rest}, tooth=tooth)
+        base, rest = _base(rest)
+        if base == "shading-pose":
+            LearnedPriorMethod().check_options({"prior": PRIOR, **rest, "align": "shading"}, tooth=tooth)
+        else:
+            super().check_options({"prior": PRIOR, **rest}, tooth=tooth)
 
     def reconstruct(self, primary: tuple[np.ndarray, Camera, np.ndarray],
                     others: Sequence[tuple[np.ndarray, Camera, np.ndarray]], options: Mapping[str, Any], *,

@@ -213,3 +213,24 @@ def test_reconstruct_cli_writes_ply_and_json_and_names_bad_input(toy_ssm, tmp_pa
     assert main(["reconstruct", str(folder), "--ssm", str(tmp_path / "m.npz"), "--out", str(out),
                  "--set", "nonsense"]) == 2
     assert "KEY=VALUE" in capsys.readouterr().err
+
+
+def test_segment_view_is_reconstruct_s_first_step(toy_ssm):
+    import cv2
+
+    from recon.align import undistort_mask
+    from recon.reconstruction import segment_view
+
+    image, mask, camera, _ = _sample(toy_ssm)
+    opts = parse_options("mean-shape", {"segmenter": "oracle", "subdivide": 0})
+    pinhole, seg = segment_view(image, camera, opts, oracle_mask=mask)
+    assert np.array_equal(pinhole, cv2.undistort(image, camera.K, camera.dist))
+    assert np.array_equal(seg.mask, undistort_mask(mask, camera))
+    result = reconstruct(image, camera, toy_ssm, method="mean-shape", options=opts, oracle_mask=mask)
+    assert np.array_equal(result.mask, seg.mask)
+    few = np.zeros_like(mask)
+    few[300:305, 600:605] = True                       # 25 pixels
+    with pytest.raises(InputError, match="segmentation holds .* pixels: no tooth"):
+        segment_view(image, camera, opts, oracle_mask=few)
+    with pytest.raises(InputError, match="expected \\(720, 1280, 3\\)"):
+        segment_view(image[:100], camera, opts, oracle_mask=mask)

@@ -241,3 +241,72 @@ def test_two_view_relief_refines_two_view_s_surface_with_both_views(toy_ssm, tmp
     alone = SampleInputs.from_folder(tmp_path / "in1" / "views" / "2", tooth=26, view=2)
     with pytest.raises(InputError, match="another view"):
         method(alone, tmp_path / "x.ply", options=options)
+
+
+def _two_views(ssm, folder):
+    """The toy SSM's mean seen in the paper's views 1 and 2, staged as a sample with its other view;
+    the SSM and a toy prior saved beside it. Returns (samples by view, inputs, options)."""
+    from recon.ssm.model import save_ssm
+    from synth.core.camera import Camera, paper_view
+    from tests.recon.test_reconstruction import _sample
+    from tests.recon.test_two_view import _write
+
+    samples = {v: _sample(ssm, camera=Camera.ov9734(paper_view(v))) for v in (1, 2)}
+    _write(folder / "in1", *samples[1][:3])
+    _write(folder / "in1" / "views" / "2", *samples[2][:3])
+    save_ssm(ssm, folder / "ssm.npz")
+    _prior(ssm).save(folder / "prior.json")
+    options = {"ssm": str(folder / "ssm.npz"), "prior": str(folder / "prior.json"), "segmenter": "oracle",
+               "subdivide": 1, "inject": False}
+    return samples, SampleInputs.from_folder(folder / "in1", tooth=26, view=1), options
+
+
+@pytest.mark.slow
+def test_two_view_relief_from_shading_pose_scores_every_view_s_shading(toy_ssm, tmp_path,  # noqa: F811
+                                                                       monkeypatch):
+    import cv2
+
+    import recon.learned_prior as learned_prior_mod
+    from recon.align import undistort_mask
+    from recon.shading import shading_energies
+    from synth.core.transform import Similarity
+
+    samples, inputs, options = _two_views(toy_ssm, tmp_path)
+    options = {**options, "candidates": 3, "relief_iterations": 20, "base": "shading-pose"}
+    found = []
+    real = learned_prior_mod.align_candidates
+    monkeypatch.setattr(learned_prior_mod, "align_candidates",
+                        lambda *a, **k: found.append(real(*a, **k)) or found[-1])
+    method = get_method("two-view-relief")
+    method.check_options(options, tooth=26)
+    result = method(inputs, tmp_path / "all.ply", options=options)
+    # every candidate scored in both views: view 2 sees it through the cameras' motion, M o P
+    image2, mask2, camera2, true2 = samples[2]
+    camera1, true1 = samples[1][2], samples[1][3]
+    motion = camera2.T_cam_world @ np.linalg.inv(camera1.T_cam_world)
+    rigid = Similarity(1.0, motion[:3, :3], motion[:3, 3])
+    assert np.allclose(rigid.compose(true1).matrix, true2.matrix, atol=1e-9)
+    target2 = ShadingTarget(cv2.undistort(image2, camera2.K, camera2.dist), undistort_mask(mask2, camera2),
+                            camera2.K)
+    expected = shading_energies(target2, toy_ssm, [rigid.compose(c.pose) for c in found[0]])
+    first, second = (np.asarray(e) for e in result.info["shading_energies_views"])
+    np.testing.assert_allclose(second, expected, rtol=1e-9)
+    np.testing.assert_allclose(result.info["shading_energies"], (first + second) / 2, rtol=1e-12)
+    assert result.info["shading_chosen"] == int(np.argmin(first + second))
+    assert result.info["base"] == "shading-pose" and result.info["relief"]["views"] == 2
+    # the start is shading-pose's own surface at the candidate both views chose, its sigma scaled
+    # (a prior file: SIGMA_SCALE); the relief moved it along its normals and lowered the energy
+    monkeypatch.setattr(learned_prior_mod, "align_candidates",
+                        lambda *a, **k: [real(*a, **k)[result.info["shading_chosen"]]])
+    get_method("shading-pose")(inputs, tmp_path / "sp.ply",
+                               options={**{k: v for k, v in options.items() if k not in ("relief_iterations",
+                                                                                          "base")},
+                                        "refit_from": POSE_REFIT_FROM})
+    assert _check_refined("sp", "all", result, tmp_path)["iterations"] == 20
+    # options of the other base, or of none, are named
+    for bad, match in (({"base": "joint"}, "base"), ({"shape": "average"}, "shape"),
+                       ({"poses": "free"}, "poses")):
+        with pytest.raises(InputError, match=match):
+            method.check_options({**options, **bad}, tooth=26)
+    with pytest.raises(InputError, match="candidates"):             # shading-pose's, not two-view's
+        method.check_options({**options, "base": "two-view"}, tooth=26)
