@@ -11,6 +11,8 @@ from typing import Any
 import numpy as np
 
 from recon.learned_prior import reconstruct_learned, write_prediction
+from recon.method_registry import SIBLINGS_DIR, SampleInputs
+from recon.methods import get_method
 from recon.methods_builtin import occlusal_patch_note, resolve_ssm
 from recon.reconstruction import reconstruct
 from recon.relief import reconstruct_relief
@@ -24,7 +26,10 @@ from synth.core.options import option_value
 from synth.core.paths import output_file
 from synth.core.progress import logger, progress_bar
 
-__all__ = ["register"]
+__all__ = ["register", "TWO_VIEW_METHODS"]
+
+#: The methods `toothbench reconstruct` runs on several views of one tooth (``--other-view``).
+TWO_VIEW_METHODS = ("two-view", "two-view-relief")
 
 _LOG = logger(__name__)
 
@@ -101,7 +106,9 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
                "  toothbench reconstruct --image photo.png --camera camera.json --prompt 640,360 "
                "--ssm ssm26.npz --out pred.ply\n"
                "  toothbench reconstruct DATASET/samples/000000 --segmenter sam --sam-encoder "
-               "sam_encoder.onnx --sam-decoder sam_decoder.onnx --ssm ssm26.npz --out pred.ply")
+               "sam_encoder.onnx --sam-decoder sam_decoder.onnx --ssm ssm26.npz --out pred.ply\n"
+               "  toothbench reconstruct VIEW1/samples/000000 --other-view VIEW2/samples/000000 "
+               "--method two-view-relief --ssm sjtu --tooth 26 --out pred.ply")
     r.add_argument("sample", type=Path, nargs="?", default=None,
                    help="a dataset sample folder (image.png, camera.json, mask.png)")
     r.add_argument("--image", type=Path, default=None, help="an image instead of a sample folder")
@@ -113,10 +120,16 @@ def register(subparsers: argparse._SubParsersAction, *, formatter_class: type) -
     r.add_argument("--out", type=Path, required=True, help="PLY to write (camera frame, mm)")
     r.add_argument("--method", default="proposed",
                    choices=["proposed", "contour-ssm", "mean-shape", "learned-prior", "shading-pose",
-                            "shading-relief"],
-                   help="the paper's method or a baseline, or learned-prior, shading-pose or shading-relief "
-                        "(beyond the paper: also write PRED.sigma.npy, a per-vertex standard deviation in "
-                        "mm)")
+                            "shading-relief", *TWO_VIEW_METHODS],
+                   help="the paper's method or a baseline, or learned-prior, shading-pose, shading-relief, "
+                        "two-view or two-view-relief (beyond the paper: also write PRED.sigma.npy, a "
+                        "per-vertex standard deviation in mm; the two-view methods need --other-view)")
+    r.add_argument("--other-view", type=Path, action="append", default=[], metavar="FOLDER",
+                   help="two-view and two-view-relief: the same tooth from another endoscope pose, a "
+                        "folder with image.png, camera.json and mask.png (a dataset sample folder of the "
+                        "other view); repeat for more views. Default: the sample's own views/<view>/ "
+                        "folders, as a suite stages them. Only the motion between the camera.json files "
+                        "is read, never where either camera is")
     r.add_argument("--segmenter", default=None, choices=["classical", "oracle", "sam"],
                    help="segmentation backend (default classical, or sam when --sam-encoder/--sam-decoder "
                         "are given; oracle needs a mask)")
@@ -247,6 +260,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         except ValueError:
             raise InputError(f"--prompt {args.prompt!r}: expected X,Y in pixels, e.g. 640,360") from None
         prompt = (x, y)
+    if args.method in TWO_VIEW_METHODS:
+        return _reconstruct_views(args, image_path, camera_path, mask_path, options, prompt)
     camera = Camera.load(camera_path)
     image = decode(image_path)
     if image.ndim != 3:
@@ -270,10 +285,54 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                              prompt=prompt)
         atomic_write(args.out, result.mesh.export(file_type="ply", encoding="binary"))
         info = result.info()
+    _report(args, info, result.timings, result.iou, result.n_injected, image_path)
+    return 0
+
+
+def _reconstruct_views(args: argparse.Namespace, image_path: Path, camera_path: Path, mask_path: Path | None,
+                       options: dict[str, Any], prompt: tuple[float, float] | None) -> int:
+    """`toothbench reconstruct` with a two-view method: the registered method on the primary view
+    and the ``--other-view`` folders (or the sample's ``views/<view>/``)."""
+    if prompt is not None:
+        raise InputError(f"--prompt is for one image; {args.method} takes every view's mask.png (the "
+                         "segmenter's prompt is each mask's centroid)")
+    folders = list(args.other_view)
+    if not folders and args.sample is not None and (args.sample / SIBLINGS_DIR).is_dir():
+        folders = [o.sample for o in SampleInputs.from_folder(args.sample).others]
+    if not folders:
+        raise InputError(f"{args.method} needs the same tooth seen from another endoscope pose: give "
+                         "--other-view FOLDER (image.png, camera.json, mask.png)")
+    others = []
+    for view, folder in enumerate(folders, start=2):
+        if not folder.is_dir():
+            raise InputError(f"--other-view {folder} is not a folder; expected one holding image.png, "
+                             "camera.json and mask.png")
+        others.append(SampleInputs(folder, folder / SampleFile.IMAGE, folder / SampleFile.CAMERA,
+                                   folder / SampleFile.MASK, {}, args.tooth, view))
+    for files in [(image_path, camera_path, mask_path)] + [(o.image, o.camera, o.mask) for o in others]:
+        for path, what in zip(files, ("image", "camera.json", "mask.png (every view's mask: the prompt)")):
+            if path is None or not Path(path).is_file():
+                raise InputError(f"{args.method}: {path or 'no mask'}: missing; each view needs its {what}")
+    inputs = SampleInputs(args.sample or Path(image_path).parent, image_path, camera_path, mask_path, {},
+                          args.tooth, 1, tuple(others))
+    method = get_method(args.method)
+    method_options = {"ssm": args.ssm, **options}
+    method.check_options(method_options, tooth=args.tooth)
+    done = method(inputs, args.out, options=method_options)
+    info = dict(done.info)
+    info["view_images"] = [str(image_path)] + [str(o.image) for o in others]
+    _report(args, info, done.timings, float(info.get("iou", float("nan"))), int(info.get("n_injected", 0)),
+            image_path)
+    return 0
+
+
+def _report(args: argparse.Namespace, info: dict[str, Any], timings: dict[str, float], iou: float,
+            n_injected: int, image_path: Path) -> None:
+    """Write PRED.json beside the PLY and print the one-line summary."""
     info.update({"method": args.method, "ssm": args.ssm, "image": str(image_path),
                  "frame": "camera (OpenCV axes), mm"})
     atomic_write(args.out.with_suffix(".json"), json.dumps(info, indent=1))
-    total = sum(result.timings.values())
+    total = sum(timings.values())
     said = ""                               # what the method chose for this case
     if "prior_probability" in info:          # prior = "auto" (recon.learned_prior.AutoPrior)
         (name, p), = info["prior_probability"].items()
@@ -281,6 +340,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         said = f"prior auto: P({name}) {p:.2f}{picked}, "
     if "sigma_scale" in info:                # the relief methods' scale (recon.relief.sigma_scale_for)
         said += f"sigma scale {info['sigma_scale']:.2f}, "
-    print(f"{args.method}: silhouette IoU {result.iou:.3f}, {result.n_injected} vertices injected, "
+    if info.get("base") == "shading-pose":   # two-view-relief's start (recon.relief)
+        said += "base shading-pose, "
+    print(f"{args.method}: silhouette IoU {iou:.3f}, {n_injected} vertices injected, "
           f"{said}{total:.1f} s -> {args.out}")
-    return 0

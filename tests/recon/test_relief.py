@@ -310,3 +310,39 @@ def test_two_view_relief_from_shading_pose_scores_every_view_s_shading(toy_ssm, 
             method.check_options({**options, **bad}, tooth=26)
     with pytest.raises(InputError, match="candidates"):             # shading-pose's, not two-view's
         method.check_options({**options, "base": "two-view"}, tooth=26)
+
+
+@pytest.mark.slow
+def test_reconstruct_runs_two_view_relief_on_the_other_view_s_folder(toy_ssm, tmp_path,  # noqa: F811
+                                                                    capsys):
+    import shutil
+
+    from synth.cli import main
+
+    _, inputs, options = _two_views(toy_ssm, tmp_path)
+    options = {**options, "relief_iterations": 10}
+    get_method("two-view-relief")(inputs, tmp_path / "method.ply", options=options)
+    expected = trimesh.load(tmp_path / "method.ply", process=False).vertices
+    shutil.copytree(tmp_path / "in1" / "views" / "2", tmp_path / "view2")
+    shutil.copytree(tmp_path / "in1", tmp_path / "alone", ignore=shutil.ignore_patterns("views"))
+    common = ["--ssm", options["ssm"], "--tooth", "26", "--method", "two-view-relief",
+              "--segmenter", "oracle", "--set", f"prior={options['prior']}", "--set", "subdivide=1",
+              "--set", "inject=false", "--set", "relief_iterations=10"]
+    # the other view from --other-view, or from the sample's own views/<view>/ as a suite stages it
+    for name, args in (("given", [str(tmp_path / "alone"), "--other-view", str(tmp_path / "view2")]),
+                       ("staged", [str(tmp_path / "in1")])):
+        out = tmp_path / f"{name}.ply"
+        assert main(["reconstruct", *args, "--out", str(out), *common]) == 0
+        np.testing.assert_allclose(trimesh.load(out, process=False).vertices, expected, atol=1e-5)
+        assert out.with_suffix(".sigma.npy").is_file()
+        info = json.loads(out.with_suffix(".json").read_text())
+        assert info["relief"]["views"] == 2 and info["method"] == "two-view-relief"
+    (tmp_path / "view2" / "mask.png").unlink()
+    for args, match in (([str(tmp_path / "alone")], "needs the same tooth seen from another"),
+                        ([str(tmp_path / "alone"), "--other-view", str(tmp_path / "view2")],
+                         "view2/mask.png: missing"),
+                        ([str(tmp_path / "in1"), "--prompt", "640,360"], "--prompt is for one image")):
+        capsys.readouterr()
+        assert main(["reconstruct", *args, "--out", str(tmp_path / "x.ply"), *common]) == 2
+        assert match in capsys.readouterr().err
+    assert not (tmp_path / "x.ply").exists()
