@@ -216,33 +216,6 @@ def test_shading_relief_refines_shading_pose_s_surface(toy_ssm, tmp_path):  # no
         method.check_options({**options, "refit": "all"}, tooth=26)
 
 
-@pytest.mark.slow
-def test_two_view_relief_refines_two_view_s_surface_with_both_views(toy_ssm, tmp_path):  # noqa: F811
-    from synth.core.camera import Camera, paper_view
-    from tests.recon.test_reconstruction import _sample
-    from tests.recon.test_two_view import _write
-
-    samples = {v: _sample(toy_ssm, camera=Camera.ov9734(paper_view(v))) for v in (1, 2)}
-    _write(tmp_path / "in1", *samples[1][:3])
-    _write(tmp_path / "in1" / "views" / "2", *samples[2][:3])
-    from recon.ssm.model import save_ssm
-
-    save_ssm(toy_ssm, tmp_path / "ssm.npz")
-    _prior(toy_ssm).save(tmp_path / "prior.json")
-    options = {"ssm": str(tmp_path / "ssm.npz"), "prior": str(tmp_path / "prior.json"), "segmenter": "oracle",
-               "subdivide": 1, "inject": False}
-    inputs = SampleInputs.from_folder(tmp_path / "in1", tooth=26, view=1)
-    get_method("two-view")(inputs, tmp_path / "tv.ply", options=options)
-    method = get_method("two-view-relief")
-    assert method.sibling_views
-    method.check_options({**options, "relief_iterations": 20}, tooth=26)
-    result = method(inputs, tmp_path / "tvr.ply", options={**options, "relief_iterations": 20})
-    assert _check_refined("tv", "tvr", result, tmp_path)["views"] == 2
-    alone = SampleInputs.from_folder(tmp_path / "in1" / "views" / "2", tooth=26, view=2)
-    with pytest.raises(InputError, match="another view"):
-        method(alone, tmp_path / "x.ply", options=options)
-
-
 def _two_views(ssm, folder):
     """The toy SSM's mean seen in the paper's views 1 and 2, staged as a sample with its other view;
     the SSM and a toy prior saved beside it. Returns (samples by view, inputs, options)."""
@@ -259,6 +232,20 @@ def _two_views(ssm, folder):
     options = {"ssm": str(folder / "ssm.npz"), "prior": str(folder / "prior.json"), "segmenter": "oracle",
                "subdivide": 1, "inject": False}
     return samples, SampleInputs.from_folder(folder / "in1", tooth=26, view=1), options
+
+
+@pytest.mark.slow
+def test_two_view_relief_refines_two_view_s_surface_with_both_views(toy_ssm, tmp_path):  # noqa: F811
+    _, inputs, options = _two_views(toy_ssm, tmp_path)
+    get_method("two-view")(inputs, tmp_path / "tv.ply", options=options)
+    method = get_method("two-view-relief")
+    assert method.sibling_views
+    method.check_options({**options, "relief_iterations": 20}, tooth=26)
+    result = method(inputs, tmp_path / "tvr.ply", options={**options, "relief_iterations": 20})
+    assert _check_refined("tv", "tvr", result, tmp_path)["views"] == 2
+    alone = SampleInputs.from_folder(tmp_path / "in1" / "views" / "2", tooth=26, view=2)
+    with pytest.raises(InputError, match="another view"):
+        method(alone, tmp_path / "x.ply", options=options)
 
 
 @pytest.mark.slow
