@@ -41,7 +41,8 @@ every view's shading (`reconstruct_two_view_relief`). On three validation splits
 second start gave nearer poses on the SSM-like teeth (a real crown the SSM never saw: 32 of 48 within
 5 degrees, median 3.4, against 12 and 7.4) and the same shape on procedural teeth and SSM samples,
 but a worse shape on that real crown (0.171 mm against 0.160, better in 8 of 48), so the default
-stays (bench/FINDINGS.md, "two-view-relief from the shading's pose").
+stays; on the test suites its pose was nearer on procedural teeth only, and its shape worse on
+the real crowns and SSM samples (bench/FINDINGS.md, "two-view-relief from the shading's pose").
 
 What the model leaves out (albedo variation, interreflection, the enamel's non-Lambertian lobe)
 the relief will try to explain with geometry: a stained fissure is read as a deeper one. The bound
