@@ -316,8 +316,12 @@ def test_reconstruct_runs_two_view_relief_on_the_other_view_s_folder(toy_ssm, tm
               "--segmenter", "oracle", "--set", f"prior={options['prior']}", "--set", "subdivide=1",
               "--set", "inject=false", "--set", "relief_iterations=10"]
     # the other view from --other-view, or from the sample's own views/<view>/ as a suite stages it
-    for name, args in (("given", [str(tmp_path / "alone"), "--other-view", str(tmp_path / "view2")]),
-                       ("staged", [str(tmp_path / "in1")])):
+    alone = tmp_path / "alone"
+    for name, args in (("given", [str(alone), "--other-view", str(tmp_path / "view2")]),
+                       ("staged", [str(tmp_path / "in1")]),
+                       ("files", ["--image", str(alone / "image.png"), "--camera", str(alone / "camera.json"),
+                                  "--mask", str(alone / "mask.png"),
+                                  "--other-view", str(tmp_path / "view2")])):
         out = tmp_path / f"{name}.ply"
         assert main(["reconstruct", *args, "--out", str(out), *common]) == 0
         np.testing.assert_allclose(trimesh.load(out, process=False).vertices, expected, atol=1e-5)
