@@ -1,0 +1,187 @@
+"""Benchmark: the floor under the pose criterion (rotation within 5 deg) of a single-view method.
+
+The suites read a prediction's pose error as the rotation of the local similarity alignment that
+brings its surface onto the ground truth (`eval.evaluation`). That reading mixes two things: where
+the method put the crown, and how its shape differs from the truth (a wrong shape at the right pose
+is still turned by the alignment). Per case (a sample of a rendered dataset, oracle segmentation,
+the sjtu SSM of its tooth), this script scores, with `eval.evaluation.evaluate` (pose rotation and
+RMSD; surfaces in the ground truth's frame through inv(T_cam_world)):
+
+- ``method``: the method's own output (`--method`, ``shading-relief`` or ``shading-pose``, at its
+  defaults);
+- ``oracle``: `recon.ssm.fit.fit_ssm` of the SSM's first 10 modes to tooth.ply, at its own pose (the
+  score's floor for these modes);
+- ``oracle_shape_from_method_pose`` and ``oracle_shape_from_true_pose``: the oracle's shape held, the
+  pose refitted to the mask's outline (`recon.learned_prior.refit`, the methods' pose refit) from
+  the method's pose and from the oracle's: how near the outline puts a crown whose shape is right;
+- ``method_surface_at_true_pose``: the method's own surface (relief included) moved from its pose to
+  the oracle's: what the score reads for a right pose with the method's shape.
+
+The summary gives, per variant and tooth, the cases, the median rotation, the count within 5 deg
+and the mean RMSD.
+
+    python bench/pose_floor.py --dataset DIR [--dataset DIR ...] --samples 4 --out pose_floor.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from eval.evaluation import evaluate  # noqa: E402
+from recon.learned_prior import FIT_OPTIONS, reconstruct_learned, refit  # noqa: E402
+from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
+from recon.reconstruction import parse_options  # noqa: E402
+from recon.relief import reconstruct_relief  # noqa: E402
+from recon.ssm.fit import UPRIGHT_DEG, fit_ssm  # noqa: E402
+from recon.subdivision import subdivide  # noqa: E402
+from synth.core.camera import Camera  # noqa: E402
+from synth.core.dataset import SampleFile, decode  # noqa: E402
+from synth.core.errors import InputError  # noqa: E402
+from synth.core.io import atomic_write  # noqa: E402
+from synth.core.meshio import load_mesh  # noqa: E402
+from synth.core.progress import progress_bar  # noqa: E402
+from synth.core.transform import Similarity  # noqa: E402
+from synth.teeth.ssm import load_real_ssm  # noqa: E402
+
+#: The scored surfaces of each case (module docstring).
+VARIANTS = ("method", "oracle", "oracle_shape_from_method_pose", "oracle_shape_from_true_pose",
+            "method_surface_at_true_pose")
+#: The single-view methods this script runs.
+METHODS = ("shading-relief", "shading-pose")
+#: The pose criterion, deg.
+WITHIN_DEG = 5.0
+
+
+def moved_to(vertices: np.ndarray, start: Similarity, end: Similarity) -> np.ndarray:
+    """`vertices` (a surface placed by the pose `start`) placed by `end` instead: end o start^-1."""
+    return end.compose(start.inverse()).apply(np.asarray(vertices, dtype=np.float64))
+
+
+def _score(vertices: np.ndarray, faces: np.ndarray, camera: Camera, gt: trimesh.Trimesh,
+           n_samples: int) -> dict[str, float]:
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    mesh.apply_transform(np.linalg.inv(camera.T_cam_world))
+    ev = evaluate(mesh, gt, align=True, n_samples=n_samples, seed=0)
+    return {"rotation_deg": float(ev.pose.rotation_deg), "rmsd_mm": float(ev.metrics.rmsd_mm)}
+
+
+def run_case(sample: Path, *, tooth: int, method: str = "shading-relief", n_samples: int = 10000) -> dict:
+    """Every variant of the module docstring on one sample (image.png, camera.json, mask.png,
+    tooth.ply)."""
+    sample = Path(sample)
+    camera = Camera.load(sample / SampleFile.CAMERA)
+    image = decode(sample / SampleFile.IMAGE)
+    mask = decode(sample / SampleFile.MASK) > 0
+    gt = load_mesh(sample / SampleFile.TOOTH, units="mm")
+    options = {"ssm": "sjtu", "segmenter": "oracle"}
+    if method == "shading-relief":
+        result, _, _ = reconstruct_relief(image, camera, options, tooth=tooth, oracle_mask=mask)
+    else:
+        result, _, _ = reconstruct_learned(image, camera, {**options, "align": "shading"}, tooth=tooth,
+                                           oracle_mask=mask)
+    ssm = resolve_ssm("sjtu", tooth)
+    k = min(int(FIT_OPTIONS["n_modes"]), ssm.n_modes)
+    oracle = fit_ssm(load_real_ssm(sjtu_ssm_dir(), tooth), gt, n_modes=k, max_tilt_deg=UPRIGHT_DEG)
+    b_true = np.asarray(oracle.coefficients, dtype=np.float64)[:k]
+    pose_true = Similarity.from_matrix(camera.T_cam_world).compose(
+        Similarity(oracle.scale, oracle.rotation, oracle.translation))
+    sd = np.sqrt(np.maximum(ssm.variances[:k], 1e-12))
+    robust = parse_options("proposed", {}).occlusion_px
+    levels = parse_options("proposed", {}).subdivide
+    fine, fine_faces = ssm.shape(b_true), ssm.faces
+    for _ in range(levels):                     # subdivided as the methods' outputs are
+        fine, fine_faces = subdivide(fine, fine_faces)
+
+    def oracle_at(pose: Similarity) -> dict[str, float]:
+        return _score(pose.apply(fine), fine_faces, camera, gt, n_samples)
+
+    mesh = result.mesh
+    rows = {
+        "method": _score(np.asarray(mesh.vertices), np.asarray(mesh.faces), camera, gt, n_samples),
+        "oracle": oracle_at(pose_true),
+        "oracle_shape_from_method_pose": oracle_at(
+            refit(ssm, result.pose, b_true / sd, result.mask, camera.K, robust_px=robust)[0]),
+        "oracle_shape_from_true_pose": oracle_at(
+            refit(ssm, pose_true, b_true / sd, result.mask, camera.K, robust_px=robust)[0]),
+        "method_surface_at_true_pose": _score(moved_to(mesh.vertices, result.pose, pose_true),
+                                              np.asarray(mesh.faces), camera, gt, n_samples),
+    }
+    return {"sample": str(sample), "tooth": tooth, "method": method, "variants": rows,
+            "oracle_fit_rms_mm": float(oracle.rms_mm)}
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Per tooth ("all" for every row) and variant: cases, median rotation (deg), cases within
+    `WITHIN_DEG`, mean RMSD (mm)."""
+    groups: dict[str, list[dict]] = {"all": rows}
+    for row in rows:
+        groups.setdefault(str(row["tooth"]), []).append(row)
+    out: dict[str, dict] = {}
+    for name, members in groups.items():
+        out[name] = {}
+        for variant in VARIANTS:
+            rot = np.array([r["variants"][variant]["rotation_deg"] for r in members], dtype=np.float64)
+            rmsd = np.array([r["variants"][variant]["rmsd_mm"] for r in members], dtype=np.float64)
+            out[name][variant] = {"n": int(len(rot)), "rotation_median_deg": float(np.median(rot)),
+                                  "within_5deg": int(np.count_nonzero(rot <= WITHIN_DEG)),
+                                  "rmsd_mean_mm": float(rmsd.mean())}
+    return out
+
+
+def _samples(folder: Path, n: int) -> list[Path]:
+    root = folder / "samples"
+    samples = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+    if not samples:
+        raise InputError(f"--dataset {folder}: no samples/<id>/ folders; give a dataset that toothbench "
+                         "generate or a suite wrote")
+    return samples[:n]
+
+
+def _tooth(sample: Path) -> int:
+    scene = sample / SampleFile.SCENE
+    try:
+        return int(json.loads(scene.read_text())["tooth"]["fdi"])
+    except (OSError, ValueError, KeyError, TypeError):
+        raise InputError(f"{scene}: no tooth.fdi; expected the scene.json a dataset sample holds") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", type=Path, action="append", required=True,
+                        help="a dataset folder (repeat)")
+    parser.add_argument("--samples", type=int, default=4, help="the first N samples of each dataset")
+    parser.add_argument("--method", choices=METHODS, default="shading-relief")
+    parser.add_argument("--n-samples", type=int, default=10000, help="evaluate's samples per surface")
+    parser.add_argument("--out", type=Path, required=True, help="JSON to write")
+    args = parser.parse_args(argv)
+    try:
+        cases = [(s, _tooth(s)) for d in args.dataset for s in _samples(d, args.samples)]
+    except InputError as error:
+        parser.error(str(error))
+    t0 = time.perf_counter()
+    rows = []
+    for sample, tooth in progress_bar(cases, desc="pose floor", unit="case"):
+        rows.append(run_case(sample, tooth=tooth, method=args.method, n_samples=args.n_samples))
+    report = {"method": args.method, "datasets": [str(d) for d in args.dataset], "rows": rows,
+              "summary": summarize(rows), "seconds": time.perf_counter() - t0}
+    atomic_write(args.out, json.dumps(report, indent=1))
+    for name, variants in report["summary"].items():
+        for variant, s in variants.items():
+            print(f"{name:4s} {variant:31s} n {s['n']:3d}  median {s['rotation_median_deg']:5.1f} deg  "
+                  f"within 5 deg {s['within_5deg']:3d}  RMSD {s['rmsd_mean_mm']:.3f} mm")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

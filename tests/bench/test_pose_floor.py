@@ -1,0 +1,56 @@
+"""bench/pose_floor.py: moving a surface between poses, the summary, and bad input, on known answers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from bench.pose_floor import VARIANTS, WITHIN_DEG, _samples, _tooth, main, moved_to, summarize
+from synth.core.errors import InputError
+from synth.core.transform import Similarity
+
+
+def test_moved_to_places_the_surface_by_the_other_pose():
+    rng = np.random.default_rng(3)
+    template = rng.normal(size=(50, 3))
+    start = Similarity(1.07, Rotation.from_rotvec([0.3, -0.2, 0.9]).as_matrix(), np.array([1.0, 2.0, 15.0]))
+    end = Similarity(0.95, Rotation.from_rotvec([-0.1, 0.4, 0.2]).as_matrix(), np.array([-1.0, 0.5, 14.0]))
+    placed = start.apply(template)
+    np.testing.assert_allclose(moved_to(placed, start, end), end.apply(template), atol=1e-12)
+    np.testing.assert_allclose(moved_to(placed, start, start), placed, atol=1e-12)
+
+
+def _row(tooth: int, rotations: dict[str, float]) -> dict:
+    return {"tooth": tooth, "variants": {v: {"rotation_deg": rotations.get(v, 1.0),
+                                             "rmsd_mm": 0.1 * tooth / 26} for v in VARIANTS}}
+
+
+def test_summary_counts_the_criterion_inclusively_and_groups_by_tooth():
+    rows = [_row(26, {"method": 2.0}), _row(26, {"method": WITHIN_DEG}), _row(26, {"method": 9.0}),
+            _row(45, {"method": 12.0})]
+    out = summarize(rows)
+    assert out["all"]["method"] == {"n": 4, "rotation_median_deg": pytest.approx((5.0 + 9.0) / 2),
+                                    "within_5deg": 2,
+                                    "rmsd_mean_mm": pytest.approx((0.3 + 0.1 * 45 / 26) / 4)}
+    assert out["26"]["method"]["rotation_median_deg"] == pytest.approx(5.0)
+    assert out["26"]["method"]["within_5deg"] == 2 and out["45"]["method"]["within_5deg"] == 0
+    assert out["45"]["oracle"]["n"] == 1 and set(out["all"]) == set(VARIANTS)
+
+
+def test_bad_datasets_are_named(tmp_path, capsys):
+    with pytest.raises(InputError, match="no samples/<id>/ folders"):
+        _samples(tmp_path, 4)
+    sample = tmp_path / "samples" / "000000"
+    sample.mkdir(parents=True)
+    assert _samples(tmp_path, 4) == [sample]
+    with pytest.raises(InputError, match="scene.json: no tooth.fdi"):
+        _tooth(sample)
+    (sample / "scene.json").write_text(json.dumps({"tooth": {"fdi": 45}}))
+    assert _tooth(sample) == 45
+    with pytest.raises(SystemExit):
+        main(["--dataset", str(tmp_path / "missing"), "--out", str(tmp_path / "x.json")])
+    assert "no samples/<id>/ folders" in capsys.readouterr().err
+    assert not (tmp_path / "x.json").exists()
