@@ -20,6 +20,13 @@ RMSD; surfaces in the ground truth's frame through inv(T_cam_world)):
 The summary gives, per variant and tooth, the cases, the median rotation, the count within 5 deg
 and the mean RMSD.
 
+With ``--tilt-grid``, also whether the shading pins the tilt when the shape is right: the ground
+truth's surface (tooth.ply) and the oracle's shape, each at the true pose, tilted about the
+camera's x and y axes through its centroid on a grid of +-10 deg in steps of 2 deg; the tilt of the
+lowest `recon.shading` energy (image.png undistorted, inside the undistorted mask, the nominal LED,
+as `shading-pose` scores) is how far the shading would move a right pose (``tilt`` in each row,
+``tilt_summary`` beside the summary). About 30 s more per case.
+
     python bench/pose_floor.py --dataset DIR [--dataset DIR ...] --samples 4 --out pose_floor.json
 """
 
@@ -31,8 +38,10 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import trimesh
+from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -41,6 +50,7 @@ from recon.learned_prior import FIT_OPTIONS, reconstruct_learned, refit  # noqa:
 from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
 from recon.reconstruction import parse_options  # noqa: E402
 from recon.relief import reconstruct_relief  # noqa: E402
+from recon.shading import ShadingTarget  # noqa: E402
 from recon.ssm.fit import UPRIGHT_DEG, fit_ssm  # noqa: E402
 from recon.subdivision import subdivide  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
@@ -59,6 +69,31 @@ VARIANTS = ("method", "oracle", "oracle_shape_from_method_pose", "oracle_shape_f
 METHODS = ("shading-relief", "shading-pose")
 #: The pose criterion, deg.
 WITHIN_DEG = 5.0
+#: ``--tilt-grid``'s tilts about the camera's x and y axes, deg.
+TILT_GRID_DEG = tuple(float(a) for a in np.arange(-10.0, 10.01, 2.0))
+
+
+def shading_tilt(target: ShadingTarget, vertices: np.ndarray, faces: np.ndarray,
+                 grid_deg: tuple[float, ...] = TILT_GRID_DEG) -> dict[str, float]:
+    """The tilt of `vertices` (camera frame, mm) about the camera's x and y axes through their
+    centroid, on the grid `grid_deg` x `grid_deg`, of the lowest shading energy: ``x_deg``,
+    ``y_deg``, their ``angle_deg`` (the rotation's angle) and the energies at no tilt and at the
+    best."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    centre = vertices.mean(axis=0)
+    grid = np.asarray(grid_deg, dtype=np.float64)
+    energies = np.array([[target.energy((vertices - centre) @ tilt(ax, ay).T + centre, faces) for ay in grid]
+                         for ax in grid])
+    i, j = np.unravel_index(int(np.argmin(energies)), energies.shape)
+    k = int(np.argmin(np.abs(grid)))                      # the grid's tilt nearest none
+    return {"x_deg": float(grid[i]), "y_deg": float(grid[j]),
+            "angle_deg": float(np.degrees(Rotation.from_matrix(tilt(grid[i], grid[j])).magnitude())),
+            "energy_untilted": float(energies[k, k]), "energy_best": float(energies[i, j])}
+
+
+def tilt(x_deg: float, y_deg: float) -> np.ndarray:
+    """The rotation by `x_deg` about the camera's x axis, then `y_deg` about its y axis."""
+    return Rotation.from_euler("xy", [x_deg, y_deg], degrees=True).as_matrix()
 
 
 def moved_to(vertices: np.ndarray, start: Similarity, end: Similarity) -> np.ndarray:
@@ -74,9 +109,10 @@ def _score(vertices: np.ndarray, faces: np.ndarray, camera: Camera, gt: trimesh.
     return {"rotation_deg": float(ev.pose.rotation_deg), "rmsd_mm": float(ev.metrics.rmsd_mm)}
 
 
-def run_case(sample: Path, *, tooth: int, method: str = "shading-relief", n_samples: int = 10000) -> dict:
+def run_case(sample: Path, *, tooth: int, method: str = "shading-relief", n_samples: int = 10000,
+             tilt_grid: bool = False) -> dict:
     """Every variant of the module docstring on one sample (image.png, camera.json, mask.png,
-    tooth.ply)."""
+    tooth.ply; with `tilt_grid` also the shading's tilts of the module docstring)."""
     sample = Path(sample)
     camera = Camera.load(sample / SampleFile.CAMERA)
     image = decode(sample / SampleFile.IMAGE)
@@ -115,8 +151,26 @@ def run_case(sample: Path, *, tooth: int, method: str = "shading-relief", n_samp
         "method_surface_at_true_pose": _score(moved_to(mesh.vertices, result.pose, pose_true),
                                               np.asarray(mesh.faces), camera, gt, n_samples),
     }
-    return {"sample": str(sample), "tooth": tooth, "method": method, "variants": rows,
-            "oracle_fit_rms_mm": float(oracle.rms_mm)}
+    out = {"sample": str(sample), "tooth": tooth, "method": method, "variants": rows,
+           "oracle_fit_rms_mm": float(oracle.rms_mm)}
+    if tilt_grid:
+        target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K)
+        truth = Similarity.from_matrix(camera.T_cam_world).apply(np.asarray(gt.vertices))
+        out["tilt"] = {"ground_truth": shading_tilt(target, truth, np.asarray(gt.faces)),
+                       "oracle_shape": shading_tilt(target, pose_true.apply(fine), fine_faces)}
+    return out
+
+
+def summarize_tilts(rows: list[dict]) -> dict:
+    """Per surface of ``--tilt-grid``: cases, median angle of the best tilt (deg), cases within
+    `WITHIN_DEG`."""
+    out = {}
+    for name in ("ground_truth", "oracle_shape"):
+        angles = np.array([r["tilt"][name]["angle_deg"] for r in rows if "tilt" in r], dtype=np.float64)
+        if len(angles):
+            out[name] = {"n": int(len(angles)), "angle_median_deg": float(np.median(angles)),
+                         "within_5deg": int(np.count_nonzero(angles <= WITHIN_DEG))}
+    return out
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -162,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samples", type=int, default=4, help="the first N samples of each dataset")
     parser.add_argument("--method", choices=METHODS, default="shading-relief")
     parser.add_argument("--n-samples", type=int, default=10000, help="evaluate's samples per surface")
+    parser.add_argument("--tilt-grid", action="store_true",
+                        help="also the shading's best tilt of the true surface and the oracle's shape")
     parser.add_argument("--out", type=Path, required=True, help="JSON to write")
     args = parser.parse_args(argv)
     try:
@@ -171,14 +227,20 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     rows = []
     for sample, tooth in progress_bar(cases, desc="pose floor", unit="case"):
-        rows.append(run_case(sample, tooth=tooth, method=args.method, n_samples=args.n_samples))
+        rows.append(run_case(sample, tooth=tooth, method=args.method, n_samples=args.n_samples,
+                             tilt_grid=args.tilt_grid))
     report = {"method": args.method, "datasets": [str(d) for d in args.dataset], "rows": rows,
               "summary": summarize(rows), "seconds": time.perf_counter() - t0}
+    if args.tilt_grid:
+        report["tilt_summary"] = summarize_tilts(rows)
     atomic_write(args.out, json.dumps(report, indent=1))
     for name, variants in report["summary"].items():
         for variant, s in variants.items():
             print(f"{name:4s} {variant:31s} n {s['n']:3d}  median {s['rotation_median_deg']:5.1f} deg  "
                   f"within 5 deg {s['within_5deg']:3d}  RMSD {s['rmsd_mean_mm']:.3f} mm")
+    for name, t in report.get("tilt_summary", {}).items():
+        print(f"tilt {name:13s} n {t['n']:3d}  median {t['angle_median_deg']:5.1f} deg  within 5 deg "
+              f"{t['within_5deg']:3d}")
     print(f"wrote {args.out}")
     return 0
 

@@ -54,3 +54,30 @@ def test_bad_datasets_are_named(tmp_path, capsys):
         main(["--dataset", str(tmp_path / "missing"), "--out", str(tmp_path / "x.json")])
     assert "no samples/<id>/ folders" in capsys.readouterr().err
     assert not (tmp_path / "x.json").exists()
+
+
+def test_shading_tilt_finds_the_tilt_of_the_image_s_surface():
+    from bench.pose_floor import shading_tilt, summarize_tilts, tilt
+    from tests.recon.test_relief import K, LED, _sphere, _target
+
+    from recon.shading import ShadingTarget
+
+    mesh = _sphere(bump_mm=0.6)
+    vertices = np.asarray(mesh.vertices)
+    centre = vertices.mean(axis=0)
+    tilted = mesh.copy()
+    tilted.vertices = (vertices - centre) @ tilt(4.0, -2.0).T + centre
+    target = _target(tilted)
+    assert isinstance(target, ShadingTarget) and target.led.tolist() == list(LED) and K.shape == (3, 3)
+    found = shading_tilt(target, vertices, np.asarray(mesh.faces))
+    assert (found["x_deg"], found["y_deg"]) == (4.0, -2.0)
+    assert found["energy_best"] < 1e-2 < found["energy_untilted"]
+    assert found["angle_deg"] == pytest.approx(np.degrees(np.arccos((np.trace(tilt(4.0, -2.0)) - 1) / 2)))
+    # the image's own surface is its best tilt
+    assert shading_tilt(target, np.asarray(tilted.vertices), np.asarray(mesh.faces))["angle_deg"] == 0.0
+    rows = [{"tilt": {"ground_truth": {"angle_deg": a}, "oracle_shape": {"angle_deg": 2 * a}}}
+            for a in (0.0, 2.0, 2.8, 6.0)]
+    assert summarize_tilts(rows) == {"ground_truth": {"n": 4, "angle_median_deg": pytest.approx(2.4),
+                                                      "within_5deg": 3},
+                                     "oracle_shape": {"n": 4, "angle_median_deg": pytest.approx(4.8),
+                                                      "within_5deg": 2}}
