@@ -296,25 +296,28 @@ def _reconstruct_views(args: argparse.Namespace, image_path: Path, camera_path: 
     if prompt is not None:
         raise InputError(f"--prompt is for one image; {args.method} takes every view's mask.png (the "
                          "segmenter's prompt is each mask's centroid)")
-    folders = list(args.other_view)
-    if not folders and args.sample is not None and (args.sample / SIBLINGS_DIR).is_dir():
-        folders = [o.sample for o in SampleInputs.from_folder(args.sample).others]
-    if not folders:
+    if args.other_view:
+        others = []
+        for folder in args.other_view:
+            if not folder.is_dir():
+                raise InputError(f"--other-view {folder} is not a folder; expected one holding image.png, "
+                                 "camera.json and mask.png")
+            others.append(SampleInputs(folder, folder / SampleFile.IMAGE, folder / SampleFile.CAMERA,
+                                       folder / SampleFile.MASK, {}, args.tooth, None))
+    elif args.sample is not None and (args.sample / SIBLINGS_DIR).is_dir():
+        others = list(SampleInputs.from_folder(args.sample, tooth=args.tooth).others)
+    else:
         raise InputError(f"{args.method} needs the same tooth seen from another endoscope pose: give "
                          "--other-view FOLDER (image.png, camera.json, mask.png)")
-    others = []
-    for view, folder in enumerate(folders, start=2):
-        if not folder.is_dir():
-            raise InputError(f"--other-view {folder} is not a folder; expected one holding image.png, "
-                             "camera.json and mask.png")
-        others.append(SampleInputs(folder, folder / SampleFile.IMAGE, folder / SampleFile.CAMERA,
-                                   folder / SampleFile.MASK, {}, args.tooth, view))
+    if mask_path is None:
+        raise InputError(f"{args.method} needs every view's mask.png (the segmenter's prompt is its "
+                         "centroid): give --mask MASK.png with --image")
     for files in [(image_path, camera_path, mask_path)] + [(o.image, o.camera, o.mask) for o in others]:
-        for path, what in zip(files, ("image", "camera.json", "mask.png (every view's mask: the prompt)")):
-            if path is None or not Path(path).is_file():
-                raise InputError(f"{args.method}: {path or 'no mask'}: missing; each view needs its {what}")
+        for path, what in zip(files, ("image", "camera.json", "mask.png (the segmenter's prompt)")):
+            if not Path(path).is_file():
+                raise InputError(f"{args.method}: {path}: missing; each view needs its {what}")
     inputs = SampleInputs(args.sample or Path(image_path).parent, image_path, camera_path, mask_path, {},
-                          args.tooth, 1, tuple(others))
+                          args.tooth, None, tuple(others))
     method = get_method(args.method)
     method_options = {"ssm": args.ssm, **options}
     method.check_options(method_options, tooth=args.tooth)

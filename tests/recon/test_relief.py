@@ -332,7 +332,9 @@ def test_reconstruct_runs_two_view_relief_on_the_other_view_s_folder(toy_ssm, tm
     for args, match in (([str(tmp_path / "alone")], "needs the same tooth seen from another"),
                         ([str(tmp_path / "alone"), "--other-view", str(tmp_path / "view2")],
                          "view2/mask.png: missing"),
-                        ([str(tmp_path / "in1"), "--prompt", "640,360"], "--prompt is for one image")):
+                        ([str(tmp_path / "in1"), "--prompt", "640,360"], "--prompt is for one image"),
+                        (["--image", str(alone / "image.png"), "--camera", str(alone / "camera.json"),
+                          "--other-view", str(tmp_path / "in1" / "views" / "2")], "give --mask")):
         capsys.readouterr()
         assert main(["reconstruct", *args, "--out", str(tmp_path / "x.ply"), *common]) == 2
         assert match in capsys.readouterr().err
