@@ -50,9 +50,8 @@ from recon.learned_prior import FIT_OPTIONS, reconstruct_learned, refit  # noqa:
 from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
 from recon.reconstruction import parse_options  # noqa: E402
 from recon.relief import reconstruct_relief  # noqa: E402
-from recon.shading import ShadingTarget  # noqa: E402
+from recon.shading import ShadingTarget, shape_vertices  # noqa: E402
 from recon.ssm.fit import UPRIGHT_DEG, fit_ssm  # noqa: E402
-from recon.subdivision import subdivide  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
 from synth.core.errors import InputError  # noqa: E402
@@ -131,11 +130,10 @@ def run_case(sample: Path, *, tooth: int, method: str = "shading-relief", n_samp
     pose_true = Similarity.from_matrix(camera.T_cam_world).compose(
         Similarity(oracle.scale, oracle.rotation, oracle.translation))
     sd = np.sqrt(np.maximum(ssm.variances[:k], 1e-12))
-    robust = parse_options("proposed", {}).occlusion_px
-    levels = parse_options("proposed", {}).subdivide
-    fine, fine_faces = ssm.shape(b_true), ssm.faces
-    for _ in range(levels):                     # subdivided as the methods' outputs are
-        fine, fine_faces = subdivide(fine, fine_faces)
+    defaults = parse_options("proposed", {})
+    robust, levels = defaults.occlusion_px, defaults.subdivide
+    # the oracle's shape in its own frame, subdivided as the methods' outputs are
+    fine, fine_faces = shape_vertices(ssm, b_true, Similarity.identity(), levels=levels)
 
     def oracle_at(pose: Similarity) -> dict[str, float]:
         return _score(pose.apply(fine), fine_faces, camera, gt, n_samples)

@@ -373,11 +373,17 @@ def _split(options: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
 
 
 def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, Any], *, tooth: int | None,
-                       oracle_mask: np.ndarray | None = None, prompt: tuple[float, float] | None = None):
+                       oracle_mask: np.ndarray | None = None, prompt: tuple[float, float] | None = None,
+                       other_views: Sequence[tuple[np.ndarray, Camera, np.ndarray, np.ndarray]] = ()):
     """``shading-relief`` on one image: ``shading-pose`` (`recon.learned_prior.reconstruct_learned`
     with ``align = "shading"``, ``refit_from`` defaulting to `POSE_REFIT_FROM`), then its output surface
     refined by `ShadingRelief` against the undistorted image inside the segmentation, the LED at the
     method's ``led_mm``.
+
+    With `other_views` (each (image, Camera, oracle mask, (4, 4) motion from this camera's frame into
+    its own), `recon.learned_prior.reconstruct_learned`'s), their shading also scores the candidate
+    poses and enters the relief, each view seen through its motion (``two-view-relief`` with
+    ``base = "shading-pose"``).
 
     Returns
     -------
@@ -398,13 +404,16 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
     settings, rest = _split(options)
     given = "sigma_scale" in rest
     rest = {"prior": PRIOR, "sigma_scale": 1.0, "refit_from": POSE_REFIT_FROM, **rest}
+    targets: list[ShadingTarget] = []
     result, sigma, info = reconstruct_learned(image, camera, {**rest, "align": "shading"}, tooth=tooth,
-                                              oracle_mask=oracle_mask, prompt=prompt)
+                                              oracle_mask=oracle_mask, prompt=prompt,
+                                              other_views=other_views, targets_out=targets)
     sigma = _scaled(sigma, info, given, rest["sigma_scale"])
     t = time.perf_counter()
     led = {"led_mm": rest["led_mm"]} if "led_mm" in rest else {}      # else ShadingTarget's nominal LED
     target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K, **led)
-    return _refined(result, info, target, [], settings, t), sigma, info
+    others = [(view_target, view[3]) for view_target, view in zip(targets, other_views)]
+    return _refined(result, info, target, others, settings, t), sigma, info
 
 
 def sigma_scale_for(info: Mapping[str, Any]) -> float:
@@ -496,7 +505,8 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
     settings, rest = _split(options)
     base, rest = _base(rest)
     if base == "shading-pose":
-        return _relief_from_shading_pose(primary, others, rest, settings, tooth=tooth, views=views)
+        return _relief_from_shading_pose(primary, others, {k: v for k, v in options.items() if k != "base"},
+                                         tooth=tooth, views=views)
     given = "sigma_scale" in rest
     rest = {"prior": PRIOR, "sigma_scale": 1.0, **rest}
     fits: list = []
@@ -534,26 +544,19 @@ def _base(rest: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
     return str(base), rest
 
 
-def _relief_from_shading_pose(primary, others, rest: dict[str, Any], settings: dict[str, Any], *,
-                              tooth: int | None, views: Sequence[int | None] | None):
-    """`reconstruct_two_view_relief` with ``base = "shading-pose"``."""
+def _relief_from_shading_pose(primary, others, options: Mapping[str, Any], *, tooth: int | None,
+                              views: Sequence[int | None] | None):
+    """`reconstruct_two_view_relief` with ``base = "shading-pose"``: `reconstruct_relief` on the
+    primary view with the others through the cameras' motion."""
     if not others:
         raise InputError("two-view-relief needs at least one other view of the same tooth; none was given")
-    given = "sigma_scale" in rest
-    rest = {"prior": PRIOR, "sigma_scale": 1.0, "refit_from": POSE_REFIT_FROM, **rest, "align": "shading"}
     image, camera, mask = primary
     motions = [relative_motion(camera, view_camera) for _, view_camera, _ in others]
-    targets: list[ShadingTarget] = []
-    result, sigma, info = reconstruct_learned(
-        image, camera, rest, tooth=tooth, oracle_mask=mask,
-        other_views=[(*view, motion) for view, motion in zip(others, motions)], targets_out=targets)
-    sigma = _scaled(sigma, info, given, rest["sigma_scale"])
-    t = time.perf_counter()
-    led = {"led_mm": rest["led_mm"]} if "led_mm" in rest else {}
-    target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K, **led)
+    result, sigma, info = reconstruct_relief(image, camera, options, tooth=tooth, oracle_mask=mask,
+                                             other_views=[(*v, m) for v, m in zip(others, motions)])
     info.update(base="shading-pose", views=list(views) if views is not None else [None] * (1 + len(others)),
                 motion_rotation_deg=[_angle_deg(m[:3, :3]) for m in motions])
-    return _refined(result, info, target, list(zip(targets, motions)), settings, t), sigma, info
+    return result, sigma, info
 
 
 @register_method("two-view-relief")
