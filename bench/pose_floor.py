@@ -50,7 +50,7 @@ from recon.learned_prior import FIT_OPTIONS, reconstruct_learned, refit  # noqa:
 from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
 from recon.reconstruction import parse_options  # noqa: E402
 from recon.relief import reconstruct_relief  # noqa: E402
-from recon.shading import ShadingTarget, shape_vertices  # noqa: E402
+from recon.shading import ShadingTarget, shape_vertices, tilt  # noqa: E402
 from recon.ssm.fit import UPRIGHT_DEG, fit_ssm  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
@@ -88,11 +88,6 @@ def shading_tilt(target: ShadingTarget, vertices: np.ndarray, faces: np.ndarray,
     return {"x_deg": float(grid[i]), "y_deg": float(grid[j]),
             "angle_deg": float(np.degrees(Rotation.from_matrix(tilt(grid[i], grid[j])).magnitude())),
             "energy_untilted": float(energies[k, k]), "energy_best": float(energies[i, j])}
-
-
-def tilt(x_deg: float, y_deg: float) -> np.ndarray:
-    """The rotation by `x_deg` about the camera's x axis, then `y_deg` about its y axis."""
-    return Rotation.from_euler("xy", [x_deg, y_deg], degrees=True).as_matrix()
 
 
 def moved_to(vertices: np.ndarray, start: Similarity, end: Similarity) -> np.ndarray:

@@ -69,7 +69,7 @@ import trimesh
 
 from recon.learned_prior import AUTO, LearnedPriorMethod, reconstruct_learned
 from recon.method_registry import register_method
-from recon.shading import ShadingTarget
+from recon.shading import ShadingTarget, shading_tilt_estimate, tilt_about
 from recon.two_view import TwoViewMethod, _angle_deg, reconstruct_two_view, relative_motion
 from synth.core.camera import Camera
 from synth.core.errors import InputError
@@ -77,7 +77,7 @@ from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
 
 __all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "SIGMA_SCALES", "POSE_REFIT_FROM",
-           "PRIOR", "OPTIONS", "sigma_scale_for", "reconstruct_relief", "reconstruct_two_view_relief",
+           "PRIOR", "OPTIONS", "TILT_GAIN", "TILT_STEP_DEG", "sigma_scale_for", "reconstruct_relief", "reconstruct_two_view_relief",
            "ShadingReliefMethod", "TwoViewReliefMethod"]
 
 #: Rings of faces kept around those the pixels see (`ShadingRelief`).
@@ -110,6 +110,11 @@ POSE_REFIT_FROM = "alignment"
 #: ``builtin-ssm`` (better than ``builtin`` in 30 of 48), ``two-view-relief`` 0.190 against 0.202
 #: and 0.215 (32 of 48); bench/FINDINGS.md, "A prior chosen per case".
 PRIOR = "auto"
+#: The default ``tilt_gain``: the share of the shading's tilt estimate (`recon.shading.shading_tilt_estimate`
+#: on the start, `TILT_STEP_DEG`) applied to the start before the relief; 0 leaves the start as it is.
+TILT_GAIN = 0.0
+#: The step of the 3 x 3 tilt grid the estimate fits, deg.
+TILT_STEP_DEG = 4.0
 #: What ``two-view-relief`` refines (`reconstruct_two_view_relief`), and its default.
 BASES = ("two-view", "shading-pose")
 BASE = "two-view"
@@ -372,6 +377,31 @@ def _split(options: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     return keywords, rest
 
 
+def _tilt_gain(options: Mapping[str, Any]) -> tuple[float, dict[str, Any]]:
+    """(``tilt_gain``, checked; the other options)."""
+    rest = dict(options)
+    gain = rest.pop("tilt_gain", TILT_GAIN)
+    if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not 0.0 <= float(gain) <= 1.0:
+        raise InputError(f"shading-relief option tilt_gain: {gain!r}; expected a number from 0 (the start's "
+                         "tilt kept) to 1 (the shading's whole tilt estimate applied)")
+    return float(gain), rest
+
+
+def _tilted(result, info: dict[str, Any], target: ShadingTarget, gain: float):
+    """`result` turned by `gain` times the shading's tilt estimate of its surface about the surface's
+    centroid (its pose composed with the same motion); `info` gets ``tilt``."""
+    t0 = time.perf_counter()
+    mesh = result.mesh
+    x_deg, y_deg = shading_tilt_estimate(target, mesh.vertices, mesh.faces, step_deg=TILT_STEP_DEG)
+    vertices, motion = tilt_about(mesh.vertices, gain * x_deg, gain * y_deg)
+    info["tilt"] = {"estimate_x_deg": x_deg, "estimate_y_deg": y_deg, "gain": gain,
+                    "applied_deg": motion.rotation_deg, "step_deg": TILT_STEP_DEG}
+    pose = motion.compose(result.pose)
+    info["pose"] = pose.matrix.tolist()
+    info["timings"]["tilt"] = time.perf_counter() - t0
+    return replace(result, mesh=trimesh.Trimesh(vertices, np.asarray(mesh.faces), process=False), pose=pose)
+
+
 def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, Any], *, tooth: int | None,
                        oracle_mask: np.ndarray | None = None, prompt: tuple[float, float] | None = None,
                        other_views: Sequence[tuple[np.ndarray, Camera, np.ndarray, np.ndarray]] = ()):
@@ -402,6 +432,7 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
         For an unknown or malformed option (the relief's or ``shading-pose``'s).
     """
     settings, rest = _split(options)
+    gain, rest = _tilt_gain(rest)
     given = "sigma_scale" in rest
     rest = {"prior": PRIOR, "sigma_scale": 1.0, "refit_from": POSE_REFIT_FROM, **rest}
     targets: list[ShadingTarget] = []
@@ -413,6 +444,9 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
     led = {"led_mm": rest["led_mm"]} if "led_mm" in rest else {}      # else ShadingTarget's nominal LED
     target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K, **led)
     others = [(view_target, view[3]) for view_target, view in zip(targets, other_views)]
+    if gain > 0:
+        result = _tilted(result, info, target, gain)
+        t += info["timings"]["tilt"]                       # the relief's own seconds exclude the tilt's
     return _refined(result, info, target, others, settings, t), sigma, info
 
 
@@ -467,6 +501,7 @@ class ShadingReliefMethod(LearnedPriorMethod):
 
     def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
         _, rest = _split(options)
+        _, rest = _tilt_gain(rest)
         super().check_options({"prior": PRIOR, **rest, "align": "shading"}, tooth=tooth)
 
     def reconstruct(self, image: np.ndarray, camera: Camera, options: Mapping[str, Any], *, tooth: int | None,
@@ -535,6 +570,9 @@ def _base(rest: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
     base = rest.pop("base", BASE)
     if base not in BASES:
         raise InputError(f"two-view-relief option base: {base!r}; expected one of {list(BASES)}")
+    if base == "two-view" and "tilt_gain" in rest:
+        raise InputError("two-view-relief option tilt_gain: it belongs to base = \"shading-pose\" (shading-"
+                         "relief's start); the joint silhouette fit of base = \"two-view\" takes no tilt")
     if base == "shading-pose":
         for name in TWO_VIEW_ONLY:
             if name in rest:
@@ -570,6 +608,7 @@ class TwoViewReliefMethod(TwoViewMethod):
         _, rest = _split(options)
         base, rest = _base(rest)
         if base == "shading-pose":
+            _, rest = _tilt_gain(rest)
             LearnedPriorMethod().check_options({"prior": PRIOR, **rest, "align": "shading"}, tooth=tooth)
         else:
             super().check_options({"prior": PRIOR, **rest}, tooth=tooth)

@@ -42,6 +42,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from recon.ssm.model import SSM
 from recon.subdivision import subdivide
@@ -50,7 +51,7 @@ from synth.core.errors import InputError
 from synth.core.surface import Surface
 from synth.core.transform import Similarity
 
-__all__ = ["ShadingTarget", "shape_vertices", "shading_energies"]
+__all__ = ["ShadingTarget", "shape_vertices", "shading_energies", "tilt", "tilt_about", "shading_tilt_estimate"]
 
 _LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
@@ -156,3 +157,40 @@ def shading_energies(target: ShadingTarget, ssm: SSM, poses: Sequence[Similarity
     """The shading energy of the shape `b` (default: the mean) at each of `poses`."""
     b = np.zeros(0) if b is None else np.asarray(b, dtype=np.float64)
     return np.array([target.energy(*shape_vertices(ssm, b, pose, levels=levels)) for pose in poses])
+
+
+def tilt(x_deg: float, y_deg: float) -> np.ndarray:
+    """The rotation by `x_deg` about the camera's x axis, then `y_deg` about its y axis (3x3)."""
+    return Rotation.from_euler("xy", [x_deg, y_deg], degrees=True).as_matrix()
+
+
+def tilt_about(vertices: np.ndarray, x_deg: float, y_deg: float) -> tuple[np.ndarray, Similarity]:
+    """`vertices` (camera frame) tilted by `tilt` about their centroid, and that motion."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    centre = vertices.mean(axis=0)
+    rotation = tilt(x_deg, y_deg)
+    motion = Similarity(1.0, rotation, centre - rotation @ centre)
+    return motion.apply(vertices), motion
+
+
+def shading_tilt_estimate(target: ShadingTarget, vertices: np.ndarray, faces: np.ndarray, *,
+                          step_deg: float) -> tuple[float, float]:
+    """Where the shading energy of a surface (camera frame) is lowest against a tilt about its
+    centroid: the energies on the 3 x 3 grid of tilts (-step, 0, step) about the camera's x and y
+    axes (`tilt`), a quadratic in the two angles fitted to them by least squares, and its minimum
+    (x_deg, y_deg). Where the quadratic has no minimum, or its minimum lies more than 3 steps out,
+    the grid's lowest tilt instead."""
+    if not step_deg > 0:
+        raise InputError(f"tilt step {step_deg!r} deg: expected a number above 0")
+    grid = np.array([-step_deg, 0.0, step_deg])
+    x, y = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))
+    energies = np.array([target.energy(tilt_about(vertices, ax, ay)[0], faces) for ax, ay in zip(x, y)])
+    design = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], axis=1)
+    c = np.linalg.lstsq(design, energies, rcond=None)[0]
+    hessian = np.array([[2.0 * c[3], c[5]], [c[5], 2.0 * c[4]]])
+    lowest = int(np.argmin(energies))
+    if np.all(np.linalg.eigvalsh(hessian) > 0):
+        minimum = -np.linalg.solve(hessian, c[1:3])
+        if np.all(np.abs(minimum) <= 3.0 * step_deg):
+            return float(minimum[0]), float(minimum[1])
+    return float(x[lowest]), float(y[lowest])

@@ -339,3 +339,31 @@ def test_reconstruct_runs_two_view_relief_on_the_other_view_s_folder(toy_ssm, tm
         assert main(["reconstruct", *args, "--out", str(tmp_path / "x.ply"), *common]) == 2
         assert match in capsys.readouterr().err
     assert not (tmp_path / "x.ply").exists()
+
+
+def test_tilt_gain_turns_shading_pose_s_start_by_the_shading_s_tilt(toy_ssm, tmp_path):  # noqa: F811
+    from recon.shading import tilt
+    from recon.two_view import _angle_deg
+
+    _sample_folder(toy_ssm, tmp_path)
+    _prior(toy_ssm).save(tmp_path / "prior.json")
+    options = {"ssm": str(tmp_path / "ssm.npz"), "prior": str(tmp_path / "prior.json"),
+               "segmenter": "oracle", "subdivide": 1, "inject": False, "candidates": 3, "relief_iterations": 2}
+    inputs = SampleInputs.from_folder(tmp_path / "in", tooth=26)
+    method = get_method("shading-relief")
+    plain = method(inputs, tmp_path / "plain.ply", options=options)
+    turned = method(inputs, tmp_path / "turned.ply", options={**options, "tilt_gain": 0.5})
+    assert "tilt" not in plain.info
+    t = turned.info["tilt"]
+    assert t["gain"] == 0.5 and t["step_deg"] == 4.0 and "tilt" in turned.timings
+    # the start turned about the camera's x and y axes by half the estimate: the pose composed with it
+    rotation = tilt(0.5 * t["estimate_x_deg"], 0.5 * t["estimate_y_deg"])
+    assert t["applied_deg"] == pytest.approx(_angle_deg(rotation), abs=1e-9)
+    before, after = (np.asarray(r.info["pose"])[:3, :3] for r in (plain, turned))
+    np.testing.assert_allclose(after, rotation @ before, atol=1e-9)
+    assert turned.info["shading_chosen"] == plain.info["shading_chosen"]
+    for bad in (-0.1, 1.5, "half", True):
+        with pytest.raises(InputError, match="tilt_gain"):
+            method.check_options({**options, "tilt_gain": bad}, tooth=26)
+    with pytest.raises(InputError, match="tilt_gain: it belongs to base"):
+        get_method("two-view-relief").check_options({**options, "tilt_gain": 0.5}, tooth=26)

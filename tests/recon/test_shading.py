@@ -102,3 +102,72 @@ def test_shading_target_errors_name_what_was_expected():
     tiny[300:306, 600:606] = True
     with pytest.raises(InputError, match="usable pixels"):
         ShadingTarget(image, tiny, OV9734_K)
+
+
+class _TiltEnergy:
+    """A stand-in for a ShadingTarget whose energy is a known function of the tilt (about the camera's
+    x and y axes through the centroid) that carries `reference` onto the given vertices."""
+
+    def __init__(self, reference: np.ndarray, energy):
+        self.reference = np.asarray(reference, dtype=np.float64)
+        self.function = energy
+        self.calls = 0
+
+    def energy(self, vertices, faces):
+        self.calls += 1
+        a = self.reference - self.reference.mean(axis=0)
+        b = np.asarray(vertices) - np.asarray(vertices).mean(axis=0)
+        rotation, _ = Rotation.align_vectors(b, a)
+        x_deg, y_deg, _ = rotation.as_euler("xyz", degrees=True)
+        return self.function(x_deg, y_deg)
+
+
+def _points():
+    return np.random.default_rng(5).normal(size=(40, 3)) * [3.0, 2.0, 1.0] + [0.5, -0.3, 20.0]
+
+
+def test_tilt_about_turns_the_surface_about_its_centroid():
+    from recon.shading import tilt, tilt_about
+
+    v = _points()
+    turned, motion = tilt_about(v, 3.0, -2.0)
+    np.testing.assert_allclose(turned.mean(axis=0), v.mean(axis=0), atol=1e-12)
+    np.testing.assert_allclose(motion.apply(v), turned, atol=1e-12)
+    np.testing.assert_allclose(tilt(3.0, -2.0), Rotation.from_euler("xy", [3.0, -2.0], degrees=True).as_matrix())
+    np.testing.assert_allclose(turned - turned.mean(axis=0), (v - v.mean(axis=0)) @ tilt(3.0, -2.0).T, atol=1e-12)
+
+
+def test_the_tilt_estimate_is_the_minimum_of_the_fitted_quadratic():
+    from recon.shading import shading_tilt_estimate
+
+    v = _points()
+    # an exact quadratic: the 3 x 3 grid's fit is exact, its minimum the function's own (2.5, -1.5)
+    target = _TiltEnergy(v, lambda x, y: 1.0 + (x - 2.5) ** 2 + 2.0 * (y + 1.5) ** 2 + 0.5 * (x - 2.5) * (y + 1.5))
+    x, y = shading_tilt_estimate(target, v, None, step_deg=4.0)
+    assert (x, y) == (pytest.approx(2.5, abs=1e-6), pytest.approx(-1.5, abs=1e-6)) and target.calls == 9
+    # no minimum (a saddle): the grid's lowest tilt
+    saddle = _TiltEnergy(v, lambda x, y: (x - 1.0) ** 2 - (y - 1.0) ** 2)
+    assert shading_tilt_estimate(saddle, v, None, step_deg=4.0) == (pytest.approx(0.0, abs=1e-9),
+                                                                   pytest.approx(-4.0, abs=1e-9))
+    # a minimum more than 3 steps out: the grid's lowest tilt
+    far = _TiltEnergy(v, lambda x, y: (x - 20.0) ** 2 + y ** 2)
+    assert shading_tilt_estimate(far, v, None, step_deg=4.0) == (pytest.approx(4.0, abs=1e-9),
+                                                                pytest.approx(0.0, abs=1e-9))
+    with pytest.raises(InputError, match="tilt step"):
+        shading_tilt_estimate(target, v, None, step_deg=0.0)
+
+
+def test_the_tilt_estimate_finds_a_rendered_surface_s_tilt():
+    from recon.shading import shading_tilt_estimate, tilt_about
+    from tests.recon.test_relief import _sphere, _target
+
+    mesh = _sphere(bump_mm=0.6)
+    truth, _ = tilt_about(mesh.vertices, 2.5, -1.5)
+    target = _target(trimesh.Trimesh(truth, mesh.faces, process=False))
+    x, y = shading_tilt_estimate(target, np.asarray(mesh.vertices), np.asarray(mesh.faces), step_deg=4.0)
+    # within a quarter of the grid's step: the energy is an RMS, a cone near its zero, which the
+    # quadratic only approximates
+    assert abs(x - 2.5) < 1.0 and abs(y + 1.5) < 1.0
+    # from the image's own surface: no tilt
+    x0, y0 = shading_tilt_estimate(target, truth, np.asarray(mesh.faces), step_deg=4.0)
+    assert abs(x0) < 0.5 and abs(y0) < 0.5
