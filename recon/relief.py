@@ -44,6 +44,17 @@ but a worse shape on that real crown (0.171 mm against 0.160, better in 8 of 48)
 stays; on the test suites its pose was nearer on procedural teeth only, and its shape worse on
 the real crowns and SSM samples (bench/FINDINGS.md, "two-view-relief from the shading's pose").
 
+With ``tilt_gain = g`` (an option, 0 and off by default) the start is first turned about its
+centroid by g times the shading's tilt estimate (`recon.shading.shading_tilt_estimate`: the minimum
+of a quadratic fitted to the start's energies on a 3 x 3 grid of tilts `TILT_STEP_DEG` apart about
+the camera's x and y axes; 9 energies, about 0.4 s). The outline hardly changes with a tilt, which
+is most of the pose error left on SSM-like teeth; the estimate correlates with the start's true tilt
+error (0.53 / 0.67 about x / y on 32 validation cases of SSM samples) but overshoots it, hence the
+gain, 0.5 on two validation splits. There it brought more SSM-like cases within 5 degrees (22
+against 20 of 32 on the split it was not chosen on, 24 against 18 on the other) at about the same
+RMSD (-0.008 to +0.003 mm per kind), too little to move the default (bench/FINDINGS.md, "The tilt
+from the shading of the start").
+
 What the model leaves out (albedo variation, interreflection, the enamel's non-Lambertian lobe)
 the relief will try to explain with geometry: a stained fissure is read as a deeper one. The bound
 and the smoothness keep that in check; the validation split measures what is left.
@@ -77,7 +88,8 @@ from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
 
 __all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "SIGMA_SCALES", "POSE_REFIT_FROM",
-           "PRIOR", "OPTIONS", "TILT_GAIN", "TILT_STEP_DEG", "sigma_scale_for", "reconstruct_relief", "reconstruct_two_view_relief",
+           "PRIOR", "OPTIONS", "TILT_GAIN", "TILT_STEP_DEG", "sigma_scale_for", "reconstruct_relief",
+           "reconstruct_two_view_relief",
            "ShadingReliefMethod", "TwoViewReliefMethod"]
 
 #: Rings of faces kept around those the pixels see (`ShadingRelief`).
@@ -410,6 +422,9 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
     refined by `ShadingRelief` against the undistorted image inside the segmentation, the LED at the
     method's ``led_mm``.
 
+    With ``tilt_gain`` above 0 the start is turned by that share of the shading's tilt estimate before
+    the relief (module docstring; ``tilt`` in `info`, the pose composed with the turn).
+
     With `other_views` (each (image, Camera, oracle mask, (4, 4) motion from this camera's frame into
     its own), `recon.learned_prior.reconstruct_learned`'s), their shading also scores the candidate
     poses and enters the relief, each view seen through its motion (``two-view-relief`` with
@@ -494,8 +509,9 @@ def _refined(result, info: dict[str, Any], target: ShadingTarget, others: list, 
 class ShadingReliefMethod(LearnedPriorMethod):
     """``shading-relief``: ``shading-pose``, then a bounded relief refined by the shading (module
     docstring). Options: ``shading-pose``'s (``sigma_scale`` defaults to the prior's, `SIGMA_SCALES`,
-    ``refit_from`` to `POSE_REFIT_FROM`), and `OPTIONS` (``relief_smooth``, ``relief_magnitude``,
-    ``relief_h_max_mm``, ``relief_iterations``, ``relief_step_mm``; defaults `DEFAULTS`)."""
+    ``refit_from`` to `POSE_REFIT_FROM`), `OPTIONS` (``relief_smooth``, ``relief_magnitude``,
+    ``relief_h_max_mm``, ``relief_iterations``, ``relief_step_mm``; defaults `DEFAULTS`) and
+    ``tilt_gain`` (0 to 1, default `TILT_GAIN`)."""
 
     name = "shading-relief"
 

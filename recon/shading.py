@@ -51,7 +51,8 @@ from synth.core.errors import InputError
 from synth.core.surface import Surface
 from synth.core.transform import Similarity
 
-__all__ = ["ShadingTarget", "shape_vertices", "shading_energies", "tilt", "tilt_about", "shading_tilt_estimate"]
+__all__ = ["ShadingTarget", "shape_vertices", "shading_energies", "tilt", "tilt_about",
+           "shading_tilt_estimate"]
 
 _LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 

@@ -348,7 +348,8 @@ def test_tilt_gain_turns_shading_pose_s_start_by_the_shading_s_tilt(toy_ssm, tmp
     _sample_folder(toy_ssm, tmp_path)
     _prior(toy_ssm).save(tmp_path / "prior.json")
     options = {"ssm": str(tmp_path / "ssm.npz"), "prior": str(tmp_path / "prior.json"),
-               "segmenter": "oracle", "subdivide": 1, "inject": False, "candidates": 3, "relief_iterations": 2}
+               "segmenter": "oracle", "subdivide": 1, "inject": False, "candidates": 3,
+               "relief_iterations": 2}
     inputs = SampleInputs.from_folder(tmp_path / "in", tooth=26)
     method = get_method("shading-relief")
     plain = method(inputs, tmp_path / "plain.ply", options=options)

@@ -133,8 +133,10 @@ def test_tilt_about_turns_the_surface_about_its_centroid():
     turned, motion = tilt_about(v, 3.0, -2.0)
     np.testing.assert_allclose(turned.mean(axis=0), v.mean(axis=0), atol=1e-12)
     np.testing.assert_allclose(motion.apply(v), turned, atol=1e-12)
-    np.testing.assert_allclose(tilt(3.0, -2.0), Rotation.from_euler("xy", [3.0, -2.0], degrees=True).as_matrix())
-    np.testing.assert_allclose(turned - turned.mean(axis=0), (v - v.mean(axis=0)) @ tilt(3.0, -2.0).T, atol=1e-12)
+    np.testing.assert_allclose(tilt(3.0, -2.0),
+                               Rotation.from_euler("xy", [3.0, -2.0], degrees=True).as_matrix())
+    np.testing.assert_allclose(turned - turned.mean(axis=0), (v - v.mean(axis=0)) @ tilt(3.0, -2.0).T,
+                               atol=1e-12)
 
 
 def test_the_tilt_estimate_is_the_minimum_of_the_fitted_quadratic():
@@ -142,7 +144,8 @@ def test_the_tilt_estimate_is_the_minimum_of_the_fitted_quadratic():
 
     v = _points()
     # an exact quadratic: the 3 x 3 grid's fit is exact, its minimum the function's own (2.5, -1.5)
-    target = _TiltEnergy(v, lambda x, y: 1.0 + (x - 2.5) ** 2 + 2.0 * (y + 1.5) ** 2 + 0.5 * (x - 2.5) * (y + 1.5))
+    target = _TiltEnergy(v, lambda x, y: (1.0 + (x - 2.5) ** 2 + 2.0 * (y + 1.5) ** 2
+                                          + 0.5 * (x - 2.5) * (y + 1.5)))
     x, y = shading_tilt_estimate(target, v, None, step_deg=4.0)
     assert (x, y) == (pytest.approx(2.5, abs=1e-6), pytest.approx(-1.5, abs=1e-6)) and target.calls == 9
     # no minimum (a saddle): the grid's lowest tilt
