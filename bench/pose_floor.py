@@ -27,6 +27,15 @@ lowest `recon.shading` energy (image.png undistorted, inside the undistorted mas
 as `shading-pose` scores) is how far the shading would move a right pose (``tilt`` in each row,
 ``tilt_summary`` beside the summary). About 30 s more per case.
 
+With ``--tilt-estimate`` (``--method shading-relief``), also how well the shading's tilt estimate of
+the relief's start (`recon.shading.shading_tilt_estimate` on ``shading-pose``'s surface, as the
+method's ``tilt_gain`` reads it) predicts the tilt the output needs: the camera-frame rotation
+vector of the output's local alignment (``tilt_estimate`` in each row); ``tilt_estimate_summary``
+gives the correlation and the least-squares slope (with an offset) of the needed tilt on the
+estimate about each axis, and the cases within 5 deg had the output been turned by each of
+`GAINS` times the estimate (the alignment's rotation R read as R C^-1 for the turn C). About 3 s
+more per case.
+
     python bench/pose_floor.py --dataset DIR [--dataset DIR ...] --samples 4 --out pose_floor.json
 """
 
@@ -49,8 +58,8 @@ from eval.evaluation import evaluate  # noqa: E402
 from recon.learned_prior import FIT_OPTIONS, reconstruct_learned, refit  # noqa: E402
 from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
 from recon.reconstruction import parse_options  # noqa: E402
-from recon.relief import reconstruct_relief  # noqa: E402
-from recon.shading import ShadingTarget, shape_vertices, tilt  # noqa: E402
+from recon.relief import POSE_REFIT_FROM, PRIOR, TILT_STEP_DEG, reconstruct_relief  # noqa: E402
+from recon.shading import ShadingTarget, shading_tilt_estimate, shape_vertices, tilt  # noqa: E402
 from recon.ssm.fit import UPRIGHT_DEG, fit_ssm  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
@@ -68,6 +77,8 @@ VARIANTS = ("method", "oracle", "oracle_shape_from_method_pose", "oracle_shape_f
 METHODS = ("shading-relief", "shading-pose")
 #: The pose criterion, deg.
 WITHIN_DEG = 5.0
+#: The shares of the tilt estimate that ``--tilt-estimate`` scores.
+GAINS = (0.0, 0.25, 0.5, 0.75, 1.0)
 #: ``--tilt-grid``'s tilts about the camera's x and y axes, deg.
 TILT_GRID_DEG = tuple(float(a) for a in np.arange(-10.0, 10.01, 2.0))
 
@@ -100,13 +111,29 @@ def _score(vertices: np.ndarray, faces: np.ndarray, camera: Camera, gt: trimesh.
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     mesh.apply_transform(np.linalg.inv(camera.T_cam_world))
     ev = evaluate(mesh, gt, align=True, n_samples=n_samples, seed=0)
-    return {"rotation_deg": float(ev.pose.rotation_deg), "rmsd_mm": float(ev.metrics.rmsd_mm)}
+    return {"rotation_deg": float(ev.pose.rotation_deg), "rmsd_mm": float(ev.metrics.rmsd_mm),
+            "rotvec_cam_deg": camera_rotvec_deg(ev.alignment.transform.rotation, camera).tolist()}
+
+
+def camera_rotvec_deg(rotation: np.ndarray, camera: Camera) -> np.ndarray:
+    """A rotation of the ground truth's frame (an alignment's) as a rotation vector in the camera's
+    frame, deg."""
+    to_camera = np.asarray(camera.T_cam_world, dtype=np.float64)[:3, :3]
+    return Rotation.from_matrix(to_camera @ np.asarray(rotation) @ to_camera.T).as_rotvec(degrees=True)
+
+
+def turned_error_deg(needed_rotvec_deg, turn_x_deg: float, turn_y_deg: float) -> float:
+    """The rotation left (deg) when an output whose local alignment rotates it by `needed_rotvec_deg`
+    (camera frame) is first turned by `recon.shading.tilt` (`turn_x_deg`, `turn_y_deg`): R C^-1."""
+    needed = Rotation.from_rotvec(np.asarray(needed_rotvec_deg, dtype=np.float64), degrees=True)
+    return float(np.degrees((needed * Rotation.from_matrix(tilt(turn_x_deg, turn_y_deg)).inv()).magnitude()))
 
 
 def run_case(sample: Path, *, tooth: int, method: str = "shading-relief", n_samples: int = 10000,
-             tilt_grid: bool = False) -> dict:
+             tilt_grid: bool = False, tilt_estimate: bool = False) -> dict:
     """Every variant of the module docstring on one sample (image.png, camera.json, mask.png,
-    tooth.ply; with `tilt_grid` also the shading's tilts of the module docstring)."""
+    tooth.ply; with `tilt_grid` also the shading's tilts, with `tilt_estimate` the start's tilt
+    estimate, of the module docstring)."""
     sample = Path(sample)
     camera = Camera.load(sample / SampleFile.CAMERA)
     image = decode(sample / SampleFile.IMAGE)
@@ -146,6 +173,16 @@ def run_case(sample: Path, *, tooth: int, method: str = "shading-relief", n_samp
     }
     out = {"sample": str(sample), "tooth": tooth, "method": method, "variants": rows,
            "oracle_fit_rms_mm": float(oracle.rms_mm)}
+    if tilt_estimate:
+        if method != "shading-relief":
+            raise InputError(f"--tilt-estimate reads shading-relief's start; --method is {method}")
+        start_options = {**options, "prior": PRIOR, "refit_from": POSE_REFIT_FROM, "align": "shading"}
+        start, _, _ = reconstruct_learned(image, camera, start_options, tooth=tooth, oracle_mask=mask)
+        start_target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), start.mask, camera.K)
+        x_deg, y_deg = shading_tilt_estimate(start_target, start.mesh.vertices, start.mesh.faces,
+                                             step_deg=TILT_STEP_DEG)
+        out["tilt_estimate"] = {"x_deg": x_deg, "y_deg": y_deg,
+                                "needed_rotvec_deg": rows["method"]["rotvec_cam_deg"]}
     if tilt_grid:
         target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K)
         truth = Similarity.from_matrix(camera.T_cam_world).apply(np.asarray(gt.vertices))
@@ -163,6 +200,24 @@ def summarize_tilts(rows: list[dict]) -> dict:
         if len(angles):
             out[name] = {"n": int(len(angles)), "angle_median_deg": float(np.median(angles)),
                          "within_5deg": int(np.count_nonzero(angles <= WITHIN_DEG))}
+    return out
+
+
+def summarize_tilt_estimates(rows: list[dict]) -> dict:
+    """``--tilt-estimate``'s summary (module docstring): cases, correlation and slope of the needed
+    tilt on the estimate about x and y, and the cases within `WITHIN_DEG` at each of `GAINS`."""
+    rows = [r["tilt_estimate"] for r in rows if "tilt_estimate" in r]
+    if len(rows) < 3:
+        return {"n": len(rows)}
+    estimate = np.array([[r["x_deg"], r["y_deg"]] for r in rows], dtype=np.float64)
+    needed = np.array([r["needed_rotvec_deg"] for r in rows], dtype=np.float64)
+    out: dict = {"n": len(rows)}
+    for axis, name in enumerate("xy"):
+        out[f"corr_{name}"] = float(np.corrcoef(estimate[:, axis], needed[:, axis])[0, 1])
+        out[f"slope_{name}"] = float(np.polyfit(estimate[:, axis], needed[:, axis], 1)[0])
+    out["within_5deg_at_gain"] = {
+        str(g): int(sum(turned_error_deg(n, g * e[0], g * e[1]) <= WITHIN_DEG
+                        for n, e in zip(needed, estimate))) for g in GAINS}
     return out
 
 
@@ -211,8 +266,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n-samples", type=int, default=10000, help="evaluate's samples per surface")
     parser.add_argument("--tilt-grid", action="store_true",
                         help="also the shading's best tilt of the true surface and the oracle's shape")
+    parser.add_argument("--tilt-estimate", action="store_true",
+                        help="also how well the start's shading tilt estimate predicts the needed tilt "
+                             "(shading-relief only)")
     parser.add_argument("--out", type=Path, required=True, help="JSON to write")
     args = parser.parse_args(argv)
+    if args.tilt_estimate and args.method != "shading-relief":
+        parser.error(f"--tilt-estimate reads shading-relief's start; --method is {args.method}")
     try:
         cases = [(s, _tooth(s)) for d in args.dataset for s in _samples(d, args.samples)]
     except InputError as error:
@@ -221,11 +281,13 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for sample, tooth in progress_bar(cases, desc="pose floor", unit="case"):
         rows.append(run_case(sample, tooth=tooth, method=args.method, n_samples=args.n_samples,
-                             tilt_grid=args.tilt_grid))
+                             tilt_grid=args.tilt_grid, tilt_estimate=args.tilt_estimate))
     report = {"method": args.method, "datasets": [str(d) for d in args.dataset], "rows": rows,
               "summary": summarize(rows), "seconds": time.perf_counter() - t0}
     if args.tilt_grid:
         report["tilt_summary"] = summarize_tilts(rows)
+    if args.tilt_estimate:
+        report["tilt_estimate_summary"] = summarize_tilt_estimates(rows)
     atomic_write(args.out, json.dumps(report, indent=1))
     for name, variants in report["summary"].items():
         for variant, s in variants.items():
@@ -234,6 +296,13 @@ def main(argv: list[str] | None = None) -> int:
     for name, t in report.get("tilt_summary", {}).items():
         print(f"tilt {name:13s} n {t['n']:3d}  median {t['angle_median_deg']:5.1f} deg  within 5 deg "
               f"{t['within_5deg']:3d}")
+    if "tilt_estimate_summary" in report:
+        t = report["tilt_estimate_summary"]
+        line = f"tilt estimate n {t['n']:3d}"
+        if "corr_x" in t:
+            line += (f"  corr x {t['corr_x']:.2f} y {t['corr_y']:.2f}  slope x {t['slope_x']:.2f} y "
+                     f"{t['slope_y']:.2f}  within 5 deg by gain {t['within_5deg_at_gain']}")
+        print(line)
     print(f"wrote {args.out}")
     return 0
 

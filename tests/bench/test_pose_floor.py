@@ -81,3 +81,43 @@ def test_shading_tilt_finds_the_tilt_of_the_image_s_surface():
                                                       "within_5deg": 3},
                                      "oracle_shape": {"n": 4, "angle_median_deg": pytest.approx(4.8),
                                                       "within_5deg": 2}}
+
+
+def test_the_needed_tilt_is_read_in_the_camera_s_frame_and_undone_by_the_same_turn():
+    from bench.pose_floor import camera_rotvec_deg, turned_error_deg
+    from recon.shading import tilt
+    from synth.core.camera import Camera, OV9734_K
+
+    to_camera = Rotation.from_rotvec([0.4, -0.3, 1.1]).as_matrix()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = to_camera, [1.0, -2.0, 30.0]
+    camera = Camera(K=OV9734_K, dist=np.zeros(5), T_cam_world=T, width=1280, height=720)
+    in_camera = tilt(3.0, -2.0)
+    # the same rotation written in the ground truth's frame reads back as the camera-frame tilt
+    np.testing.assert_allclose(camera_rotvec_deg(to_camera.T @ in_camera @ to_camera, camera),
+                               Rotation.from_matrix(in_camera).as_rotvec(degrees=True), atol=1e-9)
+    needed = Rotation.from_matrix(in_camera).as_rotvec(degrees=True)
+    assert turned_error_deg(needed, 3.0, -2.0) == pytest.approx(0.0, abs=1e-9)
+    angle = np.degrees(Rotation.from_matrix(in_camera).magnitude())
+    assert turned_error_deg(needed, 0.0, 0.0) == pytest.approx(angle)
+    assert turned_error_deg([0.0, 0.0, 0.0], 4.0, 0.0) == pytest.approx(4.0)
+
+
+def test_the_tilt_estimate_summary_on_known_answers(tmp_path, capsys):
+    from bench.pose_floor import GAINS, summarize_tilt_estimates
+
+    needed = [[4.0, -6.0, 0.0], [-3.0, 2.0, 0.0], [8.0, 1.0, 0.0], [-7.0, -5.0, 0.0]]
+    # an estimate twice the needed tilt: slope 0.5, correlation 1, every case undone at gain 0.5
+    rows = [{"tilt_estimate": {"x_deg": 2 * n[0], "y_deg": 2 * n[1], "needed_rotvec_deg": n}} for n in needed]
+    out = summarize_tilt_estimates(rows + [{"tooth": 26}])
+    assert out["n"] == 4 and out["corr_x"] == pytest.approx(1.0) and out["corr_y"] == pytest.approx(1.0)
+    assert out["slope_x"] == pytest.approx(0.5) and out["slope_y"] == pytest.approx(0.5)
+    assert set(out["within_5deg_at_gain"]) == {str(g) for g in GAINS}
+    # at gain 0 the cases as they are (|needed| 7.2, 3.6, 8.1, 8.6 deg): one within 5; at 0.5 all
+    assert out["within_5deg_at_gain"]["0.0"] == 1 and out["within_5deg_at_gain"]["0.5"] == 4
+    assert summarize_tilt_estimates(rows[:2]) == {"n": 2}
+    with pytest.raises(SystemExit):
+        main(["--dataset", str(tmp_path), "--method", "shading-pose", "--tilt-estimate", "--out",
+              str(tmp_path / "x.json")])
+    assert "--tilt-estimate reads shading-relief's start" in capsys.readouterr().err
+    assert not (tmp_path / "x.json").exists()
