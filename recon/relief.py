@@ -88,9 +88,8 @@ from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
 
 __all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "SIGMA_SCALES", "POSE_REFIT_FROM",
-           "PRIOR", "OPTIONS", "TILT_GAIN", "TILT_STEP_DEG", "sigma_scale_for", "reconstruct_relief",
-           "reconstruct_two_view_relief",
-           "ShadingReliefMethod", "TwoViewReliefMethod"]
+           "PRIOR", "OPTIONS", "TILT_GAIN", "TWO_VIEW_TILT_GAIN", "TILT_STEP_DEG", "sigma_scale_for",
+           "reconstruct_relief", "reconstruct_two_view_relief", "ShadingReliefMethod", "TwoViewReliefMethod"]
 
 #: Rings of faces kept around those the pixels see (`ShadingRelief`).
 RINGS = 3
@@ -125,6 +124,9 @@ PRIOR = "auto"
 #: The default ``tilt_gain``: the share of the shading's tilt estimate (`recon.shading.shading_tilt_estimate`
 #: on the start, `TILT_STEP_DEG`) applied to the start before the relief; 0 leaves the start as it is.
 TILT_GAIN = 0.0
+#: ``two-view-relief``'s default ``tilt_gain`` with ``base = "two-view"`` (with ``"shading-pose"`` it is
+#: `TILT_GAIN`, as `reconstruct_relief` runs).
+TWO_VIEW_TILT_GAIN = 0.5
 #: The step of the 3 x 3 tilt grid the estimate fits, deg.
 TILT_STEP_DEG = 4.0
 #: What ``two-view-relief`` refines (`reconstruct_two_view_relief`), and its default.
@@ -389,10 +391,10 @@ def _split(options: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     return keywords, rest
 
 
-def _tilt_gain(options: Mapping[str, Any]) -> tuple[float, dict[str, Any]]:
-    """(``tilt_gain``, checked; the other options)."""
+def _tilt_gain(options: Mapping[str, Any], default: float = TILT_GAIN) -> tuple[float, dict[str, Any]]:
+    """(``tilt_gain``, `default` where not given, checked; the other options)."""
     rest = dict(options)
-    gain = rest.pop("tilt_gain", TILT_GAIN)
+    gain = rest.pop("tilt_gain", default)
     if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not 0.0 <= float(gain) <= 1.0:
         raise InputError(f"shading-relief option tilt_gain: {gain!r}; expected a number from 0 (the start's "
                          "tilt kept) to 1 (the shading's whole tilt estimate applied)")
@@ -558,6 +560,7 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
     if base == "shading-pose":
         return _relief_from_shading_pose(primary, others, {k: v for k, v in options.items() if k != "base"},
                                          tooth=tooth, views=views)
+    gain, rest = _tilt_gain(rest, TWO_VIEW_TILT_GAIN)
     given = "sigma_scale" in rest
     rest = {"prior": PRIOR, "sigma_scale": 1.0, **rest}
     fits: list = []
@@ -576,6 +579,12 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
         view_target = ShadingTarget(cv2.undistort(view_image, view_camera.K, view_camera.dist), fit.mask,
                                     view_camera.K)
         extra.append((view_target, to_view))
+    if gain > 0:
+        # the primary's surface turned in its camera's frame; every other view sees the turned surface
+        # through the same motion, so its pose turns with it
+        result = _tilted(result, info, target, gain)
+        info["other_poses"] = [(to_view @ result.pose.matrix).tolist() for _, to_view in extra]
+        t += info["timings"]["tilt"]
     info["base"] = base
     return _refined(result, info, target, extra, settings, t), sigma, info
 
@@ -586,9 +595,6 @@ def _base(rest: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
     base = rest.pop("base", BASE)
     if base not in BASES:
         raise InputError(f"two-view-relief option base: {base!r}; expected one of {list(BASES)}")
-    if base == "two-view" and "tilt_gain" in rest:
-        raise InputError("two-view-relief option tilt_gain: it belongs to base = \"shading-pose\" (shading-"
-                         "relief's start); the joint silhouette fit of base = \"two-view\" takes no tilt")
     if base == "shading-pose":
         for name in TWO_VIEW_ONLY:
             if name in rest:
@@ -623,8 +629,8 @@ class TwoViewReliefMethod(TwoViewMethod):
     def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
         _, rest = _split(options)
         base, rest = _base(rest)
+        _, rest = _tilt_gain(rest)
         if base == "shading-pose":
-            _, rest = _tilt_gain(rest)
             LearnedPriorMethod().check_options({"prior": PRIOR, **rest, "align": "shading"}, tooth=tooth)
         else:
             super().check_options({"prior": PRIOR, **rest}, tooth=tooth)

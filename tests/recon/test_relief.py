@@ -240,6 +240,8 @@ def test_two_view_relief_refines_two_view_s_surface_with_both_views(toy_ssm, tmp
     get_method("two-view")(inputs, tmp_path / "tv.ply", options=options)
     method = get_method("two-view-relief")
     assert method.sibling_views
+    # the relief alone (the default also turns the start by the shading's tilt: the test below)
+    options = {**options, "tilt_gain": 0.0}
     method.check_options({**options, "relief_iterations": 20}, tooth=26)
     result = method(inputs, tmp_path / "tvr.ply", options={**options, "relief_iterations": 20})
     assert _check_refined("tv", "tvr", result, tmp_path)["views"] == 2
@@ -366,5 +368,29 @@ def test_tilt_gain_turns_shading_pose_s_start_by_the_shading_s_tilt(toy_ssm, tmp
     for bad in (-0.1, 1.5, "half", True):
         with pytest.raises(InputError, match="tilt_gain"):
             method.check_options({**options, "tilt_gain": bad}, tooth=26)
-    with pytest.raises(InputError, match="tilt_gain: it belongs to base"):
-        get_method("two-view-relief").check_options({**options, "tilt_gain": 0.5}, tooth=26)
+    with pytest.raises(InputError, match="tilt_gain"):
+        get_method("two-view-relief").check_options({**options, "tilt_gain": 2.0}, tooth=26)
+
+
+@pytest.mark.slow
+def test_tilt_gain_turns_two_view_s_surface_and_the_other_view_s_pose_with_it(toy_ssm, tmp_path):  # noqa: F811
+    from recon.relief import TWO_VIEW_TILT_GAIN
+    from recon.shading import tilt
+
+    _, inputs, options = _two_views(toy_ssm, tmp_path)
+    options = {**options, "relief_iterations": 2}
+    method = get_method("two-view-relief")
+    method.check_options({**options, "tilt_gain": 0.0}, tooth=26)
+    plain = method(inputs, tmp_path / "plain.ply", options={**options, "tilt_gain": 0.0})
+    turned = method(inputs, tmp_path / "turned.ply", options=options)      # the default's turn
+    assert "tilt" not in plain.info and TWO_VIEW_TILT_GAIN == 0.5
+    t = turned.info["tilt"]
+    assert t["gain"] == TWO_VIEW_TILT_GAIN
+    rotation = tilt(0.5 * t["estimate_x_deg"], 0.5 * t["estimate_y_deg"])
+    before, after = (np.asarray(r.info["pose"]) for r in (plain, turned))
+    np.testing.assert_allclose(after[:3, :3], rotation @ before[:3, :3], atol=1e-9)
+    # the other view's pose keeps its motion from the primary's: it turned with the surface
+    other_before, other_after = (np.asarray(r.info["other_poses"][0]) for r in (plain, turned))
+    np.testing.assert_allclose(other_after @ np.linalg.inv(after), other_before @ np.linalg.inv(before),
+                               atol=1e-9)
+    assert turned.info["relief"]["views"] == 2
