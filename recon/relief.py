@@ -52,8 +52,12 @@ is most of the pose error left on SSM-like teeth; the estimate correlates with t
 error (0.53 / 0.67 about x / y on 32 validation cases of SSM samples) but overshoots it, hence the
 gain, 0.5 on two validation splits. There it brought more SSM-like cases within 5 degrees (22
 against 20 of 32 on the split it was not chosen on, 24 against 18 on the other) at about the same
-RMSD (-0.008 to +0.003 mm per kind), too little to move the default (bench/FINDINGS.md, "The tilt
-from the shading of the start").
+RMSD (-0.008 to +0.003 mm per kind), too little to move ``shading-relief``'s default. With
+``two-view-relief`` (``base = "two-view"``) the primary's surface is turned in its camera's frame
+and every other view sees it through the same motion; there the gain defaults to 0.5
+(`TWO_VIEW_TILT_GAIN`): on two validation splits, the first fresh for it, the median rotation was
+nearer on every kind of tooth (32 against 21 of 96 cases within 5 degrees) at the same RMSD (-0.003
+to +0.002 mm per kind; bench/FINDINGS.md, "The tilt from the shading of the start").
 
 What the model leaves out (albedo variation, interreflection, the enamel's non-Lambertian lobe)
 the relief will try to explain with geometry: a stained fissure is read as a deeper one. The bound
@@ -539,7 +543,9 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
 
     - ``"two-view"``: `recon.two_view.reconstruct_two_view` (one shape fitted to every view's
       outline, the poses tied by the known motion); each other view sees the surface through the
-      pose the joint fit gave it;
+      pose the joint fit gave it. With ``tilt_gain`` above 0 (default `TWO_VIEW_TILT_GAIN`) the
+      primary's surface is first turned by that share of the shading's tilt estimate, and the other
+      views see it turned through the same motion;
     - ``"shading-pose"``: ``shading-pose`` on the primary view (`reconstruct_relief`'s start), its
       candidate poses scored by the mean shading energy of every view, each other view seeing the
       candidate through the known motion between the cameras (`recon.two_view.relative_motion`), as
@@ -622,7 +628,9 @@ def _relief_from_shading_pose(primary, others, options: Mapping[str, Any], *, to
 @register_method("two-view-relief")
 class TwoViewReliefMethod(TwoViewMethod):
     """``two-view-relief`` (`reconstruct_two_view_relief`): reads the sample's other views. Options:
-    ``two-view``'s (``sigma_scale`` defaults to the prior's, `SIGMA_SCALES`) and `OPTIONS`."""
+    ``two-view``'s (``sigma_scale`` defaults to the prior's, `SIGMA_SCALES`), `OPTIONS`, ``base`` and
+    ``tilt_gain`` (default `TWO_VIEW_TILT_GAIN` with ``base = "two-view"``, `TILT_GAIN` with
+    ``"shading-pose"``)."""
 
     name = "two-view-relief"
 
