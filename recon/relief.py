@@ -400,8 +400,8 @@ def _tilt_gain(options: Mapping[str, Any], default: float = TILT_GAIN) -> tuple[
     rest = dict(options)
     gain = rest.pop("tilt_gain", default)
     if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not 0.0 <= float(gain) <= 1.0:
-        raise InputError(f"shading-relief option tilt_gain: {gain!r}; expected a number from 0 (the start's "
-                         "tilt kept) to 1 (the shading's whole tilt estimate applied)")
+        raise InputError(f"relief option tilt_gain: {gain!r}; expected a number from 0 (the start's tilt "
+                         "kept) to 1 (the shading's whole tilt estimate applied)")
     return float(gain), rest
 
 
