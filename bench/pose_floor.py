@@ -59,7 +59,8 @@ from recon.learned_prior import FIT_OPTIONS, reconstruct_learned, refit  # noqa:
 from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
 from recon.reconstruction import parse_options  # noqa: E402
 from recon.relief import POSE_REFIT_FROM, PRIOR, TILT_STEP_DEG, reconstruct_relief  # noqa: E402
-from recon.shading import ShadingTarget, shading_tilt_estimate, shape_vertices, tilt  # noqa: E402
+from recon.shading import (ShadingTarget, shading_tilt_estimate, shape_vertices, tilt,  # noqa: E402
+                           tilt_about)
 from recon.ssm.fit import UPRIGHT_DEG, fit_ssm  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.dataset import SampleFile, decode  # noqa: E402
@@ -89,10 +90,8 @@ def shading_tilt(target: ShadingTarget, vertices: np.ndarray, faces: np.ndarray,
     centroid, on the grid `grid_deg` x `grid_deg`, of the lowest shading energy: ``x_deg``,
     ``y_deg``, their ``angle_deg`` (the rotation's angle) and the energies at no tilt and at the
     best."""
-    vertices = np.asarray(vertices, dtype=np.float64)
-    centre = vertices.mean(axis=0)
     grid = np.asarray(grid_deg, dtype=np.float64)
-    energies = np.array([[target.energy((vertices - centre) @ tilt(ax, ay).T + centre, faces) for ay in grid]
+    energies = np.array([[target.energy(tilt_about(vertices, ax, ay)[0], faces) for ay in grid]
                          for ax in grid])
     i, j = np.unravel_index(int(np.argmin(energies)), energies.shape)
     k = int(np.argmin(np.abs(grid)))                      # the grid's tilt nearest none
