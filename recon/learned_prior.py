@@ -91,7 +91,7 @@ from synth.core.transform import Similarity
 
 __all__ = ["MODELS_DIR", "BUILTIN_PRIORS", "AUTO", "MIXES", "PRIOR_MIX", "REFITS", "ALIGNS", "REFIT_FROM",
            "LearnedPrior", "PriorChoice", "CasePrior", "AutoPrior", "fit_prior", "load_prior", "load_choice",
-           "features_of", "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
+           "features_of", "standardized", "FEATURE_CLIP", "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
            "write_prediction", "LearnedPriorMethod", "ShadingPoseMethod"]
 
 #: Where the shipped priors live: shape_prior_<FDI>.json.
@@ -116,8 +116,20 @@ REFITS = ("pose", "posterior", "none")
 #: with the edge distance sampled by its cubic spline, as the refits here sample it too).
 FIT_OPTIONS = {"n_modes": 10, "lambda2": 0.08, "occlusion": "robust", "occlusion_px": 2.0,
                "outline_sampler": "cubic"}
+#: How far (in the training features' standard deviations) a feature may lie from the training mean
+#: when a prior or the prior choice reads it; beyond, it enters at this bound (`standardized`). The
+#: log of the silhouette fit's pose scale spread by 2-15e-6 over the training cases (the fit holds
+#: the scale), so a fit whose scale moved by 1e-4 read 48 deviations out, and the ridge regression
+#: extrapolated coefficients of 6 sigma (a real crown, 1.3 mm RMSD against 0.33 without it).
+FEATURE_CLIP = 3.0
 _FORMAT = "toothbench-learned-prior/1"
 _CHOICE_FORMAT = "toothbench-prior-choice/1"
+
+
+def standardized(features: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(features - mean) / scale, each clipped to +-`FEATURE_CLIP`: a regression learned on the
+    training features does not extrapolate beyond their spread."""
+    return np.clip((np.asarray(features, dtype=np.float64) - mean) / scale, -FEATURE_CLIP, FEATURE_CLIP)
 
 
 def features_of(coefficients: np.ndarray, pose_scale: float, ssm: SSM, n_modes: int) -> np.ndarray:
@@ -174,12 +186,13 @@ class LearnedPrior:
     provenance: dict[str, Any] = field(default_factory=dict)
 
     def predict(self, features: np.ndarray) -> np.ndarray:
-        """(n_modes,) predicted coefficients, sigma units, for one feature vector."""
+        """(n_modes,) predicted coefficients, sigma units, for one feature vector (each feature
+        within `FEATURE_CLIP` training deviations, `standardized`)."""
         f = np.asarray(features, dtype=np.float64)
         if f.shape != self.feature_mean.shape:
             raise InputError(f"the prior of tooth {self.fdi} takes {self.feature_mean.size} features, got "
                              f"{f.size}")
-        return self.weights @ np.r_[(f - self.feature_mean) / self.feature_scale, 1.0]
+        return self.weights @ np.r_[standardized(f, self.feature_mean, self.feature_scale), 1.0]
 
     def case(self, features: Sequence[np.ndarray]) -> CasePrior:
         """The prior of one case seen in ``len(features)`` views: each view's prediction, and this
@@ -293,7 +306,8 @@ class PriorChoice:
     provenance: dict[str, Any] = field(default_factory=dict)
 
     def probability(self, features: np.ndarray) -> float:
-        """P(``classes[1]``) of one feature vector.
+        """P(``classes[1]``) of one feature vector (each feature within `FEATURE_CLIP` training
+        deviations, `standardized`).
 
         Raises
         ------
@@ -304,7 +318,7 @@ class PriorChoice:
         if f.shape != self.feature_mean.shape:
             raise InputError(f"the prior choice of tooth {self.fdi} takes {self.feature_mean.size} features, "
                              f"got {f.size}")
-        z = float(self.weights @ ((f - self.feature_mean) / self.feature_scale) + self.intercept)
+        z = float(self.weights @ standardized(f, self.feature_mean, self.feature_scale) + self.intercept)
         return float(0.5 * (1.0 + np.tanh(0.5 * z)))     # the logistic function, without overflow
 
     def to_json(self) -> dict[str, Any]:

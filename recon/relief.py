@@ -133,6 +133,10 @@ TILT_GAIN = 0.0
 TWO_VIEW_TILT_GAIN = 0.5
 #: The step of the 3 x 3 tilt grid the estimate fits, deg.
 TILT_STEP_DEG = 4.0
+#: Whose shading the tilt estimate reads (``tilt_views``): the primary view's alone, or the mean
+#: energy of every view the relief sees (each through its motion from the primary camera).
+TILT_VIEWS = ("primary", "all")
+TILT_VIEW = "primary"
 #: What ``two-view-relief`` refines (`reconstruct_two_view_relief`), and its default.
 BASES = ("two-view", "shading-pose")
 BASE = "two-view"
@@ -395,25 +399,32 @@ def _split(options: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     return keywords, rest
 
 
-def _tilt_gain(options: Mapping[str, Any], default: float = TILT_GAIN) -> tuple[float, dict[str, Any]]:
-    """(``tilt_gain``, `default` where not given, checked; the other options)."""
+def _tilt_gain(options: Mapping[str, Any], default: float = TILT_GAIN) -> tuple[float, str, dict[str, Any]]:
+    """(``tilt_gain``, `default` where not given, checked; ``tilt_views``, checked; the other options)."""
     rest = dict(options)
     gain = rest.pop("tilt_gain", default)
     if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not 0.0 <= float(gain) <= 1.0:
         raise InputError(f"relief option tilt_gain: {gain!r}; expected a number from 0 (the start's tilt "
                          "kept) to 1 (the shading's whole tilt estimate applied)")
-    return float(gain), rest
+    views = rest.pop("tilt_views", TILT_VIEW)
+    if views not in TILT_VIEWS:
+        raise InputError(f"relief option tilt_views: {views!r}; expected one of {list(TILT_VIEWS)} (whose "
+                         "shading the tilt estimate reads)")
+    return float(gain), str(views), rest
 
 
-def _tilted(result, info: dict[str, Any], target: ShadingTarget, gain: float):
+def _tilted(result, info: dict[str, Any], target: ShadingTarget, gain: float,
+            others: Sequence[tuple[ShadingTarget, np.ndarray]] = ()):
     """`result` turned by `gain` times the shading's tilt estimate of its surface about the surface's
-    centroid (its pose composed with the same motion); `info` gets ``tilt``."""
+    centroid (its pose composed with the same motion), the estimate reading `target` and `others`
+    (each another view's target and the motion from the primary camera to it); `info` gets ``tilt``."""
     t0 = time.perf_counter()
     mesh = result.mesh
-    x_deg, y_deg = shading_tilt_estimate(target, mesh.vertices, mesh.faces, step_deg=TILT_STEP_DEG)
+    x_deg, y_deg = shading_tilt_estimate(target, mesh.vertices, mesh.faces, step_deg=TILT_STEP_DEG,
+                                         others=others)
     vertices, motion = tilt_about(mesh.vertices, gain * x_deg, gain * y_deg)
     info["tilt"] = {"estimate_x_deg": x_deg, "estimate_y_deg": y_deg, "gain": gain,
-                    "applied_deg": motion.rotation_deg, "step_deg": TILT_STEP_DEG}
+                    "applied_deg": motion.rotation_deg, "step_deg": TILT_STEP_DEG, "views": 1 + len(others)}
     pose = motion.compose(result.pose)
     info["pose"] = pose.matrix.tolist()
     info["timings"]["tilt"] = time.perf_counter() - t0
@@ -453,7 +464,7 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
         For an unknown or malformed option (the relief's or ``shading-pose``'s).
     """
     settings, rest = _split(options)
-    gain, rest = _tilt_gain(rest)
+    gain, tilt_views, rest = _tilt_gain(rest)
     given = "sigma_scale" in rest
     rest = {"prior": PRIOR, "sigma_scale": 1.0, "refit_from": POSE_REFIT_FROM, **rest}
     targets: list[ShadingTarget] = []
@@ -466,7 +477,7 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
     target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K, **led)
     others = [(view_target, view[3]) for view_target, view in zip(targets, other_views)]
     if gain > 0:
-        result = _tilted(result, info, target, gain)
+        result = _tilted(result, info, target, gain, others if tilt_views == "all" else ())
         t += info["timings"]["tilt"]                       # the relief's own seconds exclude the tilt's
     return _refined(result, info, target, others, settings, t), sigma, info
 
@@ -523,7 +534,7 @@ class ShadingReliefMethod(LearnedPriorMethod):
 
     def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
         _, rest = _split(options)
-        _, rest = _tilt_gain(rest)
+        _, _, rest = _tilt_gain(rest)
         super().check_options({"prior": PRIOR, **rest, "align": "shading"}, tooth=tooth)
 
     def reconstruct(self, image: np.ndarray, camera: Camera, options: Mapping[str, Any], *, tooth: int | None,
@@ -566,7 +577,7 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
     if base == "shading-pose":
         return _relief_from_shading_pose(primary, others, {k: v for k, v in options.items() if k != "base"},
                                          tooth=tooth, views=views)
-    gain, rest = _tilt_gain(rest, TWO_VIEW_TILT_GAIN)
+    gain, tilt_views, rest = _tilt_gain(rest, TWO_VIEW_TILT_GAIN)
     given = "sigma_scale" in rest
     rest = {"prior": PRIOR, "sigma_scale": 1.0, **rest}
     fits: list = []
@@ -588,7 +599,7 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
     if gain > 0:
         # the primary's surface turned in its camera's frame; every other view sees the turned surface
         # through the same motion, so its pose turns with it
-        result = _tilted(result, info, target, gain)
+        result = _tilted(result, info, target, gain, extra if tilt_views == "all" else ())
         info["other_poses"] = [(to_view @ result.pose.matrix).tolist() for _, to_view in extra]
         t += info["timings"]["tilt"]
     info["base"] = base
@@ -637,7 +648,7 @@ class TwoViewReliefMethod(TwoViewMethod):
     def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
         _, rest = _split(options)
         base, rest = _base(rest)
-        _, rest = _tilt_gain(rest)
+        _, _, rest = _tilt_gain(rest)
         if base == "shading-pose":
             LearnedPriorMethod().check_options({"prior": PRIOR, **rest, "align": "shading"}, tooth=tooth)
         else:

@@ -175,17 +175,33 @@ def tilt_about(vertices: np.ndarray, x_deg: float, y_deg: float) -> tuple[np.nda
 
 
 def shading_tilt_estimate(target: ShadingTarget, vertices: np.ndarray, faces: np.ndarray, *,
-                          step_deg: float) -> tuple[float, float]:
+                          step_deg: float,
+                          others: Sequence[tuple[ShadingTarget, np.ndarray]] = ()) -> tuple[float, float]:
     """Where the shading energy of a surface (camera frame) is lowest against a tilt about its
     centroid: the energies on the 3 x 3 grid of tilts (-step, 0, step) about the camera's x and y
     axes (`tilt`), a quadratic in the two angles fitted to them by least squares, and its minimum
     (x_deg, y_deg). Where the quadratic has no minimum, or its minimum lies more than 3 steps out,
-    the grid's lowest tilt instead."""
+    the grid's lowest tilt instead.
+
+    With `others` (each another view's target and the 4x4 motion from this camera's frame to that
+    view's), the energy at each tilt is the mean of this view's and every other view's, each seeing
+    the tilted surface through its motion; the tilt stays about this camera's axes."""
     if not step_deg > 0:
         raise InputError(f"tilt step {step_deg!r} deg: expected a number above 0")
+    motions = [np.asarray(m, dtype=np.float64) for _, m in others]
+    for m in motions:
+        if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+            raise InputError(f"tilt estimate: another view's motion of shape {m.shape}; expected a finite "
+                             "4x4 matrix (this camera's frame to that view's)")
+
+    def energy(tilted: np.ndarray) -> float:
+        views = [target.energy(tilted, faces)]
+        views += [t.energy(tilted @ m[:3, :3].T + m[:3, 3], faces) for (t, _), m in zip(others, motions)]
+        return float(np.mean(views))
+
     grid = np.array([-step_deg, 0.0, step_deg])
     x, y = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))
-    energies = np.array([target.energy(tilt_about(vertices, ax, ay)[0], faces) for ax, ay in zip(x, y)])
+    energies = np.array([energy(tilt_about(vertices, ax, ay)[0]) for ax, ay in zip(x, y)])
     design = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], axis=1)
     c = np.linalg.lstsq(design, energies, rcond=None)[0]
     hessian = np.array([[2.0 * c[3], c[5]], [c[5], 2.0 * c[4]]])

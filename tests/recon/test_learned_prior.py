@@ -322,3 +322,20 @@ def test_shading_pose_chooses_the_lowest_shading_energy_among_the_alignments_can
                        ({"led_mm": [1, 2]}, "led_mm"), ({"refit_from": "start"}, "refit_from")):
         with pytest.raises(InputError, match=match):
             method.check_options({**options, **bad}, tooth=26)
+
+
+def test_a_feature_beyond_the_training_spread_enters_at_the_clip(toy_ssm):
+    from recon.learned_prior import FEATURE_CLIP, standardized
+
+    # the last feature spread by 1e-5 over the training cases, as the fit's log pose scale did
+    mean, scale = np.array([0.1, -0.2, 0.0]), np.array([1.0, 2.0, 1e-5])
+    weights = np.array([[1.0, 0.0, 0.5, 0.1], [0.0, 2.0, -1.0, 0.0]])
+    prior = LearnedPrior(26, 2, weights, mean, scale, np.eye(2), 0.05, 1.0,
+                         {"n_points": len(toy_ssm.mean), "variances": toy_ssm.variances[:2].tolist()}, {})
+    assert FEATURE_CLIP == 3.0
+    # within the spread: the linear map itself
+    np.testing.assert_allclose(prior.predict(np.array([0.6, 0.8, 2e-5])), weights @ [0.5, 0.5, 2.0, 1.0])
+    # a scale that moved by 1e-4 (10 deviations out) and by -1e-3 (-100): read at +3 and -3
+    np.testing.assert_allclose(prior.predict(np.array([0.6, 0.8, 1e-4])), weights @ [0.5, 0.5, 3.0, 1.0])
+    np.testing.assert_allclose(prior.predict(np.array([0.6, 0.8, -1e-3])), weights @ [0.5, 0.5, -3.0, 1.0])
+    np.testing.assert_allclose(standardized([10.1, -0.2, 0.0], mean, scale), [3.0, 0.0, 0.0])

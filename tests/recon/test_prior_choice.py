@@ -84,7 +84,8 @@ def test_pick_uses_the_likelier_populations_prior_and_blend_mixes_them(toy_ssm):
     choice = _choice([2.0, 0.0, 0.0], 0.0)           # P(builtin-ssm) = logistic(2 f_0)
     assert choice.probability([0.0, 5.0, 5.0]) == pytest.approx(0.5)
     assert choice.probability([1.0, 0.0, 0.0]) == pytest.approx(1 / (1 + np.exp(-2.0)))
-    assert choice.probability([-800.0, 0.0, 0.0]) == 0.0          # no overflow
+    assert _choice([800.0, 0.0, 0.0], 0.0).probability([-1.0, 0.0, 0.0]) == 0.0     # no overflow
+    assert choice.probability([-800.0, 0.0, 0.0]) == pytest.approx(1 / (1 + np.exp(6.0)))  # read at -3
     pick = AutoPrior(choice, priors, mix="pick")
     case = pick.case([np.array([1.0, 0.0, 0.0])])
     assert case.info["prior_chosen"] == "builtin-ssm" and case.floor_mm == 0.05
@@ -265,3 +266,12 @@ def test_the_shipped_choice_tells_its_training_populations_apart(sjtu_ssm_dir, m
     assert held["accuracy_builtin"] > 0.85 and held["accuracy_builtin-ssm"] > 0.85
     # the SSM's own mean shape, fitted exactly (coefficients zero, scale one), looks like an SSM sample
     assert prior.choice.probability(np.zeros(prior.choice.feature_mean.size)) > 0.5
+
+
+def test_the_choice_reads_a_feature_beyond_the_training_spread_at_the_clip():
+    choice = _choice([0.5, -0.47], 0.2, mean=[0.0, 3e-6], scale=[1.0, 1.5e-5])
+    at_bound = 0.5 * (1.0 + np.tanh(0.5 * (0.5 * 1.0 - 0.47 * -3.0 + 0.2)))
+    # the fit's log pose scale 1e-4 below the training mean: -7 deviations, read at -3
+    assert choice.probability(np.array([1.0, 3e-6 - 1e-4])) == pytest.approx(at_bound, abs=1e-12)
+    inside = 0.5 * (1.0 + np.tanh(0.5 * (0.5 * 1.0 - 0.47 * 2.0 + 0.2)))
+    assert choice.probability(np.array([1.0, 3e-6 + 3e-5])) == pytest.approx(inside, abs=1e-12)

@@ -370,10 +370,17 @@ def test_tilt_gain_turns_shading_pose_s_start_by_the_shading_s_tilt(toy_ssm, tmp
             method.check_options({**options, "tilt_gain": bad}, tooth=26)
     with pytest.raises(InputError, match="tilt_gain"):
         get_method("two-view-relief").check_options({**options, "tilt_gain": 2.0}, tooth=26)
+    for bad in ("both", 2, None):
+        with pytest.raises(InputError, match="tilt_views"):
+            get_method("two-view-relief").check_options({**options, "tilt_views": bad}, tooth=26)
+    # one view: "all" is the primary alone
+    alone = method(inputs, tmp_path / "alone.ply", options={**options, "tilt_gain": 0.5, "tilt_views": "all"})
+    assert alone.info["tilt"] == t and t["views"] == 1
 
 
 @pytest.mark.slow
-def test_tilt_gain_turns_two_view_s_surface_and_the_other_view_s_pose_with_it(toy_ssm, tmp_path):  # noqa: F811
+def test_tilt_gain_turns_two_view_s_surface_and_the_other_view_s_pose_with_it(toy_ssm, tmp_path,  # noqa: F811
+                                                                          monkeypatch):
     from recon.relief import TWO_VIEW_TILT_GAIN
     from recon.shading import tilt
 
@@ -393,4 +400,23 @@ def test_tilt_gain_turns_two_view_s_surface_and_the_other_view_s_pose_with_it(to
     other_before, other_after = (np.asarray(r.info["other_poses"][0]) for r in (plain, turned))
     np.testing.assert_allclose(other_after @ np.linalg.inv(after), other_before @ np.linalg.inv(before),
                                atol=1e-9)
-    assert turned.info["relief"]["views"] == 2
+    assert turned.info["relief"]["views"] == 2 and t["views"] == 1
+    # the estimate from both views' shading: it reads the other view through the joint fit's motion
+    # between the cameras, and the turn is its half, composed as before
+    calls = []
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs.get("others", ()))
+        return estimate(*args, **kwargs)
+
+    estimate = relief_mod.shading_tilt_estimate
+    monkeypatch.setattr(relief_mod, "shading_tilt_estimate", spy)
+    both = method(inputs, tmp_path / "both.ply", options={**options, "tilt_views": "all"})
+    b = both.info["tilt"]
+    assert b["views"] == 2 and len(calls) == 1 and len(calls[0]) == 1
+    view_target, motion = calls[0][0]
+    assert isinstance(view_target, ShadingTarget)
+    np.testing.assert_allclose(motion, other_before @ np.linalg.inv(before), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(both.info["pose"])[:3, :3],
+                               tilt(0.5 * b["estimate_x_deg"], 0.5 * b["estimate_y_deg"]) @ before[:3, :3],
+                               atol=1e-9)

@@ -108,9 +108,10 @@ class _TiltEnergy:
     """A stand-in for a ShadingTarget whose energy is a known function of the tilt (about the camera's
     x and y axes through the centroid) that carries `reference` onto the given vertices."""
 
-    def __init__(self, reference: np.ndarray, energy):
+    def __init__(self, reference: np.ndarray, energy, frame: np.ndarray | None = None):
         self.reference = np.asarray(reference, dtype=np.float64)
         self.function = energy
+        self.frame = Rotation.identity() if frame is None else Rotation.from_matrix(frame)
         self.calls = 0
 
     def energy(self, vertices, faces):
@@ -118,7 +119,8 @@ class _TiltEnergy:
         a = self.reference - self.reference.mean(axis=0)
         b = np.asarray(vertices) - np.asarray(vertices).mean(axis=0)
         rotation, _ = Rotation.align_vectors(b, a)
-        x_deg, y_deg, _ = rotation.as_euler("xyz", degrees=True)
+        # another view's camera sees the first camera's tilt T as F T F^-1 (F: its frame's rotation)
+        x_deg, y_deg, _ = (self.frame.inv() * rotation * self.frame).as_euler("xyz", degrees=True)
         return self.function(x_deg, y_deg)
 
 
@@ -158,6 +160,27 @@ def test_the_tilt_estimate_is_the_minimum_of_the_fitted_quadratic():
                                                                 pytest.approx(0.0, abs=1e-9))
     with pytest.raises(InputError, match="tilt step"):
         shading_tilt_estimate(target, v, None, step_deg=0.0)
+
+
+def test_the_tilt_estimate_of_two_views_is_the_minimum_of_their_mean_energy():
+    from recon.shading import shading_tilt_estimate
+
+    v = _points()
+    motion = np.eye(4)
+    motion[:3, :3] = Rotation.from_euler("yz", [25.0, 10.0], degrees=True).as_matrix()
+    motion[:3, 3] = [4.0, -1.0, 2.0]
+    seen = v @ motion[:3, :3].T + motion[:3, 3]           # the surface in the other camera's frame
+    first = _TiltEnergy(v, lambda x, y: 1.0 + (x - 2.0) ** 2 + y ** 2)
+    second = _TiltEnergy(seen, lambda x, y: 1.0 + x ** 2 + (y - 3.0) ** 2, frame=motion[:3, :3])
+    # the mean of the two quadratics: its minimum halfway, (1, 1.5); every view rendered at each tilt
+    x, y = shading_tilt_estimate(first, v, None, step_deg=4.0, others=[(second, motion)])
+    assert (x, y) == (pytest.approx(1.0, abs=1e-6), pytest.approx(1.5, abs=1e-6))
+    assert first.calls == 9 and second.calls == 9
+    # the first view alone: its own minimum
+    assert shading_tilt_estimate(first, v, None, step_deg=4.0) == (pytest.approx(2.0, abs=1e-6),
+                                                                  pytest.approx(0.0, abs=1e-6))
+    with pytest.raises(InputError, match="4x4"):
+        shading_tilt_estimate(first, v, None, step_deg=4.0, others=[(second, motion[:3])])
 
 
 def test_the_tilt_estimate_finds_a_rendered_surface_s_tilt():
