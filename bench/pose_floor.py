@@ -27,8 +27,8 @@ lowest `recon.shading` energy (image.png undistorted, inside the undistorted mas
 as `shading-pose` scores) is how far the shading would move a right pose (``tilt`` in each row,
 ``tilt_summary`` beside the summary). About 30 s more per case.
 
-With ``--tilt-estimate`` (``--method shading-relief``), also how well the shading's tilt estimate of
-the relief's start (`recon.shading.shading_tilt_estimate` on ``shading-pose``'s surface, as the
+With ``--tilt-estimate`` (``--method shading-relief``, then run with ``tilt_gain = 0``: the relief
+alone), also how well the shading's tilt estimate of the relief's start (`recon.shading.shading_tilt_estimate` on ``shading-pose``'s surface, as the
 method's ``tilt_gain`` reads it) predicts the tilt the output needs: the camera-frame rotation
 vector of the output's local alignment (``tilt_estimate`` in each row); ``tilt_estimate_summary``
 gives the correlation and the least-squares slope (with an offset) of the needed tilt on the
@@ -140,7 +140,9 @@ def run_case(sample: Path, *, tooth: int, method: str = "shading-relief", n_samp
     gt = load_mesh(sample / SampleFile.TOOTH, units="mm")
     options = {"ssm": "sjtu", "segmenter": "oracle"}
     if method == "shading-relief":
-        result, _, _ = reconstruct_relief(image, camera, options, tooth=tooth, oracle_mask=mask)
+        # with --tilt-estimate, the relief alone: the tilt its output needs without the method's turn
+        relief_options = {**options, "tilt_gain": 0.0} if tilt_estimate else options
+        result, _, _ = reconstruct_relief(image, camera, relief_options, tooth=tooth, oracle_mask=mask)
     else:
         result, _, _ = reconstruct_learned(image, camera, {**options, "align": "shading"}, tooth=tooth,
                                            oracle_mask=mask)

@@ -44,7 +44,7 @@ but a worse shape on that real crown (0.171 mm against 0.160, better in 8 of 48)
 stays; on the test suites its pose was nearer on procedural teeth only, and its shape worse on
 the real crowns and SSM samples (bench/FINDINGS.md, "two-view-relief from the shading's pose").
 
-With ``tilt_gain = g`` (an option, 0 and off by default) the start is first turned about its
+With ``tilt_gain = g`` (an option, 0.5 by default, `TILT_GAIN`) the start is first turned about its
 centroid by g times the shading's tilt estimate (`recon.shading.shading_tilt_estimate`: the minimum
 of a quadratic fitted to the start's energies on a 3 x 3 grid of tilts `TILT_STEP_DEG` apart about
 the camera's x and y axes; 9 energies, about 0.4 s). The outline hardly changes with a tilt, which
@@ -52,12 +52,20 @@ is most of the pose error left on SSM-like teeth; the estimate correlates with t
 error (0.53 / 0.67 about x / y on 32 validation cases of SSM samples) but overshoots it, hence the
 gain, 0.5 on two validation splits. There it brought more SSM-like cases within 5 degrees (22
 against 20 of 32 on the split it was not chosen on, 24 against 18 on the other) at about the same
-RMSD (-0.008 to +0.003 mm per kind), too little to move ``shading-relief``'s default. With
+RMSD (-0.008 to +0.003 mm per kind), too little to move ``shading-relief``'s default then; on a
+fourth split, fresh, and a rule fixed before it was run (the within-5 count up, no kind's paired
+RMSD worse by 0.005 mm, no pose flip added), 21 against 17 of 48 cases within 5 degrees, paired RMSD
+-0.002 / +0.000 / -0.001 mm on procedural teeth, SSM samples and an unseen real crown, the same two
+flips, so it is the default (``tilt_gain = 0`` gives the relief alone). With
 ``two-view-relief`` (``base = "two-view"``) the primary's surface is turned in its camera's frame
 and every other view sees it through the same motion; there the gain defaults to 0.5
 (`TWO_VIEW_TILT_GAIN`): on two validation splits, the first fresh for it, the median rotation was
 nearer on every kind of tooth (32 against 21 of 96 cases within 5 degrees) at the same RMSD (-0.003
-to +0.002 mm per kind; bench/FINDINGS.md, "The tilt from the shading of the start").
+to +0.002 mm per kind; bench/FINDINGS.md, "The tilt from the shading of the start"). With
+``tilt_views = "all"`` the estimate reads every view's shading (the mean energy, each view seeing the
+tilted surface through its motion from the primary camera); on a validation split it brought no
+case nearer (12 against 13 of 48 within 5 degrees at gain 0.5, 12 at 0.75), so the primary view's
+alone stays the default (`TILT_VIEW`; bench/FINDINGS.md, "The tilt from both views").
 
 What the model leaves out (albedo variation, interreflection, the enamel's non-Lambertian lobe)
 the relief will try to explain with geometry: a stained fissure is read as a deeper one. The bound
@@ -126,8 +134,9 @@ POSE_REFIT_FROM = "alignment"
 #: and 0.215 (32 of 48); bench/FINDINGS.md, "A prior chosen per case".
 PRIOR = "auto"
 #: The default ``tilt_gain``: the share of the shading's tilt estimate (`recon.shading.shading_tilt_estimate`
-#: on the start, `TILT_STEP_DEG`) applied to the start before the relief; 0 leaves the start as it is.
-TILT_GAIN = 0.0
+#: on the start, `TILT_STEP_DEG`) applied to the start before the relief; 0 leaves the start as it is
+#: (module docstring: chosen on two validation splits, made the default on a third, fresh one).
+TILT_GAIN = 0.5
 #: ``two-view-relief``'s default ``tilt_gain`` with ``base = "two-view"`` (with ``"shading-pose"`` it is
 #: `TILT_GAIN`, as `reconstruct_relief` runs).
 TWO_VIEW_TILT_GAIN = 0.5
@@ -528,7 +537,7 @@ class ShadingReliefMethod(LearnedPriorMethod):
     docstring). Options: ``shading-pose``'s (``sigma_scale`` defaults to the prior's, `SIGMA_SCALES`,
     ``refit_from`` to `POSE_REFIT_FROM`), `OPTIONS` (``relief_smooth``, ``relief_magnitude``,
     ``relief_h_max_mm``, ``relief_iterations``, ``relief_step_mm``; defaults `DEFAULTS`) and
-    ``tilt_gain`` (0 to 1, default `TILT_GAIN`)."""
+    ``tilt_gain`` (0 to 1, default `TILT_GAIN`) and ``tilt_views`` (`TILT_VIEWS`; one view: its own)."""
 
     name = "shading-relief"
 
@@ -555,8 +564,9 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
     - ``"two-view"``: `recon.two_view.reconstruct_two_view` (one shape fitted to every view's
       outline, the poses tied by the known motion); each other view sees the surface through the
       pose the joint fit gave it. With ``tilt_gain`` above 0 (default `TWO_VIEW_TILT_GAIN`) the
-      primary's surface is first turned by that share of the shading's tilt estimate, and the other
-      views see it turned through the same motion;
+      primary's surface is first turned by that share of the shading's tilt estimate (with
+      ``tilt_views = "all"``, the estimate of every view's shading at once), and the other views see
+      it turned through the same motion;
     - ``"shading-pose"``: ``shading-pose`` on the primary view (`reconstruct_relief`'s start), its
       candidate poses scored by the mean shading energy of every view, each other view seeing the
       candidate through the known motion between the cameras (`recon.two_view.relative_motion`), as
@@ -641,7 +651,7 @@ class TwoViewReliefMethod(TwoViewMethod):
     """``two-view-relief`` (`reconstruct_two_view_relief`): reads the sample's other views. Options:
     ``two-view``'s (``sigma_scale`` defaults to the prior's, `SIGMA_SCALES`), `OPTIONS`, ``base`` and
     ``tilt_gain`` (default `TWO_VIEW_TILT_GAIN` with ``base = "two-view"``, `TILT_GAIN` with
-    ``"shading-pose"``)."""
+    ``"shading-pose"``) and ``tilt_views`` (`TILT_VIEWS`, default `TILT_VIEW`)."""
 
     name = "two-view-relief"
 

@@ -195,6 +195,8 @@ def test_shading_relief_refines_shading_pose_s_surface(toy_ssm, tmp_path):  # no
                                       options={**options, "refit_from": POSE_REFIT_FROM})
     method = get_method("shading-relief")
     method.check_options({**options, "relief_iterations": 20}, tooth=26)
+    # the relief alone (the default also turns the start by the shading's tilt: the test below)
+    options = {**options, "tilt_gain": 0.0}
     result = method(inputs, tmp_path / "sr.ply", options={**options, "relief_iterations": 20})
     # the same surface, displaced along its normals by at most the bound; shading-pose's sigma, scaled
     assert _check_refined("sp", "sr", result, tmp_path)["iterations"] == 20
@@ -207,7 +209,7 @@ def test_shading_relief_refines_shading_pose_s_surface(toy_ssm, tmp_path):  # no
     assert main(["reconstruct", str(tmp_path / "in"), "--ssm", options["ssm"], "--out", str(cli_out),
                  "--method", "shading-relief", "--segmenter", "oracle", "--set", f"prior={options['prior']}",
                  "--set", "subdivide=1", "--set", "inject=false", "--set", "candidates=3",
-                 "--set", "relief_iterations=20"]) == 0
+                 "--set", "relief_iterations=20", "--set", "tilt_gain=0"]) == 0
     assert np.allclose(trimesh.load(cli_out, process=False).vertices, sr.vertices, atol=1e-5)
     assert json.loads(cli_out.with_suffix(".json").read_text())["relief"]["iterations"] == 20
     with pytest.raises(InputError, match="relief_iterations"):
@@ -261,7 +263,8 @@ def test_two_view_relief_from_shading_pose_scores_every_view_s_shading(toy_ssm, 
     from synth.core.transform import Similarity
 
     samples, inputs, options = _two_views(toy_ssm, tmp_path)
-    options = {**options, "candidates": 3, "relief_iterations": 20, "base": "shading-pose"}
+    # the relief alone (the default also turns the start by the shading's tilt, as shading-relief's)
+    options = {**options, "candidates": 3, "relief_iterations": 20, "base": "shading-pose", "tilt_gain": 0.0}
     found = []
     real = learned_prior_mod.align_candidates
     monkeypatch.setattr(learned_prior_mod, "align_candidates",
@@ -289,7 +292,7 @@ def test_two_view_relief_from_shading_pose_scores_every_view_s_shading(toy_ssm, 
                         lambda *a, **k: [real(*a, **k)[result.info["shading_chosen"]]])
     get_method("shading-pose")(inputs, tmp_path / "sp.ply",
                                options={**{k: v for k, v in options.items() if k not in ("relief_iterations",
-                                                                                          "base")},
+                                                                                          "base", "tilt_gain")},
                                         "refit_from": POSE_REFIT_FROM})
     assert _check_refined("sp", "all", result, tmp_path)["iterations"] == 20
     # options of the other base, or of none, are named
@@ -354,9 +357,9 @@ def test_tilt_gain_turns_shading_pose_s_start_by_the_shading_s_tilt(toy_ssm, tmp
                "relief_iterations": 2}
     inputs = SampleInputs.from_folder(tmp_path / "in", tooth=26)
     method = get_method("shading-relief")
-    plain = method(inputs, tmp_path / "plain.ply", options=options)
-    turned = method(inputs, tmp_path / "turned.ply", options={**options, "tilt_gain": 0.5})
-    assert "tilt" not in plain.info
+    plain = method(inputs, tmp_path / "plain.ply", options={**options, "tilt_gain": 0.0})
+    turned = method(inputs, tmp_path / "turned.ply", options=options)         # the default's turn
+    assert "tilt" not in plain.info and relief_mod.TILT_GAIN == 0.5
     t = turned.info["tilt"]
     assert t["gain"] == 0.5 and t["step_deg"] == 4.0 and "tilt" in turned.timings
     # the start turned about the camera's x and y axes by half the estimate: the pose composed with it
