@@ -91,7 +91,7 @@ from synth.core.transform import Similarity
 
 __all__ = ["MODELS_DIR", "BUILTIN_PRIORS", "AUTO", "MIXES", "PRIOR_MIX", "REFITS", "ALIGNS", "REFIT_FROM",
            "LearnedPrior", "PriorChoice", "CasePrior", "AutoPrior", "fit_prior", "load_prior", "load_choice",
-           "features_of", "standardized", "FEATURE_CLIP", "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
+           "features_of", "standardized", "beyond_clip", "FEATURE_CLIP", "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
            "write_prediction", "LearnedPriorMethod", "ShadingPoseMethod"]
 
 #: Where the shipped priors live: shape_prior_<FDI>.json.
@@ -120,7 +120,9 @@ FIT_OPTIONS = {"n_modes": 10, "lambda2": 0.08, "occlusion": "robust", "occlusion
 #: when a prior or the prior choice reads it; beyond, it enters at this bound (`standardized`). The
 #: log of the silhouette fit's pose scale spread by 2-15e-6 over the training cases (the fit holds
 #: the scale), so a fit whose scale moved by 1e-4 read 48 deviations out, and the ridge regression
-#: extrapolated coefficients of 6 sigma (a real crown, 1.3 mm RMSD against 0.33 without it).
+#: extrapolated coefficients of 6 sigma (a real crown, 1.3 mm RMSD against 0.33 without it). The
+#: method's info counts the features read at the bound (``features_clipped``, over the views; with
+#: ``prior = "auto"``, those beyond the bound of either prior or the choice).
 FEATURE_CLIP = 3.0
 _FORMAT = "toothbench-learned-prior/1"
 _CHOICE_FORMAT = "toothbench-prior-choice/1"
@@ -130,6 +132,11 @@ def standardized(features: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> n
     """(features - mean) / scale, each clipped to +-`FEATURE_CLIP`: a regression learned on the
     training features does not extrapolate beyond their spread."""
     return np.clip((np.asarray(features, dtype=np.float64) - mean) / scale, -FEATURE_CLIP, FEATURE_CLIP)
+
+
+def beyond_clip(features: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(n_features,) bool: which features `standardized` reads at the bound."""
+    return np.abs((np.asarray(features, dtype=np.float64) - mean) / scale) > FEATURE_CLIP
 
 
 def features_of(coefficients: np.ndarray, pose_scale: float, ssm: SSM, n_modes: int) -> np.ndarray:
@@ -197,7 +204,9 @@ class LearnedPrior:
     def case(self, features: Sequence[np.ndarray]) -> CasePrior:
         """The prior of one case seen in ``len(features)`` views: each view's prediction, and this
         prior's covariance and floor."""
-        return CasePrior([self.predict(f) for f in features], self.covariance, self.floor_mm, {})
+        clipped = sum(int(beyond_clip(f, self.feature_mean, self.feature_scale).sum()) for f in features)
+        return CasePrior([self.predict(f) for f in features], self.covariance, self.floor_mm,
+                         {"features_clipped": clipped})
 
     def check(self, ssm: SSM, *, what: str = "prior") -> None:
         """Refuse an SSM other than the one the prior was learned for.
@@ -396,8 +405,11 @@ class AutoPrior:
         """The prior of one case seen in ``len(features)`` views (class docstring)."""
         p = float(np.mean([self.choice.probability(f) for f in features]))
         first, second = self.choice.classes
+        models = [(self.choice.feature_mean, self.choice.feature_scale),
+                  *((prior.feature_mean, prior.feature_scale) for prior in self.priors)]
+        clipped = sum(int(np.any([beyond_clip(f, *m) for m in models], axis=0).sum()) for f in features)
         info: dict[str, Any] = {"prior_probability": {second: p}, "prior_classes": [first, second],
-                                "prior_mix": self.mix}
+                                "prior_mix": self.mix, "features_clipped": clipped}
         if self.mix == "pick":
             info["prior_chosen"] = second if p > 0.5 else first
             return replace(self.priors[int(p > 0.5)].case(features), info=info)

@@ -339,3 +339,6 @@ def test_a_feature_beyond_the_training_spread_enters_at_the_clip(toy_ssm):
     np.testing.assert_allclose(prior.predict(np.array([0.6, 0.8, 1e-4])), weights @ [0.5, 0.5, 3.0, 1.0])
     np.testing.assert_allclose(prior.predict(np.array([0.6, 0.8, -1e-3])), weights @ [0.5, 0.5, -3.0, 1.0])
     np.testing.assert_allclose(standardized([10.1, -0.2, 0.0], mean, scale), [3.0, 0.0, 0.0])
+    # the case's info counts the features read at the bound, over its views
+    case = prior.case([np.array([0.6, 0.8, 2e-5]), np.array([5.0, 0.8, 1e-4])])
+    assert case.info == {"features_clipped": 2}

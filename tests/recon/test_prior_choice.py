@@ -268,6 +268,15 @@ def test_the_shipped_choice_tells_its_training_populations_apart(sjtu_ssm_dir, m
     assert prior.choice.probability(np.zeros(prior.choice.feature_mean.size)) > 0.5
 
 
+def test_auto_counts_the_features_any_of_its_models_reads_at_the_bound(toy_ssm):  # noqa: F811
+    priors = {"builtin": _prior(toy_ssm), "builtin-ssm": _prior(toy_ssm)}
+    # the choice's spread of the last feature is narrow (0.1): 0.5 is beyond its bound, not the priors'
+    choice = _choice([1.0, 0.0, 0.0], 0.0, scale=[1.0, 1.0, 0.1])
+    case = AutoPrior(choice, priors).case([np.array([0.0, 0.0, 0.5]), np.array([4.0, 0.0, 0.5])])
+    assert case.info["features_clipped"] == 3
+    assert AutoPrior(choice, priors).case([np.zeros(3)]).info["features_clipped"] == 0
+
+
 def test_the_choice_reads_a_feature_beyond_the_training_spread_at_the_clip():
     choice = _choice([0.5, -0.47], 0.2, mean=[0.0, 3e-6], scale=[1.0, 1.5e-5])
     at_bound = 0.5 * (1.0 + np.tanh(0.5 * (0.5 * 1.0 - 0.47 * -3.0 + 0.2)))
