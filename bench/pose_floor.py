@@ -28,8 +28,9 @@ as `shading-pose` scores) is how far the shading would move a right pose (``tilt
 ``tilt_summary`` beside the summary). About 30 s more per case.
 
 With ``--tilt-estimate`` (``--method shading-relief``, then run with ``tilt_gain = 0``: the relief
-alone), also how well the shading's tilt estimate of the relief's start (`recon.shading.shading_tilt_estimate` on ``shading-pose``'s surface, as the
-method's ``tilt_gain`` reads it) predicts the tilt the output needs: the camera-frame rotation
+alone), also how well the shading's tilt estimate of the relief's start
+(`recon.shading.shading_tilt_estimate` on ``shading-pose``'s surface, as the method's ``tilt_gain``
+reads it) predicts the tilt the output needs: the camera-frame rotation
 vector of the output's local alignment (``tilt_estimate`` in each row); ``tilt_estimate_summary``
 gives the correlation and the least-squares slope (with an offset) of the needed tilt on the
 estimate about each axis, and the cases within 5 deg had the output been turned by each of

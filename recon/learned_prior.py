@@ -91,8 +91,8 @@ from synth.core.transform import Similarity
 
 __all__ = ["MODELS_DIR", "BUILTIN_PRIORS", "AUTO", "MIXES", "PRIOR_MIX", "REFITS", "ALIGNS", "REFIT_FROM",
            "LearnedPrior", "PriorChoice", "CasePrior", "AutoPrior", "fit_prior", "load_prior", "load_choice",
-           "features_of", "standardized", "beyond_clip", "FEATURE_CLIP", "vertex_sigma", "prediction_sigma", "refit", "reconstruct_learned",
-           "write_prediction", "LearnedPriorMethod", "ShadingPoseMethod"]
+           "features_of", "standardized", "beyond_clip", "FEATURE_CLIP", "vertex_sigma", "prediction_sigma",
+           "refit", "reconstruct_learned", "write_prediction", "LearnedPriorMethod", "ShadingPoseMethod"]
 
 #: Where the shipped priors live: shape_prior_<FDI>.json.
 MODELS_DIR = Path(__file__).resolve().parent / "models"

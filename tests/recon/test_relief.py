@@ -290,9 +290,9 @@ def test_two_view_relief_from_shading_pose_scores_every_view_s_shading(toy_ssm, 
     # (a prior file: SIGMA_SCALE); the relief moved it along its normals and lowered the energy
     monkeypatch.setattr(learned_prior_mod, "align_candidates",
                         lambda *a, **k: [real(*a, **k)[result.info["shading_chosen"]]])
+    relief_only = ("relief_iterations", "base", "tilt_gain")
     get_method("shading-pose")(inputs, tmp_path / "sp.ply",
-                               options={**{k: v for k, v in options.items() if k not in ("relief_iterations",
-                                                                                          "base", "tilt_gain")},
+                               options={**{k: v for k, v in options.items() if k not in relief_only},
                                         "refit_from": POSE_REFIT_FROM})
     assert _check_refined("sp", "all", result, tmp_path)["iterations"] == 20
     # options of the other base, or of none, are named
