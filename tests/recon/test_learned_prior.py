@@ -342,3 +342,25 @@ def test_a_feature_beyond_the_training_spread_enters_at_the_clip(toy_ssm):
     # the case's info counts the features read at the bound, over its views
     case = prior.case([np.array([0.6, 0.8, 2e-5]), np.array([5.0, 0.8, 1e-4])])
     assert case.info == {"features_clipped": 2}
+
+
+@pytest.mark.parametrize("name", ["builtin", "builtin-ssm"])
+@pytest.mark.parametrize("fdi", [26, 45])
+def test_a_shipped_prior_does_not_extrapolate_a_pose_scale_the_fit_barely_moved(fdi, name):
+    from recon.learned_prior import FEATURE_CLIP, load_choice
+
+    prior = load_prior(name, fdi)
+    choice = load_choice(fdi)
+    # the log pose scale spread by less than 1e-4 over the training cases: the fit holds the scale
+    assert prior.feature_scale[-1] < 1e-4 and choice.feature_scale[-1] < 1e-4
+    at_mean = prior.feature_mean.copy()
+    off = at_mean.copy()
+    off[-1] += np.log(0.99988)                 # a fit 1.2e-4 small in scale: many deviations out
+    bound = at_mean.copy()
+    bound[-1] -= FEATURE_CLIP * prior.feature_scale[-1]
+    np.testing.assert_allclose(prior.predict(off), prior.predict(bound), atol=1e-12)
+    # the scale feature moves the prediction by at most its weight times the bound
+    shift = np.abs(prior.predict(off) - prior.predict(at_mean))
+    np.testing.assert_allclose(shift, FEATURE_CLIP * np.abs(prior.weights[:, -2]), atol=1e-12)
+    assert shift.max() < 0.5                   # sigma units; unbounded it reached 6 on a real crown
+    assert prior.case([off]).info["features_clipped"] == 1
