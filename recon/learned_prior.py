@@ -120,7 +120,7 @@ FIT_OPTIONS = {"n_modes": 10, "lambda2": 0.08, "occlusion": "robust", "occlusion
 #: when a prior or the prior choice reads it; beyond, it enters at this bound (`standardized`). The
 #: log of the silhouette fit's pose scale spread by 2-15e-6 over the training cases (the fit holds
 #: the scale), so a fit whose scale moved by 1e-4 read 48 deviations out, and the ridge regression
-#: extrapolated coefficients of 6 sigma (a real crown, 1.3 mm RMSD against 0.33 without it). The
+#: extrapolated coefficients of 6 sigma (a real crown's start at 1.29 mm RMSD; 0.22 within it). The
 #: method's info counts the features read at the bound (``features_clipped``, over the views; with
 #: ``prior = "auto"``, those beyond the bound of either prior or the choice).
 FEATURE_CLIP = 3.0

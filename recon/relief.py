@@ -135,7 +135,8 @@ POSE_REFIT_FROM = "alignment"
 PRIOR = "auto"
 #: The default ``tilt_gain``: the share of the shading's tilt estimate (`recon.shading.shading_tilt_estimate`
 #: on the start, `TILT_STEP_DEG`) applied to the start before the relief; 0 leaves the start as it is
-#: (module docstring: chosen on two validation splits, made the default on a third, fresh one).
+#: (module docstring: chosen on two validation splits, checked on a third, made the default on a
+#: fourth, fresh one).
 TILT_GAIN = 0.5
 #: ``two-view-relief``'s default ``tilt_gain`` with ``base = "two-view"`` (with ``"shading-pose"`` it is
 #: `TILT_GAIN`, as `reconstruct_relief` runs).
