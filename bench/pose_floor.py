@@ -59,7 +59,7 @@ from eval.evaluation import evaluate  # noqa: E402
 from recon.learned_prior import FIT_OPTIONS, reconstruct_learned, refit  # noqa: E402
 from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
 from recon.reconstruction import parse_options  # noqa: E402
-from recon.relief import POSE_REFIT_FROM, PRIOR, TILT_STEP_DEG, reconstruct_relief  # noqa: E402
+from recon.relief import START_DEFAULTS, TILT_STEP_DEG, reconstruct_relief  # noqa: E402
 from recon.shading import (ShadingTarget, shading_tilt_estimate, shape_vertices, tilt,  # noqa: E402
                            tilt_about)
 from recon.ssm.fit import UPRIGHT_DEG, fit_ssm  # noqa: E402
@@ -178,7 +178,7 @@ def run_case(sample: Path, *, tooth: int, method: str = "shading-relief", n_samp
     if tilt_estimate:
         if method != "shading-relief":
             raise InputError(f"--tilt-estimate reads shading-relief's start; --method is {method}")
-        start_options = {**options, "prior": PRIOR, "refit_from": POSE_REFIT_FROM, "align": "shading"}
+        start_options = {**START_DEFAULTS, **options, "align": "shading"}
         start, _, _ = reconstruct_learned(image, camera, start_options, tooth=tooth, oracle_mask=mask)
         start_target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), start.mask, camera.K)
         x_deg, y_deg = shading_tilt_estimate(start_target, start.mesh.vertices, start.mesh.faces,

@@ -100,8 +100,9 @@ from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
 
 __all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "SIGMA_SCALES", "POSE_REFIT_FROM",
-           "PRIOR", "OPTIONS", "TILT_GAIN", "TWO_VIEW_TILT_GAIN", "TILT_STEP_DEG", "sigma_scale_for",
-           "reconstruct_relief", "reconstruct_two_view_relief", "ShadingReliefMethod", "TwoViewReliefMethod"]
+           "PRIOR", "START_DEFAULTS", "OPTIONS", "TILT_GAIN", "TWO_VIEW_TILT_GAIN", "TILT_STEP_DEG",
+           "TILT_VIEWS", "TILT_VIEW", "sigma_scale_for", "reconstruct_relief", "reconstruct_two_view_relief",
+           "ShadingReliefMethod", "TwoViewReliefMethod"]
 
 #: Rings of faces kept around those the pixels see (`ShadingRelief`).
 RINGS = 3
@@ -147,6 +148,8 @@ TILT_STEP_DEG = 4.0
 #: energy of every view the relief sees (each through its motion from the primary camera).
 TILT_VIEWS = ("primary", "all")
 TILT_VIEW = "primary"
+#: ``shading-pose``'s options that the relief methods' start defaults differently (over the caller's).
+START_DEFAULTS = {"prior": PRIOR, "sigma_scale": 1.0, "refit_from": POSE_REFIT_FROM}
 #: What ``two-view-relief`` refines (`reconstruct_two_view_relief`), and its default.
 BASES = ("two-view", "shading-pose")
 BASE = "two-view"
@@ -409,7 +412,8 @@ def _split(options: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     return keywords, rest
 
 
-def _tilt_gain(options: Mapping[str, Any], default: float = TILT_GAIN) -> tuple[float, str, dict[str, Any]]:
+def _tilt_options(options: Mapping[str, Any],
+                  default: float = TILT_GAIN) -> tuple[float, str, dict[str, Any]]:
     """(``tilt_gain``, `default` where not given, checked; ``tilt_views``, checked; the other options)."""
     rest = dict(options)
     gain = rest.pop("tilt_gain", default)
@@ -474,9 +478,9 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
         For an unknown or malformed option (the relief's or ``shading-pose``'s).
     """
     settings, rest = _split(options)
-    gain, tilt_views, rest = _tilt_gain(rest)
+    gain, tilt_views, rest = _tilt_options(rest)
     given = "sigma_scale" in rest
-    rest = {"prior": PRIOR, "sigma_scale": 1.0, "refit_from": POSE_REFIT_FROM, **rest}
+    rest = {**START_DEFAULTS, **rest}
     targets: list[ShadingTarget] = []
     result, sigma, info = reconstruct_learned(image, camera, {**rest, "align": "shading"}, tooth=tooth,
                                               oracle_mask=oracle_mask, prompt=prompt,
@@ -544,7 +548,7 @@ class ShadingReliefMethod(LearnedPriorMethod):
 
     def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
         _, rest = _split(options)
-        _, _, rest = _tilt_gain(rest)
+        _, _, rest = _tilt_options(rest)
         super().check_options({"prior": PRIOR, **rest, "align": "shading"}, tooth=tooth)
 
     def reconstruct(self, image: np.ndarray, camera: Camera, options: Mapping[str, Any], *, tooth: int | None,
@@ -588,7 +592,7 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
     if base == "shading-pose":
         return _relief_from_shading_pose(primary, others, {k: v for k, v in options.items() if k != "base"},
                                          tooth=tooth, views=views)
-    gain, tilt_views, rest = _tilt_gain(rest, TWO_VIEW_TILT_GAIN)
+    gain, tilt_views, rest = _tilt_options(rest, TWO_VIEW_TILT_GAIN)
     given = "sigma_scale" in rest
     rest = {"prior": PRIOR, "sigma_scale": 1.0, **rest}
     fits: list = []
@@ -659,7 +663,7 @@ class TwoViewReliefMethod(TwoViewMethod):
     def check_options(self, options: Mapping[str, Any], *, tooth: int | None = None) -> None:
         _, rest = _split(options)
         base, rest = _base(rest)
-        _, _, rest = _tilt_gain(rest)
+        _, _, rest = _tilt_options(rest)
         if base == "shading-pose":
             LearnedPriorMethod().check_options({"prior": PRIOR, **rest, "align": "shading"}, tooth=tooth)
         else:
