@@ -7,7 +7,10 @@ not noise: they are a biased, coupled reading of the outline. `LearnedPrior` map
 coefficients of an oracle 3D fit of the same modes (`recon.ssm.fit.fit_ssm` to the ground-truth
 mesh), by ridge regression learned on rendered training datasets (`train/shape_prior.py`):
 
-    c = W [f; 1],    f = (the contour fit's coefficients / sigma, log of its pose scale)
+    c = W [f; 1],    f = the contour fit's coefficients / sigma
+
+(priors learned before the feature set was recorded also read the log of its pose scale:
+`FEATURE_SETS`)
 
 with the ridge weight chosen by leave-one-individual-out error on the training cases (both views
 of a tooth left out together), and keeps the held-out residual covariance S of c (sigma units): the
@@ -91,7 +94,8 @@ from synth.core.transform import Similarity
 
 __all__ = ["MODELS_DIR", "BUILTIN_PRIORS", "AUTO", "MIXES", "PRIOR_MIX", "REFITS", "ALIGNS", "REFIT_FROM",
            "LearnedPrior", "PriorChoice", "CasePrior", "AutoPrior", "fit_prior", "load_prior", "load_choice",
-           "features_of", "standardized", "beyond_clip", "FEATURE_CLIP", "vertex_sigma", "prediction_sigma",
+           "features_of", "FEATURE_SETS", "FEATURE_SET", "LEGACY_FEATURE_SET", "model_inputs", "standardized",
+           "beyond_clip", "FEATURE_CLIP", "vertex_sigma", "prediction_sigma",
            "refit", "reconstruct_learned", "write_prediction", "LearnedPriorMethod", "ShadingPoseMethod"]
 
 #: Where the shipped priors live: shape_prior_<FDI>.json.
@@ -124,8 +128,38 @@ FIT_OPTIONS = {"n_modes": 10, "lambda2": 0.08, "occlusion": "robust", "occlusion
 #: method's info counts the features read at the bound (``features_clipped``, over the views; with
 #: ``prior = "auto"``, those beyond the bound of either prior or the choice).
 FEATURE_CLIP = 3.0
+#: What a prior or a prior choice reads of `features_of`'s row (the contour fit's coefficients in sigma
+#: units, then the log of its pose scale): the coefficients alone, or the whole row. A model file
+#: names its set (``feature_set``); one without the field reads the whole row (`LEGACY_FEATURE_SET`), as
+#: every model did before the field existed.
+FEATURE_SETS = ("coefficients", "coefficients+log-scale")
+#: The set the training scripts learn on: the pose scale carries no reading of the shape (over the
+#: training cases it spread by 2-15e-6, the fit holds it; see `FEATURE_CLIP`).
+FEATURE_SET = "coefficients"
+#: The set of a model file without a ``feature_set`` field.
+LEGACY_FEATURE_SET = "coefficients+log-scale"
 _FORMAT = "toothbench-learned-prior/1"
 _CHOICE_FORMAT = "toothbench-prior-choice/1"
+
+
+def model_inputs(row: np.ndarray, feature_set: str, n_inputs: int, *, what: str) -> np.ndarray:
+    """The `n_inputs` values a model of `feature_set` (`FEATURE_SETS`) reads of a `features_of` row
+    (or of each row of a stack, the last axis): the first n_inputs of a row of n_inputs + 1
+    (``"coefficients"``: the coefficients, not the log scale) or the whole row of n_inputs.
+
+    Raises
+    ------
+    InputError
+        For an unknown set, or a row whose length does not fit the model (naming `what`).
+    """
+    if feature_set not in FEATURE_SETS:
+        raise InputError(f"{what}: feature_set {feature_set!r}; expected one of {list(FEATURE_SETS)}")
+    f = np.asarray(row, dtype=np.float64)
+    expected = n_inputs + (feature_set == "coefficients")
+    if f.ndim == 0 or f.shape[-1] != expected:
+        raise InputError(f"{what} reads {n_inputs} features ({feature_set}) of a row of {expected}, got "
+                         f"{f.shape[-1] if f.ndim else 'a scalar'}")
+    return f[..., :n_inputs]
 
 
 def standardized(features: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
@@ -179,6 +213,8 @@ class LearnedPrior:
         The SSM the prior belongs to: ``n_points``, ``variances`` of the first `n_modes`.
     provenance : dict
         Training datasets, case counts, the held-out errors of every ridge weight tried.
+    feature_set : str
+        Which values of a `features_of` row it reads (`FEATURE_SETS`).
     """
 
     fdi: int
@@ -191,20 +227,30 @@ class LearnedPrior:
     ridge: float
     ssm_check: dict[str, Any]
     provenance: dict[str, Any] = field(default_factory=dict)
+    feature_set: str = FEATURE_SET
+
+    def inputs(self, row: np.ndarray) -> np.ndarray:
+        """The values of one `features_of` row this prior reads (`model_inputs`)."""
+        return model_inputs(row, self.feature_set, self.feature_mean.size,
+                            what=f"the prior of tooth {self.fdi}")
 
     def predict(self, features: np.ndarray) -> np.ndarray:
-        """(n_modes,) predicted coefficients, sigma units, for one feature vector (each feature
-        within `FEATURE_CLIP` training deviations, `standardized`)."""
-        f = np.asarray(features, dtype=np.float64)
-        if f.shape != self.feature_mean.shape:
-            raise InputError(f"the prior of tooth {self.fdi} takes {self.feature_mean.size} features, got "
-                             f"{f.size}")
+        """(n_modes,) predicted coefficients, sigma units, for one `features_of` row (each feature
+        read within `FEATURE_CLIP` training deviations, `standardized`)."""
+        f = self.inputs(features)
         return self.weights @ np.r_[standardized(f, self.feature_mean, self.feature_scale), 1.0]
 
+    def beyond(self, features: np.ndarray) -> np.ndarray:
+        """Which values of one `features_of` row this prior reads at the bound (bool, the row's length)."""
+        f = self.inputs(features)
+        out = np.zeros(np.asarray(features).size, dtype=bool)
+        out[:f.size] = beyond_clip(f, self.feature_mean, self.feature_scale)
+        return out
+
     def case(self, features: Sequence[np.ndarray]) -> CasePrior:
-        """The prior of one case seen in ``len(features)`` views: each view's prediction, and this
-        prior's covariance and floor."""
-        clipped = sum(int(beyond_clip(f, self.feature_mean, self.feature_scale).sum()) for f in features)
+        """The prior of one case seen in ``len(features)`` views (one `features_of` row each): each
+        view's prediction, and this prior's covariance and floor."""
+        clipped = sum(int(self.beyond(f).sum()) for f in features)
         return CasePrior([self.predict(f) for f in features], self.covariance, self.floor_mm,
                          {"features_clipped": clipped})
 
@@ -231,7 +277,7 @@ class LearnedPrior:
         return {"format": _FORMAT, "fdi": self.fdi, "n_modes": self.n_modes, "weights": self.weights.tolist(),
                 "feature_mean": self.feature_mean.tolist(), "feature_scale": self.feature_scale.tolist(),
                 "covariance": self.covariance.tolist(), "floor_mm": self.floor_mm, "ridge": self.ridge,
-                "ssm_check": self.ssm_check, "provenance": self.provenance}
+                "ssm_check": self.ssm_check, "feature_set": self.feature_set, "provenance": self.provenance}
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the prior as JSON (atomically)."""
@@ -255,15 +301,22 @@ class LearnedPrior:
             mean = np.asarray(data["feature_mean"], dtype=np.float64)
             scale = np.asarray(data["feature_scale"], dtype=np.float64)
             cov = np.asarray(data["covariance"], dtype=np.float64)
+            feature_set = str(data.get("feature_set", LEGACY_FEATURE_SET))
             prior = cls(int(data["fdi"]), k, weights, mean, scale, cov, float(data["floor_mm"]),
-                        float(data["ridge"]), dict(data["ssm_check"]), dict(data.get("provenance", {})))
+                        float(data["ridge"]), dict(data["ssm_check"]), dict(data.get("provenance", {})),
+                        feature_set)
         except (KeyError, TypeError, ValueError) as error:
             raise InputError(f"{source}: field {error} missing or malformed") from None
+        if feature_set not in FEATURE_SETS:
+            raise InputError(f"{source}: feature_set {feature_set!r}; expected one of {list(FEATURE_SETS)}")
         d = mean.size
-        if weights.shape != (k, d + 1) or scale.shape != (d,) or cov.shape != (k, k) \
+        expected_d = k + (feature_set == LEGACY_FEATURE_SET)
+        if weights.shape != (k, d + 1) or scale.shape != (d,) or cov.shape != (k, k) or d != expected_d \
                 or not np.all(np.isfinite(weights)) or not np.all(scale > 0):
             raise InputError(f"{source}: weights {weights.shape}, feature_scale {scale.shape}, covariance "
-                             f"{cov.shape}; expected ({k}, {d + 1}), ({d},) > 0, ({k}, {k})")
+                             f"{cov.shape}; expected ({k}, {expected_d + 1}), ({expected_d},) > 0, "
+                             f"({k}, {k}) "
+                             f"for {k} modes and feature_set {feature_set!r}")
         return prior
 
 
@@ -304,6 +357,8 @@ class PriorChoice:
     intercept : float
     provenance : dict
         Training rows per class, the regularisation tried and chosen, leave-one-individual-out accuracy.
+    feature_set : str
+        Which values of a `features_of` row it reads (`FEATURE_SETS`).
     """
 
     fdi: int
@@ -313,27 +368,38 @@ class PriorChoice:
     weights: np.ndarray
     intercept: float
     provenance: dict[str, Any] = field(default_factory=dict)
+    feature_set: str = FEATURE_SET
+
+    def inputs(self, row: np.ndarray) -> np.ndarray:
+        """The values of one `features_of` row this choice reads (`model_inputs`)."""
+        return model_inputs(row, self.feature_set, self.feature_mean.size,
+                            what=f"the prior choice of tooth {self.fdi}")
+
+    def beyond(self, features: np.ndarray) -> np.ndarray:
+        """Which values of one `features_of` row this choice reads at the bound (bool, the row's length)."""
+        f = self.inputs(features)
+        out = np.zeros(np.asarray(features).size, dtype=bool)
+        out[:f.size] = beyond_clip(f, self.feature_mean, self.feature_scale)
+        return out
 
     def probability(self, features: np.ndarray) -> float:
-        """P(``classes[1]``) of one feature vector (each feature within `FEATURE_CLIP` training
-        deviations, `standardized`).
+        """P(``classes[1]``) of one `features_of` row (each feature read within `FEATURE_CLIP`
+        training deviations, `standardized`).
 
         Raises
         ------
         InputError
-            For a feature vector of another length.
+            For a row of another length.
         """
-        f = np.asarray(features, dtype=np.float64)
-        if f.shape != self.feature_mean.shape:
-            raise InputError(f"the prior choice of tooth {self.fdi} takes {self.feature_mean.size} features, "
-                             f"got {f.size}")
+        f = self.inputs(features)
         z = float(self.weights @ standardized(f, self.feature_mean, self.feature_scale) + self.intercept)
         return float(0.5 * (1.0 + np.tanh(0.5 * z)))     # the logistic function, without overflow
 
     def to_json(self) -> dict[str, Any]:
         return {"format": _CHOICE_FORMAT, "fdi": self.fdi, "classes": list(self.classes),
                 "feature_mean": self.feature_mean.tolist(), "feature_scale": self.feature_scale.tolist(),
-                "weights": self.weights.tolist(), "intercept": self.intercept, "provenance": self.provenance}
+                "weights": self.weights.tolist(), "intercept": self.intercept,
+                "feature_set": self.feature_set, "provenance": self.provenance}
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the choice as JSON (atomically)."""
@@ -356,10 +422,13 @@ class PriorChoice:
             mean = np.asarray(data["feature_mean"], dtype=np.float64)
             scale = np.asarray(data["feature_scale"], dtype=np.float64)
             weights = np.asarray(data["weights"], dtype=np.float64)
+            feature_set = str(data.get("feature_set", LEGACY_FEATURE_SET))
             choice = cls(int(data["fdi"]), classes, mean, scale, weights, float(data["intercept"]),
-                         dict(data.get("provenance", {})))
+                         dict(data.get("provenance", {})), feature_set)
         except (KeyError, TypeError, ValueError) as error:
             raise InputError(f"{source}: field {error} missing or malformed") from None
+        if feature_set not in FEATURE_SETS:
+            raise InputError(f"{source}: feature_set {feature_set!r}; expected one of {list(FEATURE_SETS)}")
         if len(classes) != 2 or classes[0] == classes[1]:
             raise InputError(f"{source}: classes {list(classes)}; expected two different prior names")
         if mean.ndim != 1 or scale.shape != mean.shape or weights.shape != mean.shape \
@@ -387,10 +456,12 @@ class AutoPrior:
         self.priors = [priors[name] for name in choice.classes]
         self.mix = mix
         sizes = {p.n_modes for p in self.priors}
-        features = {p.feature_mean.size for p in self.priors} | {choice.feature_mean.size}
-        if len(sizes) != 1 or len(features) != 1:
+        # the row length each model expects of `features_of` (n_modes + 1 for both sets)
+        rows = {p.feature_mean.size + (p.feature_set == "coefficients") for p in self.priors} | \
+            {choice.feature_mean.size + (choice.feature_set == "coefficients")}
+        if len(sizes) != 1 or rows != {next(iter(sizes)) + 1}:
             raise InputError(f"the priors {list(choice.classes)} of tooth {choice.fdi} and their choice "
-                             f"disagree: {sorted(sizes)} modes, {sorted(features)} features")
+                             f"disagree: {sorted(sizes)} modes, rows of {sorted(rows)} features")
         self.n_modes = self.priors[0].n_modes
 
     def check(self, ssm: SSM, *, what: str = "prior") -> None:
@@ -405,9 +476,8 @@ class AutoPrior:
         """The prior of one case seen in ``len(features)`` views (class docstring)."""
         p = float(np.mean([self.choice.probability(f) for f in features]))
         first, second = self.choice.classes
-        models = [(self.choice.feature_mean, self.choice.feature_scale),
-                  *((prior.feature_mean, prior.feature_scale) for prior in self.priors)]
-        clipped = sum(int(np.any([beyond_clip(f, *m) for m in models], axis=0).sum()) for f in features)
+        models = [self.choice, *self.priors]
+        clipped = sum(int(np.any([m.beyond(f) for m in models], axis=0).sum()) for f in features)
         info: dict[str, Any] = {"prior_probability": {second: p}, "prior_classes": [first, second],
                                 "prior_mix": self.mix, "features_clipped": clipped}
         if self.mix == "pick":
@@ -525,14 +595,15 @@ def _ridge(x: np.ndarray, y: np.ndarray, lam: float) -> _Ridge:
 
 def fit_prior(features: np.ndarray, targets: np.ndarray, *, fdi: int, ssm: SSM, floors_mm: Sequence[float],
               ridges: Sequence[float] = (0.01, 0.1, 0.3, 1, 3, 10, 30, 100, 300, 1000),
-              groups: Sequence[Any] | None = None,
+              groups: Sequence[Any] | None = None, feature_set: str = FEATURE_SET,
               provenance: Mapping[str, Any] | None = None) -> LearnedPrior:
     """Learn a prior from training cases: ridge regression chosen by leave-one-group-out error.
 
     Parameters
     ----------
-    features : (n, d) float64
-        `features_of` of each case's silhouette fit.
+    features : (n, m) float64
+        `features_of` of each case's silhouette fit (m = k + 1: its k coefficients, then its log
+        scale); `feature_set` picks what the prior reads of them (`model_inputs`).
     targets : (n, k) float64
         Each case's oracle-fit coefficients, sigma units.
     fdi : int
@@ -546,6 +617,9 @@ def fit_prior(features: np.ndarray, targets: np.ndarray, *, fdi: int, ssm: SSM, 
         A label per case: cases of one label are left out together (the views of one individual
         share its targets, so leaving one view out while its twin stays in would flatter small
         ridges). None: every case on its own.
+    feature_set : str
+        `FEATURE_SETS`: ``"coefficients"`` (the first k of each row, the default) or
+        ``"coefficients+log-scale"`` (the whole row, of any length).
     provenance : mapping, optional
 
     Returns
@@ -555,12 +629,15 @@ def fit_prior(features: np.ndarray, targets: np.ndarray, *, fdi: int, ssm: SSM, 
     Raises
     ------
     InputError
-        With fewer cases than features + 2, or non-finite values.
+        With fewer cases than features + 2, rows of another length than the set reads, or
+        non-finite values.
     """
     x = np.asarray(features, dtype=np.float64)
     y = np.asarray(targets, dtype=np.float64)
     if x.ndim != 2 or y.ndim != 2 or len(x) != len(y):
         raise InputError(f"features {x.shape} and targets {y.shape}: expected (n, d) and (n, k)")
+    x = model_inputs(x, feature_set, y.shape[1] if feature_set == "coefficients" else x.shape[1],
+                     what=f"the training rows of tooth {fdi}")
     n, d = x.shape
     if n < d + 2:
         raise InputError(f"{n} training cases for {d} features; need at least {d + 2}")
@@ -596,7 +673,8 @@ def fit_prior(features: np.ndarray, targets: np.ndarray, *, fdi: int, ssm: SSM, 
     k = y.shape[1]
     return LearnedPrior(int(fdi), k, weights, mean, scale, covariance, float(np.median(floors_mm)),
                         float(lam),
-                        {"n_points": int(len(ssm.mean)), "variances": ssm.variances[:k].tolist()}, provenance)
+                        {"n_points": int(len(ssm.mean)), "variances": ssm.variances[:k].tolist()}, provenance,
+                        feature_set)
 
 
 def prediction_sigma(ssm: SSM, result, prior: LearnedPrior | CasePrior, *, sigma_scale: float) -> np.ndarray:

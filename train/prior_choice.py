@@ -42,7 +42,7 @@ except ImportError as error:
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from recon.learned_prior import BUILTIN_PRIORS, PriorChoice  # noqa: E402
+from recon.learned_prior import BUILTIN_PRIORS, FEATURE_SET, FEATURE_SETS, PriorChoice, model_inputs  # noqa: E402
 from synth.core.errors import InputError  # noqa: E402
 from train.shape_prior import row_groups  # noqa: E402
 
@@ -52,12 +52,15 @@ C_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 100.0)
 
 def fit_choice(features: np.ndarray, labels: np.ndarray, *, fdi: int, classes: tuple[str, str],
                groups: Sequence[Any] | None = None, c_grid: Sequence[float] = C_GRID,
-               provenance: Mapping[str, Any] | None = None) -> PriorChoice:
+               feature_set: str = FEATURE_SET, provenance: Mapping[str, Any] | None = None) -> PriorChoice:
     """A `PriorChoice` learned from training rows (module docstring).
 
     Parameters
     ----------
-    features : (n, d) float64
+    features : (n, m) float64
+        `features_of` rows; `feature_set` (`recon.learned_prior.FEATURE_SETS`) picks what the choice
+        reads of them: ``"coefficients"`` (all but the last value, the log scale) or
+        ``"coefficients+log-scale"`` (the whole row).
     labels : (n,) int
         0 for ``classes[0]``, 1 for ``classes[1]``.
     groups : sequence, optional
@@ -73,6 +76,7 @@ def fit_choice(features: np.ndarray, labels: np.ndarray, *, fdi: int, classes: t
     y = np.asarray(labels)
     if x.ndim != 2 or y.shape != (len(x),):
         raise InputError(f"features {x.shape} and labels {y.shape}: expected (n, d) and (n,)")
+    x = model_inputs(x, feature_set, x.shape[1] - (feature_set == "coefficients"), what="the training rows")
     if not np.all(np.isfinite(x)):
         raise InputError("training features hold NaN or inf")
     if not set(np.unique(y).tolist()) <= {0, 1}:
@@ -108,7 +112,7 @@ def fit_choice(features: np.ndarray, labels: np.ndarray, *, fdi: int, classes: t
     provenance.update(n_rows={classes[label]: int(np.sum(y == label)) for label in (0, 1)},
                       n_groups=int(len(np.unique(group_of))), C=c, loo=scores)
     return PriorChoice(int(fdi), tuple(classes), mean, scale, model.coef_[0].astype(np.float64),
-                       float(model.intercept_[0]), provenance)
+                       float(model.intercept_[0]), provenance, feature_set)
 
 
 def _classes(specs: Sequence[str]) -> list[tuple[str, str]]:
@@ -135,6 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--class", dest="classes", action="append", default=[], metavar="NAME=PATTERN",
                         help="a shipped prior and the dataset names of its population (twice)")
     parser.add_argument("--out-dir", type=Path, required=True, help="write prior_choice_<FDI>.json here")
+    parser.add_argument("--feature-set", choices=FEATURE_SETS, default=FEATURE_SET,
+                        help="what the choice reads of each row (default: %(default)s; "
+                             "coefficients+log-scale: the whole row, as the choices before 2026-12-25)")
     args = parser.parse_args(argv)
     try:
         classes = _classes(args.classes)
@@ -158,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
             mine = [(r, label, d) for r, label, d in labelled if r["tooth"] == tooth]
             choice = fit_choice(np.array([r["features"] for r, _, _ in mine]),
                                 np.array([label for _, label, _ in mine]), fdi=tooth, classes=names,
-                                groups=row_groups([r for r, _, _ in mine]),
+                                groups=row_groups([r for r, _, _ in mine]), feature_set=args.feature_set,
                                 provenance={"datasets": {name: sorted({d.name for _, label, d in mine
                                                                         if label == i})
                                                          for i, name in enumerate(names)},

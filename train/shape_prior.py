@@ -38,7 +38,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from recon.learned_prior import FIT_OPTIONS, features_of, fit_prior  # noqa: E402
+from recon.learned_prior import FEATURE_SET, FEATURE_SETS, FIT_OPTIONS, features_of, fit_prior  # noqa: E402
 from recon.methods_builtin import resolve_ssm, sjtu_ssm_dir  # noqa: E402
 from recon.reconstruction import reconstruct  # noqa: E402
 from recon.ssm.fit import UPRIGHT_DEG, fit_ssm  # noqa: E402
@@ -121,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out-dir", type=Path, default=None,
                         help="write shape_prior_<FDI>.json here (default: only extract the rows)")
     parser.add_argument("--workers", type=int, default=1, help="processes for the extraction")
+    parser.add_argument("--feature-set", choices=FEATURE_SETS, default=FEATURE_SET,
+                        help="what the prior reads of each row (default: %(default)s; "
+                             "coefficients+log-scale: the whole row, as the priors before 2026-12-25)")
     args = parser.parse_args(argv)
     try:
         todo = [s for d in args.dataset for s in samples_of(d)]
@@ -148,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
             prior = fit_prior(np.array([r["features"] for r in mine]), np.array([r["targets"] for r in mine]),
                               fdi=tooth, ssm=resolve_ssm("sjtu", tooth),
                               floors_mm=[r["floor_mm"] for r in mine], groups=[r["group"] for r in mine],
+                              feature_set=args.feature_set,
                               provenance={"datasets": sorted({str(Path(r["sample"]).parent.parent.name)
                                                               for r in mine}),
                                           "trained": time.strftime("%Y-%m-%d"),

@@ -31,6 +31,13 @@ def test_rows_become_a_prior_for_the_sjtu_ssm(sjtu_ssm_dir, tmp_path, monkeypatc
     prior.check(ssm)
     assert prior.provenance["datasets"] == ["ds-0", "ds-1"] and prior.floor_mm == pytest.approx(0.2)
     assert np.allclose(prior.predict(np.zeros(11)), [-1.0] + [0.0] * 9, atol=0.3)
+    # the coefficients alone by default; the whole row (as the priors before the field) on request
+    assert prior.feature_set == "coefficients" and prior.feature_mean.shape == (10,)
+    assert np.array_equal(prior.predict(x[0]), prior.predict(np.r_[x[0][:10], 5.0]))
+    assert shape_prior.main(["--rows", str(rows), "--out-dir", str(tmp_path / "whole"),
+                             "--feature-set", "coefficients+log-scale"]) == 0
+    whole = load_prior(tmp_path / "whole" / "shape_prior_45.json", 45)
+    assert whole.feature_set == "coefficients+log-scale" and whole.feature_mean.shape == (11,)
 
 
 def test_a_folder_that_is_no_dataset_is_named(tmp_path, capsys):

@@ -7,6 +7,7 @@ import trimesh
 from recon.align import render_silhouette
 from recon.learned_prior import (
     FIT_OPTIONS,
+    LEGACY_FEATURE_SET,
     LearnedPrior,
     LearnedPriorMethod,
     features_of,
@@ -44,11 +45,13 @@ def toy_ssm():
 
 
 def _prior(ssm, *, weights=None, cov=None, floor=0.05):
+    """A prior of the toy SSM's 2 modes reading the whole `features_of` row (coefficients, log scale)."""
     k = 2
     weights = np.zeros((k, k + 2)) if weights is None else weights
     return LearnedPrior(26, k, np.asarray(weights, float), np.zeros(k + 1), np.ones(k + 1),
                         np.eye(k) if cov is None else np.asarray(cov, float), floor, 1.0,
-                        {"n_points": len(ssm.mean), "variances": ssm.variances[:k].tolist()}, {})
+                        {"n_points": len(ssm.mean), "variances": ssm.variances[:k].tolist()}, {},
+                        LEGACY_FEATURE_SET)
 
 
 def test_fit_prior_recovers_a_known_linear_map_and_its_noise():
@@ -62,7 +65,8 @@ def test_fit_prior_recovers_a_known_linear_map_and_its_noise():
     ssm = SSM(fdi=26, mean=np.zeros((3, 3)), modes=np.zeros((9, k)), variances=np.ones(k),
               faces=np.array([[0, 1, 2]]), sigma=np.ones(3), sigma_norm=np.ones(3), weights=np.ones(3),
               z_th=0.0, l0_mm=1.0, provenance={})
-    prior = fit_prior(x, y, fdi=26, ssm=ssm, floors_mm=[0.1, 0.2, 0.3], ridges=(0.01, 1e4))
+    prior = fit_prior(x, y, fdi=26, ssm=ssm, floors_mm=[0.1, 0.2, 0.3], ridges=(0.01, 1e4),
+                      feature_set=LEGACY_FEATURE_SET)                   # the whole row
     assert prior.ridge == 0.01                                           # the small ridge wins
     for point in (np.array([0.3, -1.0, 2.0]), np.array([1.3, 1.0, 1.5])):  # within the data
         expected = a @ point + [0.5, -2.0]
@@ -72,7 +76,7 @@ def test_fit_prior_recovers_a_known_linear_map_and_its_noise():
     assert prior.provenance["loo_error_sigma2"]["0.01"] < prior.provenance["loo_error_intercept_only"]
 
     with pytest.raises(InputError, match="training cases"):
-        fit_prior(x[:3], y[:3], fdi=26, ssm=ssm, floors_mm=[0.1])
+        fit_prior(x[:3], y[:3], fdi=26, ssm=ssm, floors_mm=[0.1], feature_set=LEGACY_FEATURE_SET)
 
 
 def test_ridge_leave_one_out_matches_refitting_without_each_case():
@@ -82,12 +86,13 @@ def test_ridge_leave_one_out_matches_refitting_without_each_case():
     ssm = SSM(fdi=26, mean=np.zeros((3, 3)), modes=np.zeros((9, 1)), variances=np.ones(1),
               faces=np.array([[0, 1, 2]]), sigma=np.ones(3), sigma_norm=np.ones(3), weights=np.ones(3),
               z_th=0.0, l0_mm=1.0, provenance={})
-    prior = fit_prior(x, y, fdi=26, ssm=ssm, floors_mm=[0.1], ridges=(3.0,))
+    prior = fit_prior(x, y, fdi=26, ssm=ssm, floors_mm=[0.1], ridges=(3.0,), feature_set=LEGACY_FEATURE_SET)
     # the closed form against brute force: drop each case, standardise and fit again
     errors = []
     for i in range(30):
         keep = np.arange(30) != i
-        sub = fit_prior(x[keep], y[keep], fdi=26, ssm=ssm, floors_mm=[0.1], ridges=(3.0,))
+        sub = fit_prior(x[keep], y[keep], fdi=26, ssm=ssm, floors_mm=[0.1], ridges=(3.0,),
+                        feature_set=LEGACY_FEATURE_SET)
         errors.append(float(((y[i] - sub.predict(x[i])) ** 2).sum()))
     # both standardise with the training cases' statistics, so they agree to the shift of those
     assert prior.provenance["loo_error_sigma2"]["3"] == pytest.approx(np.mean(errors), rel=0.05)
@@ -105,13 +110,15 @@ def test_twin_cases_are_left_out_together_when_grouped():
               faces=np.array([[0, 1, 2]]), sigma=np.ones(3), sigma_norm=np.ones(3), weights=np.ones(3),
               z_th=0.0, l0_mm=1.0, provenance={})
     ridges = (0.01, 1e3)
-    alone = fit_prior(x2, y2, fdi=26, ssm=ssm, floors_mm=[0.1], ridges=ridges)
-    grouped = fit_prior(x2, y2, fdi=26, ssm=ssm, floors_mm=[0.1], ridges=ridges, groups=list(range(15)) * 2)
+    whole = {"feature_set": LEGACY_FEATURE_SET}
+    alone = fit_prior(x2, y2, fdi=26, ssm=ssm, floors_mm=[0.1], ridges=ridges, **whole)
+    grouped = fit_prior(x2, y2, fdi=26, ssm=ssm, floors_mm=[0.1], ridges=ridges, groups=list(range(15)) * 2,
+                        **whole)
     assert alone.ridge == 0.01 and grouped.ridge == 1e3
     assert grouped.provenance["n_groups"] == 15
     assert np.trace(grouped.covariance) > 3 * np.trace(alone.covariance)
     with pytest.raises(InputError, match="groups"):
-        fit_prior(x2, y2, fdi=26, ssm=ssm, floors_mm=[0.1], groups=[0, 1])
+        fit_prior(x2, y2, fdi=26, ssm=ssm, floors_mm=[0.1], groups=[0, 1], **whole)
 
 
 def test_prior_round_trips_and_bad_files_are_named(toy_ssm, tmp_path):
@@ -132,6 +139,73 @@ def test_prior_round_trips_and_bad_files_are_named(toy_ssm, tmp_path):
     other = SSM(**{**toy_ssm.__dict__, "variances": np.array([9.0, 1.0])})
     with pytest.raises(InputError, match="mode variances differ"):
         prior.check(other)
+
+
+def test_a_coefficients_prior_reads_the_coefficients_of_the_row_and_not_its_log_scale(toy_ssm):
+    from recon.learned_prior import FEATURE_SET, model_inputs
+
+    assert FEATURE_SET == "coefficients"
+    rng = np.random.default_rng(4)
+    n, k = 200, 2
+    # features_of rows: 2 coefficients, then a log scale that only the training targets' noise follows
+    rows = np.c_[rng.normal(size=(n, k)) * [1.0, 2.0], 1e-5 * rng.normal(size=n)]
+    a = np.array([[1.0, -0.5], [0.25, 2.0]])
+    y = rows[:, :k] @ a.T + [0.5, -2.0] + 0.05 * rng.normal(size=(n, k))
+    y[:, 0] += 1e4 * rows[:, k]                                       # a fitted-noise trap for the whole row
+    variances = {"n_points": len(toy_ssm.mean), "variances": toy_ssm.variances[:k].tolist()}
+    coeffs = fit_prior(rows, y, fdi=26, ssm=toy_ssm, floors_mm=[0.1], ridges=(0.01,))
+    whole = fit_prior(rows, y, fdi=26, ssm=toy_ssm, floors_mm=[0.1], ridges=(0.01,),
+                      feature_set=LEGACY_FEATURE_SET)
+    assert coeffs.feature_set == "coefficients" and coeffs.feature_mean.shape == (k,)
+    assert whole.feature_mean.shape == (k + 1,) and coeffs.ssm_check == variances
+    # the known map of the coefficients, whatever the scale reads
+    for scale in (0.0, 1e-3, -1.0):
+        row = np.array([0.3, -1.0, scale])
+        np.testing.assert_allclose(coeffs.predict(row), a @ row[:k] + [0.5, -2.0], atol=0.3)
+    assert np.array_equal(coeffs.predict(np.array([0.3, -1.0, 0.0])),
+                          coeffs.predict(np.array([0.3, -1.0, 5.0])))
+    # the whole-row prior follows the scale (at the bound) and moves
+    up, down = whole.predict(np.array([0.3, -1.0, 1.0])), whole.predict(np.array([0.3, -1.0, -1.0]))
+    assert abs(up[0] - down[0]) > 0.1
+    # the value read at the bound is only a coefficient's
+    assert coeffs.case([np.array([40.0, 0.0, 7.0])]).info["features_clipped"] == 1
+    assert whole.case([np.array([40.0, 0.0, 7.0])]).info["features_clipped"] == 2
+    # a row of another length is named, as is an unknown set
+    with pytest.raises(InputError, match="prior of tooth 26 reads 2 features .coefficients. of a row of 3, "
+                                         "got 2"):
+        coeffs.predict(np.zeros(2))
+    with pytest.raises(InputError, match="training rows of tooth 26 reads 2 features"):
+        fit_prior(rows[:, :k], y, fdi=26, ssm=toy_ssm, floors_mm=[0.1])
+    with pytest.raises(InputError, match="feature_set 'pixels'"):
+        model_inputs(rows, "pixels", 2, what="x")
+    np.testing.assert_array_equal(model_inputs(rows, "coefficients", 2, what="x"), rows[:, :2])
+    np.testing.assert_array_equal(model_inputs(rows, LEGACY_FEATURE_SET, 3, what="x"), rows)
+
+
+def test_a_prior_file_names_its_feature_set_and_one_without_it_reads_the_whole_row(toy_ssm, tmp_path):
+    rng = np.random.default_rng(5)
+    rows = np.c_[rng.normal(size=(40, 2)), 0.01 * rng.normal(size=40)]
+    y = rows[:, :2] + 0.1 * rng.normal(size=(40, 2))
+    prior = fit_prior(rows, y, fdi=26, ssm=toy_ssm, floors_mm=[0.1], ridges=(1.0,))
+    data = json.loads(prior.save(tmp_path / "p.json").read_text())
+    assert data["feature_set"] == "coefficients"
+    back = load_prior(tmp_path / "p.json", 26)
+    assert back.feature_set == "coefficients"
+    np.testing.assert_array_equal(back.predict(rows[3]), prior.predict(rows[3]))
+    # a file written before the field: the whole row (10 coefficients and the log scale, here 2 + 1)
+    legacy = _prior(toy_ssm, weights=np.arange(8.0).reshape(2, 4)).to_json()
+    del legacy["feature_set"]
+    (tmp_path / "old.json").write_text(json.dumps(legacy))
+    old = load_prior(tmp_path / "old.json", 26)
+    assert old.feature_set == LEGACY_FEATURE_SET
+    np.testing.assert_allclose(old.predict(np.array([1.0, 0.0, 1.0])),
+                               np.arange(8.0).reshape(2, 4) @ [1, 0, 1, 1])
+    # a file whose features do not fit its set, or of an unknown set, is named
+    for change, message in (({"feature_set": "coefficients"}, "expected .2, 3., .2,. > 0"),
+                            ({"feature_set": "pixels"}, "feature_set 'pixels'")):
+        (tmp_path / "bad.json").write_text(json.dumps({**legacy, **change}))
+        with pytest.raises(InputError, match=f"bad.json: .*{message}"):
+            load_prior(tmp_path / "bad.json", 26)
 
 
 def test_vertex_sigma_is_the_floor_without_shape_uncertainty_and_the_mode_along_the_normal_with_it(toy_ssm):
@@ -331,7 +405,8 @@ def test_a_feature_beyond_the_training_spread_enters_at_the_clip(toy_ssm):
     mean, scale = np.array([0.1, -0.2, 0.0]), np.array([1.0, 2.0, 1e-5])
     weights = np.array([[1.0, 0.0, 0.5, 0.1], [0.0, 2.0, -1.0, 0.0]])
     prior = LearnedPrior(26, 2, weights, mean, scale, np.eye(2), 0.05, 1.0,
-                         {"n_points": len(toy_ssm.mean), "variances": toy_ssm.variances[:2].tolist()}, {})
+                         {"n_points": len(toy_ssm.mean), "variances": toy_ssm.variances[:2].tolist()}, {},
+                         LEGACY_FEATURE_SET)
     assert FEATURE_CLIP == 3.0
     # within the spread: the linear map itself
     np.testing.assert_allclose(prior.predict(np.array([0.6, 0.8, 2e-5])), weights @ [0.5, 0.5, 2.0, 1.0])

@@ -1,6 +1,7 @@
 """prior = "auto": the classifier between the shipped priors (train/prior_choice.py) and its use."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -8,7 +9,8 @@ import trimesh
 from sklearn.linear_model import LogisticRegression
 
 import recon.learned_prior as learned_prior
-from recon.learned_prior import AutoPrior, LearnedPriorMethod, PriorChoice, load_choice, load_prior
+from recon.learned_prior import (LEGACY_FEATURE_SET, AutoPrior, LearnedPriorMethod, PriorChoice, load_choice,
+                                  load_prior)
 from recon.method_registry import SampleInputs
 import recon.relief as relief_mod
 from recon.methods import get_method
@@ -23,7 +25,7 @@ def _choice(weights, intercept, *, mean=None, scale=None, classes=("builtin", "b
     weights = np.asarray(weights, dtype=np.float64)
     return PriorChoice(26, classes, np.zeros_like(weights) if mean is None else np.asarray(mean, float),
                        np.ones_like(weights) if scale is None else np.asarray(scale, float), weights,
-                       float(intercept), {})
+                       float(intercept), {}, LEGACY_FEATURE_SET)    # the whole row
 
 
 def _two_populations(rng, n=60):
@@ -38,7 +40,8 @@ def _two_populations(rng, n=60):
 def test_the_learned_choice_gives_scikit_learns_probabilities_and_finds_the_populations_direction(tmp_path):
     rng = np.random.default_rng(3)
     x, y, groups = _two_populations(rng)
-    choice = fit_choice(x, y, fdi=26, classes=("builtin", "builtin-ssm"), groups=groups)
+    choice = fit_choice(x, y, fdi=26, classes=("builtin", "builtin-ssm"), groups=groups,
+                        feature_set=LEGACY_FEATURE_SET)             # the whole row
     # the same probabilities as scikit-learn's own model of the standardised rows (the chosen C)
     z = (x - x.mean(axis=0)) / x.std(axis=0)
     reference = LogisticRegression(C=choice.provenance["C"], max_iter=5000).fit(z, y)
@@ -74,6 +77,51 @@ def test_twins_are_left_out_together():
                    classes=("builtin", "builtin-ssm"), groups=[0, 0, 1, 1, 2, 2])
     with pytest.raises(InputError, match="labels"):
         fit_choice(x, y + 1, fdi=26, classes=("builtin", "builtin-ssm"))
+
+
+def test_a_coefficients_choice_cannot_read_a_population_told_by_the_log_scale_alone(tmp_path):
+    # the two populations differ only in the rows' last value (the log scale), as a fit's held
+    # scale could by chance: the whole row separates them, the coefficients do not
+    rng = np.random.default_rng(6)
+    n = 40
+    x = np.repeat(rng.normal(size=(2 * n, 3)), 2, axis=0) + 0.05 * rng.normal(size=(4 * n, 3))
+    y = np.repeat(np.r_[np.zeros(n, int), np.ones(n, int)], 2)
+    x[:, 2] = 1e-5 * (2 * y - 1) + 1e-6 * rng.normal(size=len(y))
+    groups = np.repeat(np.arange(2 * n), 2)
+    kw = {"fdi": 26, "classes": ("builtin", "builtin-ssm"), "groups": groups}
+    coeffs = fit_choice(x, y, **kw)
+    whole = fit_choice(x, y, feature_set=LEGACY_FEATURE_SET, **kw)
+    held = {name: c.provenance["loo"][f"{c.provenance['C']:g}"]["accuracy"]
+            for name, c in (("coefficients", coeffs), ("whole", whole))}
+    assert held["whole"] > 0.95 and held["coefficients"] < 0.7
+    assert coeffs.feature_set == "coefficients" and coeffs.feature_mean.shape == (2,)
+    # it reads the row's coefficients: the last value changes nothing
+    assert coeffs.probability(np.array([0.2, 0.1, 1.0])) == coeffs.probability(np.array([0.2, 0.1, -1.0]))
+    again = PriorChoice.from_json(json.loads(coeffs.save(tmp_path / "c.json").read_text()))
+    assert again.feature_set == "coefficients"
+    assert again.probability(x[5]) == pytest.approx(coeffs.probability(x[5]), abs=1e-12)
+    with pytest.raises(InputError, match="prior choice of tooth 26 reads 2 features .coefficients. of a "
+                                         "row of 3"):
+        coeffs.probability(np.zeros(2))
+
+
+def test_auto_joins_models_of_either_feature_set_over_one_row(toy_ssm):  # noqa: F811
+    # a choice reading the whole row beside priors reading the coefficients only
+    coeffs = replace(_prior(toy_ssm), weights=np.array([[1.0, 0.0, 0.5], [0.0, 1.0, -0.5]]),
+                     feature_mean=np.zeros(2), feature_scale=np.ones(2), feature_set="coefficients")
+    priors = {"builtin": _prior(toy_ssm), "builtin-ssm": coeffs}
+    choice = _choice([0.0, 0.0, 1.0], 0.0, scale=[1.0, 1.0, 0.1])
+    auto = AutoPrior(choice, priors, mix="pick")
+    row = np.array([4.0, 0.0, 0.05])        # the first value beyond every bound, the last within the choice's
+    case = auto.case([row])
+    assert case.info["prior_chosen"] == "builtin-ssm"
+    np.testing.assert_allclose(case.predictions[0], [3.5, -0.5])    # the first value read at +3
+    assert case.info["features_clipped"] == 1
+    assert auto.case([np.array([0.0, 0.0, 0.5])]).info["features_clipped"] == 1   # the choice's alone
+    # a prior of another row length is refused with the counts
+    short = replace(coeffs, weights=np.zeros((2, 2)), feature_mean=np.zeros(1), feature_scale=np.ones(1))
+    with pytest.raises(InputError, match="rows of \\[2, 3\\] features"):
+        AutoPrior(choice, {"builtin": _prior(toy_ssm), "builtin-ssm": short})
 
 
 def test_pick_uses_the_likelier_populations_prior_and_blend_mixes_them(toy_ssm):  # noqa: F811
@@ -239,6 +287,10 @@ def test_training_command_labels_rows_by_dataset_and_refuses_a_bad_class(tmp_pat
     assert choice.provenance["n_groups"] == 24
     assert choice.provenance["datasets"] == {"builtin": [names[0]], "builtin-ssm": [names[1]]}
     assert np.mean([(choice.probability(row) > 0.5) == label for row, label in zip(x, y)]) > 0.9
+    assert choice.feature_set == "coefficients" and choice.feature_mean.shape == (2,)
+    assert train_main(["--rows", str(rows), "--class", "builtin=procedural-*", "--class", "builtin-ssm=ssm-*",
+                       "--out-dir", str(tmp_path / "whole"), "--feature-set", "coefficients+log-scale"]) == 0
+    assert load_choice(26, tmp_path / "whole" / "prior_choice_26.json").feature_mean.shape == (3,)
     assert train_main(["--rows", str(rows), "--class", "builtin=x*", "--out-dir", str(out)]) == 2
     assert "1 --class given; expected two" in capsys.readouterr().err
     assert train_main(["--rows", str(rows), "--class", "mine=x*", "--class", "builtin=y*",
@@ -265,7 +317,7 @@ def test_the_shipped_choice_tells_its_training_populations_apart(sjtu_ssm_dir, m
     held = p["loo"][f"{p['C']:g}"]
     assert held["accuracy_builtin"] > 0.85 and held["accuracy_builtin-ssm"] > 0.85
     # the SSM's own mean shape, fitted exactly (coefficients zero, scale one), looks like an SSM sample
-    assert prior.choice.probability(np.zeros(prior.choice.feature_mean.size)) > 0.5
+    assert prior.choice.probability(np.zeros(prior.n_modes + 1)) > 0.5
 
 
 def test_auto_counts_the_features_any_of_its_models_reads_at_the_bound(toy_ssm):  # noqa: F811
