@@ -10,22 +10,38 @@ leaving out one individual at a time: the samples of one tooth mesh, by its sha2
 manifests, i.e. both views of it) and written to ``--out-dir/shape_prior_<FDI>.json``.
 
 Use datasets of seeds no suite uses (the suites use 0-2; the validation splits of bench/FINDINGS.md
-use 700/710, 720/721 and 730-737): the shipped priors were learned on
+use 700-767): the shipped priors were learned on
 
     procedural teeth, seed 800, 15 samples per tooth (26, 45) and view (1, 2), and sjtu-SSM samples
     (scene ``tooth.source = "ssm:..."``), seed 810, 8 per tooth and view: 46 cases per tooth
     (``prior = "builtin"``, recon/models/);
 
     the SSM samples alone: seed 810 as above and seed 831, 20 more per tooth and view: 56 cases per
-    tooth (``prior = "builtin-ssm"``, recon/models/ssm_samples/).
+    tooth (``prior = "builtin-ssm"``, recon/models/ssm_samples/);
 
-    python train/shape_prior.py --dataset DIR [--dataset DIR ...] --rows rows.jsonl \\
-        --out-dir recon/models [--workers 2]
+and the prior choice (`train/prior_choice.py`) on those and procedural teeth of seed 830 (20 per
+tooth and view). The whole recipe, the datasets rendered by the suites of train/suites/ (1 spp,
+named ``procedural-...`` / ``ssm-...``), the rows extracted once, each model learned from its rows::
+
+    for s in train/suites/*.toml; do
+        toothbench suite $s --out runs/train-$(basename $s .toml) --data-dir train-data --workers 2
+    done
+    python train/shape_prior.py $(printf -- '--dataset %s ' train-data/*) --rows rows.jsonl --workers 2
+    python train/shape_prior.py --rows rows.jsonl --only 'procedural-*-s800-*' --only 'ssm-*-s810-*' \\
+        --out-dir recon/models
+    python train/shape_prior.py --rows rows.jsonl --only 'ssm-*' --out-dir recon/models/ssm_samples
+    python train/prior_choice.py --rows rows.jsonl --class builtin='procedural-*' \\
+        --class builtin-ssm='ssm-*' --out-dir recon/models
+
+(about 25 min of rendering and 13 min of extraction on 2 cores). ``--feature-set`` picks what a
+prior reads of each row (`recon.learned_prior.FEATURE_SETS`): the coefficients (the default) or
+the whole row with the log pose scale, as the priors learned before the field existed.
 """
 
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import os
 import sys
@@ -121,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out-dir", type=Path, default=None,
                         help="write shape_prior_<FDI>.json here (default: only extract the rows)")
     parser.add_argument("--workers", type=int, default=1, help="processes for the extraction")
+    parser.add_argument("--only", action="append", default=[], metavar="PATTERN",
+                        help="learn from the rows whose dataset folder name matches this shell pattern "
+                             "(repeatable; default: every row of --rows)")
     parser.add_argument("--feature-set", choices=FEATURE_SETS, default=FEATURE_SET,
                         help="what the prior reads of each row (default: %(default)s; "
                              "coefficients+log-scale: the whole row, as the priors before 2026-12-25)")
@@ -143,6 +162,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.out_dir is None:
             return 0
         rows = [json.loads(line) for line in args.rows.read_text().splitlines() if line.strip()]
+        if args.only:
+            rows = [r for r in rows if any(fnmatch.fnmatch(Path(r["sample"]).parent.parent.name, pattern)
+                                           for pattern in args.only)]
+            if not rows:
+                raise InputError(f"no row of {args.rows} is in a dataset matching "
+                                 f"{' or '.join(args.only)}")
         args.out_dir.mkdir(parents=True, exist_ok=True)
         for r, group in zip(rows, row_groups(rows)):
             r.setdefault("group", group)

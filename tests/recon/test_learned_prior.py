@@ -421,21 +421,22 @@ def test_a_feature_beyond_the_training_spread_enters_at_the_clip(toy_ssm):
 
 @pytest.mark.parametrize("name", ["builtin", "builtin-ssm"])
 @pytest.mark.parametrize("fdi", [26, 45])
-def test_a_shipped_prior_does_not_extrapolate_a_pose_scale_the_fit_barely_moved(fdi, name):
-    from recon.learned_prior import FEATURE_CLIP, load_choice
+def test_a_shipped_prior_reads_the_coefficients_and_not_the_pose_scale(fdi, name):
+    from recon.learned_prior import load_choice
 
     prior = load_prior(name, fdi)
     choice = load_choice(fdi)
-    # the log pose scale spread by less than 1e-4 over the training cases: the fit holds the scale
-    assert prior.feature_scale[-1] < 1e-4 and choice.feature_scale[-1] < 1e-4
-    at_mean = prior.feature_mean.copy()
-    off = at_mean.copy()
-    off[-1] += np.log(0.99988)                 # a fit 1.2e-4 small in scale: many deviations out
-    bound = at_mean.copy()
-    bound[-1] -= FEATURE_CLIP * prior.feature_scale[-1]
-    np.testing.assert_allclose(prior.predict(off), prior.predict(bound), atol=1e-12)
-    # the scale feature moves the prediction by at most its weight times the bound
-    shift = np.abs(prior.predict(off) - prior.predict(at_mean))
-    np.testing.assert_allclose(shift, FEATURE_CLIP * np.abs(prior.weights[:, -2]), atol=1e-12)
-    assert shift.max() < 0.5                   # sigma units; unbounded it reached 6 on a real crown
-    assert prior.case([off]).info["features_clipped"] == 1
+    # learned on the coefficients alone: the fit holds the scale (it spread by 2-15e-6 over the
+    # training cases), so the log scale is no reading of the shape
+    assert prior.feature_set == "coefficients" and choice.feature_set == "coefficients"
+    assert prior.feature_mean.shape == (prior.n_modes,) == choice.feature_mean.shape
+    row = np.r_[prior.feature_mean, 0.0]       # a fit at the training mean, scale 1
+    off = row.copy()
+    off[-1] = np.log(0.99988)                  # the real crown's scale that read 48 deviations out
+    np.testing.assert_array_equal(prior.predict(off), prior.predict(row))
+    assert choice.probability(off) == choice.probability(row)
+    assert prior.case([off]).info["features_clipped"] == 0
+    # the coefficients do move it: one training deviation on the first mode
+    moved = row.copy()
+    moved[0] += prior.feature_scale[0]
+    assert np.abs(prior.predict(moved) - prior.predict(row)).max() > 1e-3
