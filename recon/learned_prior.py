@@ -58,7 +58,7 @@ for real teeth, ``builtin`` for toothbench's procedural ones.
 
 - ``prior = "auto"`` (`AutoPrior`): both, chosen per case by `PriorChoice`, a logistic regression on
   the same features (``recon/models/prior_choice_<FDI>.json``, learned by `train/prior_choice.py`
-  on both priors' training rows; right in 90% / 88% of them for teeth 26 / 45, one individual left
+  on both priors' training rows; right in 91% / 87% of them for teeth 26 / 45, one individual left
   out at a time). ``prior_mix = "blend"`` (`PRIOR_MIX`) mixes the two priors by the probability,
   ``"pick"`` takes the likelier. On the validation split (48 cases of three kinds of teeth)
   ``shading-relief`` scored 0.198 mm with it against 0.212 (``builtin``) and 0.220
@@ -126,7 +126,8 @@ FIT_OPTIONS = {"n_modes": 10, "lambda2": 0.08, "occlusion": "robust", "occlusion
 #: the scale), so a fit whose scale moved by 1e-4 read 48 deviations out, and the ridge regression
 #: extrapolated coefficients of 6 sigma (a real crown's start at 1.29 mm RMSD; 0.22 within it). The
 #: method's info counts the features read at the bound (``features_clipped``, over the views; with
-#: ``prior = "auto"``, those beyond the bound of either prior or the choice).
+#: ``prior = "auto"``, those beyond the bound of either prior or the choice). The shipped models no
+#: longer read the scale (`FEATURE_SET`); the bound guards the coefficients.
 FEATURE_CLIP = 3.0
 #: What a prior or a prior choice reads of `features_of`'s row (the contour fit's coefficients in sigma
 #: units, then the log of its pose scale): the coefficients alone, or the whole row. A model file

@@ -33,7 +33,7 @@ named ``procedural-...`` / ``ssm-...``), the rows extracted once, each model lea
     python train/prior_choice.py --rows rows.jsonl --class builtin='procedural-*' \\
         --class builtin-ssm='ssm-*' --out-dir recon/models
 
-(about 25 min of rendering and 13 min of extraction on 2 cores). ``--feature-set`` picks what a
+(about 20 min of rendering and 13 min of extraction on 2 cores). ``--feature-set`` picks what a
 prior reads of each row (`recon.learned_prior.FEATURE_SETS`): the coefficients (the default) or
 the whole row with the log pose scale, as the priors learned before the field existed.
 """
