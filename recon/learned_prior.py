@@ -174,6 +174,14 @@ def beyond_clip(features: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np
     return np.abs((np.asarray(features, dtype=np.float64) - mean) / scale) > FEATURE_CLIP
 
 
+def _beyond_in_row(row: np.ndarray, inputs: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """`beyond_clip` of a model's `inputs` (the first values of `row`, `model_inputs`), as a mask
+    over the whole row (False where the model does not read)."""
+    out = np.zeros(np.asarray(row).size, dtype=bool)
+    out[:inputs.size] = beyond_clip(inputs, mean, scale)
+    return out
+
+
 def features_of(coefficients: np.ndarray, pose_scale: float, ssm: SSM, n_modes: int) -> np.ndarray:
     """The regression's features of one silhouette fit: its coefficients in sigma units (padded
     with zeros to `n_modes`), then the log of its pose scale.
@@ -243,10 +251,7 @@ class LearnedPrior:
 
     def beyond(self, features: np.ndarray) -> np.ndarray:
         """Which values of one `features_of` row this prior reads at the bound (bool, the row's length)."""
-        f = self.inputs(features)
-        out = np.zeros(np.asarray(features).size, dtype=bool)
-        out[:f.size] = beyond_clip(f, self.feature_mean, self.feature_scale)
-        return out
+        return _beyond_in_row(features, self.inputs(features), self.feature_mean, self.feature_scale)
 
     def case(self, features: Sequence[np.ndarray]) -> CasePrior:
         """The prior of one case seen in ``len(features)`` views (one `features_of` row each): each
@@ -378,10 +383,7 @@ class PriorChoice:
 
     def beyond(self, features: np.ndarray) -> np.ndarray:
         """Which values of one `features_of` row this choice reads at the bound (bool, the row's length)."""
-        f = self.inputs(features)
-        out = np.zeros(np.asarray(features).size, dtype=bool)
-        out[:f.size] = beyond_clip(f, self.feature_mean, self.feature_scale)
-        return out
+        return _beyond_in_row(features, self.inputs(features), self.feature_mean, self.feature_scale)
 
     def probability(self, features: np.ndarray) -> float:
         """P(``classes[1]``) of one `features_of` row (each feature read within `FEATURE_CLIP`
