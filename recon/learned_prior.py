@@ -94,7 +94,8 @@ from synth.core.transform import Similarity
 
 __all__ = ["MODELS_DIR", "BUILTIN_PRIORS", "AUTO", "MIXES", "PRIOR_MIX", "REFITS", "ALIGNS", "REFIT_FROM",
            "LearnedPrior", "PriorChoice", "CasePrior", "AutoPrior", "fit_prior", "load_prior", "load_choice",
-           "features_of", "FEATURE_SETS", "FEATURE_SET", "LEGACY_FEATURE_SET", "model_inputs", "standardized",
+           "features_of", "FEATURE_SETS", "FEATURE_SET", "LEGACY_FEATURE_SET", "model_inputs", "row_length",
+           "standardized",
            "beyond_clip", "FEATURE_CLIP", "vertex_sigma", "prediction_sigma",
            "refit", "reconstruct_learned", "write_prediction", "LearnedPriorMethod", "ShadingPoseMethod"]
 
@@ -143,6 +144,12 @@ _FORMAT = "toothbench-learned-prior/1"
 _CHOICE_FORMAT = "toothbench-prior-choice/1"
 
 
+def row_length(feature_set: str, n_inputs: int) -> int:
+    """The length of the `features_of` row from which a model of `feature_set` reads `n_inputs`
+    values: one more (the log scale it leaves out) for ``"coefficients"``, the same for the whole row."""
+    return n_inputs + (feature_set == "coefficients")
+
+
 def model_inputs(row: np.ndarray, feature_set: str, n_inputs: int, *, what: str) -> np.ndarray:
     """The `n_inputs` values a model of `feature_set` (`FEATURE_SETS`) reads of a `features_of` row
     (or of each row of a stack, the last axis): the first n_inputs of a row of n_inputs + 1
@@ -156,7 +163,7 @@ def model_inputs(row: np.ndarray, feature_set: str, n_inputs: int, *, what: str)
     if feature_set not in FEATURE_SETS:
         raise InputError(f"{what}: feature_set {feature_set!r}; expected one of {list(FEATURE_SETS)}")
     f = np.asarray(row, dtype=np.float64)
-    expected = n_inputs + (feature_set == "coefficients")
+    expected = row_length(feature_set, n_inputs)
     if f.ndim == 0 or f.shape[-1] != expected:
         raise InputError(f"{what} reads {n_inputs} features ({feature_set}) of a row of {expected}, got "
                          f"{f.shape[-1] if f.ndim else 'a scalar'}")
@@ -237,6 +244,11 @@ class LearnedPrior:
     ssm_check: dict[str, Any]
     provenance: dict[str, Any] = field(default_factory=dict)
     feature_set: str = FEATURE_SET
+
+    @property
+    def row_length(self) -> int:
+        """The length of the `features_of` rows it reads (`row_length`)."""
+        return row_length(self.feature_set, self.feature_mean.size)
 
     def inputs(self, row: np.ndarray) -> np.ndarray:
         """The values of one `features_of` row this prior reads (`model_inputs`)."""
@@ -376,6 +388,11 @@ class PriorChoice:
     provenance: dict[str, Any] = field(default_factory=dict)
     feature_set: str = FEATURE_SET
 
+    @property
+    def row_length(self) -> int:
+        """The length of the `features_of` rows it reads (`row_length`)."""
+        return row_length(self.feature_set, self.feature_mean.size)
+
     def inputs(self, row: np.ndarray) -> np.ndarray:
         """The values of one `features_of` row this choice reads (`model_inputs`)."""
         return model_inputs(row, self.feature_set, self.feature_mean.size,
@@ -460,8 +477,7 @@ class AutoPrior:
         self.mix = mix
         sizes = {p.n_modes for p in self.priors}
         # the row length each model expects of `features_of` (n_modes + 1 for both sets)
-        rows = {p.feature_mean.size + (p.feature_set == "coefficients") for p in self.priors} | \
-            {choice.feature_mean.size + (choice.feature_set == "coefficients")}
+        rows = {model.row_length for model in (choice, *self.priors)}
         if len(sizes) != 1 or rows != {next(iter(sizes)) + 1}:
             raise InputError(f"the priors {list(choice.classes)} of tooth {choice.fdi} and their choice "
                              f"disagree: {sorted(sizes)} modes, rows of {sorted(rows)} features")
