@@ -6,7 +6,9 @@ ground truth diffuse.png (README, "Datasets"):
 - PSNR (dB) of the 8-bit RGB values of the mask's pixels (MSE over pixels and channels, peak 255),
   capped at `PSNR_CAP_DB` (identical images give the cap, not infinity, so means stay finite).
 - Highlight-pixel PSNR: the same over highlight.png's pixels on the tooth alone (highlight and mask),
-  where the removal happens; NaN when the tooth has none.
+  where the removal happens; NaN when the tooth has none. highlight.png is a share map (README,
+  "Datasets"): most of its pixels lie on the grazing rim, and it holds under half of the mirror
+  highlights, so this score, the detection scores and the energy left are mostly about the rim.
 - Exposure-invariant PSNR: the PSNR of ``g * output`` with ``g`` the least-squares gain over the
   mask's 8-bit values, ``g = sum(output * truth) / sum(output ** 2)``; a method that gets the shading
   right but the overall level wrong (a global darkening, an exposure shift) scores high here and low

@@ -61,6 +61,9 @@ Passes
   would otherwise mark isolated pixels everywhere):
   ``highlight = (Y_img - Y_dif) / Y_img > render.highlight_threshold`` and
   ``Y_img > render.highlight_min_luminance * p95(Y_dif over the tooth mask)``.
+  A share, not a peak: it also marks the grazing rim along the outline, where the Fresnel factor
+  rises as the diffuse light falls, and misses much of the mirror highlight, where the diffuse light
+  is brightest too (bench/highlight_map.py measures both).
 
 Light sampling
 --------------
