@@ -16,7 +16,12 @@ it matches.
         --population procedural='*/data-paper_table3/*' --population ssm='*_ssm/*' \\
         --out bench/results/sigma_scales.json
 
-Writes one JSON file: the chosen scales, every group's coverage at them and at the rows' own scale.
+``--within-ranges`` takes, instead, the pair of least loss among those that put every group's mean
+coverage inside both ranges (none, and ``scales`` is null, when no pair of the grid does).
+
+Writes one JSON file: the chosen scales, every group's coverage at them, at the shipped scales
+(`recon.relief.SIGMA_SCALES`) and at the rows' own scale when they share one; the unconstrained
+optimum and whether it, and the shipped pair, put every group inside the ranges.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from recon.learned_prior import BUILTIN_PRIORS  # noqa: E402
+from recon.relief import SIGMA_SCALE, SIGMA_SCALES  # noqa: E402
 from synth.core.errors import InputError  # noqa: E402
 from synth.core.io import atomic_write  # noqa: E402
 
@@ -100,9 +106,41 @@ def loss(rows: list[dict], scales: tuple[float, float]) -> float:
                      for _, w1, w2 in coverage(rows, scales).values()))
 
 
-def choose(rows: list[dict]) -> tuple[float, float]:
-    """The grid pair (s_0, s_1) of least `loss`."""
-    best = min(((a, b) for a in GRID for b in GRID), key=lambda s: loss(rows, s))
+def in_ranges(cover: dict[tuple[str, str], list[float]]) -> bool:
+    """Whether every group's mean coverage lies inside the target ranges (58-78%, 90-98%, inclusive)."""
+    return all(abs(w1 - TARGET[0]) <= HALF_WIDTH[0] + 1e-12 and abs(w2 - TARGET[1]) <= HALF_WIDTH[1] + 1e-12
+               for _, w1, w2 in cover.values())
+
+
+def _grid_coverage(rows: list[dict], pairs: np.ndarray) -> np.ndarray:
+    """(groups, pairs, 2): every group's mean coverage within 1 and 2 sigma at each pair of `pairs`
+    ((n, 2) scales), as `coverage` computes it for one pair."""
+    keys = sorted({(r["method"], r["population"]) for r in rows})
+    index = {key: i for i, key in enumerate(keys)}
+    total = np.zeros((len(keys), len(pairs), 2))
+    count = np.zeros(len(keys))
+    for r in rows:
+        factor = ((1.0 - r["p"]) * pairs[:, 0] + r["p"] * pairs[:, 1]) / r["base"]
+        g = index[(r["method"], r["population"])]
+        for j in (0, 1):
+            total[g, :, j] += np.interp(factor, r["factors"], r["within"][:, j])
+        count[g] += 1
+    return total / count[:, None, None]
+
+
+def choose(rows: list[dict], *, within_ranges: bool = False) -> tuple[float, float] | None:
+    """The grid pair (s_0, s_1) of least `loss`; with `within_ranges`, of least loss among the pairs
+    that put every group inside the target ranges (None when no pair does)."""
+    pairs = np.array([(a, b) for a in GRID for b in GRID])
+    cover = _grid_coverage(rows, pairs)
+    target, half = np.array(TARGET), np.array(HALF_WIDTH)
+    losses = (((cover - target) / half) ** 2).sum(axis=(0, 2))
+    if within_ranges:
+        inside = (np.abs(cover - target) <= half + 1e-12).all(axis=(0, 2))
+        if not inside.any():
+            return None
+        losses = np.where(inside, losses, np.inf)
+    best = pairs[int(np.argmin(losses))]
     return float(best[0]), float(best[1])
 
 
@@ -112,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("sweeps", type=Path, nargs="+", help="bench/recon_sweep.py JSON files")
     parser.add_argument("--population", action="append", required=True, metavar="NAME=PATTERN",
                         help="a population and the sample paths it holds (fnmatch; repeat)")
+    parser.add_argument("--within-ranges", action="store_true",
+                        help="choose the pair of least loss among those that put every group inside the "
+                             "target ranges (the unconstrained optimum is written beside it)")
     parser.add_argument("--out", type=Path, default=REPO / "bench/results/sigma_scales.json")
     args = parser.parse_args(argv)
     populations = []
@@ -126,22 +167,39 @@ def main(argv: list[str] | None = None) -> int:
         raise InputError(f"the rows' classifiers name {seconds}; expected one shipped prior of "
                          f"{list(BUILTIN_PRIORS)}")
     first = next(n for n in BUILTIN_PRIORS if n != seconds[0])
-    scales = choose(rows)
+    optimum = choose(rows)
+    scales = choose(rows, within_ranges=True) if args.within_ranges else optimum
     own = sorted({r["base"] for r in rows})
+
+    def named(pair: tuple[float, float]) -> dict[str, float]:
+        return {first: pair[0], seconds[0]: pair[1]}
+
+    def table(pair: tuple[float, float]) -> dict[str, list[float]]:
+        return {f"{m} {p}": [round(x, 4) for x in v] for (m, p), v in coverage(rows, pair).items()}
+
+    shipped = (float(SIGMA_SCALES.get(first, SIGMA_SCALE)), float(SIGMA_SCALES.get(seconds[0], SIGMA_SCALE)))
     out = {"sweeps": [str(s) for s in args.sweeps], "populations": dict(populations), "target": TARGET,
-           "half_width": HALF_WIDTH, "scales": {first: scales[0], seconds[0]: scales[1]},
-           "loss": round(loss(rows, scales), 4),
-           "coverage": {f"{m} {p}": [round(x, 4) for x in v] for (m, p), v in coverage(rows, scales).items()},
-           "rows_scale": own}
+           "half_width": HALF_WIDTH, "within_ranges": args.within_ranges,
+           "optimum": named(optimum), "optimum_in_ranges": in_ranges(coverage(rows, optimum)),
+           "rows_scale": own, "shipped": named(shipped), "loss_at_shipped": round(loss(rows, shipped), 4),
+           "coverage_at_shipped": table(shipped), "shipped_in_ranges": in_ranges(coverage(rows, shipped))}
+    if scales is None:
+        out.update(scales=None, loss=None, coverage=None)
+    else:
+        out.update(scales=named(scales), loss=round(loss(rows, scales), 4), coverage=table(scales))
     if len(own) == 1:
         out["coverage_at_rows_scale"] = {f"{m} {p}": [round(x, 4) for x in v]
                                          for (m, p), v in coverage(rows, (own[0], own[0])).items()}
         out["loss_at_rows_scale"] = round(loss(rows, (own[0], own[0])), 4)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(args.out, json.dumps(out, indent=1))
-    print(json.dumps({"scales": out["scales"], "loss": out["loss"]}))
-    for key, value in out["coverage"].items():
-        print(f"  {key}: {value[0]} cases, within 1 / 2 sigma {value[1]:.3f} / {value[2]:.3f}")
+    print(json.dumps({"scales": out["scales"], "loss": out["loss"], "optimum": out["optimum"],
+                      "optimum_in_ranges": out["optimum_in_ranges"]}))
+    if scales is None:
+        print("  no pair of the grid puts every group inside the ranges")
+    for key, value in (out["coverage"] or out["coverage_at_shipped"]).items():
+        print(f"  {key}: {value[0]} cases, within 1 / 2 sigma {value[1]:.3f} / {value[2]:.3f}"
+              + ("" if out["coverage"] else " (at the shipped scales)"))
     print(f"wrote {args.out}")
     return 0
 

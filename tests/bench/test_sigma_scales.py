@@ -80,3 +80,42 @@ def test_rows_it_cannot_use_are_named(tmp_path):
         sigma_scales.read_rows([tmp_path / "bad.json"], [("p", "*")])
     with pytest.raises(InputError, match="expected NAME=PATTERN"):
         sigma_scales.main([str(_sweep(tmp_path, [good])), "--population", "nopattern"])
+
+
+def _in_ranges_exact(scale: float, ratios: list[float]) -> bool:
+    return all(0.58 <= _within(scale / r) <= 0.78 and 0.90 <= _within(2 * scale / r) <= 0.98 for r in ratios)
+
+
+def test_within_ranges_takes_the_inside_pair_the_optimum_misses(tmp_path, capsys):
+    # five groups whose errors are 0.5 of the sigma outvote one at 0.66: the optimum serves the five
+    # and leaves the sixth under-covered; the inside pairs are those the exact coverage admits for
+    # both ratios, and among them the least loss is the one nearest the optimum
+    def rows_for(ratio_b: float) -> list[dict]:
+        methods = ("m1", "m2", "m3", "m4", "m5")
+        return ([_row(f"/d/a/{i}", 1.0, 0.5, method=m) for i in range(2) for m in methods]
+                + [_row(f"/d/b/{i}", 1.0, ratio_b) for i in range(2)])
+
+    populations = [("a", "*/a/*"), ("b", "*/b/*")]
+    rows = sigma_scales.read_rows([_sweep(tmp_path, rows_for(0.66))], populations)
+    optimum = sigma_scales.choose(rows)
+    inside = sigma_scales.choose(rows, within_ranges=True)
+    assert not sigma_scales.in_ranges(sigma_scales.coverage(rows, optimum))
+    assert sigma_scales.in_ranges(sigma_scales.coverage(rows, inside))
+    admitted = [float(s) for s in sigma_scales.GRID if _in_ranges_exact(float(s), [0.5, 0.66])]
+    assert admitted and inside[1] == pytest.approx(min(admitted))     # the optimum lies below them
+    assert optimum[1] < inside[1]
+    assert sigma_scales.loss(rows, inside) > sigma_scales.loss(rows, optimum)
+    # the vectorised search agrees with the loss of each pair
+    brute = min(sigma_scales.loss(rows, (0.5, float(s))) for s in sigma_scales.GRID)
+    assert sigma_scales.loss(rows, optimum) == pytest.approx(brute)
+    # no pair serves 0.5 and 0.72 at once: none, and the command writes null and says so
+    far = _sweep(tmp_path, rows_for(0.72), "far.json")
+    assert sigma_scales.choose(sigma_scales.read_rows([far], populations), within_ranges=True) is None
+    assert not any(_in_ranges_exact(float(s), [0.5, 0.72]) for s in sigma_scales.GRID)
+    out = tmp_path / "far_scales.json"
+    assert sigma_scales.main([str(far), "--population", "a=*/a/*", "--population", "b=*/b/*",
+                              "--within-ranges", "--out", str(out)]) == 0
+    written = json.loads(out.read_text())
+    assert written["scales"] is None and written["optimum_in_ranges"] is False
+    assert set(written["shipped"]) == {"builtin", "builtin-ssm"} and written["coverage_at_shipped"]
+    assert "no pair of the grid" in capsys.readouterr().out
