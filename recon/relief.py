@@ -115,13 +115,14 @@ SIGMA_SCALE = 0.8
 #: The default ``sigma_scale`` by the shipped prior a case used (``prior`` a name of
 #: `recon.learned_prior.BUILTIN_PRIORS`); with ``prior = "auto"`` the chosen prior's (``pick``) or the
 #: scales mixed by the classifier's probability (``blend``); `SIGMA_SCALE` for a prior file
-#: (`sigma_scale_for`). A ``sigma_scale`` option overrides it for every prior. Chosen on two
-#: validation splits (96 cases of procedural teeth, SSM samples and a real crown the SSM never saw,
-#: both relief methods) to centre the coverage in 58-78% / 90-98%: at 0.8 for both, the procedural
-#: teeth (mostly ``builtin``) had 57-59% / 89% within 1 / 2 sigma and the real crown (``builtin-ssm``)
-#: 72-79% / 96-97%; at these, 67-69% / 93-95% and 65-73% / 93-95% (`bench/sigma_scales.py`;
-#: bench/FINDINGS.md, "The sigma scale per prior").
-SIGMA_SCALES = {"builtin": 1.1, "builtin-ssm": 0.67}
+#: (`sigma_scale_for`). A ``sigma_scale`` option overrides it for every prior. Chosen on validation
+#: splits C and D (96 cases of procedural teeth, SSM samples and a real crown the SSM never saw) and
+#: a patient-like one (24 cases: one patient's contralateral crowns mirrored, `bench/mirror_crowns.py`),
+#: both relief methods, as the pair nearest the centre of 58-78% / 90-98% that puts all 8 (method,
+#: population) groups inside both ranges: at the former 1.1 / 0.67 the patient-like crowns had 81-82%
+#: within 1 sigma; at these, 58-78% / 90-97% in every group (`bench/sigma_scales.py --within-ranges`;
+#: bench/FINDINGS.md, "The sigma scale with patient-like crowns").
+SIGMA_SCALES = {"builtin": 0.91, "builtin-ssm": 0.61}
 #: The method's default ``refit_from`` (``shading-pose``'s option): the pose refit starts from the
 #: candidate the shading chose, not from the silhouette fit's pose. On the validation split, with
 #: either shipped prior, it scored better in 5 of 6 populations x priors (-0.011 to -0.001 mm; +0.0003
