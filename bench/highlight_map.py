@@ -47,7 +47,7 @@ if not __package__:
 from synth.canvas import pixel_rays  # noqa: E402
 from synth.core.camera import Camera  # noqa: E402
 from synth.core.color import srgb_decode  # noqa: E402
-from synth.core.dataset import SampleFile, decode  # noqa: E402
+from synth.core.dataset import MANIFEST, SampleFile, decode, read_manifest, sample_folder  # noqa: E402
 from synth.core.errors import InputError  # noqa: E402
 from synth.core.io import atomic_write  # noqa: E402
 from synth.core.progress import progress_bar  # noqa: E402
@@ -170,12 +170,14 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def _samples(folder: Path, n: int) -> list[Path]:
-    root = folder / "samples"
-    samples = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
-    if not samples:
-        raise InputError(f"--dataset {folder}: no samples/<id>/ folders; give a dataset that toothbench "
-                         "generate or a suite wrote")
-    return samples[:n]
+    """The first `n` complete samples of the dataset `folder`, in its manifest's order."""
+    if not (folder / MANIFEST).is_file():
+        raise InputError(f"--dataset {folder}: no {MANIFEST}; give a dataset that toothbench generate or a "
+                         "suite wrote")
+    records = read_manifest(folder)
+    if not records:
+        raise InputError(f"--dataset {folder}: its {MANIFEST} records no complete sample")
+    return [sample_folder(folder, record) for record in records[:n]]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -122,19 +122,34 @@ def test_clipped_pixels_are_not_peaks(tmp_path):
     assert 2.0 <= stats["peaks_n_h_median_deg"] <= 5.0
 
 
-def test_main_writes_the_summary_and_refuses_a_photo(tmp_path):
-    _write_sample(tmp_path / "ds" / "samples" / "000000")
-    _write_sample(tmp_path / "ds" / "samples" / "000001")
+def _manifest(root, ids):
+    """A manifest recording `ids` as complete samples (the reader checks ids and file names only)."""
+    lines = [json.dumps({"id": i, "files": {SampleFile.IMAGE: "0" * 64}}) for i in ids]
+    (root / "manifest.jsonl").write_text("".join(line + "\n" for line in lines))
+
+
+def test_main_reads_the_manifests_samples_and_refuses_a_photo(tmp_path):
+    for i in ("000000", "000001", "000002"):
+        _write_sample(tmp_path / "ds" / "samples" / i)
+    _manifest(tmp_path / "ds", ["000000", "000001"])         # 000002 is not recorded: not complete
     out = tmp_path / "out.json"
     assert main(["--dataset", str(tmp_path / "ds"), "--out", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert report["summary"]["n"] == 2 and len(report["rows"]) == 2
+    assert report["summary"]["n"] == 2 and [r["sample"][-6:] for r in report["rows"]] == ["000000", "000001"]
     assert report["summary"]["specular_on_marked"] == pytest.approx(1.0)
     photo = tmp_path / "photo" / "samples" / "000000"
     _write_sample(photo)
+    _manifest(tmp_path / "photo", ["000000"])
     (photo / SampleFile.DEPTH).unlink()
     with pytest.raises(InputError, match="depth.exr"):
         sample_stats(photo)
     with pytest.raises(SystemExit):
         main(["--dataset", str(tmp_path / "photo"), "--out", str(tmp_path / "x.json")])
     assert not (tmp_path / "x.json").exists()
+
+
+def test_a_folder_without_a_manifest_is_named(tmp_path, capsys):
+    _write_sample(tmp_path / "ds" / "samples" / "000000")
+    with pytest.raises(SystemExit):
+        main(["--dataset", str(tmp_path / "ds"), "--out", str(tmp_path / "x.json")])
+    assert "no manifest.jsonl" in capsys.readouterr().err
