@@ -99,7 +99,8 @@ from synth.core.errors import InputError
 from synth.core.surface import Surface
 from synth.mitsuba_env import choose_variant
 
-__all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "SIGMA_SCALES", "POSE_REFIT_FROM",
+__all__ = ["ReliefResult", "ShadingRelief", "DEFAULTS", "SIGMA_SCALE", "SIGMA_SCALES", "SIGMA_RELIEF_SLOPE",
+           "SIGMA_RELIEF_REF_MM", "relief_sigma_factor", "POSE_REFIT_FROM",
            "PRIOR", "START_DEFAULTS", "OPTIONS", "TILT_GAIN", "TWO_VIEW_TILT_GAIN", "TILT_STEP_DEG",
            "TILT_VIEWS", "TILT_VIEW", "sigma_scale_for", "reconstruct_relief", "reconstruct_two_view_relief",
            "ShadingReliefMethod", "TwoViewReliefMethod"]
@@ -115,14 +116,21 @@ SIGMA_SCALE = 0.8
 #: The default ``sigma_scale`` by the shipped prior a case used (``prior`` a name of
 #: `recon.learned_prior.BUILTIN_PRIORS`); with ``prior = "auto"`` the chosen prior's (``pick``) or the
 #: scales mixed by the classifier's probability (``blend``); `SIGMA_SCALE` for a prior file
-#: (`sigma_scale_for`). A ``sigma_scale`` option overrides it for every prior. Chosen on validation
-#: splits C and D (96 cases of procedural teeth, SSM samples and a real crown the SSM never saw) and
-#: a patient-like one (24 cases: one patient's contralateral crowns mirrored, `bench/mirror_crowns.py`),
-#: both relief methods, as the pair nearest the centre of 58-78% / 90-98% that puts all 8 (method,
-#: population) groups inside both ranges: at the former 1.1 / 0.67 the patient-like crowns had 81-82%
-#: within 1 sigma; at these, 58-78% / 90-97% in every group (`bench/sigma_scales.py --within-ranges`;
-#: bench/FINDINGS.md, "The sigma scale with patient-like crowns").
-SIGMA_SCALES = {"builtin": 0.91, "builtin-ssm": 0.61}
+#: (`sigma_scale_for`); times the relief's factor (`relief_sigma_factor`). A ``sigma_scale`` option
+#: overrides both for every prior. Chosen with `SIGMA_RELIEF_SLOPE` on four validation splits pooled
+#: (C, D and E: procedural teeth, SSM samples and a real crown the SSM never saw; a patient-like one:
+#: one patient's contralateral crowns mirrored, `bench/mirror_crowns.py`; 184 cases per relief
+#: method, 8 (method, population) groups) as the optimum of `bench/sigma_scales.py --fit-slope`: the
+#: factor cut the loss left out by one split per group by a quarter against the pair alone; the
+#: pair chosen on C, D and the patient-like split alone (0.91 / 0.61) did not carry to E
+#: (bench/FINDINGS.md, "The sigma scale with patient-like crowns").
+SIGMA_SCALES = {"builtin": 0.87, "builtin-ssm": 0.63}
+#: The relief's factor on the default sigma: exp(SIGMA_RELIEF_SLOPE (r - SIGMA_RELIEF_REF_MM)), r the
+#: relief's RMS displacement (mm). A case whose start the relief had to move further is farther from
+#: the truth (Spearman 0.69 between r and the scale a case needs for 68% within 1 sigma, validation).
+#: Not applied when a ``sigma_scale`` option is given.
+SIGMA_RELIEF_SLOPE = 14.0
+SIGMA_RELIEF_REF_MM = 0.075
 #: The method's default ``refit_from`` (``shading-pose``'s option): the pose refit starts from the
 #: candidate the shading chose, not from the silhouette fit's pose. On the validation split, with
 #: either shipped prior, it scored better in 5 of 6 populations x priors (-0.011 to -0.001 mm; +0.0003
@@ -468,7 +476,7 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
         With the refined mesh (the same vertices and faces, displaced).
     sigma : (n,) float64
         ``shading-pose``'s per-vertex standard deviation, mm, at ``sigma_scale`` (default: the prior's,
-        `sigma_scale_for`).
+        `sigma_scale_for`, times `relief_sigma_factor` of the relief's RMS displacement).
     info : dict
         ``shading-pose``'s, with ``relief`` (energies, the largest and the RMS displacement, the
         settings) and its seconds in ``timings``.
@@ -494,7 +502,8 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
     if gain > 0:
         result = _tilted(result, info, target, gain, others if tilt_views == "all" else ())
         t += info["timings"]["tilt"]                       # the relief's own seconds exclude the tilt's
-    return _refined(result, info, target, others, settings, t), sigma, info
+    result = _refined(result, info, target, others, settings, t)
+    return result, _followed(sigma, info, given), info
 
 
 def sigma_scale_for(info: Mapping[str, Any]) -> float:
@@ -520,6 +529,25 @@ def _scaled(sigma: np.ndarray, info: dict[str, Any], given: bool, scale: float) 
         scale = sigma_scale_for(info)
         sigma = scale * np.asarray(sigma)
     info["sigma_scale"] = float(scale)
+    info["sigma_mean_mm"] = float(np.mean(sigma))
+    return sigma
+
+
+def relief_sigma_factor(rms_displacement_mm: float) -> float:
+    """The default sigma's factor for a case whose relief moved the surface by `rms_displacement_mm`
+    (RMS over the vertices): exp(`SIGMA_RELIEF_SLOPE` (r - `SIGMA_RELIEF_REF_MM`))."""
+    return float(np.exp(SIGMA_RELIEF_SLOPE * (float(rms_displacement_mm) - SIGMA_RELIEF_REF_MM)))
+
+
+def _followed(sigma: np.ndarray | None, info: dict[str, Any], given: bool) -> np.ndarray | None:
+    """`sigma` times `relief_sigma_factor` of the relief in `info` unless the scale was `given`; `info`
+    gets the factor (``sigma_relief_factor``, 1 when given), the scale and the mean sigma."""
+    if sigma is None:
+        return None
+    factor = 1.0 if given else relief_sigma_factor(info["relief"]["rms_displacement_mm"])
+    sigma = factor * np.asarray(sigma)
+    info["sigma_relief_factor"] = factor
+    info["sigma_scale"] = float(info["sigma_scale"]) * factor
     info["sigma_mean_mm"] = float(np.mean(sigma))
     return sigma
 
@@ -619,7 +647,8 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
         info["other_poses"] = [(to_view @ result.pose.matrix).tolist() for _, to_view in extra]
         t += info["timings"]["tilt"]
     info["base"] = base
-    return _refined(result, info, target, extra, settings, t), sigma, info
+    result = _refined(result, info, target, extra, settings, t)
+    return result, _followed(sigma, info, given), info
 
 
 def _base(rest: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:

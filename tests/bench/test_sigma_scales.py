@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from bench import sigma_scales
 from bench.recon_sweep import SIGMA_FACTORS
+from recon.relief import SIGMA_RELIEF_REF_MM
 from synth.core.errors import InputError
 
 
@@ -17,14 +19,17 @@ def _within(k: float) -> float:
     return math.erf(k / math.sqrt(2.0))
 
 
-def _row(sample: str, p: float, true_ratio: float, *, base: float = 0.8, method: str = "shading-relief"):
+def _row(sample: str, p: float, true_ratio: float, *, base: float = 0.8, method: str = "shading-relief",
+         r: float = SIGMA_RELIEF_REF_MM):
     """A sweep row whose errors are |N(0, true_ratio)| in units of the unscaled sigma, written at
-    `base`: at factor f the sigma is f * base, so f * base / true_ratio of the errors' own sigma."""
+    `base`: at factor f the sigma is f * base, so f * base / true_ratio of the errors' own sigma. Its
+    relief moved the surface by `r` (RMS, mm; at the reference the relief's factor is 1 at any slope)."""
     table = {f"{f:g}": [_within(f * base / true_ratio), _within(2 * f * base / true_ratio)]
              for f in SIGMA_FACTORS}
     return {"sample": sample, "method": method, "rmsd_mm": 0.2,
             "uncertainty": {"within_by_scale": table},
-            "info": {"prior_probability.builtin-ssm": p, "sigma_scale": base}}
+            "info": {"prior_probability.builtin-ssm": p, "sigma_scale": base,
+                     "relief.rms_displacement_mm": r}}
 
 
 def _best_alone(true_ratio: float) -> float:
@@ -119,3 +124,32 @@ def test_within_ranges_takes_the_inside_pair_the_optimum_misses(tmp_path, capsys
     assert written["scales"] is None and written["optimum_in_ranges"] is False
     assert set(written["shipped"]) == {"builtin", "builtin-ssm"} and written["coverage_at_shipped"]
     assert "no pair of the grid" in capsys.readouterr().out
+
+
+def test_the_relief_slope_is_recovered_from_cases_whose_errors_follow_their_relief(tmp_path):
+    # one prior (p = 1); a case's errors are 0.6 exp(12 (r - r0)) of the unscaled sigma: a population
+    # whose relief moved little (r = r0 - 0.03) and one whose relief moved much (r0 + 0.04) need scales
+    # exp(12 x 0.07) = 2.3 apart, which only the slope 12 gives both at one s1
+    slope = 12.0
+    rows = [_row(f"/d/{name}/{i}", 1.0, 0.6 * np.exp(slope * (r - SIGMA_RELIEF_REF_MM)), r=r)
+            for name, r in (("low", SIGMA_RELIEF_REF_MM - 0.03), ("high", SIGMA_RELIEF_REF_MM + 0.04))
+            for i in range(4)]
+    populations = [("low", "*/low/*"), ("high", "*/high/*")]
+    read = sigma_scales.read_rows([_sweep(tmp_path, rows)], populations)
+    s0, s1, b = sigma_scales.choose(read, slopes=tuple(float(x) for x in sigma_scales.SLOPE_GRID))
+    assert b == slope and s1 == pytest.approx(_best_alone(0.6), abs=0.015)
+    # the pair alone (slope 0) cannot: its coverage spreads over the cases and its loss is higher
+    flat = sigma_scales.choose(read)
+    assert flat[2] == 0.0
+    assert sigma_scales.loss(read, flat[:2], 0.0) > sigma_scales.loss(read, (s0, s1), b) + 0.01
+    # the command fits it with --fit-slope and reports the shipped slope's coverage beside it
+    out = tmp_path / "slope.json"
+    assert sigma_scales.main([str(_sweep(tmp_path, rows)), "--population", "low=*/low/*",
+                              "--population", "high=*/high/*", "--fit-slope", "--out", str(out)]) == 0
+    written = json.loads(out.read_text())
+    assert written["slope"] == slope and written["shipped_slope"] == sigma_scales.SIGMA_RELIEF_SLOPE
+    # a row without the relief's displacement is named
+    bare = _row("/d/a/x", 1.0, 0.6)
+    del bare["info"]["relief.rms_displacement_mm"]
+    with pytest.raises(InputError, match="relief.rms_displacement_mm"):
+        sigma_scales.read_rows([_sweep(tmp_path, [bare], "bare.json")], [("a", "*")])

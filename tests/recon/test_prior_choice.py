@@ -243,6 +243,8 @@ def test_the_relief_sigma_scale_follows_the_prior_the_case_used(toy_ssm, tmp_pat
     _sample_folder(toy_ssm, tmp_path)
     _shipped(monkeypatch, tmp_path, toy_ssm, 1.0)
     monkeypatch.setattr(relief_mod, "SIGMA_SCALES", {"builtin": 0.5, "builtin-ssm": 1.5})
+    # the prior's part of the scale alone: the relief's own factor (tests/recon/test_relief.py) held at 1
+    monkeypatch.setattr(relief_mod, "SIGMA_RELIEF_SLOPE", 0.0)
     p = 1 / (1 + np.exp(-1.0))
     options = {"ssm": str(tmp_path / "ssm.npz"), "segmenter": "oracle", "subdivide": 0, "inject": False,
                "candidates": 2, "relief_iterations": 3}

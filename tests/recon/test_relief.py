@@ -9,7 +9,7 @@ import trimesh
 import recon.relief as relief_mod
 from recon.method_registry import SampleInputs
 from recon.methods import get_method
-from recon.relief import POSE_REFIT_FROM, SIGMA_SCALE, ShadingRelief
+from recon.relief import POSE_REFIT_FROM, SIGMA_RELIEF_REF_MM, SIGMA_RELIEF_SLOPE, SIGMA_SCALE, ShadingRelief
 from recon.shading import ShadingTarget
 from synth.core.color import srgb_encode
 from synth.core.errors import InputError
@@ -166,7 +166,8 @@ def test_bad_settings_and_a_variant_without_derivatives_are_refused(monkeypatch)
 
 def _check_refined(base: str, refined: str, result, folder) -> dict:
     """The refined PLY is the base's surface displaced along its normals by at most the default bound,
-    its sigma the base's times SIGMA_SCALE, its shading energy lowered; returns the info's relief."""
+    its sigma the base's times SIGMA_SCALE and the relief's factor, its shading energy lowered; returns
+    the info's relief."""
     before = trimesh.load(folder / f"{base}.ply", process=False)
     after = trimesh.load(folder / f"{refined}.ply", process=False)
     assert np.array_equal(before.faces, after.faces)
@@ -176,8 +177,14 @@ def _check_refined(base: str, refined: str, result, folder) -> dict:
     # along the base's own normals: the refinement started from the base's surface
     across = np.linalg.norm(np.cross(step, np.asarray(before.vertex_normals)), axis=1)
     assert across.max() <= 1e-4 + 1e-3 * moved.max()
+    # the sigma follows the relief: SIGMA_SCALE times exp(slope (r - r0)), r the RMS of the displacement
+    # the meshes show
+    rms = float(np.sqrt(np.mean(moved ** 2)))
+    factor = np.exp(SIGMA_RELIEF_SLOPE * (rms - SIGMA_RELIEF_REF_MM))
+    assert result.info["sigma_relief_factor"] == pytest.approx(factor, rel=1e-4)
     np.testing.assert_allclose(np.load(folder / f"{refined}.sigma.npy"),
-                               SIGMA_SCALE * np.load(folder / f"{base}.sigma.npy"))
+                               SIGMA_SCALE * factor * np.load(folder / f"{base}.sigma.npy"), rtol=1e-4)
+    assert result.info["sigma_scale"] == pytest.approx(SIGMA_SCALE * factor, rel=1e-4)
     relief = result.info["relief"]
     assert relief["energy_end"] < relief["energy_start"]
     return relief
