@@ -161,18 +161,44 @@ def _on_sigterm(signum: int, frame: object) -> None:
     raise Terminated()
 
 
+# the signal mask of each thread that is forking while `_on_sigterm` is installed, by thread id (a
+# forked child keeps its forking thread's id)
+_MASK_BEFORE_FORK: dict[int, set] = {}
+
+
+def _block_sigterm_before_fork() -> None:
+    """While `_on_sigterm` is installed, SIGTERM is blocked across a fork: the child is born with it
+    blocked and pending, so the handler cannot run in the child before `_default_sigterm_in_child`."""
+    if signal.getsignal(signal.SIGTERM) is _on_sigterm:
+        _MASK_BEFORE_FORK[threading.get_ident()] = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+
+
+def _restore_mask_after_fork() -> None:
+    """The parent's side: the forking thread's mask as it was (a SIGTERM that came meanwhile is
+    delivered now, to the handler)."""
+    previous = _MASK_BEFORE_FORK.pop(threading.get_ident(), None)
+    if previous is not None:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 def _default_sigterm_in_child() -> None:
     """A forked child (a multiprocessing fork pool's worker) must die on SIGTERM, as Pool.terminate
     expects, not run this handler: a Python-level handler can miss a signal that arrives just before
-    the worker blocks on its queue, and the pool then waits for it forever."""
+    the worker blocks on its queue, and the pool then waits for it forever. SIGTERM was blocked across
+    the fork (`_block_sigterm_before_fork`): a Pool.terminate that came while the child ran the
+    at-fork handlers registered before this one (threading's) stayed pending instead of reaching the
+    handler there, where the exception it raises is printed and dropped and the worker lived on. The
+    default action is set first, then the mask restored, so a pending SIGTERM ends the child."""
     try:
         if signal.getsignal(signal.SIGTERM) is _on_sigterm:
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
     except ValueError:  # not the main thread: nothing was installed here
         pass
+    _restore_mask_after_fork()
 
 
-os.register_at_fork(after_in_child=_default_sigterm_in_child)
+os.register_at_fork(before=_block_sigterm_before_fork, after_in_parent=_restore_mask_after_fork,
+                    after_in_child=_default_sigterm_in_child)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

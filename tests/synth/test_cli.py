@@ -178,6 +178,35 @@ def test_fork_pool_workers_still_die_on_sigterm_under_the_command_lines_handler(
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-1000:]
 
 
+def test_a_sigterm_during_the_childs_at_fork_handlers_still_ends_the_child():
+    # the race behind a hang of the pool above (1 in 30 runs of it on a loaded machine): Pool.terminate's
+    # SIGTERM reached a worker while it still ran the at-fork handlers registered before the command
+    # line's (threading's), where the Python handler's exception is printed and dropped, so the worker
+    # lived on. Made certain here: an at-fork handler registered before synth.cli is imported sends the
+    # child SIGTERM at that moment; the child must die of it, not go on to exit 0
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent("""
+        import os, signal, sys
+        os.register_at_fork(after_in_child=lambda: os.kill(os.getpid(), signal.SIGTERM))
+        from synth import cli
+        signal.signal(signal.SIGTERM, cli._on_sigterm)
+        pid = os.fork()
+        if pid == 0:
+            os._exit(0)                      # reached only if the SIGTERM was lost
+        _, status = os.waitpid(pid, 0)
+        print(os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGTERM,
+              signal.getsignal(signal.SIGTERM) is cli._on_sigterm,
+              signal.SIGTERM in signal.pthread_sigmask(signal.SIG_BLOCK, set()))
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    # the child died of the signal; the parent keeps its handler and its signal mask
+    assert done.returncode == 0 and done.stdout.split() == ["True", "True", "False"], done.stderr[-1000:]
+    assert "Terminated" not in done.stderr
+
+
 def test_a_closed_output_pipe_ends_quietly_without_a_traceback():
     import subprocess
     import sys
