@@ -181,12 +181,34 @@ def beyond_clip(features: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np
     return np.abs((np.asarray(features, dtype=np.float64) - mean) / scale) > FEATURE_CLIP
 
 
-def _beyond_in_row(row: np.ndarray, inputs: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """`beyond_clip` of a model's `inputs` (the first values of `row`, `model_inputs`), as a mask
-    over the whole row (False where the model does not read)."""
-    out = np.zeros(np.asarray(row).size, dtype=bool)
-    out[:inputs.size] = beyond_clip(inputs, mean, scale)
-    return out
+class _ReadsFeatureRow:
+    """What a model with ``feature_set``, ``feature_mean`` and ``feature_scale`` reads of a
+    `features_of` row (`LearnedPrior`, `PriorChoice`); `_reader` names it in errors."""
+
+    feature_set: str
+    feature_mean: np.ndarray
+    feature_scale: np.ndarray
+
+    @property
+    def _reader(self) -> str:
+        raise NotImplementedError
+
+    @property
+    def row_length(self) -> int:
+        """The length of the `features_of` rows it reads (`row_length`)."""
+        return row_length(self.feature_set, self.feature_mean.size)
+
+    def inputs(self, row: np.ndarray) -> np.ndarray:
+        """The values of one `features_of` row it reads (`model_inputs`)."""
+        return model_inputs(row, self.feature_set, self.feature_mean.size, what=self._reader)
+
+    def beyond(self, features: np.ndarray) -> np.ndarray:
+        """Which values of one `features_of` row it reads at the bound (bool, the row's length; False
+        where it does not read)."""
+        inputs = self.inputs(features)
+        out = np.zeros(np.asarray(features).size, dtype=bool)
+        out[:inputs.size] = beyond_clip(inputs, self.feature_mean, self.feature_scale)
+        return out
 
 
 def features_of(coefficients: np.ndarray, pose_scale: float, ssm: SSM, n_modes: int) -> np.ndarray:
@@ -208,7 +230,7 @@ def features_of(coefficients: np.ndarray, pose_scale: float, ssm: SSM, n_modes: 
 
 
 @dataclass(frozen=True, eq=False)
-class LearnedPrior:
+class LearnedPrior(_ReadsFeatureRow):
     """Ridge regression from silhouette-fit features to a tooth's true SSM coefficients.
 
     Attributes
@@ -246,24 +268,14 @@ class LearnedPrior:
     feature_set: str = FEATURE_SET
 
     @property
-    def row_length(self) -> int:
-        """The length of the `features_of` rows it reads (`row_length`)."""
-        return row_length(self.feature_set, self.feature_mean.size)
-
-    def inputs(self, row: np.ndarray) -> np.ndarray:
-        """The values of one `features_of` row this prior reads (`model_inputs`)."""
-        return model_inputs(row, self.feature_set, self.feature_mean.size,
-                            what=f"the prior of tooth {self.fdi}")
+    def _reader(self) -> str:
+        return f"the prior of tooth {self.fdi}"
 
     def predict(self, features: np.ndarray) -> np.ndarray:
         """(n_modes,) predicted coefficients, sigma units, for one `features_of` row (each feature
         read within `FEATURE_CLIP` training deviations, `standardized`)."""
         f = self.inputs(features)
         return self.weights @ np.r_[standardized(f, self.feature_mean, self.feature_scale), 1.0]
-
-    def beyond(self, features: np.ndarray) -> np.ndarray:
-        """Which values of one `features_of` row this prior reads at the bound (bool, the row's length)."""
-        return _beyond_in_row(features, self.inputs(features), self.feature_mean, self.feature_scale)
 
     def case(self, features: Sequence[np.ndarray]) -> CasePrior:
         """The prior of one case seen in ``len(features)`` views (one `features_of` row each): each
@@ -361,7 +373,7 @@ class CasePrior:
 
 
 @dataclass(frozen=True, eq=False)
-class PriorChoice:
+class PriorChoice(_ReadsFeatureRow):
     """Logistic regression from silhouette-fit features (`features_of`) to the population a case
     looks like: P(``classes[1]``) = 1 / (1 + exp(-(weights . (f - feature_mean) / feature_scale +
     intercept))). Learned by `train/prior_choice.py` on the training rows of the shipped priors.
@@ -389,18 +401,8 @@ class PriorChoice:
     feature_set: str = FEATURE_SET
 
     @property
-    def row_length(self) -> int:
-        """The length of the `features_of` rows it reads (`row_length`)."""
-        return row_length(self.feature_set, self.feature_mean.size)
-
-    def inputs(self, row: np.ndarray) -> np.ndarray:
-        """The values of one `features_of` row this choice reads (`model_inputs`)."""
-        return model_inputs(row, self.feature_set, self.feature_mean.size,
-                            what=f"the prior choice of tooth {self.fdi}")
-
-    def beyond(self, features: np.ndarray) -> np.ndarray:
-        """Which values of one `features_of` row this choice reads at the bound (bool, the row's length)."""
-        return _beyond_in_row(features, self.inputs(features), self.feature_mean, self.feature_scale)
+    def _reader(self) -> str:
+        return f"the prior choice of tooth {self.fdi}"
 
     def probability(self, features: np.ndarray) -> float:
         """P(``classes[1]``) of one `features_of` row (each feature read within `FEATURE_CLIP`
