@@ -494,7 +494,6 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
     result, sigma, info = reconstruct_learned(image, camera, {**rest, "align": "shading"}, tooth=tooth,
                                               oracle_mask=oracle_mask, prompt=prompt,
                                               other_views=other_views, targets_out=targets)
-    sigma = _scaled(sigma, info, given, rest["sigma_scale"])
     t = time.perf_counter()
     led = {"led_mm": rest["led_mm"]} if "led_mm" in rest else {}      # else ShadingTarget's nominal LED
     target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K, **led)
@@ -503,7 +502,7 @@ def reconstruct_relief(image: np.ndarray, camera: Camera, options: Mapping[str, 
         result = _tilted(result, info, target, gain, others if tilt_views == "all" else ())
         t += info["timings"]["tilt"]                       # the relief's own seconds exclude the tilt's
     result = _refined(result, info, target, others, settings, t)
-    return result, _followed(sigma, info, given), info
+    return result, _scaled(sigma, info, given, rest["sigma_scale"]), info
 
 
 def sigma_scale_for(info: Mapping[str, Any]) -> float:
@@ -522,32 +521,25 @@ def sigma_scale_for(info: Mapping[str, Any]) -> float:
     return (1.0 - p) * first + p * second
 
 
-def _scaled(sigma: np.ndarray, info: dict[str, Any], given: bool, scale: float) -> np.ndarray:
-    """`sigma` (computed at `scale`) at the option's scale when `given`, else at `sigma_scale_for`;
-    `info` gets the scale used and the mean sigma."""
-    if not given:
-        scale = sigma_scale_for(info)
-        sigma = scale * np.asarray(sigma)
-    info["sigma_scale"] = float(scale)
-    info["sigma_mean_mm"] = float(np.mean(sigma))
-    return sigma
-
-
 def relief_sigma_factor(rms_displacement_mm: float) -> float:
     """The default sigma's factor for a case whose relief moved the surface by `rms_displacement_mm`
     (RMS over the vertices): exp(`SIGMA_RELIEF_SLOPE` (r - `SIGMA_RELIEF_REF_MM`))."""
     return float(np.exp(SIGMA_RELIEF_SLOPE * (float(rms_displacement_mm) - SIGMA_RELIEF_REF_MM)))
 
 
-def _followed(sigma: np.ndarray | None, info: dict[str, Any], given: bool) -> np.ndarray | None:
-    """`sigma` times `relief_sigma_factor` of the relief in `info` unless the scale was `given`; `info`
-    gets the factor (``sigma_relief_factor``, 1 when given), the scale and the mean sigma."""
+def _scaled(sigma: np.ndarray | None, info: dict[str, Any], given: bool, scale: float) -> np.ndarray | None:
+    """`sigma` (computed at `scale`) after the relief: at the option's scale when `given`, else at
+    `sigma_scale_for` times `relief_sigma_factor` of the relief in `info`; `info` gets the factor
+    (``sigma_relief_factor``, 1 when given), the scale used and the mean sigma."""
     if sigma is None:
         return None
-    factor = 1.0 if given else relief_sigma_factor(info["relief"]["rms_displacement_mm"])
-    sigma = factor * np.asarray(sigma)
+    factor = 1.0
+    if not given:
+        factor = relief_sigma_factor(info["relief"]["rms_displacement_mm"])
+        scale = sigma_scale_for(info) * factor
+        sigma = scale * np.asarray(sigma)
     info["sigma_relief_factor"] = factor
-    info["sigma_scale"] = float(info["sigma_scale"]) * factor
+    info["sigma_scale"] = float(scale)
     info["sigma_mean_mm"] = float(np.mean(sigma))
     return sigma
 
@@ -627,8 +619,6 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
     fits: list = []
     result, sigma, info = reconstruct_two_view(primary, others, rest, tooth=tooth, views=views,
                                                fits_out=fits)
-    if sigma is not None:
-        sigma = _scaled(sigma, info, given, rest["sigma_scale"])
     t = time.perf_counter()
     image, camera, _ = primary
     target = ShadingTarget(cv2.undistort(image, camera.K, camera.dist), result.mask, camera.K)
@@ -648,7 +638,7 @@ def reconstruct_two_view_relief(primary: tuple[np.ndarray, Camera, np.ndarray],
         t += info["timings"]["tilt"]
     info["base"] = base
     result = _refined(result, info, target, extra, settings, t)
-    return result, _followed(sigma, info, given), info
+    return result, _scaled(sigma, info, given, rest["sigma_scale"]), info
 
 
 def _base(rest: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
