@@ -90,6 +90,8 @@ SPLITS: dict[str, tuple[dict[str, tuple], str]] = {
            "the sigma scales with patient-like crowns, the premolar's prior"),
     "E": ({"procedural": (780,), "ssm": (781,), "unseen": _seeds(780, 8), "patientlike": _seeds(776, 4)},
           "a fresh check of the sigma's relief factor; pooled into the shipped sigma"),
+    "W": ({"ssm": (790,), "unseen": _seeds(790, 4)},
+          "what a wider second view (camera.stage_deg) gives the two-view methods; nothing chosen"),
 }
 #: The test suites (run once after each choice) and the kind each renders.
 TEST_SUITES = {"paper_table3": "procedural", "paper_table3_ssm": "ssm", "paper_table3_unseen": "unseen",

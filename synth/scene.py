@@ -31,7 +31,7 @@ import numpy as np
 import trimesh
 from pydantic import BaseModel
 
-from synth.core.camera import Camera, paper_view, random_view
+from synth.core.camera import PAPER_STAGE_DEG, Camera, paper_view, random_view
 from synth.core.errors import InputError
 from synth.core.fdi import neighbours as fdi_neighbours
 from synth.core.fdi import validate_fdi
@@ -51,7 +51,9 @@ def _resolve(value: Any, rng: np.random.Generator) -> Any:
     if isinstance(value, (Uniform, Normal, Choice)):
         return draw(value, rng)
     if isinstance(value, BaseModel):
-        return {name: _resolve(getattr(value, name), rng) for name in type(value).model_fields}
+        omitted = getattr(type(value), "omitted_at_default", {})
+        return {name: _resolve(getattr(value, name), rng) for name in type(value).model_fields
+                if not (name in omitted and getattr(value, name) == omitted[name])}
     if isinstance(value, dict):
         return {k: _resolve(v, rng) for k, v in value.items()}
     if isinstance(value, (tuple, list)):
@@ -371,7 +373,7 @@ def sample_scene(config: SceneConfig, index: int, *, with_geometry: bool = True)
     params["tooth"]["fdi"] = fdi
 
     cam = params["camera"]
-    nominal = paper_view(int(cam["view"]))
+    nominal = paper_view(int(cam["view"]), stage_deg=float(cam.get("stage_deg", PAPER_STAGE_DEG)))
     if cam["cone_deg"] > 0 or cam["roll_deg"] > 0 or cam["distance_jitter"] > 0:
         T = random_view(nominal, rng=np.random.default_rng(seeds["view"]), cone_deg=cam["cone_deg"],
                         roll_deg=cam["roll_deg"], distance_jitter=cam["distance_jitter"])

@@ -10,13 +10,13 @@ Raises `synth.core.errors.InputError` naming the field path, the bad value and w
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, ClassVar, Literal, Union
 
 import numpy as np
 from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator,
-                      model_validator)
+                      model_serializer, model_validator)
 
-from synth.core.camera import OV9734_DIST, OV9734_K, OV9734_SIZE, Camera
+from synth.core.camera import OV9734_DIST, OV9734_K, OV9734_SIZE, PAPER_STAGE_DEG, Camera
 from synth.core.errors import InputError, validation_message
 from synth.core.fdi import validate_fdi
 from synth.core.meshio import UNIT_SCALES
@@ -188,6 +188,22 @@ class CameraConfig(_Model):
     cone_deg: P(0, 90) = 0.0
     roll_deg: P(0, 90) = 0.0
     distance_jitter: P(0, 0.99) = 0.0
+    stage_deg: float = Field(PAPER_STAGE_DEG, ge=0.0, le=45.0,
+                             description="view 2: the stage's turn about X, then Z, then Y, degrees (the "
+                             "paper's 5); wider, a wider baseline between the two views")
+
+    #: Fields written (dumped, resolved into scene.json) only when they differ from this default, so
+    #: that every scene without them names its datasets and writes its samples as before they existed.
+    omitted_at_default: ClassVar[dict[str, Any]] = {"stage_deg": PAPER_STAGE_DEG}
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        data = handler(self)
+        if isinstance(data, dict):
+            for name, default in self.omitted_at_default.items():
+                if name in data and data[name] == default:
+                    data.pop(name)
+        return data
 
     @field_validator("view")
     @classmethod

@@ -26,14 +26,16 @@ from synth.core.errors import InputError
 from synth.core.io import atomic_write
 
 __all__ = [
-    "OV9734_SIZE", "OV9734_K", "OV9734_DIST", "Camera", "look_at", "paper_view", "view2_rotation",
-    "random_view",
+    "OV9734_SIZE", "OV9734_K", "OV9734_DIST", "PAPER_STAGE_DEG", "Camera", "look_at", "paper_view",
+    "view2_rotation", "random_view",
 ]
 
 OV9734_SIZE = (1280, 720)
 OV9734_K = np.array([[719.35, 0.0, 621.85], [0.0, 718.53, 355.05], [0.0, 0.0, 1.0]])
 OV9734_DIST = np.array([-0.1965, -0.0352, 0.0023, -0.0039, 0.0324])  # k1, k2, p1, p2, k3
 PAPER_VIEW1_EYE_MM = (0.0, 20.0, 35.0)
+#: The paper's view-2 stage turn about each of X, Z and Y, degrees (`view2_rotation`).
+PAPER_STAGE_DEG = 5.0
 
 # cv2.undistortPoints' default 5 iterations leave 1.5 px in the corners with these coefficients.
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
@@ -222,7 +224,7 @@ def look_at(eye: Any, target: Any = (0.0, 0.0, 0.0), *, up: Any = (0.0, 0.0, 1.0
     return T
 
 
-def view2_rotation() -> np.ndarray:
+def view2_rotation(degrees: float = PAPER_STAGE_DEG) -> np.ndarray:
     """The paper's view-2 stage rotation: clockwise 5 degrees about X, then Z, then Y (fixed axes).
 
     Clockwise is read as seen from the positive axis, i.e. -5 degrees in the right-handed sense:
@@ -230,11 +232,17 @@ def view2_rotation() -> np.ndarray:
     [-0.892, 22.887, 33.172], and its entries have the magnitudes of the paper's printed matrix to
     1e-6 (the printed matrix lost its minus signs in extraction).
 
+    Parameters
+    ----------
+    degrees : float
+        The stage's turn about each axis (the paper's 5); another angle gives the same motion with
+        a wider or narrower baseline (`bench/wide_views.py`).
+
     Returns
     -------
     (3, 3) float64
     """
-    a = math.radians(-5.0)
+    a = math.radians(-float(degrees))
     c, s = math.cos(a), math.sin(a)
     rx = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
     ry = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
@@ -242,11 +250,12 @@ def view2_rotation() -> np.ndarray:
     return ry @ rz @ rx
 
 
-def paper_view(view: int) -> np.ndarray:
+def paper_view(view: int, *, stage_deg: float = PAPER_STAGE_DEG) -> np.ndarray:
     """World-to-camera transform of the paper's view 1 or 2.
 
     View 1: the camera at [0, 20, 35] mm looking at the tooth's centroid (the world origin), image
-    up towards +Z. View 2: the view-1 camera pose rotated by `view2_rotation` about the origin.
+    up towards +Z. View 2: the view-1 camera pose rotated by `view2_rotation` about the origin, the
+    stage turned `stage_deg` about each axis (the paper's 5).
 
     Raises
     ------
@@ -258,7 +267,7 @@ def paper_view(view: int) -> np.ndarray:
         return T1
     if view == 2:
         M = np.eye(4)
-        M[:3, :3] = view2_rotation()
+        M[:3, :3] = view2_rotation(stage_deg)
         return T1 @ np.linalg.inv(M)  # camera-to-world becomes M @ (camera-to-world of view 1)
     raise InputError(f"paper view {view!r} does not exist; expected 1 or 2")
 

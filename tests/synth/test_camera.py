@@ -3,6 +3,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from synth.canvas import distortion_maps, mitsuba_sensor, pixel_rays, remap, undistorted_canvas
 from synth.core.camera import OV9734_K, Camera, look_at, paper_view, random_view, view2_rotation
@@ -21,6 +22,18 @@ def test_view2_matches_the_printed_magnitudes():
     assert np.allclose(np.abs(centre), PRINTED_VIEW2[:, 3], atol=2e-6)
     assert np.allclose(Camera.ov9734(paper_view(1)).position, [0, 20, 35])
 
+
+
+def test_view2_rotation_at_another_turn_is_the_same_three_turns():
+    assert np.allclose(view2_rotation(0.0), np.eye(3))
+    assert np.allclose(view2_rotation(5.0), view2_rotation())
+    # Ry(-a) Rz(-a) Rx(-a) in fixed axes = scipy's extrinsic "xzy" sequence
+    for a in (2.0, 15.0):
+        expected = Rotation.from_euler("xzy", [-a, -a, -a], degrees=True).as_matrix()
+        assert np.allclose(view2_rotation(a), expected, atol=1e-12)
+    # a wider turn moves the camera centre further from view 1's
+    gaps = [np.linalg.norm(view2_rotation(a) @ [0, 20, 35] - np.array([0, 20, 35])) for a in (5, 10, 15)]
+    assert gaps[0] < gaps[1] < gaps[2]
 
 def test_look_at_puts_the_target_on_the_optical_axis():
     T = look_at((3.0, 20.0, 35.0), (1.0, -1.0, 0.5))

@@ -4,6 +4,7 @@ import tomllib
 import numpy as np
 import pytest
 
+from synth.core.camera import paper_view
 from synth.core.errors import InputError
 from synth.scene import sample_scene
 from synth.scene_config import (SCENES_DIR, Choice, Normal, Uniform, builtin_scenes, draw, load_scene,
@@ -49,6 +50,31 @@ def test_paper_views_scene_draws_both_views():
     views = {sample_scene(config, i, with_geometry=False).params["camera"]["view"] for i in range(12)}
     assert views == {1, 2}
 
+
+
+def test_stage_deg_widens_view_2_only_and_is_written_only_when_set():
+    base = _small()
+    base["camera"].update(cone_deg=0.0, roll_deg=0.0, distance_jitter=0.0)
+    paper = scene_from_dict(base)
+    # the paper's turn is not written: scenes without the field dump, name and sample as before it
+    assert "stage_deg" not in paper.model_dump(mode="json")["camera"]
+    assert "stage_deg" not in sample_scene(paper, 0, with_geometry=False).params["camera"]
+    wide_data = json.loads(json.dumps(base))
+    wide_data["camera"]["stage_deg"] = 15.0
+    wide = scene_from_dict(wide_data)
+    assert wide.model_dump(mode="json")["camera"]["stage_deg"] == 15.0     # another dataset name
+    for view in (1, 2):
+        turned = [scene_from_dict({**d, "camera": {**d["camera"], "view": view}}) for d in (base, wide_data)]
+        T = [np.array(sample_scene(c, 0, with_geometry=False).params["camera"]["T_cam_world"])
+             for c in turned]
+        assert np.allclose(T[1], paper_view(view, stage_deg=15.0 if view == 2 else 5.0))
+        assert np.allclose(T[0], T[1]) == (view == 1)                      # view 1 is the same camera
+    axes = np.degrees(np.arccos(paper_view(1)[2, :3] @ paper_view(2, stage_deg=15.0)[2, :3]))
+    assert axes > 2.5 * np.degrees(np.arccos(paper_view(1)[2, :3] @ paper_view(2)[2, :3]))
+    bad = json.loads(json.dumps(base))
+    bad["camera"]["stage_deg"] = 50.0
+    with pytest.raises(InputError, match=r"camera.stage_deg: Input should be less than or equal to 45"):
+        scene_from_dict(bad, source="bad.toml")
 
 def test_neighbours_sit_mesial_and_distal_with_the_gap_and_gingiva_below_the_crowns():
     data = _small()
