@@ -31,8 +31,11 @@ import argparse
 import json
 import subprocess
 import sys
+import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 if not __package__:
     # run as `python bench/splits.py`: bench/ leads sys.path and its recon.py would shadow the recon
@@ -41,10 +44,11 @@ if not __package__:
     sys.path[:] = [str(_here.parent)] + [p for p in sys.path if Path(p or ".").resolve() != _here]
 
 from bench.mirror_crowns import mirror_pair  # noqa: E402
-from eval.suite_config import load_suite, suite_from_dict  # noqa: E402
+from eval.suite_config import load_suite, set_scene_field, suite_from_dict  # noqa: E402
 from synth.core.errors import InputError  # noqa: E402
 from synth.core.io import atomic_write  # noqa: E402
 from synth.core.paths import shared_root  # noqa: E402
+from synth.scene_config import SCENES_DIR, load_scene, scene_from_dict  # noqa: E402
 
 __all__ = ["Kind", "KINDS", "SPLITS", "TEST_SUITES", "TRAINING_SUITES", "PATIENT_PAIRS", "split_suites",
            "suite_toml", "write_split", "check_disjoint", "main"]
@@ -115,10 +119,13 @@ def _entries(name: str) -> dict[str, tuple[tuple[int, ...], int, tuple[int, ...]
     return out
 
 
-def split_suites(name: str, *, crowns: Path | None = None) -> dict[str, dict]:
+def split_suites(name: str, *, crowns: Path | None = None, methods: Sequence[str] = (),
+                 overrides: Mapping[str, Any] | None = None) -> dict[str, dict]:
     """The suite of each kind of split `name`, as the dict a suite file parses to (validated).
 
-    `crowns` is the folder of the mirrored crowns a ``patientlike`` kind reads (`write_split` makes it).
+    `crowns` is the folder of the mirrored crowns a ``patientlike`` kind reads (`write_split` makes it);
+    `methods` are run after `mean-shape` (each with the sjtu SSM and its defaults), `overrides` are
+    more ``[scene_overrides]`` (dotted scene fields, e.g. ``camera.stage_deg``).
     """
     suites = {}
     for kind, (seeds, individuals, views) in _entries(name).items():
@@ -129,12 +136,26 @@ def split_suites(name: str, *, crowns: Path | None = None) -> dict[str, dict]:
             if "{crowns}" in spec.source and crowns is None:
                 raise InputError(f"split {name!r}: its {kind} teeth need the mirrored crowns' folder")
             data["scene_overrides"] = {"tooth.source": spec.source.replace("{crowns}", str(crowns))}
+        if overrides:
+            data["scene_overrides"] = {**_checked(overrides), **data.get("scene_overrides", {})}
         data["metrics"] = {"align": True, "n_samples": 20000}
         data["ablations"] = {"segmenter": "oracle"}
-        data["methods"] = [{"name": "mean-shape", "options": {"ssm": "sjtu"}}]
+        data["methods"] = [{"name": m, "options": {"ssm": "sjtu"}}
+                           for m in ["mean-shape", *(m for m in methods if m != "mean-shape")]]
         suite_from_dict(data, source=f"split {name} {kind}")
         suites[kind] = data
     return suites
+
+
+def _checked(overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """`overrides` once they set fields of the default scene to values it accepts."""
+    if "tooth.source" in overrides:
+        raise InputError("--set tooth.source: each kind of a split sets its own tooth source")
+    scene = load_scene("default").model_dump(mode="json")
+    for key, value in overrides.items():
+        set_scene_field(scene, key, value, what="--set")
+    scene_from_dict(scene, source="the default scene with --set", base=SCENES_DIR)
+    return dict(overrides)
 
 
 def _value(value) -> str:
@@ -164,9 +185,11 @@ def suite_toml(data: dict, *, header: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_split(name: str, out: Path) -> dict[str, Path]:
+def write_split(name: str, out: Path, *, methods: Sequence[str] = (),
+                overrides: Mapping[str, Any] | None = None) -> dict[str, Path]:
     """Write split `name`'s suite files into ``out/suites/`` (and its mirrored crowns into
-    ``out/crowns/`` where it holds patient-like teeth); the suite file of each kind."""
+    ``out/crowns/`` where it holds patient-like teeth); the suite file of each kind. `methods` and
+    `overrides` as `split_suites`."""
     kinds = _entries(name)
     crowns = None
     if "patientlike" in kinds:
@@ -179,7 +202,7 @@ def write_split(name: str, out: Path) -> dict[str, Path]:
         for src, dst in PATIENT_PAIRS:
             mirror_pair(source, crowns, src, dst)
     files = {}
-    for kind, data in split_suites(name, crowns=crowns).items():
+    for kind, data in split_suites(name, crowns=crowns, methods=methods, overrides=overrides).items():
         path = out / "suites" / f"{kind}.toml"
         path.parent.mkdir(parents=True, exist_ok=True)
         header = (f"Validation split {name}, {kind} teeth (bench/splits.py; {SPLITS[name][1]}).\n"
@@ -229,6 +252,17 @@ def _cases(name: str) -> dict[str, int]:
             for kind, (seeds, individuals, views) in _entries(name).items()}
 
 
+def _override(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise InputError(f"--set {text!r}: expected FIELD=VALUE, e.g. camera.stage_deg=15")
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()                      # a bare word: a string
+    return key.strip(), parsed
+
+
 def _span(seeds: list[int]) -> str:
     return f"{min(seeds)}-{max(seeds)}" if len(seeds) > 1 else str(seeds[0])
 
@@ -259,6 +293,10 @@ def main(argv: list[str] | None = None) -> int:
         p = sub.add_parser(command, help=text)
         p.add_argument("split", help=f"one of {', '.join(SPLITS)}")
         p.add_argument("--out", type=Path, required=True, help="folder for suites/, crowns/, data-*/, run-*/")
+        p.add_argument("--method", action="append", default=[], metavar="NAME",
+                       help="also run this method after mean-shape (repeat)")
+        p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                       help="a scene field for every suite of the split, e.g. camera.stage_deg=15 (repeat)")
         if command == "render":
             p.add_argument("--workers", type=int, default=2, help="render processes (default 2)")
     args = parser.parse_args(argv)
@@ -277,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.command == "render" and args.workers < 1:
             raise InputError(f"--workers {args.workers}: expected at least 1")
-        files = write_split(args.split, args.out)
+        files = write_split(args.split, args.out, methods=args.method,
+                            overrides=dict(_override(text) for text in args.overrides))
         for kind, path in files.items():
             print(f"{kind}: {path} ({_cases(args.split)[kind]} cases)")
         if args.command == "render":

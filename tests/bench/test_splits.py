@@ -131,3 +131,28 @@ def test_render_refuses_no_workers(tmp_path, capsys):
         main(["render", "C", "--out", str(tmp_path), "--workers", "0"])
     assert "--workers 0: expected at least 1" in capsys.readouterr().err
 
+
+
+def test_write_adds_methods_and_scene_fields_checked_against_the_scene(tmp_path, capsys):
+    suites = split_suites("W", methods=["two-view", "mean-shape", "two-view-relief"],
+                          overrides={"camera.stage_deg": 15})
+    for data in suites.values():
+        assert [m["name"] for m in data["methods"]] == ["mean-shape", "two-view", "two-view-relief"]
+        assert data["scene_overrides"]["camera.stage_deg"] == 15
+    assert suites["ssm"]["scene_overrides"]["tooth.source"].startswith("ssm:")      # the kind's own source
+    with pytest.raises(InputError, match=r"camera.stage_deg: Input should be less than or equal to 45"):
+        split_suites("W", overrides={"camera.stage_deg": 90})
+    with pytest.raises(InputError, match=r"camera.nope: unknown key 'nope'"):
+        split_suites("W", overrides={"camera.nope": 1})
+    with pytest.raises(InputError, match="each kind of a split sets its own tooth source"):
+        split_suites("W", overrides={"tooth.source": "procedural"})
+    # on the command line: FIELD=VALUE, the value read as TOML (else a string); nothing written on error
+    assert main(["write", "W", "--out", str(tmp_path / "w"), "--method", "two-view",
+                 "--set", "camera.stage_deg=25.0"]) == 0
+    suite = load_suite(tmp_path / "w" / "suites" / "unseen.toml")
+    assert suite.scene_overrides["camera.stage_deg"] == 25.0
+    assert [m.name for m in suite.methods] == ["mean-shape", "two-view"]
+    with pytest.raises(SystemExit):
+        main(["write", "W", "--out", str(tmp_path / "bad"), "--set", "stage"])
+    assert "--set 'stage': expected FIELD=VALUE" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
