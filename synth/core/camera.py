@@ -236,7 +236,7 @@ def view2_rotation(degrees: float = PAPER_STAGE_DEG) -> np.ndarray:
     ----------
     degrees : float
         The stage's turn about each axis (the paper's 5); another angle gives the same motion with
-        a wider or narrower baseline (`bench/wide_views.py`).
+        a wider or narrower baseline between the views (a scene's `camera.stage_deg`).
 
     Returns
     -------
