@@ -325,7 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as error:
         parser.error(str(error))
     except subprocess.CalledProcessError as error:
-        print(f"splits: {error.cmd[3]} failed (exit {error.returncode}); rerun to resume", file=sys.stderr)
+        print(f"splits: toothbench suite {error.cmd[4]} failed (exit {error.returncode}); run the same "
+              "command again to resume", file=sys.stderr)
         return 1
     return 0
 

@@ -156,3 +156,15 @@ def test_write_adds_methods_and_scene_fields_checked_against_the_scene(tmp_path,
         main(["write", "W", "--out", str(tmp_path / "bad"), "--set", "stage"])
     assert "--set 'stage': expected FIELD=VALUE" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_failed_render_says_which_suite_and_how_to_resume(tmp_path, monkeypatch, capsys):
+    def failing_run(command, check, cwd):
+        raise splits.subprocess.CalledProcessError(3, command)
+
+    monkeypatch.setattr(splits.subprocess, "run", failing_run)
+    assert main(["render", "D", "--out", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert "toothbench suite " in err and "procedural.toml failed (exit 3)" in err
+    assert "again to resume" in err
+    assert not (tmp_path / "out" / "datasets.txt").exists()
