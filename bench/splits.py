@@ -105,18 +105,19 @@ TRAINING_SUITES = {"procedural-s800": "procedural", "procedural-s830": "procedur
                    "ssm-s831": "ssm"}
 
 
+def _entry(kind: str, spec: tuple) -> tuple[tuple[int, ...], int, tuple[int, ...]]:
+    """(seeds, individuals, views) of one kind of a split, from its seeds or its triple."""
+    if spec and isinstance(spec[0], tuple):
+        seeds, individuals, views = spec
+    else:
+        seeds, individuals, views = spec, KINDS[kind].individuals, KINDS[kind].views
+    return tuple(seeds), int(individuals), tuple(views)
+
+
 def _entries(name: str) -> dict[str, tuple[tuple[int, ...], int, tuple[int, ...]]]:
     if name not in SPLITS:
         raise InputError(f"split {name!r}: no such validation split; expected one of {', '.join(SPLITS)}")
-    out = {}
-    for kind, spec in SPLITS[name][0].items():
-        base = KINDS[kind]
-        if spec and isinstance(spec[0], tuple):
-            seeds, individuals, views = spec
-        else:
-            seeds, individuals, views = spec, base.individuals, base.views
-        out[kind] = (tuple(seeds), int(individuals), tuple(views))
-    return out
+    return {kind: _entry(kind, spec) for kind, spec in SPLITS[name][0].items()}
 
 
 def split_suites(name: str, *, crowns: Path | None = None, methods: Sequence[str] = (),
@@ -127,6 +128,7 @@ def split_suites(name: str, *, crowns: Path | None = None, methods: Sequence[str
     `methods` are run after `mean-shape` (each with the sjtu SSM and its defaults), `overrides` are
     more ``[scene_overrides]`` (dotted scene fields, e.g. ``camera.stage_deg``).
     """
+    extra = _checked(overrides) if overrides else {}
     suites = {}
     for kind, (seeds, individuals, views) in _entries(name).items():
         spec = KINDS[kind]
@@ -136,8 +138,8 @@ def split_suites(name: str, *, crowns: Path | None = None, methods: Sequence[str
             if "{crowns}" in spec.source and crowns is None:
                 raise InputError(f"split {name!r}: its {kind} teeth need the mirrored crowns' folder")
             data["scene_overrides"] = {"tooth.source": spec.source.replace("{crowns}", str(crowns))}
-        if overrides:
-            data["scene_overrides"] = {**_checked(overrides), **data.get("scene_overrides", {})}
+        if extra:
+            data["scene_overrides"] = {**extra, **data.get("scene_overrides", {})}
         data["metrics"] = {"align": True, "n_samples": 20000}
         data["ablations"] = {"segmenter": "oracle"}
         data["methods"] = [{"name": m, "options": {"ssm": "sjtu"}}
@@ -213,8 +215,12 @@ def write_split(name: str, out: Path, *, methods: Sequence[str] = (),
     return files
 
 
-def _seed_sets(suite: dict) -> set[int]:
-    return {int(s) for s in suite.get("seeds", [])}
+def _suite_seeds(folder: Path, suites: dict[str, str]) -> dict[str, set[int]]:
+    """Kind -> the seeds the suite files ``folder/<name>.toml`` of `suites` (name -> kind) render."""
+    seeds: dict[str, set[int]] = {}
+    for suite, kind in suites.items():
+        seeds.setdefault(kind, set()).update(load_suite(folder / f"{suite}.toml").seeds)
+    return seeds
 
 
 def check_disjoint(splits: dict | None = None, *, test: dict[str, set[int]] | None = None,
@@ -223,21 +229,12 @@ def check_disjoint(splits: dict | None = None, *, test: dict[str, set[int]] | No
     a training suite. `test` and `training` map a kind to its seeds (default: read from the shipped
     suite files)."""
     splits = SPLITS if splits is None else splits
-    if test is None:
-        test = {}
-        for suite, kind in TEST_SUITES.items():
-            data = load_suite(REPO / "scenes" / "suites" / f"{suite}.toml").model_dump()
-            test.setdefault(kind, set()).update(_seed_sets(data))
-    if training is None:
-        training = {}
-        for suite, kind in TRAINING_SUITES.items():
-            data = load_suite(REPO / "train" / "suites" / f"{suite}.toml").model_dump()
-            training.setdefault(kind, set()).update(_seed_sets(data))
+    test = _suite_seeds(REPO / "scenes" / "suites", TEST_SUITES) if test is None else test
+    training = _suite_seeds(REPO / "train" / "suites", TRAINING_SUITES) if training is None else training
     seen: dict[tuple[str, int], str] = {}
     for name, (kinds, _) in splits.items():
         for kind, spec in kinds.items():
-            seeds = spec[0] if spec and isinstance(spec[0], tuple) else spec
-            for seed in seeds:
+            for seed in _entry(kind, spec)[0]:
                 for what, table in (("test", test), ("training", training)):
                     if seed in table.get(kind, set()):
                         raise InputError(f"split {name!r}: {kind} seed {seed} is a {what} suite's seed")
